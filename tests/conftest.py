@@ -1,0 +1,39 @@
+"""Shared pytest fixtures: external data folders (skipped with a message where absent)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import warp as wp
+
+from warpmask.paths import data_root
+
+wp.config.quiet = True
+
+
+def _need(sub: str) -> Path:
+    root = data_root()
+    if root is None or not (root / sub).is_dir():
+        pytest.skip(f"external data folder '{sub}' not found (set WARPMASK_DATA to the folder holding it)")
+    return root / sub
+
+
+@pytest.fixture(scope="session")
+def faces_dir() -> Path:
+    """Folder of real face meshes (mm, +Y up, +Z out of the face, nose tip at the origin)."""
+    return _need("faces")
+
+
+@pytest.fixture(scope="session")
+def maskdesign_dir() -> Path:
+    """Reference data of the paper's official code (face1, generic cushion, connector)."""
+    return _need("maskdesign")
+
+
+def devices() -> list[str]:
+    """Devices to run device-parametrised tests on: CPU always, the first CUDA device where present."""
+    out = ["cpu"]
+    if wp.is_cuda_available():
+        out.append("cuda:0")
+    return out
