@@ -138,3 +138,15 @@ def shell_nodes_kernel(
     h = h_values[k]
     nodes_out[d, node] = position[d, j] + (p[0] - h * n2[0]) * r1 + (p[1] - h * n2[1]) * normal
     surface_normal_out[d, node] = n2[0] * r1 + n2[1] * normal
+
+
+@wp.kernel
+def widen_kernel(
+    # Inputs:
+    x: wp.array2d(dtype=wp.vec3),
+    # Outputs:
+    x_out: wp.array2d(dtype=wp.vec3d),
+):
+    """float32 -> float64 positions (the fit runs in float64)."""
+    d, i = wp.tid()
+    x_out[d, i] = wp.vec3d(wp.float64(x[d, i][0]), wp.float64(x[d, i][1]), wp.float64(x[d, i][2]))

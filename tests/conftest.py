@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 import warp as wp
 
-from warpmask.paths import data_root
+from warpmask.paths import DATA_ENV, data_root
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING
+
+# The external data sits in a folder named `shared` beside the checkout unless WARPMASK_DATA says
+# otherwise.
+_BESIDE = Path(__file__).resolve().parent.parent.parent / "shared"
+if not os.environ.get(DATA_ENV) and _BESIDE.is_dir():
+    os.environ[DATA_ENV] = str(_BESIDE)
 
 
 def _need(sub: str) -> Path:

@@ -1,8 +1,7 @@
 """Where external data lives.
 
 Scene files may name external data through ``${WARPMASK_DATA}`` (for example face scans and the
-reference data of the paper's code).  When the environment variable is unset, a folder named
-``shared`` beside the project checkout is used if it exists.
+reference data of the paper's code): the environment variable holds the folder.
 """
 
 from __future__ import annotations
@@ -14,12 +13,9 @@ DATA_ENV = "WARPMASK_DATA"
 
 
 def data_root() -> Path | None:
-    """Root folder of external data, or ``None`` when none is configured or found."""
+    """Root folder of external data (``$WARPMASK_DATA``), or ``None`` when it is unset."""
     env = os.environ.get(DATA_ENV)
-    if env:
-        return Path(env).expanduser()
-    candidate = Path(__file__).resolve().parent.parent.parent / "shared"
-    return candidate if candidate.is_dir() else None
+    return Path(env).expanduser() if env else None
 
 
 def expand(path: str, base: Path | None = None) -> Path:

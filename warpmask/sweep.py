@@ -209,8 +209,9 @@ class SweptSurface:
         out = self.evaluate(cp, kp, np.array([sweeps]))
         return out.nodes.numpy()[0].astype(np.float64), out.surface_normals.numpy()[0].astype(np.float64), sweeps
 
-    def relaxation_sweeps(self, design: CushionDesign) -> int:
-        """A small number of frame-relaxation sweeps after which no two profile footprints cross.
+    def relaxation_sweeps(self, design: CushionDesign, tets: np.ndarray | None = None) -> int:
+        """A small number of frame-relaxation sweeps after which no two profile footprints cross
+        (and, given the shell's ``tets`` (M, 4), no rest tet is inverted or flat).
 
         Found by doubling and then bisection; the crossing count is not always monotone in the
         sweep count, so the result is crossing-free but not always the least such count.
@@ -222,7 +223,10 @@ class SweptSurface:
 
         def crossing(s: int) -> bool:
             out = self.evaluate(cp, kp, np.array([s]))
-            return footprint_crossings(out.nodes.numpy()[0], out.tangents.numpy()[0], self.resolution, self.normal) > 0
+            nodes = out.nodes.numpy()[0].astype(np.float64)
+            if footprint_crossings(nodes, out.tangents.numpy()[0], self.resolution, self.normal) > 0:
+                return True
+            return tets is not None and not _one_signed(nodes, tets)
 
         if not crossing(0):
             return 0
@@ -240,7 +244,7 @@ class SweptSurface:
                 break
         while hi - lo > 1:
             mid = (lo + hi) // 2
-            lo, hi = (lo, mid) if crossing(mid) else (mid, hi)
+            lo, hi = (mid, hi) if crossing(mid) else (lo, mid)
         return hi
 
 
@@ -281,3 +285,11 @@ def footprint_crossings(nodes: np.ndarray, tangents: np.ndarray, resolution: She
     C, D = a[None, :, :], b[None, :, :]
     hit = (orient(A, B, C) * orient(A, B, D) < 0.0) & (orient(C, D, A) * orient(C, D, B) < 0.0)
     return int(np.triu(hit, k=1).sum())
+
+
+def _one_signed(nodes: np.ndarray, tets: np.ndarray, min_fraction: float = 1e-6) -> bool:
+    """Whether every tet has a volume of the same sign and above ``min_fraction`` of the mean."""
+    x = nodes[tets]
+    vol = np.einsum("mi,mi->m", x[:, 1] - x[:, 0], np.cross(x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]))
+    vol = vol if np.sum(vol < 0) <= vol.size // 2 else -vol
+    return bool(vol.min() > min_fraction * np.mean(np.abs(vol)))

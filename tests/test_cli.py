@@ -1,0 +1,68 @@
+"""The command line: help on every subcommand; `mesh` writes a documented tet mesh and a watertight shell."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+
+from warpmask.cli import build_parser, main
+from warpmask.tetmesh import face_usage, tet_volumes
+
+NPZ_KEYS = {"nodes", "tets", "node_ijk", "fixed", "surface_grid", "contact_faces", "boundary_faces", "resolution", "thickness_mm"}
+
+
+def test_help_on_every_subcommand(capsys):
+    parser = build_parser()
+    commands = parser._subparsers._group_actions[0].choices
+    assert {"mesh", "scenes"} <= set(commands)
+    for name in [None, *commands]:
+        with pytest.raises(SystemExit) as info:
+            main(["--help"] if name is None else [name, "--help"])
+        assert info.value.code == 0
+        assert "usage: warpmask" in capsys.readouterr().out
+
+
+def _check_outputs(out):
+    report = json.loads((out / "mesh.json").read_text())
+    mesh = np.load(out / "tetmesh.npz")
+    assert set(mesh.files) == NPZ_KEYS
+    nodes, tets = mesh["nodes"], mesh["tets"]
+    n_u, n_t, n_h = mesh["resolution"]
+    assert nodes.shape == (n_u * n_t * n_h, 3) and tets.shape == (5 * (n_u - 1) * n_t * (n_h - 1), 4)
+    assert tet_volumes(nodes, tets).min() > 0.0
+    assert set(np.unique(face_usage(tets))) == {1, 2}
+    assert mesh["fixed"].sum() == n_t * n_h
+    assert report["tets"] == len(tets) and report["rest_volume_min_mm3"] > 0.0
+    for stem in ("cushion_shell", "cushion_surface"):
+        m = trimesh.load(out / f"{stem}.stl", process=True)
+        assert len(m.faces) > 0
+    shell = trimesh.load(out / "cushion_shell.stl")
+    assert shell.is_watertight and shell.volume > 0.0
+    return report
+
+
+def test_mesh_on_the_default_scene(tmp_path, capsys):
+    assert main(["mesh", "default", "--out", str(tmp_path), "--format", "stl", "ply"]) == 0
+    report = _check_outputs(tmp_path)
+    assert (tmp_path / "cushion_shell.ply").is_file()
+    assert report["cushion"] == "full-face" and report["landmarks_mm"] is not None
+    # The rest cushion's ridge sits behind the skin (the fit will push it out).
+    assert report["ridge_signed_distance_mm"]["max"] < 0.5
+    assert "tets" in capsys.readouterr().out
+
+
+def test_mesh_on_face1_with_the_paper_generic_cushion(tmp_path, maskdesign_dir):
+    assert main(["mesh", "face1_paper_generic", "--out", str(tmp_path)]) == 0
+    report = _check_outputs(tmp_path)
+    assert report["tets"] == 2500
+
+
+def test_bad_scene_is_a_clear_error_not_a_traceback(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[face]\nheadform = "medium"\n[material]\nyoung = 1.11e6\n')
+    proc = subprocess.run([sys.executable, "-m", "warpmask.cli", "mesh", str(bad), "--out", str(tmp_path)], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "error:" in proc.stderr and "MPa" in proc.stderr and "Traceback" not in proc.stderr

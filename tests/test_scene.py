@@ -1,0 +1,82 @@
+"""Scene loader: shipped scenes load, bad inputs give errors that name the file and the fix."""
+
+import numpy as np
+import pytest
+
+from warpmask.face import FaceInputError
+from warpmask.pipeline import scene_face
+from warpmask.scene import CushionSource, SceneError, builtin_scenes, load_scene
+
+
+def test_shipped_scenes_load():
+    names = builtin_scenes()
+    assert "default" in names
+    for name in names:
+        scene = load_scene(name)
+        assert scene.material.young == pytest.approx(1.11)
+        assert scene.resolution.n_t % 2 == 0
+    default = load_scene("default")
+    assert default.face.headform == "medium" and default.cushion.source is CushionSource.FULL_FACE
+
+
+def _write(tmp_path, text, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ('[face]\nheadform = "medium"\n[cushon]\n', r"unknown table \[cushon\]"),
+        ('[face]\nheadform = "medium"\n[material]\nyoungs = 1.0\n', r"unknown key\(s\) youngs in \[material\]"),
+        ("[cushion]\n", r"needs a \[face\] table"),
+        ('[face]\nheadform = "huge"\n', "use small, medium or large"),
+        ('[face]\nheadform = "medium"\npath = "x.ply"\n', "exactly one of"),
+        ('[face]\nheadform = "medium"\n[material]\nyoung = 1.11e6\n', "give E in MPa"),
+        ('[face]\nheadform = "medium"\n[material]\npoisson = 0.5\n', r"poisson = 0.5 must lie in \[0, 0.5\)"),
+        ('[face]\nheadform = "medium"\n[discretisation]\nn_u = 10\n', "n_u must be odd"),
+        ('[face]\nheadform = "medium"\n[cushion]\ntemplate = "paper-generic"\n', "needs paper_data"),
+        ('[face]\nheadform = "medium"\n[cushion]\ntemplate = "half-face"\n', "use one of nasal, full-face"),
+        ('[face]\nheadform = "medium"\n[alignment]\nnormal = [0, 1]\n', "a list of 3 finite numbers"),
+        ('[face]\nheadform = "medium"\n[cushion]\nthickness = -3\n', "a positive number"),
+        ("[face\n", "not valid TOML"),
+    ],
+)
+def test_malformed_scenes_are_reported_with_the_file(tmp_path, text, match):
+    p = _write(tmp_path, text)
+    with pytest.raises(SceneError, match=match) as info:
+        load_scene(p)
+    assert str(p) in str(info.value)
+
+
+def test_missing_scene_lists_the_shipped_ones(tmp_path):
+    with pytest.raises(SceneError, match="shipped scenes are .*default"):
+        load_scene(tmp_path / "nope.toml")
+
+
+def test_face_file_errors_reach_the_user(tmp_path, faces_dir):
+    import trimesh
+
+    src = trimesh.load(faces_dir / "ict_mean_neutral.ply", process=False)
+    metres = tmp_path / "metres.ply"
+    trimesh.Trimesh(src.vertices * 1e-3, src.faces, process=False).export(metres)
+    scene = load_scene(_write(tmp_path, f'[face]\npath = "{metres.name}"\n'))
+    with pytest.raises(FaceInputError, match="scale by 1000") as info:
+        scene_face(scene)
+    assert "metres.ply" in str(info.value)
+    # With the scale given in the scene the same file loads, in mm.
+    scene = load_scene(_write(tmp_path, f'[face]\npath = "{metres.name}"\nscale = 1000.0\n', "ok.toml"))
+    assert np.allclose(scene_face(scene).vertices, src.vertices, atol=1e-3)
+    missing = load_scene(_write(tmp_path, '[face]\npath = "absent.ply"\n', "m.toml"))
+    with pytest.raises(FaceInputError, match="absent.ply"):
+        scene_face(missing)
+
+
+def test_data_variable_in_paths(tmp_path, monkeypatch):
+    monkeypatch.setenv("WARPMASK_DATA", str(tmp_path))
+    scene = load_scene(_write(tmp_path, '[face]\npath = "${WARPMASK_DATA}/f.ply"\n'))
+    assert scene.face.path == tmp_path / "f.ply"
+    monkeypatch.delenv("WARPMASK_DATA")
+    with pytest.raises(SceneError, match="WARPMASK_DATA"):
+        load_scene(_write(tmp_path, '[face]\npath = "${WARPMASK_DATA}/f.ply"\n', "t.toml"))

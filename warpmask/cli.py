@@ -1,0 +1,111 @@
+"""The ``warpmask`` command line.
+
+``warpmask mesh SCENE --out DIR`` builds the scene's cushion and writes its tet mesh, the cushion
+surface and the watertight shell; ``warpmask scenes`` lists the shipped scenes.  SCENE is a TOML
+file or the name of a shipped scene (``default`` is the built-in headform with a full-face cushion).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _device_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--device", default="cpu", help="Warp device, e.g. cpu or cuda:0 (default: cpu)")
+
+
+def _cmd_scenes(args) -> int:
+    from .scene import builtin_scenes
+
+    for name in builtin_scenes():
+        print(name)
+    return 0
+
+
+def _cmd_mesh(args) -> int:
+    from .export import atomic_write, export_cushion, write_tetmesh
+    from .pipeline import setup_scene
+    from .scene import load_scene
+    from .tetmesh import tet_volumes
+
+    start = time.perf_counter()
+    scene = load_scene(args.scene)
+    setup = setup_scene(scene, device=args.device)
+    model = setup.model
+    out = Path(args.out)
+    rest = model.rest_numpy(0)
+    files = {"tetmesh": str(write_tetmesh(out / "tetmesh.npz", rest, model.topology, setup.design.thickness))}
+    files.update({k: str(v) for k, v in export_cushion(setup.design, out, formats=args.format, device=args.device).items()})
+    vol = tet_volumes(rest, model.topology.tets)
+    grid = model.topology.surface_grid
+    phi, _, rim = model.faces[0].signed_distance(rest[grid.ravel()])
+    ridge = model.topology.surface_grid[:, model.resolution.n_u // 2]
+    ridge_phi, _, _ = model.faces[0].signed_distance(rest[ridge])
+    report = {
+        "scene": scene.name,
+        "device": str(model.device),
+        "units": {"length": "mm", "volume": "mm^3"},
+        "face": {"name": setup.face.name, "vertices": int(setup.face.vertices.shape[0]), "triangles": int(setup.face.triangles.shape[0])},
+        "cushion": setup.design.name,
+        "resolution": {"n_u": model.resolution.n_u, "n_t": model.resolution.n_t, "n_h": model.resolution.n_h},
+        "nodes": int(model.node_count),
+        "tets": int(model.topology.tet_count),
+        "fixed_nodes": int(model.topology.fixed.sum()),
+        "frame_relaxation_sweeps": int(model.sweeps[0]),
+        "rest_volume_min_mm3": float(vol.min()),
+        "rest_volume_total_mm3": float(vol.sum()),
+        "ridge_signed_distance_mm": {"min": float(ridge_phi.min()), "max": float(ridge_phi.max())},
+        "rest_penetration_max_mm": float(max(0.0, -phi[~rim].min())) if (~rim).any() else 0.0,
+        "landmarks_mm": None if setup.landmarks is None else {k: np.asarray(v).tolist() for k, v in setup.landmarks.to_mapping().items()},
+        "design": setup.design.to_mapping(),
+        "files": files,
+        "time_s": time.perf_counter() - start,
+    }
+    atomic_write(out / "mesh.json", lambda tmp: tmp.write_text(json.dumps(report, indent=2)))
+    print(
+        f"{scene.name}: {report['tets']} tets, {report['nodes']} nodes, min rest volume {vol.min():.3g} mm^3, "
+        f"ridge {ridge_phi.min():+.2f}..{ridge_phi.max():+.2f} mm from the skin -> {out}"
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="warpmask", description="Design custom-fit CPAP mask cushions with Warp (units: mm, N, MPa).")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("mesh", help="build a scene's cushion and write its tet mesh, surface and watertight shell")
+    p.add_argument("scene", help="scene TOML file or shipped scene name (see `warpmask scenes`)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--format", nargs="+", default=["stl"], choices=["stl", "ply", "obj"], help="mesh formats (default: stl)")
+    _device_arg(p)
+    p.set_defaults(func=_cmd_mesh)
+    p = sub.add_parser("scenes", help="list the scenes shipped with warpmask")
+    p.set_defaults(func=_cmd_scenes)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING  # Warp's start-up banner and module loads are not our output
+    from .face import FaceInputError
+    from .scene import SceneError
+    from .templates import TemplatePlacementError
+    from .tetmesh import ShellGeometryError
+
+    try:
+        return args.func(args)
+    except (SceneError, FaceInputError, TemplatePlacementError, ShellGeometryError, FileNotFoundError) as exc:
+        print(f"warpmask: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,498 @@
+"""Face input: load and validate a face scan, and query it on a Warp device.
+
+A face is an open triangle surface in millimetres with +Y up, +Z out of the face and +X toward the
+subject's left; triangles wind counter-clockwise seen from outside the head, so their normals point
+out of the skin.  :func:`load_face` reads OBJ, PLY or STL; :func:`face_from_arrays` takes arrays.
+Both validate the input and raise :class:`FaceInputError` with the file name and the fix.
+
+Degenerate triangles (zero area, or slivers thinner than ``DEGENERATE_RATIO`` of their size) have no
+normal and no closest point; Warp's BVH queries skip them silently.  The loaders drop them when they
+are at most ``MAX_DEGENERATE_FRACTION`` of the triangles *and* dropping them opens no crack (no edge
+that was shared becomes a boundary edge), warning with :class:`FaceInputWarning`.  More of them, or
+degenerate triangles inside the surface whose removal would open cracks, are an error: a crack would
+read as open rim (no contact) in the middle of the skin.
+
+:meth:`FaceMesh.to_device` builds a :class:`FaceQuery`: the ``wp.Mesh`` of the skin plus the rim
+flags and pseudo-normals that :func:`warpmask.kernels.face_sdf.face_signed_distance` needs.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from warpmask.kernels import face_sdf
+
+SUPPORTED_SUFFIXES = (".obj", ".ply", ".stl")
+"""File types :func:`load_face` reads."""
+
+DEGENERATE_RATIO = 1.0e-5
+"""A triangle is degenerate when ``|e0 x e1| / (|e0|^2 + |e1|^2 + |e2|^2)`` is below this.
+
+An equilateral triangle has 0.29; Warp skips triangles below 1e-6 in its closest-point queries.
+"""
+
+MAX_DEGENERATE_FRACTION = 0.01
+"""At most this fraction of degenerate triangles is dropped (with a warning); more is an error."""
+
+FACE_DIAGONAL_MM = (80.0, 800.0)
+"""Plausible bounding-box diagonal of a face scan [mm] (a face front is ~250 mm, a head ~450 mm)."""
+
+ARRAYS_NAME = "<arrays>"
+"""Name used in messages for faces built from arrays."""
+
+
+class FaceInputError(ValueError):
+    """Invalid face input; the message names the file (or ``<arrays>``) and says the fix."""
+
+
+class FaceInputWarning(UserWarning):
+    """Face input was repaired (degenerate triangles dropped); the message names the file."""
+
+
+@dataclass(kw_only=True, eq=False)
+class FaceMesh:
+    """Triangle surface of a face, in millimetres.
+
+    Parameters
+    ----------
+    vertices
+        Vertex positions [mm], shape (V, 3), float64.
+    triangles
+        Vertex indices of the triangles, shape (T, 3), int32, counter-clockwise seen from outside.
+    name
+        Short name for messages (the file stem, or a label).
+    source
+        File the face was read from, or ``None``.
+
+    Use :func:`load_face` or :func:`face_from_arrays` to get a validated mesh; the constructor
+    only converts types.  Derived topology (boundary edges, rim flags, pseudo-normals) is cached:
+    do not modify the arrays in place, build a new mesh (e.g. :meth:`translated`).
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    name: str
+    source: Path | None = None
+
+    def __post_init__(self) -> None:
+        self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float64)
+        self.triangles = np.ascontiguousarray(self.triangles, dtype=np.int32)
+
+    # -- geometry ---------------------------------------------------------------------------
+    @property
+    def bounds(self) -> np.ndarray:
+        """Axis-aligned bounding box [mm], shape (2, 3): ``[min, max]``."""
+        return np.stack([self.vertices.min(axis=0), self.vertices.max(axis=0)])
+
+    @property
+    def diagonal(self) -> float:
+        """Length of the bounding-box diagonal [mm]."""
+        lo, hi = self.bounds
+        return float(np.linalg.norm(hi - lo))
+
+    @cached_property
+    def face_normals(self) -> np.ndarray:
+        """Unit triangle normals (right-hand rule), shape (T, 3)."""
+        return _unit(_triangle_cross(self.vertices, self.triangles))
+
+    @cached_property
+    def edge_lengths(self) -> np.ndarray:
+        """Length of edge e of each triangle [mm], shape (T, 3) (edge order as in the rim flags)."""
+        v = self.vertices[self.triangles]
+        return np.linalg.norm(v[:, [1, 2, 0]] - v, axis=2)
+
+    # -- topology ---------------------------------------------------------------------------
+    @cached_property
+    def boundary_edges(self) -> np.ndarray:
+        """Edges used by one triangle only, shape (B, 2), as ordered in their triangle."""
+        return _boundary_edges(self.triangles)[0]
+
+    @cached_property
+    def rim_flags(self) -> np.ndarray:
+        """Per-triangle rim bits, shape (T,), int32.
+
+        Bit ``e`` is set when edge ``e`` of the triangle (0 = (v0, v1), 1 = (v1, v2),
+        2 = (v2, v0)) is a boundary edge.
+        """
+        return _boundary_edges(self.triangles)[1]
+
+    @cached_property
+    def boundary_vertices(self) -> np.ndarray:
+        """Boundary-vertex flags, shape (V,), bool: True for a vertex on a boundary edge."""
+        flags = np.zeros(len(self.vertices), dtype=bool)
+        flags[self.boundary_edges.ravel()] = True
+        return flags
+
+    @cached_property
+    def vertex_pseudo_normals(self) -> np.ndarray:
+        """Angle-weighted vertex pseudo-normals (unit), shape (V, 3)."""
+        v = self.vertices[self.triangles]
+        n = self.face_normals
+        out = np.zeros_like(self.vertices)
+        for k in range(3):
+            a = _unit(v[:, (k + 1) % 3] - v[:, k])
+            b = _unit(v[:, (k + 2) % 3] - v[:, k])
+            angle = np.arccos(np.clip(np.einsum("ij,ij->i", a, b), -1.0, 1.0))
+            np.add.at(out, self.triangles[:, k], angle[:, None] * n)
+        return _unit(out)
+
+    @cached_property
+    def edge_pseudo_normals(self) -> np.ndarray:
+        """Pseudo-normal of edge e of each triangle (unit), shape (T, 3, 3).
+
+        The normalised sum of the unit normals of all triangles using the edge (the triangle's
+        own normal on a boundary edge).
+        """
+        t = self.triangles
+        nt = len(t)
+        edges = np.stack([t, np.roll(t, -1, axis=1)], axis=2).reshape(-1, 2)
+        key = np.sort(edges, axis=1)
+        _, inverse = np.unique(key, axis=0, return_inverse=True)
+        inverse = inverse.ravel()
+        summed = np.zeros((inverse.max() + 1, 3))
+        np.add.at(summed, inverse, np.repeat(self.face_normals, 3, axis=0))
+        return _unit(summed[inverse]).reshape(nt, 3, 3)
+
+    # -- transforms -------------------------------------------------------------------------
+    def translated(self, offset) -> FaceMesh:
+        """Copy moved by ``offset`` [mm], shape (3,)."""
+        offset = np.asarray(offset, dtype=np.float64).reshape(3)
+        return FaceMesh(
+            vertices=self.vertices + offset, triangles=self.triangles.copy(), name=self.name, source=self.source
+        )
+
+    def scaled(self, s: float) -> FaceMesh:
+        """Copy scaled by ``s`` about the origin (e.g. ``1000`` for a mesh in metres)."""
+        return FaceMesh(
+            vertices=self.vertices * float(s), triangles=self.triangles.copy(), name=self.name, source=self.source
+        )
+
+    # -- device -----------------------------------------------------------------------------
+    def to_device(self, device: str | None = None) -> FaceQuery:
+        """Upload the surface to a Warp device (``"cpu"``, ``"cuda:0"``, ``None`` = default)."""
+        return FaceQuery(self, device)
+
+
+class FaceQuery:
+    """A :class:`FaceMesh` on a Warp device: signed distance and ray casts.
+
+    Holds the ``wp.Mesh`` and every array it and :attr:`field` reference, so they stay alive as
+    long as this object.  Pass :attr:`field` (a :class:`warpmask.kernels.face_sdf.FaceField`) to
+    kernels that call :func:`warpmask.kernels.face_sdf.face_signed_distance`.
+    """
+
+    def __init__(self, face: FaceMesh, device: str | None = None) -> None:
+        self.face = face
+        self.device = wp.get_device(device)
+        d = self.device
+        self.points = wp.array(face.vertices.astype(np.float32), dtype=wp.vec3, device=d)
+        self.indices = wp.array(face.triangles.ravel(), dtype=wp.int32, device=d)
+        self.mesh = wp.Mesh(points=self.points, indices=self.indices)
+        self.tri_rim = wp.array(face.rim_flags, dtype=wp.int32, device=d)
+        self.vertex_rim = wp.array(face.boundary_vertices.astype(np.int32), dtype=wp.int32, device=d)
+        self.vertex_normals = wp.array(face.vertex_pseudo_normals.astype(np.float32), dtype=wp.vec3, device=d)
+        self.edge_normals = wp.array(face.edge_pseudo_normals.astype(np.float32), dtype=wp.vec3, device=d)
+        field_ = face_sdf.FaceField()
+        field_.mesh = self.mesh.id
+        field_.tri_rim = self.tri_rim
+        field_.vertex_rim = self.vertex_rim
+        field_.vertex_normals = self.vertex_normals
+        field_.edge_normals = self.edge_normals
+        self.field = field_
+
+    def signed_distance(
+        self, points: np.ndarray, *, max_dist: float = 1.0e4
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Signed distance of points to the skin.
+
+        Parameters
+        ----------
+        points
+            Query points [mm], shape (N, 3).
+        max_dist
+            Search radius [mm]; points with no skin within it get ``phi = max_dist``,
+            ``closest = point`` and ``rim = False``.
+
+        Returns
+        -------
+        phi
+            Signed distance [mm], shape (N,): > 0 in front of the skin, < 0 behind it; a point whose
+            closest feature is the open rim gets ``+distance``.
+        closest
+            Closest skin point [mm], shape (N, 3).
+        rim
+            Shape (N,), bool: the closest feature lies on the open rim (no contact).
+        """
+        x = _points_arg(points, "points")
+        n = len(x)
+        d = self.device
+        phi = wp.empty(n, dtype=float, device=d)
+        closest = wp.empty(n, dtype=wp.vec3, device=d)
+        normal = wp.empty(n, dtype=wp.vec3, device=d)
+        face = wp.empty(n, dtype=wp.int32, device=d)
+        rim = wp.empty(n, dtype=wp.int32, device=d)
+        wp.launch(
+            face_sdf.face_signed_distance_kernel,
+            dim=n,
+            inputs=[self.field, wp.array(x.astype(np.float32), dtype=wp.vec3, device=d), float(max_dist)],
+            outputs=[phi, closest, normal, face, rim],
+            device=d,
+        )
+        return phi.numpy().astype(np.float64), closest.numpy().astype(np.float64), rim.numpy().astype(bool)
+
+    def raycast(
+        self, origins: np.ndarray, directions: np.ndarray, max_dist: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """First intersection of rays with the skin (either side of a triangle counts).
+
+        Parameters
+        ----------
+        origins
+            Ray origins [mm], shape (N, 3) (or (3,), broadcast against ``directions``).
+        directions
+            Ray directions, shape (N, 3) (or (3,)); normalised here, must be non-zero.
+        max_dist
+            Longest ray [mm].
+
+        Returns
+        -------
+        hit
+            Shape (N,), bool.
+        points
+            Hit points [mm], shape (N, 3) (``origin + max_dist * direction`` for a miss).
+        t
+            Distance along the unit direction [mm], shape (N,) (``max_dist`` for a miss).
+        """
+        hit, points, t, _ = self.raycast_faces(origins, directions, max_dist)
+        return hit, points, t
+
+    def raycast_faces(
+        self, origins: np.ndarray, directions: np.ndarray, max_dist: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`raycast` plus the index of the triangle hit, shape (N,) int (-1 for a miss)."""
+        o = np.asarray(origins, dtype=np.float64)
+        dvec = np.asarray(directions, dtype=np.float64)
+        o, dvec = np.broadcast_arrays(o, dvec)
+        o = _points_arg(o, "origins")
+        dvec = _points_arg(dvec, "directions")
+        norm = np.linalg.norm(dvec, axis=1)
+        if np.any(norm == 0.0):
+            raise ValueError(f"raycast: direction {int(np.argmax(norm == 0.0))} is zero; give non-zero directions")
+        dvec = dvec / norm[:, None]
+        n = len(o)
+        d = self.device
+        hit = wp.empty(n, dtype=wp.int32, device=d)
+        points = wp.empty(n, dtype=wp.vec3, device=d)
+        t = wp.empty(n, dtype=float, device=d)
+        face = wp.empty(n, dtype=wp.int32, device=d)
+        wp.launch(
+            face_sdf.face_raycast_kernel,
+            dim=n,
+            inputs=[
+                self.mesh.id,
+                wp.array(o.astype(np.float32), dtype=wp.vec3, device=d),
+                wp.array(dvec.astype(np.float32), dtype=wp.vec3, device=d),
+                float(max_dist),
+            ],
+            outputs=[hit, points, t, face],
+            device=d,
+        )
+        return (
+            hit.numpy().astype(bool),
+            points.numpy().astype(np.float64),
+            t.numpy().astype(np.float64),
+            face.numpy().astype(np.int64),
+        )
+
+
+# -- loading and validation --------------------------------------------------------------------
+def load_face(path: str | Path, *, scale: float = 1.0) -> FaceMesh:
+    """Load and validate a face surface from an OBJ, PLY or STL file.
+
+    Parameters
+    ----------
+    path
+        File to read; its vertex order is kept (``trimesh.load(..., process=False)``).
+    scale
+        Factor applied to the vertices before validation, to convert to millimetres
+        (1000 for a file in metres, 10 for centimetres).
+
+    Raises
+    ------
+    FaceInputError
+        Missing, unreadable, empty or non-triangle file, non-finite vertices, bad indices,
+        too many degenerate triangles, or a size that is not a face in millimetres.
+    """
+    import trimesh  # noqa: PLC0415  (heavy import, only needed here)
+
+    path = Path(path)
+    label = str(path)
+    if not path.is_file():
+        raise FaceInputError(f"{label}: file not found; check the path (and ${{WARPMASK_DATA}} in the scene)")
+    if path.suffix.lower() not in SUPPORTED_SUFFIXES:
+        raise FaceInputError(
+            f"{label}: unsupported file type {path.suffix!r}; convert the scan to OBJ, PLY or STL"
+        )
+    try:
+        mesh = trimesh.load(path, process=False, force="mesh")
+    except Exception as exc:  # trimesh raises many types for malformed files
+        raise FaceInputError(
+            f"{label}: cannot be read as a triangle mesh ({type(exc).__name__}: {exc}); "
+            "re-export it as binary PLY or OBJ"
+        ) from exc
+    vertices = getattr(mesh, "vertices", None)
+    faces = getattr(mesh, "faces", None)
+    if vertices is None or faces is None:
+        raise FaceInputError(f"{label}: holds no triangle mesh; export the scan surface as a mesh")
+    return _validated(np.asarray(vertices), np.asarray(faces), name=path.stem, source=path, label=label, scale=scale)
+
+
+def face_from_arrays(vertices, triangles, *, name: str, scale: float = 1.0) -> FaceMesh:
+    """Validate arrays as a face surface (same checks as :func:`load_face`).
+
+    Parameters
+    ----------
+    vertices
+        Vertex positions [mm], shape (V, 3).
+    triangles
+        Triangle vertex indices, shape (T, 3), counter-clockwise seen from outside.
+    name
+        Name of the face (messages say ``<arrays>``).
+    scale
+        Factor applied to the vertices before validation.
+    """
+    return _validated(
+        np.asarray(vertices), np.asarray(triangles), name=name, source=None, label=ARRAYS_NAME, scale=scale
+    )
+
+
+def _validated(
+    vertices: np.ndarray, triangles: np.ndarray, *, name: str, source: Path | None, label: str, scale: float
+) -> FaceMesh:
+    if not np.isfinite(scale) or scale <= 0.0:
+        raise FaceInputError(f"{label}: scale must be a positive number, got {scale!r}")
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or not np.issubdtype(vertices.dtype, np.number):
+        raise FaceInputError(f"{label}: vertices must be numbers of shape (V, 3), got shape {vertices.shape}")
+    if triangles.size == 0 and triangles.ndim != 2:
+        triangles = triangles.reshape(0, 3)
+    if triangles.ndim != 2 or triangles.shape[1] != 3:
+        raise FaceInputError(
+            f"{label}: faces must be triangles, shape (T, 3), got shape {triangles.shape}; triangulate the mesh"
+        )
+    if len(vertices) == 0 or len(triangles) == 0:
+        raise FaceInputError(
+            f"{label}: empty mesh ({len(vertices)} vertices, {len(triangles)} triangles); "
+            "export the scan surface with its faces"
+        )
+    if not np.issubdtype(triangles.dtype, np.integer):
+        raise FaceInputError(f"{label}: triangle indices must be integers, got {triangles.dtype}")
+    vertices = vertices.astype(np.float64) * float(scale)
+    bad = ~np.isfinite(vertices).all(axis=1)
+    if bad.any():
+        raise FaceInputError(
+            f"{label}: {int(bad.sum())} vertices are NaN or infinite (first: vertex {int(np.argmax(bad))}); "
+            "remove or repair them in the scan"
+        )
+    lo, hi = int(triangles.min()), int(triangles.max())
+    if lo < 0 or hi >= len(vertices):
+        raise FaceInputError(
+            f"{label}: triangle indices must lie in [0, {len(vertices) - 1}], found {lo}..{hi}; "
+            "the faces do not match the vertices (re-export the mesh)"
+        )
+    triangles = triangles.astype(np.int32)
+    _check_size(vertices, label)
+    triangles = _drop_degenerate(vertices, triangles, label)
+    return FaceMesh(vertices=vertices, triangles=triangles, name=name, source=source)
+
+
+def _check_size(vertices: np.ndarray, label: str) -> None:
+    diag = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    lo, hi = FACE_DIAGONAL_MM
+    if lo <= diag <= hi:
+        return
+    what = f"{label}: bounding-box diagonal is {diag:.4g} mm, a face is {lo:g}-{hi:g} mm"
+    if lo / 1000.0 <= diag <= hi / 1000.0:
+        raise FaceInputError(f"{what}; it looks like metres: scale by 1000 (scale = 1000 in the scene)")
+    if lo / 10.0 <= diag <= hi / 10.0:
+        raise FaceInputError(
+            f"{what}; it looks like centimetres: scale by 10 (scale = 10 in the scene; 25.4 if it is inches)"
+        )
+    raise FaceInputError(f"{what}; give the scan in millimetres (set scale in the scene) or check that it is a face")
+
+
+def _drop_degenerate(vertices: np.ndarray, triangles: np.ndarray, label: str) -> np.ndarray:
+    cross = np.linalg.norm(_triangle_cross(vertices, triangles), axis=1)
+    v = vertices[triangles]
+    size_sq = (np.diff(v[:, [0, 1, 2, 0]], axis=1) ** 2).sum(axis=(1, 2))
+    degenerate = cross <= DEGENERATE_RATIO * size_sq
+    count = int(degenerate.sum())
+    if count == 0:
+        return triangles
+    total = len(triangles)
+    first = int(np.argmax(degenerate))
+    what = f"{label}: {count} of {total} triangles ({100.0 * count / total:.3g} %) are degenerate (zero area or sliver; first: triangle {first})"
+    if count > MAX_DEGENERATE_FRACTION * total:
+        raise FaceInputError(
+            f"{what}, more than {100 * MAX_DEGENERATE_FRACTION:g} %; merge duplicate vertices and remesh the scan"
+        )
+    kept = triangles[~degenerate]
+    cracks = _open_edges(kept) - _open_edges(triangles)
+    if cracks:
+        raise FaceInputError(
+            f"{what}; dropping them would open {len(cracks)} cracks in the surface (first at vertex "
+            f"{min(cracks)[0]}); merge duplicate vertices (trimesh: mesh.merge_vertices()) or remesh the scan"
+        )
+    warnings.warn(f"{what}; dropped them", FaceInputWarning, stacklevel=3)
+    return kept
+
+
+# -- helpers -----------------------------------------------------------------------------------
+def _triangle_cross(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    v = vertices[triangles]
+    return np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(a, axis=-1, keepdims=True)
+    return a / np.where(n > 0.0, n, 1.0)
+
+
+def _boundary_edges(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Boundary edges (B, 2) and per-triangle rim bits (T,) of a triangle list."""
+    t = np.asarray(triangles)
+    edges = np.stack([t, np.roll(t, -1, axis=1)], axis=2).reshape(-1, 2)
+    _, inverse, counts = np.unique(np.sort(edges, axis=1), axis=0, return_inverse=True, return_counts=True)
+    on_rim = (counts[inverse.ravel()] == 1).reshape(-1, 3)
+    bits = (on_rim * np.array([1, 2, 4])).sum(axis=1).astype(np.int32)
+    return edges[on_rim.ravel()], bits
+
+
+def _open_edges(triangles: np.ndarray) -> set[tuple[int, int]]:
+    """Edges (i < j) where the oriented triangles do not cancel: boundary of the surface as a chain.
+
+    A triangle with a repeated vertex (i, i, j) runs along (i, j) both ways and adds nothing, so
+    dropping it opens nothing; a zero-area sliver with three distinct vertices closes its edges.
+    """
+    edges = np.stack([triangles, np.roll(triangles, -1, axis=1)], axis=2).reshape(-1, 2)
+    sign = np.sign(edges[:, 1] - edges[:, 0])
+    keys, inverse = np.unique(np.sort(edges, axis=1), axis=0, return_inverse=True)
+    net = np.zeros(len(keys), dtype=np.int64)
+    np.add.at(net, inverse.ravel(), sign)
+    return {(int(i), int(j)) for i, j in keys[net != 0]}
+
+
+def _points_arg(points, what: str) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 1 and p.shape == (3,):
+        p = p[None]
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{what} must have shape (N, 3) [mm], got {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError(f"{what} must be finite [mm]; found NaN or infinity")
+    return p

@@ -1,0 +1,89 @@
+"""From a scene to a model: load or build the face, find its landmarks, place the cushion.
+
+This is the one place that turns a :class:`~warpmask.scene.Scene` into the objects the solvers
+use; the CLI and the tests go through it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import maskdesign
+from .cushion import CushionDesign
+from .face import FaceMesh, load_face
+from .headform import HeadformSize, make_headform
+from .landmarks import Landmarks, detect_landmarks
+from .model import Model, ModelBuilder
+from .scene import LANDMARK_NAMES, CushionSource, Scene, SceneError
+from .templates import place_template
+
+
+@dataclass(kw_only=True)
+class SceneSetup:
+    """Everything a scene resolves to."""
+
+    scene: Scene
+    face: FaceMesh
+    landmarks: Landmarks | None
+    design: CushionDesign
+    model: Model
+
+
+def scene_face(scene: Scene) -> FaceMesh:
+    """The scene's face mesh [mm], scaled and offset as the scene says."""
+    spec = scene.face
+    if spec.headform is not None:
+        face = make_headform(HeadformSize[spec.headform.upper()])
+    else:
+        face = load_face(spec.path, scale=spec.scale)
+    if any(spec.offset):
+        face = face.translated(np.asarray(spec.offset))
+    return face
+
+
+def scene_landmarks(scene: Scene, face: FaceMesh) -> Landmarks:
+    """Landmarks from the scene where given, detected from the face for the rest."""
+    given = scene.face.landmarks
+    if set(given) == set(LANDMARK_NAMES):
+        return Landmarks.from_mapping(given)
+    detected = detect_landmarks(face, forward=scene.alignment.normal, up=scene.alignment.up).to_mapping()
+    detected.update({k: np.asarray(v, dtype=np.float64) for k, v in given.items()})
+    return Landmarks.from_mapping(detected)
+
+
+def setup_scene(scene: Scene, *, device=None) -> SceneSetup:
+    """Resolve a scene into its face, landmarks, initial cushion design and model."""
+    face = scene_face(scene)
+    spec = scene.cushion
+    landmarks = None
+    if spec.source.template is not None:
+        landmarks = scene_landmarks(scene, face)
+        design = place_template(
+            spec.source.template,
+            face.to_device(device),
+            landmarks,
+            alignment=scene.alignment,
+            control_count=spec.control_count,
+            key_count=spec.key_count,
+            thickness=spec.thickness,
+        )
+    else:
+        data = maskdesign.MaskdesignData.from_root(spec.paper_data)
+        query = face.to_device(device)
+        if spec.source is CushionSource.PAPER_GENERIC:
+            design = maskdesign.generic_cushion(data.root, thickness=spec.thickness)
+        else:
+            # The rail is projected onto the face as scanned ...
+            design = maskdesign.initial_custom_design(data.root, query, keys=spec.key_count, thickness=spec.thickness)
+        # ... and, as in the paper's code, the face used for contact is pressed toward the
+        # connector by a quarter of the rim's gap: that gap is the cushion's initial squeeze.
+        push = maskdesign.face_push(query, maskdesign.read_boundary(data.outside_boundary))
+        face = face.translated(np.array([0.0, 0.0, push]))
+    if not np.allclose(design.normal, np.asarray(scene.alignment.normal) / np.linalg.norm(scene.alignment.normal)):
+        raise SceneError(f"{scene.source}: the cushion's coronal normal differs from [alignment] normal")
+    builder = ModelBuilder()
+    builder.add_cushion(design, builder.add_face(face))
+    model = builder.finalize(resolution=scene.resolution, material=scene.material, device=device)
+    return SceneSetup(scene=scene, face=face, landmarks=landmarks, design=design, model=model)

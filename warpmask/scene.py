@@ -1,0 +1,294 @@
+"""Scenes: one validated TOML loader for face, cushion, alignment, material and discretisation.
+
+A scene names only what it needs; every table and key is optional except ``[face]``.  Lengths
+are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene file and may use
+``${WARPMASK_DATA}`` (see :mod:`warpmask.paths`).  Example::
+
+    [scene]
+    name = "default"
+
+    [face]
+    headform = "medium"            # or: path = "${WARPMASK_DATA}/faces/ict_mean_neutral.ply"
+    # scale = 1.0                  # multiply the file's coordinates to get mm
+    # offset = [0.0, 0.0, 0.0]     # [mm] translation applied after scaling
+
+    # [landmarks]                  # [mm]; detected from the geometry where not given
+    # sellion = [0.0, 40.8, -24.5]
+
+    [cushion]
+    template = "full-face"         # nasal | full-face | total-face | paper-generic | paper-initial
+    # paper_data = "${WARPMASK_DATA}/maskdesign"   # for the paper-* cushions
+    thickness = 3.0                # [mm]
+
+    [alignment]
+    compression = 2.0              # [mm] ridge depth behind the skin at rest
+    # standoff = 18.0              # [mm] connector height in front of the skin
+
+    [material]
+    young = 1.11                   # [MPa]
+    poisson = 0.49
+
+    [discretisation]
+    n_u = 11
+    n_t = 50
+    n_h = 2
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from enum import Enum
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from .paths import expand
+from .sweep import ShellResolution
+from .templates import Alignment, TemplateKind
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+LANDMARK_NAMES = ("nose_tip", "sellion", "subnasale", "mouth_right", "mouth_left", "pogonion")
+
+
+class SceneError(ValueError):
+    """A scene file is missing, malformed or inconsistent; the message names the file and key."""
+
+
+class CushionSource(Enum):
+    """Where the cushion's initial design comes from."""
+
+    NASAL = "nasal"
+    FULL_FACE = "full-face"
+    TOTAL_FACE = "total-face"
+    PAPER_GENERIC = "paper-generic"  # the paper's generic cushion as scanned, placed, not customised
+    PAPER_INITIAL = "paper-initial"  # the paper's Sec. 5.2 initialisation from its generic cushion
+
+    @property
+    def template(self) -> TemplateKind | None:
+        try:
+            return TemplateKind(self.value)
+        except ValueError:
+            return None
+
+
+class MaterialModel(Enum):
+    LINEAR = "linear"
+    NEO_HOOKEAN = "neo-hookean"
+
+
+@dataclass(kw_only=True, frozen=True)
+class Material:
+    """Cushion material: Young's modulus [MPa] and Poisson ratio (silicone, paper Sec. 4.1)."""
+
+    young: float = 1.11
+    poisson: float = 0.49
+    model: MaterialModel = MaterialModel.LINEAR
+
+
+@dataclass(kw_only=True, frozen=True)
+class FaceSpec:
+    """The face: a mesh file or the built-in headform, with units and pose fixes."""
+
+    path: Path | None = None
+    headform: str | None = None
+    scale: float = 1.0
+    offset: tuple = (0.0, 0.0, 0.0)
+    landmarks: dict = field(default_factory=dict)
+
+
+@dataclass(kw_only=True, frozen=True)
+class CushionSpec:
+    source: CushionSource = CushionSource.FULL_FACE
+    paper_data: Path | None = None
+    thickness: float = 3.0
+    control_count: int = 20
+    key_count: int = 15
+
+
+@dataclass(kw_only=True, frozen=True)
+class Scene:
+    """A loaded scene (see the module docstring for the file format)."""
+
+    name: str
+    source: Path | None
+    face: FaceSpec
+    cushion: CushionSpec
+    alignment: Alignment
+    material: Material
+    resolution: ShellResolution
+
+
+_TABLES = {
+    "scene": {"name"},
+    "face": {"path", "headform", "scale", "offset"},
+    "landmarks": set(LANDMARK_NAMES),
+    "cushion": {"template", "paper_data", "thickness", "control_count", "key_count"},
+    "alignment": {"compression", "standoff", "flap_clearance", "normal", "up"},
+    "material": {"young", "poisson", "model"},
+    "discretisation": {"n_u", "n_t", "n_h"},
+}
+
+
+def builtin_scenes() -> list[str]:
+    """Names of the scenes shipped with the package."""
+    return sorted(p.name[:-5] for p in resources.files("warpmask.scenes").iterdir() if p.name.endswith(".toml"))
+
+
+def resolve_scene_path(name_or_path: str | Path) -> Path:
+    """A scene file path: an existing file, or the name of a shipped scene."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    shipped = resources.files("warpmask.scenes") / f"{p.name.removesuffix('.toml')}.toml"
+    if p.suffix in ("", ".toml") and len(p.parts) == 1 and shipped.is_file():
+        return Path(str(shipped))
+    raise SceneError(f"{name_or_path}: no such scene file; shipped scenes are {', '.join(builtin_scenes())}")
+
+
+def load_scene(name_or_path: str | Path) -> Scene:
+    """Load and validate a scene file (or a shipped scene by name)."""
+    path = resolve_scene_path(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"{path}: not valid TOML ({exc})") from None
+    return scene_from_mapping(data, source=path)
+
+
+def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
+    """Validate a parsed scene mapping; ``source`` is used in messages and for relative paths."""
+    where = str(source) if source else "<scene>"
+    base = source.parent if source else Path.cwd()
+    for table, value in data.items():
+        if table not in _TABLES:
+            raise SceneError(f"{where}: unknown table [{table}]; known tables are {', '.join(sorted(_TABLES))}")
+        if not isinstance(value, dict):
+            raise SceneError(f"{where}: [{table}] must be a table")
+        unknown = set(value) - _TABLES[table]
+        if unknown:
+            raise SceneError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} in [{table}]; known keys are {', '.join(sorted(_TABLES[table]))}")
+    get = _Getter(where, data)
+    if "face" not in data:
+        raise SceneError(f"{where}: a scene needs a [face] table with 'path' or 'headform'")
+    path = get.str("face", "path", None)
+    headform = get.str("face", "headform", None)
+    if (path is None) == (headform is None):
+        raise SceneError(f"{where}: [face] needs exactly one of 'path' (a mesh file) or 'headform' (small|medium|large)")
+    if headform is not None and headform not in ("small", "medium", "large"):
+        raise SceneError(f"{where}: [face] headform = {headform!r}; use small, medium or large")
+    face_path = None
+    if path is not None:
+        try:
+            face_path = expand(path, base)
+        except FileNotFoundError as exc:
+            raise SceneError(f"{where}: [face] path: {exc}") from None
+    face = FaceSpec(
+        path=face_path,
+        headform=headform,
+        scale=get.positive("face", "scale", 1.0),
+        offset=get.vec3("face", "offset", (0.0, 0.0, 0.0)),
+        landmarks={k: get.vec3("landmarks", k, None) for k in data.get("landmarks", {})},
+    )
+    template = get.str("cushion", "template", CushionSource.FULL_FACE.value)
+    try:
+        src = CushionSource(template)
+    except ValueError:
+        raise SceneError(f"{where}: [cushion] template = {template!r}; use one of {', '.join(s.value for s in CushionSource)}") from None
+    paper = get.str("cushion", "paper_data", None)
+    if src in (CushionSource.PAPER_GENERIC, CushionSource.PAPER_INITIAL) and paper is None:
+        raise SceneError(f"{where}: [cushion] template = {template!r} needs paper_data (the folder of the paper's data)")
+    try:
+        paper_path = expand(paper, base) if paper is not None else None
+    except FileNotFoundError as exc:
+        raise SceneError(f"{where}: [cushion] paper_data: {exc}") from None
+    cushion = CushionSpec(
+        source=src,
+        paper_data=paper_path,
+        thickness=get.positive("cushion", "thickness", 3.0),
+        control_count=get.int("cushion", "control_count", 20, minimum=4),
+        key_count=get.int("cushion", "key_count", 15, minimum=3),
+    )
+    standoff = get.number("alignment", "standoff", None)
+    alignment = Alignment(
+        compression=get.number("alignment", "compression", 2.0),
+        standoff=None if standoff is None else get.positive("alignment", "standoff", None),
+        flap_clearance=get.number("alignment", "flap_clearance", 1.0),
+        normal=get.vec3("alignment", "normal", (0.0, 0.0, 1.0)),
+        up=get.vec3("alignment", "up", (0.0, 1.0, 0.0)),
+    )
+    young = get.positive("material", "young", 1.11)
+    if young > 1.0e3:
+        raise SceneError(f"{where}: [material] young = {young} MPa is not a soft cushion; give E in MPa (N/mm^2), e.g. 1.11 for silicone")
+    poisson = get.number("material", "poisson", 0.49)
+    if not 0.0 <= poisson < 0.5:
+        raise SceneError(f"{where}: [material] poisson = {poisson} must lie in [0, 0.5)")
+    model = get.str("material", "model", MaterialModel.LINEAR.value)
+    try:
+        material = Material(young=young, poisson=poisson, model=MaterialModel(model))
+    except ValueError:
+        raise SceneError(f"{where}: [material] model = {model!r}; use linear or neo-hookean") from None
+    try:
+        resolution = ShellResolution(
+            n_u=get.int("discretisation", "n_u", 11, minimum=3),
+            n_t=get.int("discretisation", "n_t", 50, minimum=6),
+            n_h=get.int("discretisation", "n_h", 2, minimum=2),
+        )
+    except ValueError as exc:
+        raise SceneError(f"{where}: [discretisation] {exc}") from None
+    name = get.str("scene", "name", source.stem if source else "scene")
+    return Scene(name=name, source=source, face=face, cushion=cushion, alignment=alignment, material=material, resolution=resolution)
+
+
+class _Getter:
+    """Typed access to scene values with messages that name the file, table and key."""
+
+    def __init__(self, where: str, data: dict):
+        self.where = where
+        self.data = data
+
+    def _raw(self, table, key, default):
+        return self.data.get(table, {}).get(key, default)
+
+    def _fail(self, table, key, want, value):
+        raise SceneError(f"{self.where}: [{table}] {key} = {value!r} must be {want}")
+
+    def str(self, table, key, default):
+        v = self._raw(table, key, default)
+        if v is not None and not isinstance(v, str):
+            self._fail(table, key, "a string", v)
+        return v
+
+    def number(self, table, key, default):
+        v = self._raw(table, key, default)
+        if v is None:
+            return None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            self._fail(table, key, "a finite number", v)
+        return float(v)
+
+    def positive(self, table, key, default):
+        v = self.number(table, key, default)
+        if v is not None and v <= 0.0:
+            self._fail(table, key, "a positive number", v)
+        return v
+
+    def int(self, table, key, default, *, minimum):
+        v = self._raw(table, key, default)
+        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+            self._fail(table, key, f"an integer >= {minimum}", v)
+        return v
+
+    def vec3(self, table, key, default):
+        v = self._raw(table, key, default)
+        if v is None:
+            return None
+        arr = np.asarray(v, dtype=object)
+        if arr.shape != (3,) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in arr):
+            self._fail(table, key, "a list of 3 finite numbers [mm]", v)
+        return tuple(float(x) for x in arr)
