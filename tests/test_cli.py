@@ -63,6 +63,7 @@ def test_mesh_on_face1_with_the_paper_generic_cushion(tmp_path, maskdesign_dir):
 def test_bad_scene_is_a_clear_error_not_a_traceback(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[face]\nheadform = "medium"\n[material]\nyoung = 1.11e6\n')
-    proc = subprocess.run([sys.executable, "-m", "warpmask.cli", "mesh", str(bad), "--out", str(tmp_path)], capture_output=True, text=True)
+    # From tmp_path, so the installed package is imported rather than the source folder.
+    proc = subprocess.run([sys.executable, "-m", "warpmask.cli", "mesh", str(bad), "--out", str(tmp_path)], capture_output=True, text=True, cwd=tmp_path)
     assert proc.returncode == 2
     assert "error:" in proc.stderr and "MPa" in proc.stderr and "Traceback" not in proc.stderr

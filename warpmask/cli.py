@@ -1,7 +1,8 @@
 """The ``warpmask`` command line.
 
 ``warpmask mesh SCENE --out DIR`` builds the scene's cushion and writes its tet mesh, the cushion
-surface and the watertight shell; ``warpmask scenes`` lists the shipped scenes.  SCENE is a TOML
+surface and the watertight shell; ``warpmask fit SCENE --out DIR`` presses it onto the face and
+measures leakage and comfort; ``warpmask scenes`` lists the shipped scenes.  SCENE is a TOML
 file or the name of a shipped scene (``default`` is the built-in headform with a full-face cushion).
 """
 
@@ -75,6 +76,30 @@ def _cmd_mesh(args) -> int:
     return 0
 
 
+def _cmd_fit(args) -> int:
+    from .fit import fit, solver_settings, write_fit
+    from .pipeline import setup_scene
+    from .scene import load_scene
+
+    start = time.perf_counter()
+    scene = load_scene(args.scene)
+    setup = setup_scene(scene, device=args.device)
+    settings = solver_settings(scene.solver, contact_weight=args.contact_weight, tolerance=args.tolerance)
+    result = fit(setup, settings)
+    summary = write_fit(result, Path(args.out), dump=args.dump, extra={"time_total_s": time.perf_counter() - start})
+    solve, meas = summary["solve"], summary["measures"]
+    comf = "undefined (no contact)" if meas["E_comf"] is None else f"{meas['E_comf']:.4g}"
+    print(
+        f"{scene.name}: {solve['status']}, relative residual {solve['relative_residual']:.2e}, "
+        f"max penetration {solve['max_penetration_mm']:.3f} mm, {solve['newton_iterations']} Newton / "
+        f"{solve['cg_iterations']} CG iterations in {solve['time_s']:.2f} s; E_leak {meas['E_leak']:.4g}, E_comf {comf} -> {args.out}"
+    )
+    if result.report.status[0].value == "non-finite":
+        print("warpmask: error: the solve produced non-finite values", file=sys.stderr)
+        return 3
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="warpmask", description="Design custom-fit CPAP mask cushions with Warp (units: mm, N, MPa).")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -84,6 +109,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", nargs="+", default=["stl"], choices=["stl", "ply", "obj"], help="mesh formats (default: stl)")
     _device_arg(p)
     p.set_defaults(func=_cmd_mesh)
+    p = sub.add_parser("fit", help="press a scene's cushion onto its face (quasi-static FEM) and measure leakage and comfort")
+    p.add_argument("scene", help="scene TOML file or shipped scene name")
+    p.add_argument("--out", required=True, help="output folder (fit.json, deformed.ply)")
+    p.add_argument("--dump", action="store_true", help="also write fit.npz (rest, deformed, tets, face, material, forces)")
+    p.add_argument("--contact-weight", type=float, default=None, help="penalty weight w_c [N/mm] (default: the scene's or 100)")
+    p.add_argument("--tolerance", type=float, default=None, help="relative residual to reach (default: the scene's or 1e-6)")
+    _device_arg(p)
+    p.set_defaults(func=_cmd_fit)
     p = sub.add_parser("scenes", help="list the scenes shipped with warpmask")
     p.set_defaults(func=_cmd_scenes)
     return parser

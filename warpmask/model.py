@@ -34,10 +34,11 @@ class Model:
 
     Attributes
     ----------
-    resolution : ShellResolution
-    topology : ShellTopology
-        Shared by every design (tets oriented positively on every rest shell).
-    designs : list of CushionDesign
+    resolution : ShellResolution or None
+    topology : ShellTopology or None
+        Shared by every design (tets oriented positively on every rest shell); ``None`` for a
+        plain tet mesh (:func:`tet_mesh_model`).
+    designs : list of CushionDesign (empty for a plain tet mesh)
     sweeps : (D,) int
         Frame-relaxation sweeps of each design.
     rest : wp.array2d(vec3d), (D, N)
@@ -52,7 +53,7 @@ class Model:
     face_ids : wp.array(uint64), (D,)
         ``wp.Mesh`` id of each design's face.
     material : Material
-    surface : SweptSurface
+    surface : SweptSurface or None
         The evaluator that made ``rest`` (re-used to map design changes to nodes).
     """
 
@@ -72,11 +73,20 @@ class Model:
 
     @property
     def design_count(self) -> int:
-        return len(self.designs)
+        return int(self.rest.shape[0])
 
     @property
     def node_count(self) -> int:
-        return self.resolution.node_count
+        return int(self.rest.shape[1])
+
+    @property
+    def tet_count(self) -> int:
+        return int(self.tets.shape[0])
+
+    @property
+    def fixed_mask(self) -> np.ndarray:
+        """(N,) bool, the fixed nodes."""
+        return self.fixed.numpy().astype(bool)
 
     def rest_numpy(self, design: int = 0) -> np.ndarray:
         """Rest nodes of one design, (N, 3) float64 [mm]."""
@@ -153,3 +163,40 @@ class ModelBuilder:
             surface=surface,
             device=device,
         )
+
+
+def tet_mesh_model(nodes: np.ndarray, tets: np.ndarray, fixed: np.ndarray, face: FaceMesh, *, material: Material = Material(), device=None) -> Model:
+    """A :class:`Model` of one plain tet mesh (not a swept cushion) pressed onto ``face``.
+
+    Parameters
+    ----------
+    nodes : (N, 3) float
+        Rest positions [mm].
+    tets : (M, 4) int
+        Positively oriented tets.
+    fixed : (N,) bool
+        Nodes held fixed.
+    face : FaceMesh
+        The rigid obstacle.
+    """
+    device = wp.get_device(device)
+    nodes = np.asarray(nodes, dtype=np.float64)
+    tets = np.asarray(tets, dtype=np.int32)
+    if tet_volumes(nodes, tets).min() <= 0.0:
+        raise ShellGeometryError("tet_mesh_model: every tet must have a positive volume")
+    query = FaceQuery(face, device)
+    return Model(
+        resolution=None,
+        topology=None,
+        designs=[],
+        sweeps=np.zeros(1, dtype=np.int32),
+        rest=wp.array(nodes[None], dtype=wp.vec3d, device=device),
+        tets=wp.array(tets, dtype=wp.int32, device=device),
+        fixed=wp.array(np.asarray(fixed, dtype=np.int32), dtype=wp.int32, device=device),
+        faces=[query],
+        design_face=np.zeros(1, dtype=np.int64),
+        face_ids=wp.array([query.mesh.id], dtype=wp.uint64, device=device),
+        material=material,
+        surface=None,
+        device=device,
+    )

@@ -32,6 +32,11 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
     n_u = 11
     n_t = 50
     n_h = 2
+
+    # [solver]                     # see warpmask.solver.SolverSettings
+    # contact_weight = 100.0       # [N/mm]
+    # tolerance = 1e-6             # relative residual ||f_free|| / ||f_contact||
+    # mode = "tolerance"           # or "fixed" (fixed iteration counts)
 """
 
 from __future__ import annotations
@@ -122,6 +127,7 @@ class Scene:
     alignment: Alignment
     material: Material
     resolution: ShellResolution
+    solver: dict
 
 
 _TABLES = {
@@ -132,6 +138,7 @@ _TABLES = {
     "alignment": {"compression", "standoff", "flap_clearance", "normal", "up"},
     "material": {"young", "poisson", "model"},
     "discretisation": {"n_u", "n_t", "n_h"},
+    "solver": {"contact_weight", "tolerance", "mode", "newton_iterations", "cg_iterations", "grid_spacing"},
 }
 
 
@@ -241,8 +248,20 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
         )
     except ValueError as exc:
         raise SceneError(f"{where}: [discretisation] {exc}") from None
+    solver = {}
+    for key in ("contact_weight", "tolerance", "grid_spacing"):
+        if key in data.get("solver", {}):
+            solver[key] = get.positive("solver", key, None)
+    for key in ("newton_iterations", "cg_iterations"):
+        if key in data.get("solver", {}):
+            solver[key] = get.int("solver", key, None, minimum=1)
+    mode = get.str("solver", "mode", None)
+    if mode is not None:
+        if mode not in ("tolerance", "fixed"):
+            raise SceneError(f"{where}: [solver] mode = {mode!r}; use tolerance or fixed")
+        solver["mode"] = mode
     name = get.str("scene", "name", source.stem if source else "scene")
-    return Scene(name=name, source=source, face=face, cushion=cushion, alignment=alignment, material=material, resolution=resolution)
+    return Scene(name=name, source=source, face=face, cushion=cushion, alignment=alignment, material=material, resolution=resolution, solver=solver)
 
 
 class _Getter:

@@ -77,10 +77,15 @@ class ShellTopology:
         return int(self.tets.shape[0])
 
 
-def build_topology(resolution: ShellResolution) -> ShellTopology:
-    """Tets, node indices and named sets of the shell for ``resolution``."""
-    res = resolution
-    i, j, k = np.meshgrid(np.arange(res.n_u - 1), np.arange(res.n_t), np.arange(res.n_h - 1), indexing="ij")
+def grid_tets(shape: tuple[int, int, int], *, periodic_j: bool = False) -> np.ndarray:
+    """Five-tet split of a structured grid of (n_i, n_j, n_k) nodes, node id (k n_j + j) n_i + i.
+
+    Tets are positively oriented in index space (i, j, k).  With ``periodic_j`` the j direction
+    closes (cells between j = n_j - 1 and 0; n_j must be even for a conforming split).
+    """
+    n_i, n_j, n_k = shape
+    cj_count = n_j if periodic_j else n_j - 1
+    i, j, k = np.meshgrid(np.arange(n_i - 1), np.arange(cj_count), np.arange(n_k - 1), indexing="ij")
     cells = np.stack([i.ravel(), j.ravel(), k.ravel()], axis=1)
     tets = []
     for pattern, parity in ((_PATTERN_EVEN_CELL, 0), (_PATTERN_ODD_CELL, 1)):
@@ -88,15 +93,20 @@ def build_topology(resolution: ShellResolution) -> ShellTopology:
         for tet in pattern:
             corner = _CORNERS[tet]  # (4, 3)
             ci = sel[:, None, 0] + corner[None, :, 0]
-            cj = (sel[:, None, 1] + corner[None, :, 1]) % res.n_t
+            cj = (sel[:, None, 1] + corner[None, :, 1]) % n_j
             ck = sel[:, None, 2] + corner[None, :, 2]
-            ids = res.node_index(ci, cj, ck)
-            # Orientation in parameter space (before the periodic wrap).
-            vol = np.linalg.det(corner[1:] - corner[0])
-            if vol < 0:
+            ids = (ck * n_j + cj) * n_i + ci
+            # Orientation in index space (before the periodic wrap).
+            if np.linalg.det(corner[1:] - corner[0]) < 0:
                 ids = ids[:, [0, 2, 1, 3]]
             tets.append(ids)
-    tets = np.concatenate(tets).astype(np.int32)
+    return np.concatenate(tets).astype(np.int32)
+
+
+def build_topology(resolution: ShellResolution) -> ShellTopology:
+    """Tets, node indices and named sets of the shell for ``resolution``."""
+    res = resolution
+    tets = grid_tets((res.n_u, res.n_t, res.n_h), periodic_j=True)
     kk, jj, ii = np.meshgrid(np.arange(res.n_h), np.arange(res.n_t), np.arange(res.n_u), indexing="ij")
     node_ijk = np.stack([ii.ravel(), jj.ravel(), kk.ravel()], axis=1).astype(np.int32)
     boundary = boundary_faces(tets)

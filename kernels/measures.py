@@ -1,0 +1,97 @@
+"""Warp kernels of the leakage and comfort measures (paper Eq. 10-13), batched over designs.
+
+On the contact surface (layer k = 0, profile rows j = 0..n_t-1, columns i = 1..n_u-1; the
+connector column i = 0 is fixed and left out): f_ij = -dU/dx [N] the elastic nodal force,
+A_ij one third of the deformed 1-ring triangle area [mm^2], s_ij = tanh(k |f_ij|^2) the smooth
+contact indicator (k [1/N^2]).  Per profile: F_j = sum_i |f_ij|^2 [N^2], S_j = sum_i A_ij s_ij
+[mm^2].  V_force = var_j F_j, V_contact = var_j S_j (population variances), E_leak = lambda
+V_force + V_contact, E_comf = sum_j F_j / (sum_j S_j)^2 [N^2/mm^4 = MPa^2].
+"""
+
+import warp as wp
+
+
+@wp.kernel
+def vertex_area_kernel(
+    # Model:
+    triangles: wp.array2d(dtype=wp.int32),
+    # Inputs:
+    x: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    area_out: wp.array2d(dtype=wp.float64),
+):
+    """Add one third of each triangle's area [mm^2] to its three nodes."""
+    d, t = wp.tid()
+    a = triangles[t, 0]
+    b = triangles[t, 1]
+    c = triangles[t, 2]
+    third = wp.length(wp.cross(x[d, b] - x[d, a], x[d, c] - x[d, a])) / wp.float64(6.0)
+    wp.atomic_add(area_out, d, a, third)
+    wp.atomic_add(area_out, d, b, third)
+    wp.atomic_add(area_out, d, c, third)
+
+
+@wp.kernel
+def profile_sums_kernel(
+    # Model:
+    surface_grid: wp.array2d(dtype=wp.int32),
+    sharpness: wp.float64,
+    # Inputs:
+    force: wp.array2d(dtype=wp.vec3d),
+    area: wp.array2d(dtype=wp.float64),
+    # Outputs:
+    force_sum_out: wp.array2d(dtype=wp.float64),
+    area_sum_out: wp.array2d(dtype=wp.float64),
+    pressure_out: wp.array2d(dtype=wp.float64),
+):
+    """F_j and S_j per profile j, and the contact pressure |f| / A [MPa] per surface node."""
+    d, j, i = wp.tid()
+    node = surface_grid[j, i]
+    f2 = wp.dot(force[d, node], force[d, node])
+    a = area[d, node]
+    if a > wp.float64(0.0):
+        pressure_out[d, node] = wp.sqrt(f2) / a
+    if i == 0:
+        return
+    wp.atomic_add(force_sum_out, d, j, f2)
+    wp.atomic_add(area_sum_out, d, j, a * wp.tanh(sharpness * f2))
+
+
+@wp.kernel
+def leakage_comfort_kernel(
+    # Model:
+    leak_weight: wp.float64,
+    # Inputs:
+    force_sum: wp.array2d(dtype=wp.float64),
+    area_sum: wp.array2d(dtype=wp.float64),
+    # Outputs:
+    v_force_out: wp.array(dtype=wp.float64),
+    v_contact_out: wp.array(dtype=wp.float64),
+    leak_out: wp.array(dtype=wp.float64),
+    comfort_out: wp.array(dtype=wp.float64),
+):
+    """V_force, V_contact, E_leak and E_comf per design (E_comf = 0 where nothing touches)."""
+    d = wp.tid()
+    n = force_sum.shape[1]
+    inv_n = wp.float64(1.0) / wp.float64(n)
+    fm = wp.float64(0.0)
+    am = wp.float64(0.0)
+    for j in range(n):
+        fm += force_sum[d, j]
+        am += area_sum[d, j]
+    f_total = fm
+    a_total = am
+    fm = fm * inv_n
+    am = am * inv_n
+    vf = wp.float64(0.0)
+    va = wp.float64(0.0)
+    for j in range(n):
+        vf += (force_sum[d, j] - fm) * (force_sum[d, j] - fm)
+        va += (area_sum[d, j] - am) * (area_sum[d, j] - am)
+    vf = vf * inv_n
+    va = va * inv_n
+    v_force_out[d] = vf
+    v_contact_out[d] = va
+    leak_out[d] = leak_weight * vf + va
+    if a_total > wp.float64(0.0):
+        comfort_out[d] = f_total / (a_total * a_total)

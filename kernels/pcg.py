@@ -1,0 +1,142 @@
+"""Warp kernels of a batched, block-Jacobi preconditioned conjugate gradient (matrix-free).
+
+Every kernel works on arrays with a leading design axis and per-design scalars in (D,) arrays,
+so a whole solve runs without reading anything back to the host (float64 throughout): it can be recorded on a
+``wp.Tape`` and captured in a CUDA graph.  Fixed nodes are masked (their entries stay zero).
+"""
+
+import warp as wp
+
+
+@wp.kernel
+def dot_kernel(
+    # Inputs:
+    a: wp.array2d(dtype=wp.vec3d),
+    b: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    out: wp.array(dtype=wp.float64),
+):
+    """out[d] += sum_i a[d, i] . b[d, i]  (``out`` zeroed by the caller)."""
+    d, i = wp.tid()
+    wp.atomic_add(out, d, wp.dot(a[d, i], b[d, i]))
+
+
+@wp.kernel
+def hessian_apply_kernel(
+    # Model:
+    fixed: wp.array(dtype=wp.int32),
+    # Inputs:
+    p: wp.array2d(dtype=wp.vec3d),
+    minus_kp: wp.array2d(dtype=wp.vec3d),
+    contact_block: wp.array2d(dtype=wp.mat33d),
+    # Outputs:
+    out: wp.array2d(dtype=wp.vec3d),
+):
+    """(K + C) p from -K p (the elastic force kernel applied to p) and the contact blocks C."""
+    d, i = wp.tid()
+    if fixed[i] != 0:
+        out[d, i] = wp.vec3d()
+    else:
+        out[d, i] = contact_block[d, i] @ p[d, i] - minus_kp[d, i]
+
+
+@wp.kernel
+def invert_blocks_kernel(
+    # Model:
+    fixed: wp.array(dtype=wp.int32),
+    # Inputs:
+    elastic_block: wp.array2d(dtype=wp.mat33d),
+    contact_block: wp.array2d(dtype=wp.mat33d),
+    # Outputs:
+    inverse_out: wp.array2d(dtype=wp.mat33d),
+):
+    """Inverse of each node's diagonal block of K + C (zero on fixed nodes)."""
+    d, i = wp.tid()
+    if fixed[i] != 0:
+        inverse_out[d, i] = wp.mat33d()
+    else:
+        inverse_out[d, i] = wp.inverse(elastic_block[d, i] + contact_block[d, i])
+
+
+@wp.kernel
+def precondition_kernel(
+    # Inputs:
+    inverse_block: wp.array2d(dtype=wp.mat33d),
+    r: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    z_out: wp.array2d(dtype=wp.vec3d),
+):
+    """z = M^-1 r with the block-Jacobi preconditioner."""
+    d, i = wp.tid()
+    z_out[d, i] = inverse_block[d, i] @ r[d, i]
+
+
+@wp.kernel
+def cg_step_kernel(
+    # Inputs:
+    x: wp.array2d(dtype=wp.vec3d),
+    r: wp.array2d(dtype=wp.vec3d),
+    p: wp.array2d(dtype=wp.vec3d),
+    hp: wp.array2d(dtype=wp.vec3d),
+    rz: wp.array(dtype=wp.float64),
+    php: wp.array(dtype=wp.float64),
+    # Outputs:
+    x_out: wp.array2d(dtype=wp.vec3d),
+    r_out: wp.array2d(dtype=wp.vec3d),
+):
+    """x += alpha p, r -= alpha H p with alpha = (r.z) / (p.Hp); alpha = 0 once converged."""
+    d, i = wp.tid()
+    alpha = wp.float64(0.0)
+    if php[d] > wp.float64(0.0):
+        alpha = rz[d] / php[d]
+    x_out[d, i] = x[d, i] + alpha * p[d, i]
+    r_out[d, i] = r[d, i] - alpha * hp[d, i]
+
+
+@wp.kernel
+def cg_direction_kernel(
+    # Inputs:
+    z: wp.array2d(dtype=wp.vec3d),
+    p: wp.array2d(dtype=wp.vec3d),
+    rz_new: wp.array(dtype=wp.float64),
+    rz_old: wp.array(dtype=wp.float64),
+    # Outputs:
+    p_out: wp.array2d(dtype=wp.vec3d),
+):
+    """p = z + beta p with beta = rz_new / rz_old (0 when rz_old vanished)."""
+    d, i = wp.tid()
+    beta = wp.float64(0.0)
+    if rz_old[d] > wp.float64(0.0):
+        beta = rz_new[d] / rz_old[d]
+    p_out[d, i] = z[d, i] + beta * p[d, i]
+
+
+@wp.kernel
+def negate_masked_kernel(
+    # Model:
+    fixed: wp.array(dtype=wp.int32),
+    # Inputs:
+    g: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    out: wp.array2d(dtype=wp.vec3d),
+):
+    """out = -g on free nodes, 0 on fixed nodes."""
+    d, i = wp.tid()
+    if fixed[i] != 0:
+        out[d, i] = wp.vec3d()
+    else:
+        out[d, i] = -g[d, i]
+
+
+@wp.kernel
+def axpy_kernel(
+    # Inputs:
+    x: wp.array2d(dtype=wp.vec3d),
+    p: wp.array2d(dtype=wp.vec3d),
+    step: wp.array(dtype=wp.float64),
+    # Outputs:
+    x_out: wp.array2d(dtype=wp.vec3d),
+):
+    """x_out = x + step[d] p."""
+    d, i = wp.tid()
+    x_out[d, i] = x[d, i] + step[d] * p[d, i]

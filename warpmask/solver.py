@@ -1,0 +1,378 @@
+"""Quasi-static mask-face fit (paper Eq. 7): Newton's method with a matrix-free block-Jacobi PCG.
+
+The equilibrium minimises E(x) = 1/2 (x - X)^T K (x - X) + w_c sum_free min(phi(x_i), 0)^2 [N mm]
+over the free nodes (connector nodes fixed).  Each Newton step solves (K + C) p = -g with the
+Gauss-Newton contact blocks C; K is applied tet by tet (no assembled matrix), so the cost of an
+iteration is linear in the tet count.  Nearly incompressible silicone (nu = 0.49) makes K badly
+conditioned for gradient methods; a Newton step with an inner PCG solve is insensitive to that.
+
+Two modes (:class:`SolveMode`):
+
+* ``TOLERANCE``: Newton until the relative residual ||f_free|| / ||f_contact|| is below
+  ``tolerance``, inner PCG to a relative reduction ``cg_tolerance``, backtracking on the energy;
+* ``FIXED``: exactly ``newton_iterations`` x ``cg_iterations`` with full steps and no read-back,
+  so the whole solve can be recorded on a ``wp.Tape`` or captured in a CUDA graph.
+
+Every solve returns a :class:`SolveReport` with the residual, the deepest penetration, the
+iterations and the time; a solve that did not reach its tolerance says so, and NaNs are caught.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+import warp as wp
+
+from .kernels import contact as contact_kernels
+from .kernels import elastic as elastic_kernels
+from .kernels import pcg as pcg_kernels
+from .model import Model, State
+
+DEFAULT_CONTACT_WEIGHT = 100.0  # [N/mm], from the penetration-against-cost study (docs/)
+
+
+class SolveMode(Enum):
+    TOLERANCE = "tolerance"
+    FIXED = "fixed"
+
+
+class SolveStatus(Enum):
+    CONVERGED = "converged"
+    NOT_CONVERGED = "not-converged"
+    NO_CONTACT = "no-contact"
+    NON_FINITE = "non-finite"
+
+
+@dataclass(kw_only=True, frozen=True)
+class SolverSettings:
+    """Settings of :class:`SolverQuasiStatic` (lengths in mm, weights in N/mm).
+
+    The face's signed distance is sampled every ``grid_spacing`` mm over the rest cushion's box
+    grown by ``grid_margin`` mm (a node outside the box feels no contact).
+    """
+
+    mode: SolveMode = SolveMode.TOLERANCE
+    contact_weight: float = DEFAULT_CONTACT_WEIGHT
+    tolerance: float = 1e-6
+    newton_iterations: int = 40
+    cg_iterations: int = 400
+    cg_tolerance: float = 1e-6
+    line_search_steps: int = 12
+    max_distance: float = 1.0e3
+    grid_spacing: float = 1.0
+    grid_margin: float = 10.0
+
+
+@dataclass(kw_only=True)
+class SolveReport:
+    """Outcome of a solve, per design where an array."""
+
+    status: list
+    relative_residual: np.ndarray
+    residual_norm: np.ndarray  # [N]
+    contact_force_norm: np.ndarray  # [N]
+    max_penetration: np.ndarray  # [mm], >= 0
+    newton_iterations: int
+    cg_iterations: int
+    time_s: float
+    energy: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [N mm]
+
+    @property
+    def converged(self) -> bool:
+        return all(s is SolveStatus.CONVERGED for s in self.status)
+
+    def to_mapping(self, design: int = 0) -> dict:
+        return {
+            "status": self.status[design].value,
+            "relative_residual": float(self.relative_residual[design]),
+            "residual_norm_N": float(self.residual_norm[design]),
+            "contact_force_norm_N": float(self.contact_force_norm[design]),
+            "max_penetration_mm": float(self.max_penetration[design]),
+            "energy_Nmm": float(self.energy[design]) if self.energy.size else None,
+            "newton_iterations": self.newton_iterations,
+            "cg_iterations": self.cg_iterations,
+            "time_s": self.time_s,
+        }
+
+
+class SolverQuasiStatic:
+    """Equilibrium of every cushion of a :class:`~warpmask.model.Model` pressed onto its face."""
+
+    def __init__(self, model: Model, settings: SolverSettings = SolverSettings()):
+        self.model = model
+        self.settings = settings
+        dev = model.device
+        d, m, n = model.design_count, model.tet_count, model.node_count
+        self.inv_dm = wp.empty((d, m), dtype=wp.mat33d, device=dev)
+        self.volume = wp.empty((d, m), dtype=wp.float64, device=dev)
+        wp.launch(elastic_kernels.rest_shape_kernel, dim=(d, m), inputs=[model.rest, model.tets], outputs=[self.inv_dm, self.volume], device=dev)
+        self.elastic_block = wp.zeros((d, n), dtype=wp.mat33d, device=dev)
+        wp.launch(
+            elastic_kernels.elastic_diagonal_kernel,
+            dim=(d, m),
+            inputs=[model.tets, self.inv_dm, self.volume, wp.float64(model.material.young), wp.float64(model.material.poisson)],
+            outputs=[self.elastic_block],
+            device=dev,
+        )
+        rest = model.rest.numpy()
+        self.skins = [_skin_field(q, dev) for q in model.faces]
+        self.grids = []
+        for f, (field_, _) in enumerate(self.skins):
+            nodes = rest[model.design_face == f].reshape(-1, 3)
+            if nodes.size:
+                lo, hi = nodes.min(axis=0) - settings.grid_margin, nodes.max(axis=0) + settings.grid_margin
+            else:
+                lo = hi = np.zeros(3)
+            self.grids.append(_skin_grid(field_, lo, hi, settings.grid_spacing, dev))
+        self.grid_array = wp.array([g for g, _ in self.grids], dtype=contact_kernels.SkinGrid, device=dev)
+        self.design_face = wp.array(model.design_face.astype(np.int32), dtype=wp.int32, device=dev)
+        self.fixed_mask = model.fixed_mask
+
+    # -- building blocks (each a few launches, no read-back) --------------------------------
+    def _zeros(self, dtype, shape=None):
+        m = self.model
+        return wp.zeros(shape or (m.design_count, m.node_count), dtype=dtype, device=m.device, requires_grad=self._grad)
+
+    def elastic_forces(self, x: wp.array, rest: wp.array | None = None) -> tuple[wp.array, wp.array]:
+        """-K (x - X) [N] per node and the elastic energy [N mm] per design."""
+        m = self.model
+        u = self._zeros(wp.vec3d)
+        wp.launch(_difference_kernel, dim=u.shape, inputs=[x, m.rest if rest is None else rest], outputs=[u], device=m.device)
+        return self._minus_k(u)
+
+    def _minus_k(self, v: wp.array) -> tuple[wp.array, wp.array]:
+        m = self.model
+        f = self._zeros(wp.vec3d)
+        energy = self._zeros(wp.float64, (m.design_count,))
+        wp.launch(
+            elastic_kernels.elastic_forces_kernel,
+            dim=(m.design_count, m.tet_count),
+            inputs=[m.tets, self.inv_dm, self.volume, wp.float64(m.material.young), wp.float64(m.material.poisson), v],
+            outputs=[f, energy],
+            device=m.device,
+        )
+        return f, energy
+
+    def gradient(self, x: wp.array):
+        """Energy gradient g [N] (elastic + contact), contact blocks, energy [N mm] and phi [mm]."""
+        m = self.model
+        f, energy = self.elastic_forces(x)
+        g = self._zeros(wp.vec3d)
+        wp.launch(_negate_kernel, dim=g.shape, inputs=[f], outputs=[g], device=m.device)
+        block = self._zeros(wp.mat33d)
+        phi = self._zeros(wp.float64)
+        wp.launch(
+            contact_kernels.contact_kernel,
+            dim=g.shape,
+            inputs=[self.grid_array, self.design_face, m.fixed, wp.float64(self.settings.contact_weight), wp.float64(self.settings.max_distance), x],
+            outputs=[g, block, energy, phi],
+            device=m.device,
+        )
+        return g, block, energy, phi, f
+
+    def _cg(self, r0: wp.array, block: wp.array, iterations: int, tolerance: float | None):
+        """Solve (K + C) p = r0 from p = 0; with a tolerance, stop early (reads back)."""
+        m = self.model
+        dev = m.device
+        shape = r0.shape
+        dims = (m.design_count,)
+        inv = self._zeros(wp.mat33d)
+        wp.launch(pcg_kernels.invert_blocks_kernel, dim=shape, inputs=[m.fixed, self.elastic_block, block], outputs=[inv], device=dev)
+        x = self._zeros(wp.vec3d)
+        r = r0
+        z = self._zeros(wp.vec3d)
+        wp.launch(pcg_kernels.precondition_kernel, dim=shape, inputs=[inv, r], outputs=[z], device=dev)
+        rz = self._zeros(wp.float64, dims)
+        wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[r, z], outputs=[rz], device=dev)
+        p = z
+        rz0 = rz.numpy().copy() if tolerance is not None else None
+        done = 0
+        for it in range(iterations):
+            minus_kp, _ = self._minus_k(p)
+            hp = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.hessian_apply_kernel, dim=shape, inputs=[m.fixed, p, minus_kp, block], outputs=[hp], device=dev)
+            php = self._zeros(wp.float64, dims)
+            wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[p, hp], outputs=[php], device=dev)
+            x_new, r_new = self._zeros(wp.vec3d), self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.cg_step_kernel, dim=shape, inputs=[x, r, p, hp, rz, php], outputs=[x_new, r_new], device=dev)
+            x, r = x_new, r_new
+            z = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.precondition_kernel, dim=shape, inputs=[inv, r], outputs=[z], device=dev)
+            rz_new = self._zeros(wp.float64, dims)
+            wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[r, z], outputs=[rz_new], device=dev)
+            p_new = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.cg_direction_kernel, dim=shape, inputs=[z, p, rz_new, rz], outputs=[p_new], device=dev)
+            p, rz = p_new, rz_new
+            done = it + 1
+            if tolerance is not None and done % 10 == 0:
+                if np.all(rz.numpy() <= (tolerance**2) * np.maximum(rz0, 1e-300)):
+                    break
+        return x, done
+
+    def contact_field(self, points: np.ndarray, face: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """The contact distance phi (P,) [mm] and its gradient (P, 3) at points (P, 3) [mm]."""
+        dev = self.model.device
+        x = wp.array(np.asarray(points, dtype=np.float64), dtype=wp.vec3d, device=dev)
+        phi = wp.empty(x.shape[0], dtype=wp.float64, device=dev)
+        grad = wp.empty(x.shape[0], dtype=wp.vec3d, device=dev)
+        wp.launch(
+            contact_kernels.grid_distance_kernel,
+            dim=x.shape[0],
+            inputs=[self.grids[face][0], wp.float64(self.settings.max_distance), x],
+            outputs=[phi, grad],
+            device=dev,
+        )
+        return phi.numpy(), grad.numpy()
+
+    # -- the solve -----------------------------------------------------------------------------
+    def solve(self, state: State, *, requires_grad: bool = False) -> tuple[State, SolveReport]:
+        """Equilibrium from ``state`` (warm start); returns the new state and its report."""
+        self._grad = requires_grad
+        s = self.settings
+        start = time.perf_counter()
+        x = state.positions
+        fixed_mode = s.mode is SolveMode.FIXED
+        cg_total = 0
+        newton = 0
+        m = self.model
+        for newton in range(1, s.newton_iterations + 1):
+            g, block, energy, phi, f = self.gradient(x)
+            if not fixed_mode:
+                rel, res, _, _ = self._residual(g, phi, f)
+                if np.all(rel <= s.tolerance):
+                    newton -= 1
+                    break
+                # Inexact Newton (Eisenstat-Walker): solve loosely far from the solution.
+                cg_tol = float(np.clip(0.1 * rel.max(), s.cg_tolerance, 0.1))
+            r = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=m.device)
+            p, its = self._cg(r, block, s.cg_iterations, None if fixed_mode else cg_tol)
+            cg_total += its
+            step = wp.ones(m.design_count, dtype=wp.float64, device=m.device, requires_grad=requires_grad)
+            if not fixed_mode:
+                step = self._line_search(x, p, g, energy.numpy(), res)
+            x_new = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[x_new], device=m.device)
+            x = x_new
+        report = self.report(x, newton, cg_total, time.perf_counter() - start)
+        return State(positions=x), report
+
+    def _line_search(self, x, p, g, e0: np.ndarray, r0: np.ndarray) -> wp.array:
+        """Backtracking: per design the largest step 2^-k (k < line_search_steps) that meets
+        Armijo's condition E(x + a p) <= E(x) + 1e-4 a g.p or lowers the residual norm (the
+        contact normal follows the skin, so near the solution the residual is the sharper test).
+        """
+        m = self.model
+        slope = np.einsum("dnc,dnc->d", g.numpy(), p.numpy())
+        steps = np.ones(m.design_count)
+        accepted = np.zeros(m.design_count, dtype=bool)
+        for _ in range(self.settings.line_search_steps):
+            trial = self._zeros(wp.vec3d)
+            step = wp.array(steps, dtype=wp.float64, device=m.device)
+            wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[trial], device=m.device)
+            gt, _, energy, phi, ft = self.gradient(trial)
+            e = energy.numpy()
+            _, r, _, _ = self._residual(gt, phi, ft)
+            ok = np.isfinite(e) & np.isfinite(r) & ((e <= e0 + 1e-4 * steps * np.minimum(slope, 0.0)) | (r < r0))
+            accepted |= ok
+            if accepted.all():
+                break
+            steps = np.where(accepted, steps, 0.5 * steps)
+        steps = np.where(accepted, steps, 0.0)
+        return wp.array(steps, dtype=wp.float64, device=m.device)
+
+    def _residual(self, g: wp.array, phi: wp.array, f: wp.array):
+        """Relative residual per design, with its parts.
+
+        ||f_free|| / ||f_contact|| (the out-of-balance force on the free nodes over the contact
+        forces); where nothing touches, the reaction forces on the fixed nodes are the scale.
+        """
+        m = self.model
+        free = ~self.fixed_mask
+        gn = g.numpy()[:, free]
+        ph = phi.numpy()[:, free]
+        res = np.linalg.norm(gn.reshape(m.design_count, -1), axis=1)
+        fc = 2.0 * self.settings.contact_weight * np.minimum(ph, 0.0)
+        contact = np.sqrt(np.sum(fc * fc, axis=1))
+        reaction = np.linalg.norm(f.numpy()[:, ~free].reshape(m.design_count, -1), axis=1)
+        scale = np.where(contact > 0.0, contact, reaction)
+        rel = np.where(scale > 0.0, res / np.where(scale > 0.0, scale, 1.0), res)
+        return rel, res, contact, ph
+
+    def report(self, x: wp.array, newton: int, cg: int, seconds: float) -> SolveReport:
+        """The residual, penetration and status of positions ``x``."""
+        g, _, energy, phi, f = self.gradient(x)
+        rel, res, contact, ph = self._residual(g, phi, f)
+        xn = x.numpy()
+        status = []
+        for d in range(self.model.design_count):
+            if not (np.isfinite(xn[d]).all() and np.isfinite(res[d])):
+                status.append(SolveStatus.NON_FINITE)
+            elif rel[d] > self.settings.tolerance:
+                status.append(SolveStatus.NOT_CONVERGED)
+            elif contact[d] == 0.0:
+                status.append(SolveStatus.NO_CONTACT)
+            else:
+                status.append(SolveStatus.CONVERGED)
+        return SolveReport(
+            status=status,
+            relative_residual=rel,
+            residual_norm=res,
+            contact_force_norm=contact,
+            max_penetration=np.maximum(0.0, -np.nan_to_num(ph, nan=0.0).min(axis=1)),
+            newton_iterations=newton,
+            cg_iterations=cg,
+            time_s=seconds,
+            energy=energy.numpy().astype(np.float64),
+        )
+
+
+@wp.kernel
+def _difference_kernel(a: wp.array2d(dtype=wp.vec3d), b: wp.array2d(dtype=wp.vec3d), out: wp.array2d(dtype=wp.vec3d)):
+    d, i = wp.tid()
+    out[d, i] = a[d, i] - b[d, i]
+
+
+@wp.kernel
+def _negate_kernel(a: wp.array2d(dtype=wp.vec3d), out: wp.array2d(dtype=wp.vec3d)):
+    d, i = wp.tid()
+    out[d, i] = -a[d, i]
+
+
+def _skin_field(query, device):
+    """The float64 contact view of a face (and the arrays it references, kept alive)."""
+    face = query.face
+    arrays = (
+        wp.array(face.vertices.astype(np.float64), dtype=wp.vec3d, device=device),
+        wp.array(face.triangles.astype(np.int32), dtype=wp.int32, device=device),
+        wp.array(face.vertex_pseudo_normals.astype(np.float64), dtype=wp.vec3d, device=device),
+        wp.array(face.edge_pseudo_normals.astype(np.float64), dtype=wp.vec3d, device=device),
+        wp.array(face.rim_flags.astype(np.int32), dtype=wp.int32, device=device),
+        wp.array(face.boundary_vertices.astype(np.int32), dtype=wp.int32, device=device),
+    )
+    field = contact_kernels.SkinField()
+    field.mesh = query.mesh.id
+    field.points, field.triangles, field.normals, field.edge_normals, field.tri_rim, field.vertex_rim = arrays
+    return field, arrays
+
+
+def _skin_grid(field, lo: np.ndarray, hi: np.ndarray, spacing: float, device):
+    """Sample the exact signed distance on a grid covering [lo, hi] (plus the stencil's pad)."""
+    origin = np.asarray(lo, dtype=np.float64) - 2.0 * spacing
+    shape = tuple(int(np.ceil((hi[c] - lo[c]) / spacing)) + 5 for c in range(3))
+    values = wp.empty(shape, dtype=wp.float64, device=device)
+    wp.launch(
+        contact_kernels.sample_grid_kernel,
+        dim=shape,
+        inputs=[field, wp.vec3d(*origin), wp.float64(spacing)],
+        outputs=[values],
+        device=device,
+    )
+    grid = contact_kernels.SkinGrid()
+    grid.values = values
+    grid.origin = wp.vec3d(*origin)
+    grid.inv_h = wp.float64(1.0 / spacing)
+    return grid, values
