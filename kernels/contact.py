@@ -205,6 +205,7 @@ def contact_kernel(
     design_face: wp.array(dtype=wp.int32),
     fixed: wp.array(dtype=wp.int32),
     weight: wp.float64,
+    margin: wp.float64,
     max_dist: wp.float64,
     # Inputs:
     x: wp.array2d(dtype=wp.vec3d),
@@ -214,7 +215,8 @@ def contact_kernel(
     energy_out: wp.array(dtype=wp.float64),
     phi_out: wp.array2d(dtype=wp.float64),
 ):
-    """Add the contact gradient [N], Gauss-Newton block [N/mm] and energy [N mm]; write phi [mm]."""
+    """Add the contact gradient [N], Gauss-Newton block [N/mm] (active for phi < margin [mm])
+    and energy [N mm]; write phi [mm]."""
     d, i = wp.tid()
     if fixed[i] != 0:
         phi_out[d, i] = max_dist
@@ -224,6 +226,9 @@ def contact_kernel(
     if phi < ZERO:
         wp.atomic_add(energy_out, d, weight * phi * phi)
         gradient_out[d, i] = gradient_out[d, i] + (TWO * weight * phi) * normal
+    # The Gauss-Newton block is active a little before contact too: a node that the last step
+    # put just outside the skin is held there by the next step instead of being pulled back in.
+    if phi < margin:
         block_out[d, i] = block_out[d, i] + (TWO * weight) * wp.outer(normal, normal)
 
 

@@ -9,10 +9,18 @@ angle-weighted pseudo-normal (Baerentzen & Aanaes, 2005) of the closest feature 
 * closest point on a vertex: the sum of the incident unit normals weighted by the triangle angles
   at the vertex.
 
-The pseudo-normals are precomputed on the host (:meth:`warpmask.face.FaceMesh.to_device`) and
-passed in :class:`FaceField`.  A closest point on the open rim (a boundary edge or a boundary vertex)
-means the query point lies beyond the scanned skin: it is reported with ``rim = 1`` and a positive
-distance, so contact kernels treat it as "no contact".
+The closest point comes from ``wp.mesh_query_point_no_sign``; its closest feature is read exactly
+from the barycentric coordinates (two zero: a vertex, one zero: an edge) and its pseudo-normal from
+arrays precomputed on the host (:meth:`warpmask.face.FaceMesh.to_device`) and passed in
+:class:`FaceField`.  (``wp.mesh_query_point_sign_normal`` accumulates normals of all candidates
+within an epsilon of 1e-3 average edge lengths instead, and cannot tell the rim.)  A closest point
+on the open rim (a boundary edge or a boundary vertex) means the query point lies beyond the scanned
+skin: it is reported with ``rim = 1`` and a positive distance, so contact kernels treat it as "no
+contact".
+
+Contact kernels take ``field: face_sdf.FaceField`` as a parameter and call
+:func:`face_signed_distance` per node; Warp's autodiff goes through it (``d phi / d x`` is the
+sample's ``normal``).
 
 Conventions: millimetres; the triangle winding is counter-clockwise seen from outside the head, so
 the normals point out of the skin and ``phi > 0`` in front of the skin, ``phi < 0`` behind it.
@@ -56,7 +64,7 @@ class FaceSample:
     closest: wp.vec3
     """Closest point on the skin [mm]."""
     normal: wp.vec3
-    """Unit contact normal at the closest point, pointing from the skin toward the free side."""
+    """Unit gradient of ``phi``: the direction that moves the point out of (or away from) the skin."""
     face: int
     """Index of the triangle holding the closest point; -1 when nothing lies within ``max_dist``."""
     rim: int
@@ -145,17 +153,13 @@ def face_signed_distance_kernel(
     # Outputs:
     phi: wp.array(dtype=float),
     closest: wp.array(dtype=wp.vec3),
-    normal: wp.array(dtype=wp.vec3),
-    face: wp.array(dtype=wp.int32),
     rim: wp.array(dtype=wp.int32),
 ):
-    """Evaluate :func:`face_signed_distance` for every point of ``points`` [mm]."""
+    """Signed distance ``phi`` [mm], closest skin point [mm] and rim flag of each point [mm]."""
     tid = wp.tid()
     s = face_signed_distance(field, points[tid], max_dist)
     phi[tid] = s.phi
     closest[tid] = s.closest
-    normal[tid] = s.normal
-    face[tid] = s.face
     rim[tid] = s.rim
 
 

@@ -140,3 +140,33 @@ def axpy_kernel(
     """x_out = x + step[d] p."""
     d, i = wp.tid()
     x_out[d, i] = x[d, i] + step[d] * p[d, i]
+
+
+@wp.kernel
+def store_energy_kernel(
+    # Inputs:
+    energy: wp.array(dtype=wp.float64),
+    slot: int,
+    # Outputs:
+    table_out: wp.array2d(dtype=wp.float64),
+):
+    """table_out[d, slot] = energy[d] (energies of the trial steps of a line search)."""
+    d = wp.tid()
+    table_out[d, slot] = energy[d]
+
+
+@wp.kernel
+def select_step_kernel(
+    # Inputs:
+    table: wp.array2d(dtype=wp.float64),
+    steps: wp.array(dtype=wp.float64),
+    # Outputs:
+    step_out: wp.array(dtype=wp.float64),
+):
+    """The trial step of least energy; slot 0 holds the energy of step 0 (no move)."""
+    d = wp.tid()
+    best = int(0)
+    for k in range(1, table.shape[1]):
+        if table[d, k] < table[d, best]:
+            best = k
+    step_out[d] = steps[best]

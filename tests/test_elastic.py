@@ -53,7 +53,6 @@ def test_forces_match_an_independent_assembly(device):
     assert tet_volumes(nodes, tets).min() > 0
     model = _model(nodes, tets, np.zeros(len(nodes), bool), device)
     solver = SolverQuasiStatic(model)
-    solver._grad = False
     k = assemble_stiffness(nodes, tets, E, NU)
     u = rng.normal(size=nodes.shape) * 0.1
     x = wp.array((nodes + u)[None], dtype=wp.vec3d, device=device)
@@ -71,7 +70,6 @@ def test_energy_and_forces_agree_by_finite_differences():
     nodes, tets = box_mesh((4.0, 4.0, 3.0), (2, 2, 2))
     model = _model(nodes, tets, np.zeros(len(nodes), bool))
     solver = SolverQuasiStatic(model)
-    solver._grad = False
     u = rng.normal(size=nodes.shape) * 0.05
     direction = rng.normal(size=nodes.shape)
 

@@ -112,18 +112,24 @@ class BruteForce:
         return self.fn[tris].sum(0), len(tris) == 1
 
     def query(self, p: np.ndarray):
-        """Distance, closest point, sign (+1/-1, None when ambiguous) and rim flag of ``p``."""
+        """Distance, closest point, sign and rim flag of ``p``.
+
+        Closest point, sign (+1/-1) and rim flag are None when triangles within 1e-4 mm of the
+        closest distance disagree about them (distinct points more than 1e-3 mm apart).
+        """
         pts, region = closest_on_triangles(p, *self.abc)
         dist = np.linalg.norm(pts - p, axis=1)
         best = int(np.argmin(dist))
+        near = np.flatnonzero(dist <= dist[best] + 1e-4)
         signs, rims = set(), set()
-        for i in np.flatnonzero(dist <= dist[best] + 1e-4):
+        for i in near:
             normal, rim = self.feature(int(i), int(region[i]))
             rims.add(rim)
             signs.add(1.0 if rim or normal @ (p - pts[i]) >= 0 else -1.0)
+        unique = np.linalg.norm(pts[near] - pts[best], axis=1).max() <= 1e-3
         sign = signs.pop() if len(signs) == 1 else None
         rim = rims.pop() if len(rims) == 1 else None
-        return dist[best], pts[best], sign, rim
+        return dist[best], pts[best] if unique else None, sign, rim
 
 
 def _crop(face: FaceMesh, lo, hi) -> FaceMesh:
@@ -155,32 +161,44 @@ def test_signed_distance_matches_brute_force(ict_crop, device):
 
     phi, closest, rim = face.to_device(device).signed_distance(pts)
 
-    compared_sign = compared_rim = 0
+    compared_sign = compared_rim = compared_point = 0
     for i, p in enumerate(pts):
         dist, cp, sign, ref_rim = ref.query(p)
         assert abs(abs(phi[i]) - dist) <= 1e-4, (i, phi[i], dist)
         assert np.linalg.norm(closest[i] - p) == pytest.approx(dist, abs=1e-4)
+        if cp is not None:
+            assert np.linalg.norm(closest[i] - cp) <= 1e-3, (i, closest[i], cp)
+            compared_point += 1
         if sign is not None and dist > 1e-3:
             assert np.sign(phi[i]) == sign, (i, p, phi[i], sign)
             compared_sign += 1
         if ref_rim is not None:
             assert rim[i] == ref_rim, (i, p)
             compared_rim += 1
-    assert compared_sign >= 580 and compared_rim >= 590
+    assert compared_sign >= 580 and compared_rim >= 590 and compared_point >= 570
     assert rim.sum() >= 20 and (phi < 0).sum() >= 100 and (phi > 0).sum() >= 100
+
+
+def _distance_to_rim(face: FaceMesh, x: np.ndarray) -> float:
+    """Distance [mm] from ``x`` (3,) to the nearest boundary edge of ``face``."""
+    a, b = face.vertices[face.boundary_edges[:, 0]], face.vertices[face.boundary_edges[:, 1]]
+    t = np.clip(np.einsum("ij,ij->i", x - a, b - a) / np.einsum("ij,ij->i", b - a, b - a), 0.0, 1.0)
+    return float(np.linalg.norm(a + t[:, None] * (b - a) - x, axis=1).min())
 
 
 def test_point_beyond_cut_rim_is_flagged(ict_crop):
     face = ict_crop
-    # A point 6 mm beyond the cut at the right cheek (x = -45 mm), in the tangent plane of the skin.
-    rim_idx = np.flatnonzero(face.boundary_vertices & (face.vertices[:, 0] < -40) & (np.abs(face.vertices[:, 1] + 10) < 10))
-    v = face.vertices[rim_idx[0]]
-    p = v + np.array([-6.0, 0.0, 0.0])
-    dist, _, _, ref_rim = BruteForce(face.vertices, face.triangles).query(p)
+    # A point 6 mm outside the cut at the right cheek (the crop ends at x = -45 mm).
+    v = face.vertices
+    rim_idx = np.flatnonzero(face.boundary_vertices & (v[:, 0] < -40) & (np.abs(v[:, 1] + 10) < 10))
+    p = v[rim_idx[0]] + np.array([-6.0, 0.0, 0.0])
+    dist, cp, _, ref_rim = BruteForce(face.vertices, face.triangles).query(p)
     assert ref_rim is True
     phi, closest, rim = face.to_device("cpu").signed_distance(p[None])
     assert rim[0]
     assert phi[0] == pytest.approx(dist, abs=1e-4) and phi[0] > 0
+    np.testing.assert_allclose(closest[0], cp, atol=1e-4)
+    assert _distance_to_rim(face, closest[0]) < 1e-4
 
 
 def _beyond_rim_edge(face: FaceMesh, edge: np.ndarray, step: float) -> np.ndarray:
@@ -212,6 +230,7 @@ def test_point_over_open_mouth_is_flagged(faces_dir):
         phi, closest, rim = q.signed_distance(p[None])
         assert rim[0] and phi[0] == pytest.approx(dist, abs=1e-4) and phi[0] > 0
         np.testing.assert_allclose(closest[0], cp, atol=1e-4)
+        assert _distance_to_rim(face, closest[0]) < 1e-4
 
 
 def test_signed_distance_beyond_max_dist(ict_crop):
@@ -243,6 +262,33 @@ def test_device_func_gives_contact_normal(ict_crop):
     phi, closest, _ = q.signed_distance(pts)
     expected = (pts - closest) / phi[:, None]
     np.testing.assert_allclose(out.numpy(), expected, atol=1e-5)
+
+
+@wp.kernel
+def _phi_kernel(
+    # Inputs:
+    field: face_sdf.FaceField,
+    points: wp.array(dtype=wp.vec3),
+    # Outputs:
+    phi: wp.array(dtype=float),
+):
+    tid = wp.tid()
+    phi[tid] = face_sdf.face_signed_distance(field, points[tid], 100.0).phi
+
+
+def test_phi_gradient_is_the_contact_normal(ict_crop):
+    """Warp's autodiff through face_signed_distance: d phi / d x is the unit contact normal."""
+    q = ict_crop.to_device("cpu")
+    pts = np.array([[0.0, 0.0, 5.0], [0.0, -20.0, -5.0], [10.0, 10.0, -30.0], [30.0, 0.0, -10.0]])
+    x = wp.array(pts, dtype=wp.vec3, device="cpu", requires_grad=True)
+    phi = wp.zeros(len(pts), dtype=float, device="cpu", requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        wp.launch(_phi_kernel, dim=len(pts), inputs=[q.field, x], outputs=[phi], device="cpu")
+    tape.backward(grads={phi: wp.ones(len(pts), dtype=float, device="cpu")})
+    ref_phi, closest, _ = q.signed_distance(pts)
+    assert (ref_phi < 0).any() and (ref_phi > 0).any()
+    np.testing.assert_allclose(x.grad.numpy(), (pts - closest) / ref_phi[:, None], atol=1e-4)
 
 
 def moller_trumbore(o: np.ndarray, d: np.ndarray, v: np.ndarray, t: np.ndarray) -> float:
@@ -295,7 +341,7 @@ def test_missing_file(tmp_path):
 def test_unreadable_file(tmp_path):
     path = tmp_path / "garbage.ply"
     path.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nend_header\n\x00\x01")
-    with pytest.raises(FaceInputError, match=r"garbage\.ply: .*(re-export|export)"):
+    with pytest.raises(FaceInputError, match=r"garbage\.ply: cannot be read as a triangle mesh .*; re-export it as"):
         load_face(path)
 
 
@@ -304,16 +350,19 @@ def test_nan_vertex(tmp_path, faces_dir):
     v = np.array(m.vertices)
     v[[17, 40]] = np.nan
     path = _write(tmp_path, "nan_face.ply", v, m.faces)
-    with pytest.raises(FaceInputError, match=r"nan_face\.ply: 2 vertices are NaN or infinite \(first: vertex 17\); remove or repair"):
+    message = r"nan_face\.ply: 2 vertices are NaN or infinite \(first: vertex 17\); remove or repair"
+    with pytest.raises(FaceInputError, match=message):
         load_face(path)
 
 
 def test_metres_instead_of_mm(tmp_path, faces_dir):
     m = trimesh.load(faces_dir / "niosh_medium_face.ply", process=False)
     path = _write(tmp_path, "face_in_m.ply", np.array(m.vertices) * 0.001, m.faces)
-    with pytest.raises(FaceInputError, match=r"face_in_m\.ply: .*looks like metres: scale by 1000 \(scale = 1000 in the scene\)"):
+    message = r"face_in_m\.ply: .*looks like metres: scale by 1000 \(scale = 1000 in the scene\)"
+    with pytest.raises(FaceInputError, match=message):
         load_face(path)
-    assert load_face(path, scale=1000.0).diagonal == pytest.approx(load_face(faces_dir / "niosh_medium_face.ply").diagonal)
+    original = load_face(faces_dir / "niosh_medium_face.ply")
+    assert load_face(path, scale=1000.0).diagonal == pytest.approx(original.diagonal)
 
 
 def test_centimetres_and_implausible_sizes():
@@ -327,7 +376,7 @@ def test_centimetres_and_implausible_sizes():
 def test_empty_mesh(tmp_path):
     path = tmp_path / "empty.obj"
     path.write_text("# nothing here\n")
-    with pytest.raises(FaceInputError, match=r"empty\.obj: .*(empty mesh|no triangle mesh)"):
+    with pytest.raises(FaceInputError, match=r"empty\.obj: empty mesh \(0 vertices, 0 triangles\); export"):
         load_face(path)
     with pytest.raises(FaceInputError, match=r"<arrays>: empty mesh \(0 vertices, 0 triangles\); export"):
         face_from_arrays(np.zeros((0, 3)), np.zeros((0, 3), int), name="empty")
@@ -368,7 +417,7 @@ def test_few_degenerate_triangles_are_dropped_with_warning():
 
 
 def test_degenerate_sliver_inside_surface_is_error():
-    # Split vertex 1 of a fan: a collinear vertex on an interior edge makes a zero-area sliver.
+    # A vertex in the middle of an interior edge a-c, with a zero-area sliver (a, n, c) along it.
     v, t = _grid(100.0)
     n = len(v)
     mid = (v[t[0, 0]] + v[t[0, 2]]) / 2  # midpoint of the diagonal a-c shared by two triangles

@@ -7,8 +7,8 @@ Both validate the input and raise :class:`FaceInputError` with the file name and
 
 Degenerate triangles (zero area, or slivers thinner than ``DEGENERATE_RATIO`` of their size) have no
 normal and no closest point; Warp's BVH queries skip them silently.  The loaders drop them when they
-are at most ``MAX_DEGENERATE_FRACTION`` of the triangles *and* dropping them opens no crack (no edge
-that was shared becomes a boundary edge), warning with :class:`FaceInputWarning`.  More of them, or
+are at most ``MAX_DEGENERATE_FRACTION`` of the triangles *and* dropping them opens no crack (no
+interior edge becomes a boundary edge), warning with :class:`FaceInputWarning`.  More of them, or
 degenerate triangles inside the surface whose removal would open cracks, are an error: a crack would
 read as open rim (no contact) in the middle of the skin.
 
@@ -109,18 +109,22 @@ class FaceMesh:
 
     # -- topology ---------------------------------------------------------------------------
     @cached_property
+    def _rim(self) -> tuple[np.ndarray, np.ndarray]:
+        return _boundary_edges(self.triangles)
+
+    @property
     def boundary_edges(self) -> np.ndarray:
         """Edges used by one triangle only, shape (B, 2), as ordered in their triangle."""
-        return _boundary_edges(self.triangles)[0]
+        return self._rim[0]
 
-    @cached_property
+    @property
     def rim_flags(self) -> np.ndarray:
         """Per-triangle rim bits, shape (T,), int32.
 
         Bit ``e`` is set when edge ``e`` of the triangle (0 = (v0, v1), 1 = (v1, v2),
         2 = (v2, v0)) is a boundary edge.
         """
-        return _boundary_edges(self.triangles)[1]
+        return self._rim[1]
 
     @cached_property
     def boundary_vertices(self) -> np.ndarray:
@@ -234,14 +238,12 @@ class FaceQuery:
         d = self.device
         phi = wp.empty(n, dtype=float, device=d)
         closest = wp.empty(n, dtype=wp.vec3, device=d)
-        normal = wp.empty(n, dtype=wp.vec3, device=d)
-        face = wp.empty(n, dtype=wp.int32, device=d)
         rim = wp.empty(n, dtype=wp.int32, device=d)
         wp.launch(
             face_sdf.face_signed_distance_kernel,
             dim=n,
             inputs=[self.field, wp.array(x.astype(np.float32), dtype=wp.vec3, device=d), float(max_dist)],
-            outputs=[phi, closest, normal, face, rim],
+            outputs=[phi, closest, rim],
             device=d,
         )
         return phi.numpy().astype(np.float64), closest.numpy().astype(np.float64), rim.numpy().astype(bool)
@@ -436,7 +438,10 @@ def _drop_degenerate(vertices: np.ndarray, triangles: np.ndarray, label: str) ->
         return triangles
     total = len(triangles)
     first = int(np.argmax(degenerate))
-    what = f"{label}: {count} of {total} triangles ({100.0 * count / total:.3g} %) are degenerate (zero area or sliver; first: triangle {first})"
+    what = (
+        f"{label}: {count} of {total} triangles ({100.0 * count / total:.3g} %) are degenerate "
+        f"(zero area or sliver; first: triangle {first})"
+    )
     if count > MAX_DEGENERATE_FRACTION * total:
         raise FaceInputError(
             f"{what}, more than {100 * MAX_DEGENERATE_FRACTION:g} %; merge duplicate vertices and remesh the scan"

@@ -5,54 +5,63 @@ It is the front of a head as a smooth height field ``z(x, y)`` over a face-shape
 conventions of the shared faces: millimetres, +Y up, +Z out of the face, +X to the subject's left,
 the nose tip (pronasale) exactly at the origin and the most forward point, triangles wound
 counter-clockwise seen from the front so the normals point out of the head.  It is an open surface
-with one boundary loop (forehead, temples, cheeks, jaw line and the underside of the chin).
+with one boundary loop (forehead, temples, cheeks, jaw line and the underside of the chin); being a
+height field it cannot intersect itself.
 
-Shape model (every function is C1, so a contact simulation sees no creases)::
+Shape model::
 
-    z(x, y) = M(y) - D(y) * g(|x| / W(y))  +  R(y) * b(|x| / w(y))
-    g(u) = a(y) u^p(y) + (1 - a(y)) u^6,    b(u) = 1 - smoothstep(u^2)   (0 for u >= 1)
+    z(x, y) = S(y) - (S(y) - E(y)) g(|x| / W(y))         base: rows curving back to the outline
+            + R1(y) bell(x / w1(y))                      lower face: upper lip, lips, chin
+            + R2(y) nose(x / w2(y))  or  R2(y) plateau(x / w2(y))   nose / lip line
+            + sum of bumps                               eye sockets, beside the mouth, alae
+    g(u) = a(y) u^2 + (1 - a(y)) u^6
 
-* ``M(y)``: depth of the face along its vertical midline without the nose and the lip line
-  (forehead, brow, the eye-socket level, the cheek plane beside the nose, the muzzle of the upper
-  lip, lower lip, mentolabial sulcus, chin, underside of the chin);
-* ``D, a, p, W``: how each horizontal row curves back to the sides: ``W(y)`` is the half-width of
-  the face outline, ``M - D`` the depth at the outline, ``a`` and ``p`` the roundness (a flat cheek
-  plane with steep sides at the level of the nose, a round muzzle at the mouth and chin);
-* ``R(y) b(|x| / w(y))``: the midline relief, narrower than the face: the nose (nasal root at the
-  sellion, dorsum, tip, alae and columella down to the subnasale) and the lip line between the
-  lips, which fades out at the mouth corners ``x = +-w``.
+* ``S(y)``: smooth base midline (forehead, brow, eye level, the cheek plane beside the nose, the
+  upper lip, chin, underside of the chin); ``E(y)``: depth of the outline, whose half-width is
+  ``W(y)``; ``a(y)``: roundness of a row (a flat cheek plane with steep sides at the level of the
+  nose, a round muzzle at the mouth and chin);
+* ``R1 = Q - S``: the measured midline ``Q`` of the lower face (upper lip, lower lip, mentolabial
+  sulcus, chin) over the base, as a bell ``(1 - u^2)^3`` of half-width ``w1``;
+* ``R2 = P - Q``: the measured midline profile ``P`` over the nose (nasal root at the sellion,
+  dorsum, tip, columella down to the subnasale), with cross-section ``(1-u^2)^3 (1+3u^2)`` of
+  half-width ``w2`` (the alae widen it at its base), and the lip line between the lips, flat
+  across and ending at the mouth corners ``x = +-w2``;
+* bumps ``(1 - r^2)^3`` over ellipses: eye sockets, hollows beside the mouth corners, alar lobules.
 
-All of ``M, D, a, p, W, R, w`` are monotone cubic Hermite (PCHIP) interpolants of control values
-given at anatomical heights.  The control values of the MEDIUM size were measured on the NIOSH
-medium digital headform (Zhuang, Benson & Viscusi 2010, the ISO 16976-2 medium headform; U.S.
-public domain): its midline profile at the landmark heights and least-squares fits of the row shape
-to its horizontal sections, rounded and smoothed by hand.  No mesh data is used.  The LARGE size
-is the MEDIUM shape mapped onto the landmark heights, widths and depths measured on the NIOSH large
-headform; SMALL is one size step below MEDIUM (MEDIUM minus the MEDIUM-to-LARGE step in the
-lengths and widths), since the small NIOSH headform is not available here.
+``S, E, W, a, w1, w2`` are natural cubic splines (C2) and ``R1, R2`` monotone cubic Hermite
+interpolants (C1, no overshoot, exactly 0 outside their runs) of control values at anatomical
+heights; every profile is C2 at its rim, so the surface is C1 everywhere (no creases; the largest
+dihedral angle between neighbouring triangles shrinks with the edge length).
 
-Dimensions of the sizes [mm] (heights relative to the nose tip; "face width" is the width of the
-face outline at the cheekbone level, where the front of the face turns back, about the
-bizygomatic breadth minus the soft tissue over the arches):
+Calibration.  The MEDIUM control values were measured on the NIOSH medium digital headform
+(Zhuang, Benson & Viscusi, Ergonomics 53(5), 2010; the ISO 16976-2 medium headform; U.S. public
+domain): its midline profile at landmark heights and least-squares fits of the row shape to its
+horizontal sections, rounded and smoothed by hand; no mesh data is stored.  LARGE maps the MEDIUM
+shape onto the landmark heights, widths and depths measured on the NIOSH large headform.  SMALL is
+one size step below MEDIUM (MEDIUM minus the MEDIUM-to-LARGE step in lengths, about 8 % less in
+widths), since the small NIOSH headform is not available here.  Compared with the NIOSH meshes, the
+front of the face (|x| <= 52 mm, the mask region) deviates by 1.1 mm RMS (MEDIUM) and 1.5 mm RMS
+(LARGE) in depth.
 
-=============================  =======  =======  =======
-dimension                      SMALL    MEDIUM   LARGE
-=============================  =======  =======  =======
-sellion height                 35.1     37.1     39.2
-subnasale height               -14.6    -15.7    -13.9
-stomion height                 -35.5    -38.0    -42.5
-pogonion height                -63.5    -68.7    -75.9
-menton height (lower rim)      -80.2    -85.0    -90.5
-face length sellion-menton     115.3    122.1    129.7
-face width (outline)           122      130      144
-mouth width                    47.5     49.5     51.5
-nose protrusion (z, tip-sn)    13.9     14.8     15.6
-=============================  =======  =======  =======
+Dimensions [mm], measured on the meshes (resolution 2 mm) with the landmarks of
+:func:`warpmask.landmarks.detect_landmarks`, next to the same measures on the NIOSH meshes:
+
+==============================================  =====  ======  =====  ===========  ==========
+dimension                                       SMALL  MEDIUM  LARGE  NIOSH medium NIOSH large
+==============================================  =====  ======  =====  ===========  ==========
+face length, sellion-menton (vertical)          114.3  121.9   129.5  123.7        130.9
+face width, front 60 mm between sn and sellion  121.6  128.7   134.0  127.4        132.4
+nose protrusion, tip ahead of subnasale         14.1   15.7    16.9   14.7         15.7
+nose breadth at the alae                        32.5   35.5    41.0   37.5         43.5
+nasal height, sellion-subnasale                 51.0   54.0    55.5   52.5         52.5
+mouth width, cheilion-cheilion (by design)      47.5   49.5    51.5   49.5         51.5
+subnasale-pogonion (vertical)                   45.5   52.5    61.0   53.0         62.5
+==============================================  =====  ======  =====  ===========  ==========
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
@@ -98,28 +107,31 @@ _BROAD_WIDTH = np.array(  # w1(y): half-width of the lower-face relief (lips, ch
      (-22.0, 28.0), (-15.7, 22.0), (-8.0, 20.0), (0.0, 20.0)]
 )
 _PROFILE = np.array(  # P(y): full midline where it differs from Q: lip line, nose [mm]
-    [(-46.0, np.nan), (-42.0, np.nan), (-38.0, -17.8), (-34.0, np.nan), (-19.5, np.nan),
+    [(-52.0, np.nan), (-45.0, np.nan), (-38.0, -16.9), (-31.0, np.nan), (-19.5, np.nan),
      (-15.7, -14.8), (-12.0, -9.8), (-8.0, -3.4), (-4.0, -0.9), (0.0, 0.0), (4.0, -1.2),
      (10.0, -5.5), (20.0, -12.3), (28.0, -18.0), (34.0, -21.2), (37.1, -21.5), (41.0, -21.1),
      (46.5, np.nan), (50.0, np.nan)]
 )
 _NARROW_WIDTH = np.array(  # w2(y): half-width of the narrow relief: mouth corners, nose [mm]
-    [(-46.0, 21.0), (-42.0, 21.0), (-38.0, 24.75), (-34.0, 21.0), (-19.5, 12.0), (-15.7, 15.0),
+    [(-52.0, 21.0), (-45.0, 22.0), (-38.0, 24.75), (-31.0, 22.0), (-19.5, 12.0), (-15.7, 15.0),
      (-12.0, 16.0), (-8.0, 21.0), (-4.0, 22.0), (0.0, 21.0), (4.0, 19.0), (10.0, 17.5),
      (20.0, 15.0), (28.0, 11.5), (34.0, 11.0), (37.1, 11.5), (41.0, 13.0), (46.5, 14.0), (50.0, 14.0)]
 )
 _HOLLOWS = (
-    dict(x=20.0, y=32.0, half_x=15.0, half_y=12.0, depth=3.0),  # eye sockets
-    dict(x=26.0, y=-46.0, half_x=11.0, half_y=13.0, depth=3.0),  # beside the mouth corners and lower lip
+    dict(x=20.0, y=32.0, half_x=15.0, half_y=12.0, height=-3.0),  # eye sockets
+    dict(x=26.0, y=-46.0, half_x=11.0, half_y=13.0, height=-3.0),  # beside the mouth corners, lower lip
 )
-"""Symmetric pairs of depressions centred at (+-x, y) [mm], half-axes half_x, half_y [mm]."""
-_ALA = dict(x=16.0, y=-7.0, half_x=6.0, half_y=5.0)
+"""Symmetric pairs of bumps centred at (+-x, y) [mm], half-axes half_x, half_y, height [mm]."""
+_ALA = dict(x=16.0, y=-7.0, half_x=7.5, half_y=6.0)
 """Alar lobules (the wings of the nostrils): bumps at (+-x, y) [mm]; their height is per size."""
+_MOUTH_WIDTH = 49.5
+"""Mouth width of MEDIUM [mm]: twice the half-width of the lip line in ``_NARROW_WIDTH``."""
 _NOSE_FROM = -30.0
 """Narrow-relief knots above this height [mm] (MEDIUM) belong to the nose, below to the lip line."""
-_ANCHORS = np.array([-85.0, -68.7, -54.0, -38.0, -15.7, 0.0, 37.1, 100.0])
-"""Landmark heights of MEDIUM [mm]: lower rim (menton), pogonion, mentolabial sulcus, stomion,
-subnasale, tip, sellion, upper rim.  Other sizes map them to their own heights (linearly in between)."""
+_ANCHORS = np.array([-85.0, -68.7, -54.0, -44.6, -38.0, -15.7, 0.0, 37.1, 100.0])
+"""Landmark heights of MEDIUM [mm]: lower rim (menton), pogonion, mentolabial sulcus, labrale
+inferius, stomion, subnasale, tip, sellion, upper rim.  Other sizes map them to their own heights
+(linearly in between)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -130,10 +142,10 @@ class _SizeSpec:
     anchors [mm] (interpolated between them) to the base S and the outline E, so a negative value
     deepens the face beside and behind the nose; ``midline_depth``: the same for the midline of the
     lower face (Q and the lip line); ``width``: factor on the outline, the relief widths of the
-    lower face and the positions of the hollows; ``falloff``: factor on the fall ``S - E`` of the
-    rows; ``nose_depth`` / ``nose_width``: factors on the nose relief and its width;
-    ``mouth_width``: distance between the mouth corners [mm]; ``ala_height``: height of the alar
-    lobules over the nose relief [mm].
+    lower face and the positions of the eye and mouth hollows; ``falloff``: factor on the fall
+    ``S - E`` of the rows; ``nose_depth`` / ``nose_width``: factors on the nose relief and its
+    width; ``mouth_width``: distance between the mouth corners [mm]; ``ala_height``: height of the
+    alar lobules over the nose relief [mm].
     """
 
     anchors: np.ndarray
@@ -143,7 +155,7 @@ class _SizeSpec:
     falloff: float = 1.0
     nose_depth: float = 1.0
     nose_width: float = 1.0
-    mouth_width: float = 49.5
+    mouth_width: float = _MOUTH_WIDTH
     ala_height: float
 
 
@@ -153,20 +165,20 @@ _SIZES = {
     ),
     # NIOSH large headform: landmark heights, outline widths and depths measured on it.
     HeadformSize.LARGE: _SizeSpec(
-        anchors=np.array([-90.5, -75.9, -60.2, -42.5, -13.9, 0.0, 39.2, 102.0]),
-        depth=np.array([2.5, -3.5, -9.0, -6.0, -4.5, -5.0, -1.0, -1.5]),
-        midline_depth=np.array([2.5, -4.2, -8.2, -4.1, -0.8, 0.0, 0.0, 0.0]),
-        ala_height=6.0,
+        anchors=np.array([-90.5, -75.9, -60.2, -46.0, -42.5, -13.9, 0.0, 39.2, 102.0]),
+        depth=np.array([2.5, -3.5, -9.0, -6.5, -6.0, -4.5, -5.0, -1.0, -1.5]),
+        midline_depth=np.array([2.5, -4.2, -8.2, -4.4, -4.1, -0.8, 0.0, 0.0, 0.0]),
+        ala_height=3.5,
         width=1.12,
         falloff=1.15,
         nose_width=1.15,
         mouth_width=51.5,
     ),
-    # One step below MEDIUM (MEDIUM minus the MEDIUM-to-LARGE step, in lengths and widths).
+    # One step below MEDIUM: MEDIUM minus the MEDIUM-to-LARGE step in lengths, 8 % narrower.
     HeadformSize.SMALL: _SizeSpec(
-        anchors=np.array([-79.5, -61.5, -47.8, -33.5, -14.8, 0.0, 35.0, 98.0]),
-        depth=np.array([0.0, 1.0, 2.0, 1.5, 1.5, 1.5, 0.0, 0.0]),
-        midline_depth=np.array([0.0, 2.0, 3.0, 2.0, 0.4, 0.0, 0.0, 0.0]),
+        anchors=np.array([-79.5, -61.5, -47.8, -39.4, -33.5, -14.8, 0.0, 35.0, 98.0]),
+        depth=np.array([0.0, 1.0, 2.0, 1.5, 1.5, 1.5, 1.5, 0.0, 0.0]),
+        midline_depth=np.array([0.0, 2.0, 3.0, 2.0, 2.0, 0.4, 0.0, 0.0, 0.0]),
         ala_height=1.0,
         width=0.92,
         falloff=0.9,
@@ -245,21 +257,21 @@ class _Cubic:
 
 
 def _plateau(u: np.ndarray) -> np.ndarray:
-    """1 at u = 0 falling C1-smoothly to 0 at |u| = 1, flat on top: ``1 - smoothstep(u^2)``."""
+    """1 at u = 0 falling C2-smoothly to 0 at |u| = 1, flat on top: ``1 - smootherstep(u^2)``."""
     t = np.minimum(np.abs(u), 1.0) ** 2
-    return 1.0 - t * t * (3.0 - 2.0 * t)
+    return (1.0 - t) ** 3 * (1.0 + 3.0 * t + 6.0 * t * t)
 
 
 def _bell(u: np.ndarray) -> np.ndarray:
-    """1 at u = 0 falling C1-smoothly to 0 at |u| = 1, bell-shaped: ``(1 - u^2)^2``."""
+    """1 at u = 0 falling C2-smoothly to 0 at |u| = 1, bell-shaped: ``(1 - u^2)^3``."""
     t = np.minimum(np.abs(u), 1.0) ** 2
-    return (1.0 - t) ** 2
+    return (1.0 - t) ** 3
 
 
 def _nose(u: np.ndarray) -> np.ndarray:
-    """Cross-section of the nose, between :func:`_bell` and :func:`_plateau`: ``(1-u^2)^2 (1+u^2)``."""
+    """Cross-section of the nose, between :func:`_bell` and :func:`_plateau`: ``(1-u^2)^3 (1+3u^2)``."""
     t = np.minimum(np.abs(u), 1.0) ** 2
-    return (1.0 - t) ** 2 * (1.0 + t)
+    return (1.0 - t) ** 3 * (1.0 + 3.0 * t)
 
 
 # -- the surface ---------------------------------------------------------------------------------
@@ -287,20 +299,20 @@ class _Surface:
         _, yq, q = spline(_MIDLINE, deepen=midline_depth)
         self.R1 = _Pchip(yq, np.where(np.isnan(q), 0.0, q - self.S(yq)))
         self.w1, _, _ = spline(_BROAD_WIDTH, spec.width)
-        self.Q = lambda y: self.S(y) + self.R1(y)
         _, yp, pz = spline(_PROFILE, deepen=midline_depth)
         nose = _PROFILE[:, 0] > _NOSE_FROM
         pz[nose] = _PROFILE[nose, 1]  # the nose profile is relative to the tip
-        r2 = np.where(np.isnan(pz), 0.0, pz - self.Q(yp))
+        r2 = np.where(np.isnan(pz), 0.0, pz - self.S(yp) - self.R1(yp))
         r2[nose] *= spec.nose_depth
         self.R2 = _Pchip(yp, r2)
         widths = _NARROW_WIDTH[:, 1] * np.where(
-            _NARROW_WIDTH[:, 0] > _NOSE_FROM, spec.nose_width, spec.mouth_width / 49.5
+            _NARROW_WIDTH[:, 0] > _NOSE_FROM, spec.nose_width, spec.mouth_width / _MOUTH_WIDTH
         )
         self.w2 = _Cubic(y_of(_NARROW_WIDTH[:, 0]), widths)
         self.nose_from = float(y_of(_NOSE_FROM))
-        self.hollows = [dict(h, x=h["x"] * spec.width, y=float(y_of(h["y"]))) for h in _HOLLOWS]
-        self.hollows.append(dict(_ALA, x=_ALA["x"] * spec.nose_width, y=float(y_of(_ALA["y"])), depth=-spec.ala_height))
+        self.bumps = [dict(h, x=h["x"] * spec.width, y=float(y_of(h["y"]))) for h in _HOLLOWS]
+        ala = {k: _ALA[k] * spec.nose_width for k in ("x", "half_x", "half_y")}
+        self.bumps.append(dict(ala, y=float(y_of(_ALA["y"])), height=spec.ala_height))
 
     def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Depth z [mm] at (x, y) [mm] inside the outline."""
@@ -314,8 +326,8 @@ class _Surface:
             + self.R1(y) * _bell(x / self.w1(y))
             + self.R2(y) * np.where(y > self.nose_from, _nose(x / self.w2(y)), _plateau(x / self.w2(y)))
         )
-        for h in self.hollows:
-            z = z - h["depth"] * _bell(np.hypot((ax - h["x"]) / h["half_x"], (y - h["y"]) / h["half_y"]))
+        for b in self.bumps:
+            z = z + b["height"] * _bell(np.hypot((ax - b["x"]) / b["half_x"], (y - b["y"]) / b["half_y"]))
         return z
 
 
@@ -327,58 +339,54 @@ def make_headform(size: HeadformSize = HeadformSize.MEDIUM, *, resolution_mm: fl
     size
         Size category.
     resolution_mm
-        Target edge length [mm] (0.5-10); rows and the vertices along them are spaced by this arc
-        length, so the median edge is about ``resolution_mm``.
+        Target edge length [mm], 0.5-10: rows are spaced by this arc length along the midline and
+        the vertices of a row by this arc length along the row, so the median edge is about
+        ``resolution_mm``.
 
     Returns
     -------
     FaceMesh
-        Open surface [mm], nose tip at the origin, named ``headform_<size>``.
+        Open surface [mm] named ``headform_<size>``, nose tip at the origin.
     """
     if not isinstance(size, HeadformSize):
         raise TypeError(f"size must be a HeadformSize, got {size!r}")
     if not 0.5 <= resolution_mm <= 10.0:
         raise ValueError(f"resolution_mm must be in [0.5, 10] mm, got {resolution_mm!r}")
     surf = _Surface(_SIZES[size])
+    # Move the most forward point of the midline (a strict maximum) to the origin.
     y_tip = _tip_height(surf)
     z_tip = float(surf(np.zeros(1), np.full(1, y_tip))[0])
 
-    def height(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    def depth(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         return surf(x, y + y_tip) - z_tip
 
+    def stations(y0: float, y1: float) -> np.ndarray:
+        y = np.linspace(y0, y1, 4001)
+        return _even_arc(y, depth(np.zeros_like(y), y), resolution_mm)
+
     lo, hi = surf.y_range[0] - y_tip, surf.y_range[1] - y_tip
-    rows_y = np.concatenate([_arc_stations(height, lo, 0.0, resolution_mm)[:-1], _arc_stations(height, 0.0, hi, resolution_mm)])
     rows = []
-    for y in rows_y:
-        half = _arc_stations(lambda x, y=y: height(x, np.full_like(x, y)), 0.0, float(surf.W(y + y_tip)), resolution_mm, along_x=True)
+    for y in np.concatenate([stations(lo, 0.0)[:-1], stations(0.0, hi)]):  # a row through the tip
+        xs = np.linspace(0.0, float(surf.W(y + y_tip)), 2001)
+        half = _even_arc(xs, depth(xs, np.full_like(xs, y)), resolution_mm)
         x = np.concatenate([-half[:0:-1], half])
-        rows.append(np.column_stack([x, np.full_like(x, y), height(x, np.full_like(x, y))]))
+        rows.append(np.column_stack([x, np.full_like(x, y), depth(x, np.full_like(x, y))]))
     vertices, triangles = _stitch(rows)
-    vertices[np.abs(vertices) < 1e-12] = 0.0
     return face_from_arrays(vertices, triangles, name=f"headform_{size.value}")
 
 
 def _tip_height(surf: _Surface) -> float:
-    """Height [mm] of the most forward point of the midline near y = 0 (refined to 1e-6 mm)."""
+    """Height [mm] of the most forward point of the midline near y = 0 (to ~1e-7 mm)."""
     lo, hi = -6.0, 6.0
     for _ in range(4):
         y = np.linspace(lo, hi, 201)
         k = int(np.argmax(surf(np.zeros_like(y), y)))
-        step = y[1] - y[0]
         lo, hi = y[max(k - 1, 0)], y[min(k + 1, len(y) - 1)]
-        if step < 1e-6:
-            break
     return float(0.5 * (lo + hi))
 
 
-def _arc_stations(curve, start: float, stop: float, spacing: float, *, along_x: bool = False) -> np.ndarray:
-    """Parameters from ``start`` to ``stop`` evenly spaced by arc length of ``(t, curve(t))``.
-
-    For rows (``along_x``) ``curve(x)`` is the depth along a row; otherwise ``curve(x, y)`` is
-    the height field, evaluated along the midline x = 0.
-    """
-    t = np.linspace(start, stop, 2001)
-    z = curve(t) if along_x else curve(np.zeros_like(t), t)
+def _even_arc(t: np.ndarray, z: np.ndarray, spacing: float) -> np.ndarray:
+    """Parameters along the sampled curve ``(t, z)`` spaced by ``spacing`` [mm] of arc length, ends kept."""
     arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(t), np.diff(z)))])
     n = max(1, int(round(arc[-1] / spacing)))
     return np.interp(np.linspace(0.0, arc[-1], n + 1), arc, t)

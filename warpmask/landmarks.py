@@ -7,7 +7,7 @@ directions of the face:
 1. **Nose tip** (pronasale): the most forward vertex in the central region of the mesh (the middle
    half of its width and the middle 60 % of its height).
 2. **Midline profile**: rays cast along ``-forward`` on the vertical plane through the nose tip
-   (every 0.5 mm, with :meth:`warpmask.face.FaceQuery.raycast_faces`) give the front-most profile
+   (every ``PROFILE_STEP_MM``, with :meth:`warpmask.face.FaceQuery.raycast_faces`) give the front-most profile
    depth ``z(s)`` at height ``s`` above the tip; hits on back faces count as misses (a ray that
    goes through the open mouth of a scan sees nothing or the inside).  The profile landmarks follow
    the geometric definitions of the shared face data (``faces/README.md``):
@@ -21,11 +21,13 @@ directions of the face:
      labrale superius farthest behind the chord joining them;
    * **labrale inferius**: the most forward point of the lower lip, the first local maximum below
      the mouth (the first hollow or gap in the profile below the labrale superius);
-   * **gnathion**: below the lower lip, after the profile has left the lip's underside (slope below
-     0.5), the first point where the profile turns under the chin (slope 1, i.e. a normal pointing
-     45 degrees down and forward) or ends (a miss, or a jump to the neck);
-   * **pogonion**: the chin point farthest in front of the chord from the labrale inferius to the
-     gnathion.
+   * **gnathion**: below the lower lip, once the profile has come down the lip's underside to the
+     mentolabial sulcus (slope back below ``SULCUS_SLOPE``), the first point where the profile
+     turns under the chin (slope ``CHIN_SLOPE`` = 1: a normal pointing 45 degrees down and
+     forward), or where it ends (a miss, or a jump to the neck) while already turning under;
+     a profile that ends above the chin is an error;
+   * **pogonion**: the chin point below the sulcus farthest in front of the chord from the labrale
+     inferius to the gnathion.
 
 3. **Mouth corners** (cheilion): an **estimate**, not a detection.  The lip line of smooth or
    averaged surfaces (NIOSH headforms, the synthetic headform) is too faint to trace reliably, so
@@ -67,6 +69,12 @@ GLABELLA_RISE_MM = 0.5
 
 LIP_RISE_MM = 0.3
 """Least height of a lip above the hollow before it, along the profile [mm]."""
+
+SULCUS_SLOPE = 0.5
+"""Profile slope dz/ds below which the underside of the lower lip has reached the sulcus."""
+
+CHIN_SLOPE = 1.0
+"""Profile slope dz/ds where the chin turns under (a normal 45 degrees down and forward)."""
 
 PROFILE_JUMP_MM = 3.0
 """A depth change larger than this between neighbouring profile rays is an occlusion edge [mm]."""
@@ -188,7 +196,10 @@ class _Profile:
 
 
 def detect_landmarks(face: FaceMesh, *, forward=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0.0)) -> Landmarks:
-    """Detect the six landmarks of :class:`Landmarks` from the geometry of ``face``.
+    """Detect the six landmarks of :class:`Landmarks` from the geometry of ``face`` (see the module).
+
+    The mouth corners are an anthropometric estimate placed on the skin, the other five are
+    detected.  Results are points on the skin [mm] in the coordinates of ``face``.
 
     Parameters
     ----------
@@ -211,10 +222,11 @@ def detect_landmarks(face: FaceMesh, *, forward=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0
     left = np.cross(upv, fwd)
     frame = np.stack([left, upv, fwd])  # rows: local x (left), y (up), z (forward)
 
-    local = face.vertices @ frame.T
-    tip = face.vertices[_nose_tip_index(local, label)]
+    tip = face.vertices[_nose_tip_index(face.vertices @ frame.T, label)]
     query = face.to_device()
-    profile = _midline_profile(face, query, tip, frame, label)
+    heights = np.arange(PROFILE_RANGE_MM[0], PROFILE_RANGE_MM[1] + PROFILE_STEP_MM / 2, PROFILE_STEP_MM)
+    depth = _front_depth(face, query, tip, frame, np.column_stack([np.zeros_like(heights), heights]))
+    profile = _Profile(s=heights, z=depth, label=label)
 
     sellion_s = _sellion(profile)
     lower = _lower_face(profile)
@@ -224,7 +236,10 @@ def detect_landmarks(face: FaceMesh, *, forward=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0
 
     half_width = MOUTH_HALF_WIDTH_RATIO * (sellion_s - lower.subnasale)
     xy = np.array([[-half_width, lower.mouth], [half_width, lower.mouth]])
-    corners = _skin_points(face, query, tip, frame, xy, label, "mouth corners")
+    corner_depth = _front_depth(face, query, tip, frame, xy)
+    if np.isnan(corner_depth).any():
+        raise LandmarkError(f"{label}: cannot find the mouth corners: no skin seen from the front at {xy.tolist()} mm")
+    corners = tip + xy[:, :1] * left + xy[:, 1:] * upv + corner_depth[:, None] * fwd
     return Landmarks(
         nose_tip=tip,
         sellion=on_profile(sellion_s),
@@ -243,6 +258,7 @@ def _unit(v: np.ndarray, what: str) -> np.ndarray:
 
 
 def _nose_tip_index(local: np.ndarray, label: str) -> int:
+    """Most forward vertex (largest local z) in the middle half of the width, middle 60 % of the height."""
     lo, hi = local.min(axis=0), local.max(axis=0)
     centre, size = (lo + hi) / 2, hi - lo
     central = (np.abs(local[:, 0] - centre[0]) <= 0.25 * size[0]) & (np.abs(local[:, 1] - centre[1]) <= 0.3 * size[1])
@@ -252,18 +268,17 @@ def _nose_tip_index(local: np.ndarray, label: str) -> int:
     return int(idx[np.argmax(local[idx, 2])])
 
 
-def _midline_profile(face: FaceMesh, query: FaceQuery, tip: np.ndarray, frame: np.ndarray, label: str) -> _Profile:
+def _front_depth(face: FaceMesh, query: FaceQuery, tip: np.ndarray, frame: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Depth along forward [mm] of the front-most skin at local (left, up) offsets ``xy`` (K, 2) [mm]
+    from the tip, shape (K,); NaN where a ray from the front misses or first meets a back face."""
     left, upv, fwd = frame
-    s = np.arange(PROFILE_RANGE_MM[0], PROFILE_RANGE_MM[1] + PROFILE_STEP_MM / 2, PROFILE_STEP_MM)
     depth = face.vertices @ fwd
     front = float(depth.max() - tip @ fwd) + 10.0
     reach = front + float(depth.max() - depth.min()) + 10.0
-    origins = tip + s[:, None] * upv + front * fwd
+    origins = tip + xy[:, :1] * left + xy[:, 1:] * upv + front * fwd
     hit, points, _, tri = query.raycast_faces(origins, -fwd, reach)
-    facing = np.zeros(len(s), dtype=bool)
-    facing[hit] = face.face_normals[tri[hit]] @ fwd > 0.0
-    z = np.where(facing, (points - tip) @ fwd, np.nan)
-    return _Profile(s=s, z=z, label=label)
+    facing = hit & (face.face_normals[np.maximum(tri, 0)] @ fwd > 0.0)
+    return np.where(facing, (points - tip) @ fwd, np.nan)
 
 
 def _sellion(p: _Profile) -> float:
@@ -301,9 +316,7 @@ class _LowerFace:
     """Heights [mm] of the landmarks below the nose on the midline profile."""
 
     subnasale: float
-    labrale_superius: float
     mouth: float
-    labrale_inferius: float
     pogonion: float
 
 
@@ -313,7 +326,8 @@ def _lower_face(p: _Profile) -> _LowerFace:
     events = p.turns(tip, -1, p.index(-110.0), seek_min=True, delta=LIP_RISE_MM)
     kinds = [e[0] for e in events]
     if kinds[:2] != ["min", "max"]:
-        where = f"a hole {-p.s[events[1][1]]:.1f} mm below the tip" if "gap" in kinds[:2] else "no upper lip"
+        gap = next((e for e in events[:2] if e[0] == "gap"), None)
+        where = f"a hole {-p.s[gap[1]]:.1f} mm below the tip" if gap else "no upper lip"
         raise p.fail("subnasale", f"{where} in the midline profile below the nose")
     ls = events[1][1]
     sn = _chord_extreme(p, tip, ls, behind=True)
@@ -328,21 +342,24 @@ def _lower_face(p: _Profile) -> _LowerFace:
     gaps = [(i0, i1) for kind, i0, i1 in mouth_events if kind == "gap"]
     mouth = 0.5 * (p.s[gaps[0][0]] + p.s[gaps[-1][1]]) if gaps else p.s[mouth_events[0][1]]
 
-    # Chin: leave the underside of the lower lip (slope >= 0.5, then < 0.5), then find where
-    # the profile turns under the chin (slope >= 1), ends, or jumps to the neck: the gnathion.
-    # The pogonion is searched below the mentolabial sulcus (where the slope fell below 0.5).
+    # Chin: leave the underside of the lower lip (slope >= SULCUS_SLOPE, then below it: the
+    # mentolabial sulcus), then find where the profile turns under the chin (slope >= CHIN_SLOPE),
+    # or where it ends or jumps to the neck after the chin has begun to turn: the gnathion.
     slope = np.gradient(z, PROFILE_STEP_MM)
     phase = 0
     gn = sulcus = None
     for i in range(li - 1, p.index(p.s[li] - 70.0) - 1, -1):
         if np.isnan(z[i]) or abs(z[i] - z[i + 1]) > PROFILE_JUMP_MM:
             gn = i + 1
+            back = min(gn + int(round(3.0 / PROFILE_STEP_MM)), li)
+            if phase < 2 or (z[back] - z[gn]) / (p.s[back] - p.s[gn]) < SULCUS_SLOPE:
+                raise p.fail("pogonion", f"the midline profile ends {-p.s[gn]:.1f} mm below the tip, above the chin")
             break
-        if phase == 0 and slope[i] >= 0.5:
+        if phase == 0 and slope[i] >= SULCUS_SLOPE:
             phase = 1
-        elif phase == 1 and slope[i] < 0.5:
+        elif phase == 1 and slope[i] < SULCUS_SLOPE:
             phase, sulcus = 2, i
-        elif phase == 2 and slope[i] >= 1.0:
+        elif phase == 2 and slope[i] >= CHIN_SLOPE:
             gn = i
             break
     if gn is None or sulcus is None or sulcus <= gn:
@@ -350,23 +367,6 @@ def _lower_face(p: _Profile) -> _LowerFace:
     pog = _chord_extreme(p, li, gn, behind=False, search=(gn, sulcus))
     return _LowerFace(
         subnasale=float(p.s[sn]),
-        labrale_superius=float(p.s[ls]),
         mouth=float(mouth),
-        labrale_inferius=float(p.s[li]),
         pogonion=float(p.s[pog]),
     )
-
-
-def _skin_points(
-    face: FaceMesh, query: FaceQuery, tip: np.ndarray, frame: np.ndarray, xy: np.ndarray, label: str, what: str
-) -> np.ndarray:
-    """Front-most skin points at local (left, up) offsets ``xy`` (K, 2) [mm] from the tip."""
-    left, upv, fwd = frame
-    depth = face.vertices @ fwd
-    front = float(depth.max() - tip @ fwd) + 10.0
-    reach = front + float(depth.max() - depth.min()) + 10.0
-    origins = tip + xy[:, :1] * left + xy[:, 1:] * upv + front * fwd
-    hit, points, _, tri = query.raycast_faces(origins, -fwd, reach)
-    if not hit.all() or (face.face_normals[tri] @ fwd <= 0.0).any():
-        raise LandmarkError(f"{label}: cannot find the {what}: no skin seen from the front at the estimated position")
-    return points

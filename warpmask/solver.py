@@ -10,8 +10,9 @@ Two modes (:class:`SolveMode`):
 
 * ``TOLERANCE``: Newton until the relative residual ||f_free|| / ||f_contact|| is below
   ``tolerance``, inner PCG to a relative reduction ``cg_tolerance``, backtracking on the energy;
-* ``FIXED``: exactly ``newton_iterations`` x ``cg_iterations`` with full steps and no read-back,
-  so the whole solve can be recorded on a ``wp.Tape`` or captured in a CUDA graph.
+* ``FIXED``: exactly ``newton_iterations`` x ``cg_iterations``, each Newton step taking the
+  least-energy step of {1, 1/2, ..., 1/64, 0} chosen on the device, with no read-back, so the
+  whole solve can be recorded on a ``wp.Tape`` or captured in a CUDA graph.
 
 Every solve returns a :class:`SolveReport` with the residual, the deepest penetration, the
 iterations and the time; a solve that did not reach its tolerance says so, and NaNs are caught.
@@ -31,6 +32,7 @@ from .kernels import elastic as elastic_kernels
 from .kernels import pcg as pcg_kernels
 from .model import Model, State
 
+FIXED_LINE_SEARCH_STEPS = 7  # trial steps 1, 1/2, ..., 1/64 of the fixed-iteration solve
 DEFAULT_CONTACT_WEIGHT = 100.0  # [N/mm], from the penetration-against-cost study (docs/)
 
 
@@ -50,8 +52,11 @@ class SolveStatus(Enum):
 class SolverSettings:
     """Settings of :class:`SolverQuasiStatic` (lengths in mm, weights in N/mm).
 
-    The face's signed distance is sampled every ``grid_spacing`` mm over the rest cushion's box
-    grown by ``grid_margin`` mm (a node outside the box feels no contact).
+    The face's signed distance is sampled every ``grid_spacing`` mm over the box of the rest
+    nodes within ``grid_band`` mm of the skin, grown by ``grid_margin`` mm (a node outside the
+    box feels no contact).  The Newton step
+    treats nodes within ``activation_margin`` mm outside the skin as touching (their Hessian
+    block only; forces act where phi < 0).
     """
 
     mode: SolveMode = SolveMode.TOLERANCE
@@ -64,6 +69,8 @@ class SolverSettings:
     max_distance: float = 1.0e3
     grid_spacing: float = 1.0
     grid_margin: float = 10.0
+    grid_band: float = 25.0
+    activation_margin: float = 0.0
 
 
 @dataclass(kw_only=True)
@@ -104,6 +111,7 @@ class SolverQuasiStatic:
     def __init__(self, model: Model, settings: SolverSettings = SolverSettings()):
         self.model = model
         self.settings = settings
+        self._grad = False  # allocate gradient buffers (set by solve / iterate_fixed)
         dev = model.device
         d, m, n = model.design_count, model.tet_count, model.node_count
         self.inv_dm = wp.empty((d, m), dtype=wp.mat33d, device=dev)
@@ -123,6 +131,10 @@ class SolverQuasiStatic:
         for f, (field_, _) in enumerate(self.skins):
             nodes = rest[model.design_face == f].reshape(-1, 3)
             if nodes.size:
+                # Only nodes within grid_band of the skin at rest can touch it during the fit.
+                phi, _, _ = model.faces[f].signed_distance(nodes, max_dist=2.0 * settings.grid_band)
+                near = nodes[np.abs(phi) < settings.grid_band]
+                nodes = near if near.size else nodes[:1]
                 lo, hi = nodes.min(axis=0) - settings.grid_margin, nodes.max(axis=0) + settings.grid_margin
             else:
                 lo = hi = np.zeros(3)
@@ -167,7 +179,15 @@ class SolverQuasiStatic:
         wp.launch(
             contact_kernels.contact_kernel,
             dim=g.shape,
-            inputs=[self.grid_array, self.design_face, m.fixed, wp.float64(self.settings.contact_weight), wp.float64(self.settings.max_distance), x],
+            inputs=[
+                self.grid_array,
+                self.design_face,
+                m.fixed,
+                wp.float64(self.settings.contact_weight),
+                wp.float64(self.settings.activation_margin),
+                wp.float64(self.settings.max_distance),
+                x,
+            ],
             outputs=[g, block, energy, phi],
             device=m.device,
         )
@@ -233,32 +253,66 @@ class SolverQuasiStatic:
         self._grad = requires_grad
         s = self.settings
         start = time.perf_counter()
+        if s.mode is SolveMode.FIXED:
+            x = self.iterate_fixed(state.positions, requires_grad=requires_grad)
+            report = self.report(x, s.newton_iterations, s.newton_iterations * s.cg_iterations, time.perf_counter() - start)
+            return State(positions=x), report
         x = state.positions
-        fixed_mode = s.mode is SolveMode.FIXED
         cg_total = 0
         newton = 0
         m = self.model
         for newton in range(1, s.newton_iterations + 1):
             g, block, energy, phi, f = self.gradient(x)
-            if not fixed_mode:
-                rel, res, _, _ = self._residual(g, phi, f)
-                if np.all(rel <= s.tolerance):
-                    newton -= 1
-                    break
-                # Inexact Newton (Eisenstat-Walker): solve loosely far from the solution.
-                cg_tol = float(np.clip(0.1 * rel.max(), s.cg_tolerance, 0.1))
+            rel, res, _, _ = self._residual(g, phi, f)
+            if np.all(rel <= s.tolerance):
+                newton -= 1
+                break
+            # Inexact Newton (Eisenstat-Walker): solve loosely far from the solution.
+            cg_tol = float(np.clip(0.1 * rel.max(), s.cg_tolerance, 1e-2))
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=m.device)
-            p, its = self._cg(r, block, s.cg_iterations, None if fixed_mode else cg_tol)
+            p, its = self._cg(r, block, s.cg_iterations, cg_tol)
             cg_total += its
-            step = wp.ones(m.design_count, dtype=wp.float64, device=m.device, requires_grad=requires_grad)
-            if not fixed_mode:
-                step = self._line_search(x, p, g, energy.numpy(), res)
+            step = self._line_search(x, p, g, energy.numpy(), res)
+            if not step.numpy().any():
+                break  # no step lowers the energy or the residual: stagnation, reported below
             x_new = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[x_new], device=m.device)
             x = x_new
         report = self.report(x, newton, cg_total, time.perf_counter() - start)
         return State(positions=x), report
+
+    def iterate_fixed(self, x: wp.array, *, requires_grad: bool = False) -> wp.array:
+        """Exactly ``newton_iterations`` full Newton steps of ``cg_iterations`` PCG iterations.
+
+        Nothing is read back to the host, so the whole solve can be recorded on a ``wp.Tape`` or
+        captured in a CUDA graph (``wp.ScopedCapture``).  Returns the final positions.
+        """
+        self._grad = requires_grad
+        s = self.settings
+        m = self.model
+        dev = m.device
+        trial_steps = [0.0] + [0.5**k for k in range(FIXED_LINE_SEARCH_STEPS)]
+        steps = wp.array(trial_steps, dtype=wp.float64, device=dev)
+        constant = [wp.full(m.design_count, a, dtype=wp.float64, device=dev) for a in trial_steps]
+        for _ in range(s.newton_iterations):
+            g, block, energy, _, _ = self.gradient(x)
+            r = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=dev)
+            p, _ = self._cg(r, block, s.cg_iterations, None)
+            # Line search on the device: the least energy among a fixed set of steps.
+            table = self._zeros(wp.float64, (m.design_count, len(trial_steps)))
+            wp.launch(pcg_kernels.store_energy_kernel, dim=m.design_count, inputs=[energy, 0], outputs=[table], device=dev)
+            for k in range(1, len(trial_steps)):
+                trial = self._zeros(wp.vec3d)
+                wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, constant[k]], outputs=[trial], device=dev)
+                wp.launch(pcg_kernels.store_energy_kernel, dim=m.design_count, inputs=[self.gradient(trial)[2], k], outputs=[table], device=dev)
+            step = self._zeros(wp.float64, (m.design_count,))
+            wp.launch(pcg_kernels.select_step_kernel, dim=m.design_count, inputs=[table, steps], outputs=[step], device=dev)
+            x_new = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[x_new], device=dev)
+            x = x_new
+        return x
 
     def _line_search(self, x, p, g, e0: np.ndarray, r0: np.ndarray) -> wp.array:
         """Backtracking: per design the largest step 2^-k (k < line_search_steps) that meets

@@ -1,0 +1,105 @@
+"""Speed against error of the quasi-static fit on one device (results written to a JSON file).
+
+    python tools/bench_fit.py --device cuda:0 --out docs/bench/fit_cuda.json [--scene default]
+
+Measures, on the scene's cushion:
+* the solve to tolerance (time, Newton and PCG iterations, relative residual, penetration);
+* the fixed-iteration solve for a range of (Newton x PCG) iteration counts: time and the error
+  of its equilibrium against a tightly converged reference (max node distance [mm] and the
+  relative residual), plus, on CUDA, the same solve replayed as a captured CUDA graph;
+* the equilibrium itself (``--save`` an .npz) so that devices can be compared.
+Times are wall-clock medians over ``--repeat`` runs after one warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from warpmask.pipeline import setup_scene
+from warpmask.scene import load_scene
+from warpmask.solver import SolveMode, SolverQuasiStatic, SolverSettings
+
+
+def _median_time(fn, repeat: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeat):
+        wp.synchronize()
+        t0 = time.perf_counter()
+        fn()
+        wp.synchronize()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scene", default="default")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--save", default=None, help="write the converged equilibrium to this .npz")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--newton", type=int, nargs="+", default=[5, 10, 20, 30])
+    parser.add_argument("--cg", type=int, nargs="+", default=[50, 200])
+    args = parser.parse_args()
+    wp.config.log_level = wp.LOG_WARNING
+    device = wp.get_device(args.device)
+    setup = setup_scene(load_scene(args.scene), device=device)
+    model = setup.model
+    base = SolverSettings()
+    solver = SolverQuasiStatic(model, base)
+    result = {
+        "scene": args.scene,
+        "device": device.name if device.is_cuda else f"cpu ({platform.processor() or platform.machine()})",
+        "tets": model.tet_count,
+        "nodes": model.node_count,
+        "units": {"time": "s", "error": "mm"},
+    }
+    # Reference: solve far beyond the default tolerance.
+    ref_solver = SolverQuasiStatic(model, replace(base, tolerance=1e-10, newton_iterations=80, cg_iterations=2000, cg_tolerance=1e-10))
+    ref_state, ref_report = ref_solver.solve(model.state())
+    reference = ref_state.positions.numpy()[0]
+    result["reference"] = ref_report.to_mapping()
+    state, report = solver.solve(model.state())
+    result["tolerance_solve"] = report.to_mapping()
+    result["tolerance_solve"]["time_s"] = _median_time(lambda: solver.solve(model.state()), args.repeat)
+    result["tolerance_solve"]["error_mm"] = float(np.abs(state.positions.numpy()[0] - reference).max())
+    if args.save:
+        np.savez(args.save, deformed=state.positions.numpy()[0], reference=reference, rest=model.rest_numpy(0))
+    rows = []
+    for n in args.newton:
+        for c in args.cg:
+            fixed = SolverQuasiStatic(model, replace(base, mode=SolveMode.FIXED, newton_iterations=n, cg_iterations=c))
+            x0 = model.state().positions
+            t = _median_time(lambda: fixed.iterate_fixed(x0), args.repeat)
+            out = fixed.iterate_fixed(x0)
+            rep = fixed.report(out, n, n * c, t)
+            row = {
+                "newton": n,
+                "cg": c,
+                "time_s": t,
+                "error_mm": float(np.nan_to_num(np.abs(out.numpy()[0] - reference).max(), nan=np.inf)),
+                "relative_residual": float(rep.relative_residual[0]),
+            }
+            if device.is_cuda:
+                with wp.ScopedCapture(device=device) as capture:
+                    fixed.iterate_fixed(x0)
+                row["graph_time_s"] = _median_time(lambda: wp.capture_launch(capture.graph), args.repeat)
+            rows.append(row)
+            print(json.dumps(row))
+    result["fixed_iterations"] = rows
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2))
+    print(json.dumps({k: v for k, v in result.items() if k != "fixed_iterations"}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
