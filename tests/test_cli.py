@@ -67,3 +67,30 @@ def test_bad_scene_is_a_clear_error_not_a_traceback(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "warpmask.cli", "mesh", str(bad), "--out", str(tmp_path)], capture_output=True, text=True, cwd=tmp_path)
     assert proc.returncode == 2
     assert "error:" in proc.stderr and "MPa" in proc.stderr and "Traceback" not in proc.stderr
+
+
+FIT_NPZ_KEYS = {"rest", "deformed", "tets", "fixed", "face_vertices", "face_triangles", "young", "poisson", "contact_weight", "surface_grid", "forces"}
+
+
+def test_fit_on_the_default_scene_writes_the_documented_files(tmp_path):
+    assert main(["fit", "default", "--out", str(tmp_path), "--dump"]) == 0
+    report = json.loads((tmp_path / "fit.json").read_text())
+    assert report["solve"]["status"] == "converged"
+    assert report["solve"]["relative_residual"] <= 1e-6
+    assert report["measures"]["status"] == "contact" and report["measures"]["E_comf"] > 0.0
+    dump = np.load(tmp_path / "fit.npz")
+    assert set(dump.files) == FIT_NPZ_KEYS
+    n = len(dump["rest"])
+    assert dump["deformed"].shape == dump["forces"].shape == (n, 3)
+    assert dump["surface_grid"].shape == (50, 11) and dump["fixed"].sum() == 100
+    assert float(dump["contact_weight"]) == report["solver"]["contact_weight_N_per_mm"]
+    # Fixed nodes stay at rest; the forces are -K u, so they balance at the free non-contact nodes.
+    assert np.allclose(dump["deformed"][dump["fixed"]], dump["rest"][dump["fixed"]])
+    from test_elastic import assemble_stiffness
+
+    k = assemble_stiffness(dump["rest"], dump["tets"], float(dump["young"]), float(dump["poisson"]))
+    u = (dump["deformed"] - dump["rest"]).ravel()
+    assert np.allclose(dump["forces"].ravel(), -k @ u, atol=1e-8)
+    ply = trimesh.load(tmp_path / "deformed.ply", process=False)
+    pressure = np.asarray(ply.metadata["_ply_raw"]["vertex"]["data"]["pressure"])
+    assert pressure.shape == (n,) and pressure.max() > 0.0 and np.isfinite(pressure).all()

@@ -98,3 +98,41 @@ def test_patch_test_reproduces_a_uniform_strain(poisson):
     assert report.status == [SolveStatus.NO_CONTACT]
     assert (~boundary).sum() > 10
     assert np.abs(state.positions.numpy()[0] - exact).max() < 1e-9
+
+
+def _neo_solver(nodes, tets, poisson=0.45):
+    from warpmask.scene import MaterialModel
+
+    model = tet_mesh_model(
+        nodes, tets, np.zeros(len(nodes), bool), plane_face(-500.0), material=Material(young=E, poisson=poisson, model=MaterialModel.NEO_HOOKEAN)
+    )
+    return SolverQuasiStatic(model, SolverSettings(exact_hessian=True))
+
+
+def test_neo_hookean_forces_and_hessian_by_finite_differences():
+    rng = np.random.default_rng(3)
+    nodes, tets = box_mesh((4.0, 4.0, 3.0), (2, 2, 2))
+    solver = _neo_solver(nodes, tets)
+    x = nodes + rng.normal(size=nodes.shape) * 0.3  # finite strain
+    v = rng.normal(size=nodes.shape)
+
+    def forces(y):
+        f, e = solver.elastic_forces(wp.array(y[None], dtype=wp.vec3d))
+        return f.numpy()[0], e.numpy()[0]
+
+    f0, _ = forces(x)
+    h = 1e-6
+    fd_energy = (forces(x + h * v)[1] - forces(x - h * v)[1]) / (2 * h)
+    assert np.isclose(fd_energy, -np.sum(f0 * v), rtol=1e-6)
+    fd_force = (forces(x + h * v)[0] - forces(x - h * v)[0]) / (2 * h)
+    hv = solver._minus_hessian(wp.array(x[None], dtype=wp.vec3d), wp.array(v[None], dtype=wp.vec3d)).numpy()[0]
+    assert np.allclose(hv, fd_force, rtol=1e-5, atol=1e-7)
+
+
+def test_neo_hookean_agrees_with_linear_at_small_strain():
+    rng = np.random.default_rng(4)
+    nodes, tets = box_mesh((4.0, 4.0, 3.0), (2, 2, 2))
+    u = rng.normal(size=nodes.shape) * 1e-5
+    neo = _neo_solver(nodes, tets).elastic_forces(wp.array((nodes + u)[None], dtype=wp.vec3d))[0].numpy()[0]
+    lin = -(assemble_stiffness(nodes, tets, E, 0.45) @ u.ravel()).reshape(-1, 3)
+    assert np.abs(neo - lin).max() < 1e-3 * np.abs(lin).max()

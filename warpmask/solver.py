@@ -29,8 +29,10 @@ import warp as wp
 
 from .kernels import contact as contact_kernels
 from .kernels import elastic as elastic_kernels
+from .kernels import neohookean as neohookean_kernels
 from .kernels import pcg as pcg_kernels
 from .model import Model, State
+from .scene import MaterialModel
 
 FIXED_LINE_SEARCH_STEPS = 7  # trial steps 1, 1/2, ..., 1/64 of the fixed-iteration solve
 DEFAULT_CONTACT_WEIGHT = 100.0  # [N/mm], from the penetration-against-cost study (docs/)
@@ -56,7 +58,9 @@ class SolverSettings:
     nodes within ``grid_band`` mm of the skin, grown by ``grid_margin`` mm (a node outside the
     box feels no contact).  The Newton step
     treats nodes within ``activation_margin`` mm outside the skin as touching (their Hessian
-    block only; forces act where phi < 0).
+    block only; forces act where phi < 0).  For the Neo-Hookean model the Newton steps use the
+    rest stiffness K (symmetric positive definite, so every PCG step is a descent direction)
+    unless ``exact_hessian``, whose Hessian may be indefinite far from the solution.
     """
 
     mode: SolveMode = SolveMode.TOLERANCE
@@ -71,6 +75,7 @@ class SolverSettings:
     grid_margin: float = 10.0
     grid_band: float = 25.0
     activation_margin: float = 0.0
+    exact_hessian: bool = False
 
 
 @dataclass(kw_only=True)
@@ -112,6 +117,7 @@ class SolverQuasiStatic:
         self.model = model
         self.settings = settings
         self._grad = False  # allocate gradient buffers (set by solve / iterate_fixed)
+        self._neo_hookean = model.material.model is MaterialModel.NEO_HOOKEAN
         dev = model.device
         d, m, n = model.design_count, model.tet_count, model.node_count
         self.inv_dm = wp.empty((d, m), dtype=wp.mat33d, device=dev)
@@ -148,12 +154,38 @@ class SolverQuasiStatic:
         m = self.model
         return wp.zeros(shape or (m.design_count, m.node_count), dtype=dtype, device=m.device, requires_grad=self._grad)
 
-    def elastic_forces(self, x: wp.array, rest: wp.array | None = None) -> tuple[wp.array, wp.array]:
-        """-K (x - X) [N] per node and the elastic energy [N mm] per design."""
+    def elastic_forces(self, x: wp.array) -> tuple[wp.array, wp.array]:
+        """-dU/dx [N] per node (-K (x - X) for the linear model) and U [N mm] per design."""
         m = self.model
+        if self._neo_hookean:
+            f = self._zeros(wp.vec3d)
+            energy = self._zeros(wp.float64, (m.design_count,))
+            wp.launch(
+                neohookean_kernels.neohookean_forces_kernel,
+                dim=(m.design_count, m.tet_count),
+                inputs=[m.tets, self.inv_dm, self.volume, wp.float64(m.material.young), wp.float64(m.material.poisson), x],
+                outputs=[f, energy],
+                device=m.device,
+            )
+            return f, energy
         u = self._zeros(wp.vec3d)
-        wp.launch(_difference_kernel, dim=u.shape, inputs=[x, m.rest if rest is None else rest], outputs=[u], device=m.device)
+        wp.launch(_difference_kernel, dim=u.shape, inputs=[x, m.rest], outputs=[u], device=m.device)
         return self._minus_k(u)
+
+    def _minus_hessian(self, x: wp.array, v: wp.array) -> wp.array:
+        """-H_elastic(x) v [N]: -K v for the linear model."""
+        if not self._neo_hookean or not self.settings.exact_hessian:
+            return self._minus_k(v)[0]
+        m = self.model
+        out = self._zeros(wp.vec3d)
+        wp.launch(
+            neohookean_kernels.neohookean_hessian_kernel,
+            dim=(m.design_count, m.tet_count),
+            inputs=[m.tets, self.inv_dm, self.volume, wp.float64(m.material.young), wp.float64(m.material.poisson), x, v],
+            outputs=[out],
+            device=m.device,
+        )
+        return out
 
     def _minus_k(self, v: wp.array) -> tuple[wp.array, wp.array]:
         m = self.model
@@ -193,15 +225,18 @@ class SolverQuasiStatic:
         )
         return g, block, energy, phi, f
 
-    def _cg(self, r0: wp.array, block: wp.array, iterations: int, tolerance: float | None):
-        """Solve (K + C) p = r0 from p = 0; with a tolerance, stop early (reads back)."""
+    def _cg(self, x: wp.array, r0: wp.array, block: wp.array, iterations: int, tolerance: float | None):
+        """Solve (H(x) + C) p = r0 from p = 0; with a tolerance, stop early (reads back).
+
+        The preconditioner uses the rest stiffness's diagonal blocks (exact for the linear model).
+        """
         m = self.model
         dev = m.device
         shape = r0.shape
         dims = (m.design_count,)
         inv = self._zeros(wp.mat33d)
         wp.launch(pcg_kernels.invert_blocks_kernel, dim=shape, inputs=[m.fixed, self.elastic_block, block], outputs=[inv], device=dev)
-        x = self._zeros(wp.vec3d)
+        step = self._zeros(wp.vec3d)
         r = r0
         z = self._zeros(wp.vec3d)
         wp.launch(pcg_kernels.precondition_kernel, dim=shape, inputs=[inv, r], outputs=[z], device=dev)
@@ -211,14 +246,14 @@ class SolverQuasiStatic:
         rz0 = rz.numpy().copy() if tolerance is not None else None
         done = 0
         for it in range(iterations):
-            minus_kp, _ = self._minus_k(p)
+            minus_kp = self._minus_hessian(x, p)
             hp = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.hessian_apply_kernel, dim=shape, inputs=[m.fixed, p, minus_kp, block], outputs=[hp], device=dev)
             php = self._zeros(wp.float64, dims)
             wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[p, hp], outputs=[php], device=dev)
-            x_new, r_new = self._zeros(wp.vec3d), self._zeros(wp.vec3d)
-            wp.launch(pcg_kernels.cg_step_kernel, dim=shape, inputs=[x, r, p, hp, rz, php], outputs=[x_new, r_new], device=dev)
-            x, r = x_new, r_new
+            step_new, r_new = self._zeros(wp.vec3d), self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.cg_step_kernel, dim=shape, inputs=[step, r, p, hp, rz, php], outputs=[step_new, r_new], device=dev)
+            step, r = step_new, r_new
             z = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.precondition_kernel, dim=shape, inputs=[inv, r], outputs=[z], device=dev)
             rz_new = self._zeros(wp.float64, dims)
@@ -230,7 +265,7 @@ class SolverQuasiStatic:
             if tolerance is not None and done % 10 == 0:
                 if np.all(rz.numpy() <= (tolerance**2) * np.maximum(rz0, 1e-300)):
                     break
-        return x, done
+        return step, done
 
     def contact_field(self, points: np.ndarray, face: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """The contact distance phi (P,) [mm] and its gradient (P, 3) at points (P, 3) [mm]."""
@@ -271,7 +306,7 @@ class SolverQuasiStatic:
             cg_tol = float(np.clip(0.1 * rel.max(), s.cg_tolerance, 1e-2))
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=m.device)
-            p, its = self._cg(r, block, s.cg_iterations, cg_tol)
+            p, its = self._cg(x, r, block, s.cg_iterations, cg_tol)
             cg_total += its
             step = self._line_search(x, p, g, energy.numpy(), res)
             if not step.numpy().any():
@@ -299,7 +334,7 @@ class SolverQuasiStatic:
             g, block, energy, _, _ = self.gradient(x)
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=dev)
-            p, _ = self._cg(r, block, s.cg_iterations, None)
+            p, _ = self._cg(x, r, block, s.cg_iterations, None)
             # Line search on the device: the least energy among a fixed set of steps.
             table = self._zeros(wp.float64, (m.design_count, len(trial_steps)))
             wp.launch(pcg_kernels.store_energy_kernel, dim=m.design_count, inputs=[energy, 0], outputs=[table], device=dev)
@@ -316,27 +351,28 @@ class SolverQuasiStatic:
 
     def _line_search(self, x, p, g, e0: np.ndarray, r0: np.ndarray) -> wp.array:
         """Backtracking: per design the largest step 2^-k (k < line_search_steps) that meets
-        Armijo's condition E(x + a p) <= E(x) + 1e-4 a g.p or lowers the residual norm (the
-        contact normal follows the skin, so near the solution the residual is the sharper test).
+        Armijo's condition E(x + a p) <= E(x) + 1e-4 a g.p; where none does (near the solution,
+        where the energy no longer resolves the decrease), the largest that lowers the residual
+        norm; else 0.
         """
         m = self.model
-        slope = np.einsum("dnc,dnc->d", g.numpy(), p.numpy())
-        steps = np.ones(m.design_count)
-        accepted = np.zeros(m.design_count, dtype=bool)
-        for _ in range(self.settings.line_search_steps):
+        slope = np.minimum(np.einsum("dnc,dnc->d", g.numpy(), p.numpy()), 0.0)
+        trials = 0.5 ** np.arange(self.settings.line_search_steps)
+        armijo = np.zeros(m.design_count)
+        lower = np.zeros(m.design_count)
+        for a in trials:
             trial = self._zeros(wp.vec3d)
-            step = wp.array(steps, dtype=wp.float64, device=m.device)
+            step = wp.full(m.design_count, a, dtype=wp.float64, device=m.device)
             wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[trial], device=m.device)
             gt, _, energy, phi, ft = self.gradient(trial)
             e = energy.numpy()
             _, r, _, _ = self._residual(gt, phi, ft)
-            ok = np.isfinite(e) & np.isfinite(r) & ((e <= e0 + 1e-4 * steps * np.minimum(slope, 0.0)) | (r < r0))
-            accepted |= ok
-            if accepted.all():
+            finite = np.isfinite(e) & np.isfinite(r)
+            armijo = np.where((armijo == 0) & finite & (e <= e0 + 1e-4 * a * slope), a, armijo)
+            lower = np.where((lower == 0) & finite & (r < r0), a, lower)
+            if np.all(armijo > 0):
                 break
-            steps = np.where(accepted, steps, 0.5 * steps)
-        steps = np.where(accepted, steps, 0.0)
-        return wp.array(steps, dtype=wp.float64, device=m.device)
+        return wp.array(np.where(armijo > 0, armijo, lower), dtype=wp.float64, device=m.device)
 
     def _residual(self, g: wp.array, phi: wp.array, f: wp.array):
         """Relative residual per design, with its parts.
