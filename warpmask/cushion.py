@@ -30,6 +30,10 @@ from .bspline import PeriodicKnots
 DEFAULT_THICKNESS_MM = 3.0
 
 
+class ShellGeometryError(ValueError):
+    """The rest shell is invalid (inverted or degenerate tets, self-intersection)."""
+
+
 class ProfileParam(IntEnum):
     """Columns of a key profile (lengths in mm, angle in rad)."""
 

@@ -182,8 +182,15 @@ def tet_mesh_model(nodes: np.ndarray, tets: np.ndarray, fixed: np.ndarray, face:
     device = wp.get_device(device)
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int32)
-    if tet_volumes(nodes, tets).min() <= 0.0:
-        raise ShellGeometryError("tet_mesh_model: every tet must have a positive volume")
+    if not np.isfinite(nodes).all():
+        raise ShellGeometryError(f"tet_mesh_model: {int((~np.isfinite(nodes)).any(axis=1).sum())} rest nodes are NaN or inf")
+    vol = tet_volumes(nodes, tets)
+    if vol.min() <= 0.0:
+        worst = int(np.argmin(vol))
+        raise ShellGeometryError(
+            f"tet_mesh_model: {int((vol <= 0).sum())} of {vol.size} tets are inverted or flat; the worst is "
+            f"tet {worst} (nodes {tets[worst].tolist()}) with volume {vol[worst]:.3g} mm^3; orient every tet positively"
+        )
     query = FaceQuery(face, device)
     return Model(
         resolution=None,

@@ -66,7 +66,7 @@ class SolverSettings:
     mode: SolveMode = SolveMode.TOLERANCE
     contact_weight: float = DEFAULT_CONTACT_WEIGHT
     tolerance: float = 1e-6
-    newton_iterations: int = 40
+    newton_iterations: int = 80
     cg_iterations: int = 400
     cg_tolerance: float = 1e-6
     line_search_steps: int = 12

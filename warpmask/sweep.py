@@ -19,7 +19,7 @@ import numpy as np
 import warp as wp
 
 from .bspline import PeriodicKnots, periodic_interpolation_matrix
-from .cushion import PROFILE_PARAM_COUNT, CushionDesign
+from .cushion import PROFILE_PARAM_COUNT, CushionDesign, ShellGeometryError
 from .kernels import sweep as sweep_kernels
 
 MAX_RELAX_SWEEPS = 2000
@@ -211,41 +211,60 @@ class SweptSurface:
 
     def relaxation_sweeps(self, design: CushionDesign, tets: np.ndarray | None = None) -> int:
         """A small number of frame-relaxation sweeps after which no two profile footprints cross
-        (and, given the shell's ``tets`` (M, 4), no rest tet is inverted or flat).
+        and, given the shell's ``tets`` (M, 4), preferably no rest tet is inverted or flat.
 
         Found by doubling and then bisection; the crossing count is not always monotone in the
-        sweep count, so the result is crossing-free but not always the least such count.
+        sweep count, so the result is crossing-free but not always the least such count.  Tets
+        that stay inverted however the frames are relaxed (a profile bent tighter than the
+        thickness) are left to :func:`warpmask.tetmesh.checked_topology` to report.
 
-        Raises ``ValueError`` when even :data:`MAX_RELAX_SWEEPS` sweeps leave crossings (the
-        trajectory is too curved for the profile widths).
+        Raises :class:`ShellGeometryError` when even :data:`MAX_RELAX_SWEEPS` sweeps leave
+        crossing footprints (the trajectory is too curved for the profile widths).
         """
         cp, kp = self.design_arrays([design])
 
-        def crossing(s: int) -> bool:
+        def nodes_at(s: int):
             out = self.evaluate(cp, kp, np.array([s]))
-            nodes = out.nodes.numpy()[0].astype(np.float64)
-            if footprint_crossings(nodes, out.tangents.numpy()[0], self.resolution, self.normal) > 0:
-                return True
-            return tets is not None and not _one_signed(nodes, tets)
+            return out.nodes.numpy()[0].astype(np.float64), out.tangents.numpy()[0]
 
-        if not crossing(0):
-            return 0
-        lo, hi = 0, 1
-        while crossing(hi):
-            lo, hi = hi, hi * 2
-            if hi > MAX_RELAX_SWEEPS:
-                if crossing(MAX_RELAX_SWEEPS):
-                    raise ValueError(
-                        f"{design.name}: profile planes still cross after {MAX_RELAX_SWEEPS} frame-relaxation "
-                        "sweeps; the trajectory is too curved for the profile widths (smooth the trajectory "
-                        "or shorten the flap)"
-                    )
-                hi = MAX_RELAX_SWEEPS
-                break
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            lo, hi = (mid, hi) if crossing(mid) else (lo, mid)
-        return hi
+        def crossing(s: int) -> bool:
+            nodes, tangents = nodes_at(s)
+            return footprint_crossings(nodes, tangents, self.resolution, self.normal) > 0
+
+        def valid(s: int) -> bool:
+            return not crossing(s) and (tets is None or _one_signed(nodes_at(s)[0], tets))
+
+        sweeps = _first_sweeps(crossing, design.name)
+        if valid(sweeps):
+            return sweeps
+        s = max(sweeps, 1)
+        while s <= MAX_RELAX_SWEEPS:
+            if valid(s):
+                return s
+            s *= 2
+        return sweeps
+
+
+def _first_sweeps(crossing, name: str) -> int:
+    """Doubling then bisection for a sweep count s with ``crossing(s)`` False."""
+    if not crossing(0):
+        return 0
+    lo, hi = 0, 1
+    while crossing(hi):
+        lo, hi = hi, hi * 2
+        if hi > MAX_RELAX_SWEEPS:
+            if crossing(MAX_RELAX_SWEEPS):
+                raise ShellGeometryError(
+                    f"{name}: profile planes still cross after {MAX_RELAX_SWEEPS} frame-relaxation "
+                    "sweeps; the trajectory is too curved for the profile widths (smooth the trajectory "
+                    "or shorten the flap)"
+                )
+            hi = MAX_RELAX_SWEEPS
+            break
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if crossing(mid) else (lo, mid)
+    return hi
 
 
 def footprint_crossings(nodes: np.ndarray, tangents: np.ndarray, resolution: ShellResolution, normal: np.ndarray) -> int:

@@ -283,10 +283,12 @@ def _key_profiles(kind, face_query, knots, control, key_t, alignment: Alignment,
     # wall side); a larger tilt would fold the wall below the ridge.
     slope = np.arctan2(flap_h - wall_h, spec.flap_width + spec.wall_out)
     profiles[:, ProfileParam.THETA] = np.clip(-JOINT_TILT * slope, -MAX_JOINT_ANGLE, MAX_JOINT_ANGLE)
-    wall_y = np.maximum(alignment.compression + standoff, wall_h + 0.5 * standoff)
+    wall_y = np.maximum(max(alignment.compression, 0.0) + standoff, wall_h + 0.5 * standoff)
     # A flap climbing the side of the nose rises at most FLAP_RISE per mm of width: steeper, the
     # shell would fold at the joint; the fit presses the rest onto the skin.
-    flap_y = np.clip(flap_h + alignment.flap_clearance, alignment.compression + 1.0, alignment.compression + FLAP_RISE * spec.flap_width)
+    # (A negative compression lifts the whole cushion off the skin: the profile keeps its shape.)
+    base = max(alignment.compression, 0.0)
+    flap_y = np.clip(flap_h + alignment.flap_clearance, base + 1.0, base + FLAP_RISE * spec.flap_width)
     # Tangent lengths keep the radius of curvature at the joint at least twice the thickness
     # (a quadratic Bezier whose legs meet at a right angle there has radius l^2 / y_end).
     profiles[:, ProfileParam.WALL_LENGTH] = np.maximum(spec.wall_length, np.sqrt(thickness * wall_y))

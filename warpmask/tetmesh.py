@@ -18,7 +18,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .cushion import ShellGeometryError
 from .sweep import ShellResolution
+
+__all__ = ["ShellGeometryError", "ShellTopology", "build_topology", "checked_topology", "grid_tets", "boundary_faces", "face_usage", "tet_volumes"]
 
 # Corners of a cell as (di, dj, dk).
 _CORNERS = np.array([[a, b, c] for c in (0, 1) for b in (0, 1) for a in (0, 1)])
@@ -146,10 +149,6 @@ def tet_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """Signed volumes (M,) [mm^3] of tets on node positions (N, 3) [mm]."""
     x = np.asarray(nodes, dtype=np.float64)[tets]
     return np.einsum("mi,mi->m", x[:, 1] - x[:, 0], np.cross(x[:, 2] - x[:, 0], x[:, 3] - x[:, 0])) / 6.0
-
-
-class ShellGeometryError(ValueError):
-    """The rest shell is invalid (inverted or degenerate tets, self-intersection)."""
 
 
 def checked_topology(nodes: np.ndarray, topology: ShellTopology, *, name: str = "cushion", min_volume_fraction: float = 1e-6) -> ShellTopology:
