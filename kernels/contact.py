@@ -233,24 +233,6 @@ def contact_kernel(
 
 
 @wp.kernel
-def skin_distance_kernel(
-    # Model:
-    field: SkinField,
-    max_dist: wp.float64,
-    # Inputs:
-    x: wp.array(dtype=wp.vec3d),
-    # Outputs:
-    phi_out: wp.array(dtype=wp.float64),
-    normal_out: wp.array(dtype=wp.vec3d),
-):
-    """phi [mm] and n_s of a point array (host queries and tests)."""
-    i = wp.tid()
-    phi, n = skin_distance(field, x[i], max_dist)
-    phi_out[i] = phi
-    normal_out[i] = n
-
-
-@wp.kernel
 def grid_distance_kernel(
     # Model:
     grid: SkinGrid,

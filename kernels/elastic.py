@@ -51,6 +51,28 @@ def shape_gradients(inv_dm: wp.mat33d):
     return -(g1 + g2 + g3), g1, g2, g3
 
 
+@wp.func
+def scatter_stress(
+    force_out: wp.array2d(dtype=wp.vec3d),
+    d: int,
+    tet: wp.vec4i,
+    vol: wp.float64,
+    stress: wp.mat33d,
+    inv_dm: wp.mat33d,
+):
+    """Subtract V P g_a from the force of each node a of a tet (f_a = -V P g_a)."""
+    g0, g1, g2, g3 = shape_gradients(inv_dm)
+    wp.atomic_sub(force_out, d, tet[0], vol * (stress @ g0))
+    wp.atomic_sub(force_out, d, tet[1], vol * (stress @ g1))
+    wp.atomic_sub(force_out, d, tet[2], vol * (stress @ g2))
+    wp.atomic_sub(force_out, d, tet[3], vol * (stress @ g3))
+
+
+@wp.func
+def tet_nodes(tets: wp.array2d(dtype=wp.int32), e: int):
+    return wp.vec4i(tets[e, 0], tets[e, 1], tets[e, 2], tets[e, 3])
+
+
 @wp.kernel
 def elastic_forces_kernel(
     # Model:
@@ -67,22 +89,16 @@ def elastic_forces_kernel(
 ):
     """Accumulate f = -K u [N] into ``force_out`` and the energy 1/2 u^T K u [N mm] per design."""
     d, e = wp.tid()
-    i0 = tets[e, 0]
-    i1 = tets[e, 1]
-    i2 = tets[e, 2]
-    i3 = tets[e, 3]
+    t = tet_nodes(tets, e)
     g0, g1, g2, g3 = shape_gradients(inv_dm[d, e])
-    h = wp.outer(u[d, i0], g0) + wp.outer(u[d, i1], g1) + wp.outer(u[d, i2], g2) + wp.outer(u[d, i3], g3)
+    h = wp.outer(u[d, t[0]], g0) + wp.outer(u[d, t[1]], g1) + wp.outer(u[d, t[2]], g2) + wp.outer(u[d, t[3]], g3)
     eps = HALF * (h + wp.transpose(h))
     mu, lam = lame(young, poisson)
     tr = wp.trace(eps)
     sigma = lam * tr * wp.identity(n=3, dtype=wp.float64) + TWO * mu * eps
     vol = volume[d, e]
     wp.atomic_add(energy_out, d, vol * (mu * wp.ddot(eps, eps) + HALF * lam * tr * tr))
-    wp.atomic_sub(force_out, d, i0, vol * (sigma @ g0))
-    wp.atomic_sub(force_out, d, i1, vol * (sigma @ g1))
-    wp.atomic_sub(force_out, d, i2, vol * (sigma @ g2))
-    wp.atomic_sub(force_out, d, i3, vol * (sigma @ g3))
+    scatter_stress(force_out, d, t, vol, sigma, inv_dm[d, e])
 
 
 @wp.func

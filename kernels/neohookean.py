@@ -9,13 +9,14 @@ For small strains this is the linear model with the same E and nu.
 
 import warp as wp
 
-from .elastic import HALF, ONE, TWO, lame, shape_gradients
+from .elastic import HALF, lame, scatter_stress, tet_nodes
 
 
 @wp.func
-def deformation_gradient(x0: wp.vec3d, x1: wp.vec3d, x2: wp.vec3d, x3: wp.vec3d, inv_dm: wp.mat33d):
-    ds = wp.matrix_from_cols(x1 - x0, x2 - x0, x3 - x0)
-    return ds @ inv_dm
+def deformation_gradient(x: wp.array2d(dtype=wp.vec3d), d: int, t: wp.vec4i, inv_dm: wp.mat33d):
+    """F = Ds Dm^-1 of tet t (node ids) of design d (also dF for a direction field x)."""
+    x0 = x[d, t[0]]
+    return wp.matrix_from_cols(x[d, t[1]] - x0, x[d, t[2]] - x0, x[d, t[3]] - x0) @ inv_dm
 
 
 @wp.kernel
@@ -34,23 +35,15 @@ def neohookean_forces_kernel(
 ):
     """Accumulate -dU/dx [N] and U [N mm] (NaN where a tet is inverted, J <= 0)."""
     d, e = wp.tid()
-    i0 = tets[e, 0]
-    i1 = tets[e, 1]
-    i2 = tets[e, 2]
-    i3 = tets[e, 3]
-    f = deformation_gradient(x[d, i0], x[d, i1], x[d, i2], x[d, i3], inv_dm[d, e])
+    t = tet_nodes(tets, e)
+    f = deformation_gradient(x, d, t, inv_dm[d, e])
     mu, lam = lame(young, poisson)
-    j = wp.determinant(f)
-    log_j = wp.log(j)  # NaN for an inverted tet: the line search rejects such a step
+    log_j = wp.log(wp.determinant(f))  # NaN for an inverted tet: the line search rejects such a step
     f_inv_t = wp.transpose(wp.inverse(f))
     p = mu * (f - f_inv_t) + lam * log_j * f_inv_t
     vol = volume[d, e]
     wp.atomic_add(energy_out, d, vol * (HALF * mu * (wp.ddot(f, f) - wp.float64(3.0)) - mu * log_j + HALF * lam * log_j * log_j))
-    g0, g1, g2, g3 = shape_gradients(inv_dm[d, e])
-    wp.atomic_sub(force_out, d, i0, vol * (p @ g0))
-    wp.atomic_sub(force_out, d, i1, vol * (p @ g1))
-    wp.atomic_sub(force_out, d, i2, vol * (p @ g2))
-    wp.atomic_sub(force_out, d, i3, vol * (p @ g3))
+    scatter_stress(force_out, d, t, vol, p, inv_dm[d, e])
 
 
 @wp.kernel
@@ -69,21 +62,13 @@ def neohookean_hessian_kernel(
 ):
     """Accumulate -H(x) v [N] (the sign of the force kernels)."""
     d, e = wp.tid()
-    i0 = tets[e, 0]
-    i1 = tets[e, 1]
-    i2 = tets[e, 2]
-    i3 = tets[e, 3]
+    t = tet_nodes(tets, e)
     dm_inv = inv_dm[d, e]
-    f = deformation_gradient(x[d, i0], x[d, i1], x[d, i2], x[d, i3], dm_inv)
-    df = deformation_gradient(v[d, i0], v[d, i1], v[d, i2], v[d, i3], dm_inv)
+    f = deformation_gradient(x, d, t, dm_inv)
+    df = deformation_gradient(v, d, t, dm_inv)
     mu, lam = lame(young, poisson)
     log_j = wp.log(wp.determinant(f))
     f_inv = wp.inverse(f)
     f_inv_t = wp.transpose(f_inv)
     dp = mu * df + (mu - lam * log_j) * (f_inv_t @ wp.transpose(df) @ f_inv_t) + lam * wp.trace(f_inv @ df) * f_inv_t
-    vol = volume[d, e]
-    g0, g1, g2, g3 = shape_gradients(dm_inv)
-    wp.atomic_sub(out, d, i0, vol * (dp @ g0))
-    wp.atomic_sub(out, d, i1, vol * (dp @ g1))
-    wp.atomic_sub(out, d, i2, vol * (dp @ g2))
-    wp.atomic_sub(out, d, i3, vol * (dp @ g3))
+    scatter_stress(out, d, t, volume[d, e], dp, dm_inv)
