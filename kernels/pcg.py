@@ -137,9 +137,12 @@ def axpy_kernel(
     # Outputs:
     x_out: wp.array2d(dtype=wp.vec3d),
 ):
-    """x_out = x + step[d] p."""
+    """x_out = x + step[d] p; a zero step copies x (so a non-finite p never reaches x)."""
     d, i = wp.tid()
-    x_out[d, i] = x[d, i] + step[d] * p[d, i]
+    if step[d] == wp.float64(0.0):
+        x_out[d, i] = x[d, i]
+    else:
+        x_out[d, i] = x[d, i] + step[d] * p[d, i]
 
 
 @wp.kernel

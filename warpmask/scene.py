@@ -34,7 +34,7 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
     n_h = 2
 
     # [solver]                     # see warpmask.solver.SolverSettings
-    # contact_weight = 100.0       # [N/mm]
+    # contact_weight = 300.0       # [N/mm]
     # tolerance = 1e-6             # relative residual ||f_free|| / ||f_contact||
     # mode = "tolerance"           # or "fixed" (fixed iteration counts)
 """

@@ -35,7 +35,7 @@ from .model import Model, State
 from .scene import MaterialModel
 
 FIXED_LINE_SEARCH_STEPS = 7  # trial steps 1, 1/2, ..., 1/64 of the fixed-iteration solve
-DEFAULT_CONTACT_WEIGHT = 100.0  # [N/mm], from the penetration-against-cost study (docs/)
+DEFAULT_CONTACT_WEIGHT = 300.0  # [N/mm]: the least weight whose measures are within 5 % of a stiff limit (docs/contact_weight.md)
 
 
 class SolveMode(Enum):
