@@ -61,6 +61,8 @@ def main() -> None:
         "device": device.name if device.is_cuda else f"cpu ({platform.processor() or platform.machine()})",
         "tets": model.tet_count,
         "nodes": model.node_count,
+        "contact_weight_N_per_mm": base.contact_weight,
+        "warp": wp.__version__,
         "units": {"time": "s", "error": "mm"},
     }
     # Reference: solve far beyond the default tolerance.
