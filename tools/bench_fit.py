@@ -28,6 +28,19 @@ from warpmask.scene import load_scene
 from warpmask.solver import SolveMode, SolverQuasiStatic, SolverSettings
 
 
+def _cpu_name() -> str:
+    """The CPU model from /proc/cpuinfo (where there is one) and the core count."""
+    import os
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return f"{line.split(':', 1)[1].strip()}, {os.cpu_count()} cores"
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def _median_time(fn, repeat: int) -> float:
     fn()
     times = []
@@ -58,7 +71,7 @@ def main() -> None:
     solver = SolverQuasiStatic(model, base)
     result = {
         "scene": args.scene,
-        "device": device.name if device.is_cuda else f"cpu ({platform.processor() or platform.machine()})",
+        "device": device.name if device.is_cuda else f"cpu ({_cpu_name()})",
         "tets": model.tet_count,
         "nodes": model.node_count,
         "contact_weight_N_per_mm": base.contact_weight,

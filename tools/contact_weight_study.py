@@ -6,7 +6,8 @@ For each scene (default: the shipped ``default`` scene and ``ict_mean_full_face`
 neutral face with the full-face template and detected landmarks) and each w_c (default 10, 30,
 100, 300, 1000, 3000 N/mm) the fit is solved in tolerance mode from the rest state, in two passes:
 
-1. **library defaults**: only ``contact_weight`` changed (Newton cap ``newton_iterations`` = 40);
+1. **library defaults**: only ``contact_weight`` changed (the Newton cap is the library's
+   ``SolverSettings.newton_iterations``);
 2. **raised Newton cap** (``--newton-cap``, default 200; 0 skips the pass): only the weights whose
    first solve stopped at the default cap, not converged, are solved again, for the cost of
    reaching the tolerance with a stiff penalty.

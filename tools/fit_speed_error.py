@@ -181,7 +181,8 @@ def plot(files: list[dict], png: Path) -> str:
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, d in enumerate(files):
         c = colors[i % len(colors)]
-        label = f"{d.get('device')} ({Path(d['_file']).name})"
+        w = d.get("contact_weight_N_per_mm")
+        label = f"{d.get('device')} ({Path(d['_file']).name}, w_c {'?' if w is None else format(w, 'g')})"
         rows = d["fixed_iterations"]
         for cg, marker in zip(sorted({r["cg"] for r in rows}), "osd^v<>"):
             pts = sorted((r for r in rows if r["cg"] == cg), key=lambda r: r["newton"])

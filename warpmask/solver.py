@@ -11,7 +11,7 @@ Two modes (:class:`SolveMode`):
 * ``TOLERANCE``: Newton until the relative residual ||f_free|| / ||f_contact|| is below
   ``tolerance``, inner PCG to a relative reduction ``cg_tolerance``, backtracking on the energy;
 * ``FIXED``: exactly ``newton_iterations`` x ``cg_iterations``, each Newton step taking the
-  least-energy step of {1, 1/2, ..., 1/64, 0} chosen on the device, with no read-back, so the
+  least-energy step of {1, 1/2, ..., 1/2048, 0} chosen on the device, with no read-back, so the
   whole solve can be recorded on a ``wp.Tape`` or captured in a CUDA graph.
 
 Every solve returns a :class:`SolveReport` with the residual, the deepest penetration, the
@@ -34,7 +34,7 @@ from .kernels import pcg as pcg_kernels
 from .model import Model, State
 from .scene import MaterialModel
 
-FIXED_LINE_SEARCH_STEPS = 7  # trial steps 1, 1/2, ..., 1/64 of the fixed-iteration solve
+FIXED_LINE_SEARCH_STEPS = 12  # trial steps 1, 1/2, ..., 1/2048 of the fixed-iteration solve
 DEFAULT_CONTACT_WEIGHT = 300.0  # [N/mm]: the least weight whose measures are within 5 % of a stiff limit (docs/contact_weight.md)
 
 
