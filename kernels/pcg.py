@@ -173,3 +173,28 @@ def select_step_kernel(
         if table[d, k] < table[d, best]:
             best = k
     step_out[d] = steps[best]
+
+
+@wp.kernel
+def difference_kernel(
+    # Inputs:
+    a: wp.array2d(dtype=wp.vec3d),
+    b: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    out: wp.array2d(dtype=wp.vec3d),
+):
+    """out = a - b (displacements from positions and rest positions)."""
+    d, i = wp.tid()
+    out[d, i] = a[d, i] - b[d, i]
+
+
+@wp.kernel
+def negate_kernel(
+    # Inputs:
+    a: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    out: wp.array2d(dtype=wp.vec3d),
+):
+    """out = -a (energy gradient from forces)."""
+    d, i = wp.tid()
+    out[d, i] = -a[d, i]

@@ -169,7 +169,7 @@ class SolverQuasiStatic:
             )
             return f, energy
         u = self._zeros(wp.vec3d)
-        wp.launch(_difference_kernel, dim=u.shape, inputs=[x, m.rest], outputs=[u], device=m.device)
+        wp.launch(pcg_kernels.difference_kernel, dim=u.shape, inputs=[x, m.rest], outputs=[u], device=m.device)
         return self._minus_k(u)
 
     def _minus_hessian(self, x: wp.array, v: wp.array) -> wp.array:
@@ -205,7 +205,7 @@ class SolverQuasiStatic:
         m = self.model
         f, energy = self.elastic_forces(x)
         g = self._zeros(wp.vec3d)
-        wp.launch(_negate_kernel, dim=g.shape, inputs=[f], outputs=[g], device=m.device)
+        wp.launch(pcg_kernels.negate_kernel, dim=g.shape, inputs=[f], outputs=[g], device=m.device)
         block = self._zeros(wp.mat33d)
         phi = self._zeros(wp.float64)
         wp.launch(
@@ -418,18 +418,6 @@ class SolverQuasiStatic:
             time_s=seconds,
             energy=energy.numpy().astype(np.float64),
         )
-
-
-@wp.kernel
-def _difference_kernel(a: wp.array2d(dtype=wp.vec3d), b: wp.array2d(dtype=wp.vec3d), out: wp.array2d(dtype=wp.vec3d)):
-    d, i = wp.tid()
-    out[d, i] = a[d, i] - b[d, i]
-
-
-@wp.kernel
-def _negate_kernel(a: wp.array2d(dtype=wp.vec3d), out: wp.array2d(dtype=wp.vec3d)):
-    d, i = wp.tid()
-    out[d, i] = -a[d, i]
 
 
 def _skin_field(query, device):
