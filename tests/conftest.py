@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
 import pytest
 import warp as wp
 
+from warpmask.landmarks import Landmarks
 from warpmask.paths import DATA_ENV, data_root
 
 wp.config.log_level = wp.LOG_WARNING
@@ -44,3 +46,9 @@ def devices() -> list[str]:
     if wp.is_cuda_available():
         out.append("cuda:0")
     return out
+
+
+def shared_landmarks(faces_dir: Path, name: str) -> Landmarks:
+    """The landmarks listed for face ``name`` in the faces folder's ``landmarks.json`` [mm]."""
+    listed = json.loads((faces_dir / "landmarks.json").read_text())["files"][name]["landmarks"]
+    return Landmarks.from_mapping({k: v for k, v in listed.items() if Landmarks.ALIASES.get(k, k) in Landmarks.names()})

@@ -1,13 +1,11 @@
 """The fit against an independent solve: SciPy sparse direct Newton on the same energy."""
 
-import json
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from conftest import shared_landmarks
 from test_elastic import assemble_stiffness
 from warpmask.face import load_face
 from warpmask.model import ModelBuilder
@@ -62,11 +60,7 @@ def independent_equilibrium(nodes, tets, fixed, young, poisson, weight, field, i
 
 def test_fit_matches_a_converged_sparse_direct_solve(faces_dir):
     name = "ict_mean_neutral"
-    lm = json.loads((faces_dir / "landmarks.json").read_text())["files"][name]["landmarks"]
-    landmarks = SimpleNamespace(
-        nose_tip=lm["nose_tip"], sellion=lm["sellion_nasal_bridge"], subnasale=lm["subnasale"],
-        mouth_right=lm["mouth_corner_right"], mouth_left=lm["mouth_corner_left"], pogonion=lm["pogonion_chin_front"],
-    )
+    landmarks = shared_landmarks(faces_dir, name)
     face = load_face(faces_dir / f"{name}.ply")
     design = place_template(TemplateKind.FULL_FACE, face.to_device("cpu"), landmarks)
     builder = ModelBuilder()

@@ -12,6 +12,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from conftest import shared_landmarks
 from designs import oval_design
 from meshes import box_mesh, plane_face, sphere_face
 from warpmask.cli import main
@@ -31,26 +32,9 @@ RES_SMALL = ShellResolution(n_u=7, n_t=24, n_h=2)
 SETTINGS = SolverSettings(newton_iterations=80)
 # The small-mesh solves resolve the contact on a fine grid close to the obstacle.
 BOX_SETTINGS = SolverSettings(newton_iterations=60, cg_iterations=2000, grid_spacing=0.25, grid_margin=1.0, grid_band=3.0)
-LANDMARK_KEYS = {
-    "nose_tip": "nose_tip",
-    "sellion": "sellion_nasal_bridge",
-    "subnasale": "subnasale",
-    "mouth_right": "mouth_corner_right",
-    "mouth_left": "mouth_corner_left",
-    "pogonion": "pogonion_chin_front",
-}
 
 
 # -- helpers ----------------------------------------------------------------------------------
-def _landmark_mapping(faces_dir, name: str) -> dict:
-    lm = json.loads((faces_dir / "landmarks.json").read_text())["files"][name]["landmarks"]
-    return {ours: [float(c) for c in lm[theirs]] for ours, theirs in LANDMARK_KEYS.items()}
-
-
-def _landmarks(faces_dir, name: str) -> SimpleNamespace:
-    return SimpleNamespace(**_landmark_mapping(faces_dir, name))
-
-
 def _model(design, face, *, resolution=RES, material=Material()):
     builder = ModelBuilder()
     builder.add_cushion(design, builder.add_face(face))
@@ -82,7 +66,7 @@ def _assert_converged_and_finite(report, x, measures=None):
 def neutral(faces_dir):
     """ict_mean_neutral, its landmarks and the full-face template placed at the default compression."""
     face = load_face(faces_dir / "ict_mean_neutral.ply")
-    landmarks = _landmarks(faces_dir, "ict_mean_neutral")
+    landmarks = shared_landmarks(faces_dir, "ict_mean_neutral")
     design = place_template(TemplateKind.FULL_FACE, face.to_device("cpu"), landmarks)
     return SimpleNamespace(face=face, landmarks=landmarks, design=design)
 
@@ -230,7 +214,7 @@ def test_hole_in_the_scan_under_the_ridge(neutral):
 def test_jaw_open_face_converges(faces_dir):
     name = "ict_id02_jawopen100"
     face = load_face(faces_dir / f"{name}.ply")
-    design = place_template(TemplateKind.FULL_FACE, face.to_device("cpu"), _landmarks(faces_dir, name))
+    design = place_template(TemplateKind.FULL_FACE, face.to_device("cpu"), shared_landmarks(faces_dir, name))
     model = _model(design, face)
     _, x, report, _, measures = _solve(model)
     _assert_converged_and_finite(report, x, measures)
@@ -296,7 +280,7 @@ def test_cli_fit_with_the_face_moved_away(tmp_path, maskdesign_dir, capsys):
 
 
 def test_cli_fit_with_negative_compression(tmp_path, faces_dir, capsys):
-    landmarks = "\n".join(f"{k} = {v}" for k, v in _landmark_mapping(faces_dir, "ict_mean_neutral").items())
+    landmarks = "\n".join(f"{k} = {v}" for k, v in shared_landmarks(faces_dir, "ict_mean_neutral").to_mapping().items())
     scene = tmp_path / "hover.toml"
     scene.write_text(
         f'[face]\npath = "{faces_dir / "ict_mean_neutral.ply"}"\n[landmarks]\n{landmarks}\n'

@@ -1,11 +1,11 @@
 """Templates placed on real faces: the rail hugs the skin, the rest shell is valid."""
 
-import json
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from conftest import shared_landmarks
 from warpmask.face import load_face
 from warpmask.model import ModelBuilder
 from warpmask.sweep import ShellResolution, footprint_crossings
@@ -14,18 +14,6 @@ from warpmask.tetmesh import tet_volumes
 
 RES = ShellResolution()
 COMPRESSION = 2.0
-
-
-def _given_landmarks(faces_dir, name):
-    lm = json.loads((faces_dir / "landmarks.json").read_text())["files"][name]["landmarks"]
-    return SimpleNamespace(
-        nose_tip=lm["nose_tip"],
-        sellion=lm["sellion_nasal_bridge"],
-        subnasale=lm["subnasale"],
-        mouth_right=lm["mouth_corner_right"],
-        mouth_left=lm["mouth_corner_left"],
-        pogonion=lm["pogonion_chin_front"],
-    )
 
 
 def _check_placement(face, landmarks, kind):
@@ -58,7 +46,7 @@ def test_every_template_on_every_shared_face(faces_dir, kind):
     assert len(names) >= 17
     for name in names:
         face = load_face(faces_dir / f"{name}.ply")
-        _check_placement(face, _given_landmarks(faces_dir, name), kind)
+        _check_placement(face, shared_landmarks(faces_dir, name), kind)
 
 
 @pytest.mark.parametrize("kind", list(TemplateKind))
