@@ -127,7 +127,7 @@ class SolverQuasiStatic:
         wp.launch(
             elastic_kernels.elastic_diagonal_kernel,
             dim=(d, m),
-            inputs=[model.tets, self.inv_dm, self.volume, wp.float64(model.material.young), wp.float64(model.material.poisson)],
+            inputs=self._tet_inputs(),
             outputs=[self.elastic_block],
             device=dev,
         )
@@ -150,6 +150,11 @@ class SolverQuasiStatic:
         self.fixed_mask = model.fixed_mask
 
     # -- building blocks (each a few launches, no read-back) --------------------------------
+    def _tet_inputs(self) -> list:
+        """The model inputs every per-tet elastic kernel takes: tets, Dm^-1, volumes, E, nu."""
+        m = self.model
+        return [m.tets, self.inv_dm, self.volume, wp.float64(m.material.young), wp.float64(m.material.poisson)]
+
     def _zeros(self, dtype, shape=None):
         m = self.model
         return wp.zeros(shape or (m.design_count, m.node_count), dtype=dtype, device=m.device, requires_grad=self._grad)
@@ -163,7 +168,7 @@ class SolverQuasiStatic:
             wp.launch(
                 neohookean_kernels.neohookean_forces_kernel,
                 dim=(m.design_count, m.tet_count),
-                inputs=[m.tets, self.inv_dm, self.volume, wp.float64(m.material.young), wp.float64(m.material.poisson), x],
+                inputs=[*self._tet_inputs(), x],
                 outputs=[f, energy],
                 device=m.device,
             )
@@ -181,7 +186,7 @@ class SolverQuasiStatic:
         wp.launch(
             neohookean_kernels.neohookean_hessian_kernel,
             dim=(m.design_count, m.tet_count),
-            inputs=[m.tets, self.inv_dm, self.volume, wp.float64(m.material.young), wp.float64(m.material.poisson), x, v],
+            inputs=[*self._tet_inputs(), x, v],
             outputs=[out],
             device=m.device,
         )
@@ -194,7 +199,7 @@ class SolverQuasiStatic:
         wp.launch(
             elastic_kernels.elastic_forces_kernel,
             dim=(m.design_count, m.tet_count),
-            inputs=[m.tets, self.inv_dm, self.volume, wp.float64(m.material.young), wp.float64(m.material.poisson), v],
+            inputs=[*self._tet_inputs(), v],
             outputs=[f, energy],
             device=m.device,
         )
