@@ -20,7 +20,7 @@ def test_nodes_match_independent_reference(device):
     for sweeps in (0, 3):
         nodes, _, _ = surface.evaluate_design(design, sweeps=sweeps)
         ref = shell_nodes(design, RES.n_u, RES.n_t, RES.n_h, sweeps)
-        assert np.abs(nodes - ref).max() < 1e-3  # float32 on ~60 mm coordinates
+        assert np.abs(nodes - ref).max() < 1e-9  # float64 on ~60 mm coordinates
 
 
 def test_frames_orthonormal_with_r2_equal_to_normal():
@@ -32,12 +32,12 @@ def test_frames_orthonormal_with_r2_equal_to_normal():
     r3 = out.tangents.numpy()[0].astype(np.float64)
     n = design.normal
     r1 = np.cross(n, r3)
-    assert np.allclose(np.linalg.norm(r3, axis=1), 1.0, atol=1e-6)
+    assert np.allclose(np.linalg.norm(r3, axis=1), 1.0, atol=1e-12)
     assert np.abs(r3 @ n).max() < 1e-6  # r3 lies in the coronal plane, so R = [r1, n, r3] is orthonormal
-    assert np.allclose(np.linalg.norm(r1, axis=1), 1.0, atol=1e-6)
+    assert np.allclose(np.linalg.norm(r1, axis=1), 1.0, atol=1e-12)
     frame = np.stack([r1, np.broadcast_to(n, r1.shape), r3], axis=2)
-    assert np.allclose(np.einsum("jab,jac->jbc", frame, frame), np.eye(3), atol=1e-6)
-    assert np.allclose(np.linalg.det(frame), 1.0, atol=1e-6)
+    assert np.allclose(np.einsum("jab,jac->jbc", frame, frame), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(frame), 1.0, atol=1e-12)
     # Every profile row lies in its frame plane (spanned by r1 and n through q): no r3 component.
     nodes = out.nodes.numpy()[0].reshape(RES.n_h, RES.n_t, RES.n_u, 3)
     q = out.positions.numpy()[0]
@@ -68,8 +68,8 @@ def test_shell_offset_is_thickness_along_the_surface_normal():
     nodes, normals, _ = surface.evaluate_design(design, sweeps=0)
     n = RES.n_u * RES.n_t
     offset = nodes[:n] - nodes[n:]
-    assert np.allclose(np.linalg.norm(offset, axis=1), design.thickness, atol=1e-4)
-    assert np.allclose(offset / design.thickness, normals[:n], atol=1e-4)
+    assert np.allclose(np.linalg.norm(offset, axis=1), design.thickness, atol=1e-12)
+    assert np.allclose(offset / design.thickness, normals[:n], atol=1e-12)
     # At the contact ridge the surface normal points to the face (-n).
     ridge = normals[: n].reshape(RES.n_t, RES.n_u, 3)[:, RES.n_u // 2]
     assert (ridge @ design.normal < -0.9).all()
@@ -89,7 +89,7 @@ def test_tape_gradient_matches_central_differences(sweeps):
     tape = wp.Tape()
     with tape:
         out = surface.evaluate(cp, kp, np.array([sweeps]), requires_grad=True)
-    tape.backward(grads={out.nodes: wp.array(w[None], dtype=wp.vec3, device="cpu")})
+    tape.backward(grads={out.nodes: wp.array(w[None], dtype=wp.vec3d, device="cpu")})
     grad_cp = cp.grad.numpy()[0]
     grad_kp = kp.grad.numpy()[0]
 
@@ -106,7 +106,7 @@ def test_tape_gradient_matches_central_differences(sweeps):
             getattr(minus, attr)[idx] -= h
             fd[idx] = (loss(plus) - loss(minus)) / (2 * h)
         err = np.abs(grad - fd).max() / np.abs(fd).max()
-        assert err < 2e-4, f"{attr}: relative gradient error {err:.2e}"
+        assert err < 1e-7, f"{attr}: relative gradient error {err:.2e}"
         assert np.abs(fd).max() > 1e-3  # the parameters do move the nodes
 
 
@@ -117,7 +117,7 @@ def test_batch_equals_single_designs():
     batch = surface.evaluate(cp, kp, np.array([0, 3, 1])).nodes.numpy()
     for d, (design, sweeps) in enumerate(zip(designs, (0, 3, 1))):
         single, _, _ = surface.evaluate_design(design, sweeps=sweeps)
-        assert np.array_equal(batch[d], single.astype(np.float32))
+        assert np.array_equal(batch[d], single)
 
 
 def test_relaxation_resolves_crossing_frames_at_high_curvature():

@@ -15,7 +15,6 @@ import warp as wp
 
 from .cushion import CushionDesign
 from .face import FaceMesh, FaceQuery
-from .kernels import sweep as sweep_kernels
 from .scene import Material
 from .sweep import ShellResolution, SweptSurface, footprint_crossings
 from .tetmesh import ShellGeometryError, ShellTopology, build_topology, checked_topology, tet_volumes
@@ -132,8 +131,7 @@ class ModelBuilder:
         sweeps = np.array([surface.relaxation_sweeps(d, topology.tets) for d in self.designs], dtype=np.int32)
         cp, kp = surface.design_arrays(self.designs)
         out = surface.evaluate(cp, kp, sweeps)
-        rest = wp.empty(out.nodes.shape, dtype=wp.vec3d, device=device)
-        wp.launch(sweep_kernels.widen_kernel, dim=rest.shape, inputs=[out.nodes], outputs=[rest], device=device)
+        rest = out.nodes
         rest_np = rest.numpy()
         tangents = out.tangents.numpy()
         for d, design in enumerate(self.designs):

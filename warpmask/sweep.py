@@ -66,10 +66,10 @@ class ShellResolution:
 class SweepOutput:
     """Arrays of one evaluation (leading axis: design)."""
 
-    nodes: wp.array  # (D, N) vec3 [mm]
-    surface_normals: wp.array  # (D, N) vec3, unit
-    positions: wp.array  # (D, n_t) vec3, q(t_j) [mm]
-    tangents: wp.array  # (D, n_t) vec3, relaxed r3(t_j)
+    nodes: wp.array  # (D, N) vec3d [mm]
+    surface_normals: wp.array  # (D, N) vec3d, unit
+    positions: wp.array  # (D, n_t) vec3d, q(t_j) [mm]
+    tangents: wp.array  # (D, n_t) vec3d, relaxed r3(t_j)
     sample_profiles: wp.array  # (D, n_t, 9) profile parameters at t_j
 
 
@@ -103,12 +103,12 @@ class SweptSurface:
         index, w, dw, _ = knots.basis(t)
         with wp.ScopedDevice(self.device):
             self.basis_index = wp.array(index, dtype=wp.int32)
-            self.basis_value = wp.array(w, dtype=float)
-            self.basis_derivative = wp.array(dw, dtype=float)
-            self.interp_weights = wp.array(periodic_interpolation_matrix(self.key_t, t), dtype=float)
-            self.u_values = wp.array(resolution.u_values(), dtype=float)
-            self.h_values = wp.array(np.linspace(0.0, self.thickness, resolution.n_h), dtype=float)
-        self._normal_vec = wp.vec3(*self.normal)
+            self.basis_value = wp.array(w, dtype=wp.float64)
+            self.basis_derivative = wp.array(dw, dtype=wp.float64)
+            self.interp_weights = wp.array(periodic_interpolation_matrix(self.key_t, t), dtype=wp.float64)
+            self.u_values = wp.array(resolution.u_values(), dtype=wp.float64)
+            self.h_values = wp.array(np.linspace(0.0, self.thickness, resolution.n_h), dtype=wp.float64)
+        self._normal_vec = wp.vec3d(*self.normal)
 
     @classmethod
     def for_design(cls, design: CushionDesign, resolution: ShellResolution, device=None) -> "SweptSurface":
@@ -122,7 +122,7 @@ class SweptSurface:
         )
 
     def design_arrays(self, designs: list[CushionDesign], *, requires_grad: bool = False):
-        """Device arrays (control points (D, K) vec3, key profiles (D, P, 9)) of compatible designs."""
+        """Device arrays (control points (D, K) vec3d, key profiles (D, P, 9)) of compatible designs."""
         for d in designs:
             if d.knots.count != self.knots.count or not np.allclose(d.knots.tau, self.knots.tau):
                 raise ValueError(f"{d.name}: trajectory knots differ from this evaluator's")
@@ -134,8 +134,8 @@ class SweptSurface:
         kp = np.stack([d.key_profiles for d in designs])
         with wp.ScopedDevice(self.device):
             return (
-                wp.array(cp, dtype=wp.vec3, requires_grad=requires_grad),
-                wp.array(kp, dtype=float, requires_grad=requires_grad),
+                wp.array(cp, dtype=wp.vec3d, requires_grad=requires_grad),
+                wp.array(kp, dtype=wp.float64, requires_grad=requires_grad),
             )
 
     def evaluate(self, control_points: wp.array, key_profiles: wp.array, sweep_count: np.ndarray, *, requires_grad: bool = False) -> SweepOutput:
@@ -143,9 +143,9 @@ class SweptSurface:
 
         Parameters
         ----------
-        control_points : wp.array2d(vec3), (D, K)
+        control_points : wp.array2d(vec3d), (D, K)
             Trajectory control points [mm].
-        key_profiles : wp.array3d(float), (D, P, 9)
+        key_profiles : wp.array3d(float64), (D, P, 9)
             Key profile parameters [mm, rad].
         sweep_count : (D,) int
             Frame-relaxation sweeps per design (see :meth:`relaxation_sweeps`).
@@ -159,8 +159,8 @@ class SweptSurface:
         sweeps = np.asarray(sweep_count, dtype=np.int32).reshape(d_count)
         dev = self.device
         kw = dict(device=dev, requires_grad=requires_grad)
-        positions = wp.empty((d_count, res.n_t), dtype=wp.vec3, **kw)
-        tangents = wp.empty((d_count, res.n_t), dtype=wp.vec3, **kw)
+        positions = wp.empty((d_count, res.n_t), dtype=wp.vec3d, **kw)
+        tangents = wp.empty((d_count, res.n_t), dtype=wp.vec3d, **kw)
         wp.launch(
             sweep_kernels.trajectory_kernel,
             dim=(d_count, res.n_t),
@@ -170,7 +170,7 @@ class SweptSurface:
         )
         sweep_array = wp.array(sweeps, dtype=wp.int32, device=dev)
         for s in range(int(sweeps.max(initial=0))):
-            relaxed = wp.empty((d_count, res.n_t), dtype=wp.vec3, **kw)
+            relaxed = wp.empty((d_count, res.n_t), dtype=wp.vec3d, **kw)
             wp.launch(
                 sweep_kernels.relax_tangents_kernel,
                 dim=(d_count, res.n_t),
@@ -179,7 +179,7 @@ class SweptSurface:
                 device=dev,
             )
             tangents = relaxed
-        samples = wp.empty((d_count, res.n_t, PROFILE_PARAM_COUNT), dtype=float, **kw)
+        samples = wp.empty((d_count, res.n_t, PROFILE_PARAM_COUNT), dtype=wp.float64, **kw)
         wp.launch(
             sweep_kernels.interpolate_profiles_kernel,
             dim=(d_count, res.n_t, PROFILE_PARAM_COUNT),
@@ -187,8 +187,8 @@ class SweptSurface:
             outputs=[samples],
             device=dev,
         )
-        nodes = wp.empty((d_count, res.node_count), dtype=wp.vec3, **kw)
-        normals = wp.empty((d_count, res.node_count), dtype=wp.vec3, **kw)
+        nodes = wp.empty((d_count, res.node_count), dtype=wp.vec3d, **kw)
+        normals = wp.empty((d_count, res.node_count), dtype=wp.vec3d, **kw)
         wp.launch(
             sweep_kernels.shell_nodes_kernel,
             dim=(d_count, res.node_count),
