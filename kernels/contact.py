@@ -215,21 +215,99 @@ def contact_kernel(
     energy_out: wp.array(dtype=wp.float64),
     phi_out: wp.array2d(dtype=wp.float64),
 ):
-    """Add the contact gradient [N], Gauss-Newton block [N/mm] (active for phi < margin [mm])
-    and energy [N mm]; write phi [mm]."""
+    """Write the contact gradient [N] and Gauss-Newton block [N/mm] (active for phi < margin
+    [mm]) of every node, add the contact energy [N mm] per design, write phi [mm].
+
+    Each output entry is written once (never read back and updated), so the kernel's adjoint on
+    a ``wp.Tape`` is exact.
+    """
     d, i = wp.tid()
     if fixed[i] != 0:
         phi_out[d, i] = max_dist
+        gradient_out[d, i] = wp.vec3d()
+        block_out[d, i] = wp.mat33d()
         return
     phi, normal = grid_distance(grids[design_face[d]], x[d, i], max_dist)
     phi_out[d, i] = phi
+    gradient = wp.vec3d()
     if phi < ZERO:
         wp.atomic_add(energy_out, d, weight * phi * phi)
-        gradient_out[d, i] = gradient_out[d, i] + (TWO * weight * phi) * normal
+        gradient = (TWO * weight * phi) * normal
+    gradient_out[d, i] = gradient
     # The Gauss-Newton block is active a little before contact too: a node that the last step
     # put just outside the skin is held there by the next step instead of being pulled back in.
+    block = wp.mat33d()
     if phi < margin:
-        block_out[d, i] = block_out[d, i] + (TWO * weight) * wp.outer(normal, normal)
+        block = (TWO * weight) * wp.outer(normal, normal)
+    block_out[d, i] = block
+
+
+@wp.func
+def catmull_rom_second(t: wp.float64):
+    """Second derivatives of the Catmull-Rom weights of samples -1, 0, 1, 2 at t in [0, 1)."""
+    h = wp.float64(0.5)
+    return wp.vec4d(h * (wp.float64(-6.0) * t + wp.float64(4.0)), h * (wp.float64(18.0) * t - wp.float64(10.0)), h * (wp.float64(-18.0) * t + wp.float64(8.0)), h * (wp.float64(6.0) * t - TWO))
+
+
+@wp.func
+def grid_distance_hessian(grid: SkinGrid, x: wp.vec3d):
+    """The Hessian of the tricubic phi at x [1/mm] (zero outside the grid or near the rim)."""
+    g = (x - grid.origin) * grid.inv_h
+    ix = int(wp.floor(g[0]))
+    iy = int(wp.floor(g[1]))
+    iz = int(wp.floor(g[2]))
+    nx = grid.values.shape[0]
+    ny = grid.values.shape[1]
+    nz = grid.values.shape[2]
+    if ix < 1 or iy < 1 or iz < 1 or ix > nx - 3 or iy > ny - 3 or iz > nz - 3:
+        return wp.mat33d()
+    wx, dx = catmull_rom(g[0] - wp.float64(ix))
+    wy, dy = catmull_rom(g[1] - wp.float64(iy))
+    wz, dz = catmull_rom(g[2] - wp.float64(iz))
+    ddx = catmull_rom_second(g[0] - wp.float64(ix))
+    ddy = catmull_rom_second(g[1] - wp.float64(iy))
+    ddz = catmull_rom_second(g[2] - wp.float64(iz))
+    hess = wp.mat33d()
+    for a in range(4):
+        for b in range(4):
+            for c in range(4):
+                v = grid.values[ix - 1 + a, iy - 1 + b, iz - 1 + c]
+                if v >= RIM_VALUE:
+                    return wp.mat33d()
+                xy = v * dx[a] * dy[b] * wz[c]
+                xz = v * dx[a] * wy[b] * dz[c]
+                yz = v * wx[a] * dy[b] * dz[c]
+                hess += wp.mat33d(
+                    v * ddx[a] * wy[b] * wz[c], xy, xz,
+                    xy, v * wx[a] * ddy[b] * wz[c], yz,
+                    xz, yz, v * wx[a] * wy[b] * ddz[c],
+                )
+    return hess * (grid.inv_h * grid.inv_h)
+
+
+@wp.kernel
+def contact_hessian_kernel(
+    # Model:
+    grids: wp.array(dtype=SkinGrid),
+    design_face: wp.array(dtype=wp.int32),
+    fixed: wp.array(dtype=wp.int32),
+    weight: wp.float64,
+    max_dist: wp.float64,
+    # Inputs:
+    x: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    block_out: wp.array2d(dtype=wp.mat33d),
+):
+    """The exact contact Hessian block 2 w_c (grad phi grad phi^T + phi Hess phi) [N/mm] where
+    phi < 0 (the adjoint of the equilibrium needs the true Hessian, not Gauss-Newton's)."""
+    d, i = wp.tid()
+    block = wp.mat33d()
+    if fixed[i] == 0:
+        grid = grids[design_face[d]]
+        phi, normal = grid_distance(grid, x[d, i], max_dist)
+        if phi < ZERO:
+            block = (TWO * weight) * (wp.outer(normal, normal) + phi * grid_distance_hessian(grid, x[d, i]))
+    block_out[d, i] = block
 
 
 @wp.kernel

@@ -58,40 +58,52 @@ def profile_sums_kernel(
 
 
 @wp.kernel
-def leakage_comfort_kernel(
-    # Model:
-    leak_weight: wp.float64,
+def profile_moments_kernel(
     # Inputs:
     force_sum: wp.array2d(dtype=wp.float64),
     area_sum: wp.array2d(dtype=wp.float64),
+    # Outputs:
+    moments_out: wp.array2d(dtype=wp.float64),
+):
+    """moments[d] += (F_j, F_j^2, S_j, S_j^2) over the profiles j (``moments_out`` zeroed)."""
+    d, j = wp.tid()
+    f = force_sum[d, j]
+    a = area_sum[d, j]
+    wp.atomic_add(moments_out, d, 0, f)
+    wp.atomic_add(moments_out, d, 1, f * f)
+    wp.atomic_add(moments_out, d, 2, a)
+    wp.atomic_add(moments_out, d, 3, a * a)
+
+
+@wp.kernel
+def leakage_comfort_kernel(
+    # Model:
+    leak_weight: wp.float64,
+    profile_count: int,
+    # Inputs:
+    moments: wp.array2d(dtype=wp.float64),
     # Outputs:
     v_force_out: wp.array(dtype=wp.float64),
     v_contact_out: wp.array(dtype=wp.float64),
     leak_out: wp.array(dtype=wp.float64),
     comfort_out: wp.array(dtype=wp.float64),
 ):
-    """V_force, V_contact, E_leak and E_comf per design (E_comf = 0 where nothing touches)."""
+    """V_force, V_contact, E_leak and E_comf per design (E_comf = 0 where nothing touches).
+
+    From the moments of :func:`profile_moments_kernel` (no loops, so the kernel's adjoint on a
+    ``wp.Tape`` is exact): var = E[F^2] - E[F]^2, in float64 (F_j are O(1..100) N^2).
+    """
     d = wp.tid()
-    n = force_sum.shape[1]
-    inv_n = wp.float64(1.0) / wp.float64(n)
-    fm = wp.float64(0.0)
-    am = wp.float64(0.0)
-    for j in range(n):
-        fm += force_sum[d, j]
-        am += area_sum[d, j]
-    f_total = fm
-    a_total = am
-    fm = fm * inv_n
-    am = am * inv_n
-    vf = wp.float64(0.0)
-    va = wp.float64(0.0)
-    for j in range(n):
-        vf += (force_sum[d, j] - fm) * (force_sum[d, j] - fm)
-        va += (area_sum[d, j] - am) * (area_sum[d, j] - am)
-    vf = vf * inv_n
-    va = va * inv_n
+    inv_n = wp.float64(1.0) / wp.float64(profile_count)
+    fm = moments[d, 0] * inv_n
+    am = moments[d, 2] * inv_n
+    vf = moments[d, 1] * inv_n - fm * fm
+    va = moments[d, 3] * inv_n - am * am
     v_force_out[d] = vf
     v_contact_out[d] = va
     leak_out[d] = leak_weight * vf + va
+    a_total = moments[d, 2]
     if a_total > wp.float64(0.0):
-        comfort_out[d] = f_total / (a_total * a_total)
+        comfort_out[d] = moments[d, 0] / (a_total * a_total)
+    else:
+        comfort_out[d] = wp.float64(0.0)

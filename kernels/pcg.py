@@ -189,12 +189,43 @@ def difference_kernel(
 
 
 @wp.kernel
+def balance_kernel(
+    # Inputs:
+    elastic_force: wp.array2d(dtype=wp.vec3d),
+    contact_gradient: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    out: wp.array2d(dtype=wp.vec3d),
+):
+    """The energy gradient g = grad C - f_elastic [N] (zero at equilibrium on the free nodes)."""
+    d, i = wp.tid()
+    out[d, i] = contact_gradient[d, i] - elastic_force[d, i]
+
+
+@wp.kernel
+def pin_fixed_kernel(
+    # Model:
+    fixed: wp.array(dtype=wp.int32),
+    # Inputs:
+    x: wp.array2d(dtype=wp.vec3d),
+    rest: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    out: wp.array2d(dtype=wp.vec3d),
+):
+    """Positions with the fixed nodes at their rest positions (which move with the design)."""
+    d, i = wp.tid()
+    if fixed[i] != 0:
+        out[d, i] = rest[d, i]
+    else:
+        out[d, i] = x[d, i]
+
+
+@wp.kernel
 def negate_kernel(
     # Inputs:
     a: wp.array2d(dtype=wp.vec3d),
     # Outputs:
     out: wp.array2d(dtype=wp.vec3d),
 ):
-    """out = -a (energy gradient from forces)."""
+    """out = -a."""
     d, i = wp.tid()
     out[d, i] = -a[d, i]

@@ -50,21 +50,35 @@ class Measures:
         }
 
 
-def compute_measures(model, positions: wp.array, forces: wp.array, *, leak_weight: float = DEFAULT_LEAK_WEIGHT, sharpness: float = DEFAULT_SHARPNESS) -> list[Measures]:
-    """Measures of every design from deformed positions and elastic forces ((D, N) vec3d)."""
+@dataclass
+class MeasureArrays:
+    """The measures of a batch on the device (no read-back; recordable on a ``wp.Tape``)."""
+
+    area: wp.array  # (D, N) deformed 1-ring area / 3 [mm^2]
+    force_sum: wp.array  # (D, n_t) F_j [N^2]
+    area_sum: wp.array  # (D, n_t) S_j [mm^2]
+    pressure: wp.array  # (D, N) [MPa]
+    v_force: wp.array  # (D,) [N^4]
+    v_contact: wp.array  # (D,) [mm^4]
+    leak: wp.array  # (D,) E_leak
+    comfort: wp.array  # (D,) E_comf [MPa^2], 0 where nothing touches
+
+
+def measure_arrays(model, positions: wp.array, forces: wp.array, *, leak_weight: float = DEFAULT_LEAK_WEIGHT, sharpness: float = DEFAULT_SHARPNESS, requires_grad: bool = False) -> MeasureArrays:
+    """Launch the measure kernels on deformed positions and elastic forces ((D, N) vec3d)."""
     topo = model.topology
     if topo is None:
         raise ValueError("measures need a swept cushion model (its contact surface grid)")
     dev = model.device
     d, n = model.design_count, model.node_count
     n_t, n_u = topo.surface_grid.shape
-    area = wp.zeros((d, n), dtype=wp.float64, device=dev)
+    kw = dict(dtype=wp.float64, device=dev, requires_grad=requires_grad)
+    area = wp.zeros((d, n), **kw)
     tris = wp.array(topo.contact_faces, dtype=wp.int32, device=dev)
     wp.launch(measure_kernels.vertex_area_kernel, dim=(d, tris.shape[0]), inputs=[tris, positions], outputs=[area], device=dev)
     grid = wp.array(topo.surface_grid, dtype=wp.int32, device=dev)
-    fsum = wp.zeros((d, n_t), dtype=wp.float64, device=dev)
-    asum = wp.zeros((d, n_t), dtype=wp.float64, device=dev)
-    pressure = wp.zeros((d, n), dtype=wp.float64, device=dev)
+    fsum, asum = wp.zeros((d, n_t), **kw), wp.zeros((d, n_t), **kw)
+    pressure = wp.zeros((d, n), **kw)
     wp.launch(
         measure_kernels.profile_sums_kernel,
         dim=(d, n_t, n_u),
@@ -72,13 +86,26 @@ def compute_measures(model, positions: wp.array, forces: wp.array, *, leak_weigh
         outputs=[fsum, asum, pressure],
         device=dev,
     )
-    outs = [wp.zeros(d, dtype=wp.float64, device=dev) for _ in range(4)]
-    wp.launch(measure_kernels.leakage_comfort_kernel, dim=d, inputs=[wp.float64(leak_weight), fsum, asum], outputs=outs, device=dev)
-    vf, va, leak, comf = (o.numpy() for o in outs)
-    fs, as_, pr, f = fsum.numpy(), asum.numpy(), pressure.numpy(), forces.numpy()
-    surface = topo.surface_grid[:, 1:].ravel()
+    moments = wp.zeros((d, 4), **kw)
+    wp.launch(measure_kernels.profile_moments_kernel, dim=(d, n_t), inputs=[fsum, asum], outputs=[moments], device=dev)
+    outs = [wp.zeros(d, **kw) for _ in range(4)]
+    wp.launch(measure_kernels.leakage_comfort_kernel, dim=d, inputs=[wp.float64(leak_weight), n_t, moments], outputs=outs, device=dev)
+    return MeasureArrays(area, fsum, asum, pressure, *outs)
+
+
+def compute_measures(model, positions: wp.array, forces: wp.array, *, leak_weight: float = DEFAULT_LEAK_WEIGHT, sharpness: float = DEFAULT_SHARPNESS) -> list[Measures]:
+    """Measures of every design from deformed positions and elastic forces ((D, N) vec3d)."""
+    arrays = measure_arrays(model, positions, forces, leak_weight=leak_weight, sharpness=sharpness)
+    return host_measures(model, arrays, forces)
+
+
+def host_measures(model, arrays: MeasureArrays, forces: wp.array) -> list[Measures]:
+    """Read the measures of every design back to the host."""
+    vf, va, leak, comf = (a.numpy() for a in (arrays.v_force, arrays.v_contact, arrays.leak, arrays.comfort))
+    fs, as_, pr, f = arrays.force_sum.numpy(), arrays.area_sum.numpy(), arrays.pressure.numpy(), forces.numpy()
+    surface = model.topology.surface_grid[:, 1:].ravel()
     result = []
-    for k in range(d):
+    for k in range(model.design_count):
         touching = as_[k].sum() > CONTACT_AREA_FLOOR
         result.append(
             Measures(

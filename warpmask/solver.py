@@ -118,19 +118,9 @@ class SolverQuasiStatic:
         self.settings = settings
         self._grad = False  # allocate gradient buffers (set by solve / iterate_fixed)
         self._neo_hookean = model.material.model is MaterialModel.NEO_HOOKEAN
+        self.allocated_bytes = 0  # bytes of the arrays the solver allocated (a tape keeps them all)
+        self.set_rest(model.rest)
         dev = model.device
-        d, m, n = model.design_count, model.tet_count, model.node_count
-        self.inv_dm = wp.empty((d, m), dtype=wp.mat33d, device=dev)
-        self.volume = wp.empty((d, m), dtype=wp.float64, device=dev)
-        wp.launch(elastic_kernels.rest_shape_kernel, dim=(d, m), inputs=[model.rest, model.tets], outputs=[self.inv_dm, self.volume], device=dev)
-        self.elastic_block = wp.zeros((d, n), dtype=wp.mat33d, device=dev)
-        wp.launch(
-            elastic_kernels.elastic_diagonal_kernel,
-            dim=(d, m),
-            inputs=self._tet_inputs(),
-            outputs=[self.elastic_block],
-            device=dev,
-        )
         rest = model.rest.numpy()
         self.skins = [_skin_field(q, dev) for q in model.faces]
         self.grids = []
@@ -149,6 +139,37 @@ class SolverQuasiStatic:
         self.design_face = wp.array(model.design_face.astype(np.int32), dtype=wp.int32, device=dev)
         self.fixed_mask = model.fixed_mask
 
+    @property
+    def requires_grad(self) -> bool:
+        """Whether the arrays the solver allocates get gradient buffers (for a ``wp.Tape``)."""
+        return self._grad
+
+    @requires_grad.setter
+    def requires_grad(self, value: bool) -> None:
+        self._grad = bool(value)
+
+    def set_rest(self, rest: wp.array, *, requires_grad: bool = False) -> None:
+        """Use rest positions ``rest`` ((D, N) vec3d [mm]) from now on: a design step moves them.
+
+        Recomputes Dm^-1, the rest volumes and the preconditioner's elastic blocks with Warp
+        launches, so on a ``wp.Tape`` (``requires_grad``) gradients reach ``rest``.
+        """
+        m = self.model
+        self._grad = requires_grad
+        self.rest = rest
+        shape = (m.design_count, m.tet_count)
+        self.inv_dm = self._zeros(wp.mat33d, shape)
+        self.volume = self._zeros(wp.float64, shape)
+        wp.launch(elastic_kernels.rest_shape_kernel, dim=shape, inputs=[rest, m.tets], outputs=[self.inv_dm, self.volume], device=m.device)
+        self.elastic_block = self._zeros(wp.mat33d)
+        wp.launch(elastic_kernels.elastic_diagonal_kernel, dim=shape, inputs=self._tet_inputs(), outputs=[self.elastic_block], device=m.device)
+
+    def pin(self, x: wp.array) -> wp.array:
+        """``x`` with the fixed nodes moved to the current rest positions."""
+        out = self._zeros(wp.vec3d)
+        wp.launch(pcg_kernels.pin_fixed_kernel, dim=out.shape, inputs=[self.model.fixed, x, self.rest], outputs=[out], device=self.model.device)
+        return out
+
     # -- building blocks (each a few launches, no read-back) --------------------------------
     def _tet_inputs(self) -> list:
         """The model inputs every per-tet elastic kernel takes: tets, Dm^-1, volumes, E, nu."""
@@ -157,7 +178,9 @@ class SolverQuasiStatic:
 
     def _zeros(self, dtype, shape=None):
         m = self.model
-        return wp.zeros(shape or (m.design_count, m.node_count), dtype=dtype, device=m.device, requires_grad=self._grad)
+        out = wp.zeros(shape or (m.design_count, m.node_count), dtype=dtype, device=m.device, requires_grad=self._grad)
+        self.allocated_bytes += out.capacity * (2 if self._grad else 1)
+        return out
 
     def elastic_forces(self, x: wp.array) -> tuple[wp.array, wp.array]:
         """-dU/dx [N] per node (-K (x - X) for the linear model) and U [N mm] per design."""
@@ -174,7 +197,7 @@ class SolverQuasiStatic:
             )
             return f, energy
         u = self._zeros(wp.vec3d)
-        wp.launch(pcg_kernels.difference_kernel, dim=u.shape, inputs=[x, m.rest], outputs=[u], device=m.device)
+        wp.launch(pcg_kernels.difference_kernel, dim=u.shape, inputs=[x, self.rest], outputs=[u], device=m.device)
         return self._minus_k(u)
 
     def _minus_hessian(self, x: wp.array, v: wp.array) -> wp.array:
@@ -209,13 +232,12 @@ class SolverQuasiStatic:
         """Energy gradient g [N] (elastic + contact), contact blocks, energy [N mm] and phi [mm]."""
         m = self.model
         f, energy = self.elastic_forces(x)
-        g = self._zeros(wp.vec3d)
-        wp.launch(pcg_kernels.negate_kernel, dim=g.shape, inputs=[f], outputs=[g], device=m.device)
+        contact = self._zeros(wp.vec3d)
         block = self._zeros(wp.mat33d)
         phi = self._zeros(wp.float64)
         wp.launch(
             contact_kernels.contact_kernel,
-            dim=g.shape,
+            dim=contact.shape,
             inputs=[
                 self.grid_array,
                 self.design_face,
@@ -225,10 +247,48 @@ class SolverQuasiStatic:
                 wp.float64(self.settings.max_distance),
                 x,
             ],
-            outputs=[g, block, energy, phi],
+            outputs=[contact, block, energy, phi],
             device=m.device,
         )
+        g = self._zeros(wp.vec3d)
+        wp.launch(pcg_kernels.balance_kernel, dim=g.shape, inputs=[f, contact], outputs=[g], device=m.device)
         return g, block, energy, phi, f
+
+    def contact_hessian(self, x: wp.array) -> wp.array:
+        """The exact contact Hessian blocks at ``x`` ((D, N) mat33d [N/mm])."""
+        m = self.model
+        block = self._zeros(wp.mat33d)
+        wp.launch(
+            contact_kernels.contact_hessian_kernel,
+            dim=block.shape,
+            inputs=[self.grid_array, self.design_face, m.fixed, wp.float64(self.settings.contact_weight), wp.float64(self.settings.max_distance), x],
+            outputs=[block],
+            device=m.device,
+        )
+        return block
+
+    def adjoint_solve(self, x: wp.array, rhs: wp.array, *, tolerance: float = 1e-10, iterations: int = 4000) -> tuple[wp.array, float]:
+        """Solve H(x) lam = rhs on the free nodes (lam = 0 on fixed ones), H the exact Hessian of
+        the energy at ``x`` (K plus the exact contact blocks); the adjoint of the equilibrium.
+
+        Returns lam and the relative residual ||rhs - H lam|| / ||rhs|| actually reached.
+        """
+        m = self.model
+        grad, self._grad = self._grad, False
+        try:
+            block = self.contact_hessian(x)
+            minus = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.negate_masked_kernel, dim=minus.shape, inputs=[m.fixed, rhs], outputs=[minus], device=m.device)
+            r = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.negate_kernel, dim=r.shape, inputs=[minus], outputs=[r], device=m.device)
+            lam, _ = self._cg(x, r, block, iterations, tolerance)
+            hl = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.hessian_apply_kernel, dim=r.shape, inputs=[m.fixed, lam, self._minus_hessian(x, lam), block], outputs=[hl], device=m.device)
+        finally:
+            self._grad = grad
+        rn, hn = r.numpy(), hl.numpy()
+        scale = np.linalg.norm(rn)
+        return lam, float(np.linalg.norm(rn - hn) / scale) if scale > 0 else 0.0
 
     def _cg(self, x: wp.array, r0: wp.array, block: wp.array, iterations: int, tolerance: float | None):
         """Solve (H(x) + C) p = r0 from p = 0; with a tolerance, stop early (reads back).
@@ -289,7 +349,8 @@ class SolverQuasiStatic:
 
     # -- the solve -----------------------------------------------------------------------------
     def solve(self, state: State, *, requires_grad: bool = False) -> tuple[State, SolveReport]:
-        """Equilibrium from ``state`` (warm start); returns the new state and its report."""
+        """Equilibrium from ``state`` (warm start; the fixed nodes stay where the state has them,
+        see :meth:`pin`); returns the new state and its report."""
         self._grad = requires_grad
         s = self.settings
         start = time.perf_counter()
@@ -323,7 +384,8 @@ class SolverQuasiStatic:
         return State(positions=x), report
 
     def iterate_fixed(self, x: wp.array, *, requires_grad: bool = False) -> wp.array:
-        """Exactly ``newton_iterations`` full Newton steps of ``cg_iterations`` PCG iterations.
+        """Exactly ``newton_iterations`` full Newton steps of ``cg_iterations`` PCG iterations
+        from ``x`` (the fixed nodes stay where ``x`` has them; see :meth:`pin`).
 
         Nothing is read back to the host, so the whole solve can be recorded on a ``wp.Tape`` or
         captured in a CUDA graph (``wp.ScopedCapture``).  Returns the final positions.

@@ -1,0 +1,244 @@
+"""Warp kernels of the design's shape terms: regularisation, penalties and barriers (paper Sec. 5.1).
+
+Batched over designs (leading axis d).  Key profiles are (D, P, 9) arrays of the columns of
+:class:`warpmask.cushion.ProfileParam` [mm, rad]; ``initial`` holds the design the optimisation
+started from.  Every kernel adds its terms into ``terms_out`` (D, TERM_COUNT) with atomics, each
+entry already divided by its count (profiles, samples or tets) and multiplied by its weight.
+
+Profile coordinates: x along r1 (outward), y along the coronal normal n (toward the connector).
+Control points: wall b2 = wall end (on the connector), b1 = b0 + l_wall t; flap b1 = b0 - l_flap t,
+b2 = flap end (free edge), t = (cos theta, sin theta).
+"""
+
+import warp as wp
+
+# Columns of terms_out.
+LENGTH = 0  # regularisation: control-polygon length change of each key profile
+SIMILARITY = 1  # regularisation: change of each key profile from the initial one
+NEIGHBOUR = 2  # regularisation: change of the difference between neighbouring key profiles
+SIZE = 3  # regularisation: mean ridge height change (the squeeze onto the face)
+WIDTH = 4  # regularisation: mean flap width change
+CONVEXITY = 5  # quadratic penalty: convex control polygons (Eq. 15-16)
+HEIGHT_FIELD = 6  # barrier: the flap a height field over the coronal plane
+VOLUME = 7  # barrier: positive rest volume of every tet
+BOUNDARY = 8  # quadratic penalty: the connector edge on its curve (free trajectory only)
+TERM_COUNT = 9
+
+ZERO = wp.constant(wp.float64(0.0))
+ONE = wp.constant(wp.float64(1.0))
+
+
+@wp.func
+def control_polygon(p: wp.array3d(dtype=wp.float64), d: int, k: int):
+    """(wall end, wall b1, b0, flap b1, flap end) of key profile k [mm]."""
+    b0 = wp.vec2d(p[d, k, 0], p[d, k, 1])
+    t = wp.vec2d(wp.cos(p[d, k, 2]), wp.sin(p[d, k, 2]))
+    return wp.vec2d(p[d, k, 5], p[d, k, 6]), b0 + p[d, k, 3] * t, b0, b0 - p[d, k, 4] * t, wp.vec2d(p[d, k, 7], p[d, k, 8])
+
+
+@wp.func
+def polygon_length(p: wp.array3d(dtype=wp.float64), d: int, k: int):
+    w2, w1, b0, f1, f2 = control_polygon(p, d, k)
+    return wp.length(w1 - w2) + wp.length(b0 - w1) + wp.length(f1 - b0) + wp.length(f2 - f1)
+
+
+@wp.func
+def turn(a: wp.vec2d, b: wp.vec2d):
+    """-det(a, b) / (|a| |b|): the sine of the turn from a to b, positive for a convex corner
+    in profile coordinates (Eq. 15-16 up to the frame's handedness)."""
+    return -(a[0] * b[1] - a[1] * b[0]) / (wp.length(a) * wp.length(b))
+
+
+@wp.func
+def convexity(p: wp.array3d(dtype=wp.float64), d: int, k: int):
+    """(wall, flap) convexity of key profile k: Eq. 15 det(b0 - b1, b2 - b1) and Eq. 16
+    det(b2 - b1, b0 - b1) of the paper, as the sine of the corner's turn."""
+    w2, w1, b0, f1, f2 = control_polygon(p, d, k)
+    return turn(b0 - w1, w2 - w1), turn(f2 - f1, b0 - f1)
+
+
+@wp.func
+def log_barrier(a: wp.float64, threshold: wp.float64):
+    """-(a/a^ - 1)^2 log(a/a^) for 0 < a < a^ (the IPC barrier), 0 above a^; C2 at a^."""
+    if a >= threshold:
+        return ZERO
+    r = a / threshold
+    return -(r - ONE) * (r - ONE) * wp.log(r)
+
+
+@wp.kernel
+def key_profile_terms_kernel(
+    # Model:
+    initial: wp.array3d(dtype=wp.float64),
+    scale: wp.array(dtype=wp.float64),
+    weights: wp.array(dtype=wp.float64),
+    convex_margin: wp.float64,
+    # Inputs:
+    profiles: wp.array3d(dtype=wp.float64),
+    # Outputs:
+    terms_out: wp.array2d(dtype=wp.float64),
+    means_out: wp.array2d(dtype=wp.float64),
+):
+    """Per key profile k: the length, similarity, neighbour and convexity terms; and the sums of
+    the ridge height and flap width changes over the profiles (``means_out`` (D, 2) [mm])."""
+    d, k = wp.tid()
+    count = profiles.shape[1]
+    inv = ONE / wp.float64(count)
+    nxt = (k + 1) % count
+    l0 = polygon_length(initial, d, k)
+    rel = (polygon_length(profiles, d, k) - l0) / l0
+    wp.atomic_add(terms_out, d, LENGTH, weights[LENGTH] * inv * rel * rel)
+    similarity = ZERO
+    neighbour = ZERO
+    for c in range(9):  # a constant range is unrolled, so the accumulations differentiate exactly
+        a = (profiles[d, k, c] - initial[d, k, c]) / scale[c]
+        b = (profiles[d, nxt, c] - profiles[d, k, c] - (initial[d, nxt, c] - initial[d, k, c])) / scale[c]
+        similarity += a * a
+        neighbour += b * b
+    wp.atomic_add(terms_out, d, SIMILARITY, weights[SIMILARITY] * inv * similarity)
+    wp.atomic_add(terms_out, d, NEIGHBOUR, weights[NEIGHBOUR] * inv * neighbour)
+    wall, flap = convexity(profiles, d, k)
+    shortfall = wp.max(convex_margin - wall, ZERO) * wp.max(convex_margin - wall, ZERO)
+    shortfall += wp.max(convex_margin - flap, ZERO) * wp.max(convex_margin - flap, ZERO)
+    wp.atomic_add(terms_out, d, CONVEXITY, weights[CONVEXITY] * inv * shortfall)
+    wp.atomic_add(means_out, d, 0, inv * (profiles[d, k, 1] - initial[d, k, 1]))
+    width = (profiles[d, k, 0] - profiles[d, k, 7]) - (initial[d, k, 0] - initial[d, k, 7])
+    wp.atomic_add(means_out, d, 1, inv * width)
+
+
+@wp.kernel
+def mean_terms_kernel(
+    # Model:
+    weights: wp.array(dtype=wp.float64),
+    # Inputs:
+    means: wp.array2d(dtype=wp.float64),
+    # Outputs:
+    terms_out: wp.array2d(dtype=wp.float64),
+):
+    """The size and width terms: squares of the mean ridge height and flap width changes [1/mm^2]."""
+    d = wp.tid()
+    wp.atomic_add(terms_out, d, SIZE, weights[SIZE] * means[d, 0] * means[d, 0])
+    wp.atomic_add(terms_out, d, WIDTH, weights[WIDTH] * means[d, 1] * means[d, 1])
+
+
+@wp.func
+def flap_steps(p: wp.array3d(dtype=wp.float64), d: int, j: int):
+    """The two x decrements of the flap's control polygon [mm]: b0.x - b1.x and b1.x - b2.x.
+
+    A quadratic Bezier's x is monotone exactly when both are of one sign, so both > 0 makes the
+    flap a height field over the coronal plane (its profile plane contains n)."""
+    b0x = p[d, j, 0]
+    b1x = b0x - p[d, j, 4] * wp.cos(p[d, j, 2])
+    return b0x - b1x, b1x - p[d, j, 7]
+
+
+@wp.kernel
+def height_field_kernel(
+    # Model:
+    weights: wp.array(dtype=wp.float64),
+    threshold: wp.float64,
+    # Inputs:
+    sample_profiles: wp.array3d(dtype=wp.float64),
+    # Outputs:
+    terms_out: wp.array2d(dtype=wp.float64),
+):
+    """The height-field barrier on the flap of every sampled profile j (threshold [mm])."""
+    d, j = wp.tid()
+    a, b = flap_steps(sample_profiles, d, j)
+    inv = ONE / wp.float64(sample_profiles.shape[1])
+    wp.atomic_add(terms_out, d, HEIGHT_FIELD, weights[HEIGHT_FIELD] * inv * (log_barrier(a, threshold) + log_barrier(b, threshold)))
+
+
+@wp.kernel
+def volume_barrier_kernel(
+    # Model:
+    weights: wp.array(dtype=wp.float64),
+    threshold: wp.float64,
+    initial_volume: wp.array2d(dtype=wp.float64),
+    # Inputs:
+    volume: wp.array2d(dtype=wp.float64),
+    # Outputs:
+    terms_out: wp.array2d(dtype=wp.float64),
+):
+    """The barrier on every tet's rest volume relative to its initial volume (threshold: a ratio)."""
+    d, e = wp.tid()
+    inv = ONE / wp.float64(volume.shape[1])
+    wp.atomic_add(terms_out, d, VOLUME, weights[VOLUME] * inv * log_barrier(volume[d, e] / initial_volume[d, e], threshold))
+
+
+@wp.kernel
+def closest_segment_kernel(
+    # Model:
+    edge_nodes: wp.array(dtype=wp.int32),
+    curve: wp.array2d(dtype=wp.vec3d),
+    # Inputs:
+    rest: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    segment_out: wp.array2d(dtype=wp.int32),
+):
+    """The segment of the connector curve (a closed polyline, (D, C) points) closest to each
+    connector-edge node (a choice, not differentiated)."""
+    d, i = wp.tid()
+    x = rest[d, edge_nodes[i]]
+    count = curve.shape[1]
+    best = wp.float64(1.0e30)
+    index = int(0)
+    for c in range(count):
+        a = curve[d, c]
+        seg = curve[d, (c + 1) % count] - a
+        s = wp.clamp(wp.dot(x - a, seg) / wp.dot(seg, seg), ZERO, ONE)
+        r = x - (a + s * seg)
+        if wp.dot(r, r) < best:
+            best = wp.dot(r, r)
+            index = c
+    segment_out[d, i] = index
+
+
+@wp.kernel
+def boundary_penalty_kernel(
+    # Model:
+    weights: wp.array(dtype=wp.float64),
+    edge_nodes: wp.array(dtype=wp.int32),
+    curve: wp.array2d(dtype=wp.vec3d),
+    segment: wp.array2d(dtype=wp.int32),
+    # Inputs:
+    rest: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    terms_out: wp.array2d(dtype=wp.float64),
+    distance_out: wp.array2d(dtype=wp.float64),
+):
+    """Squared distance [mm^2] of each connector-edge node to its closest curve segment (written
+    to ``distance_out``, a length's adjoint being undefined at 0) and its penalty: Eq. 17
+    as a penalty, for designs whose trajectory moves."""
+    d, i = wp.tid()
+    x = rest[d, edge_nodes[i]]
+    c = segment[d, i]
+    a = curve[d, c]
+    seg = curve[d, (c + 1) % curve.shape[1]] - a
+    s = wp.clamp(wp.dot(x - a, seg) / wp.dot(seg, seg), ZERO, ONE)
+    r = x - (a + s * seg)
+    distance_out[d, i] = wp.dot(r, r)
+    wp.atomic_add(terms_out, d, BOUNDARY, weights[BOUNDARY] * wp.dot(r, r) / wp.float64(edge_nodes.shape[0]))
+
+
+@wp.kernel
+def objective_kernel(
+    # Model:
+    leak_weight: wp.float64,
+    comfort_weight: wp.float64,
+    regularisation_weight: wp.float64,
+    leak_scale: wp.array(dtype=wp.float64),
+    comfort_scale: wp.array(dtype=wp.float64),
+    # Inputs:
+    leak: wp.array(dtype=wp.float64),
+    comfort: wp.array(dtype=wp.float64),
+    terms: wp.array2d(dtype=wp.float64),
+    # Outputs:
+    objective_out: wp.array(dtype=wp.float64),
+):
+    """Eq. 14 per design, w1 E_leak / s1 + w2 E_comf / s2 + w3 E_regu + penalties + barriers
+    (s: the initial design's measures when normalised, else 1)."""
+    d = wp.tid()
+    regu = terms[d, LENGTH] + terms[d, SIMILARITY] + terms[d, NEIGHBOUR] + terms[d, SIZE] + terms[d, WIDTH]
+    constraints = terms[d, CONVEXITY] + terms[d, HEIGHT_FIELD] + terms[d, VOLUME] + terms[d, BOUNDARY]
+    objective_out[d] = leak_weight * leak[d] / leak_scale[d] + comfort_weight * comfort[d] / comfort_scale[d] + regularisation_weight * regu + constraints
