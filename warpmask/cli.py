@@ -2,7 +2,8 @@
 
 ``warpmask mesh SCENE --out DIR`` builds the scene's cushion and writes its tet mesh, the cushion
 surface and the watertight shell; ``warpmask fit SCENE --out DIR`` presses it onto the face and
-measures leakage and comfort; ``warpmask scenes`` lists the shipped scenes.  SCENE is a TOML
+measures leakage and comfort; ``warpmask design SCENE --out DIR`` optimises it; ``warpmask
+scenes`` lists the shipped scenes.  SCENE is a TOML
 file or the name of a shipped scene (``default`` is the built-in headform with a full-face cushion).
 """
 
@@ -83,7 +84,7 @@ def _cmd_fit(args) -> int:
 
     start = time.perf_counter()
     scene = load_scene(args.scene)
-    setup = setup_scene(scene, device=args.device)
+    setup = setup_scene(scene, device=args.device, design=_given_design(args))
     settings = solver_settings(scene.solver, contact_weight=args.contact_weight, tolerance=args.tolerance)
     result = fit(setup, settings)
     summary = write_fit(result, Path(args.out), dump=args.dump, extra={"time_total_s": time.perf_counter() - start})
@@ -96,6 +97,68 @@ def _cmd_fit(args) -> int:
     )
     if result.report.status[0].value == "non-finite":
         print("warpmask: error: the solve produced non-finite values", file=sys.stderr)
+        return 3
+    return 0
+
+
+def _given_design(args):
+    if getattr(args, "design", None) is None:
+        return None
+    from .design import load_design
+
+    return load_design(args.design)
+
+
+class _Progress:
+    """A one-line progress bar on stderr: steps done and the current objective."""
+
+    def __init__(self, total: int, stream=sys.stderr):
+        self.total = total
+        self.stream = stream
+        self.first = None
+
+    def __call__(self, record) -> None:
+        terms = record.evaluation.terms[0]
+        if self.first is None:
+            self.first = terms
+        done = int(30 * record.step / max(self.total, 1))
+        change = [f"{name} {100.0 * (terms[key] / self.first[key] - 1.0):+.0f}%" for name, key in (("E_leak", "E_leak"), ("E_comf", "E_comf")) if self.first[key]]
+        self.stream.write(f"\rdesign [{'#' * done}{'.' * (30 - done)}] step {record.step}/{self.total} E {record.objective:.4g} ({', '.join(change)}) {record.seconds:.1f} s")
+        self.stream.flush()
+
+    def close(self) -> None:
+        self.stream.write("\n")
+        self.stream.flush()
+
+
+def _cmd_design(args) -> int:
+    from .design import design_settings, run_design, write_design
+    from .fit import solver_settings
+    from .pipeline import setup_scene
+    from .scene import load_scene
+
+    scene = load_scene(args.scene)
+    start_design = None
+    if args.start is not None:
+        from .design import load_design
+
+        start_design = load_design(args.start)
+    setup = setup_scene(scene, device=args.device, design=start_design)
+    settings = design_settings(scene.design, steps=args.steps, gradient=args.gradient)
+    progress = None if args.quiet else _Progress(settings.optimiser.max_steps)
+    try:
+        result = run_design(setup, settings, solver_settings(scene.solver), on_step=progress)
+    finally:
+        if progress is not None:
+            progress.close()
+    summary = write_design(result, Path(args.out), formats=args.format)
+    t = summary["table1"]
+    print(
+        f"{scene.name}: {summary['steps']} steps ({summary['stop']}) in {t['time_s']:.1f} s; "
+        f"E_leak {t['initial_E_leak']:.4g} -> {t['optimised_E_leak']:.4g}, E_comf {t['initial_E_comf']:.4g} -> {t['optimised_E_comf']:.4g} -> {args.out}"
+    )
+    if result.violations:
+        print("warpmask: error: the optimised design violates: " + "; ".join(result.violations), file=sys.stderr)
         return 3
     return 0
 
@@ -115,8 +178,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dump", action="store_true", help="also write fit.npz (rest, deformed, tets, face, material, forces)")
     p.add_argument("--contact-weight", type=float, default=None, help="penalty weight w_c [N/mm] (default: the scene's or 100)")
     p.add_argument("--tolerance", type=float, default=None, help="relative residual to reach (default: the scene's or 1e-6)")
+    p.add_argument("--design", default=None, help="a design.json (from `warpmask design`) whose cushion replaces the scene's")
     _device_arg(p)
     p.set_defaults(func=_cmd_fit)
+    p = sub.add_parser("design", help="optimise a scene's cushion for leakage and comfort (paper Sec. 5)")
+    p.add_argument("scene", help="scene TOML file or shipped scene name")
+    p.add_argument("--out", required=True, help="output folder (design.json, cushion meshes, deformed.ply)")
+    p.add_argument("--steps", type=int, default=None, help="optimisation steps at most (default: the scene's or 30)")
+    p.add_argument("--gradient", choices=["adjoint", "tape"], default=None, help="gradient path (default: the scene's or adjoint)")
+    p.add_argument("--start", default=None, help="start from the design in this design.json instead of the scene's cushion")
+    p.add_argument("--format", nargs="+", default=["stl"], choices=["stl", "ply", "obj"], help="mesh formats (default: stl)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _device_arg(p)
+    p.set_defaults(func=_cmd_design)
     p = sub.add_parser("scenes", help="list the scenes shipped with warpmask")
     p.set_defaults(func=_cmd_scenes)
     return parser
@@ -130,12 +204,13 @@ def main(argv: list[str] | None = None) -> int:
     wp.config.log_level = wp.LOG_WARNING  # Warp's start-up banner and module loads are not our output
     from .face import FaceInputError
     from .scene import SceneError
+    from .design_map import DesignError
     from .templates import TemplatePlacementError
     from .tetmesh import ShellGeometryError
 
     try:
         return args.func(args)
-    except (SceneError, FaceInputError, TemplatePlacementError, ShellGeometryError, FileNotFoundError) as exc:
+    except (SceneError, FaceInputError, TemplatePlacementError, ShellGeometryError, DesignError, FileNotFoundError) as exc:
         print(f"warpmask: error: {exc}", file=sys.stderr)
         return 2
 

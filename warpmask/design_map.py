@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 
 import numpy as np
@@ -172,6 +172,11 @@ class DesignMap:
         self.leak_scale = wp.ones(dc, dtype=wp.float64, device=self.device)
         self.comfort_scale = wp.ones(dc, dtype=wp.float64, device=self.device)
         self.warm = wp.clone(model.rest)
+        if method is GradientMethod.TAPE:
+            # The truncated solves start from a converged equilibrium of the initial design.
+            self.solver.settings = replace(solver_settings, mode=SolveMode.TOLERANCE, newton_iterations=max(solver_settings.newton_iterations, 80))
+            self.warm = self.solver.solve(model.state())[0].positions
+            self.solver.settings = solver_settings
         self.z0 = np.zeros(self.variable_count)
         start = self.evaluate(self.z0)
         if not start.valid:

@@ -6,7 +6,7 @@ use; the CLI and the tests go through it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -29,6 +29,8 @@ class SceneSetup:
     landmarks: Landmarks | None
     design: CushionDesign
     model: Model
+    faces: list = field(default_factory=list)  # every face of the model: [face] and the expressions
+    expression_weights: tuple = (1.0,)  # one per face
 
 
 def scene_face(scene: Scene) -> FaceMesh:
@@ -53,11 +55,19 @@ def scene_landmarks(scene: Scene, face: FaceMesh) -> Landmarks:
     return Landmarks.from_mapping(detected)
 
 
-def setup_scene(scene: Scene, *, device=None) -> SceneSetup:
-    """Resolve a scene into its face, landmarks, initial cushion design and model."""
+def setup_scene(scene: Scene, *, device=None, design: CushionDesign | None = None) -> SceneSetup:
+    """Resolve a scene into its faces, landmarks, cushion design and model.
+
+    ``design`` replaces the scene's initial cushion (e.g. an optimised one, to re-evaluate or to
+    go on optimising it).  The same cushion sits on every face of ``[expressions]``.
+    """
     face = scene_face(scene)
+    extra = [load_face(path, scale=scene.face.scale) for path, _ in scene.expressions]
+    if any(scene.face.offset):
+        extra = [f.translated(np.asarray(scene.face.offset)) for f in extra]
     spec = scene.cushion
     landmarks = None
+    given = design
     if spec.source.template is not None:
         landmarks = scene_landmarks(scene, face)
         design = place_template(
@@ -81,9 +91,15 @@ def setup_scene(scene: Scene, *, device=None) -> SceneSetup:
         # connector by a quarter of the rim's gap: that gap is the cushion's initial squeeze.
         push = maskdesign.face_push(query, maskdesign.read_boundary(data.outside_boundary))
         face = face.translated(np.array([0.0, 0.0, push]))
+        extra = [f.translated(np.array([0.0, 0.0, push])) for f in extra]
+    if given is not None:
+        design = given
     if not np.allclose(design.normal, np.asarray(scene.alignment.normal) / np.linalg.norm(scene.alignment.normal)):
         raise SceneError(f"{scene.source}: the cushion's coronal normal differs from [alignment] normal")
     builder = ModelBuilder()
-    builder.add_cushion(design, builder.add_face(face))
+    faces = [face, *extra]
+    for f in faces:
+        builder.add_cushion(design, builder.add_face(f))
     model = builder.finalize(resolution=scene.resolution, material=scene.material, device=device)
-    return SceneSetup(scene=scene, face=face, landmarks=landmarks, design=design, model=model)
+    weights = (scene.face_weight, *(w for _, w in scene.expressions))
+    return SceneSetup(scene=scene, face=face, landmarks=landmarks, design=design, model=model, faces=faces, expression_weights=weights)

@@ -33,6 +33,18 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
     n_t = 50
     n_h = 2
 
+    # [expressions]                # more faces of the same person: one cushion designed for all
+    # paths = ["${WARPMASK_DATA}/faces/ict_id01_jawopen050.ply"]   # same scale and offset as [face]
+    # weights = [1.0, 1.0]         # [face] first, then each path (normalised to sum 1)
+
+    # [design]                     # see warpmask.design.DesignSettings
+    # steps = 30                   # optimisation steps at most
+    # gradient = "adjoint"         # or "tape" (through the fixed-iteration solve)
+    # leak_weight = 1.0            # w1, w2, w3 of Eq. 14 (on the measures over their initial values)
+    # comfort_weight = 1.0
+    # regularisation_weight = 1.0
+    # free_trajectory = false      # also move the trajectory (the connector edge is then a penalty)
+
     # [solver]                     # see warpmask.solver.SolverSettings
     # contact_weight = 300.0       # [N/mm]
     # tolerance = 1e-6             # relative residual ||f_free|| / ||f_contact||
@@ -128,7 +140,23 @@ class Scene:
     material: Material
     resolution: ShellResolution
     solver: dict
+    design: dict = field(default_factory=dict)
+    expressions: tuple = ()  # (path, weight) of each further face of the same person
+    face_weight: float = 1.0  # the [face]'s weight among the expressions
 
+
+DESIGN_KEYS = {
+    "steps": int,
+    "gradient": str,
+    "leak_weight": float,
+    "comfort_weight": float,
+    "regularisation_weight": float,
+    "normalise": bool,
+    "free_trajectory": bool,
+    "tolerance": float,
+    "tape_newton_iterations": int,
+    "tape_cg_iterations": int,
+}
 
 _TABLES = {
     "scene": {"name"},
@@ -139,6 +167,8 @@ _TABLES = {
     "material": {"young", "poisson", "model"},
     "discretisation": {"n_u", "n_t", "n_h"},
     "solver": {"contact_weight", "tolerance", "mode", "newton_iterations", "cg_iterations", "grid_spacing"},
+    "expressions": {"paths", "weights"},
+    "design": set(DESIGN_KEYS),
 }
 
 
@@ -260,8 +290,61 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
         if mode not in ("tolerance", "fixed"):
             raise SceneError(f"{where}: [solver] mode = {mode!r}; use tolerance or fixed")
         solver["mode"] = mode
+    expressions, face_weight = _expressions(where, base, data.get("expressions", {}))
+    design = {}
+    for key, kind in DESIGN_KEYS.items():
+        if key not in data.get("design", {}):
+            continue
+        value = data["design"][key]
+        if kind is bool and not isinstance(value, bool):
+            raise SceneError(f"{where}: [design] {key} = {value!r} must be true or false")
+        if kind is int:
+            value = get.int("design", key, None, minimum=1)
+        elif kind is float:
+            value = get.positive("design", key, None) if key == "tolerance" else get.number("design", key, None)
+            if value < 0.0:
+                raise SceneError(f"{where}: [design] {key} = {value!r} must be >= 0")
+        elif kind is str:
+            value = get.str("design", key, None)
+        design[key] = value
+    if design.get("gradient", "adjoint") not in ("adjoint", "tape"):
+        raise SceneError(f"{where}: [design] gradient = {design['gradient']!r}; use adjoint or tape")
     name = get.str("scene", "name", source.stem if source else "scene")
-    return Scene(name=name, source=source, face=face, cushion=cushion, alignment=alignment, material=material, resolution=resolution, solver=solver)
+    return Scene(
+        name=name,
+        source=source,
+        face=face,
+        cushion=cushion,
+        alignment=alignment,
+        material=material,
+        resolution=resolution,
+        solver=solver,
+        design=design,
+        expressions=expressions,
+        face_weight=face_weight,
+    )
+
+
+def _expressions(where: str, base: Path, table: dict) -> tuple[tuple, float]:
+    """The [expressions] table: further faces and the weights of all faces."""
+    paths = table.get("paths", [])
+    if not isinstance(paths, list) or not all(isinstance(p, str) for p in paths):
+        raise SceneError(f"{where}: [expressions] paths must be a list of mesh file paths")
+    weights = table.get("weights", [1.0] * (len(paths) + 1))
+    if (
+        not isinstance(weights, list)
+        or len(weights) != len(paths) + 1
+        or not all(isinstance(w, (int, float)) and not isinstance(w, bool) and w >= 0 for w in weights)
+        or sum(weights) <= 0
+    ):
+        raise SceneError(f"{where}: [expressions] weights must be {len(paths) + 1} non-negative numbers ([face] first, then each path), not all zero")
+    resolved = []
+    for p in paths:
+        try:
+            resolved.append(expand(p, base))
+        except FileNotFoundError as exc:
+            raise SceneError(f"{where}: [expressions] paths: {exc}") from None
+    return tuple(zip(resolved, (float(w) for w in weights[1:]))), float(weights[0])
 
 
 class _Getter:
