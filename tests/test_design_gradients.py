@@ -1,0 +1,143 @@
+"""Gradients of the design objective against central finite differences (issue: design, 3).
+
+All on a coarse cushion of the built-in headform (160 tets), in float64 end to end, so central
+differences resolve the derivative to about 1e-7.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+from design_scenes import coarse_setup
+
+from warpmask.design_map import DesignMap, GradientMethod
+from warpmask.model import ModelBuilder
+from warpmask.objective import ConstraintSettings, ObjectiveWeights, ShapeTerms
+from warpmask.solver import SolveMode, SolverSettings
+
+TIGHT = SolverSettings(tolerance=1e-10, newton_iterations=200)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return coarse_setup()
+
+
+@pytest.fixture(scope="module")
+def adjoint_map(setup):
+    return DesignMap(setup.model, solver_settings=TIGHT)
+
+
+def _directional_errors(design_map, z, directions, h=1e-4):
+    base = design_map.evaluate(z, True)
+    assert base.valid, base.reason
+    errors = []
+    for v in directions:
+        fd = (design_map.evaluate(z + h * v).objective - design_map.evaluate(z - h * v).objective) / (2 * h)
+        errors.append(abs(base.gradient @ v - fd) / max(abs(fd), 1e-12))
+    return base, np.array(errors)
+
+
+def test_adjoint_gradient_matches_central_differences(adjoint_map):
+    design_map = adjoint_map
+    rng = np.random.default_rng(0)
+    # Away from the start, so every regularisation term is active and non-zero.
+    z = 0.3 * rng.normal(size=design_map.variable_count)
+    base, errors = _directional_errors(design_map, z, rng.normal(size=(3, z.size)))
+    assert base.terms[0]["E_regu"] > 1e-3
+    assert base.adjoint_residual < 1e-8
+    assert errors.max() < 1e-3, errors
+    # Single coordinates too: the ridge height and flap end of the first key profile.
+    _, errors = _directional_errors(design_map, z, np.eye(z.size)[[1, 5, 6]])
+    assert errors.max() < 1e-3, errors
+
+
+def test_adjoint_gradient_with_a_free_trajectory(setup):
+    design_map = DesignMap(setup.model, solver_settings=TIGHT, free_trajectory=True)
+    rng = np.random.default_rng(1)
+    z = 0.2 * rng.normal(size=design_map.variable_count)
+    base, errors = _directional_errors(design_map, z, rng.normal(size=(2, z.size)))
+    assert base.terms[0]["boundary"] > 0.0  # the connector edge left its curve: the penalty acts
+    assert errors.max() < 1e-3, errors
+
+
+def test_multi_expression_objective_is_the_weighted_sum_and_its_gradient_matches(setup):
+    builder = ModelBuilder()
+    for dz in (0.0, 0.6):
+        builder.add_cushion(setup.design, builder.add_face(setup.face.translated(np.array([0.0, 0.0, dz]))))
+    model = builder.finalize(resolution=setup.model.resolution, device="cpu")
+    weights = np.array([0.25, 0.75])
+    design_map = DesignMap(model, solver_settings=TIGHT, expression_weights=weights)
+    rng = np.random.default_rng(2)
+    z = 0.2 * rng.normal(size=design_map.variable_count)
+    base, errors = _directional_errors(design_map, z, rng.normal(size=(2, z.size)))
+    assert np.isclose(base.objective, weights @ base.per_design)
+    assert base.per_design[1] != pytest.approx(base.per_design[0], rel=1e-3)  # the faces differ
+    assert errors.max() < 1e-3, errors
+
+
+def test_tape_gradient_is_the_derivative_of_the_truncated_solve(setup):
+    solver = SolverSettings(mode=SolveMode.FIXED, newton_iterations=3, cg_iterations=20)
+    design_map = DesignMap(setup.model, solver_settings=solver, method=GradientMethod.TAPE)
+    rng = np.random.default_rng(3)
+    z = 0.2 * rng.normal(size=design_map.variable_count)
+    base, errors = _directional_errors(design_map, z, rng.normal(size=(2, z.size)), h=1e-5)
+    assert base.tape_bytes > 0
+    assert errors.max() < 1e-4, errors
+
+
+def test_tape_gradient_tends_to_the_adjoint_as_the_solve_converges(setup, adjoint_map):
+    adjoint = adjoint_map
+    rng = np.random.default_rng(4)
+    z = 0.2 * rng.normal(size=adjoint.variable_count)
+    reference = adjoint.evaluate(z, True).gradient
+    errors, memory = [], []
+    for newton, cg in ((1, 10), (8, 150)):
+        tape = DesignMap(setup.model, solver_settings=SolverSettings(mode=SolveMode.FIXED, newton_iterations=newton, cg_iterations=cg), method=GradientMethod.TAPE)
+        result = tape.evaluate(z, True)
+        errors.append(np.linalg.norm(result.gradient - reference) / np.linalg.norm(reference))
+        memory.append(result.tape_bytes)
+    assert errors[0] > 0.1 and errors[1] < 1e-4, errors  # the truncated map's derivative is not the equilibrium's
+    assert memory[1] > memory[0]
+
+
+def test_constraint_terms_match_central_differences_where_active():
+    """The convexity penalty and both barriers, each pushed into its active range."""
+    rng = np.random.default_rng(5)
+    profiles = np.tile([0.0, 0.0, 0.1, 8.0, 6.0, 6.0, 20.0, -10.0, 3.0], (6, 1))[None] + 0.1 * rng.normal(size=(1, 6, 9))
+    samples = profiles.copy()
+    volume0 = wp.array(np.full((1, 4), 2.0), dtype=wp.float64)
+    # Margins and thresholds above the values, so every term is active.
+    constraints = ConstraintSettings(convex_margin=0.99, height_threshold=20.0, volume_threshold=1.5)
+    terms = ShapeTerms(
+        initial_profiles=profiles - 0.05,
+        initial_volume=volume0,
+        edge_nodes=np.zeros(1, dtype=int),
+        connector_curve=None,
+        weights=ObjectiveWeights(),
+        constraints=constraints,
+        device="cpu",
+    )
+    volume = np.array([[1.0, 1.5, 2.5, 0.5]])
+
+    def total(p, s, v, grad=False):
+        arrays = [wp.array(a, dtype=wp.float64, requires_grad=grad) for a in (p, s, v)]
+        tape = wp.Tape()
+        with tape:
+            out, _ = terms.launch(*arrays, None, requires_grad=grad)
+        if grad:
+            tape.backward(grads={out: wp.ones(out.shape, dtype=wp.float64)})
+            return out.numpy(), [a.grad.numpy() for a in arrays]
+        return out.numpy()
+
+    values, grads = total(profiles, samples, volume, True)
+    assert np.all(values[0, 5:8] > 0.0)  # convexity, height field, volume all active
+    h = 1e-6
+    for k, base in enumerate((profiles, samples, volume)):
+        v = rng.normal(size=base.shape)
+        args = [profiles, samples, volume]
+        plus, minus = list(args), list(args)
+        plus[k], minus[k] = base + h * v, base - h * v
+        fd = (total(*plus).sum() - total(*minus).sum()) / (2 * h)
+        assert np.isclose(np.sum(grads[k] * v), fd, rtol=1e-6), (k, np.sum(grads[k] * v), fd)
