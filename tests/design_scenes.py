@@ -5,7 +5,7 @@ from __future__ import annotations
 from warpmask.pipeline import setup_scene
 from warpmask.scene import scene_from_mapping
 
-#: A coarse shell (5 x 16 x 2 samples, 160 tets) of the default scene: fast, still in contact
+#: A coarse shell (5 x 16 x 2 samples, 320 tets) of the default scene: fast, still in contact
 #: along the whole trajectory.
 COARSE = {"n_u": 5, "n_t": 16, "n_h": 2}
 

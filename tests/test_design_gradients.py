@@ -1,6 +1,6 @@
 """Gradients of the design objective against central finite differences (issue: design, 3).
 
-All on a coarse cushion of the built-in headform (160 tets), in float64 end to end, so central
+All on a coarse cushion of the built-in headform (320 tets), in float64 end to end, so central
 differences resolve the derivative to about 1e-7.
 """
 

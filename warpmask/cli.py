@@ -112,9 +112,9 @@ def _given_design(args):
 class _Progress:
     """A one-line progress bar on stderr: steps done and the current objective."""
 
-    def __init__(self, total: int, stream=sys.stderr):
+    def __init__(self, total: int, stream=None):
         self.total = total
-        self.stream = stream
+        self.stream = stream or sys.stderr
         self.first = None
 
     def __call__(self, record) -> None:

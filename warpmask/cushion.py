@@ -71,6 +71,9 @@ class CushionDesign:
         Shell thickness tau [mm].
     name : str
         A label (template name, file), for reports.
+    frame_sweeps : int or None
+        Frame-relaxation sweeps of the model's sampling (None: chosen when the model is built).
+        An optimised design keeps the frames it was optimised with (paper Sec. 5.2).
     """
 
     knots: PeriodicKnots
@@ -80,6 +83,7 @@ class CushionDesign:
     normal: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     thickness: float = DEFAULT_THICKNESS_MM
     name: str = "cushion"
+    frame_sweeps: int | None = None
 
     def __post_init__(self):
         self.control_points = np.asarray(self.control_points, dtype=np.float64)
@@ -139,6 +143,7 @@ class CushionDesign:
             "key_profiles": self.key_profiles.tolist(),
             "normal": self.normal.tolist(),
             "thickness_mm": float(self.thickness),
+            "frame_sweeps": self.frame_sweeps,
         }
 
     @classmethod
@@ -155,6 +160,7 @@ class CushionDesign:
             normal=np.asarray(data["normal"]),
             thickness=float(data["thickness_mm"]),
             name=str(data.get("name", "cushion")),
+            frame_sweeps=None if data.get("frame_sweeps") is None else int(data["frame_sweeps"]),
         )
 
 

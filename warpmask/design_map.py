@@ -215,7 +215,7 @@ class DesignMap:
     def design_at(self, z: np.ndarray):
         """The CushionDesign of variables z."""
         kp, cp = self.unpack(z)
-        return self.model.designs[0].copy(key_profiles=kp, control_points=cp)
+        return self.model.designs[0].copy(key_profiles=kp, control_points=cp, frame_sweeps=int(self.sweeps[0]))
 
     # -- evaluation ----------------------------------------------------------------------------
     def accept(self, evaluation: Evaluation) -> None:

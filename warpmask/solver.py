@@ -505,9 +505,13 @@ def _skin_field(query, device):
 
 
 def _skin_grid(field, lo: np.ndarray, hi: np.ndarray, spacing: float, device):
-    """Sample the exact signed distance on a grid covering [lo, hi] (plus the stencil's pad)."""
-    origin = np.asarray(lo, dtype=np.float64) - 2.0 * spacing
-    shape = tuple(int(np.ceil((hi[c] - lo[c]) / spacing)) + 5 for c in range(3))
+    """Sample the exact signed distance on a grid covering [lo, hi] (plus the stencil's pad).
+
+    The samples sit on the face's lattice h Z^3, wherever the box lies: every solver on one face
+    (a fit, a design step, a re-evaluation) then interpolates the same samples.
+    """
+    origin = np.floor(np.asarray(lo, dtype=np.float64) / spacing - 2.0) * spacing
+    shape = tuple(int(np.ceil((hi[c] - origin[c]) / spacing)) + 3 for c in range(3))
     values = wp.empty(shape, dtype=wp.float64, device=device)
     wp.launch(
         contact_kernels.sample_grid_kernel,

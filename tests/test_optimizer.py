@@ -1,0 +1,77 @@
+"""BFGS-preconditioned gradient descent with backtracking (warpmask.optimizer)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from warpmask.optimizer import OptimiserSettings, StopReason, minimise
+
+
+@dataclass
+class _Eval:
+    objective: float
+    valid: bool
+    gradient: np.ndarray | None
+    reason: str = ""
+
+
+def _quadratic(condition: float, n: int = 6, feasible=None):
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    a = q @ np.diag(np.geomspace(1.0, condition, n)) @ q.T
+    target = np.abs(rng.normal(size=n)) + 0.5
+    calls = []
+
+    def evaluate(z, gradient):
+        calls.append(z.copy())
+        if feasible is not None and not feasible(z):
+            return _Eval(np.inf, False, None, "infeasible")
+        d = z - target
+        return _Eval(0.5 * d @ a @ d, True, a @ d if gradient else None)
+
+    return evaluate, target, calls
+
+
+def test_bfgs_solves_an_ill_conditioned_quadratic_in_few_steps():
+    evaluate, target, _ = _quadratic(condition=1e3)
+    settings = OptimiserSettings(max_steps=60, relative_decrease=0.0, gradient_tolerance=1e-9, initial_step=0.5, max_step=10.0)
+    result = minimise(evaluate, np.zeros(6), settings)
+    assert result.stop is StopReason.GRADIENT
+    assert np.allclose(result.z, target, atol=1e-6)
+    # Plain gradient descent needs ~condition x ln(1e12) = 3e4 steps here; BFGS's curvature
+    # model takes a few dozen.
+    assert len(result.history) - 1 <= 45
+    objectives = [r.objective for r in result.history]
+    assert all(b <= a for a, b in zip(objectives, objectives[1:]))  # monotone (Armijo)
+
+
+def test_infeasible_trials_are_backtracked_and_never_accepted():
+    evaluate, _, calls = _quadratic(condition=10.0, feasible=lambda z: z[0] <= 0.2)
+    result = minimise(evaluate, np.zeros(6), OptimiserSettings(max_steps=20, initial_step=1.0, max_step=1.0))
+    assert 0.0 < result.z[0] <= 0.2
+    assert any(c[0] > 0.2 for c in calls)  # it did try beyond the barrier
+    assert all(r.evaluation.valid for r in result.history)
+
+
+def test_step_cap_and_stop_reasons():
+    evaluate, _, _ = _quadratic(condition=5.0)
+    result = minimise(evaluate, np.zeros(6), OptimiserSettings(max_steps=2, initial_step=0.1, max_step=0.1))
+    assert result.stop is StopReason.STEPS and len(result.history) == 3
+    assert np.abs(result.z).max() <= 0.2 + 1e-12  # two steps of at most 0.1 per variable
+
+    def offset(z, gradient):  # a minimum of 100: the relative decrease vanishes near it
+        e = evaluate(z, gradient)
+        return _Eval(e.objective + 100.0, e.valid, e.gradient)
+
+    result = minimise(offset, np.zeros(6), OptimiserSettings(max_steps=50, relative_decrease=1e-3))
+    assert result.stop is StopReason.RELATIVE_DECREASE
+    assert result.history[-2].objective - result.history[-1].objective < 1e-3 * result.history[-2].objective
+
+
+def test_an_infeasible_start_is_refused():
+    evaluate, _, _ = _quadratic(condition=5.0, feasible=lambda z: z[0] > 1.0)
+    with pytest.raises(ValueError, match="start point"):
+        minimise(evaluate, np.zeros(6))
