@@ -198,50 +198,6 @@ def sample_grid_kernel(
     values_out[i, j, k] = phi
 
 
-@wp.kernel
-def contact_kernel(
-    # Model:
-    grids: wp.array(dtype=SkinGrid),
-    design_face: wp.array(dtype=wp.int32),
-    fixed: wp.array(dtype=wp.int32),
-    weight: wp.float64,
-    margin: wp.float64,
-    max_dist: wp.float64,
-    # Inputs:
-    x: wp.array2d(dtype=wp.vec3d),
-    # Outputs:
-    gradient_out: wp.array2d(dtype=wp.vec3d),
-    block_out: wp.array2d(dtype=wp.mat33d),
-    energy_out: wp.array(dtype=wp.float64),
-    phi_out: wp.array2d(dtype=wp.float64),
-):
-    """Write the contact gradient [N] and Gauss-Newton block [N/mm] (active for phi < margin
-    [mm]) of every node, add the contact energy [N mm] per design, write phi [mm].
-
-    Each output entry is written once (never read back and updated), so the kernel's adjoint on
-    a ``wp.Tape`` is exact.
-    """
-    d, i = wp.tid()
-    if fixed[i] != 0:
-        phi_out[d, i] = max_dist
-        gradient_out[d, i] = wp.vec3d()
-        block_out[d, i] = wp.mat33d()
-        return
-    phi, normal = grid_distance(grids[design_face[d]], x[d, i], max_dist)
-    phi_out[d, i] = phi
-    gradient = wp.vec3d()
-    if phi < ZERO:
-        wp.atomic_add(energy_out, d, weight * phi * phi)
-        gradient = (TWO * weight * phi) * normal
-    gradient_out[d, i] = gradient
-    # The Gauss-Newton block is active a little before contact too: a node that the last step
-    # put just outside the skin is held there by the next step instead of being pulled back in.
-    block = wp.mat33d()
-    if phi < margin:
-        block = (TWO * weight) * wp.outer(normal, normal)
-    block_out[d, i] = block
-
-
 @wp.func
 def catmull_rom_second(t: wp.float64):
     """Second derivatives of the Catmull-Rom weights of samples -1, 0, 1, 2 at t in [0, 1)."""
@@ -283,6 +239,65 @@ def grid_distance_hessian(grid: SkinGrid, x: wp.vec3d):
                     xz, yz, v * wx[a] * wy[b] * ddz[c],
                 )
     return hess * (grid.inv_h * grid.inv_h)
+
+
+@wp.func
+def psd_part(a: wp.mat33d):
+    """The positive semi-definite part of a symmetric 3x3 matrix (negative eigenvalues to 0)."""
+    q, ev = wp.eig3(a)
+    return q @ wp.diag(wp.vec3d(wp.max(ev[0], ZERO), wp.max(ev[1], ZERO), wp.max(ev[2], ZERO))) @ wp.transpose(q)
+
+
+@wp.kernel
+def contact_kernel(
+    # Model:
+    grids: wp.array(dtype=SkinGrid),
+    design_face: wp.array(dtype=wp.int32),
+    fixed: wp.array(dtype=wp.int32),
+    weight: wp.float64,
+    margin: wp.float64,
+    max_dist: wp.float64,
+    curvature: int,
+    # Inputs:
+    x: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    gradient_out: wp.array2d(dtype=wp.vec3d),
+    block_out: wp.array2d(dtype=wp.mat33d),
+    energy_out: wp.array(dtype=wp.float64),
+    phi_out: wp.array2d(dtype=wp.float64),
+):
+    """Write the contact gradient [N] and Newton block [N/mm] of every node, add the contact
+    energy [N mm] per design, write phi [mm].
+
+    The block is Gauss-Newton's 2 w_c n n^T (active for phi < margin [mm]); with ``curvature``,
+    where phi < 0 it is the positive semi-definite part of the exact Hessian
+    2 w_c (n n^T + phi Hess phi): deep in the skin the curvature term is what keeps Newton's
+    convergence quadratic.
+
+    Each output entry is written once (never read back and updated), so the kernel's adjoint on
+    a ``wp.Tape`` is exact.
+    """
+    d, i = wp.tid()
+    if fixed[i] != 0:
+        phi_out[d, i] = max_dist
+        gradient_out[d, i] = wp.vec3d()
+        block_out[d, i] = wp.mat33d()
+        return
+    phi, normal = grid_distance(grids[design_face[d]], x[d, i], max_dist)
+    phi_out[d, i] = phi
+    gradient = wp.vec3d()
+    if phi < ZERO:
+        wp.atomic_add(energy_out, d, weight * phi * phi)
+        gradient = (TWO * weight * phi) * normal
+    gradient_out[d, i] = gradient
+    # The Gauss-Newton block is active a little before contact too: a node that the last step
+    # put just outside the skin is held there by the next step instead of being pulled back in.
+    block = wp.mat33d()
+    if phi < margin:
+        block = (TWO * weight) * wp.outer(normal, normal)
+    if curvature != 0 and phi < ZERO:
+        block = psd_part((TWO * weight) * (wp.outer(normal, normal) + phi * grid_distance_hessian(grids[design_face[d]], x[d, i])))
+    block_out[d, i] = block
 
 
 @wp.kernel

@@ -29,7 +29,7 @@ from warpmask.tetmesh import ShellGeometryError, tet_volumes
 RES = ShellResolution(n_u=7, n_t=30, n_h=2)
 RES_SMALL = ShellResolution(n_u=7, n_t=24, n_h=2)
 # Generous caps: a hard case may need more Newton steps than the default 40, never unbounded.
-SETTINGS = SolverSettings(newton_iterations=80)
+SETTINGS = SolverSettings()
 # The small-mesh solves resolve the contact on a fine grid close to the obstacle.
 BOX_SETTINGS = SolverSettings(newton_iterations=60, cg_iterations=2000, grid_spacing=0.25, grid_margin=1.0, grid_band=3.0)
 

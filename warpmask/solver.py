@@ -60,13 +60,17 @@ class SolverSettings:
     treats nodes within ``activation_margin`` mm outside the skin as touching (their Hessian
     block only; forces act where phi < 0).  For the Neo-Hookean model the Newton steps use the
     rest stiffness K (symmetric positive definite, so every PCG step is a descent direction)
-    unless ``exact_hessian``, whose Hessian may be indefinite far from the solution.
+    unless ``exact_hessian``, whose Hessian may be indefinite far from the solution.  Once the
+    relative residual is below ``curvature_below``, the tolerance solve's contact blocks add the
+    skin's curvature (the positive semi-definite part of the exact contact Hessian): the
+    Gauss-Newton blocks alone converge only linearly where the cushion sits deep in a curved
+    skin, and the curvature far from the solution can steer Newton into a worse local minimum.
     """
 
     mode: SolveMode = SolveMode.TOLERANCE
     contact_weight: float = DEFAULT_CONTACT_WEIGHT
     tolerance: float = 1e-6
-    newton_iterations: int = 80
+    newton_iterations: int = 200
     cg_iterations: int = 400
     cg_tolerance: float = 1e-6
     line_search_steps: int = 12
@@ -76,6 +80,7 @@ class SolverSettings:
     grid_band: float = 25.0
     activation_margin: float = 0.0
     exact_hessian: bool = False
+    curvature_below: float = 0.1
 
 
 @dataclass(kw_only=True)
@@ -228,8 +233,9 @@ class SolverQuasiStatic:
         )
         return f, energy
 
-    def gradient(self, x: wp.array):
-        """Energy gradient g [N] (elastic + contact), contact blocks, energy [N mm] and phi [mm]."""
+    def gradient(self, x: wp.array, *, curvature: bool = False):
+        """Energy gradient g [N] (elastic + contact), contact blocks (Gauss-Newton's, or with the
+        skin's ``curvature``), energy [N mm] and phi [mm]."""
         m = self.model
         f, energy = self.elastic_forces(x)
         contact = self._zeros(wp.vec3d)
@@ -245,6 +251,7 @@ class SolverQuasiStatic:
                 wp.float64(self.settings.contact_weight),
                 wp.float64(self.settings.activation_margin),
                 wp.float64(self.settings.max_distance),
+                int(curvature),
                 x,
             ],
             outputs=[contact, block, energy, phi],
@@ -362,9 +369,13 @@ class SolverQuasiStatic:
         cg_total = 0
         newton = 0
         m = self.model
+        curvature = False
         for newton in range(1, s.newton_iterations + 1):
-            g, block, energy, phi, f = self.gradient(x)
+            g, block, energy, phi, f = self.gradient(x, curvature=curvature)
             rel, res, _, _ = self._residual(g, phi, f)
+            if not curvature and np.all(rel <= s.curvature_below):
+                curvature = True
+                g, block, energy, phi, f = self.gradient(x, curvature=True)
             if np.all(rel <= s.tolerance):
                 newton -= 1
                 break

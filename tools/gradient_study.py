@@ -1,0 +1,151 @@
+"""Gradients of the design objective: adjoint against tape, error against iterations, time, memory.
+
+    python tools/gradient_study.py --out docs/gradients.md [--device cpu] [--scene default]
+
+On one scene (default: the shipped ``default`` scene, 2,500 tets) at a design point away from
+the start (z = 0.2 N(0, 1), fixed seed, so every objective term is active):
+
+* adjoint: dE/dz at an equilibrium solved to a relative residual of 1e-10, checked against
+  central differences of the objective along random directions (each difference re-solves the
+  equilibrium); its time and the adjoint solve's residual;
+* tape: the gradient of the fixed-iteration solve (Newton x PCG iterations, warm-started from
+  the initial design's equilibrium), for a range of iteration counts: its error against the
+  adjoint gradient (what a truncated unrolled solve costs in accuracy), its consistency with
+  central differences of the same truncated map, the truncated solve's residual, the time of one
+  recorded evaluation with its backward pass, and the memory the tape holds (the bytes of the
+  arrays the recorded solve allocated, gradients included).
+
+Writes ``--out`` (markdown) and a JSON beside it; every number is measured by the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fit_faces import machine_info, provenance  # noqa: E402
+
+TAPE_ITERATIONS = ((1, 10), (2, 30), (4, 60), (8, 100), (8, 200), (16, 200))
+
+
+def directional_fd(design_map, z, directions, h):
+    out = []
+    for v in directions:
+        out.append((design_map.evaluate(z + h * v).objective - design_map.evaluate(z - h * v).objective) / (2 * h))
+    return np.array(out)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("docs/gradients.md"))
+    parser.add_argument("--scene", default="default")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--directions", type=int, default=3)
+    args = parser.parse_args(argv)
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    from warpmask.design_map import DesignMap, GradientMethod
+    from warpmask.pipeline import setup_scene
+    from warpmask.scene import load_scene
+    from warpmask.solver import SolveMode, SolverSettings
+
+    setup = setup_scene(load_scene(args.scene), device=args.device)
+    rng = np.random.default_rng(0)
+    adjoint = DesignMap(setup.model, solver_settings=SolverSettings(tolerance=1e-10, newton_iterations=300))
+    z = 0.2 * rng.normal(size=adjoint.variable_count)
+    directions = rng.normal(size=(args.directions, z.size))
+    adjoint.evaluate(z, True)  # compile and warm up
+    start = time.perf_counter()
+    ref = adjoint.evaluate(z, True)
+    adjoint_seconds = time.perf_counter() - start
+    fd = directional_fd(adjoint, z, directions, 1e-4)
+    adjoint_row = {
+        "seconds": adjoint_seconds,
+        "solve_seconds": ref.report.time_s,
+        "newton_iterations": ref.report.newton_iterations,
+        "relative_residual": float(ref.report.relative_residual.max()),
+        "adjoint_residual": ref.adjoint_residual,
+        "fd_relative_error": float(np.max(np.abs(directions @ ref.gradient - fd) / np.abs(fd))),
+    }
+    print("adjoint", adjoint_row, flush=True)
+    tape_rows = []
+    for newton, cg in TAPE_ITERATIONS:
+        settings = SolverSettings(mode=SolveMode.FIXED, newton_iterations=newton, cg_iterations=cg)
+        tape = DesignMap(setup.model, solver_settings=settings, method=GradientMethod.TAPE)
+        tape.evaluate(z, True)
+        start = time.perf_counter()
+        result = tape.evaluate(z, True)
+        seconds = time.perf_counter() - start
+        own_fd = directional_fd(tape, z, directions[:1], 1e-5)
+        row = {
+            "newton_iterations": newton,
+            "cg_iterations": cg,
+            "seconds": seconds,
+            "tape_MB": result.tape_bytes / 1e6,
+            "relative_residual": float(result.report.relative_residual.max()),
+            "error_vs_adjoint": float(np.linalg.norm(result.gradient - ref.gradient) / np.linalg.norm(ref.gradient)),
+            "objective_error_vs_equilibrium": float(abs(result.objective - ref.objective) / abs(ref.objective)),
+            "fd_relative_error_same_map": float(abs(directions[0] @ result.gradient - own_fd[0]) / abs(own_fd[0])),
+        }
+        tape_rows.append(row)
+        print("tape", row, flush=True)
+    header = {
+        "command": shlex.join([Path(sys.executable).name, *sys.argv]),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "provenance": provenance(),
+        "machine": machine_info(),
+        "device": args.device,
+        "scene": args.scene,
+        "tets": setup.model.tet_count,
+        "variables": adjoint.variable_count,
+    }
+    m = header["machine"]
+    lines = [
+        f"# Design gradients on `{args.scene}` ({header['tets']} tets, {header['variables']} variables)",
+        "",
+        "Generated by `tools/gradient_study.py`; every number below was measured by that run.",
+        "",
+        f"- command: `{header['command']}`; date: {header['date']}; code: {header['provenance']}",
+        f"- machine: {m['cpu_model']}, {m['usable_cpus']} usable CPUs; Warp {m['warp']}, device `{args.device}`",
+        "",
+        "## Adjoint at equilibrium",
+        "",
+        f"One gradient (solve to a relative residual of {adjoint_row['relative_residual']:.1e}, {adjoint_row['newton_iterations']} Newton iterations "
+        f"from the last equilibrium, then the adjoint solve and two backward passes): {adjoint_row['seconds']:.2f} s, of which the solve {adjoint_row['solve_seconds']:.2f} s. "
+        f"Adjoint solve residual {adjoint_row['adjoint_residual']:.1e}. Largest relative error against central differences along "
+        f"{args.directions} random directions: **{adjoint_row['fd_relative_error']:.1e}** (the issue asks for 1e-3).",
+        "",
+        "## Tape through the fixed-iteration solve",
+        "",
+        "Warm-started from the initial design's equilibrium; the point z is 0.2 σ away from it.",
+        "",
+        "| Newton x PCG | relative residual | objective error | gradient error vs adjoint | vs central differences of the same map | time [s] | tape memory [MB] |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in tape_rows:
+        lines.append(
+            f"| {r['newton_iterations']} x {r['cg_iterations']} | {r['relative_residual']:.1e} | {r['objective_error_vs_equilibrium']:.1e} | "
+            f"{r['error_vs_adjoint']:.1e} | {r['fd_relative_error_same_map']:.1e} | {r['seconds']:.2f} | {r['tape_MB']:.0f} |"
+        )
+    lines += [
+        "",
+        "Reading: the tape differentiates the truncated map exactly (last column), but that map's derivative is the equilibrium's only once",
+        "the solve has converged; its memory grows linearly with the iterations, while the adjoint needs one equilibrium and one linear solve",
+        "whatever the convergence history. The adjoint is the default gradient of `warpmask design`.",
+    ]
+    args.out.write_text("\n".join(lines) + "\n")
+    args.out.with_suffix(".json").write_text(json.dumps({"header": header, "adjoint": adjoint_row, "tape": tape_rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
