@@ -75,8 +75,10 @@ def main(argv=None) -> int:
         "relative_residual": float(ref.report.relative_residual.max()),
         "adjoint_residual": ref.adjoint_residual,
         "fd_relative_error": float(np.max(np.abs(directions @ ref.gradient - fd) / np.abs(fd))),
+        "objective": ref.objective,
+        "gradient": ref.gradient.tolist(),  # to compare devices
     }
-    print("adjoint", adjoint_row, flush=True)
+    print("adjoint", {k: v for k, v in adjoint_row.items() if k != "gradient"}, flush=True)
     tape_rows = []
     for newton, cg in TAPE_ITERATIONS:
         settings = SolverSettings(mode=SolveMode.FIXED, newton_iterations=newton, cg_iterations=cg)
