@@ -22,10 +22,13 @@ CONVEXITY = 5  # quadratic penalty: convex control polygons (Eq. 15-16)
 HEIGHT_FIELD = 6  # barrier: the flap a height field over the coronal plane
 VOLUME = 7  # barrier: positive rest volume of every tet
 BOUNDARY = 8  # quadratic penalty: the connector edge on its curve (free trajectory only)
-TERM_COUNT = 9
+OFFSET = 9  # barrier: the shell's thickness offset does not fold (1 + tau kappa > 0)
+TERM_COUNT = 10
+OFFSET_SAMPLES = 16  # samples of each profile half at which the offset barrier is evaluated
 
 ZERO = wp.constant(wp.float64(0.0))
 ONE = wp.constant(wp.float64(1.0))
+TWO = wp.constant(wp.float64(2.0))
 
 
 @wp.func
@@ -149,21 +152,67 @@ def height_field_kernel(
     wp.atomic_add(terms_out, d, HEIGHT_FIELD, weights[HEIGHT_FIELD] * inv * (log_barrier(a, threshold) + log_barrier(b, threshold)))
 
 
+@wp.func
+def bezier_turning(p0: wp.vec2d, p1: wp.vec2d, p2: wp.vec2d, s: wp.float64):
+    """Signed curvature [1/mm] of the quadratic Bezier (p0, p1, p2) at s (positive: turning left)."""
+    d1 = TWO * ((ONE - s) * (p1 - p0) + s * (p2 - p1))
+    d2 = TWO * (p2 - TWO * p1 + p0)
+    speed = wp.length(d1)
+    return (d1[0] * d2[1] - d1[1] * d2[0]) / (speed * speed * speed)
+
+
+@wp.func
+def offset_ratio(p: wp.array3d(dtype=wp.float64), d: int, j: int, q: int, thickness: wp.float64):
+    """1 + tau kappa at sample q of profile j: the shell nodes sit at p - h n (n the left normal of
+    the profile, 0 <= h <= tau), and that offset folds where 1 + tau kappa <= 0."""
+    w2, w1, b0, f1, f2 = control_polygon(p, d, j)
+    s = wp.float64(q % OFFSET_SAMPLES) / wp.float64(OFFSET_SAMPLES - 1)
+    kappa = wp.float64(0.0)
+    if q < OFFSET_SAMPLES:
+        kappa = bezier_turning(w2, w1, b0, s)
+    else:
+        kappa = bezier_turning(b0, f1, f2, s)
+    return ONE + thickness * kappa
+
+
+@wp.kernel
+def offset_barrier_kernel(
+    # Model:
+    weights: wp.array(dtype=wp.float64),
+    threshold: wp.float64,
+    thickness: wp.float64,
+    # Inputs:
+    sample_profiles: wp.array3d(dtype=wp.float64),
+    # Outputs:
+    terms_out: wp.array2d(dtype=wp.float64),
+    ratio_out: wp.array3d(dtype=wp.float64),
+):
+    """The barrier on 1 + tau kappa along both halves of every sampled profile (written to
+    ``ratio_out`` (D, n_t, 2 OFFSET_SAMPLES) for the margins)."""
+    d, j, q = wp.tid()
+    r = offset_ratio(sample_profiles, d, j, q, thickness)
+    ratio_out[d, j, q] = r
+    inv = ONE / wp.float64(sample_profiles.shape[1] * 2 * OFFSET_SAMPLES)
+    wp.atomic_add(terms_out, d, OFFSET, weights[OFFSET] * inv * log_barrier(r, threshold))
+
+
 @wp.kernel
 def volume_barrier_kernel(
     # Model:
     weights: wp.array(dtype=wp.float64),
     threshold: wp.float64,
+    sign: wp.float64,
     initial_volume: wp.array2d(dtype=wp.float64),
     # Inputs:
     volume: wp.array2d(dtype=wp.float64),
     # Outputs:
     terms_out: wp.array2d(dtype=wp.float64),
 ):
-    """The barrier on every tet's rest volume relative to its initial volume (threshold: a ratio)."""
+    """The barrier on every tet's rest volume (times ``sign``, the mesh's orientation) relative to
+    its initial volume (threshold: a ratio)."""
     d, e = wp.tid()
     inv = ONE / wp.float64(volume.shape[1])
-    wp.atomic_add(terms_out, d, VOLUME, weights[VOLUME] * inv * log_barrier(volume[d, e] / initial_volume[d, e], threshold))
+    wp.atomic_add(terms_out, d, VOLUME, weights[VOLUME] * inv * log_barrier(sign * volume[d, e] / initial_volume[d, e], threshold))
 
 
 @wp.kernel
@@ -240,5 +289,5 @@ def objective_kernel(
     (s: the initial design's measures when normalised, else 1)."""
     d = wp.tid()
     regu = terms[d, LENGTH] + terms[d, SIMILARITY] + terms[d, NEIGHBOUR] + terms[d, SIZE] + terms[d, WIDTH]
-    constraints = terms[d, CONVEXITY] + terms[d, HEIGHT_FIELD] + terms[d, VOLUME] + terms[d, BOUNDARY]
+    constraints = terms[d, CONVEXITY] + terms[d, HEIGHT_FIELD] + terms[d, VOLUME] + terms[d, BOUNDARY] + terms[d, OFFSET]
     objective_out[d] = leak_weight * leak[d] / leak_scale[d] + comfort_weight * comfort[d] / comfort_scale[d] + regularisation_weight * regu + constraints

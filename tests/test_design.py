@@ -31,7 +31,7 @@ def test_design_lowers_both_measures_and_keeps_every_constraint():
     assert last["E_comf"] < first["E_comf"]
     assert result.violations == []
     m = result.final.margins[0]
-    assert m["convexity"] > 0 and m["height_field_mm"] > 0 and m["volume_ratio"] > 0 and m["boundary_mm"] == 0.0
+    assert m["convexity"] > 0 and m["height_field_mm"] > 0 and m["volume_ratio"] > 0 and m["offset"] > 0 and m["boundary_mm"] == 0.0
     # The wall end (on the connector, Eq. 17) is not a design variable.
     ends = [ProfileParam.WALL_END_X, ProfileParam.WALL_END_Y]
     assert np.array_equal(result.design.key_profiles[:, ends], result.setup.design.key_profiles[:, ends])

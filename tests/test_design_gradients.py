@@ -56,7 +56,9 @@ def test_adjoint_gradient_matches_central_differences(adjoint_map):
 def test_adjoint_gradient_with_a_free_trajectory(setup):
     design_map = DesignMap(setup.model, solver_settings=TIGHT, free_trajectory=True)
     rng = np.random.default_rng(1)
+    # Profiles 0.2 mm off, trajectory control points 0.02 mm (a wiggly trajectory folds the shell).
     z = 0.2 * rng.normal(size=design_map.variable_count)
+    z[setup.design.key_profiles.shape[0] * 7 :] *= 0.1
     base, errors = _directional_errors(design_map, z, rng.normal(size=(2, z.size)))
     assert base.terms[0]["boundary"] > 0.0  # the connector edge left its curve: the penalty acts
     assert errors.max() < 1e-3, errors
@@ -103,13 +105,13 @@ def test_tape_gradient_tends_to_the_adjoint_as_the_solve_converges(setup, adjoin
 
 
 def test_constraint_terms_match_central_differences_where_active():
-    """The convexity penalty and both barriers, each pushed into its active range."""
+    """The convexity penalty and the three barriers, each pushed into its active range."""
     rng = np.random.default_rng(5)
     profiles = np.tile([0.0, 0.0, 0.1, 8.0, 6.0, 6.0, 20.0, -10.0, 3.0], (6, 1))[None] + 0.1 * rng.normal(size=(1, 6, 9))
     samples = profiles.copy()
     volume0 = wp.array(np.full((1, 4), 2.0), dtype=wp.float64)
     # Margins and thresholds above the values, so every term is active.
-    constraints = ConstraintSettings(convex_margin=0.99, height_threshold=20.0, volume_threshold=1.5)
+    constraints = ConstraintSettings(convex_margin=0.99, height_threshold=20.0, volume_threshold=1.5, offset_threshold=5.0)
     terms = ShapeTerms(
         initial_profiles=profiles - 0.05,
         initial_volume=volume0,
@@ -117,6 +119,7 @@ def test_constraint_terms_match_central_differences_where_active():
         connector_curve=None,
         weights=ObjectiveWeights(),
         constraints=constraints,
+        thickness=3.0,
         device="cpu",
     )
     volume = np.array([[1.0, 1.5, 2.5, 0.5]])
@@ -125,14 +128,14 @@ def test_constraint_terms_match_central_differences_where_active():
         arrays = [wp.array(a, dtype=wp.float64, requires_grad=grad) for a in (p, s, v)]
         tape = wp.Tape()
         with tape:
-            out, _ = terms.launch(*arrays, None, requires_grad=grad)
+            out, _, _ = terms.launch(*arrays, None, requires_grad=grad)
         if grad:
             tape.backward(grads={out: wp.ones(out.shape, dtype=wp.float64)})
             return out.numpy(), [a.grad.numpy() for a in arrays]
         return out.numpy()
 
     values, grads = total(profiles, samples, volume, True)
-    assert np.all(values[0, 5:8] > 0.0)  # convexity, height field, volume all active
+    assert np.all(values[0, [5, 6, 7, 9]] > 0.0)  # convexity, height field, volume, offset all active
     h = 1e-6
     for k, base in enumerate((profiles, samples, volume)):
         v = rng.normal(size=base.shape)
@@ -141,3 +144,35 @@ def test_constraint_terms_match_central_differences_where_active():
         plus[k], minus[k] = base + h * v, base - h * v
         fd = (total(*plus).sum() - total(*minus).sum()) / (2 * h)
         assert np.isclose(np.sum(grads[k] * v), fd, rtol=1e-6), (k, np.sum(grads[k] * v), fd)
+
+
+def test_offset_ratio_is_one_plus_thickness_times_the_profile_curvature():
+    """1 + tau kappa from the kernel against the curvature of the profile curve (host formula,
+    central differences in u), on both halves."""
+    from warpmask.cushion import profile_points
+    from warpmask.kernels.shape_terms import OFFSET_SAMPLES
+
+    rng = np.random.default_rng(6)
+    profiles = np.tile([0.3, -0.2, 0.15, 8.0, 6.0, 6.0, 20.0, -10.0, 3.0], (1, 3, 1)) + 0.3 * rng.normal(size=(1, 3, 9))
+    terms = ShapeTerms(
+        initial_profiles=profiles,
+        initial_volume=wp.ones((1, 1), dtype=wp.float64),
+        edge_nodes=np.zeros(1, dtype=int),
+        connector_curve=None,
+        weights=ObjectiveWeights(),
+        constraints=ConstraintSettings(),
+        thickness=3.0,
+        device="cpu",
+    )
+    p = wp.array(profiles, dtype=wp.float64)
+    _, ratio, _ = terms.launch(p, p, wp.ones((1, 1), dtype=wp.float64), None)
+    s = np.linspace(0.0, 1.0, OFFSET_SAMPLES)
+    u = np.concatenate([0.5 * s, 0.5 + 0.5 * s])
+    inner = np.r_[1 : OFFSET_SAMPLES - 1, OFFSET_SAMPLES + 1 : 2 * OFFSET_SAMPLES - 1]  # differences stay on one half
+    h = 1e-5
+    for j in range(3):
+        a, b, c = (profile_points(profiles[0, j], u[inner] + k * h) for k in (-1, 0, 1))
+        d1, d2 = (c - a) / (2 * h), (c - 2 * b + a) / h**2
+        kappa = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.linalg.norm(d1, axis=1) ** 3
+        err = np.abs(ratio.numpy()[0, j, inner] - (1.0 + 3.0 * kappa))
+        assert err.max() < 1e-4, (np.argmax(err), err.max())

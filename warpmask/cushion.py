@@ -71,9 +71,10 @@ class CushionDesign:
         Shell thickness tau [mm].
     name : str
         A label (template name, file), for reports.
-    frame_sweeps : int or None
-        Frame-relaxation sweeps of the model's sampling (None: chosen when the model is built).
-        An optimised design keeps the frames it was optimised with (paper Sec. 5.2).
+    frame_sweeps : dict
+        Frame-relaxation sweeps by trajectory sample count n_t ({} : chosen where a shell is
+        built).  An optimised design keeps the frames it was optimised with (paper Sec. 5.2), at
+        the simulated and at the exported sampling.
     """
 
     knots: PeriodicKnots
@@ -83,7 +84,13 @@ class CushionDesign:
     normal: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     thickness: float = DEFAULT_THICKNESS_MM
     name: str = "cushion"
-    frame_sweeps: int | None = None
+    frame_sweeps: dict = field(default_factory=dict)
+
+    def sweeps_at(self, samples: int) -> int | None:
+        """The frame-relaxation sweeps of this design's frames at ``samples`` trajectory samples
+        (None where the design does not fix them)."""
+        value = self.frame_sweeps.get(int(samples))
+        return None if value is None else int(value)
 
     def __post_init__(self):
         self.control_points = np.asarray(self.control_points, dtype=np.float64)
@@ -125,6 +132,7 @@ class CushionDesign:
             key_t=self.key_t.copy(),
             key_profiles=self.key_profiles.copy(),
             normal=self.normal.copy(),
+            frame_sweeps=dict(self.frame_sweeps),
         )
         return replace(base, **changes) if changes else base
 
@@ -143,7 +151,7 @@ class CushionDesign:
             "key_profiles": self.key_profiles.tolist(),
             "normal": self.normal.tolist(),
             "thickness_mm": float(self.thickness),
-            "frame_sweeps": self.frame_sweeps,
+            "frame_sweeps": {str(k): int(v) for k, v in self.frame_sweeps.items()},
         }
 
     @classmethod
@@ -160,7 +168,7 @@ class CushionDesign:
             normal=np.asarray(data["normal"]),
             thickness=float(data["thickness_mm"]),
             name=str(data.get("name", "cushion")),
-            frame_sweeps=None if data.get("frame_sweeps") is None else int(data["frame_sweeps"]),
+            frame_sweeps={int(k): int(v) for k, v in (data.get("frame_sweeps") or {}).items()},
         )
 
 

@@ -28,6 +28,7 @@ from .objective import ConstraintSettings, ObjectiveWeights, hard_violations
 from .optimizer import OptimiserResult, OptimiserSettings, StepRecord, minimise
 from .pipeline import SceneSetup
 from .solver import SolveMode, SolverSettings
+from .tetmesh import ShellGeometryError
 
 
 @dataclass(kw_only=True, frozen=True)
@@ -159,11 +160,6 @@ def write_design(result: DesignResult, out: Path, *, formats=("stl",)) -> dict:
     out = Path(out)
     setup = result.setup
     model = setup.model
-    files = {k: str(v) for k, v in export_cushion(result.design, out, formats=formats, device=model.device).items()}
-    deformed = result.final.positions.numpy()[0]
-    shell = trimesh.Trimesh(deformed, model.topology.boundary_faces, process=False)
-    shell.vertex_attributes["pressure"] = result.final.measures[0].pressure
-    files["deformed"] = str(atomic_write(out / "deformed.ply", lambda tmp: shell.export(tmp, file_type="ply", include_attributes=True)))
     weights = list(np.asarray(setup.expression_weights, dtype=float) / np.sum(setup.expression_weights))
     initial, final = result.initial, result.final
     grid = EXPORT_RESOLUTION
@@ -213,9 +209,23 @@ def write_design(result: DesignResult, out: Path, *, formats=("stl",)) -> dict:
         "variables": result.optimiser.z.tolist(),
         "initial_design": setup.design.to_mapping(),
         "design": result.design.to_mapping(),
-        "files": files,
+        "files": {},
     }
-    atomic_write(out / "design.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))
+
+    def write_summary():
+        atomic_write(out / "design.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))
+
+    write_summary()  # first: the run is never lost to a failing export
+    deformed = result.final.positions.numpy()[0]
+    shell = trimesh.Trimesh(deformed, model.topology.boundary_faces, process=False)
+    shell.vertex_attributes["pressure"] = result.final.measures[0].pressure
+    summary["files"]["deformed"] = str(atomic_write(out / "deformed.ply", lambda tmp: shell.export(tmp, file_type="ply", include_attributes=True)))
+    try:
+        summary["files"].update({k: str(v) for k, v in export_cushion(result.design, out, formats=formats, device=model.device).items()})
+    except ShellGeometryError as exc:
+        result.violations.append(f"the exported shell ({EXPORT_RESOLUTION.n_u} x {EXPORT_RESOLUTION.n_t}) is invalid: {exc}")
+        summary["valid"], summary["violations"] = False, result.violations
+    write_summary()
     return summary
 
 

@@ -33,12 +33,13 @@ import numpy as np
 import warp as wp
 
 from .cushion import ProfileParam
+from .kernels import elastic as elastic_kernels
 from .kernels import shape_terms as terms_kernels
 from .measures import Measures, host_measures, measure_arrays
 from .model import Model, State
 from .objective import TERM_NAMES, ConstraintSettings, ObjectiveWeights, ShapeTerms, constraint_margins
 from .solver import SolveMode, SolverQuasiStatic, SolverSettings, SolveReport, SolveStatus
-from .sweep import footprint_crossings
+from .sweep import SweptSurface, footprint_crossings
 
 #: The key-profile columns that are design variables (the wall end stays on the connector).
 VARIABLE_COLUMNS = (
@@ -160,6 +161,7 @@ class DesignMap:
         if free_trajectory:
             rest = model.rest.numpy()
             curve = _densify(rest[:, edge], 8)
+        self.fine = _FineShell(first, dc, self.device)
         self.terms = ShapeTerms(
             initial_profiles=np.repeat(self.key_profiles0[None], dc, axis=0),
             initial_volume=self.initial_volume,
@@ -167,8 +169,11 @@ class DesignMap:
             connector_curve=curve,
             weights=weights,
             constraints=constraints,
+            thickness=first.thickness,
             device=self.device,
         )
+        if self.fine.active:
+            self.terms.attach_fine_shell(self.fine.initial, self.fine.sign)
         self.leak_scale = wp.ones(dc, dtype=wp.float64, device=self.device)
         self.comfort_scale = wp.ones(dc, dtype=wp.float64, device=self.device)
         self.warm = wp.clone(model.rest)
@@ -215,7 +220,8 @@ class DesignMap:
     def design_at(self, z: np.ndarray):
         """The CushionDesign of variables z."""
         kp, cp = self.unpack(z)
-        return self.model.designs[0].copy(key_profiles=kp, control_points=cp, frame_sweeps=int(self.sweeps[0]))
+        frames = {self.model.resolution.n_t: int(self.sweeps[0]), self.fine.resolution.n_t: int(self.fine.sweeps[0])}
+        return self.model.designs[0].copy(key_profiles=kp, control_points=cp, frame_sweeps=frames)
 
     # -- evaluation ----------------------------------------------------------------------------
     def accept(self, evaluation: Evaluation) -> None:
@@ -237,20 +243,26 @@ class DesignMap:
         with _recording(tape):
             out = self.surface.evaluate(cp, kp, self.sweeps, requires_grad=record)
             solver.set_rest(out.nodes, requires_grad=record)
+            fine_volume = self.fine.volumes(cp, kp, requires_grad=record)
         samples = out.sample_profiles.numpy()
         ratio = solver.volume.numpy() / self.initial_volume.numpy()
+        ratio = np.minimum(ratio.min(axis=1), self.fine.ratio(fine_volume))[:, None]
         invalid = _invalid_shell(kp_host, samples, ratio, out, self)
+        if not invalid:
+            offset = self.terms.launch(kp, out.sample_profiles, solver.volume, out.nodes, fine_volume)[1].numpy()
+            if offset.min() <= 0.0:
+                invalid = f"a profile bends tighter than the shell thickness (1 + tau kappa = {offset.min():.3g}): the shell folds"
         if invalid:
             return Evaluation(z=np.array(z), objective=np.inf, valid=False, reason=invalid, seconds=time.perf_counter() - start)
         if self.method is GradientMethod.ADJOINT:
             state, report = solver.solve(State(positions=solver.pin(self.warm)))
             x = state.positions
-            objective, forces, arrays, terms, distance = self._objective(x, kp, out, False)
+            objective, forces, arrays, terms, offset, distance = self._objective(x, kp, out, fine_volume, False)
         else:
             with _recording(tape):
                 x0 = solver.pin(self.warm)
                 x = solver.iterate_fixed(x0, requires_grad=record)
-                objective, forces, arrays, terms, distance = self._objective(x, kp, out, record)
+                objective, forces, arrays, terms, offset, distance = self._objective(x, kp, out, fine_volume, record)
             solver.requires_grad = False
             s = solver.settings
             report = solver.report(x, s.newton_iterations, s.newton_iterations * s.cg_iterations, 0.0)
@@ -258,6 +270,7 @@ class DesignMap:
         per_design = objective.numpy().copy()
         term_rows = terms.numpy()
         dist = None if distance is None else distance.numpy()
+        offset_host = offset.numpy()
         term_maps, margins = [], []
         for d in range(dc):
             m: Measures = measures[d]
@@ -265,7 +278,7 @@ class DesignMap:
             row.update({name: float(term_rows[d, i]) for i, name in enumerate(TERM_NAMES)})
             row["E_regu"] = float(term_rows[d, : terms_kernels.CONVEXITY].sum())
             term_maps.append(row)
-            margins.append(constraint_margins(kp_host, samples[d], ratio[d], None if dist is None else dist[d]))
+            margins.append(constraint_margins(kp_host, samples[d], ratio[d], offset_host[d], None if dist is None else dist[d]))
         result = Evaluation(
             z=np.array(z),
             objective=float(np.dot(self.expression_weights, per_design)),
@@ -290,12 +303,12 @@ class DesignMap:
         result.seconds = time.perf_counter() - start
         return result
 
-    def _objective(self, x: wp.array, kp: wp.array, out, requires_grad: bool):
+    def _objective(self, x: wp.array, kp: wp.array, out, fine_volume, requires_grad: bool):
         """Launch the measures, shape terms and Eq. 14 at positions x (on the current rest)."""
         solver, model, dev = self.solver, self.model, self.device
         forces, _ = solver.elastic_forces(x)
         arrays = measure_arrays(model, x, forces, requires_grad=requires_grad)
-        terms, distance = self.terms.launch(kp, out.sample_profiles, solver.volume, out.nodes, requires_grad=requires_grad)
+        terms, offset, distance = self.terms.launch(kp, out.sample_profiles, solver.volume, out.nodes, fine_volume, requires_grad=requires_grad)
         objective = wp.zeros(model.design_count, dtype=wp.float64, device=dev, requires_grad=requires_grad)
         w = self.weights
         wp.launch(
@@ -305,7 +318,7 @@ class DesignMap:
             outputs=[objective],
             device=dev,
         )
-        return objective, forces, arrays, terms, distance
+        return objective, forces, arrays, terms, offset, distance
 
     def _design_arrays(self, kp_host: np.ndarray, cp_host: np.ndarray, requires_grad: bool):
         dc, dev = self.model.design_count, self.device
@@ -323,11 +336,12 @@ class DesignMap:
         solver = self.solver
         kp, cp = self._design_arrays(kp_host, cp_host, False)
         out = self.surface.evaluate(cp, kp, self.sweeps)
+        fine_volume = self.fine.volumes(cp, kp)
         xs = wp.clone(x_star, requires_grad=True)
         tape = wp.Tape()
         solver.requires_grad = True
         with tape:
-            objective, *_ = self._objective(solver.pin(xs), kp, out, True)
+            objective, *_ = self._objective(solver.pin(xs), kp, out, fine_volume, True)
         tape.backward(grads={objective: self._seed()})
         lam, result.adjoint_residual = solver.adjoint_solve(x_star, xs.grad)
         tape.reset()
@@ -336,7 +350,8 @@ class DesignMap:
         with tape:
             out = self.surface.evaluate(cp, kp, self.sweeps, requires_grad=True)
             solver.set_rest(out.nodes, requires_grad=True)
-            objective, forces, *_ = self._objective(solver.pin(x_star), kp, out, True)
+            fine_volume = self.fine.volumes(cp, kp, requires_grad=True)
+            objective, forces, *_ = self._objective(solver.pin(x_star), kp, out, fine_volume, True)
         tape.backward(grads={objective: self._seed(), forces: lam})
         self._finish_gradient(result, kp, cp)
         tape.reset()
@@ -346,6 +361,50 @@ class DesignMap:
         self.solver.requires_grad = False
         if not np.all(np.isfinite(result.gradient)):
             result.valid, result.reason, result.objective = False, "the gradient is not finite", np.inf
+
+
+class _FineShell:
+    """The shell at the export sampling (51 x 300), with the design's frames: its tets must stay
+    positive too (the volume barrier covers them), so that the exported, finer shell of an
+    optimised design is as valid as the simulated one."""
+
+    def __init__(self, design, design_count: int, device):
+        from .export import EXPORT_RESOLUTION
+        from .tetmesh import build_topology
+
+        res = self.resolution = EXPORT_RESOLUTION
+        self.surface = SweptSurface.for_design(design, res, device)
+        topology = build_topology(res)
+        # The frames the export would choose for the initial design, kept fixed from then on.
+        sweeps = design.sweeps_at(res.n_t)
+        sweeps = self.surface.relaxation_sweeps(design, topology.tets) if sweeps is None else sweeps
+        self.sweeps = np.full(design_count, sweeps, dtype=np.int32)
+        self.device = device
+        self.tets = wp.array(topology.tets, dtype=wp.int32, device=device)
+        cp, kp = self.surface.design_arrays([design] * design_count)
+        volume = self.volumes(cp, kp).numpy()
+        self.sign = 1.0 if np.sum(volume < 0) <= volume.size // 2 else -1.0
+        volume = self.sign * volume
+        # A start whose fine shell is already invalid leaves the fine check off (the simulated shell's stays).
+        self.active = bool(volume.min() > 0.0)
+        # Ratios to a tenth of the mean at least: a tet that starts nearly flat is not held to its own sliver.
+        floor = 0.1 * np.abs(volume).mean(axis=1, keepdims=True)
+        self.initial = wp.array(np.maximum(volume, floor), dtype=wp.float64, device=device)
+
+    def volumes(self, cp: wp.array, kp: wp.array, *, requires_grad: bool = False) -> wp.array:
+        """Signed rest volumes (D, M) [mm^3] of the fine shell's tets."""
+        out = self.surface.evaluate(cp, kp, self.sweeps, requires_grad=requires_grad)
+        d, m = out.nodes.shape[0], self.tets.shape[0]
+        inv_dm = wp.zeros((d, m), dtype=wp.mat33d, device=self.device, requires_grad=requires_grad)
+        volume = wp.zeros((d, m), dtype=wp.float64, device=self.device, requires_grad=requires_grad)
+        wp.launch(elastic_kernels.rest_shape_kernel, dim=(d, m), inputs=[out.nodes, self.tets], outputs=[inv_dm, volume], device=self.device)
+        return volume
+
+    def ratio(self, volume: wp.array) -> np.ndarray:
+        """Least V / V0 per design (inf when the fine check is off)."""
+        if not self.active:
+            return np.full(volume.shape[0], np.inf)
+        return (self.sign * volume.numpy() / self.initial.numpy()).min(axis=1)
 
 
 @contextlib.contextmanager
@@ -370,7 +429,7 @@ def _invalid_shell(kp: np.ndarray, samples: np.ndarray, ratio: np.ndarray, out, 
         return "the rest shell is not finite"
     if ratio.min() <= 0.0:
         return f"a rest tet is inverted (V / V0 = {ratio.min():.3g})"
-    margins = constraint_margins(kp, samples.reshape(-1, samples.shape[-1]), ratio, None)
+    margins = constraint_margins(kp, samples.reshape(-1, samples.shape[-1]), ratio, np.ones(1), None)
     if margins["height_field_mm"] <= 0.0:
         return f"the flap is not a height field (x step {margins['height_field_mm']:.3g} mm)"
     if (kp[:, [ProfileParam.WALL_LENGTH, ProfileParam.FLAP_LENGTH]] <= 0.0).any():

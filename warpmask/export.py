@@ -100,7 +100,9 @@ def export_cushion(design: CushionDesign, out_dir: Path, *, formats=("stl",), re
     """
     topology = build_topology(resolution)
     surface = SweptSurface.for_design(design, resolution, device)
-    nodes, _, _ = surface.evaluate_design(design, sweeps=surface.relaxation_sweeps(design, topology.tets))
+    # A design that carries its frames (an optimised one) is exported with the same frames.
+    sweeps = design.sweeps_at(resolution.n_t)
+    nodes, _, _ = surface.evaluate_design(design, sweeps=surface.relaxation_sweeps(design, topology.tets) if sweeps is None else sweeps)
     topology = checked_topology(nodes, topology, name=design.name)
     out = {}
     for fmt in formats:

@@ -128,7 +128,10 @@ class ModelBuilder:
         device = wp.get_device(device)
         surface = SweptSurface.for_design(self.designs[0], resolution, device)
         topology = build_topology(resolution)
-        sweeps = np.array([surface.relaxation_sweeps(d, topology.tets) if d.frame_sweeps is None else d.frame_sweeps for d in self.designs], dtype=np.int32)
+        sweeps = np.array(
+            [surface.relaxation_sweeps(d, topology.tets) if d.sweeps_at(resolution.n_t) is None else d.sweeps_at(resolution.n_t) for d in self.designs],
+            dtype=np.int32,
+        )
         cp, kp = surface.design_arrays(self.designs)
         out = surface.evaluate(cp, kp, sweeps)
         rest = out.nodes

@@ -23,7 +23,10 @@ E = w1 E_leak / s1 + w2 E_comf / s2 + w3 E_regu + P_convex + B_height + B_volume
 * Constraints: convex key-profile control polygons (Eq. 15-16) as a quadratic penalty on
   sin(turn) below ``convex_margin``; the flap a height field over the coronal plane (its x
   decreasing from the ridge to the free edge, so a mould piece can be drawn off along n) and a
-  positive rest volume of every tet, both as IPC-style log barriers; the connector edge on the
+  positive rest volume of every tet, both as IPC-style log barriers; the shell's thickness
+  offset not folding, 1 + tau kappa > 0 along every sampled profile (the curvature kappa of the
+  profile toward its offset side below 1 / tau: the tets of a finer sampling, e.g. the exported
+  51 x 300 shell, stay positive), a log barrier too; the connector edge on the
   connector curve (Eq. 17): exact while the trajectory is fixed (the wall end b2 is not a
   variable), a quadratic penalty when the trajectory is free.
 
@@ -43,7 +46,7 @@ from .kernels import shape_terms as terms_kernels
 #: Scale of each profile column in the regularisation: 1 mm, and 0.1 rad for theta.
 PROFILE_SCALE = np.array([1.0, 1.0, 0.1, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
 
-TERM_NAMES = ("length", "similarity", "neighbour", "size", "width", "convexity", "height_field", "volume", "boundary")
+TERM_NAMES = ("length", "similarity", "neighbour", "size", "width", "convexity", "height_field", "volume", "boundary", "offset")
 
 
 @dataclass(kw_only=True, frozen=True)
@@ -64,7 +67,8 @@ class ConstraintSettings:
     ``convex_margin``: sin(turn) below which the convexity penalty acts; ``height_threshold``
     [mm]: the flap's control-polygon x steps below which the height-field barrier acts;
     ``volume_threshold``: the ratio V / V0 of a tet's rest volume to its initial one below
-    which the volume barrier acts; ``boundary_tolerance`` [mm]: how far the connector edge may
+    which the volume barrier acts; ``offset_threshold``: the value of 1 + tau kappa below which
+    the offset barrier acts; ``boundary_tolerance`` [mm]: how far the connector edge may
     leave its curve in a final design (free trajectory only).
     """
 
@@ -74,6 +78,8 @@ class ConstraintSettings:
     height_threshold: float = 0.5
     volume_weight: float = 1.0
     volume_threshold: float = 0.25
+    offset_weight: float = 1.0
+    offset_threshold: float = 0.5
     boundary_weight: float = 100.0
     boundary_tolerance: float = 0.05
 
@@ -109,29 +115,45 @@ class ShapeTerms:
         The connector curve (closed polyline) [mm]; only for designs with a free trajectory.
     """
 
-    def __init__(self, *, initial_profiles: np.ndarray, initial_volume: wp.array, edge_nodes: np.ndarray, connector_curve: np.ndarray | None, weights: ObjectiveWeights, constraints: ConstraintSettings, device):
+    def __init__(self, *, initial_profiles: np.ndarray, initial_volume: wp.array, edge_nodes: np.ndarray, connector_curve: np.ndarray | None, weights: ObjectiveWeights, constraints: ConstraintSettings, thickness: float, device):
         self.device = device
+        self.thickness = float(thickness)
         self.constraints = constraints
         self.weights = weights
         r = weights.regularisation_parts
         c = constraints
         column = np.zeros(terms_kernels.TERM_COUNT)
         column[[terms_kernels.LENGTH, terms_kernels.SIMILARITY, terms_kernels.NEIGHBOUR, terms_kernels.SIZE, terms_kernels.WIDTH]] = [r.length, r.similarity, r.neighbour, r.size, r.width]
-        column[[terms_kernels.CONVEXITY, terms_kernels.HEIGHT_FIELD, terms_kernels.VOLUME, terms_kernels.BOUNDARY]] = [c.convexity_weight, c.height_weight, c.volume_weight, c.boundary_weight]
+        column[[terms_kernels.CONVEXITY, terms_kernels.HEIGHT_FIELD, terms_kernels.VOLUME, terms_kernels.BOUNDARY, terms_kernels.OFFSET]] = [
+            c.convexity_weight,
+            c.height_weight,
+            c.volume_weight,
+            c.boundary_weight,
+            c.offset_weight,
+        ]
         self.term_weights = wp.array(column, dtype=wp.float64, device=device)
         self.initial = wp.array(np.asarray(initial_profiles, dtype=np.float64), dtype=wp.float64, device=device)
         self.scale = wp.array(PROFILE_SCALE, dtype=wp.float64, device=device)
         self.initial_volume = initial_volume
         self.edge_nodes = wp.array(np.asarray(edge_nodes, dtype=np.int32), dtype=wp.int32, device=device)
         self.curve = None if connector_curve is None else wp.array(np.asarray(connector_curve, dtype=np.float64), dtype=wp.vec3d, device=device)
+        self.fine_initial = None
+        self.fine_sign = 1.0
 
     @property
     def design_count(self) -> int:
         return int(self.initial.shape[0])
 
-    def launch(self, profiles: wp.array, sample_profiles: wp.array, volume: wp.array, rest: wp.array, *, requires_grad: bool = False) -> tuple[wp.array, wp.array | None]:
-        """The weighted terms (D, TERM_COUNT) and the connector-edge squared distances (D, E)
-        [mm^2] (None with a fixed trajectory)."""
+    def attach_fine_shell(self, initial_volume: wp.array, sign: float) -> None:
+        """Also keep the tets of a finer shell (the exported one) positive: their signed rest
+        volumes are multiplied by ``sign`` and compared with ``initial_volume`` (D, M_fine)."""
+        self.fine_initial = initial_volume
+        self.fine_sign = float(sign)
+
+    def launch(self, profiles: wp.array, sample_profiles: wp.array, volume: wp.array, rest: wp.array, fine_volume: wp.array | None = None, *, requires_grad: bool = False) -> tuple[wp.array, wp.array, wp.array | None]:
+        """The weighted terms (D, TERM_COUNT), 1 + tau kappa along the sampled profiles
+        (D, n_t, 2 OFFSET_SAMPLES) and the connector-edge squared distances (D, E) [mm^2] (None
+        with a fixed trajectory)."""
         dev = self.device
         d, p = int(profiles.shape[0]), int(profiles.shape[1])
         c = self.constraints
@@ -140,15 +162,32 @@ class ShapeTerms:
         wp.launch(terms_kernels.key_profile_terms_kernel, dim=(d, p), inputs=[self.initial, self.scale, self.term_weights, wp.float64(c.convex_margin), profiles], outputs=[terms, means], device=dev)
         wp.launch(terms_kernels.mean_terms_kernel, dim=d, inputs=[self.term_weights, means], outputs=[terms], device=dev)
         wp.launch(terms_kernels.height_field_kernel, dim=(d, sample_profiles.shape[1]), inputs=[self.term_weights, wp.float64(c.height_threshold), sample_profiles], outputs=[terms], device=dev)
-        wp.launch(terms_kernels.volume_barrier_kernel, dim=volume.shape, inputs=[self.term_weights, wp.float64(c.volume_threshold), self.initial_volume, volume], outputs=[terms], device=dev)
+        wp.launch(terms_kernels.volume_barrier_kernel, dim=volume.shape, inputs=[self.term_weights, wp.float64(c.volume_threshold), wp.float64(1.0), self.initial_volume, volume], outputs=[terms], device=dev)
+        if fine_volume is not None and self.fine_initial is not None:
+            wp.launch(
+                terms_kernels.volume_barrier_kernel,
+                dim=fine_volume.shape,
+                inputs=[self.term_weights, wp.float64(c.volume_threshold), wp.float64(self.fine_sign), self.fine_initial, fine_volume],
+                outputs=[terms],
+                device=dev,
+            )
+        n_t = sample_profiles.shape[1]
+        ratio = wp.zeros((d, n_t, 2 * terms_kernels.OFFSET_SAMPLES), dtype=wp.float64, device=dev, requires_grad=requires_grad)
+        wp.launch(
+            terms_kernels.offset_barrier_kernel,
+            dim=ratio.shape,
+            inputs=[self.term_weights, wp.float64(c.offset_threshold), wp.float64(self.thickness), sample_profiles],
+            outputs=[terms, ratio],
+            device=dev,
+        )
         if self.curve is None:
-            return terms, None
+            return terms, ratio, None
         e = self.edge_nodes.shape[0]
         segment = wp.zeros((d, e), dtype=wp.int32, device=dev)
         wp.launch(terms_kernels.closest_segment_kernel, dim=(d, e), inputs=[self.edge_nodes, self.curve, rest], outputs=[segment], device=dev)
         distance = wp.zeros((d, e), dtype=wp.float64, device=dev, requires_grad=requires_grad)
         wp.launch(terms_kernels.boundary_penalty_kernel, dim=(d, e), inputs=[self.term_weights, self.edge_nodes, self.curve, segment, rest], outputs=[terms, distance], device=dev)
-        return terms, distance
+        return terms, ratio, distance
 
 
 def convexity_margins(profiles: np.ndarray) -> np.ndarray:
@@ -174,18 +213,20 @@ def flap_steps(sample_profiles: np.ndarray) -> np.ndarray:
     return np.stack([p[:, ProfileParam.B0_X] - b1x, b1x - p[:, ProfileParam.FLAP_END_X]], axis=1)
 
 
-def constraint_margins(profiles: np.ndarray, sample_profiles: np.ndarray, volume_ratio: np.ndarray, boundary_distance: np.ndarray | None) -> dict:
+def constraint_margins(profiles: np.ndarray, sample_profiles: np.ndarray, volume_ratio: np.ndarray, offset_ratio: np.ndarray, boundary_distance: np.ndarray | None) -> dict:
     """Each constraint's margin for one design (positive where it holds).
 
     ``convexity``: least sin(turn) of the key profiles' corners (Eq. 15-16); ``height_field_mm``:
     least x step of the sampled flaps; ``volume_ratio``: least V / V0 over the rest tets (> 0 means
-    no tet is inverted); ``boundary_mm``: the connector edge's largest distance from its curve
+    no tet is inverted); ``offset``: least 1 + tau kappa along the sampled profiles (> 0: the
+    shell's offset does not fold); ``boundary_mm``: the connector edge's largest distance from its curve
     (0 with a fixed trajectory; the margin is tolerance - distance).
     """
     return {
         "convexity": float(convexity_margins(profiles).min()),
         "height_field_mm": float(flap_steps(sample_profiles).min()),
         "volume_ratio": float(np.min(volume_ratio)),
+        "offset": float(np.min(offset_ratio)),
         "boundary_mm": 0.0 if boundary_distance is None else float(np.sqrt(np.max(boundary_distance))),
     }
 
@@ -199,6 +240,8 @@ def hard_violations(margins: dict, constraints: ConstraintSettings) -> list[str]
         out.append(f"the flap is not a height field along the demoulding direction (x step {margins['height_field_mm']:.3g} mm <= 0)")
     if margins["volume_ratio"] <= 0.0:
         out.append(f"a rest tet is inverted (V / V0 = {margins['volume_ratio']:.3g})")
+    if margins["offset"] <= 0.0:
+        out.append(f"a profile bends tighter than the shell thickness (1 + tau kappa = {margins['offset']:.3g} <= 0): the shell folds")
     if margins["boundary_mm"] > constraints.boundary_tolerance:
         out.append(f"the connector edge leaves the connector curve by {margins['boundary_mm']:.3g} mm (> {constraints.boundary_tolerance} mm, Eq. 17)")
     return out
