@@ -155,20 +155,26 @@ def catmull_rom(t: wp.float64):
 
 
 @wp.func
-def grid_distance(grid: SkinGrid, x: wp.vec3d, max_dist: wp.float64):
-    """(phi [mm], grad phi) at x from the grid; (max_dist, 0) outside it or near the open rim."""
+def grid_cell(grid: SkinGrid, x: wp.vec3d):
+    """The grid cell (ix, iy, iz) holding x, x's fractions in it, and whether its 4^3 stencil
+    lies inside the grid."""
     g = (x - grid.origin) * grid.inv_h
     ix = int(wp.floor(g[0]))
     iy = int(wp.floor(g[1]))
     iz = int(wp.floor(g[2]))
-    nx = grid.values.shape[0]
-    ny = grid.values.shape[1]
-    nz = grid.values.shape[2]
-    if ix < 1 or iy < 1 or iz < 1 or ix > nx - 3 or iy > ny - 3 or iz > nz - 3:
+    inside = not (ix < 1 or iy < 1 or iz < 1 or ix > grid.values.shape[0] - 3 or iy > grid.values.shape[1] - 3 or iz > grid.values.shape[2] - 3)
+    return ix, iy, iz, g - wp.vec3d(wp.float64(ix), wp.float64(iy), wp.float64(iz)), inside
+
+
+@wp.func
+def grid_distance(grid: SkinGrid, x: wp.vec3d, max_dist: wp.float64):
+    """(phi [mm], grad phi) at x from the grid; (max_dist, 0) outside it or near the open rim."""
+    ix, iy, iz, f, inside = grid_cell(grid, x)
+    if not inside:
         return max_dist, wp.vec3d()
-    wx, dx = catmull_rom(g[0] - wp.float64(ix))
-    wy, dy = catmull_rom(g[1] - wp.float64(iy))
-    wz, dz = catmull_rom(g[2] - wp.float64(iz))
+    wx, dx = catmull_rom(f[0])
+    wy, dy = catmull_rom(f[1])
+    wz, dz = catmull_rom(f[2])
     phi = ZERO
     grad = wp.vec3d()
     for a in range(4):
@@ -208,21 +214,15 @@ def catmull_rom_second(t: wp.float64):
 @wp.func
 def grid_distance_hessian(grid: SkinGrid, x: wp.vec3d):
     """The Hessian of the tricubic phi at x [1/mm] (zero outside the grid or near the rim)."""
-    g = (x - grid.origin) * grid.inv_h
-    ix = int(wp.floor(g[0]))
-    iy = int(wp.floor(g[1]))
-    iz = int(wp.floor(g[2]))
-    nx = grid.values.shape[0]
-    ny = grid.values.shape[1]
-    nz = grid.values.shape[2]
-    if ix < 1 or iy < 1 or iz < 1 or ix > nx - 3 or iy > ny - 3 or iz > nz - 3:
+    ix, iy, iz, f, inside = grid_cell(grid, x)
+    if not inside:
         return wp.mat33d()
-    wx, dx = catmull_rom(g[0] - wp.float64(ix))
-    wy, dy = catmull_rom(g[1] - wp.float64(iy))
-    wz, dz = catmull_rom(g[2] - wp.float64(iz))
-    ddx = catmull_rom_second(g[0] - wp.float64(ix))
-    ddy = catmull_rom_second(g[1] - wp.float64(iy))
-    ddz = catmull_rom_second(g[2] - wp.float64(iz))
+    wx, dx = catmull_rom(f[0])
+    wy, dy = catmull_rom(f[1])
+    wz, dz = catmull_rom(f[2])
+    ddx = catmull_rom_second(f[0])
+    ddy = catmull_rom_second(f[1])
+    ddz = catmull_rom_second(f[2])
     hess = wp.mat33d()
     for a in range(4):
         for b in range(4):

@@ -7,6 +7,17 @@ so a whole solve runs without reading anything back to the host (float64 through
 
 import warp as wp
 
+# A PCG solve freezes (alpha = beta = 0) once r.z is below CONVERGED of its own start (the
+# residual cut 1e8-fold) or below SOLVED of the scale of the whole solve (a converged Newton
+# step): past that the ratios are round-off, and so would their derivatives be on a tape.
+CONVERGED = wp.constant(wp.float64(1.0e-16))
+SOLVED = wp.constant(wp.float64(1.0e-20))
+
+
+@wp.func
+def active(rz: wp.float64, rz0: wp.float64, scale: wp.float64):
+    return rz > CONVERGED * rz0 and rz > SOLVED * scale
+
 
 @wp.kernel
 def dot_kernel(
@@ -80,6 +91,8 @@ def cg_step_kernel(
     hp: wp.array2d(dtype=wp.vec3d),
     rz: wp.array(dtype=wp.float64),
     php: wp.array(dtype=wp.float64),
+    rz0: wp.array(dtype=wp.float64),
+    scale: wp.array(dtype=wp.float64),
     # Outputs:
     x_out: wp.array2d(dtype=wp.vec3d),
     r_out: wp.array2d(dtype=wp.vec3d),
@@ -87,7 +100,7 @@ def cg_step_kernel(
     """x += alpha p, r -= alpha H p with alpha = (r.z) / (p.Hp); alpha = 0 once converged."""
     d, i = wp.tid()
     alpha = wp.float64(0.0)
-    if php[d] > wp.float64(0.0):
+    if php[d] > wp.float64(0.0) and active(rz[d], rz0[d], scale[d]):
         alpha = rz[d] / php[d]
     x_out[d, i] = x[d, i] + alpha * p[d, i]
     r_out[d, i] = r[d, i] - alpha * hp[d, i]
@@ -100,13 +113,15 @@ def cg_direction_kernel(
     p: wp.array2d(dtype=wp.vec3d),
     rz_new: wp.array(dtype=wp.float64),
     rz_old: wp.array(dtype=wp.float64),
+    rz0: wp.array(dtype=wp.float64),
+    scale: wp.array(dtype=wp.float64),
     # Outputs:
     p_out: wp.array2d(dtype=wp.vec3d),
 ):
-    """p = z + beta p with beta = rz_new / rz_old (0 when rz_old vanished)."""
+    """p = z + beta p with beta = rz_new / rz_old (0 once converged, see ``cg_step_kernel``)."""
     d, i = wp.tid()
     beta = wp.float64(0.0)
-    if rz_old[d] > wp.float64(0.0):
+    if active(rz_old[d], rz0[d], scale[d]):
         beta = rz_new[d] / rz_old[d]
     p_out[d, i] = z[d, i] + beta * p[d, i]
 
@@ -166,13 +181,23 @@ def select_step_kernel(
     # Outputs:
     step_out: wp.array(dtype=wp.float64),
 ):
-    """The trial step of least energy; slot 0 holds the energy of step 0 (no move)."""
+    """The largest trial step whose energy is the least up to round-off (slot 0: step 0, no move).
+
+    Near the solution every trial's energy agrees to round-off; taking the largest of them (a
+    full Newton step) rather than an arbitrary one keeps the iteration, and its derivative on a
+    tape, that of Newton's method.
+    """
     d = wp.tid()
     best = int(0)
     for k in range(1, table.shape[1]):
         if table[d, k] < table[d, best]:
             best = k
-    step_out[d] = steps[best]
+    tie = wp.float64(1.0e-12) * wp.abs(table[d, best])
+    chosen = best
+    for k in range(table.shape[1] - 1, 0, -1):
+        if table[d, k] <= table[d, best] + tie:
+            chosen = k
+    step_out[d] = steps[chosen]
 
 
 @wp.kernel

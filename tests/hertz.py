@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-import warp as wp
 
 from meshes import sphere_face
-from warpmask.model import State, tet_mesh_model
+from warpmask.model import tet_mesh_model
 from warpmask.scene import Material
 from warpmask.solver import SolverQuasiStatic, SolverSettings
 from warpmask.tetmesh import grid_tets

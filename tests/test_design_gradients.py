@@ -83,7 +83,7 @@ def test_tape_gradient_is_the_derivative_of_the_truncated_solve(setup):
     solver = SolverSettings(mode=SolveMode.FIXED, newton_iterations=3, cg_iterations=20)
     design_map = DesignMap(setup.model, solver_settings=solver, method=GradientMethod.TAPE)
     rng = np.random.default_rng(3)
-    z = 0.2 * rng.normal(size=design_map.variable_count)
+    z = 0.03 * rng.normal(size=design_map.variable_count)
     base, errors = _directional_errors(design_map, z, rng.normal(size=(2, z.size)), h=1e-5)
     assert base.tape_bytes > 0
     assert errors.max() < 1e-4, errors

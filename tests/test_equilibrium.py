@@ -1,7 +1,6 @@
 """The fit against an independent solve: SciPy sparse direct Newton on the same energy."""
 
 import numpy as np
-import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 

@@ -323,7 +323,7 @@ def reading(doc: dict) -> list[str]:
         rec = v["recommended_weight"]
         fails = v["failures"].get(_k(dw))
         if rec is None:
-            head = f"no w_c of the sweep meets the rule"
+            head = "no w_c of the sweep meets the rule"
         elif rec == dw:
             head = f"the default w_c = {dw:g} N/mm is the one the rule picks"
         else:

@@ -18,7 +18,6 @@ equilibrium and the optimisation), as the paper's "Optim." column.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import shlex
@@ -28,7 +27,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import list_cases, load_average, machine_info, provenance  # noqa: E402
+from fit_faces import list_cases, load_average, run_header  # noqa: E402
 
 SHIPPED = ("default", "face1_paper_generic", "face1_paper_initial")
 PAPER_MEDIAN_REDUCTION = {"E_leak": 65.0, "E_comf": 26.0}  # [%], the paper's Table 1 (13 results)
@@ -158,16 +157,7 @@ def main(argv=None) -> int:
     cases = list_cases(faces, data, SHIPPED)
     if args.only:
         cases = [c for c in cases if c["label"] in args.only]
-    header = {
-        "command": shlex.join([Path(sys.executable).name, *sys.argv]),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "provenance": provenance(),
-        "machine": machine_info(),
-        "device": args.device,
-        "steps": args.steps,
-        "gradient": args.gradient,
-        "load_start": load_average(),
-    }
+    header = run_header(device=args.device, steps=args.steps, gradient=args.gradient, load_start=load_average())
     rows = []
     for case in cases:
         rows.append(run_case(case, args.runs, args))

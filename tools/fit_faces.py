@@ -87,6 +87,17 @@ def provenance() -> str:
     return f"commit {head}" + (f" with uncommitted changes to {', '.join(dirty)}" if dirty else " (library files clean)")
 
 
+def run_header(**extra) -> dict:
+    """The command, date, code and machine of a run, with ``extra`` entries."""
+    return {
+        "command": shlex.join([Path(sys.executable).name, *sys.argv]),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "provenance": provenance(),
+        "machine": machine_info(),
+        **extra,
+    }
+
+
 def load_average() -> list | None:
     try:
         return [round(x, 2) for x in os.getloadavg()]

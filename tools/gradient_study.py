@@ -21,9 +21,7 @@ Writes ``--out`` (markdown) and a JSON beside it; every number is measured by th
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -31,9 +29,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import machine_info, provenance  # noqa: E402
+from fit_faces import run_header  # noqa: E402
 
-TAPE_ITERATIONS = ((1, 10), (2, 30), (4, 60), (8, 100), (8, 200), (16, 200))
+TAPE_ITERATIONS = ((1, 10), (2, 30), (4, 60), (8, 100), (8, 200), (16, 200), (32, 400))
 
 
 def directional_fd(design_map, z, directions, h):
@@ -100,16 +98,7 @@ def main(argv=None) -> int:
         }
         tape_rows.append(row)
         print("tape", row, flush=True)
-    header = {
-        "command": shlex.join([Path(sys.executable).name, *sys.argv]),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "provenance": provenance(),
-        "machine": machine_info(),
-        "device": args.device,
-        "scene": args.scene,
-        "tets": setup.model.tet_count,
-        "variables": adjoint.variable_count,
-    }
+    header = run_header(device=args.device, scene=args.scene, tets=setup.model.tet_count, variables=adjoint.variable_count)
     m = header["machine"]
     lines = [
         f"# Design gradients on `{args.scene}` ({header['tets']} tets, {header['variables']} variables)",
@@ -140,9 +129,12 @@ def main(argv=None) -> int:
         )
     lines += [
         "",
-        "Reading: the tape differentiates the truncated map exactly (last column), but that map's derivative is the equilibrium's only once",
-        "the solve has converged; its memory grows linearly with the iterations, while the adjoint needs one equilibrium and one linear solve",
-        "whatever the convergence history. The adjoint is the default gradient of `warpmask design`.",
+        "Reading: the tape differentiates the truncated map (the column against central differences of that same map says where that",
+        "map is smooth: the line search's choice among trial steps and the contact set can switch between z - h and z + h). Against the",
+        "equilibrium's gradient its error falls as the solve converges, and may grow again with many more iterations: a tape then",
+        "differentiates the PCG's Krylov recursion at round-off (the solver freezes each PCG solve once its residual fell 1e8-fold, which",
+        "delays this but does not remove it). Its memory grows linearly with the iterations. The adjoint needs one equilibrium and one",
+        "linear solve whatever the convergence history, and is the default gradient of `warpmask design`.",
     ]
     args.out.write_text("\n".join(lines) + "\n")
     args.out.with_suffix(".json").write_text(json.dumps({"header": header, "adjoint": adjoint_row, "tape": tape_rows}, indent=2))

@@ -232,7 +232,7 @@ class DesignMap:
     def evaluate(self, z: np.ndarray, gradient: bool = False) -> Evaluation:
         """E(z) (and dE/dz with ``gradient``); an invalid design has E = inf and a reason."""
         start = time.perf_counter()
-        solver, model, dev = self.solver, self.model, self.device
+        solver, model = self.solver, self.model
         dc = model.design_count
         kp_host, cp_host = self.unpack(z)
         # The adjoint path records its own tapes after the solve (see _adjoint_gradient).

@@ -288,7 +288,7 @@ class SolverQuasiStatic:
             wp.launch(pcg_kernels.negate_masked_kernel, dim=minus.shape, inputs=[m.fixed, rhs], outputs=[minus], device=m.device)
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_kernel, dim=r.shape, inputs=[minus], outputs=[r], device=m.device)
-            lam, _ = self._cg(x, r, block, iterations, tolerance)
+            lam, _, _ = self._cg(x, r, block, iterations, tolerance)
             hl = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.hessian_apply_kernel, dim=r.shape, inputs=[m.fixed, lam, self._minus_hessian(x, lam), block], outputs=[hl], device=m.device)
         finally:
@@ -297,8 +297,14 @@ class SolverQuasiStatic:
         scale = np.linalg.norm(rn)
         return lam, float(np.linalg.norm(rn - hn) / scale) if scale > 0 else 0.0
 
-    def _cg(self, x: wp.array, r0: wp.array, block: wp.array, iterations: int, tolerance: float | None):
+    def _cg(self, x: wp.array, r0: wp.array, block: wp.array, iterations: int, tolerance: float | None, scale: wp.array | None = None):
         """Solve (H(x) + C) p = r0 from p = 0; with a tolerance, stop early (reads back).
+
+        The iteration freezes once r.z falls 1e16-fold from its start or 1e20-fold below
+        ``scale`` (default: its own start), where the steps are round-off; a fixed-iteration solve
+        passes its first residual's r.z as the scale, so that converged Newton steps stop too
+        (their round-off would swamp a tape's gradient).  Returns the step, the iterations and
+        the scale.
 
         The preconditioner uses the rest stiffness's diagonal blocks (exact for the linear model).
         """
@@ -315,6 +321,8 @@ class SolverQuasiStatic:
         rz = self._zeros(wp.float64, dims)
         wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[r, z], outputs=[rz], device=dev)
         p = z
+        rz_start = wp.clone(rz, requires_grad=False)
+        scale = rz_start if scale is None else scale
         rz0 = rz.numpy().copy() if tolerance is not None else None
         done = 0
         for it in range(iterations):
@@ -324,20 +332,20 @@ class SolverQuasiStatic:
             php = self._zeros(wp.float64, dims)
             wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[p, hp], outputs=[php], device=dev)
             step_new, r_new = self._zeros(wp.vec3d), self._zeros(wp.vec3d)
-            wp.launch(pcg_kernels.cg_step_kernel, dim=shape, inputs=[step, r, p, hp, rz, php], outputs=[step_new, r_new], device=dev)
+            wp.launch(pcg_kernels.cg_step_kernel, dim=shape, inputs=[step, r, p, hp, rz, php, rz_start, scale], outputs=[step_new, r_new], device=dev)
             step, r = step_new, r_new
             z = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.precondition_kernel, dim=shape, inputs=[inv, r], outputs=[z], device=dev)
             rz_new = self._zeros(wp.float64, dims)
             wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[r, z], outputs=[rz_new], device=dev)
             p_new = self._zeros(wp.vec3d)
-            wp.launch(pcg_kernels.cg_direction_kernel, dim=shape, inputs=[z, p, rz_new, rz], outputs=[p_new], device=dev)
+            wp.launch(pcg_kernels.cg_direction_kernel, dim=shape, inputs=[z, p, rz_new, rz, rz_start, scale], outputs=[p_new], device=dev)
             p, rz = p_new, rz_new
             done = it + 1
             if tolerance is not None and done % 10 == 0:
                 if np.all(rz.numpy() <= (tolerance**2) * np.maximum(rz0, 1e-300)):
                     break
-        return step, done
+        return step, done, scale
 
     def contact_field(self, points: np.ndarray, face: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """The contact distance phi (P,) [mm] and its gradient (P, 3) at points (P, 3) [mm]."""
@@ -383,7 +391,7 @@ class SolverQuasiStatic:
             cg_tol = float(np.clip(0.1 * rel.max(), s.cg_tolerance, 1e-2))
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=m.device)
-            p, its = self._cg(x, r, block, s.cg_iterations, cg_tol)
+            p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol)
             cg_total += its
             step = self._line_search(x, p, g, energy.numpy(), res)
             if not step.numpy().any():
@@ -408,11 +416,12 @@ class SolverQuasiStatic:
         trial_steps = [0.0] + [0.5**k for k in range(FIXED_LINE_SEARCH_STEPS)]
         steps = wp.array(trial_steps, dtype=wp.float64, device=dev)
         constant = [wp.full(m.design_count, a, dtype=wp.float64, device=dev) for a in trial_steps]
+        scale = None
         for _ in range(s.newton_iterations):
             g, block, energy, _, _ = self.gradient(x)
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=dev)
-            p, _ = self._cg(x, r, block, s.cg_iterations, None)
+            p, _, scale = self._cg(x, r, block, s.cg_iterations, None, scale)
             # Line search on the device: the least energy among a fixed set of steps.
             table = self._zeros(wp.float64, (m.design_count, len(trial_steps)))
             wp.launch(pcg_kernels.store_energy_kernel, dim=m.design_count, inputs=[energy, 0], outputs=[table], device=dev)
