@@ -300,8 +300,8 @@ class SolverQuasiStatic:
     def _cg(self, x: wp.array, r0: wp.array, block: wp.array, iterations: int, tolerance: float | None, scale: wp.array | None = None):
         """Solve (H(x) + C) p = r0 from p = 0; with a tolerance, stop early (reads back).
 
-        The iteration freezes once r.z falls 1e16-fold from its start or 1e20-fold below
-        ``scale`` (default: its own start), where the steps are round-off; a fixed-iteration solve
+        Without a tolerance, the iteration freezes once r.z falls 1e16-fold from its start or
+        1e20-fold below ``scale`` (default: its own start), where the steps are round-off; a fixed-iteration solve
         passes its first residual's r.z as the scale, so that converged Newton steps stop too
         (their round-off would swamp a tape's gradient).  Returns the step, the iterations and
         the scale.
@@ -321,8 +321,12 @@ class SolverQuasiStatic:
         rz = self._zeros(wp.float64, dims)
         wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[r, z], outputs=[rz], device=dev)
         p = z
-        rz_start = wp.clone(rz, requires_grad=False)
-        scale = rz_start if scale is None else scale
+        if tolerance is not None:
+            # A solve that reads back stops at its tolerance instead (zeros disable the freeze).
+            rz_start = scale = wp.zeros_like(rz, requires_grad=False)
+        else:
+            rz_start = wp.clone(rz, requires_grad=False)
+            scale = rz_start if scale is None else scale
         rz0 = rz.numpy().copy() if tolerance is not None else None
         done = 0
         for it in range(iterations):
