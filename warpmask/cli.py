@@ -84,7 +84,7 @@ def _cmd_fit(args) -> int:
 
     start = time.perf_counter()
     scene = load_scene(args.scene)
-    setup = setup_scene(scene, device=args.device, design=_given_design(args))
+    setup = setup_scene(scene, device=args.device, design=_design_file(args.design))
     settings = solver_settings(scene.solver, contact_weight=args.contact_weight, tolerance=args.tolerance)
     result = fit(setup, settings)
     summary = write_fit(result, Path(args.out), dump=args.dump, extra={"time_total_s": time.perf_counter() - start})
@@ -101,12 +101,13 @@ def _cmd_fit(args) -> int:
     return 0
 
 
-def _given_design(args):
-    if getattr(args, "design", None) is None:
+def _design_file(path):
+    """The cushion of a design.json given on the command line, or None."""
+    if path is None:
         return None
     from .design import load_design
 
-    return load_design(args.design)
+    return load_design(path)
 
 
 class _Progress:
@@ -138,12 +139,7 @@ def _cmd_design(args) -> int:
     from .scene import load_scene
 
     scene = load_scene(args.scene)
-    start_design = None
-    if args.start is not None:
-        from .design import load_design
-
-        start_design = load_design(args.start)
-    setup = setup_scene(scene, device=args.device, design=start_design)
+    setup = setup_scene(scene, device=args.device, design=_design_file(args.start))
     settings = design_settings(scene.design, steps=args.steps, gradient=args.gradient)
     progress = None if args.quiet else _Progress(settings.optimiser.max_steps)
     try:

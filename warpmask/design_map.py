@@ -37,7 +37,7 @@ from .kernels import elastic as elastic_kernels
 from .kernels import shape_terms as terms_kernels
 from .measures import Measures, host_measures, measure_arrays
 from .model import Model, State
-from .objective import TERM_NAMES, ConstraintSettings, ObjectiveWeights, ShapeTerms, constraint_margins
+from .objective import TERM_NAMES, ConstraintSettings, ObjectiveWeights, ShapeTerms, constraint_margins, flap_steps
 from .solver import SolveMode, SolverQuasiStatic, SolverSettings, SolveReport, SolveStatus
 from .sweep import SweptSurface, footprint_crossings
 
@@ -153,7 +153,6 @@ class DesignMap:
         self.sweeps = model.sweeps
         self.key_profiles0 = first.key_profiles.copy()
         self.control_points0 = first.control_points.copy()
-        self.initial_rest = model.rest
         self.initial_volume = wp.clone(self.solver.volume)
         topo = model.topology
         edge = np.flatnonzero(topo.fixed & (topo.node_ijk[:, 2] == 0))
@@ -170,10 +169,10 @@ class DesignMap:
             weights=weights,
             constraints=constraints,
             thickness=first.thickness,
+            fine_initial_volume=self.fine.initial if self.fine.active else None,
+            fine_sign=self.fine.sign,
             device=self.device,
         )
-        if self.fine.active:
-            self.terms.attach_fine_shell(self.fine.initial, self.fine.sign)
         self.leak_scale = wp.ones(dc, dtype=wp.float64, device=self.device)
         self.comfort_scale = wp.ones(dc, dtype=wp.float64, device=self.device)
         self.warm = wp.clone(model.rest)
@@ -241,28 +240,23 @@ class DesignMap:
         tape = wp.Tape() if record else None
         bytes0 = solver.allocated_bytes
         with _recording(tape):
-            out = self.surface.evaluate(cp, kp, self.sweeps, requires_grad=record)
-            solver.set_rest(out.nodes, requires_grad=record)
-            fine_volume = self.fine.volumes(cp, kp, requires_grad=record)
+            out, fine_volume, (terms, offset, distance) = self._shell(cp, kp, record)
         samples = out.sample_profiles.numpy()
         ratio = solver.volume.numpy() / self.initial_volume.numpy()
         ratio = np.minimum(ratio.min(axis=1), self.fine.ratio(fine_volume))[:, None]
-        invalid = _invalid_shell(kp_host, samples, ratio, out, self)
-        if not invalid:
-            offset = self.terms.launch(kp, out.sample_profiles, solver.volume, out.nodes, fine_volume)[1].numpy()
-            if offset.min() <= 0.0:
-                invalid = f"a profile bends tighter than the shell thickness (1 + tau kappa = {offset.min():.3g}): the shell folds"
+        offset_host = offset.numpy()
+        invalid = _invalid_shell(kp_host, samples, ratio, offset_host, out, self)
         if invalid:
             return Evaluation(z=np.array(z), objective=np.inf, valid=False, reason=invalid, seconds=time.perf_counter() - start)
         if self.method is GradientMethod.ADJOINT:
             state, report = solver.solve(State(positions=solver.pin(self.warm)))
             x = state.positions
-            objective, forces, arrays, terms, offset, distance = self._objective(x, kp, out, fine_volume, False)
+            objective, forces, arrays = self._objective(x, terms, False)
         else:
             with _recording(tape):
                 x0 = solver.pin(self.warm)
                 x = solver.iterate_fixed(x0, requires_grad=record)
-                objective, forces, arrays, terms, offset, distance = self._objective(x, kp, out, fine_volume, record)
+                objective, forces, arrays = self._objective(x, terms, record)
             solver.requires_grad = False
             s = solver.settings
             report = solver.report(x, s.newton_iterations, s.newton_iterations * s.cg_iterations, 0.0)
@@ -270,7 +264,6 @@ class DesignMap:
         per_design = objective.numpy().copy()
         term_rows = terms.numpy()
         dist = None if distance is None else distance.numpy()
-        offset_host = offset.numpy()
         term_maps, margins = [], []
         for d in range(dc):
             m: Measures = measures[d]
@@ -295,7 +288,7 @@ class DesignMap:
         if problem:
             result.valid, result.reason, result.objective = False, problem, np.inf
         elif gradient and self.method is GradientMethod.ADJOINT:
-            self._adjoint_gradient(result, x, kp_host, cp_host)
+            self._adjoint_gradient(result, x, terms, kp_host, cp_host)
         elif gradient:
             tape.backward(grads={objective: self._seed()})
             self._finish_gradient(result, kp, cp)
@@ -303,12 +296,21 @@ class DesignMap:
         result.seconds = time.perf_counter() - start
         return result
 
-    def _objective(self, x: wp.array, kp: wp.array, out, fine_volume, requires_grad: bool):
-        """Launch the measures, shape terms and Eq. 14 at positions x (on the current rest)."""
+    def _shell(self, cp: wp.array, kp: wp.array, requires_grad: bool):
+        """The rest shell of the design arrays (set as the solver's rest), the fine shell's
+        volumes and the shape terms (terms, 1 + tau kappa, connector-edge distances)."""
+        out = self.surface.evaluate(cp, kp, self.sweeps, requires_grad=requires_grad)
+        self.solver.set_rest(out.nodes, requires_grad=requires_grad)
+        fine_volume = self.fine.volumes(cp, kp, requires_grad=requires_grad)
+        shape = self.terms.launch(kp, out.sample_profiles, self.solver.volume, out.nodes, fine_volume, requires_grad=requires_grad)
+        return out, fine_volume, shape
+
+    def _objective(self, x: wp.array, terms: wp.array, requires_grad: bool):
+        """Launch the measures and Eq. 14 at positions x (on the current rest) with the shape
+        ``terms``; returns the objective (D,), the elastic forces and the measure arrays."""
         solver, model, dev = self.solver, self.model, self.device
         forces, _ = solver.elastic_forces(x)
         arrays = measure_arrays(model, x, forces, requires_grad=requires_grad)
-        terms, offset, distance = self.terms.launch(kp, out.sample_profiles, solver.volume, out.nodes, fine_volume, requires_grad=requires_grad)
         objective = wp.zeros(model.design_count, dtype=wp.float64, device=dev, requires_grad=requires_grad)
         w = self.weights
         wp.launch(
@@ -318,7 +320,7 @@ class DesignMap:
             outputs=[objective],
             device=dev,
         )
-        return objective, forces, arrays, terms, offset, distance
+        return objective, forces, arrays
 
     def _design_arrays(self, kp_host: np.ndarray, cp_host: np.ndarray, requires_grad: bool):
         dc, dev = self.model.design_count, self.device
@@ -329,29 +331,25 @@ class DesignMap:
     def _seed(self) -> wp.array:
         return wp.array(self.expression_weights, dtype=wp.float64, device=self.device)
 
-    def _adjoint_gradient(self, result: Evaluation, x_star: wp.array, kp_host: np.ndarray, cp_host: np.ndarray) -> None:
-        """dE/dz at the equilibrium x_star: dE/dx on one tape, H lam = dE/dx, then the total on a
-        second tape with lam seeded on the elastic forces.  (Fresh tapes: ``Tape.zero`` does not
-        clear the gradients of arrays allocated with ``requires_grad``.)"""
+    def _adjoint_gradient(self, result: Evaluation, x_star: wp.array, terms: wp.array, kp_host: np.ndarray, cp_host: np.ndarray) -> None:
+        """dE/dz at the equilibrium x_star: dE/dx on one tape (on the current rest, with its shape
+        ``terms``, which do not depend on x), H lam = dE/dx, then the total on a second tape with
+        lam seeded on the elastic forces.  (Fresh tapes: ``Tape.zero`` does not clear the
+        gradients of arrays allocated with ``requires_grad``.)"""
         solver = self.solver
-        kp, cp = self._design_arrays(kp_host, cp_host, False)
-        out = self.surface.evaluate(cp, kp, self.sweeps)
-        fine_volume = self.fine.volumes(cp, kp)
         xs = wp.clone(x_star, requires_grad=True)
         tape = wp.Tape()
         solver.requires_grad = True
         with tape:
-            objective, *_ = self._objective(solver.pin(xs), kp, out, fine_volume, True)
+            objective, *_ = self._objective(solver.pin(xs), terms, True)
         tape.backward(grads={objective: self._seed()})
         lam, result.adjoint_residual = solver.adjoint_solve(x_star, xs.grad)
         tape.reset()
         kp, cp = self._design_arrays(kp_host, cp_host, True)
         tape = wp.Tape()
         with tape:
-            out = self.surface.evaluate(cp, kp, self.sweeps, requires_grad=True)
-            solver.set_rest(out.nodes, requires_grad=True)
-            fine_volume = self.fine.volumes(cp, kp, requires_grad=True)
-            objective, forces, *_ = self._objective(solver.pin(x_star), kp, out, fine_volume, True)
+            _, _, (terms, _, _) = self._shell(cp, kp, True)
+            objective, forces, _ = self._objective(solver.pin(x_star), terms, True)
         tape.backward(grads={objective: self._seed(), forces: lam})
         self._finish_gradient(result, kp, cp)
         tape.reset()
@@ -423,15 +421,17 @@ def _densify(points: np.ndarray, factor: int) -> np.ndarray:
     return (points[:, :, None] * (1 - s) + nxt[:, :, None] * s).reshape(points.shape[0], -1, 3)
 
 
-def _invalid_shell(kp: np.ndarray, samples: np.ndarray, ratio: np.ndarray, out, design_map: DesignMap) -> str:
+def _invalid_shell(kp: np.ndarray, samples: np.ndarray, ratio: np.ndarray, offset: np.ndarray, out, design_map: DesignMap) -> str:
     """Why a rest shell is outside the feasible set (barriers infinite), or ''."""
     if not (np.all(np.isfinite(ratio)) and np.all(np.isfinite(samples))):
         return "the rest shell is not finite"
     if ratio.min() <= 0.0:
         return f"a rest tet is inverted (V / V0 = {ratio.min():.3g})"
-    margins = constraint_margins(kp, samples.reshape(-1, samples.shape[-1]), ratio, np.ones(1), None)
-    if margins["height_field_mm"] <= 0.0:
-        return f"the flap is not a height field (x step {margins['height_field_mm']:.3g} mm)"
+    steps = flap_steps(samples.reshape(-1, samples.shape[-1])).min()
+    if steps <= 0.0:
+        return f"the flap is not a height field (x step {steps:.3g} mm)"
+    if offset.min() <= 0.0:
+        return f"a profile bends tighter than the shell thickness (1 + tau kappa = {offset.min():.3g}): the shell folds"
     if (kp[:, [ProfileParam.WALL_LENGTH, ProfileParam.FLAP_LENGTH]] <= 0.0).any():
         return "a profile tangent length is not positive"
     if design_map.free_trajectory:

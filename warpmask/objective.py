@@ -113,9 +113,25 @@ class ShapeTerms:
         The connector-edge nodes (fixed).
     connector_curve : (D, C, 3) float or None
         The connector curve (closed polyline) [mm]; only for designs with a free trajectory.
+    fine_initial_volume : wp.array2d(float64), (D, M_fine), or None
+        Initial rest volumes (times ``fine_sign``, the mesh's orientation) of a finer shell (the
+        exported one) whose tets the volume barrier keeps positive too; None: no fine shell.
     """
 
-    def __init__(self, *, initial_profiles: np.ndarray, initial_volume: wp.array, edge_nodes: np.ndarray, connector_curve: np.ndarray | None, weights: ObjectiveWeights, constraints: ConstraintSettings, thickness: float, device):
+    def __init__(
+        self,
+        *,
+        initial_profiles: np.ndarray,
+        initial_volume: wp.array,
+        edge_nodes: np.ndarray,
+        connector_curve: np.ndarray | None,
+        weights: ObjectiveWeights,
+        constraints: ConstraintSettings,
+        thickness: float,
+        device,
+        fine_initial_volume: wp.array | None = None,
+        fine_sign: float = 1.0,
+    ):
         self.device = device
         self.thickness = float(thickness)
         self.constraints = constraints
@@ -137,18 +153,12 @@ class ShapeTerms:
         self.initial_volume = initial_volume
         self.edge_nodes = wp.array(np.asarray(edge_nodes, dtype=np.int32), dtype=wp.int32, device=device)
         self.curve = None if connector_curve is None else wp.array(np.asarray(connector_curve, dtype=np.float64), dtype=wp.vec3d, device=device)
-        self.fine_initial = None
-        self.fine_sign = 1.0
+        self.fine_initial = fine_initial_volume
+        self.fine_sign = float(fine_sign)
 
     @property
     def design_count(self) -> int:
         return int(self.initial.shape[0])
-
-    def attach_fine_shell(self, initial_volume: wp.array, sign: float) -> None:
-        """Also keep the tets of a finer shell (the exported one) positive: their signed rest
-        volumes are multiplied by ``sign`` and compared with ``initial_volume`` (D, M_fine)."""
-        self.fine_initial = initial_volume
-        self.fine_sign = float(sign)
 
     def launch(self, profiles: wp.array, sample_profiles: wp.array, volume: wp.array, rest: wp.array, fine_volume: wp.array | None = None, *, requires_grad: bool = False) -> tuple[wp.array, wp.array, wp.array | None]:
         """The weighted terms (D, TERM_COUNT), 1 + tau kappa along the sampled profiles
