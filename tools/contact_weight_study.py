@@ -30,10 +30,7 @@ Writes the markdown ``--out`` and a JSON beside it (same stem), atomically.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
-import os
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -41,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import load_average, machine_info, provenance  # noqa: E402  (tools/ sibling)
+from fit_faces import load_average, run_header  # noqa: E402  (tools/ sibling)
 
 MEASURES = ("E_leak", "E_comf", "total_force_N")
 OK = "converged"
@@ -358,15 +355,11 @@ def main(argv: list[str] | None = None) -> int:
     weights = sorted(float(w) for w in args.weights)
     md_path = Path(args.out)
     json_path = md_path.with_suffix(".json")
-    env = f"WARPMASK_DATA={shlex.quote(os.environ['WARPMASK_DATA'])} " if "WARPMASK_DATA" in os.environ else ""
     passes = [{"name": "library defaults", "overrides": {}}]
     if args.newton_cap > 0:
         passes.append({"name": "raised Newton cap", "overrides": {"newton_iterations": args.newton_cap}})
     doc = {
-        "command": env + shlex.join([sys.executable, *sys.argv]),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "provenance": provenance(),
-        "machine": machine_info(),
+        **run_header(),
         "device": args.device,
         "repeat": args.repeat,
         "tolerance": SolverSettings().tolerance,

@@ -88,9 +88,11 @@ def provenance() -> str:
 
 
 def run_header(**extra) -> dict:
-    """The command, date, code and machine of a run, with ``extra`` entries."""
+    """The command (with the WARPMASK_DATA it ran with), date, code and machine of a run, with
+    ``extra`` entries."""
+    env = f"WARPMASK_DATA={shlex.quote(os.environ['WARPMASK_DATA'])} " if "WARPMASK_DATA" in os.environ else ""
     return {
-        "command": shlex.join([Path(sys.executable).name, *sys.argv]),
+        "command": env + shlex.join([sys.executable, *sys.argv]),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "provenance": provenance(),
         "machine": machine_info(),
@@ -433,13 +435,9 @@ def main(argv: list[str] | None = None) -> int:
         cases = [c for c in cases if c["label"] in args.only]
     md_path = Path(args.out)
     json_path = md_path.with_suffix(".json")
-    env = f"WARPMASK_DATA={shlex.quote(os.environ['WARPMASK_DATA'])} " if "WARPMASK_DATA" in os.environ else ""
     defaults = SolverSettings()
     doc = {
-        "command": env + shlex.join([sys.executable, *sys.argv]),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "provenance": provenance(),
-        "machine": machine_info(),
+        **run_header(),
         "device": args.device,
         "isolation": "one Python process per case" if args.isolate == "process" else "all cases in one process",
         "tolerance": defaults.tolerance,
