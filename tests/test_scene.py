@@ -41,6 +41,11 @@ def _write(tmp_path, text, name="s.toml"):
         ('[face]\nheadform = "medium"\n[alignment]\nnormal = [0, 1]\n', "a list of 3 finite numbers"),
         ('[face]\nheadform = "medium"\n[cushion]\nthickness = -3\n', "a positive number"),
         ("[face\n", "not valid TOML"),
+        ('[face]\nheadform = "medium"\n[design]\ngradient = "forward"\n', "use adjoint or tape"),
+        ('[face]\nheadform = "medium"\n[design]\nsteps = 0\n', "an integer >= 1"),
+        ('[face]\nheadform = "medium"\n[design]\nleak_weight = -1.0\n', "must be >= 0"),
+        ('[face]\nheadform = "medium"\n[design]\nfree_trajectory = 1\n', "must be true or false"),
+        ('[face]\nheadform = "medium"\n[expressions]\npaths = ["s.toml"]\nweights = [1.0]\n', r"weights must be 2 non-negative numbers"),
     ],
 )
 def test_malformed_scenes_are_reported_with_the_file(tmp_path, text, match):
@@ -48,6 +53,16 @@ def test_malformed_scenes_are_reported_with_the_file(tmp_path, text, match):
     with pytest.raises(SceneError, match=match) as info:
         load_scene(p)
     assert str(p) in str(info.value)
+
+
+def test_a_missing_expression_face_names_its_file(tmp_path):
+    from warpmask.pipeline import setup_scene
+
+    p = _write(tmp_path, '[face]\nheadform = "medium"\n[expressions]\npaths = ["missing.ply"]\n')
+    scene = load_scene(p)
+    assert scene.expressions[0][0] == tmp_path / "missing.ply" and scene.face_weight == 1.0
+    with pytest.raises((FaceInputError, FileNotFoundError), match="missing.ply"):
+        setup_scene(scene)
 
 
 def test_missing_scene_lists_the_shipped_ones(tmp_path):
