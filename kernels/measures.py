@@ -44,15 +44,16 @@ def profile_sums_kernel(
     area_sum_out: wp.array2d(dtype=wp.float64),
     pressure_out: wp.array2d(dtype=wp.float64),
 ):
-    """F_j and S_j per profile j, and the contact pressure |f| / A [MPa] per surface node."""
+    """F_j and S_j per profile j, and the contact pressure |f| / A [MPa] per surface node (the
+    connector column's force is the mount's reaction, not contact: its pressure stays 0)."""
     d, j, i = wp.tid()
+    if i == 0:
+        return
     node = surface_grid[j, i]
     f2 = wp.dot(force[d, node], force[d, node])
     a = area[d, node]
     if a > wp.float64(0.0):
         pressure_out[d, node] = wp.sqrt(f2) / a
-    if i == 0:
-        return
     wp.atomic_add(force_sum_out, d, j, f2)
     wp.atomic_add(area_sum_out, d, j, a * wp.tanh(sharpness * f2))
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from warpmask.pipeline import setup_scene
 from warpmask.scene import scene_from_mapping
 
@@ -15,3 +17,15 @@ def coarse_setup(device: str = "cpu", **tables):
     data = {"scene": {"name": "coarse"}, "face": {"headform": "medium"}, "cushion": {"template": "full-face"}, "discretisation": dict(COARSE)}
     data.update(tables)
     return setup_scene(scene_from_mapping(data), device=device)
+
+
+def scene_file(tmp_path, **tables):
+    """The coarse scene as a TOML file in ``tmp_path``, with extra tables."""
+    lines = ['[scene]\nname = "coarse"\n[face]\nheadform = "medium"\n[cushion]\ntemplate = "full-face"\n[discretisation]']
+    lines += [f"{k} = {v}" for k, v in COARSE.items()]
+    for table, values in tables.items():
+        lines.append(f"[{table}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+    path = tmp_path / "coarse.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path

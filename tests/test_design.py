@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import trimesh
-from design_scenes import COARSE, coarse_setup
+from design_scenes import coarse_setup, scene_file
 
 from warpmask.cli import main
 from warpmask.cushion import ProfileParam
@@ -64,19 +64,8 @@ def test_an_infeasible_initial_design_is_a_clear_error():
         DesignMap(model, solver_settings=SolverSettings())
 
 
-def _scene_file(tmp_path, **tables):
-    lines = ['[scene]\nname = "coarse"\n[face]\nheadform = "medium"\n[cushion]\ntemplate = "full-face"\n[discretisation]']
-    lines += [f"{k} = {v}" for k, v in COARSE.items()]
-    for table, values in tables.items():
-        lines.append(f"[{table}]")
-        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
-    path = tmp_path / "coarse.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return path
-
-
 def test_cli_design_writes_table1_history_and_a_reloadable_design(tmp_path, capsys):
-    scene = _scene_file(tmp_path)
+    scene = scene_file(tmp_path)
     out = tmp_path / "design"
     assert main(["design", str(scene), "--out", str(out), "--steps", "3"]) == 0
     assert "design [" in capsys.readouterr().err  # the progress bar
@@ -103,7 +92,7 @@ def test_cli_design_writes_table1_history_and_a_reloadable_design(tmp_path, caps
 
 
 def test_cli_design_on_the_tape_path(tmp_path):
-    scene = _scene_file(tmp_path, design={"tape_newton_iterations": 6, "tape_cg_iterations": 80})
+    scene = scene_file(tmp_path, design={"tape_newton_iterations": 6, "tape_cg_iterations": 80})
     out = tmp_path / "tape"
     assert main(["design", str(scene), "--out", str(out), "--steps", "2", "--gradient", "tape", "--quiet"]) == 0
     data = json.loads((out / "design.json").read_text())
@@ -115,7 +104,7 @@ def test_multi_expression_design_from_the_scene(tmp_path):
     # A second "expression": the same head 0.8 mm closer to the connector.
     face = make_headform(HeadformSize.MEDIUM)
     trimesh.Trimesh(face.vertices + [0.0, 0.0, 0.8], face.triangles, process=False).export(tmp_path / "closer.ply")
-    scene = _scene_file(tmp_path, expressions={"paths": [str(tmp_path / "closer.ply")], "weights": [1.0, 3.0]})
+    scene = scene_file(tmp_path, expressions={"paths": [str(tmp_path / "closer.ply")], "weights": [1.0, 3.0]})
     out = tmp_path / "multi"
     assert main(["design", str(scene), "--out", str(out), "--steps", "3", "--quiet"]) == 0
     data = json.loads((out / "design.json").read_text())
@@ -129,7 +118,7 @@ def test_multi_expression_design_from_the_scene(tmp_path):
 
 
 def test_bad_design_file_is_a_clear_error(tmp_path, capsys):
-    scene = _scene_file(tmp_path)
+    scene = scene_file(tmp_path)
     bad = tmp_path / "bad.json"
     bad.write_text('{"design": {"knots": [0.5]}}')
     assert main(["fit", str(scene), "--design", str(bad), "--out", str(tmp_path / "f")]) == 2

@@ -8,7 +8,7 @@ import sys
 
 def test_the_library_does_not_import_rerun_or_usd(tmp_path):
     code = (
-        "import sys, warpmask, warpmask.design, warpmask.cli, warpmask.fit, warpmask.pipeline; "
+        "import sys, warpmask, warpmask.design, warpmask.cli, warpmask.fit, warpmask.pipeline, warpmask.records, warpmask.report; "
         "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('rerun', 'pxr', 'matplotlib')); "
         "print(','.join(heavy))"
     )

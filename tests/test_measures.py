@@ -38,8 +38,10 @@ def test_measures_match_an_independent_evaluation():
     assert np.allclose(m.area_sum, area_sum, rtol=1e-12)
     assert np.isclose(m.e_leak, leak, rtol=1e-9)
     assert np.isclose(m.e_comf, comfort, rtol=1e-12)
-    surface = model.topology.surface_grid.ravel()
+    surface = model.topology.surface_grid[:, 1:].ravel()
     assert np.allclose(m.pressure[surface], np.linalg.norm(f[surface], axis=1) / area[surface], rtol=1e-12)
+    others = np.setdiff1d(np.arange(model.node_count), surface)  # the connector column's force is the mount's reaction
+    assert np.all(m.pressure[others] == 0.0)
 
 
 def test_no_force_means_no_contact_and_zero_leakage():

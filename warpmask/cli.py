@@ -10,6 +10,7 @@ file or the name of a shipped scene (``default`` is the built-in headform with a
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import sys
 import time
@@ -20,6 +21,26 @@ import numpy as np
 
 def _device_arg(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="Warp device, e.g. cpu or cuda:0 (default: cpu)")
+
+
+def _record_args(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("records (see warpmask.rerun_record and warpmask.usd_record)")
+    g.add_argument("--rerun", metavar="FILE.rrd", default=None, help="write a Rerun recording (open it with `rerun FILE.rrd`)")
+    g.add_argument("--rerun-spawn", action="store_true", help="start a Rerun viewer and stream the run to it")
+    g.add_argument("--rerun-connect", metavar="ADDR", default=None, help="stream to a running Rerun viewer (host:port or a rerun+http:// URL)")
+    g.add_argument("--usd", metavar="FILE.usd[a|c]", default=None, help="write a USD stage (mm, +Y up, one time code per step)")
+
+
+def _check_records(args) -> None:
+    from .records import check_record_paths
+
+    check_record_paths(rerun=args.rerun, usd=args.usd)
+
+
+def _open_recorders(args, setup, kind: str):
+    from .records import open_recorders
+
+    return open_recorders(setup, kind=kind, rerun=args.rerun, rerun_spawn=args.rerun_spawn, rerun_connect=args.rerun_connect, usd=args.usd)
 
 
 def _cmd_scenes(args) -> int:
@@ -83,11 +104,18 @@ def _cmd_fit(args) -> int:
     from .scene import load_scene
 
     start = time.perf_counter()
+    _check_records(args)
     scene = load_scene(args.scene)
     setup = setup_scene(scene, device=args.device, design=_design_file(args.design))
     settings = solver_settings(scene.solver, contact_weight=args.contact_weight, tolerance=args.tolerance)
+    recorders = _open_recorders(args, setup, "fit")
     result = fit(setup, settings)
-    summary = write_fit(result, Path(args.out), dump=args.dump, extra={"time_total_s": time.perf_counter() - start})
+    if recorders:
+        from .records import frame_from_fit
+
+        recorders.step(frame_from_fit(result))
+    records = recorders.close()
+    summary = write_fit(result, Path(args.out), dump=args.dump, extra={"time_total_s": time.perf_counter() - start}, records=records)
     solve, meas = summary["solve"], summary["measures"]
     comf = "undefined (no contact)" if meas["E_comf"] is None else f"{meas['E_comf']:.4g}"
     print(
@@ -138,16 +166,28 @@ def _cmd_design(args) -> int:
     from .pipeline import setup_scene
     from .scene import load_scene
 
+    if args.plots and importlib.util.find_spec("matplotlib") is None:
+        print('warpmask: error: --plots needs matplotlib; install it with `pip install "warpmask[plots]"`', file=sys.stderr)
+        return 2
+    _check_records(args)
     scene = load_scene(args.scene)
     setup = setup_scene(scene, device=args.device, design=_design_file(args.start))
     settings = design_settings(scene.design, steps=args.steps, gradient=args.gradient)
+    recorders = _open_recorders(args, setup, "design")
     progress = None if args.quiet else _Progress(settings.optimiser.max_steps)
+
+    def on_step(record):
+        recorders.on_step(record)
+        if progress is not None:
+            progress(record)
+
     try:
-        result = run_design(setup, settings, solver_settings(scene.solver), on_step=progress)
+        result = run_design(setup, settings, solver_settings(scene.solver), on_step=on_step)
     finally:
         if progress is not None:
             progress.close()
-    summary = write_design(result, Path(args.out), formats=args.format)
+        records = recorders.close()
+    summary = write_design(result, Path(args.out), formats=args.format, plots=args.plots, records=records)
     t = summary["table1"]
     print(
         f"{scene.name}: {summary['steps']} steps ({summary['stop']}) in {t['time_s']:.1f} s; "
@@ -175,6 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--contact-weight", type=float, default=None, help="penalty weight w_c [N/mm] (default: the scene's or 100)")
     p.add_argument("--tolerance", type=float, default=None, help="relative residual to reach (default: the scene's or 1e-6)")
     p.add_argument("--design", default=None, help="a design.json (from `warpmask design`) whose cushion replaces the scene's")
+    _record_args(p)
     _device_arg(p)
     p.set_defaults(func=_cmd_fit)
     p = sub.add_parser("design", help="optimise a scene's cushion for leakage and comfort (paper Sec. 5)")
@@ -185,6 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", default=None, help="start from the design in this design.json instead of the scene's cushion")
     p.add_argument("--format", nargs="+", default=["stl"], choices=["stl", "ply", "obj"], help="mesh formats (default: stl)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--plots", action="store_true", help='also write PNG plots next to design.json (needs matplotlib: pip install "warpmask[plots]")')
+    _record_args(p)
     _device_arg(p)
     p.set_defaults(func=_cmd_design)
     p = sub.add_parser("scenes", help="list the scenes shipped with warpmask")
@@ -203,10 +246,11 @@ def main(argv: list[str] | None = None) -> int:
     from .design_map import DesignError
     from .templates import TemplatePlacementError
     from .tetmesh import ShellGeometryError
+    from .records import RecordError
 
     try:
         return args.func(args)
-    except (SceneError, FaceInputError, TemplatePlacementError, ShellGeometryError, DesignError, FileNotFoundError) as exc:
+    except (SceneError, FaceInputError, TemplatePlacementError, ShellGeometryError, DesignError, RecordError, FileNotFoundError) as exc:
         print(f"warpmask: error: {exc}", file=sys.stderr)
         return 2
 

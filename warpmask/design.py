@@ -7,8 +7,9 @@ per-step history, the stop reason, the hard-constraint violations (none for a va
 the optimised design's parameters (``CushionDesign.to_mapping``: reload with
 :func:`load_design` to re-evaluate it with ``warpmask fit --design`` or to go on optimising it
 with ``warpmask design --start``).  Beside it: the optimised cushion's surface and watertight
-shell (STL by default) and ``deformed.ply``, the optimised cushion at equilibrium with a
-per-vertex ``pressure`` [MPa].
+shell (STL by default), ``deformed.ply``, the optimised cushion at equilibrium with a
+per-vertex ``pressure`` [MPa], and ``report.md`` (:mod:`warpmask.report`); on request the PNG
+plots of :mod:`warpmask.plots`.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from .export import EXPORT_RESOLUTION, atomic_write, export_cushion
 from .objective import ConstraintSettings, ObjectiveWeights, hard_violations
 from .optimizer import OptimiserResult, OptimiserSettings, StepRecord, minimise
 from .pipeline import SceneSetup
+from .report import write_report
 from .solver import SolveMode, SolverSettings
 from .tetmesh import ShellGeometryError
 
@@ -155,8 +157,10 @@ def _weighted(evaluation: Evaluation, key: str, weights) -> float:
     return float(sum(w * t[key] for w, t in zip(weights, evaluation.terms)))
 
 
-def write_design(result: DesignResult, out: Path, *, formats=("stl",)) -> dict:
-    """Write ``design.json``, the optimised cushion's meshes and ``deformed.ply`` into ``out``."""
+def write_design(result: DesignResult, out: Path, *, formats=("stl",), plots: bool = False, records: dict | None = None) -> dict:
+    """Write ``design.json``, the optimised cushion's meshes, ``deformed.ply`` and ``report.md``
+    into ``out``; with ``plots`` also the PNGs of :mod:`warpmask.plots` (needs matplotlib).
+    ``records``: {kind: path} of the Rerun and USD records written during the run."""
     out = Path(out)
     setup = result.setup
     model = setup.model
@@ -209,7 +213,7 @@ def write_design(result: DesignResult, out: Path, *, formats=("stl",)) -> dict:
         "variables": result.optimiser.z.tolist(),
         "initial_design": setup.design.to_mapping(),
         "design": result.design.to_mapping(),
-        "files": {},
+        "files": dict(records or {}),
     }
 
     def write_summary():
@@ -225,6 +229,12 @@ def write_design(result: DesignResult, out: Path, *, formats=("stl",)) -> dict:
     except ShellGeometryError as exc:
         result.violations.append(f"the exported shell ({EXPORT_RESOLUTION.n_u} x {EXPORT_RESOLUTION.n_t}) is invalid: {exc}")
         summary["valid"], summary["violations"] = False, result.violations
+    if plots:
+        from .plots import write_plots
+
+        summary["files"].update(write_plots(result, out))
+    summary["files"]["report"] = str(out / "report.md")
+    write_report(summary, out)
     write_summary()
     return summary
 

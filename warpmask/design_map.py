@@ -78,6 +78,8 @@ class Evaluation:
     margins: list = field(default_factory=list)  # per design: constraint margins
     report: SolveReport | None = None
     positions: wp.array | None = None  # (D, N) vec3d equilibrium [mm]
+    rest: wp.array | None = None  # (D, N) vec3d rest shell [mm]
+    forces: wp.array | None = None  # (D, N) vec3d elastic forces at the equilibrium [N]
     gradient: np.ndarray | None = None  # dE/dz
     adjoint_residual: float | None = None
     tape_bytes: int = 0
@@ -282,6 +284,8 @@ class DesignMap:
             margins=margins,
             report=report,
             positions=x,
+            rest=out.nodes,
+            forces=forces,
             tape_bytes=solver.allocated_bytes - bytes0 if record else 0,
         )
         problem = _invalid_equilibrium(report, measures, per_design, converged=self.method is GradientMethod.ADJOINT)

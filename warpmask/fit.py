@@ -74,13 +74,14 @@ def fit(setup: SceneSetup, settings: SolverSettings) -> FitResult:
     )
 
 
-def write_fit(result: FitResult, out: Path, *, dump: bool = False, extra: dict | None = None) -> dict:
-    """Write ``fit.json``, ``deformed.ply`` and, with ``dump``, ``fit.npz`` into ``out``."""
+def write_fit(result: FitResult, out: Path, *, dump: bool = False, extra: dict | None = None, records: dict | None = None) -> dict:
+    """Write ``fit.json``, ``deformed.ply`` and, with ``dump``, ``fit.npz`` into ``out``;
+    ``records``: {kind: path} of the Rerun and USD records written for the fit."""
     out = Path(out)
     setup = result.setup
     model = setup.model
     topo = model.topology
-    files = {}
+    files = dict(records or {})
     shell = trimesh.Trimesh(result.deformed, topo.boundary_faces, process=False)
     shell.vertex_attributes["pressure"] = result.measures.pressure
     files["deformed"] = str(atomic_write(out / "deformed.ply", lambda tmp: shell.export(tmp, file_type="ply", include_attributes=True)))
