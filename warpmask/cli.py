@@ -2,8 +2,8 @@
 
 ``warpmask mesh SCENE --out DIR`` builds the scene's cushion and writes its tet mesh, the cushion
 surface and the watertight shell; ``warpmask fit SCENE --out DIR`` presses it onto the face and
-measures leakage and comfort; ``warpmask design SCENE --out DIR`` optimises it; ``warpmask
-scenes`` lists the shipped scenes.  SCENE is a TOML
+measures leakage and comfort; ``warpmask design SCENE --out DIR`` optimises it; ``warpmask batch FACES --out DIR`` designs
+one template's cushion on many faces; ``warpmask scenes`` lists the shipped scenes.  SCENE is a TOML
 file or the name of a shipped scene (``default`` is the built-in headform with a full-face cushion).
 """
 
@@ -199,6 +199,90 @@ def _cmd_design(args) -> int:
     return 0
 
 
+class _BatchProgress:
+    """Faces finished / total, failures, and the current batch's optimisation step, on stderr."""
+
+    def __init__(self, stream=None):
+        self.stream = stream or sys.stderr
+        self.total = self.done = self.failed = 0
+        self.step_text = ""
+
+    def start(self, total: int, already: int) -> None:
+        self.total, self.done = total, already
+        self._draw()
+
+    def face(self, ok: bool) -> None:
+        self.done += 1
+        self.failed += not ok
+        self.step_text = ""
+        self._draw()
+
+    def step(self, step: int, total: int) -> None:
+        text = f", batch at step {step}/{total}"
+        if text != self.step_text:  # every face of the batch reports its steps
+            self.step_text = text
+            self._draw()
+
+    def _draw(self) -> None:
+        bar = int(30 * self.done / max(self.total, 1))
+        self.stream.write(f"\rbatch [{'#' * bar}{'.' * (30 - bar)}] {self.done}/{self.total} faces ({self.failed} failed{self.step_text})   ")
+        self.stream.flush()
+
+    def close(self) -> None:
+        self.stream.write("\n")
+        self.stream.flush()
+
+
+def _batch_tables(path) -> dict:
+    """The tables of a scene file that every face of a batch shares (not its face or expressions)."""
+    if path is None:
+        return {}
+    from .scene import load_scene_tables
+
+    tables = load_scene_tables(path)
+    for key in ("scene", "expressions", "landmarks"):
+        tables.pop(key, None)
+    face = {k: v for k, v in tables.get("face", {}).items() if k not in ("path", "headform", "landmarks", "offset")}
+    tables["face"] = face
+    tables.get("cushion", {}).pop("template", None)
+    from .scene import resolve_scene_path, scene_from_mapping
+
+    # Checked once here, so that a bad table is one clear error, not one failure per face.
+    scene_from_mapping({**tables, "face": {**face, "headform": "medium"}}, source=resolve_scene_path(path))
+    return tables
+
+
+def _cmd_batch(args) -> int:
+    from .batch import BatchSettings, face_jobs, run_batch, sampled_faces
+
+    out = Path(args.out)
+    jobs = face_jobs(args.faces) if args.faces else []
+    if args.sample:
+        if args.model is None:
+            print("warpmask: error: --sample needs --model FILE.npz (a linear face model)", file=sys.stderr)
+            return 2
+        jobs += sampled_faces(args.model, args.sample, seed=args.seed, out=out, sigma=args.sigma, expressions=args.expressions, expression_scale=args.expression_scale)
+    if not jobs:
+        print("warpmask: error: give face files or folders, or --sample N --model FILE.npz", file=sys.stderr)
+        return 2
+    if args.batch_size < 1:
+        print("warpmask: error: --batch-size must be at least 1", file=sys.stderr)
+        return 2
+    formats = tuple(f for f in args.format if f != "none")
+    settings = BatchSettings(
+        template=args.template, batch_size=args.batch_size, evaluate_only=args.evaluate, retry_failed=args.retry_failed, tables=_batch_tables(args.scene), steps=args.steps, formats=formats
+    )
+    progress = None if args.quiet else _BatchProgress()
+    start = time.perf_counter()
+    rows = run_batch(jobs, out, settings, device=args.device, progress=progress)
+    failed = [r for r in rows if r["status"] == "failed"]
+    invalid = [r for r in rows if r["status"] == "done" and r["valid"] is False]
+    print(f"{len(rows)} faces: {len(rows) - len(failed)} done ({len(invalid)} invalid), {len(failed)} failed, in {time.perf_counter() - start:.1f} s -> {out / 'summary.md'}")
+    for r in failed:
+        print(f"warpmask: {r['face']} failed at {r['stage']}: {r['error']}", file=sys.stderr)
+    return 3 if failed or invalid else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="warpmask", description="Design custom-fit CPAP mask cushions with Warp (units: mm, N, MPa).")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -230,6 +314,25 @@ def build_parser() -> argparse.ArgumentParser:
     _record_args(p)
     _device_arg(p)
     p.set_defaults(func=_cmd_design)
+    p = sub.add_parser("batch", help="design (or evaluate) one template's cushion on many faces in batches: resumable, failures isolated")
+    p.add_argument("faces", nargs="*", help="face meshes (OBJ, PLY, STL) and folders of them")
+    p.add_argument("--out", required=True, help="output folder: faces/NAME/ per face, summary.{csv,json,md}")
+    p.add_argument("--template", default="full-face", choices=["nasal", "full-face", "total-face"], help="cushion template placed on every face")
+    p.add_argument("--batch-size", type=int, default=16, help="faces solved together in one batch (default: 16)")
+    p.add_argument("--steps", type=int, default=None, help="optimisation steps at most (default: the scene's or 30)")
+    p.add_argument("--evaluate", action="store_true", help="evaluate the placed template only (no optimisation): a population study")
+    p.add_argument("--scene", default=None, help="a scene file whose tables (discretisation, material, solver, design, ...) every face shares")
+    p.add_argument("--format", nargs="+", default=["stl"], choices=["stl", "ply", "obj", "none"], help="formats of each optimised cushion (default: stl; none: no meshes)")
+    p.add_argument("--retry-failed", action="store_true", help="run the faces that failed before again (finished ones are always skipped)")
+    p.add_argument("--sample", type=int, default=0, metavar="N", help="also draw N faces from the --model face model")
+    p.add_argument("--model", default=None, help="linear face model .npz (mean, identity_basis, triangles, landmark vertices)")
+    p.add_argument("--seed", type=int, default=0, help="seed of --sample (default: 0)")
+    p.add_argument("--sigma", type=float, default=1.0, help="standard deviation of the identity weights (default: 1)")
+    p.add_argument("--expressions", default=None, help="an .npz with expression_basis, for --expression-scale")
+    p.add_argument("--expression-scale", type=float, default=0.0, help="expression weights U(0, this) (default: 0, neutral)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _device_arg(p)
+    p.set_defaults(func=_cmd_batch)
     p = sub.add_parser("scenes", help="list the scenes shipped with warpmask")
     p.set_defaults(func=_cmd_scenes)
     return parser
@@ -247,10 +350,11 @@ def main(argv: list[str] | None = None) -> int:
     from .templates import TemplatePlacementError
     from .tetmesh import ShellGeometryError
     from .records import RecordError
+    from .batch import BatchError
 
     try:
         return args.func(args)
-    except (SceneError, FaceInputError, TemplatePlacementError, ShellGeometryError, DesignError, RecordError, FileNotFoundError) as exc:
+    except (SceneError, FaceInputError, TemplatePlacementError, ShellGeometryError, DesignError, RecordError, BatchError, FileNotFoundError) as exc:
         print(f"warpmask: error: {exc}", file=sys.stderr)
         return 2
 

@@ -23,10 +23,10 @@ import numpy as np
 import trimesh
 
 from .cushion import CushionDesign
-from .design_map import DesignError, DesignMap, Evaluation, GradientMethod
+from .design_map import Coupling, DesignError, DesignMap, Evaluation, GradientMethod
 from .export import EXPORT_RESOLUTION, atomic_write, export_cushion
 from .objective import ConstraintSettings, ObjectiveWeights, hard_violations
-from .optimizer import OptimiserResult, OptimiserSettings, StepRecord, minimise
+from .optimizer import OptimiserResult, OptimiserSettings, StepRecord, minimise, minimise_batch
 from .pipeline import SceneSetup
 from .report import write_report
 from .solver import SolveMode, SolverSettings
@@ -99,22 +99,30 @@ class DesignResult:
     seconds: float  # the whole design: set-up and optimisation
 
 
-def run_design(setup: SceneSetup, settings: DesignSettings, solver_settings: SolverSettings, *, on_step=None) -> DesignResult:
-    """Optimise the scene's cushion; ``on_step(StepRecord)`` reports progress."""
-    start = time.perf_counter()
-    design_map = DesignMap(
-        setup.model,
+def _design_map(model, settings: DesignSettings, solver_settings: SolverSettings, **kw) -> DesignMap:
+    return DesignMap(
+        model,
         solver_settings=design_solver_settings(solver_settings, settings),
         weights=settings.weights,
         constraints=settings.constraints,
         method=settings.gradient,
         free_trajectory=settings.free_trajectory,
-        expression_weights=setup.expression_weights,
+        **kw,
     )
+
+
+def _violations(evaluation: Evaluation, settings: DesignSettings) -> list:
+    return sorted({v for margins in evaluation.margins for v in hard_violations(margins, settings.constraints)})
+
+
+def run_design(setup: SceneSetup, settings: DesignSettings, solver_settings: SolverSettings, *, on_step=None) -> DesignResult:
+    """Optimise the scene's cushion; ``on_step(StepRecord)`` reports progress."""
+    start = time.perf_counter()
+    design_map = _design_map(setup.model, settings, solver_settings, expression_weights=setup.expression_weights)
     setup_seconds = time.perf_counter() - start
     result = minimise(design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, on_accept=design_map.accept)
     final = result.best
-    violations = sorted({v for margins in final.margins for v in hard_violations(margins, settings.constraints)})
+    violations = _violations(final, settings)
     design = design_map.design_at(result.z)
     design.name = f"{setup.design.name} (optimised)"
     return DesignResult(
@@ -129,6 +137,41 @@ def run_design(setup: SceneSetup, settings: DesignSettings, solver_settings: Sol
         setup_seconds=setup_seconds,
         seconds=time.perf_counter() - start,
     )
+
+
+def run_design_batch(model, setups: list, settings: DesignSettings, solver_settings: SolverSettings, *, on_step=None) -> list:
+    """Optimise one cushion per face of a batch ``model`` (design k on ``setups[k]``'s face, one
+    template topology) together: the solves, gradients and line searches of all the faces run
+    as one batch (:class:`Coupling.INDEPENDENT`, :func:`minimise_batch`).  ``on_step(k,
+    StepRecord)`` reports face k's steps.  Returns one :class:`DesignResult` per face; its
+    times are the batch's divided by the batch size (amortised).
+
+    Raises :class:`DesignError` whose ``invalid`` names the faces that cannot start."""
+    start = time.perf_counter()
+    design_map = _design_map(model, settings, solver_settings, coupling=Coupling.INDEPENDENT)
+    setup_seconds = time.perf_counter() - start
+    results = minimise_batch(design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, on_accept=design_map.accept)
+    designs = design_map.designs_at(np.stack([r.z for r in results]))
+    share = 1.0 / len(setups)
+    seconds = time.perf_counter() - start
+    out = []
+    for setup, result, design in zip(setups, results, designs):
+        design.name = f"{setup.design.name} (optimised)"
+        out.append(
+            DesignResult(
+                setup=setup,
+                settings=settings,
+                solver_settings=design_map.solver.settings,
+                initial=result.history[0].evaluation,
+                final=result.best,
+                optimiser=result,
+                design=design,
+                violations=_violations(result.best, settings),
+                setup_seconds=setup_seconds * share,
+                seconds=seconds * share,
+            )
+        )
+    return out
 
 
 def _step_row(record: StepRecord) -> dict:

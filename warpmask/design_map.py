@@ -56,7 +56,13 @@ VARIABLE_SCALE = np.array([1.0, 1.0, 0.1, 1.0, 1.0, 1.0, 1.0])
 
 
 class DesignError(ValueError):
-    """A design problem cannot be set up or its result violates a hard constraint."""
+    """A design problem cannot be set up or its result violates a hard constraint.
+
+    ``invalid``: {design index: reason} of the designs that could not start (batch set-up)."""
+
+    def __init__(self, message: str, *, invalid: dict | None = None):
+        super().__init__(message)
+        self.invalid = dict(invalid or {})
 
 
 class GradientMethod(Enum):
@@ -64,15 +70,30 @@ class GradientMethod(Enum):
     TAPE = "tape"
 
 
+class Coupling(Enum):
+    """How the designs of a model share the variables."""
+
+    SHARED = "shared"  # one cushion on every face, objective their weighted sum (multi-expression)
+    INDEPENDENT = "independent"  # one cushion per face, each its own variables and objective (batch)
+
+
 @dataclass(kw_only=True)
 class Evaluation:
-    """One evaluation of the design map.  ``objective`` is inf where the design is invalid."""
+    """One evaluation of the design map.  ``objective`` is inf where the design is invalid.
+
+    ``objective``, ``valid``, ``reason`` and ``gradient`` are those of the whole problem (with
+    :attr:`Coupling.INDEPENDENT` designs: the sum, all valid, the first reason, the rows of
+    ``design_gradient``); the ``design_*`` fields and ``per_design`` are per design.
+    """
 
     z: np.ndarray
     objective: float
     valid: bool
     reason: str = ""
-    per_design: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    per_design: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (D,) each design's E (inf: invalid)
+    design_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (D,)
+    design_reason: list = field(default_factory=list)  # (D,) '' where valid
+    design_gradient: np.ndarray | None = None  # (D, n): row k = d(w_k E_k)/dz_k
     terms: list = field(default_factory=list)  # per design: E_leak, E_comf and the weighted terms
     measures: list = field(default_factory=list)  # per design: Measures
     margins: list = field(default_factory=list)  # per design: constraint margins
@@ -84,6 +105,32 @@ class Evaluation:
     adjoint_residual: float | None = None
     tape_bytes: int = 0
     seconds: float = 0.0
+
+    def select(self, design: int, *, arrays: bool = True) -> "Evaluation":
+        """The evaluation of one design alone (with copies of its rows of the device arrays;
+        none without ``arrays``)."""
+        k = int(design)  # a NumPy integer would make a Warp view's pointer a NumPy scalar
+        gradient = None if self.design_gradient is None else self.design_gradient[k]
+        return Evaluation(
+            z=self.z[k] if self.z.ndim == 2 else self.z,
+            objective=float(self.per_design[k]) if self.design_valid[k] else np.inf,
+            valid=bool(self.design_valid[k]),
+            reason=self.design_reason[k],
+            per_design=self.per_design[k : k + 1],
+            design_valid=self.design_valid[k : k + 1],
+            design_reason=self.design_reason[k : k + 1],
+            design_gradient=None if gradient is None else gradient[None],
+            terms=self.terms[k : k + 1],
+            measures=self.measures[k : k + 1],
+            margins=self.margins[k : k + 1],
+            report=None if self.report is None else self.report.select(k),
+            positions=_row(self.positions, k, arrays),
+            rest=_row(self.rest, k, arrays),
+            forces=_row(self.forces, k, arrays),
+            gradient=gradient,
+            adjoint_residual=self.adjoint_residual,
+            seconds=self.seconds,
+        )
 
     def summary(self) -> dict:
         """JSON-ready terms, margins and solve of every design."""
@@ -115,7 +162,12 @@ class DesignMap:
     free_trajectory : bool
         Also vary the trajectory control points (the frames then move with it).
     expression_weights : (D,) float or None
-        Weight of each design (face) in the objective; normalised to sum 1.
+        Weight of each design (face) in the objective; normalised to sum 1 (SHARED only).
+    coupling : Coupling
+        SHARED: z has n entries, one cushion for all designs.  INDEPENDENT: z is (D, n), each
+        design its own cushion, objective and gradient (rows), each invalid on its own: an
+        invalid design's rest shell falls back to its last accepted one for the solve, so that
+        it cannot stop the others.
     """
 
     def __init__(
@@ -128,33 +180,38 @@ class DesignMap:
         method: GradientMethod = GradientMethod.ADJOINT,
         free_trajectory: bool = False,
         expression_weights=None,
+        coupling: Coupling = Coupling.SHARED,
     ):
         if model.topology is None or not model.designs:
             raise DesignError("design needs a swept cushion model (built by ModelBuilder)")
         first = model.designs[0]
-        for d in model.designs[1:]:
-            if not (np.allclose(d.key_profiles, first.key_profiles) and np.allclose(d.control_points, first.control_points)):
-                raise DesignError(f"{d.name}: every design of a multi-expression problem must start from the same cushion")
+        if coupling is Coupling.SHARED:
+            for d in model.designs[1:]:
+                if not (np.allclose(d.key_profiles, first.key_profiles) and np.allclose(d.control_points, first.control_points)):
+                    raise DesignError(f"{d.name}: every design of a multi-expression problem must start from the same cushion")
+        elif {d.key_profiles.shape for d in model.designs} != {first.key_profiles.shape} or {d.control_points.shape for d in model.designs} != {first.control_points.shape}:
+            raise DesignError("every design of a batch needs the same number of key profiles and control points (one template)")
         if method is GradientMethod.ADJOINT and solver_settings.mode is not SolveMode.TOLERANCE:
             raise DesignError("the adjoint gradient needs an equilibrium: use a TOLERANCE solve")
         if method is GradientMethod.TAPE and solver_settings.mode is not SolveMode.FIXED:
             raise DesignError("the tape gradient records the fixed-iteration solve: use a FIXED solve")
         self.model = model
+        self.coupling = coupling
         self.method = method
         self.weights = weights
         self.constraints = constraints
         self.free_trajectory = free_trajectory
         self.device = model.device
         dc = model.design_count
-        w = np.ones(dc) if expression_weights is None else np.asarray(expression_weights, dtype=np.float64)
+        w = np.ones(dc) if expression_weights is None or coupling is Coupling.INDEPENDENT else np.asarray(expression_weights, dtype=np.float64)
         if w.shape != (dc,) or np.any(w < 0) or w.sum() <= 0:
             raise DesignError(f"expression weights must be {dc} non-negative numbers, not all zero; got {w}")
-        self.expression_weights = w / w.sum()
+        self.expression_weights = w / w.sum() if coupling is Coupling.SHARED else w
         self.solver = SolverQuasiStatic(model, solver_settings)
         self.surface = model.surface
         self.sweeps = model.sweeps
-        self.key_profiles0 = first.key_profiles.copy()
-        self.control_points0 = first.control_points.copy()
+        self.key_profiles0 = np.stack([d.key_profiles for d in model.designs]).astype(np.float64)  # (D, P, 9)
+        self.control_points0 = np.stack([d.control_points for d in model.designs]).astype(np.float64)  # (D, K, 3)
         self.initial_volume = wp.clone(self.solver.volume)
         topo = model.topology
         edge = np.flatnonzero(topo.fixed & (topo.node_ijk[:, 2] == 0))
@@ -162,16 +219,17 @@ class DesignMap:
         if free_trajectory:
             rest = model.rest.numpy()
             curve = _densify(rest[:, edge], 8)
-        self.fine = _FineShell(first, dc, self.device)
+        self.fine = _FineShell(model.designs, self.device)
         self.terms = ShapeTerms(
-            initial_profiles=np.repeat(self.key_profiles0[None], dc, axis=0),
+            initial_profiles=self.key_profiles0,
             initial_volume=self.initial_volume,
             edge_nodes=edge,
             connector_curve=curve,
             weights=weights,
             constraints=constraints,
             thickness=first.thickness,
-            fine_initial_volume=self.fine.initial if self.fine.active else None,
+            # The fine barrier is on where every design's fine shell starts valid (a batch's mixed start turns it off; export still checks).
+            fine_initial_volume=self.fine.initial if self.fine.active.all() else None,
             fine_sign=self.fine.sign,
             device=self.device,
         )
@@ -183,10 +241,15 @@ class DesignMap:
             self.solver.settings = replace(solver_settings, mode=SolveMode.TOLERANCE, newton_iterations=max(solver_settings.newton_iterations, 80))
             self.warm = self.solver.solve(model.state())[0].positions
             self.solver.settings = solver_settings
-        self.z0 = np.zeros(self.variable_count)
+        self.z0 = np.zeros(self.variable_count if coupling is Coupling.SHARED else (dc, self.variable_count))
+        self.accepted = np.zeros((dc, self.variable_count))  # the last accepted variables of every design
         start = self.evaluate(self.z0)
         if not start.valid:
-            raise DesignError(f"{first.name}: the initial design cannot be evaluated: {start.reason}")
+            bad = {k: r for k, r in enumerate(start.design_reason) if r}
+            raise DesignError(
+                "; ".join(f"{model.designs[k].name}: the initial design cannot be evaluated: {r}" for k, r in bad.items()) or start.reason,
+                invalid=bad,
+            )
         if weights.normalise:
             self.leak_scale = wp.array([max(t["E_leak"], 1e-300) for t in start.terms], dtype=wp.float64, device=self.device)
             self.comfort_scale = wp.array([max(t["E_comf"], 1e-300) for t in start.terms], dtype=wp.float64, device=self.device)
@@ -195,40 +258,65 @@ class DesignMap:
     # -- variables -----------------------------------------------------------------------------
     @property
     def variable_count(self) -> int:
-        p = self.key_profiles0.shape[0] * len(VARIABLE_COLUMNS)
-        return p + (self.control_points0.size if self.free_trajectory else 0)
+        """Variables per design (all of them with SHARED coupling)."""
+        p = self.key_profiles0.shape[1] * len(VARIABLE_COLUMNS)
+        return p + (self.control_points0[0].size if self.free_trajectory else 0)
+
+    def _rows(self, z: np.ndarray) -> np.ndarray:
+        """Variables (D, n) of every design from z ((n,) SHARED, (D, n) INDEPENDENT)."""
+        z = np.asarray(z, dtype=np.float64)
+        dc, n = self.model.design_count, self.variable_count
+        expected = (n,) if self.coupling is Coupling.SHARED else (dc, n)
+        if z.shape != expected:
+            raise ValueError(f"z must have the shape {expected}, got {z.shape}")
+        return np.broadcast_to(z, (dc, n))
 
     def unpack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Key profiles (P, 9) [mm, rad] and control points (K, 3) [mm] of variables z."""
-        z = np.asarray(z, dtype=np.float64)
-        if z.shape != (self.variable_count,):
-            raise ValueError(f"z must have {self.variable_count} entries, got {z.shape}")
-        p = self.key_profiles0.shape[0]
+        """Key profiles (D, P, 9) [mm, rad] and control points (D, K, 3) [mm] of variables z."""
+        rows = self._rows(z)
+        dc, p = self.key_profiles0.shape[:2]
         kp = self.key_profiles0.copy()
-        kp[:, list(VARIABLE_COLUMNS)] += z[: p * len(VARIABLE_COLUMNS)].reshape(p, -1) * VARIABLE_SCALE
+        kp[:, :, list(VARIABLE_COLUMNS)] += rows[:, : p * len(VARIABLE_COLUMNS)].reshape(dc, p, -1) * VARIABLE_SCALE
         cp = self.control_points0.copy()
         if self.free_trajectory:
-            cp += z[p * len(VARIABLE_COLUMNS):].reshape(cp.shape)
+            cp += rows[:, p * len(VARIABLE_COLUMNS):].reshape(cp.shape)
         return kp, cp
 
     def _pack_gradient(self, grad_kp: np.ndarray, grad_cp: np.ndarray) -> np.ndarray:
-        """dE/dz from dE/d(key profiles) (D, P, 9) and dE/d(control points) (D, K, 3)."""
-        g = (grad_kp.sum(axis=0)[:, list(VARIABLE_COLUMNS)] * VARIABLE_SCALE).ravel()
+        """Rows dE/dz_k (D, n) from dE/d(key profiles) (D, P, 9) and dE/d(control points) (D, K, 3)."""
+        g = (grad_kp[:, :, list(VARIABLE_COLUMNS)] * VARIABLE_SCALE).reshape(grad_kp.shape[0], -1)
         if self.free_trajectory:
-            g = np.concatenate([g, grad_cp.sum(axis=0).ravel()])
+            g = np.concatenate([g, grad_cp.reshape(grad_cp.shape[0], -1)], axis=1)
         return g
 
-    def design_at(self, z: np.ndarray):
-        """The CushionDesign of variables z."""
+    def designs_at(self, z: np.ndarray) -> list:
+        """The CushionDesign of every design at variables z."""
         kp, cp = self.unpack(z)
-        frames = {self.model.resolution.n_t: int(self.sweeps[0]), self.fine.resolution.n_t: int(self.fine.sweeps[0])}
-        return self.model.designs[0].copy(key_profiles=kp, control_points=cp, frame_sweeps=frames)
+        return [
+            d.copy(key_profiles=kp[k], control_points=cp[k], frame_sweeps={self.model.resolution.n_t: int(self.sweeps[k]), self.fine.resolution.n_t: int(self.fine.sweeps[k])})
+            for k, d in enumerate(self.model.designs)
+        ]
+
+    def design_at(self, z: np.ndarray):
+        """The CushionDesign of variables z (SHARED: the one cushion)."""
+        return self.designs_at(z)[0]
 
     # -- evaluation ----------------------------------------------------------------------------
-    def accept(self, evaluation: Evaluation) -> None:
-        """Warm-start later solves from this evaluation's equilibrium."""
-        if evaluation.positions is not None:
+    def accept(self, evaluation: Evaluation, designs=None) -> None:
+        """Warm-start later solves from this evaluation's equilibrium, for ``designs`` (a (D,)
+        bool mask or None: all)."""
+        if evaluation.positions is None:
+            return
+        rows = self._rows(evaluation.z)
+        if designs is None:
             self.warm = wp.clone(evaluation.positions, requires_grad=False)
+            self.accepted = rows.copy()
+            return
+        mask = np.asarray(designs, dtype=bool)
+        warm = self.warm.numpy()
+        warm[mask] = evaluation.positions.numpy()[mask]
+        self.warm = wp.array(warm, dtype=wp.vec3d, device=self.device)
+        self.accepted[mask] = rows[mask]
 
     def evaluate(self, z: np.ndarray, gradient: bool = False) -> Evaluation:
         """E(z) (and dE/dz with ``gradient``); an invalid design has E = inf and a reason."""
@@ -238,18 +326,31 @@ class DesignMap:
         kp_host, cp_host = self.unpack(z)
         # The adjoint path records its own tapes after the solve (see _adjoint_gradient).
         record = gradient and self.method is GradientMethod.TAPE
-        kp, cp = self._design_arrays(kp_host, cp_host, record)
-        tape = wp.Tape() if record else None
-        bytes0 = solver.allocated_bytes
-        with _recording(tape):
-            out, fine_volume, (terms, offset, distance) = self._shell(cp, kp, record)
-        samples = out.sample_profiles.numpy()
-        ratio = solver.volume.numpy() / self.initial_volume.numpy()
-        ratio = np.minimum(ratio.min(axis=1), self.fine.ratio(fine_volume))[:, None]
-        offset_host = offset.numpy()
-        invalid = _invalid_shell(kp_host, samples, ratio, offset_host, out, self)
-        if invalid:
-            return Evaluation(z=np.array(z), objective=np.inf, valid=False, reason=invalid, seconds=time.perf_counter() - start)
+        reasons = [""] * dc
+        for attempt in range(2):
+            kp, cp = self._design_arrays(kp_host, cp_host, record)
+            tape = wp.Tape() if record else None
+            bytes0 = solver.allocated_bytes
+            with _recording(tape):
+                out, fine_volume, (terms, offset, distance) = self._shell(cp, kp, record)
+            samples = out.sample_profiles.numpy()
+            ratio = solver.volume.numpy() / self.initial_volume.numpy()
+            ratio = np.minimum(ratio.min(axis=1), self.fine.ratio(fine_volume))[:, None]
+            offset_host = offset.numpy()
+            invalid = _invalid_shells(kp_host, samples, ratio, offset_host, out, self)
+            if not any(invalid):
+                break
+            if self.coupling is Coupling.SHARED or attempt == 1 or all(invalid):
+                reason = next(r for r in invalid if r)
+                return Evaluation(
+                    z=np.array(z), objective=np.inf, valid=False, reason=reason, per_design=np.full(dc, np.inf),
+                    design_valid=np.zeros(dc, dtype=bool), design_reason=[r or reason for r in invalid], seconds=time.perf_counter() - start,
+                )
+            # The others go on: an invalid design is solved on its last accepted shell and scored invalid.
+            reasons = invalid
+            bad = np.array([bool(r) for r in invalid])
+            kp_fb, cp_fb = self.unpack(self.accepted if self.coupling is Coupling.INDEPENDENT else self.accepted[0])
+            kp_host, cp_host = np.where(bad[:, None, None], kp_fb, kp_host), np.where(bad[:, None, None], cp_fb, cp_host)
         if self.method is GradientMethod.ADJOINT:
             state, report = solver.solve(State(positions=solver.pin(self.warm)))
             x = state.positions
@@ -264,6 +365,9 @@ class DesignMap:
             report = solver.report(x, s.newton_iterations, s.newton_iterations * s.cg_iterations, 0.0)
         measures = host_measures(model, arrays, forces)
         per_design = objective.numpy().copy()
+        problems = _invalid_equilibria(report, measures, per_design, converged=self.method is GradientMethod.ADJOINT)
+        reasons = [r or p for r, p in zip(reasons, problems)]
+        design_valid = np.array([not r for r in reasons])
         term_rows = terms.numpy()
         dist = None if distance is None else distance.numpy()
         term_maps, margins = [], []
@@ -273,12 +377,16 @@ class DesignMap:
             row.update({name: float(term_rows[d, i]) for i, name in enumerate(TERM_NAMES)})
             row["E_regu"] = float(term_rows[d, : terms_kernels.CONVEXITY].sum())
             term_maps.append(row)
-            margins.append(constraint_margins(kp_host, samples[d], ratio[d], offset_host[d], None if dist is None else dist[d]))
+            margins.append(constraint_margins(kp_host[d], samples[d], ratio[d], offset_host[d], None if dist is None else dist[d]))
+        all_valid = bool(design_valid.all())
         result = Evaluation(
             z=np.array(z),
-            objective=float(np.dot(self.expression_weights, per_design)),
-            valid=True,
-            per_design=per_design,
+            objective=float(np.dot(self.expression_weights, per_design)) if all_valid else np.inf,
+            valid=all_valid,
+            reason=next((r for r in reasons if r), ""),
+            per_design=np.where(design_valid, per_design, np.inf),
+            design_valid=design_valid,
+            design_reason=reasons,
             terms=term_maps,
             measures=measures,
             margins=margins,
@@ -288,15 +396,14 @@ class DesignMap:
             forces=forces,
             tape_bytes=solver.allocated_bytes - bytes0 if record else 0,
         )
-        problem = _invalid_equilibrium(report, measures, per_design, converged=self.method is GradientMethod.ADJOINT)
-        if problem:
-            result.valid, result.reason, result.objective = False, problem, np.inf
-        elif gradient and self.method is GradientMethod.ADJOINT:
-            self._adjoint_gradient(result, x, terms, kp_host, cp_host)
-        elif gradient:
-            tape.backward(grads={objective: self._seed()})
-            self._finish_gradient(result, kp, cp)
-            tape.reset()
+        # One cushion: an invalid face makes the whole design invalid, with no gradient.
+        if gradient and (all_valid or self.coupling is Coupling.INDEPENDENT):
+            if self.method is GradientMethod.ADJOINT:
+                self._adjoint_gradient(result, x, terms, kp_host, cp_host)
+            else:
+                tape.backward(grads={objective: self._seed()})
+                self._finish_gradient(result, kp, cp)
+                tape.reset()
         result.seconds = time.perf_counter() - start
         return result
 
@@ -327,9 +434,10 @@ class DesignMap:
         return objective, forces, arrays
 
     def _design_arrays(self, kp_host: np.ndarray, cp_host: np.ndarray, requires_grad: bool):
-        dc, dev = self.model.design_count, self.device
-        kp = wp.array(np.repeat(kp_host[None], dc, axis=0), dtype=wp.float64, device=dev, requires_grad=requires_grad)
-        cp = wp.array(np.repeat(cp_host[None], dc, axis=0), dtype=wp.vec3d, device=dev, requires_grad=requires_grad)
+        """Device arrays of key profiles (D, P, 9) and control points (D, K, 3)."""
+        dev = self.device
+        kp = wp.array(np.ascontiguousarray(kp_host), dtype=wp.float64, device=dev, requires_grad=requires_grad)
+        cp = wp.array(np.ascontiguousarray(cp_host), dtype=wp.vec3d, device=dev, requires_grad=requires_grad)
         return kp, cp
 
     def _seed(self) -> wp.array:
@@ -359,10 +467,20 @@ class DesignMap:
         tape.reset()
 
     def _finish_gradient(self, result: Evaluation, kp: wp.array, cp: wp.array) -> None:
-        result.gradient = self._pack_gradient(kp.grad.numpy(), cp.grad.numpy())
+        rows = self._pack_gradient(kp.grad.numpy(), cp.grad.numpy())
         self.solver.requires_grad = False
-        if not np.all(np.isfinite(result.gradient)):
-            result.valid, result.reason, result.objective = False, "the gradient is not finite", np.inf
+        finite = np.all(np.isfinite(rows), axis=1)
+        for k in np.flatnonzero(~finite & result.design_valid):
+            result.design_valid[k], result.design_reason[k], result.per_design[k] = False, "the gradient is not finite", np.inf
+        rows[~result.design_valid] = 0.0
+        result.design_gradient = rows
+        if self.coupling is Coupling.SHARED:
+            result.gradient = rows.sum(axis=0)
+        else:
+            result.gradient = rows
+        if not result.design_valid.all():
+            result.valid, result.objective = False, np.inf
+            result.reason = result.reason or next(r for r in result.design_reason if r)
 
 
 class _FineShell:
@@ -370,25 +488,25 @@ class _FineShell:
     positive too (the volume barrier covers them), so that the exported, finer shell of an
     optimised design is as valid as the simulated one."""
 
-    def __init__(self, design, design_count: int, device):
+    def __init__(self, designs: list, device):
         from .export import EXPORT_RESOLUTION
         from .tetmesh import build_topology
 
         res = self.resolution = EXPORT_RESOLUTION
-        self.surface = SweptSurface.for_design(design, res, device)
+        self.surface = SweptSurface.for_design(designs[0], res, device)
         topology = build_topology(res)
-        # The frames the export would choose for the initial design, kept fixed from then on.
-        sweeps = design.sweeps_at(res.n_t)
-        sweeps = self.surface.relaxation_sweeps(design, topology.tets) if sweeps is None else sweeps
-        self.sweeps = np.full(design_count, sweeps, dtype=np.int32)
+        # The frames the export would choose for each initial design, kept fixed from then on.
+        sweeps = [d.sweeps_at(res.n_t) for d in designs]
+        sweeps = [self.surface.relaxation_sweeps(d, topology.tets) if s is None else s for d, s in zip(designs, sweeps)]
+        self.sweeps = np.array(sweeps, dtype=np.int32)
         self.device = device
         self.tets = wp.array(topology.tets, dtype=wp.int32, device=device)
-        cp, kp = self.surface.design_arrays([design] * design_count)
+        cp, kp = self.surface.design_arrays(designs)
         volume = self.volumes(cp, kp).numpy()
         self.sign = 1.0 if np.sum(volume < 0) <= volume.size // 2 else -1.0
         volume = self.sign * volume
-        # A start whose fine shell is already invalid leaves the fine check off (the simulated shell's stays).
-        self.active = bool(volume.min() > 0.0)
+        # A start whose fine shell is already invalid leaves its fine check off (the simulated shell's stays).
+        self.active = volume.min(axis=1) > 0.0
         # Ratios to a tenth of the mean at least: a tet that starts nearly flat is not held to its own sliver.
         floor = 0.1 * np.abs(volume).mean(axis=1, keepdims=True)
         self.initial = wp.array(np.maximum(volume, floor), dtype=wp.float64, device=device)
@@ -403,10 +521,13 @@ class _FineShell:
         return volume
 
     def ratio(self, volume: wp.array) -> np.ndarray:
-        """Least V / V0 per design (inf when the fine check is off)."""
-        if not self.active:
-            return np.full(volume.shape[0], np.inf)
-        return (self.sign * volume.numpy() / self.initial.numpy()).min(axis=1)
+        """Least V / V0 per design (inf where the fine check is off)."""
+        return np.where(self.active, (self.sign * volume.numpy() / self.initial.numpy()).min(axis=1), np.inf)
+
+
+def _row(array: wp.array | None, k: int, keep: bool) -> wp.array | None:
+    """A copy of design k's row (1, ...) of a batch array (a Warp view does not keep its array alive)."""
+    return None if array is None or not keep else wp.clone(array[k : k + 1])
 
 
 @contextlib.contextmanager
@@ -425,36 +546,43 @@ def _densify(points: np.ndarray, factor: int) -> np.ndarray:
     return (points[:, :, None] * (1 - s) + nxt[:, :, None] * s).reshape(points.shape[0], -1, 3)
 
 
-def _invalid_shell(kp: np.ndarray, samples: np.ndarray, ratio: np.ndarray, offset: np.ndarray, out, design_map: DesignMap) -> str:
-    """Why a rest shell is outside the feasible set (barriers infinite), or ''."""
-    if not (np.all(np.isfinite(ratio)) and np.all(np.isfinite(samples))):
-        return "the rest shell is not finite"
-    if ratio.min() <= 0.0:
-        return f"a rest tet is inverted (V / V0 = {ratio.min():.3g})"
-    steps = flap_steps(samples.reshape(-1, samples.shape[-1])).min()
-    if steps <= 0.0:
-        return f"the flap is not a height field (x step {steps:.3g} mm)"
-    if offset.min() <= 0.0:
-        return f"a profile bends tighter than the shell thickness (1 + tau kappa = {offset.min():.3g}): the shell folds"
-    if (kp[:, [ProfileParam.WALL_LENGTH, ProfileParam.FLAP_LENGTH]] <= 0.0).any():
-        return "a profile tangent length is not positive"
-    if design_map.free_trajectory:
-        nodes, tangents = out.nodes.numpy(), out.tangents.numpy()
-        for d, design in enumerate(design_map.model.designs):
-            if footprint_crossings(nodes[d], tangents[d], design_map.model.resolution, design.normal):
-                return "the rest shell folds over itself (profile planes cross)"
-    return ""
+def _invalid_shells(kp: np.ndarray, samples: np.ndarray, ratio: np.ndarray, offset: np.ndarray, out, design_map: DesignMap) -> list:
+    """Per design: why its rest shell is outside the feasible set (barriers infinite), or ''."""
+    nodes = tangents = None
+    reasons = []
+    for d in range(kp.shape[0]):
+        reason = ""
+        if not (np.all(np.isfinite(ratio[d])) and np.all(np.isfinite(samples[d]))):
+            reason = "the rest shell is not finite"
+        elif ratio[d].min() <= 0.0:
+            reason = f"a rest tet is inverted (V / V0 = {ratio[d].min():.3g})"
+        elif (steps := flap_steps(samples[d].reshape(-1, samples.shape[-1])).min()) <= 0.0:
+            reason = f"the flap is not a height field (x step {steps:.3g} mm)"
+        elif offset[d].min() <= 0.0:
+            reason = f"a profile bends tighter than the shell thickness (1 + tau kappa = {offset[d].min():.3g}): the shell folds"
+        elif (kp[d][:, [ProfileParam.WALL_LENGTH, ProfileParam.FLAP_LENGTH]] <= 0.0).any():
+            reason = "a profile tangent length is not positive"
+        elif design_map.free_trajectory:
+            if nodes is None:
+                nodes, tangents = out.nodes.numpy(), out.tangents.numpy()
+            if footprint_crossings(nodes[d], tangents[d], design_map.model.resolution, design_map.model.designs[d].normal):
+                reason = "the rest shell folds over itself (profile planes cross)"
+        reasons.append(reason)
+    return reasons
 
 
-def _invalid_equilibrium(report: SolveReport, measures: list, per_design: np.ndarray, *, converged: bool) -> str:
-    """Why an equilibrium cannot be scored, or ''; ``converged``: it must have converged."""
+def _invalid_equilibria(report: SolveReport, measures: list, per_design: np.ndarray, *, converged: bool) -> list:
+    """Per design: why its equilibrium cannot be scored, or ''; ``converged``: it must have converged."""
+    reasons = []
     for d, status in enumerate(report.status):
+        reason = ""
         if status is SolveStatus.NON_FINITE:
-            return "the fit diverged (non-finite positions)"
-        if converged and status is SolveStatus.NOT_CONVERGED:
-            return f"the fit did not converge (relative residual {report.relative_residual[d]:.2e})"
-        if status is SolveStatus.NO_CONTACT or not measures[d].in_contact:
-            return "the cushion does not touch the face"
-    if not np.all(np.isfinite(per_design)):
-        return "the objective is not finite"
-    return ""
+            reason = "the fit diverged (non-finite positions)"
+        elif converged and status is SolveStatus.NOT_CONVERGED:
+            reason = f"the fit did not converge (relative residual {report.relative_residual[d]:.2e})"
+        elif status is SolveStatus.NO_CONTACT or not measures[d].in_contact:
+            reason = "the cushion does not touch the face"
+        elif not np.isfinite(per_design[d]):
+            reason = "the objective is not finite"
+        reasons.append(reason)
+    return reasons

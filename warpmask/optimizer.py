@@ -6,6 +6,10 @@ direction -H g with H the BFGS approximation of the inverse Hessian (reset to th
 that is not a descent direction), caps its largest entry at ``max_step``, backtracks by halves
 until Armijo's condition holds (an infeasible trial counts as a failure), and updates H from the
 step and the change of gradient where the curvature s.y is positive.
+
+:func:`minimise_batch` runs independent problems side by side on a leading axis (a batch of
+faces, one cushion each): one call of ``evaluate`` per round serves every problem's trial, each
+with its own direction, step, BFGS matrix and stop, exactly as :func:`minimise` would take them.
 """
 
 from __future__ import annotations
@@ -63,6 +67,30 @@ class OptimiserResult:
     seconds: float = 0.0
 
 
+def _direction(h_inv: np.ndarray, g: np.ndarray, scaled: bool, settings: OptimiserSettings) -> tuple[np.ndarray, np.ndarray]:
+    """The search direction -H g (H reset where it is not a descent direction), scaled and capped."""
+    p = -h_inv @ g
+    if g @ p >= 0.0:
+        h_inv, p = np.eye(g.size), -g
+    if not scaled:
+        p *= settings.initial_step / np.abs(p).max()
+    p *= min(1.0, settings.max_step / np.abs(p).max())
+    return p, h_inv
+
+
+def _bfgs_update(h_inv: np.ndarray, s: np.ndarray, y: np.ndarray, scaled: bool) -> tuple[np.ndarray, bool]:
+    """H from the step s and the change of gradient y where the curvature s.y is positive."""
+    sy = float(s @ y)
+    if sy > 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):
+        if not scaled:
+            h_inv = np.eye(s.size) * (sy / float(y @ y))
+            scaled = True
+        rho = 1.0 / sy
+        v = np.eye(s.size) - rho * np.outer(s, y)
+        h_inv = v @ h_inv @ v.T + rho * np.outer(s, s)
+    return h_inv, scaled
+
+
 def minimise(evaluate, z0: np.ndarray, settings: OptimiserSettings = OptimiserSettings(), *, on_step=None, on_accept=None) -> OptimiserResult:
     """Minimise from z0.  ``on_step(record)`` is called after every accepted step (progress);
     ``on_accept(evaluation)`` when an evaluation is accepted (e.g. to warm-start the next)."""
@@ -72,8 +100,7 @@ def minimise(evaluate, z0: np.ndarray, settings: OptimiserSettings = OptimiserSe
     if not current.valid:
         raise ValueError(f"the start point cannot be evaluated: {current.reason}")
     count = 1
-    n = z.size
-    h_inv = np.eye(n)
+    h_inv = np.eye(z.size)
     scaled = False
     history = [StepRecord(step=0, objective=current.objective, step_size=0.0, gradient_norm=float(np.abs(current.gradient).max()), evaluations=count, seconds=time.perf_counter() - start, evaluation=current)]
     if on_step:
@@ -84,12 +111,7 @@ def minimise(evaluate, z0: np.ndarray, settings: OptimiserSettings = OptimiserSe
         if np.abs(g).max() < settings.gradient_tolerance:
             stop = StopReason.GRADIENT
             break
-        p = -h_inv @ g
-        if g @ p >= 0.0:
-            h_inv, p = np.eye(n), -g
-        if not scaled:
-            p *= settings.initial_step / np.abs(p).max()
-        p *= min(1.0, settings.max_step / np.abs(p).max())
+        p, h_inv = _direction(h_inv, g, scaled, settings)
         slope = float(g @ p)
         alpha, trial = 1.0, None
         for _ in range(settings.backtracking_steps + 1):
@@ -103,15 +125,7 @@ def minimise(evaluate, z0: np.ndarray, settings: OptimiserSettings = OptimiserSe
             stop = StopReason.LINE_SEARCH
             break
         s = alpha * p
-        y = trial.gradient - g
-        sy = float(s @ y)
-        if sy > 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):
-            if not scaled:
-                h_inv = np.eye(n) * (sy / float(y @ y))
-                scaled = True
-            rho = 1.0 / sy
-            v = np.eye(n) - rho * np.outer(s, y)
-            h_inv = v @ h_inv @ v.T + rho * np.outer(s, s)
+        h_inv, scaled = _bfgs_update(h_inv, s, trial.gradient - g, scaled)
         decrease = (current.objective - trial.objective) / max(abs(current.objective), 1e-300)
         z, current = z + s, trial
         if on_accept:
@@ -123,3 +137,84 @@ def minimise(evaluate, z0: np.ndarray, settings: OptimiserSettings = OptimiserSe
             stop = StopReason.RELATIVE_DECREASE
             break
     return OptimiserResult(z=z, best=current, history=history, stop=stop, evaluations=count, seconds=time.perf_counter() - start)
+
+
+def minimise_batch(evaluate, z0: np.ndarray, settings: OptimiserSettings = OptimiserSettings(), *, on_step=None, on_accept=None, select=None) -> list:
+    """Minimise B independent problems from z0 (B, n) together.
+
+    ``evaluate(z, gradient)`` takes all B points and returns an object with ``per_design`` (B,),
+    ``design_valid`` (B,) and ``design_gradient`` (B, n); ``select(evaluation, b)`` gives the
+    record of problem b (default: ``evaluation.select(b)``; the steps between the first and the
+    last keep no device arrays, ``select(evaluation, b, arrays=False)``).  A problem that has stopped is
+    evaluated at its accepted point (which costs no more in a batch) and left there.
+    ``on_step(b, record)`` reports problem b's accepted steps; ``on_accept(evaluation, mask)``
+    the problems (B,) bool whose trial was accepted.  Returns one :class:`OptimiserResult` per
+    problem; each counts the batch evaluations up to its stop.
+    """
+    start = time.perf_counter()
+    select = select or (lambda e, b, arrays=True: e.select(b, arrays=arrays))
+    z = np.array(z0, dtype=np.float64)
+    batch, n = z.shape
+    current = evaluate(z, True)
+    if not np.all(current.design_valid):
+        bad = np.flatnonzero(~np.asarray(current.design_valid))
+        raise ValueError(f"start points {bad.tolist()} cannot be evaluated: " + "; ".join(current.design_reason[b] for b in bad))
+    count = 1
+    f, g = np.array(current.per_design, dtype=np.float64), np.array(current.design_gradient, dtype=np.float64)
+    h_inv, scaled = np.repeat(np.eye(n)[None], batch, axis=0), np.zeros(batch, dtype=bool)
+    best = [select(current, b) for b in range(batch)]
+    candidate_of = [current] * batch  # the batch evaluation each problem's best came from
+    histories = [[StepRecord(step=0, objective=f[b], step_size=0.0, gradient_norm=float(np.abs(g[b]).max()), evaluations=count, seconds=time.perf_counter() - start, evaluation=best[b])] for b in range(batch)]
+    stops, ended = [StopReason.STEPS] * batch, [0] * batch
+    active = np.ones(batch, dtype=bool)
+    p, slope, alpha, tries = np.zeros((batch, n)), np.zeros(batch), np.ones(batch), np.zeros(batch, dtype=int)
+
+    def stop(b, reason):
+        active[b], stops[b], ended[b] = False, reason, count
+
+    def next_direction(b):
+        if len(histories[b]) > settings.max_steps:
+            stop(b, StopReason.STEPS)
+        elif np.abs(g[b]).max() < settings.gradient_tolerance:
+            stop(b, StopReason.GRADIENT)
+        else:
+            p[b], h_inv[b] = _direction(h_inv[b], g[b], bool(scaled[b]), settings)
+            slope[b], alpha[b], tries[b] = g[b] @ p[b], 1.0, 0
+
+    for b in range(batch):
+        if on_step:
+            on_step(b, histories[b][0])
+        next_direction(b)
+    while active.any():
+        trial = z + np.where(active[:, None], alpha[:, None] * p, 0.0)
+        candidate = evaluate(trial, True)
+        count += 1
+        valid = np.asarray(candidate.design_valid)
+        value = np.asarray(candidate.per_design)
+        accepted = active & valid & (value <= f + settings.armijo * alpha * slope)
+        if on_accept and accepted.any():
+            on_accept(candidate, accepted)
+        for b in np.flatnonzero(active):
+            if not accepted[b]:
+                alpha[b] *= 0.5
+                tries[b] += 1
+                if tries[b] > settings.backtracking_steps:
+                    stop(b, StopReason.LINE_SEARCH)
+                continue
+            s = trial[b] - z[b]
+            gb = np.asarray(candidate.design_gradient[b], dtype=np.float64)
+            h_inv[b], scaled[b] = _bfgs_update(h_inv[b], s, gb - g[b], bool(scaled[b]))
+            decrease = (f[b] - value[b]) / max(abs(f[b]), 1e-300)
+            z[b], f[b], g[b] = trial[b], value[b], gb
+            if len(histories[b]) > 1:  # the step before is no longer the best: keep its numbers only
+                histories[b][-1].evaluation = select(candidate_of[b], b, arrays=False)
+            best[b], candidate_of[b] = select(candidate, b), candidate
+            histories[b].append(StepRecord(step=len(histories[b]), objective=f[b], step_size=float(alpha[b]), gradient_norm=float(np.abs(gb).max()), evaluations=count, seconds=time.perf_counter() - start, evaluation=best[b]))
+            if on_step:
+                on_step(b, histories[b][-1])
+            if decrease < settings.relative_decrease:
+                stop(b, StopReason.RELATIVE_DECREASE)
+            else:
+                next_direction(b)
+    seconds = time.perf_counter() - start
+    return [OptimiserResult(z=z[b].copy(), best=best[b], history=histories[b], stop=stops[b], evaluations=ended[b] or count, seconds=seconds) for b in range(batch)]

@@ -55,8 +55,20 @@ def scene_landmarks(scene: Scene, face: FaceMesh) -> Landmarks:
     return Landmarks.from_mapping(detected)
 
 
-def setup_scene(scene: Scene, *, device=None, design: CushionDesign | None = None) -> SceneSetup:
-    """Resolve a scene into its faces, landmarks, cushion design and model.
+@dataclass(kw_only=True)
+class ScenePlacement:
+    """A scene's faces, landmarks and placed cushion, before any model is built."""
+
+    scene: Scene
+    face: FaceMesh
+    landmarks: Landmarks | None
+    design: CushionDesign
+    faces: list  # [face] and the expressions
+    expression_weights: tuple
+
+
+def place_scene(scene: Scene, *, device=None, design: CushionDesign | None = None) -> ScenePlacement:
+    """Load the scene's faces, find the landmarks and place the cushion (no model yet).
 
     ``design`` replaces the scene's initial cushion (e.g. an optimised one, to re-evaluate or to
     go on optimising it).  The same cushion sits on every face of ``[expressions]``.
@@ -96,10 +108,17 @@ def setup_scene(scene: Scene, *, device=None, design: CushionDesign | None = Non
         design = given
     if not np.allclose(design.normal, np.asarray(scene.alignment.normal) / np.linalg.norm(scene.alignment.normal)):
         raise SceneError(f"{scene.source}: the cushion's coronal normal differs from [alignment] normal")
-    builder = ModelBuilder()
-    faces = [face, *extra]
-    for f in faces:
-        builder.add_cushion(design, builder.add_face(f))
-    model = builder.finalize(resolution=scene.resolution, material=scene.material, device=device)
     weights = (scene.face_weight, *(w for _, w in scene.expressions))
-    return SceneSetup(scene=scene, face=face, landmarks=landmarks, design=design, model=model, faces=faces, expression_weights=weights)
+    return ScenePlacement(scene=scene, face=face, landmarks=landmarks, design=design, faces=[face, *extra], expression_weights=weights)
+
+
+def setup_scene(scene: Scene, *, device=None, design: CushionDesign | None = None) -> SceneSetup:
+    """Resolve a scene into its faces, landmarks, cushion design and model (see :func:`place_scene`)."""
+    placed = place_scene(scene, device=device, design=design)
+    builder = ModelBuilder()
+    for f in placed.faces:
+        builder.add_cushion(placed.design, builder.add_face(f))
+    model = builder.finalize(resolution=scene.resolution, material=scene.material, device=device)
+    return SceneSetup(
+        scene=scene, face=placed.face, landmarks=placed.landmarks, design=placed.design, model=model, faces=placed.faces, expression_weights=placed.expression_weights
+    )

@@ -188,14 +188,18 @@ def resolve_scene_path(name_or_path: str | Path) -> Path:
     raise SceneError(f"{name_or_path}: no such scene file; shipped scenes are {', '.join(builtin_scenes())}")
 
 
-def load_scene(name_or_path: str | Path) -> Scene:
-    """Load and validate a scene file (or a shipped scene by name)."""
+def load_scene_tables(name_or_path: str | Path) -> dict:
+    """The parsed tables of a scene file (or a shipped scene by name), not yet validated."""
     path = resolve_scene_path(name_or_path)
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(f"{path}: not valid TOML ({exc})") from None
-    return scene_from_mapping(data, source=path)
+
+
+def load_scene(name_or_path: str | Path) -> Scene:
+    """Load and validate a scene file (or a shipped scene by name)."""
+    return scene_from_mapping(load_scene_tables(name_or_path), source=resolve_scene_path(name_or_path))
 
 
 def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:

@@ -21,7 +21,7 @@ iterations and the time; a solve that did not reach its tolerance says so, and N
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 
 import numpy as np
@@ -100,6 +100,19 @@ class SolveReport:
     @property
     def converged(self) -> bool:
         return all(s is SolveStatus.CONVERGED for s in self.status)
+
+    def select(self, design: int) -> "SolveReport":
+        """The report of one design alone."""
+        k = slice(design, design + 1)
+        return replace(
+            self,
+            status=self.status[k],
+            relative_residual=self.relative_residual[k],
+            residual_norm=self.residual_norm[k],
+            contact_force_norm=self.contact_force_norm[k],
+            max_penetration=self.max_penetration[k],
+            energy=self.energy[k] if self.energy.size else self.energy,
+        )
 
     def to_mapping(self, design: int = 0) -> dict:
         return {
@@ -397,7 +410,8 @@ class SolverQuasiStatic:
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=m.device)
             p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol)
             cg_total += its
-            step = self._line_search(x, p, g, energy.numpy(), res)
+            # A design of a batch that has converged stays where it is while the others go on.
+            step = self._line_search(x, p, g, energy.numpy(), res, active=rel > s.tolerance)
             if not step.numpy().any():
                 break  # no step lowers the energy or the residual: stagnation, reported below
             x_new = self._zeros(wp.vec3d)
@@ -440,11 +454,11 @@ class SolverQuasiStatic:
             x = x_new
         return x
 
-    def _line_search(self, x, p, g, e0: np.ndarray, r0: np.ndarray) -> wp.array:
-        """Backtracking: per design the largest step 2^-k (k < line_search_steps) that meets
-        Armijo's condition E(x + a p) <= E(x) + 1e-4 a g.p; where none does (near the solution,
-        where the energy no longer resolves the decrease), the largest that lowers the residual
-        norm; else 0.
+    def _line_search(self, x, p, g, e0: np.ndarray, r0: np.ndarray, *, active: np.ndarray) -> wp.array:
+        """Backtracking: per ``active`` design the largest step 2^-k (k < line_search_steps) that
+        meets Armijo's condition E(x + a p) <= E(x) + 1e-4 a g.p; where none does (near the
+        solution, where the energy no longer resolves the decrease), the largest that lowers the
+        residual norm; else 0 (and 0 for the designs not active).
         """
         m = self.model
         slope = np.minimum(np.einsum("dnc,dnc->d", g.numpy(), p.numpy()), 0.0)
@@ -461,9 +475,10 @@ class SolverQuasiStatic:
             finite = np.isfinite(e) & np.isfinite(r)
             armijo = np.where((armijo == 0) & finite & (e <= e0 + 1e-4 * a * slope), a, armijo)
             lower = np.where((lower == 0) & finite & (r < r0), a, lower)
-            if np.all(armijo > 0):
+            if np.all((armijo > 0) | ~active):
                 break
-        return wp.array(np.where(armijo > 0, armijo, lower), dtype=wp.float64, device=m.device)
+        step = np.where(armijo > 0, armijo, lower)
+        return wp.array(np.where(active, step, 0.0), dtype=wp.float64, device=m.device)
 
     def _residual(self, g: wp.array, phi: wp.array, f: wp.array):
         """Relative residual per design, with its parts.

@@ -1,0 +1,212 @@
+"""Batch design: a batch equals its faces run one by one, failures stay with their face, an
+interrupted batch resumes, sampling from a face model is deterministic."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import trimesh
+from design_scenes import COARSE
+
+from warpmask.cli import main
+from warpmask.design import DesignSettings, run_design, run_design_batch
+from warpmask.design_map import Coupling, DesignMap
+from warpmask.headform import HeadformSize, make_headform
+from warpmask.model import ModelBuilder
+from warpmask.optimizer import OptimiserSettings
+from warpmask.pipeline import SceneSetup, place_scene, setup_scene
+from warpmask.scene import scene_from_mapping
+from warpmask.solver import SolverSettings
+
+SIZES = ("small", "large")
+
+
+def _scene(size: str):
+    return scene_from_mapping({"scene": {"name": size}, "face": {"headform": size}, "cushion": {"template": "full-face"}, "discretisation": dict(COARSE)})
+
+
+def _batch(scenes):
+    placed = [place_scene(s) for s in scenes]
+    builder = ModelBuilder()
+    for p in placed:
+        builder.add_cushion(p.design, builder.add_face(p.face))
+    model = builder.finalize(resolution=scenes[0].resolution, material=scenes[0].material)
+    return model, [SceneSetup(scene=p.scene, face=p.face, landmarks=p.landmarks, design=p.design, model=model, faces=[p.face]) for p in placed]
+
+
+def test_a_batch_designs_each_face_as_it_would_alone():
+    settings = DesignSettings(optimiser=OptimiserSettings(max_steps=3))
+    scenes = [_scene(s) for s in SIZES]
+    model, setups = _batch(scenes)
+    batch = run_design_batch(model, setups, settings, SolverSettings())
+    for scene, together in zip(scenes, batch):
+        alone = run_design(setup_scene(scene), settings, SolverSettings())
+        assert len(together.optimiser.history) == len(alone.optimiser.history)
+        # The equilibria agree to the solve's tolerance (1e-8), so every step and measure does.
+        for a, b in zip(alone.optimiser.history, together.optimiser.history):
+            assert b.objective == pytest.approx(a.objective, rel=1e-6)
+            assert b.step_size == a.step_size
+        assert np.abs(together.optimiser.z - alone.optimiser.z).max() < 1e-5
+        for key in ("E_leak", "E_comf"):
+            assert together.final.terms[0][key] == pytest.approx(alone.final.terms[0][key], rel=1e-6)
+
+
+def test_an_invalid_design_in_a_batch_leaves_the_others_alone():
+    model, _ = _batch([_scene(s) for s in SIZES])
+    design_map = DesignMap(model, solver_settings=SolverSettings(tolerance=1e-8), coupling=Coupling.INDEPENDENT)
+    z = np.zeros((2, design_map.variable_count))
+    z[0, 4::7] = -50.0  # design 0: every flap length negative, an invalid shell
+    z[1, 0] = 0.3
+    both = design_map.evaluate(z, True)
+    assert list(both.design_valid) == [False, True] and "inverted" in both.design_reason[0] and both.design_reason[1] == ""
+    assert not both.valid and np.isinf(both.per_design[0])
+    ok = np.zeros_like(z)
+    ok[1, 0] = 0.3
+    reference = design_map.evaluate(ok, True)
+    assert both.per_design[1] == pytest.approx(reference.per_design[1], rel=1e-7)
+    assert np.abs(both.design_gradient[1] - reference.design_gradient[1]).max() <= 1e-6 * np.abs(reference.design_gradient[1]).max()
+
+
+def _faces(tmp_path, n_good=2):
+    folder = tmp_path / "faces"
+    folder.mkdir()
+    for size in ("small", "medium", "large")[:n_good]:
+        face = make_headform(HeadformSize[size.upper()])
+        trimesh.Trimesh(face.vertices, face.triangles, process=False).export(folder / f"{size}.ply")
+    return folder
+
+
+def _coarse_tables(tmp_path):
+    path = tmp_path / "coarse.toml"
+    path.write_text("[discretisation]\n" + "".join(f"{k} = {v}\n" for k, v in COARSE.items()))
+    return path
+
+
+def _results(out):
+    return {p.parent.name: json.loads(p.read_text()) for p in (out / "faces").glob("*/result.json")}
+
+
+def test_batch_cli_isolates_a_corrupt_face_and_writes_the_summary(tmp_path, capsys):
+    folder = _faces(tmp_path)
+    (folder / "corrupt.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
+    face = make_headform(HeadformSize.MEDIUM)
+    bad = face.vertices.copy()
+    bad[10] = np.nan
+    trimesh.Trimesh(bad, face.triangles, process=False).export(folder / "nan.ply")
+    out = tmp_path / "out"
+    argv = ["batch", str(folder), "--out", str(out), "--scene", str(_coarse_tables(tmp_path)), "--steps", "2", "--batch-size", "4", "--format", "none"]
+    assert main(argv) == 3  # some faces failed
+    err = capsys.readouterr().err
+    assert "corrupt failed at setup" in err and "nan failed at setup" in err
+    results = _results(out)
+    assert set(results) == {"small", "medium", "corrupt", "nan"}
+    assert results["corrupt"]["status"] == "failed" and "corrupt.ply" in results["corrupt"]["error"]
+    assert results["nan"]["status"] == "failed" and "NaN" in results["nan"]["error"]
+    for name in ("small", "medium"):
+        r = results[name]
+        assert r["status"] == "done" and r["valid"] and r["steps"] == 2 and r["batch"]["size"] == 2
+        assert r["optimised_E_leak"] < r["initial_E_leak"]
+        assert (out / "faces" / name / "design.json").exists() and not (out / "faces" / name / "cushion_shell.stl").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["totals"] == {"faces": 4, "done": 2, "failed": 2, "pending": 0}
+    csv_rows = (out / "summary.csv").read_text().strip().splitlines()
+    assert len(csv_rows) == 5 and csv_rows[0].startswith("face,status,valid")
+    assert "| small | done |" in (out / "summary.md").read_text()
+
+
+def test_an_interrupted_batch_resumes_without_redoing_finished_faces(tmp_path):
+    folder = _faces(tmp_path, n_good=3)
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "warpmask.cli", "batch", str(folder), "--out", str(out), "--scene", str(_coarse_tables(tmp_path)), "--steps", "2", "--batch-size", "1", "--format", "none", "--quiet"]
+    env = dict(os.environ)
+    process = subprocess.Popen(argv, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 600
+    while not list((out / "faces").glob("*/result.json")) and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.2)
+    process.kill()
+    process.wait()
+    first = _results(out)
+    assert 1 <= len(first) < 3, "the batch was killed after its first face and before its last"
+    stamps = {name: (out / "faces" / name / "result.json").stat().st_mtime_ns for name in first}
+    assert subprocess.run(argv, cwd=tmp_path, env=env, capture_output=True).returncode == 0
+    final = _results(out)
+    assert set(final) == {"small", "medium", "large"} and all(r["status"] == "done" for r in final.values())
+    for name, stamp in stamps.items():  # finished faces were skipped, not redone
+        assert (out / "faces" / name / "result.json").stat().st_mtime_ns == stamp
+        assert final[name] == first[name]
+    assert json.loads((out / "summary.json").read_text())["totals"]["done"] == 3
+
+
+def _toy_model(tmp_path):
+    """A linear face model in the ICT layout: the medium headform and three smooth modes."""
+    from warpmask.landmarks import detect_landmarks
+
+    face = make_headform(HeadformSize.MEDIUM)
+    v = face.vertices
+    marks = detect_landmarks(face).to_mapping()
+    nearest = {k: int(np.argmin(np.linalg.norm(v - np.asarray(p), axis=1))) for k, p in marks.items()}
+    l68 = np.zeros(68, dtype=np.int32)
+    l68[33], l68[48], l68[54] = nearest["subnasale"], nearest["mouth_right"], nearest["mouth_left"]
+    scale = np.stack([v * [0.03, 0.0, 0.0], v * [0.0, 0.03, 0.0], np.tile([0.0, 0.0, 1.0], (len(v), 1))]).astype(np.float16)
+    path = tmp_path / "toy_model.npz"
+    np.savez(path, mean=v.astype(np.float32), identity_basis=scale, triangles=face.triangles, landmark68_vertices=l68, nose_tip_vertex=nearest["nose_tip"], sellion_vertex=nearest["sellion"])
+    return path
+
+
+def test_sampling_is_deterministic_for_a_seed(tmp_path):
+    from warpmask.batch import sampled_faces
+
+    model = _toy_model(tmp_path)
+    a = sampled_faces(model, 3, seed=7, out=tmp_path / "a")
+    b = sampled_faces(model, 4, seed=7, out=tmp_path / "b")
+    c = sampled_faces(model, 3, seed=8, out=tmp_path / "c")
+    load = lambda job: trimesh.load(job.path, process=False).vertices  # noqa: E731
+    for x, y in zip(a, b):  # the same seed: the same faces, and more samples keep the first ones
+        assert np.array_equal(load(x), load(y)) and x.landmarks == y.landmarks
+    assert not np.allclose(load(a[0]), load(c[0]))
+    assert not np.allclose(load(a[0]), load(a[1]))
+    assert np.allclose(a[0].landmarks["nose_tip"], 0.0)  # moved to the nose tip
+
+
+def test_evaluate_mode_matches_a_single_fit(tmp_path):
+    model = _toy_model(tmp_path)
+    out = tmp_path / "study"
+    tables = _coarse_tables(tmp_path)
+    tables.write_text(tables.read_text() + "[solver]\ntolerance = 1e-10\n")  # both equilibria tight: the measures agree closely
+    assert main(["batch", "--sample", "2", "--model", str(model), "--seed", "3", "--sigma", "0.5", "--out", str(out), "--scene", str(tables), "--evaluate", "--quiet"]) == 0
+    results = _results(out)
+    assert len(results) == 2 and all(r["status"] == "done" and r["mode"] == "evaluate" for r in results.values())
+    name, record = sorted(results.items())[0]
+    scene = tmp_path / "one.toml"
+    evaluated = json.loads((out / "faces" / name / "fit.json").read_text())
+    assert evaluated["tets"] == 320 and evaluated["solve"]["status"] == "converged"
+    landmarks = "".join(f"{k} = {v}\n" for k, v in _landmarks_of(model, out / "faces" / name / "face.ply").items())
+    scene.write_text(f'[face]\npath = "{out / "faces" / name / "face.ply"}"\n[landmarks]\n{landmarks}[cushion]\ntemplate = "full-face"\n' + tables.read_text())
+    assert main(["fit", str(scene), "--out", str(tmp_path / "fit")]) == 0
+    fit = json.loads((tmp_path / "fit" / "fit.json").read_text())
+    assert record["initial_E_leak"] == pytest.approx(fit["measures"]["E_leak"], rel=1e-6)
+    assert record["initial_E_comf"] == pytest.approx(fit["measures"]["E_comf"], rel=1e-6)
+
+
+def _landmarks_of(model_path, face_path):
+    from warpmask.batch import LANDMARK68, MODEL_LANDMARKS
+
+    data = np.load(model_path)
+    v = trimesh.load(face_path, process=False).vertices
+    index = {k: int(data[key]) for k, key in MODEL_LANDMARKS.items()}
+    index.update({k: int(data["landmark68_vertices"][i]) for k, i in LANDMARK68.items()})
+    return {k: list(map(float, v[i])) for k, i in index.items()}
+
+
+def test_ict_model_samples_design_in_a_batch(tmp_path, faces_dir):
+    out = tmp_path / "ict"
+    argv = ["batch", "--sample", "2", "--model", str(faces_dir / "ict_facekit_face_model.npz"), "--out", str(out), "--scene", str(_coarse_tables(tmp_path)), "--steps", "1", "--format", "none", "--quiet"]
+    assert main(argv) == 0
+    results = _results(out)
+    assert len(results) == 2 and all(r["status"] == "done" and r["optimised_E_leak"] < r["initial_E_leak"] for r in results.values())
