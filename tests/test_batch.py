@@ -186,22 +186,15 @@ def test_evaluate_mode_matches_a_single_fit(tmp_path):
     scene = tmp_path / "one.toml"
     evaluated = json.loads((out / "faces" / name / "fit.json").read_text())
     assert evaluated["tets"] == 320 and evaluated["solve"]["status"] == "converged"
-    landmarks = "".join(f"{k} = {v}\n" for k, v in _landmarks_of(model, out / "faces" / name / "face.ply").items())
+    from warpmask.batch import sampled_faces
+
+    job = {j.name: j for j in sampled_faces(model, 2, seed=3, sigma=0.5, out=out)}[name]  # the same draw: the same landmarks
+    landmarks = "".join(f"{k} = {v}\n" for k, v in job.landmarks.items())
     scene.write_text(f'[face]\npath = "{out / "faces" / name / "face.ply"}"\n[landmarks]\n{landmarks}[cushion]\ntemplate = "full-face"\n' + tables.read_text())
     assert main(["fit", str(scene), "--out", str(tmp_path / "fit")]) == 0
     fit = json.loads((tmp_path / "fit" / "fit.json").read_text())
     assert record["initial_E_leak"] == pytest.approx(fit["measures"]["E_leak"], rel=1e-6)
     assert record["initial_E_comf"] == pytest.approx(fit["measures"]["E_comf"], rel=1e-6)
-
-
-def _landmarks_of(model_path, face_path):
-    from warpmask.batch import LANDMARK68, MODEL_LANDMARKS
-
-    data = np.load(model_path)
-    v = trimesh.load(face_path, process=False).vertices
-    index = {k: int(data[key]) for k, key in MODEL_LANDMARKS.items()}
-    index.update({k: int(data["landmark68_vertices"][i]) for k, i in LANDMARK68.items()})
-    return {k: list(map(float, v[i])) for k, i in index.items()}
 
 
 def test_ict_model_samples_design_in_a_batch(tmp_path, faces_dir):
@@ -210,3 +203,27 @@ def test_ict_model_samples_design_in_a_batch(tmp_path, faces_dir):
     assert main(argv) == 0
     results = _results(out)
     assert len(results) == 2 and all(r["status"] == "done" and r["optimised_E_leak"] < r["initial_E_leak"] for r in results.values())
+
+
+def test_a_cushion_that_cannot_be_meshed_fails_alone(tmp_path, monkeypatch):
+    import warpmask.batch as batch
+    from warpmask.cushion import ProfileParam
+
+    folder = _faces(tmp_path)
+    place = batch.place_scene
+
+    def place_with_a_folding_shell(scene, **kw):
+        placed = place(scene, **kw)
+        if scene.name == "small":  # a flap ten times too wide: profile planes cross whatever the frames
+            kp = placed.design.key_profiles.copy()
+            kp[:, [ProfileParam.FLAP_LENGTH, ProfileParam.FLAP_END_X, ProfileParam.FLAP_END_Y]] *= 10.0
+            placed.design = placed.design.copy(key_profiles=kp)
+        return placed
+
+    monkeypatch.setattr(batch, "place_scene", place_with_a_folding_shell)
+    tables = {"discretisation": dict(COARSE)}
+    rows = batch.run_batch(batch.face_jobs([folder]), tmp_path / "out", batch.BatchSettings(batch_size=2, evaluate_only=True, tables=tables))
+    by_face = {r["face"]: r for r in rows}
+    assert by_face["small"]["status"] == "failed" and by_face["small"]["stage"] == "mesh" and "cross" in by_face["small"]["error"]
+    assert by_face["medium"]["status"] == "done"
+    assert json.loads((tmp_path / "out" / "faces" / "medium" / "result.json").read_text())["batch"]["size"] == 1

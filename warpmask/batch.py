@@ -9,8 +9,9 @@ stage it failed at), its initial and optimised measures and its time.  A face wi
 failed ones again), so an interrupted batch resumes and never loses a finished face.
 
 Failures stay with their face: a mesh that cannot be read, landmarks or a template that cannot
-be placed, or an initial design that cannot be evaluated (no contact, no convergence) is
-recorded and the batch goes on without it; an error inside a batch's optimisation reruns that
+be placed, a cushion that cannot be meshed (its shell folds), or an initial design that cannot
+be evaluated (no contact, no convergence) is recorded with the stage it failed at and the batch
+goes on without it; an error inside a batch's optimisation reruns that
 batch's faces one at a time, so only the face that causes it fails.
 
 ``OUT/summary.{csv,json,md}``: one row per face of the run (units: mm, N, MPa), rewritten
@@ -24,6 +25,7 @@ import csv
 import io
 import json
 import re
+import sys
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -37,6 +39,7 @@ from .face import SUPPORTED_SUFFIXES
 from .model import ModelBuilder
 from .pipeline import SceneSetup, place_scene
 from .scene import scene_from_mapping
+from .tetmesh import ShellGeometryError
 
 RESULT_FILE = "result.json"
 #: Landmarks of :func:`sampled_faces` given by vertex index in the model file (the rest detected).
@@ -112,7 +115,9 @@ def sampled_faces(model_file: Path, count: int, *, seed: int, out: Path, sigma: 
     U(0, ``expression_scale``).  Each face is moved so that its nose tip is at the origin.  The
     same ``seed`` gives the same faces (face k uses ``default_rng([seed, k])``, so a larger
     ``count`` keeps the first faces).  The landmarks of :data:`MODEL_LANDMARKS` and
-    :data:`LANDMARK68` come from the file's vertex indices; the chin is detected."""
+    :data:`LANDMARK68` come from the file's vertex indices; the pogonion, which has none, is
+    detected once on the mean face and carried to every sample by its nearest vertex (the
+    samples share the mean's topology), so that no sample depends on detecting it again."""
     model_file = Path(model_file)
     try:
         data = np.load(model_file)
@@ -126,6 +131,12 @@ def sampled_faces(model_file: Path, count: int, *, seed: int, out: Path, sigma: 
         raise BatchError(f"{model_file}: not a face model with mean, identity_basis, triangles, nose_tip_vertex, sellion_vertex and landmark68_vertices ({exc})") from None
     if basis.ndim != 3 or basis.shape[1:] != mean.shape or triangles.max() >= len(mean):
         raise BatchError(f"{model_file}: identity_basis {basis.shape} and triangles do not match mean {mean.shape}")
+    if "pogonion" not in index:
+        from .face import face_from_arrays
+        from .landmarks import detect_landmarks
+
+        chin = detect_landmarks(face_from_arrays(mean, triangles, name=f"{model_file.stem} mean")).pogonion
+        index["pogonion"] = int(np.argmin(np.linalg.norm(mean - chin, axis=1)))
     ebasis = None
     if expressions is not None and expression_scale > 0.0:
         try:
@@ -214,14 +225,18 @@ def _prepare(out: Path, job: FaceJob, settings: BatchSettings, device, progress)
 
 
 def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progress) -> None:
-    """Run a batch; faces that cannot start are recorded and the rest rerun; any other error
-    reruns the faces one at a time."""
+    """Run a batch; faces whose shell cannot be meshed or whose design cannot start are recorded
+    and the rest rerun; any other error reruns the faces one at a time."""
     from .design_map import DesignError
 
     while ready:
         try:
             _run(out, ready, settings, device, progress)
             return
+        except _MeshError as exc:
+            for k, error in exc.failed.items():
+                _fail(out, ready[k].job, "mesh", error, progress)
+            ready = [r for k, r in enumerate(ready) if k not in exc.failed]
         except DesignError as exc:
             if not exc.invalid:
                 raise
@@ -232,17 +247,43 @@ def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progr
             if len(ready) == 1:
                 _fail(out, ready[0].job, "design" if not settings.evaluate_only else "evaluation", exc, progress)
                 return
+            print(f"warpmask: a batch of {len(ready)} faces failed ({type(exc).__name__}: {exc}); running them one at a time", file=sys.stderr)
             for r in ready:
                 _run_isolated(out, [r], settings, device, progress)
             return
 
 
+class _MeshError(Exception):
+    """Faces of a batch whose cushion cannot be meshed: {index in the batch: error}."""
+
+    def __init__(self, failed: dict):
+        super().__init__(f"{len(failed)} cushions cannot be meshed")
+        self.failed = failed
+
+
 def _model(ready: list, device):
-    scene = ready[0].setup.scene
-    builder = ModelBuilder()
-    for r in ready:
-        builder.add_cushion(r.setup.design, builder.add_face(r.setup.face))
-    model = builder.finalize(resolution=scene.resolution, material=scene.material, device=device)
+    """The batch model; where it cannot be built, the faces that cannot alone (a shell that
+    folds, an inverted tet) are named in a :class:`_MeshError`."""
+
+    def build(items):
+        scene = items[0].setup.scene
+        builder = ModelBuilder()
+        for r in items:
+            builder.add_cushion(r.setup.design, builder.add_face(r.setup.face))
+        return builder.finalize(resolution=scene.resolution, material=scene.material, device=device)
+
+    try:
+        model = build(ready)
+    except ShellGeometryError:
+        failed = {}
+        for k, r in enumerate(ready):
+            try:
+                build([r])
+            except ShellGeometryError as exc:
+                failed[k] = exc
+        if not failed:
+            raise
+        raise _MeshError(failed) from None
     for r in ready:
         r.setup.model = model
     return model
@@ -250,7 +291,7 @@ def _model(ready: list, device):
 
 def _run(out: Path, ready: list, settings: BatchSettings, device, progress) -> None:
     from .design import design_settings, run_design_batch, write_design
-    from .fit import solver_settings
+    from .fit import solver_settings, write_fit
 
     start = time.perf_counter()
     model = _model(ready, device)
@@ -264,11 +305,19 @@ def _run(out: Path, ready: list, settings: BatchSettings, device, progress) -> N
         on_step = (lambda k, record: progress.step(record.step, design.optimiser.max_steps)) if progress else None
         results = run_design_batch(model, [r.setup for r in ready], design, solver, on_step=on_step)
     batch_info["wall_s"] = time.perf_counter() - start
+    if model.device.is_cuda:
+        import warp as wp
+
+        batch_info["mempool_peak_GiB"] = wp.get_mempool_used_mem_high(model.device) / 2**30  # since the process started
     for r, result in zip(ready, results):
         folder = out / "faces" / r.job.name
+        problem = _evaluation_problem(result) if settings.evaluate_only else ""
+        if problem:
+            _fail(out, r.job, "evaluation", ValueError(problem), progress)
+            continue
         try:
             if settings.evaluate_only:
-                summary = _write_evaluation(result, folder)
+                summary = write_fit(result, folder)
             else:
                 summary = write_design(result, folder, formats=settings.formats)
         except Exception as exc:  # noqa: BLE001
@@ -291,15 +340,16 @@ def _evaluate(model, ready: list, solver_settings) -> list:
     return [FitResult(setup=r.setup, settings=solver_settings, report=report.select(k), deformed=deformed[k], forces=f[k], measures=measures[k]) for k, r in enumerate(ready)]
 
 
-def _write_evaluation(result, folder: Path) -> dict:
-    from .fit import write_fit
+def _evaluation_problem(result) -> str:
+    """Why an evaluated fit cannot be scored, or ''."""
     from .solver import SolveStatus
 
     status = result.report.status[0]
-    if status is not SolveStatus.CONVERGED or not result.measures.in_contact:
-        why = "the cushion does not touch the face" if not result.measures.in_contact else f"the fit did not converge ({status.value}, relative residual {result.report.relative_residual[0]:.2e})"
-        raise ValueError(why)
-    return write_fit(result, folder)
+    if not result.measures.in_contact:
+        return "the cushion does not touch the face"
+    if status is not SolveStatus.CONVERGED:
+        return f"the fit did not converge ({status.value}, relative residual {result.report.relative_residual[0]:.2e})"
+    return ""
 
 
 def _done(out: Path, ready: _Ready, summary: dict, batch_info: dict, settings: BatchSettings, progress) -> None:

@@ -1,0 +1,166 @@
+"""Faces designed per hour against the batch size (``warpmask batch``), on one device.
+
+    WARPMASK_DATA=/path/to/data python tools/batch_throughput.py --device cpu --faces 4 --batch-sizes 1 4
+    WARPMASK_DATA=/path/to/data python tools/batch_throughput.py --device cuda:0 --batch-sizes 1 16 64 256
+    python tools/batch_throughput.py --render          # docs/benchmarks.md from docs/bench/batch_*.json
+
+For every batch size B the command ``warpmask batch --sample B --batch-size B`` runs in a fresh
+process and folder: B faces drawn from the ICT-FaceKit model (``--seed``; the first B of one
+draw, so the same faces for every B), the default discretisation (2,500 tets), the library's
+default design settings (``--steps`` at most, 30 by default), no STL meshes.  The time is the
+command's wall clock (start-up, set-up of each face, the batched design, writing every result),
+after a one-face warm-up run that compiles the kernels into Warp's cache.  Faces per hour = faces
+done / time x 3600.  On CUDA the peak of Warp's memory pool (from the faces' ``result.json``) is
+recorded too.
+
+Writes ``--out`` (default ``docs/bench/batch_<device>.json``); ``--render`` writes the batch
+section of ``docs/benchmarks.md`` from every ``docs/bench/batch_*.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fit_faces import run_header  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+BENCH = ROOT / "docs" / "bench"
+
+
+def measure(device: str, batch_sizes: list, steps: int, seed: int, model: Path, on_row=None) -> list:
+    """Time ``warpmask batch --sample B`` (a fresh process and folder) for every batch size B."""
+    rows = []
+    work = Path(tempfile.mkdtemp(prefix="batch_throughput_"))
+
+    def run(b: int, steps: int, out: Path) -> float:
+        command = [sys.executable, "-m", "warpmask.cli", "batch", "--sample", str(b), "--model", str(model), "--seed", str(seed)]
+        command += ["--batch-size", str(b), "--steps", str(steps), "--out", str(out), "--format", "none", "--quiet", "--device", device]
+        start = time.perf_counter()
+        subprocess.run(command, check=False, stdout=subprocess.DEVNULL)
+        return time.perf_counter() - start
+
+    try:
+        run(1, 1, work / "warm_up")  # compiles the kernels into the cache the timed runs load
+        for b in batch_sizes:
+            out = work / f"b{b}"
+            seconds = run(b, steps, out)
+            results = [json.loads(p.read_text()) for p in sorted((out / "faces").glob("*/result.json"))]
+            done = [r for r in results if r["status"] == "done"]
+            row = {
+                "batch_size": b,
+                "faces": b,
+                "done": len(done),
+                "failed": b - len(done),
+                "seconds": seconds,
+                "faces_per_hour": 3600.0 * len(done) / seconds,
+                "seconds_per_face": seconds / max(len(done), 1),
+                "setup_seconds_per_face": sum(r["setup_time_s"] for r in done) / max(len(done), 1),
+                "batch_wall_s": max((r["batch"]["wall_s"] for r in done), default=None),
+                "median_E_leak_change": _median([r["optimised_E_leak"] / r["initial_E_leak"] - 1.0 for r in done]),
+                "median_E_comf_change": _median([r["optimised_E_comf"] / r["initial_E_comf"] - 1.0 for r in done]),
+                "median_steps": _median([r["steps"] for r in done]),
+                "mempool_peak_GiB": max((r["batch"].get("mempool_peak_GiB", 0.0) for r in done), default=None) if device.startswith("cuda") else None,
+                "errors": sorted({r["error"] for r in results if r["status"] == "failed"}),
+            }
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            if on_row:
+                on_row(rows)
+            shutil.rmtree(out, ignore_errors=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return rows
+
+
+def _median(values: list):
+    values = sorted(v for v in values if v is not None)
+    return values[len(values) // 2] if values else None
+
+
+def render(bench: Path = BENCH, out: Path = ROOT / "docs" / "benchmarks.md") -> None:
+    """The batch-throughput section of docs/benchmarks.md, from the JSON of every device."""
+    lines = [
+        "# Benchmarks",
+        "",
+        "Every number here was measured by the script named with it; regenerate with the commands given.",
+        "",
+        "## Batch design throughput (`tools/batch_throughput.py`)",
+        "",
+        "Faces drawn from the ICT-FaceKit model, the default discretisation (2,500 tets per face), the",
+        "library's default design settings; the time covers set-up, the batched design and writing every",
+        "result (STL meshes off). Faces per hour = faces done / wall time.",
+        "",
+    ]
+    runs = {}
+    for path in sorted(bench.glob("batch_*.json")):
+        data = json.loads(path.read_text())
+        runs.setdefault(data["header"]["device_name"], []).append((path, data))
+    for device_name, group in runs.items():
+        lines += [f"### {device_name}", ""]
+        for path, data in group:
+            h = data["header"]
+            lines += [f"- `{path.relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; {h['machine']}; steps at most {h['steps']}"]
+        lines += [
+            "",
+            "| batch size | faces done | wall [s] | faces / hour | s / face | set-up s / face | median ΔE_leak | median ΔE_comf | GPU pool peak [GiB] |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        ]
+        for r in sorted((r for _, data in group for r in data["rows"]), key=lambda r: r["batch_size"]):
+            pool = r.get("mempool_peak_GiB")
+            lines.append(
+                f"| {r['batch_size']} | {r['done']} / {r['faces']} | {r['seconds']:.1f} | {r['faces_per_hour']:.0f} | {r['seconds_per_face']:.2f} | {r['setup_seconds_per_face']:.2f} "
+                f"| {_pct(r['median_E_leak_change'])} | {_pct(r['median_E_comf_change'])} | {'-' if pool is None else f'{pool:.2f}'} |"
+            )
+        lines.append("")
+    extra = out.with_name("benchmarks_reading.md")
+    if extra.exists():
+        lines += [extra.read_text().strip(), ""]
+    out.write_text("\n".join(lines))
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100.0 * x:+.0f} %"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 4])
+    parser.add_argument("--steps", type=int, default=30)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--model", default=None, help="face model .npz (default: $WARPMASK_DATA/faces/ict_facekit_face_model.npz)")
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--render", action="store_true", help="only write docs/benchmarks.md from docs/bench/batch_*.json")
+    args = parser.parse_args()
+    if args.render:
+        render()
+        return 0
+    model = Path(args.model or Path(os.environ.get("WARPMASK_DATA", ROOT.parent / "shared")) / "faces" / "ict_facekit_face_model.npz")
+    import warp as wp
+
+    wp.init()
+    header = run_header(device=args.device, device_name=wp.get_device(args.device).name, steps=args.steps, batch_sizes=args.batch_sizes, seed=args.seed)
+    out = Path(args.out or BENCH / f"batch_{args.device.replace(':', '')}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    def write(rows):  # after every batch size: a run cut short keeps what it measured
+        tmp = out.with_name(f".{out.name}.tmp")
+        tmp.write_text(json.dumps({"header": header, "rows": rows}, indent=2))
+        os.replace(tmp, out)
+
+    measure(args.device, args.batch_sizes, args.steps, args.seed, model, on_row=write)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
