@@ -1,6 +1,6 @@
 """Faces designed per hour against the batch size (``warpmask batch``), on one device.
 
-    WARPMASK_DATA=/path/to/data python tools/batch_throughput.py --device cpu --faces 4 --batch-sizes 1 4
+    WARPMASK_DATA=/path/to/data python tools/batch_throughput.py --device cpu --batch-sizes 1 4
     WARPMASK_DATA=/path/to/data python tools/batch_throughput.py --device cuda:0 --batch-sizes 1 16 64 256
     python tools/batch_throughput.py --render          # docs/benchmarks.md from docs/bench/batch_*.json
 
@@ -108,7 +108,9 @@ def render(bench: Path = BENCH, out: Path = ROOT / "docs" / "benchmarks.md") -> 
         lines += [f"### {device_name}", ""]
         for path, data in group:
             h = data["header"]
-            lines += [f"- `{path.relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; {h['machine']}; steps at most {h['steps']}"]
+            m = h["machine"]
+            machine = f"{m['cpu_model']}, {m['usable_cpus']} usable CPUs, Python {m['python']}, Warp {m['warp']}"
+            lines += [f"- `{path.relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; {machine}; steps at most {h['steps']}"]
         lines += [
             "",
             "| batch size | faces done | wall [s] | faces / hour | s / face | set-up s / face | median ΔE_leak | median ΔE_comf | GPU pool peak [GiB] |",

@@ -1,6 +1,6 @@
 """Penalty contact weight w_c: penetration against cost, and what it does to the fit's measures.
 
-    WARPMASK_DATA=/work/shared python tools/contact_weight_study.py --out docs/contact_weight.md
+    WARPMASK_DATA=/path/to/data python tools/contact_weight_study.py --out docs/contact_weight.md
 
 For each scene (default: the shipped ``default`` scene and ``ict_mean_full_face``, the ICT mean
 neutral face with the full-face template and detected landmarks) and each w_c (default 10, 30,

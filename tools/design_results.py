@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import list_cases, load_average, run_header  # noqa: E402
+from fit_faces import list_cases, load_average, public_path, run_header  # noqa: E402
 
 SHIPPED = ("default", "face1_paper_generic", "face1_paper_initial")
 PAPER_MEDIAN_REDUCTION = {"E_leak": 65.0, "E_comf": 26.0}  # [%], the paper's Table 1 (13 results)
@@ -66,7 +66,7 @@ def run_case(case: dict, runs: Path, args) -> dict:
             proc = subprocess.run(command, capture_output=True, text=True, timeout=args.timeout)
         except subprocess.TimeoutExpired:
             return {**row, "status": "error", "error": f"timed out after {args.timeout} s"}
-        row["command"] = shlex.join(command)
+        row["command"] = public_path(shlex.join(command))
         row["wall_s"] = time.perf_counter() - start
         if not done.exists():
             tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]

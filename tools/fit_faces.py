@@ -1,6 +1,6 @@
 """Fit the shipped scenes and every shared face mesh, and tabulate the results.
 
-    WARPMASK_DATA=/work/shared python tools/fit_faces.py --out docs/fit_results.md
+    WARPMASK_DATA=/path/to/data python tools/fit_faces.py --out docs/fit_results.md
 
 Cases, in order:
 
@@ -87,12 +87,23 @@ def provenance() -> str:
     return f"commit {head}" + (f" with uncommitted changes to {', '.join(dirty)}" if dirty else " (library files clean)")
 
 
+def public_path(text: str) -> str:
+    """A path or command as the results state it: the data folder as ``${WARPMASK_DATA}``, the
+    checkout as relative paths and the interpreter as ``python`` (not the paths of one machine)."""
+    text = str(text).replace(sys.executable, "python")
+    root = str(Path(__file__).resolve().parent.parent)
+    data = os.environ.get("WARPMASK_DATA")
+    if data:
+        text = text.replace(str(Path(data).resolve()), "${WARPMASK_DATA}").replace(data, "${WARPMASK_DATA}")
+    return text.replace(root + "/", "").replace(root, ".")
+
+
 def run_header(**extra) -> dict:
-    """The command (with the WARPMASK_DATA it ran with), date, code and machine of a run, with
+    """The command (with the WARPMASK_DATA it needs), date, code and machine of a run, with
     ``extra`` entries."""
-    env = f"WARPMASK_DATA={shlex.quote(os.environ['WARPMASK_DATA'])} " if "WARPMASK_DATA" in os.environ else ""
+    env = "WARPMASK_DATA=/path/to/data " if "WARPMASK_DATA" in os.environ else ""
     return {
-        "command": env + shlex.join([sys.executable, *sys.argv]),
+        "command": env + public_path(shlex.join([sys.executable, *sys.argv])),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "provenance": provenance(),
         "machine": machine_info(),
@@ -454,6 +465,8 @@ def main(argv: list[str] | None = None) -> int:
     for case in cases:
         print(f"[{len(doc['results']) + 1}/{len(cases)}] {case['label']} ...", flush=True)
         record = run_isolated(case, args.device, args.timeout) if args.isolate == "process" else run_case(case, args.device)
+        if record.get("face_file"):
+            record["face_file"] = public_path(record["face_file"])
         doc["results"].append(record)
         if record["status"] == STATUS_ERROR:
             print(f"    error: {record['error']['type']}: {record['error']['message'][:200]}", flush=True)
