@@ -14,7 +14,8 @@ done / time x 3600.  On CUDA the peak of Warp's memory pool (from the faces' ``r
 recorded too.
 
 Writes ``--out`` (default ``docs/bench/batch_<device>.json``); ``--render`` writes the batch
-section of ``docs/benchmarks.md`` from every ``docs/bench/batch_*.json``.
+section of ``docs/benchmarks.md`` (``docs/bench/section_batch.md``) from every
+``docs/bench/batch_*.json`` and assembles ``docs/benchmarks.md``.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import run_header  # noqa: E402
+from fit_faces import assemble_benchmarks, run_header  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "docs" / "bench"
@@ -86,13 +87,10 @@ def _median(values: list):
     return values[len(values) // 2] if values else None
 
 
-def render(bench: Path = BENCH, out: Path = ROOT / "docs" / "benchmarks.md") -> None:
-    """The batch-throughput section of docs/benchmarks.md, from the JSON of every device."""
+def render(bench: Path = BENCH) -> None:
+    """The batch-throughput section of docs/benchmarks.md (``docs/bench/section_batch.md``),
+    from the JSON of every device, and docs/benchmarks.md from every section."""
     lines = [
-        "# Benchmarks",
-        "",
-        "Every number here was measured by the script named with it; regenerate with the commands given.",
-        "",
         "## Batch design throughput (`tools/batch_throughput.py`)",
         "",
         "Faces drawn from the ICT-FaceKit model, the default discretisation (2,500 tets per face), the",
@@ -123,10 +121,8 @@ def render(bench: Path = BENCH, out: Path = ROOT / "docs" / "benchmarks.md") -> 
                 f"| {_pct(r['median_E_leak_change'])} | {_pct(r['median_E_comf_change'])} | {'-' if pool is None else f'{pool:.2f}'} |"
             )
         lines.append("")
-    extra = out.with_name("benchmarks_reading.md")
-    if extra.exists():
-        lines += [extra.read_text().strip(), ""]
-    out.write_text("\n".join(lines))
+    (bench / "section_batch.md").write_text("\n".join(lines))
+    assemble_benchmarks()
 
 
 def _pct(x) -> str:

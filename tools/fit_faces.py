@@ -111,6 +111,21 @@ def run_header(**extra) -> dict:
     }
 
 
+def assemble_benchmarks(root: Path = Path(__file__).resolve().parent.parent) -> Path:
+    """docs/benchmarks.md: a header, every docs/bench/section_*.md (each written by its tool)
+    and docs/benchmarks_reading.md."""
+    parts = [
+        "# Benchmarks\n\nEvery number here was measured by the script named with it; regenerate with the commands given.\n",
+        *(p.read_text().strip() + "\n" for p in sorted((root / "docs" / "bench").glob("section_*.md"))),
+    ]
+    reading = root / "docs" / "benchmarks_reading.md"
+    if reading.exists():
+        parts.append(reading.read_text().strip() + "\n")
+    out = root / "docs" / "benchmarks.md"
+    out.write_text("\n".join(parts))
+    return out
+
+
 def load_average() -> list | None:
     try:
         return [round(x, 2) for x in os.getloadavg()]

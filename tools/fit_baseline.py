@@ -1,0 +1,206 @@
+"""The fit against a peer baseline: SciPy L-BFGS on the same energy and mesh, at equal error.
+
+    python tools/fit_baseline.py --scene default          # docs/bench/fit_baseline_cpu.{json,md}
+
+The baseline is what a user would write with NumPy and SciPy for the paper's method: the
+linear-elastic stiffness K assembled as a sparse matrix (B^T D B per tet), the penalty contact
+w_c sum_free min(phi, 0)^2 with phi and its gradient from the same contact field our solver uses
+(:meth:`SolverQuasiStatic.contact_field`, so the energies are identical), and
+``scipy.optimize.minimize(method="L-BFGS-B")`` with the analytic gradient over the free nodes.
+
+The error of a state is its largest node distance [mm] to a reference equilibrium of the same
+energy (our solver at a relative residual of 1e-11).  Ours: the tolerance solve at 1e-3 ... 1e-8,
+each timed as the median of ``--repeat`` runs after a warm-up.  The baseline: one L-BFGS run
+with a tight tolerance whose iterates are timed as it goes (the time of the callback's error
+evaluation is left out).  At each of our error levels the ratio at equal error is the
+baseline's time to first reach that error / ours, on the same CPU in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fit_faces import assemble_benchmarks, run_header  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+TOLERANCES = (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8)
+
+
+def assemble_stiffness(nodes: np.ndarray, tets: np.ndarray, young: float, poisson: float):
+    """Sparse K (3N, 3N) [N/mm] of linear tets, vectorised NumPy (as a user would write it)."""
+    import scipy.sparse as sp
+
+    mu, lam = young / (2 * (1 + poisson)), young * poisson / ((1 + poisson) * (1 - 2 * poisson))
+    x = nodes[tets]  # (M, 4, 3)
+    dm = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]], axis=2)  # (M, 3, 3) columns
+    inv = np.linalg.inv(dm)
+    volume = np.abs(np.linalg.det(dm)) / 6.0
+    grads = np.concatenate([-inv.sum(axis=1, keepdims=True), inv], axis=1)  # (M, 4, 3): shape-function gradients
+    # K_ab = V (lam g_a g_b^T + mu (g_b g_a^T + (g_a . g_b) I))
+    ga, gb = grads[:, :, None, :], grads[:, None, :, :]
+    blocks = lam * ga[..., :, None] * gb[..., None, :] + mu * gb[..., :, None] * ga[..., None, :]
+    blocks = blocks + mu * np.einsum("mak,mbk->mab", grads, grads)[..., None, None] * np.eye(3)
+    blocks *= volume[:, None, None, None, None]
+    rows = (3 * tets[:, :, None, None, None] + np.arange(3)[None, None, None, :, None]) * np.ones((1, 1, 4, 1, 3), dtype=int)
+    cols = (3 * tets[:, None, :, None, None] + np.arange(3)[None, None, None, None, :]) * np.ones((1, 4, 1, 3, 1), dtype=int)
+    n = 3 * len(nodes)
+    return sp.csr_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(n, n))
+
+
+def lbfgs_baseline(model, solver, reference: np.ndarray, time_limit: float) -> list:
+    """L-BFGS-B on the same energy; returns (seconds, max error [mm]) after every iterate."""
+    from scipy.optimize import minimize
+
+    nodes = model.rest_numpy(0)
+    fixed = model.topology.fixed
+    free = np.flatnonzero(~fixed)
+    k = assemble_stiffness(nodes, model.topology.tets, model.material.young, model.material.poisson)
+    w = solver.settings.contact_weight
+
+    def full(z):
+        x = nodes.copy()
+        x[free] = z.reshape(-1, 3)
+        return x
+
+    def energy(z):
+        x = full(z)
+        u = (x - nodes).ravel()
+        phi, grad = solver.contact_field(x)
+        pen = np.where(fixed, 0.0, np.minimum(phi, 0.0))
+        ku = k @ u
+        g = (ku + (2.0 * w * pen[:, None] * grad).ravel()).reshape(-1, 3)
+        return 0.5 * u @ ku + w * np.sum(pen**2), g[free].ravel()
+
+    trace = []
+    clock = {"spent": 0.0, "start": 0.0}
+
+    def callback(z):
+        now = time.perf_counter()
+        trace.append((now - clock["start"] - clock["spent"], float(np.abs(full(z) - reference).max())))
+        clock["spent"] += time.perf_counter() - now
+        if now - clock["start"] > time_limit:
+            raise StopIteration
+
+    clock["start"] = time.perf_counter()
+    try:
+        minimize(energy, nodes[free].ravel(), jac=True, method="L-BFGS-B", callback=callback, options={"maxiter": 200000, "maxcor": 20, "gtol": 1e-12, "ftol": 1e-16})
+    except StopIteration:
+        pass
+    return trace
+
+
+def measure(scene_name: str, repeat: int, time_limit: float) -> dict:
+    import warp as wp
+
+    from warpmask.pipeline import setup_scene
+    from warpmask.scene import load_scene
+    from warpmask.solver import SolverQuasiStatic, SolverSettings
+
+    wp.config.log_level = wp.LOG_WARNING
+    setup = setup_scene(load_scene(scene_name), device="cpu")
+    model = setup.model
+    tight = SolverQuasiStatic(model, SolverSettings(tolerance=1e-11, newton_iterations=400))
+    state, report = tight.solve(model.state())
+    reference = state.positions.numpy()[0]
+    ours = []
+    for tol in TOLERANCES:
+        solver = SolverQuasiStatic(model, SolverSettings(tolerance=tol))
+        times = []
+        for _ in range(repeat + 1):
+            t0 = time.perf_counter()
+            st, rep = solver.solve(model.state())
+            times.append(time.perf_counter() - t0)
+        ours.append(
+            {
+                "tolerance": tol,
+                "seconds": float(np.median(times[1:])),
+                "error_mm": float(np.abs(st.positions.numpy()[0] - reference).max()),
+                "relative_residual": float(rep.relative_residual[0]),
+                "newton": rep.newton_iterations,
+                "pcg": rep.cg_iterations,
+            }
+        )
+        print(json.dumps(ours[-1]), flush=True)
+    trace = lbfgs_baseline(model, tight, reference, time_limit)
+    default = next(r for r in ours if r["tolerance"] == SolverSettings().tolerance)
+    reached = next(((t, e) for t, e in trace if e <= default["error_mm"]), None)
+    firsts = [next(((t, e) for t, e in trace if e <= o["error_mm"]), None) for o in ours]
+    return {
+        "scene": scene_name,
+        "tets": int(model.tet_count),
+        "nodes": int(model.node_count),
+        "reference_relative_residual": float(report.relative_residual[0]),
+        "ours": ours,
+        "lbfgs": {
+            "iterations": len(trace),
+            "seconds": trace[-1][0] if trace else None,
+            "final_error_mm": trace[-1][1] if trace else None,
+            "trace": trace[:: max(1, len(trace) // 400)],  # a thinned copy for plots
+            "trace_full_first": [f for f in firsts if f is not None],  # the first iterate at or below each of our error levels
+            "time_to_default_error_s": None if reached is None else reached[0],
+            "time_limit_s": time_limit,
+        },
+        "default_tolerance": SolverSettings().tolerance,
+        "ratio_at_equal_error": None if reached is None else reached[0] / default["seconds"],
+        "ratio_is_lower_bound": reached is None,
+        "lower_bound_ratio": (trace[-1][0] if trace else time_limit) / default["seconds"],
+    }
+
+
+def equal_error_rows(result: dict) -> list:
+    """Per error level of our tolerance solves: our time, the baseline's first time at or below
+    that error (None if it never got there) and their ratio."""
+    rows = []
+    for o in result["ours"]:
+        reached = next((t for t, e in result["lbfgs"]["trace_full_first"] if e <= o["error_mm"]), None) if "trace_full_first" in result["lbfgs"] else None
+        reached = reached if reached is not None else next((t for t, e in result["lbfgs"]["trace"] if e <= o["error_mm"]), None)
+        rows.append({"error_mm": o["error_mm"], "ours_s": o["seconds"], "lbfgs_s": reached, "ratio": None if reached is None else reached / o["seconds"]})
+    return rows
+
+
+def markdown(doc: dict) -> str:
+    r = doc["result"]
+    b = r["lbfgs"]
+    lines = [
+        "## The fit against SciPy L-BFGS on the same energy (`tools/fit_baseline.py`)",
+        "",
+        f"- command: `{doc['header']['command']}`; {doc['header']['date']}; code {doc['header']['provenance']}",
+        f"- scene `{r['scene']}`: {r['tets']} tets, {r['nodes']} nodes; the 2-core CPU; reference: our solve at a relative residual of {r['reference_relative_residual']:.1e}",
+        f"- SciPy L-BFGS-B (memory 20, analytic gradient) stopped by itself after {b['iterations']} iterations and {b['seconds']:.1f} s at an error of {b['final_error_mm']:.1e} mm (its line search no longer lowers the energy in float64)",
+        "",
+        "| error level [mm] (our tolerance solve) | ours [s] | L-BFGS [s] to reach it | L-BFGS / ours | our tolerance | Newton / PCG |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for o, e in zip(r["ours"], equal_error_rows(r)):
+        lbfgs = "not reached" if e["lbfgs_s"] is None else f"{e['lbfgs_s']:.2f}"
+        ratio = "-" if e["ratio"] is None else f"{e['ratio']:.2f}"
+        lines.append(f"| {e['error_mm']:.1e} | {e['ours_s']:.2f} | {lbfgs} | {ratio} | {o['tolerance']:.0e} | {o['newton']} / {o['pcg']} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scene", default="default")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--time-limit", type=float, default=600.0, help="seconds the baseline may run")
+    parser.add_argument("--out", default=str(ROOT / "docs" / "bench" / "fit_baseline_cpu.json"))
+    args = parser.parse_args()
+    header = run_header(scene=args.scene)
+    doc = {"header": header, "result": measure(args.scene, args.repeat, args.time_limit)}
+    out = Path(args.out)
+    out.write_text(json.dumps(doc, indent=2))
+    (out.parent / "section_fit_baseline.md").write_text(markdown(doc))
+    assemble_benchmarks()
+    print(f"wrote {out} and docs/benchmarks.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
