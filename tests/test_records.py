@@ -211,3 +211,13 @@ def test_rerun_viewer_address():
 
     assert viewer_url("10.0.0.2:9877") == "rerun+http://10.0.0.2:9877/proxy"
     assert viewer_url("rerun+https://viewer.example/proxy") == "rerun+https://viewer.example/proxy"
+
+
+def test_plots_without_matplotlib_is_a_clear_error_before_any_work(tmp_path, capsys, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "matplotlib" else real(name, *a))
+    assert main(["design", "default", "--out", str(tmp_path), "--plots", "--quiet"]) == 2
+    assert 'pip install "warpmask[plots]"' in capsys.readouterr().err
+    assert not (tmp_path / "design.json").exists()
