@@ -138,26 +138,36 @@ def _design_file(path):
     return load_design(path)
 
 
-class _Progress:
-    """A one-line progress bar on stderr: steps done and the current objective."""
+class _Bar:
+    """A one-line progress bar on stderr, redrawn in place."""
+
+    def __init__(self, stream=None):
+        self.stream = stream or sys.stderr
+
+    def draw(self, label: str, fraction: float, text: str) -> None:
+        done = int(30 * min(max(fraction, 0.0), 1.0))
+        self.stream.write(f"\r{label} [{'#' * done}{'.' * (30 - done)}] {text}")
+        self.stream.flush()
+
+    def close(self) -> None:
+        self.stream.write("\n")
+        self.stream.flush()
+
+
+class _Progress(_Bar):
+    """A design's steps done and its current objective."""
 
     def __init__(self, total: int, stream=None):
+        super().__init__(stream)
         self.total = total
-        self.stream = stream or sys.stderr
         self.first = None
 
     def __call__(self, record) -> None:
         terms = record.evaluation.terms[0]
         if self.first is None:
             self.first = terms
-        done = int(30 * record.step / max(self.total, 1))
         change = [f"{name} {100.0 * (terms[key] / self.first[key] - 1.0):+.0f}%" for name, key in (("E_leak", "E_leak"), ("E_comf", "E_comf")) if self.first[key]]
-        self.stream.write(f"\rdesign [{'#' * done}{'.' * (30 - done)}] step {record.step}/{self.total} E {record.objective:.4g} ({', '.join(change)}) {record.seconds:.1f} s")
-        self.stream.flush()
-
-    def close(self) -> None:
-        self.stream.write("\n")
-        self.stream.flush()
+        self.draw("design", record.step / max(self.total, 1), f"step {record.step}/{self.total} E {record.objective:.4g} ({', '.join(change)}) {record.seconds:.1f} s")
 
 
 def _cmd_design(args) -> int:
@@ -199,11 +209,11 @@ def _cmd_design(args) -> int:
     return 0
 
 
-class _BatchProgress:
-    """Faces finished / total, failures, and the current batch's optimisation step, on stderr."""
+class _BatchProgress(_Bar):
+    """Faces finished / total, failures, and the current batch's optimisation step."""
 
     def __init__(self, stream=None):
-        self.stream = stream or sys.stderr
+        super().__init__(stream)
         self.total = self.done = self.failed = 0
         self.step_text = ""
 
@@ -224,13 +234,7 @@ class _BatchProgress:
             self._draw()
 
     def _draw(self) -> None:
-        bar = int(30 * self.done / max(self.total, 1))
-        self.stream.write(f"\rbatch [{'#' * bar}{'.' * (30 - bar)}] {self.done}/{self.total} faces ({self.failed} failed{self.step_text})   ")
-        self.stream.flush()
-
-    def close(self) -> None:
-        self.stream.write("\n")
-        self.stream.flush()
+        self.draw("batch", self.done / max(self.total, 1), f"{self.done}/{self.total} faces ({self.failed} failed{self.step_text})   ")
 
 
 def _batch_tables(path) -> dict:
