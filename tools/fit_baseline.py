@@ -129,9 +129,10 @@ def measure(scene_name: str, repeat: int, time_limit: float) -> dict:
         )
         print(json.dumps(ours[-1]), flush=True)
     trace = lbfgs_baseline(model, tight, reference, time_limit)
+    for o in ours:  # the baseline's first iterate at or below each of our error levels (None: never)
+        o["lbfgs_seconds"] = next((t for t, e in trace if e <= o["error_mm"]), None)
+        o["ratio"] = None if o["lbfgs_seconds"] is None else o["lbfgs_seconds"] / o["seconds"]
     default = next(r for r in ours if r["tolerance"] == SolverSettings().tolerance)
-    reached = next(((t, e) for t, e in trace if e <= default["error_mm"]), None)
-    firsts = [next(((t, e) for t, e in trace if e <= o["error_mm"]), None) for o in ours]
     return {
         "scene": scene_name,
         "tets": int(model.tet_count),
@@ -143,26 +144,14 @@ def measure(scene_name: str, repeat: int, time_limit: float) -> dict:
             "seconds": trace[-1][0] if trace else None,
             "final_error_mm": trace[-1][1] if trace else None,
             "trace": trace[:: max(1, len(trace) // 400)],  # a thinned copy for plots
-            "trace_full_first": [f for f in firsts if f is not None],  # the first iterate at or below each of our error levels
-            "time_to_default_error_s": None if reached is None else reached[0],
+            "time_to_default_error_s": default["lbfgs_seconds"],
             "time_limit_s": time_limit,
         },
         "default_tolerance": SolverSettings().tolerance,
-        "ratio_at_equal_error": None if reached is None else reached[0] / default["seconds"],
-        "ratio_is_lower_bound": reached is None,
+        "ratio_at_equal_error": default["ratio"],
+        "ratio_is_lower_bound": default["ratio"] is None,
         "lower_bound_ratio": (trace[-1][0] if trace else time_limit) / default["seconds"],
     }
-
-
-def equal_error_rows(result: dict) -> list:
-    """Per error level of our tolerance solves: our time, the baseline's first time at or below
-    that error (None if it never got there) and their ratio."""
-    rows = []
-    for o in result["ours"]:
-        reached = next((t for t, e in result["lbfgs"]["trace_full_first"] if e <= o["error_mm"]), None) if "trace_full_first" in result["lbfgs"] else None
-        reached = reached if reached is not None else next((t for t, e in result["lbfgs"]["trace"] if e <= o["error_mm"]), None)
-        rows.append({"error_mm": o["error_mm"], "ours_s": o["seconds"], "lbfgs_s": reached, "ratio": None if reached is None else reached / o["seconds"]})
-    return rows
 
 
 def markdown(doc: dict) -> str:
@@ -178,10 +167,10 @@ def markdown(doc: dict) -> str:
         "| error level [mm] (our tolerance solve) | ours [s] | L-BFGS [s] to reach it | L-BFGS / ours | our tolerance | Newton / PCG |",
         "| ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    for o, e in zip(r["ours"], equal_error_rows(r)):
-        lbfgs = "not reached" if e["lbfgs_s"] is None else f"{e['lbfgs_s']:.2f}"
-        ratio = "-" if e["ratio"] is None else f"{e['ratio']:.2f}"
-        lines.append(f"| {e['error_mm']:.1e} | {e['ours_s']:.2f} | {lbfgs} | {ratio} | {o['tolerance']:.0e} | {o['newton']} / {o['pcg']} |")
+    for o in r["ours"]:
+        lbfgs = "not reached" if o["lbfgs_seconds"] is None else f"{o['lbfgs_seconds']:.2f}"
+        ratio = "-" if o["ratio"] is None else f"{o['ratio']:.2f}"
+        lines.append(f"| {o['error_mm']:.1e} | {o['seconds']:.2f} | {lbfgs} | {ratio} | {o['tolerance']:.0e} | {o['newton']} / {o['pcg']} |")
     return "\n".join(lines) + "\n"
 
 

@@ -122,7 +122,7 @@ def sampled_faces(model_file: Path, count: int, *, seed: int, out: Path, sigma: 
     try:
         data = np.load(model_file)
         mean = data["mean"].astype(np.float64)
-        basis = data["identity_basis"]
+        basis = data["identity_basis"].astype(np.float64)  # once, not per sample (the file stores float16)
         triangles = data["triangles"].astype(np.int32)
         index = {k: int(data[v]) for k, v in MODEL_LANDMARKS.items()}
         l68 = data["landmark68_vertices"]
@@ -140,16 +140,16 @@ def sampled_faces(model_file: Path, count: int, *, seed: int, out: Path, sigma: 
     ebasis = None
     if expressions is not None and expression_scale > 0.0:
         try:
-            ebasis = np.load(expressions)["expression_basis"]
+            ebasis = np.load(expressions)["expression_basis"].astype(np.float64)
         except (OSError, KeyError, ValueError) as exc:
             raise BatchError(f"{expressions}: no expression_basis ({exc})") from None
     jobs = []
     for k in range(count):
         rng = np.random.default_rng([seed, k])
         w = sigma * rng.standard_normal(basis.shape[0])
-        vertices = mean + np.tensordot(w, basis.astype(np.float64), axes=1)
+        vertices = mean + np.tensordot(w, basis, axes=1)
         if ebasis is not None:
-            vertices += np.tensordot(rng.uniform(0.0, expression_scale, ebasis.shape[0]), ebasis.astype(np.float64), axes=1)
+            vertices += np.tensordot(rng.uniform(0.0, expression_scale, ebasis.shape[0]), ebasis, axes=1)
         vertices -= vertices[index["nose_tip"]]
         vertices = vertices.astype(np.float32).astype(np.float64)  # what the PLY file holds: the landmarks agree with it
         name = f"sample_{seed}_{k:05d}"

@@ -349,7 +349,7 @@ class DesignMap:
             # The others go on: an invalid design is solved on its last accepted shell and scored invalid.
             reasons = invalid
             bad = np.array([bool(r) for r in invalid])
-            kp_fb, cp_fb = self.unpack(self.accepted if self.coupling is Coupling.INDEPENDENT else self.accepted[0])
+            kp_fb, cp_fb = self.unpack(self.accepted)  # INDEPENDENT only: a SHARED design returned above
             kp_host, cp_host = np.where(bad[:, None, None], kp_fb, kp_host), np.where(bad[:, None, None], cp_fb, cp_host)
         if self.method is GradientMethod.ADJOINT:
             state, report = solver.solve(State(positions=solver.pin(self.warm)))

@@ -84,7 +84,6 @@ class RecordScene:
     surface_grid: np.ndarray  # (n_t, n_u) node ids of the contact surface
     connector: np.ndarray  # (K, 3) [mm] connector node positions (they never move)
     pressure_scale: float = 1e-3  # [MPa] top of the colour scale (higher values clipped)
-    kind: str = "design"  # "fit" or "design"
 
     @property
     def design_count(self) -> int:
@@ -122,7 +121,7 @@ class RecordFrame:
     objective: float | None = None
 
 
-def record_scene(setup, *, kind: str, pressure: np.ndarray) -> RecordScene:
+def record_scene(setup, *, pressure: np.ndarray) -> RecordScene:
     """The fixed part of a record of ``setup``'s model; ``pressure`` (N,) [MPa] sets the colour scale."""
     model = setup.model
     topo = model.topology
@@ -141,7 +140,6 @@ def record_scene(setup, *, kind: str, pressure: np.ndarray) -> RecordScene:
         surface_grid=topo.surface_grid,
         connector=rest[fixed_nodes],
         pressure_scale=colour_scale(pressure),
-        kind=kind,
     )
 
 
@@ -191,10 +189,9 @@ class Recorders:
     """Several writers behind one ``step`` / ``close``; a no-op when empty.  The first frame
     begins the record (it sets the pressure colour scale)."""
 
-    def __init__(self, writers: list, setup, *, kind: str):
+    def __init__(self, writers: list, setup):
         self.writers = writers
         self.setup = setup
-        self.kind = kind
         self.scene: RecordScene | None = None
 
     def __bool__(self) -> bool:
@@ -204,7 +201,7 @@ class Recorders:
         if not self.writers:
             return
         if self.scene is None:
-            self.scene = record_scene(self.setup, kind=self.kind, pressure=frame.pressure[0])
+            self.scene = record_scene(self.setup, pressure=frame.pressure[0])
             for w in self.writers:
                 w.begin(self.scene)
         for w in self.writers:
@@ -249,4 +246,4 @@ def open_recorders(setup, *, kind: str, rerun: str | None = None, rerun_spawn: b
         except ImportError as exc:
             raise RecordError(f"USD records need the usd-core package ({exc}); install it with `pip install usd-core`") from None
         writers.append(UsdRecorder(Path(usd)))
-    return Recorders(writers, setup, kind=kind)
+    return Recorders(writers, setup)

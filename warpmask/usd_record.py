@@ -48,8 +48,6 @@ class UsdRecorder:
         world = UsdGeom.Xform.Define(stage, "/World")
         stage.SetDefaultPrim(world.GetPrim())
         stage.GetRootLayer().documentation = scene.legend()
-        counts = Vt.IntArray.FromNumpy(np.full(len(scene.triangles), 3, dtype=np.int32))
-        indices = Vt.IntArray.FromNumpy(scene.triangles.ravel().astype(np.int32))
         for d, (name, vertices, triangles) in enumerate(scene.faces):
             root = self._root(d)
             face = UsdGeom.Mesh.Define(stage, f"{root}/Face")
@@ -57,11 +55,7 @@ class UsdRecorder:
             face.GetPrim().SetDocumentation(f"face scan {name} [mm]")
             UsdGeom.Xform.Define(stage, f"{root}/Cushion")
             for leaf in ("Rest", "Deformed"):
-                mesh = UsdGeom.Mesh.Define(stage, f"{root}/Cushion/{leaf}")
-                mesh.CreateFaceVertexCountsAttr(counts)
-                mesh.CreateFaceVertexIndicesAttr(indices)
-                mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-                mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
+                _triangles(UsdGeom.Mesh.Define(stage, f"{root}/Cushion/{leaf}"), scene.triangles)
             rest = UsdGeom.Mesh.Get(stage, f"{root}/Cushion/Rest")
             rest.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(Vt.Vec3fArray([Gf.Vec3f(*(REST_COLOUR / 255.0))]))
             deformed = UsdGeom.Mesh.Get(stage, f"{root}/Cushion/Deformed")
@@ -116,10 +110,16 @@ def _extent(points: np.ndarray, pad: float = 0.0) -> Vt.Vec3fArray:
     return _vec3f(np.stack([points.min(axis=0) - pad, points.max(axis=0) + pad]))
 
 
-def _static_mesh(mesh, vertices: np.ndarray, triangles: np.ndarray, colour: np.ndarray) -> None:
-    mesh.CreatePointsAttr(_vec3f(vertices))
-    mesh.CreateExtentAttr(_extent(vertices))
+def _triangles(mesh, triangles: np.ndarray) -> None:
+    """A polygonal (not subdivided) triangle mesh's topology, counter-clockwise from outside."""
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(triangles), 3, dtype=np.int32)))
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(triangles, dtype=np.int32).ravel()))
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+    mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
+
+
+def _static_mesh(mesh, vertices: np.ndarray, triangles: np.ndarray, colour: np.ndarray) -> None:
+    mesh.CreatePointsAttr(_vec3f(vertices))
+    mesh.CreateExtentAttr(_extent(vertices))
+    _triangles(mesh, triangles)
     mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(Vt.Vec3fArray([Gf.Vec3f(*(colour / 255.0))]))
