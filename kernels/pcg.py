@@ -254,3 +254,71 @@ def negate_kernel(
     """out = -a."""
     d, i = wp.tid()
     out[d, i] = -a[d, i]
+
+
+@wp.kernel
+def apply_dot_kernel(
+    # Model:
+    fixed: wp.array(dtype=wp.int32),
+    # Inputs:
+    p: wp.array2d(dtype=wp.vec3d),
+    minus_kp: wp.array2d(dtype=wp.vec3d),
+    contact_block: wp.array2d(dtype=wp.mat33d),
+    # Outputs:
+    hp_out: wp.array2d(dtype=wp.vec3d),
+    php_out: wp.array(dtype=wp.float64),
+):
+    """hp = (K + C) p as ``hessian_apply_kernel`` and php[d] += p . hp (``php_out`` zeroed)."""
+    d, i = wp.tid()
+    hp = wp.vec3d()
+    if fixed[i] == 0:
+        hp = contact_block[d, i] @ p[d, i] - minus_kp[d, i]
+    hp_out[d, i] = hp
+    wp.atomic_add(php_out, d, wp.dot(p[d, i], hp))
+
+
+@wp.kernel
+def step_precondition_kernel(
+    # Inputs:
+    p: wp.array2d(dtype=wp.vec3d),
+    hp: wp.array2d(dtype=wp.vec3d),
+    rz: wp.array(dtype=wp.float64),
+    php: wp.array(dtype=wp.float64),
+    rz0: wp.array(dtype=wp.float64),
+    scale: wp.array(dtype=wp.float64),
+    inverse_block: wp.array2d(dtype=wp.mat33d),
+    # Inputs and outputs (updated in place):
+    x: wp.array2d(dtype=wp.vec3d),
+    r: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    z_out: wp.array2d(dtype=wp.vec3d),
+    rz_out: wp.array(dtype=wp.float64),
+):
+    """``cg_step_kernel`` in place, then z = M^-1 r and rz_out[d] += r . z (``rz_out`` zeroed)."""
+    d, i = wp.tid()
+    alpha = wp.float64(0.0)
+    if php[d] > wp.float64(0.0) and active(rz[d], rz0[d], scale[d]):
+        alpha = rz[d] / php[d]
+    x[d, i] = x[d, i] + alpha * p[d, i]
+    r_new = r[d, i] - alpha * hp[d, i]
+    r[d, i] = r_new
+    z = inverse_block[d, i] @ r_new
+    z_out[d, i] = z
+    wp.atomic_add(rz_out, d, wp.dot(r_new, z))
+
+
+@wp.kernel
+def select_kernel(
+    # Inputs:
+    take_a: wp.array(dtype=wp.int32),
+    a: wp.array2d(dtype=wp.vec3d),
+    b: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    out: wp.array2d(dtype=wp.vec3d),
+):
+    """out[d] = a[d] where take_a[d] != 0, else b[d] (per design)."""
+    d, i = wp.tid()
+    if take_a[d] != 0:
+        out[d, i] = a[d, i]
+    else:
+        out[d, i] = b[d, i]

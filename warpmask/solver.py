@@ -32,6 +32,7 @@ from .kernels import elastic as elastic_kernels
 from .kernels import neohookean as neohookean_kernels
 from .kernels import pcg as pcg_kernels
 from .model import Model, State
+from .pcg import PcgWorkspace, SliceLayout
 from .scene import MaterialModel
 
 FIXED_LINE_SEARCH_STEPS = 12  # trial steps 1, 1/2, ..., 1/2048 of the fixed-iteration solve
@@ -41,6 +42,13 @@ DEFAULT_CONTACT_WEIGHT = 300.0  # [N/mm]: the least weight whose measures are wi
 class SolveMode(Enum):
     TOLERANCE = "tolerance"
     FIXED = "fixed"
+
+
+class Preconditioner(Enum):
+    """The PCG's preconditioner (see :mod:`warpmask.pcg`)."""
+
+    BLOCK_JACOBI = "block-jacobi"  # the 3x3 diagonal blocks of K + C
+    SLICE = "slice"  # the exact inverse of each t-slice's block of K + C (a swept shell)
 
 
 class SolveStatus(Enum):
@@ -65,6 +73,11 @@ class SolverSettings:
     skin's curvature (the positive semi-definite part of the exact contact Hessian): the
     Gauss-Newton blocks alone converge only linearly where the cushion sits deep in a curved
     skin, and the curvature far from the solution can steer Newton into a worse local minimum.
+    A PCG that is not on a tape runs in place (:mod:`warpmask.pcg`), replayed as graphs unless
+    ``cuda_graphs`` is off (same results; off only to measure the gain; on the CPU, Warp's CPU
+    graphs).  The tolerance and adjoint solves of a swept shell use the ``preconditioner``; a
+    fixed-iteration solve always uses block-Jacobi (so the solve a tape records and the same
+    solve unrecorded are one function), as does a plain tet mesh.
     """
 
     mode: SolveMode = SolveMode.TOLERANCE
@@ -81,6 +94,8 @@ class SolverSettings:
     activation_margin: float = 0.0
     exact_hessian: bool = False
     curvature_below: float = 0.1
+    cuda_graphs: bool = True
+    preconditioner: Preconditioner = Preconditioner.SLICE
 
 
 @dataclass(kw_only=True)
@@ -156,6 +171,9 @@ class SolverQuasiStatic:
         self.grid_array = wp.array([g for g, _ in self.grids], dtype=contact_kernels.SkinGrid, device=dev)
         self.design_face = wp.array(model.design_face.astype(np.int32), dtype=wp.int32, device=dev)
         self.fixed_mask = model.fixed_mask
+        self.slices = None
+        if model.topology is not None and settings.preconditioner is Preconditioner.SLICE:
+            self.slices = SliceLayout(model.topology, dev)
 
     @property
     def requires_grad(self) -> bool:
@@ -175,6 +193,7 @@ class SolverQuasiStatic:
         m = self.model
         self._grad = requires_grad
         self.rest = rest
+        self._workspace = None  # the in-place PCG's buffers belong to one rest shape
         shape = (m.design_count, m.tet_count)
         self.inv_dm = self._zeros(wp.mat33d, shape)
         self.volume = self._zeros(wp.float64, shape)
@@ -301,7 +320,7 @@ class SolverQuasiStatic:
             wp.launch(pcg_kernels.negate_masked_kernel, dim=minus.shape, inputs=[m.fixed, rhs], outputs=[minus], device=m.device)
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_kernel, dim=r.shape, inputs=[minus], outputs=[r], device=m.device)
-            lam, _, _ = self._cg(x, r, block, iterations, tolerance)
+            lam, _, _ = self._cg(x, r, block, iterations, tolerance, slices=True)
             hl = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.hessian_apply_kernel, dim=r.shape, inputs=[m.fixed, lam, self._minus_hessian(x, lam), block], outputs=[hl], device=m.device)
         finally:
@@ -310,7 +329,7 @@ class SolverQuasiStatic:
         scale = np.linalg.norm(rn)
         return lam, float(np.linalg.norm(rn - hn) / scale) if scale > 0 else 0.0
 
-    def _cg(self, x: wp.array, r0: wp.array, block: wp.array, iterations: int, tolerance: float | None, scale: wp.array | None = None):
+    def _cg(self, x: wp.array, r0: wp.array, block: wp.array, iterations: int, tolerance: float | None, scale: wp.array | None = None, *, slices: bool = False):
         """Solve (H(x) + C) p = r0 from p = 0; with a tolerance, stop early (reads back).
 
         Without a tolerance, the iteration freezes once r.z falls 1e16-fold from its start or
@@ -320,7 +339,13 @@ class SolverQuasiStatic:
         the scale.
 
         The preconditioner uses the rest stiffness's diagonal blocks (exact for the linear model).
+        Off a tape, the same iteration runs in place in a :class:`~warpmask.pcg.PcgWorkspace`,
+        with the slice preconditioner if ``slices`` (and the model is a swept shell).
         """
+        if not self._grad:
+            if self._workspace is None:
+                self._workspace = PcgWorkspace(self, graphs=self.settings.cuda_graphs, slices=self.slices)
+            return self._workspace.solve(x, r0, block, iterations, tolerance, scale, slices=slices)
         m = self.model
         dev = m.device
         shape = r0.shape
@@ -390,11 +415,29 @@ class SolverQuasiStatic:
             x = self.iterate_fixed(state.positions, requires_grad=requires_grad)
             report = self.report(x, s.newton_iterations, s.newton_iterations * s.cg_iterations, time.perf_counter() - start)
             return State(positions=x), report
-        x = state.positions
+        slices = self.slices is not None
+        x, newton, cg_total, rel = self._newton(state.positions, slices=slices)
+        stalled = rel > s.tolerance
+        if slices and stalled.any():
+            # The slice preconditioner's loose Newton steps can walk into a trap of a contact
+            # field with a cliff (beside the rim of a hole in the scan, where the contact stops);
+            # the designs that stalled start again with block-Jacobi, whose steps do not.
+            restart = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.select_kernel, dim=x.shape, inputs=[wp.array(stalled.astype(np.int32), dtype=wp.int32, device=self.model.device), state.positions, x], outputs=[restart], device=self.model.device)
+            x, more_newton, more_cg, _ = self._newton(restart, slices=False)
+            newton, cg_total = newton + more_newton, cg_total + more_cg
+        report = self.report(x, newton, cg_total, time.perf_counter() - start)
+        return State(positions=x), report
+
+    def _newton(self, x: wp.array, *, slices: bool):
+        """Newton to tolerance from ``x``; returns positions, Newton and PCG iterations and the
+        relative residual per design at the start of the last step."""
+        s = self.settings
+        m = self.model
         cg_total = 0
         newton = 0
-        m = self.model
         curvature = False
+        rel = np.full(m.design_count, np.inf)
         for newton in range(1, s.newton_iterations + 1):
             g, block, energy, phi, f = self.gradient(x, curvature=curvature)
             rel, res, _, _ = self._residual(g, phi, f)
@@ -408,7 +451,7 @@ class SolverQuasiStatic:
             cg_tol = float(np.clip(0.1 * rel.max(), s.cg_tolerance, 1e-2))
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=m.device)
-            p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol)
+            p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices)
             cg_total += its
             # A design of a batch that has converged stays where it is while the others go on.
             step = self._line_search(x, p, g, energy.numpy(), res, active=rel > s.tolerance)
@@ -417,8 +460,9 @@ class SolverQuasiStatic:
             x_new = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[x_new], device=m.device)
             x = x_new
-        report = self.report(x, newton, cg_total, time.perf_counter() - start)
-        return State(positions=x), report
+        else:
+            rel = self._residual(*[self.gradient(x)[k] for k in (0, 3, 4)])[0]
+        return x, newton, cg_total, rel
 
     def iterate_fixed(self, x: wp.array, *, requires_grad: bool = False) -> wp.array:
         """Exactly ``newton_iterations`` full Newton steps of ``cg_iterations`` PCG iterations

@@ -1,0 +1,173 @@
+"""The in-place PCG (warpmask.pcg) against the allocating PCG a tape records, and the slice
+preconditioner against an independent assembly and LAPACK.
+
+The two PCGs share no kernel of the iteration's update (the in-place one fuses step,
+preconditioner and dot product), so a wrong fused kernel, a stale graph buffer or a wrong r.z
+ping-pong would show up as a different step.
+"""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from dataclasses import replace
+
+from meshes import box_mesh, plane_face
+from test_elastic import assemble_stiffness
+from warpmask.kernels import pcg as pcg_kernels
+from warpmask.kernels import slice_pcg as slice_kernels
+from warpmask.model import tet_mesh_model
+from warpmask.pcg import CHUNK, PcgWorkspace
+from warpmask.pipeline import setup_scene
+from warpmask.scene import Material, MaterialModel, load_scene
+from warpmask.solver import Preconditioner, SolveMode, SolverQuasiStatic, SolverSettings
+from warpmask.sweep import ShellResolution
+
+
+def _pressed_box(material=Material()):
+    """A 10 x 10 x 5 mm box on its base pressed 0.5 mm by a plane, and a point inside the fit."""
+    nodes, tets = box_mesh((10.0, 10.0, 5.0), (4, 4, 2))
+    model = tet_mesh_model(nodes, tets, np.isclose(nodes[:, 2], 0.0), plane_face(4.5, up=False), material=material, device="cpu")
+    return model, nodes
+
+
+def _step(solver, x, iterations, tolerance, *, taped, scale=None, slices=False):
+    g, block, _, _, _ = solver.gradient(x)
+    r = wp.zeros_like(g)
+    wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[solver.model.fixed, g], outputs=[r], device="cpu")
+    solver.requires_grad = taped
+    try:
+        step, done, scale = solver._cg(x, r, block, iterations, tolerance, scale, slices=slices)
+    finally:
+        solver.requires_grad = False
+    return step.numpy(), done, scale, (r, block)
+
+
+@pytest.mark.parametrize("graphs", [True, False])
+@pytest.mark.parametrize("tolerance", [1e-8, None])
+def test_in_place_pcg_equals_the_taped_pcg(graphs, tolerance):
+    model, nodes = _pressed_box()
+    solver = SolverQuasiStatic(model, SolverSettings(cuda_graphs=graphs))
+    rng = np.random.default_rng(3)
+    iterations = 4 * CHUNK + 7  # full chunks (captured after the first) and a remainder
+    for trial in range(3):  # the second and third calls replay the graph on new inputs
+        x = nodes + rng.normal(scale=0.05, size=nodes.shape)
+        x[:, 2] = np.minimum(x[:, 2], 4.5 + 0.3 * trial)
+        xw = solver.pin(wp.array(x[None], dtype=wp.vec3d, device="cpu"))
+        ref, done_ref, _, _ = _step(solver, xw, iterations, tolerance, taped=True)
+        got, done, _, _ = _step(solver, xw, iterations, tolerance, taped=False)
+        assert done == done_ref
+        assert np.abs(ref).max() > 1e-6
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+
+
+def test_in_place_pcg_solves_the_newton_system_and_follows_a_new_rest_shape():
+    model, nodes = _pressed_box()
+    solver = SolverQuasiStatic(model)
+    x = nodes.copy()
+    x[:, 2] = np.minimum(x[:, 2], 4.6)
+    xw = solver.pin(wp.array(x[None], dtype=wp.vec3d, device="cpu"))
+    for _ in range(2):
+        step, done, _, (r, block) = _step(solver, xw, 2000, 1e-10, taped=False)
+        hp = wp.zeros_like(r)
+        sw = wp.array(step, dtype=wp.vec3d, device="cpu")
+        wp.launch(pcg_kernels.hessian_apply_kernel, dim=r.shape, inputs=[model.fixed, sw, solver._minus_k(sw)[0], block], outputs=[hp], device="cpu")
+        rn = r.numpy()
+        assert np.linalg.norm(hp.numpy() - rn) < 1e-8 * np.linalg.norm(rn)
+        assert done < 2000
+        # A stiffer box (a new rest shape, 10 % taller): the workspace must not keep the old one.
+        taller = nodes * np.array([1.0, 1.0, 1.1])
+        solver.set_rest(wp.array(taller[None], dtype=wp.vec3d, device="cpu"))
+        ref, _, _, _ = _step(solver, xw, 2000, 1e-10, taped=True)
+        got, _, _, _ = _step(solver, xw, 2000, 1e-10, taped=False)
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+
+
+def test_in_place_pcg_with_the_exact_neo_hookean_hessian():
+    model, nodes = _pressed_box(Material(model=MaterialModel.NEO_HOOKEAN))
+    solver = SolverQuasiStatic(model, SolverSettings(exact_hessian=True))
+    x = nodes.copy()
+    x[:, 2] = np.minimum(x[:, 2] * 0.97, 4.5)  # a compressed state: H(x) differs from K
+    xw = solver.pin(wp.array(x[None], dtype=wp.vec3d, device="cpu"))
+    ref, _, _, _ = _step(solver, xw, 3 * CHUNK, None, taped=True)
+    got, _, scale, _ = _step(solver, xw, 3 * CHUNK, None, taped=False)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    # A later Newton step of a fixed solve passes the first step's scale back.
+    ref2, _, _, _ = _step(solver, xw, CHUNK + 3, None, taped=True, scale=wp.clone(scale))
+    got2, _, _, _ = _step(solver, xw, CHUNK + 3, None, taped=False, scale=scale)
+    np.testing.assert_allclose(got2, ref2, rtol=0, atol=1e-12 * np.abs(ref2).max())
+
+
+def test_a_whole_fixed_solve_captured_as_one_graph_replays_to_the_same_positions():
+    # Inside the caller's capture the in-place PCG launches into that graph (no nested capture).
+    model, _ = _pressed_box()
+    solver = SolverQuasiStatic(model, SolverSettings(mode=SolveMode.FIXED, newton_iterations=3, cg_iterations=2 * CHUNK + 5))
+    x0 = model.state().positions
+    reference = solver.iterate_fixed(x0).numpy()
+    with wp.ScopedCapture(device="cpu") as capture:
+        out = solver.iterate_fixed(x0)
+    wp.capture_launch(capture.graph)
+    assert np.abs(reference - model.rest_numpy(0)).max() > 0.1  # the box was pressed
+    np.testing.assert_array_equal(out.numpy(), reference)
+
+
+def _default_shell():
+    """The embedded default scene's cushion, coarsely meshed (a swept shell: slices apply)."""
+    scene = replace(load_scene("default"), resolution=ShellResolution(n_u=7, n_t=30, n_h=2))
+    return setup_scene(scene, device="cpu").model
+
+
+def test_slice_blocks_are_the_slices_of_an_independently_assembled_stiffness():
+    model = _default_shell()
+    solver = SolverQuasiStatic(model)
+    workspace = PcgWorkspace(solver, graphs=False, slices=solver.slices)
+    k = assemble_stiffness(model.rest_numpy(0), model.topology.tets, model.material.young, model.material.poisson)
+    nodes = solver.slices.slice_nodes.numpy()
+    blocks = workspace.slice_stiffness.numpy()[0]
+    assert blocks.shape == (30, 3 * 6 * 2, 3 * 6 * 2)
+    for j in range(nodes.shape[0]):
+        dofs = (3 * nodes[j][:, None] + np.arange(3)[None, :]).ravel()
+        np.testing.assert_allclose(blocks[j], k[np.ix_(dofs, dofs)], rtol=0, atol=1e-10 * np.abs(k).max())
+    # Every slice is a different set of free nodes, and together they are all the free nodes.
+    assert np.array_equal(np.sort(nodes.ravel()), np.flatnonzero(~model.topology.fixed))
+
+
+def test_slice_factor_and_inverse_kernels_invert_each_block():
+    # The CUDA path's kernels (the CPU path inverts with LAPACK), run here on the CPU.
+    rng = np.random.default_rng(5)
+    d, s, p = 2, 3, 4
+    m = rng.normal(size=(d, s, 3 * p, 3 * p))
+    stiffness = m @ np.swapaxes(m, 2, 3) + 3 * p * np.eye(3 * p)
+    nodes = np.arange(s * p, dtype=np.int32).reshape(s, p)
+    c = rng.normal(size=(d, s * p, 3, 3))
+    contact = c @ np.swapaxes(c, 2, 3)  # positive semi-definite 3x3 blocks
+    expected = stiffness.copy()
+    for a in range(p):
+        expected[:, :, 3 * a : 3 * a + 3, 3 * a : 3 * a + 3] += contact[:, nodes[:, a]]
+    factor = wp.zeros(stiffness.shape, dtype=wp.float64, device="cpu")
+    inverse = wp.zeros(stiffness.shape, dtype=wp.float64, device="cpu")
+    wp.launch(
+        slice_kernels.slice_factor_kernel,
+        dim=(d, s),
+        inputs=[wp.array(stiffness, dtype=wp.float64, device="cpu"), wp.array(contact, dtype=wp.mat33d, device="cpu"), wp.array(nodes, dtype=wp.int32, device="cpu")],
+        outputs=[factor],
+        device="cpu",
+    )
+    wp.launch(slice_kernels.slice_inverse_kernel, dim=(d, s, 3 * p), inputs=[factor], outputs=[inverse], device="cpu")
+    np.testing.assert_allclose(np.tril(factor.numpy()), np.linalg.cholesky(expected), atol=1e-12 * np.abs(expected).max())
+    np.testing.assert_allclose(inverse.numpy(), np.linalg.inv(expected), atol=1e-12 * np.abs(np.linalg.inv(expected)).max())
+
+
+def test_slice_preconditioner_solves_the_newton_system_in_fewer_iterations():
+    model = _default_shell()
+    counts = {}
+    for preconditioner in Preconditioner:
+        solver = SolverQuasiStatic(model, SolverSettings(preconditioner=preconditioner))
+        x = solver.solve(model.state())[0].positions  # at the fit: contact blocks on the ridge
+        step, counts[preconditioner], _, (r, block) = _step(solver, x, 5000, 1e-10, taped=False, slices=True)
+        hp = wp.zeros_like(r)
+        sw = wp.array(step, dtype=wp.vec3d, device="cpu")
+        wp.launch(pcg_kernels.hessian_apply_kernel, dim=r.shape, inputs=[model.fixed, sw, solver._minus_k(sw)[0], block], outputs=[hp], device="cpu")
+        assert np.abs(block.numpy()).max() > 1.0  # contact blocks take part
+        assert np.linalg.norm(hp.numpy() - r.numpy()) < 1e-8 * np.linalg.norm(r.numpy())
+    assert counts[Preconditioner.SLICE] < counts[Preconditioner.BLOCK_JACOBI] / 2, counts

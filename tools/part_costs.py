@@ -1,0 +1,156 @@
+"""What each optional part of a fit and a design costs, so that a scene can leave it off.
+
+    python tools/part_costs.py --device cpu              # docs/bench/parts_cpu.json
+    python tools/part_costs.py --device cuda:0           # docs/bench/parts_cuda0.json
+    python tools/part_costs.py --render                  # docs/bench/section_parts.md
+
+On the default scene, each against the library's default in the same run:
+* the fit (tolerance solve from rest; median of ``--repeat``): the material model (linear,
+  Neo-Hookean with Newton steps on the rest stiffness, Neo-Hookean with its exact Hessian),
+  the preconditioner (slice, block-Jacobi) and graph replay (on, off);
+* the design (``--steps`` steps, set-up included): with no records, a Rerun recording, a USD
+  stage, both.
+float32 is not a part one can switch: at nu = 0.49 it cannot resolve a relative residual of
+1e-6 (``kernels/elastic.py``), so every kernel of the fit is float64.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fit_faces import assemble_benchmarks, run_header  # noqa: E402
+from scaling import _device_name  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+BENCH = ROOT / "docs" / "bench"
+
+
+def fit_variants(scene, device: str, repeat: int) -> list:
+    import numpy as np
+    import warp as wp
+
+    from warpmask.fit import solver_settings
+    from warpmask.pipeline import setup_scene
+    from warpmask.scene import MaterialModel
+    from warpmask.solver import Preconditioner, SolverQuasiStatic
+
+    base = solver_settings(scene.solver)
+    variants = [
+        ("default (linear, slice preconditioner, graphs)", scene.material, base),
+        ("Neo-Hookean, rest-stiffness Newton", replace(scene.material, model=MaterialModel.NEO_HOOKEAN), base),
+        ("Neo-Hookean, exact Hessian", replace(scene.material, model=MaterialModel.NEO_HOOKEAN), replace(base, exact_hessian=True)),
+        ("block-Jacobi preconditioner", scene.material, replace(base, preconditioner=Preconditioner.BLOCK_JACOBI)),
+        ("no graph replay", scene.material, replace(base, cuda_graphs=False)),
+        ("block-Jacobi, no graph replay", scene.material, replace(base, preconditioner=Preconditioner.BLOCK_JACOBI, cuda_graphs=False)),
+    ]
+    rows = []
+    for label, material, settings in variants:
+        setup = setup_scene(replace(scene, material=material), device=device)
+        solver = SolverQuasiStatic(setup.model, settings)
+        _, report = solver.solve(setup.model.state())
+        times = []
+        for _ in range(repeat):
+            wp.synchronize_device(device)
+            t0 = time.perf_counter()
+            solver.solve(setup.model.state())
+            wp.synchronize_device(device)
+            times.append(time.perf_counter() - t0)
+        rows.append(
+            {
+                "part": label,
+                "time_s": float(np.median(times)),
+                "status": report.status[0].value,
+                "relative_residual": float(report.relative_residual[0]),
+                "newton_iterations": report.newton_iterations,
+                "cg_iterations": report.cg_iterations,
+            }
+        )
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def design_variants(scene, device: str, steps: int) -> list:
+    from warpmask.design import design_settings, run_design
+    from warpmask.fit import solver_settings
+    from warpmask.pipeline import setup_scene
+    from warpmask.records import open_recorders
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="part_costs_") as tmp:
+        for label, records in [("no records", {}), ("Rerun .rrd", {"rerun": f"{tmp}/run.rrd"}), ("USD stage", {"usd": f"{tmp}/run.usdc"}), ("Rerun and USD", {"rerun": f"{tmp}/both.rrd", "usd": f"{tmp}/both.usdc"})]:
+            setup = setup_scene(scene, device=device)
+            start = time.perf_counter()
+            recorders = open_recorders(setup, kind="design", **records)
+            try:
+                result = run_design(setup, design_settings(scene.design, steps=steps), solver_settings(scene.solver), on_step=recorders.on_step)
+            finally:
+                recorders.close()
+            rows.append({"part": label, "time_s": time.perf_counter() - start, "steps": len(result.optimiser.history) - 1})
+            print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def render(bench: Path = BENCH) -> None:
+    lines = [
+        "## What each optional part costs (`tools/part_costs.py`)",
+        "",
+        "The default scene; each variant against the default in the same run. float32 is not offered: at",
+        "nu = 0.49 it cannot resolve a relative residual of 1e-6, so every kernel of the fit is float64.",
+        "",
+    ]
+    for path in sorted(bench.glob("parts_*.json")):
+        data = json.loads(path.read_text())
+        h = data["header"]
+        lines += [f"### {h['device_name']}", "", f"- `{path.relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}", ""]
+        base = data["fit"][0]["time_s"]
+        lines += ["| fit variant | time [s] | x default | Newton / PCG | status |", "| :--- | ---: | ---: | ---: | :--- |"]
+        for r in data["fit"]:
+            lines.append(f"| {r['part']} | {r['time_s']:.3f} | {r['time_s'] / base:.2f} | {r['newton_iterations']} / {r['cg_iterations']} | {r['status']} |")
+        base = data["design"][0]["time_s"]
+        lines += ["", f"| design ({data['design'][0]['steps']} steps, set-up included) | time [s] | x no records |", "| :--- | ---: | ---: |"]
+        for r in data["design"]:
+            lines.append(f"| {r['part']} | {r['time_s']:.2f} | {r['time_s'] / base:.2f} |")
+        lines.append("")
+    (bench / "section_parts.md").write_text("\n".join(lines))
+    assemble_benchmarks()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--scene", default="default")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--render", action="store_true", help="only write the section from docs/bench/parts_*.json")
+    args = parser.parse_args()
+    if args.render:
+        render()
+        return 0
+    import warp as wp
+
+    from warpmask.scene import load_scene
+
+    wp.config.quiet = True
+    wp.init()
+    scene = load_scene(args.scene)
+    data = {"header": run_header(device=args.device, device_name=_device_name(args.device)), "fit": fit_variants(scene, args.device, args.repeat)}
+    data["design"] = design_variants(scene, args.device, args.steps)
+    out = Path(args.out or BENCH / f"parts_{args.device.replace(':', '')}.json")
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, out)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
