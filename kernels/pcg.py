@@ -19,6 +19,15 @@ def active(rz: wp.float64, rz0: wp.float64, scale: wp.float64):
     return rz > CONVERGED * rz0 and rz > SOLVED * scale
 
 
+@wp.func
+def cg_alpha(rz: wp.float64, php: wp.float64, rz0: wp.float64, scale: wp.float64):
+    """The step length alpha = (r.z) / (p.Hp) of a PCG iteration; 0 once converged."""
+    alpha = wp.float64(0.0)
+    if php > wp.float64(0.0) and active(rz, rz0, scale):
+        alpha = rz / php
+    return alpha
+
+
 @wp.kernel
 def dot_kernel(
     # Inputs:
@@ -99,9 +108,7 @@ def cg_step_kernel(
 ):
     """x += alpha p, r -= alpha H p with alpha = (r.z) / (p.Hp); alpha = 0 once converged."""
     d, i = wp.tid()
-    alpha = wp.float64(0.0)
-    if php[d] > wp.float64(0.0) and active(rz[d], rz0[d], scale[d]):
-        alpha = rz[d] / php[d]
+    alpha = cg_alpha(rz[d], php[d], rz0[d], scale[d])
     x_out[d, i] = x[d, i] + alpha * p[d, i]
     r_out[d, i] = r[d, i] - alpha * hp[d, i]
 
@@ -296,9 +303,7 @@ def step_precondition_kernel(
 ):
     """``cg_step_kernel`` in place, then z = M^-1 r and rz_out[d] += r . z (``rz_out`` zeroed)."""
     d, i = wp.tid()
-    alpha = wp.float64(0.0)
-    if php[d] > wp.float64(0.0) and active(rz[d], rz0[d], scale[d]):
-        alpha = rz[d] / php[d]
+    alpha = cg_alpha(rz[d], php[d], rz0[d], scale[d])
     x[d, i] = x[d, i] + alpha * p[d, i]
     r_new = r[d, i] - alpha * hp[d, i]
     r[d, i] = r_new

@@ -161,7 +161,7 @@ def test_slice_factor_and_inverse_kernels_invert_each_block():
 def test_slice_preconditioner_solves_the_newton_system_in_fewer_iterations():
     model = _default_shell()
     counts = {}
-    for preconditioner in Preconditioner:
+    for preconditioner in (Preconditioner.SLICE, Preconditioner.BLOCK_JACOBI):
         solver = SolverQuasiStatic(model, SolverSettings(preconditioner=preconditioner))
         x = solver.solve(model.state())[0].positions  # at the fit: contact blocks on the ridge
         step, counts[preconditioner], _, (r, block) = _step(solver, x, 5000, 1e-10, taped=False, slices=True)
@@ -171,3 +171,13 @@ def test_slice_preconditioner_solves_the_newton_system_in_fewer_iterations():
         assert np.abs(block.numpy()).max() > 1.0  # contact blocks take part
         assert np.linalg.norm(hp.numpy() - r.numpy()) < 1e-8 * np.linalg.norm(r.numpy())
     assert counts[Preconditioner.SLICE] < counts[Preconditioner.BLOCK_JACOBI] / 2, counts
+
+
+def test_auto_preconditioner_uses_slices_only_for_small_cross_sections():
+    small = _default_shell()  # 6 x 2 free nodes a slice: 36 unknowns
+    assert SolverQuasiStatic(small).slices is not None
+    scene = replace(load_scene("default"), resolution=ShellResolution(n_u=11, n_t=30, n_h=3))  # 90 unknowns
+    large = setup_scene(scene, device="cpu").model
+    assert SolverQuasiStatic(large).slices is None
+    assert SolverQuasiStatic(large, SolverSettings(preconditioner=Preconditioner.SLICE)).slices is not None
+    assert SolverQuasiStatic(small, SolverSettings(preconditioner=Preconditioner.BLOCK_JACOBI)).slices is None

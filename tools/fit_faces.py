@@ -115,7 +115,10 @@ def assemble_benchmarks(root: Path = Path(__file__).resolve().parent.parent) -> 
     """docs/benchmarks.md: a header, every docs/bench/section_*.md (each written by its tool)
     and docs/benchmarks_reading.md."""
     parts = [
-        "# Benchmarks\n\nEvery number here was measured by the script named with it; regenerate with the commands given.\n",
+        "# Benchmarks\n\nEvery number here was measured by the script named with it; regenerate with the commands given "
+        "(each study is also `python tools/bench.py STUDY`, and `python tools/bench.py render` rebuilds this page). "
+        "Elsewhere: the fit's speed against error, `docs/fit_speed_error.md`; the gradients' error, time and memory, "
+        "`docs/gradients.md`; the GPU runs of the in-place PCG, verbatim, `docs/bench/h100_pcg_session.md`.\n",
         *(p.read_text().strip() + "\n" for p in sorted((root / "docs" / "bench").glob("section_*.md"))),
     ]
     reading = root / "docs" / "benchmarks_reading.md"

@@ -2,7 +2,7 @@
 
     python tools/fit_speed_error.py --out docs/fit_speed_error.md [FILE.json ...]
 
-Without files it reads ``docs/bench/fit_cpu.json`` and every other ``docs/bench/fit_*.json``
+Without files it reads ``docs/bench/fit_cpu.json`` and every other ``docs/bench/fit_*.json`` (not the L-BFGS baseline's)
 (GPU files such as ``fit_h200.json``, written on the device); an absent CPU file is listed as such.  Produce a file with, e.g.::
 
     python tools/bench_fit.py --device cpu --out docs/bench/fit_cpu.json
@@ -35,7 +35,7 @@ def load(paths: list[str], defaults: bool) -> tuple[list[dict], list[str]]:
     found, missing = [], []
     names = list(paths)
     if defaults:
-        names = list(DEFAULT_FILES) + sorted(str(p) for p in Path("docs/bench").glob("fit_*.json") if str(p) not in DEFAULT_FILES)
+        names = list(DEFAULT_FILES) + sorted(str(p) for p in Path("docs/bench").glob("fit_*.json") if str(p) not in DEFAULT_FILES and not p.name.startswith("fit_baseline"))
     for name in names:
         p = Path(name)
         if not p.is_file():

@@ -44,7 +44,7 @@ def fit_variants(scene, device: str, repeat: int) -> list:
 
     base = solver_settings(scene.solver)
     variants = [
-        ("default (linear, slice preconditioner, graphs)", scene.material, base),
+        ("default (linear, slice preconditioner by auto, graphs)", scene.material, base),
         ("Neo-Hookean, rest-stiffness Newton", replace(scene.material, model=MaterialModel.NEO_HOOKEAN), base),
         ("Neo-Hookean, exact Hessian", replace(scene.material, model=MaterialModel.NEO_HOOKEAN), replace(base, exact_hessian=True)),
         ("block-Jacobi preconditioner", scene.material, replace(base, preconditioner=Preconditioner.BLOCK_JACOBI)),

@@ -2,6 +2,7 @@
 
     python tools/scaling.py --device cpu                 # docs/bench/scaling_cpu.json
     python tools/scaling.py --device cuda:0              # docs/bench/scaling_cuda0.json
+    python tools/scaling.py --device cpu --preconditioner block-jacobi --design-limit 0
     python tools/scaling.py --render                     # docs/bench/section_scaling.md (+ PNG)
 
 The default scene's cushion is meshed at every resolution of ``--sizes`` (1,000 to 50,000
@@ -40,19 +41,20 @@ SIZES = {  # tets: (n_u, n_t, n_h)
 }
 
 
-def measure_size(scene, device: str, resolution, repeat: int, steps: int, design: bool) -> dict:
+def measure_size(scene, device: str, resolution, repeat: int, steps: int, design: bool, preconditioner: str) -> dict:
     import numpy as np
     import warp as wp
 
     from warpmask.design import design_settings, run_design
     from warpmask.fit import solver_settings
     from warpmask.pipeline import setup_scene
-    from warpmask.solver import SolverQuasiStatic
+    from warpmask.solver import Preconditioner, SolverQuasiStatic
 
     scene = replace(scene, resolution=resolution)
     setup = setup_scene(scene, device=device)
     model = setup.model
-    solver = SolverQuasiStatic(model, solver_settings(scene.solver))
+    settings = solver_settings(scene.solver, preconditioner=Preconditioner(preconditioner))
+    solver = SolverQuasiStatic(model, settings)
     state, report = solver.solve(model.state())  # warm-up (and the iteration counts)
     times = []
     for _ in range(repeat):
@@ -79,15 +81,14 @@ def measure_size(scene, device: str, resolution, repeat: int, steps: int, design
         },
     }
     if design:
-        settings = design_settings(scene.design, steps=steps)
-        result = run_design(setup, settings, solver_settings(scene.solver))
+        result = run_design(setup, design_settings(scene.design, steps=steps), settings)
         history = result.optimiser.history
         row["design"] = {
             "steps": len(history) - 1,
             "setup_s": result.setup_seconds,
             "seconds_per_step": (result.seconds - result.setup_seconds) / max(len(history) - 1, 1),
             "evaluations": result.optimiser.evaluations,
-            "E_leak_change": float(history[-1].evaluation.leak / history[0].evaluation.leak - 1.0),
+            "E_leak_change": float(result.final.terms[0]["E_leak"] / result.initial.terms[0]["E_leak"] - 1.0),
         }
     return row
 
@@ -105,7 +106,7 @@ def render(bench: Path = BENCH) -> None:
     ]
     for run in runs:
         h = run["header"]
-        lines += [f"### {h['device_name']}", "", f"- `{run['path'].relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}", ""]
+        lines += [f"### {h['device_name']}, {h.get('preconditioner', 'slice')} preconditioner", "", f"- `{run['path'].relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}", ""]
         lines += [
             "| tets | n_u x n_t x n_h | fit [s] | Newton / PCG | ms / PCG iteration | fit status | design set-up [s] | s / design step |",
             "| ---: | :---: | ---: | ---: | ---: | :--- | ---: | ---: |",
@@ -140,7 +141,7 @@ def _plot(runs: list, path: Path) -> bool:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for run in runs:
         tets = [r["tets"] for r in run["rows"]]
-        name = run["header"]["device_name"]
+        name = f"{run['header']['device_name']}, {run['header'].get('preconditioner', 'slice')}"
         axes[0].loglog(tets, [r["fit"]["time_s"] for r in run["rows"]], "o-", label=f"fit, {name}")
         design = [(r["tets"], r["design"]["seconds_per_step"]) for r in run["rows"] if r.get("design")]
         if design:
@@ -165,6 +166,7 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--steps", type=int, default=3, help="design steps measured per size")
     parser.add_argument("--design-limit", type=int, default=50000, help="largest tet count whose design is measured")
+    parser.add_argument("--preconditioner", default="slice", choices=["slice", "block-jacobi"])
     parser.add_argument("--out", default=None)
     parser.add_argument("--render", action="store_true", help="only write the section from docs/bench/scaling_*.json")
     args = parser.parse_args()
@@ -178,13 +180,14 @@ def main() -> int:
 
     wp.config.quiet = True
     wp.init()
-    header = run_header(device=args.device, device_name=_device_name(args.device), steps=args.steps)
-    out = Path(args.out or BENCH / f"scaling_{args.device.replace(':', '')}.json")
+    header = run_header(device=args.device, device_name=_device_name(args.device), steps=args.steps, preconditioner=args.preconditioner)
+    suffix = "" if args.preconditioner == "slice" else f"_{args.preconditioner}"
+    out = Path(args.out or BENCH / f"scaling_{args.device.replace(':', '')}{suffix}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     scene = load_scene(args.scene)
     rows = []
     for tets in args.sizes:
-        row = measure_size(scene, args.device, ShellResolution(*SIZES[tets]), args.repeat, args.steps, tets <= args.design_limit)
+        row = measure_size(scene, args.device, ShellResolution(**dict(zip(('n_u', 'n_t', 'n_h'), SIZES[tets]))), args.repeat, args.steps, tets <= args.design_limit, args.preconditioner)
         rows.append(row)
         print(json.dumps(row), flush=True)
         tmp = out.with_name(f".{out.name}.tmp")

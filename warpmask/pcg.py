@@ -9,9 +9,10 @@ allocated.  :data:`CHUNK` iterations are captured once into a graph and replayed
 or Warp's CPU graph on the CPU): a small cushion (a few thousand tets) is bound by the cost of
 a launch, not by its arithmetic, and a graph launches the chunk's 80 operations at once.
 
-With ``slices`` (a swept shell and :attr:`Preconditioner.SLICE`), the preconditioner is the
-exact inverse of each t-slice's block of K + C (``kernels/slice_pcg.py``) instead of the 3x3
-block-Jacobi one: more work per iteration, three to four times fewer iterations.
+With ``slices`` (a swept shell whose slices are small enough, see
+:class:`~warpmask.solver.Preconditioner`), the preconditioner is the exact inverse of each
+t-slice's block of K + C (``kernels/slice_pcg.py``) instead of the 3x3 block-Jacobi one: more
+work per iteration, three to four times fewer iterations.
 """
 
 from __future__ import annotations
@@ -52,10 +53,10 @@ class PcgWorkspace:
         self._graph = {}  # per preconditioner (True: slices)
         self._warm = False
         self.slices = slices
-        if slices is not None:
+        if slices is not None:  # (D, S, B, B) blocks [N/mm], inverses [mm/N]
             blocks = (m.design_count, *slices.block_shape)
             self.slice_stiffness = wp.zeros(blocks, dtype=wp.float64, device=m.device)
-            self.slice_factor = wp.zeros(blocks, dtype=wp.float64, device=m.device)
+            self.slice_factor = wp.zeros(blocks, dtype=wp.float64, device=m.device) if wp.get_device(m.device).is_cuda else None
             self.slice_inverse = wp.zeros(blocks, dtype=wp.float64, device=m.device)
             wp.launch(
                 slice_kernels.slice_stiffness_kernel,

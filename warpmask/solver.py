@@ -49,6 +49,13 @@ class Preconditioner(Enum):
 
     BLOCK_JACOBI = "block-jacobi"  # the 3x3 diagonal blocks of K + C
     SLICE = "slice"  # the exact inverse of each t-slice's block of K + C (a swept shell)
+    AUTO = "auto"  # SLICE where a slice has at most SLICE_MAX_UNKNOWNS unknowns, else BLOCK_JACOBI
+
+
+# A slice block costs (3P)^2 per PCG iteration and (3P)^3 per Newton step: at the default 60
+# unknowns it saves 40 % of a CPU fit, at 90 (n_u = 11, n_h = 3) block-Jacobi is already faster
+# (docs/bench/section_scaling.md).
+SLICE_MAX_UNKNOWNS = 64
 
 
 class SolveStatus(Enum):
@@ -95,7 +102,7 @@ class SolverSettings:
     exact_hessian: bool = False
     curvature_below: float = 0.1
     cuda_graphs: bool = True
-    preconditioner: Preconditioner = Preconditioner.SLICE
+    preconditioner: Preconditioner = Preconditioner.AUTO
 
 
 @dataclass(kw_only=True)
@@ -172,8 +179,10 @@ class SolverQuasiStatic:
         self.design_face = wp.array(model.design_face.astype(np.int32), dtype=wp.int32, device=dev)
         self.fixed_mask = model.fixed_mask
         self.slices = None
-        if model.topology is not None and settings.preconditioner is Preconditioner.SLICE:
-            self.slices = SliceLayout(model.topology, dev)
+        if model.topology is not None and settings.preconditioner is not Preconditioner.BLOCK_JACOBI:
+            res = model.topology.resolution
+            if settings.preconditioner is Preconditioner.SLICE or 3 * (res.n_u - 1) * res.n_h <= SLICE_MAX_UNKNOWNS:
+                self.slices = SliceLayout(model.topology, dev)
 
     @property
     def requires_grad(self) -> bool:
