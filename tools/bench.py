@@ -41,7 +41,7 @@ def main() -> int:
     study, args = sys.argv[1], sys.argv[2:]
     if study == "render":
         for command in RENDERS:
-            subprocess.run([sys.executable, str(TOOLS / command[0]), *command[1:]], check=True, cwd=TOOLS.parent)
+            subprocess.run([sys.executable, f"tools/{command[0]}", *command[1:]], check=True, cwd=TOOLS.parent)
         return 0
     if study not in STUDIES:
         print(f"bench.py: unknown study {study!r}; one of {', '.join(STUDIES)} or render", file=sys.stderr)
