@@ -28,6 +28,14 @@ def cg_alpha(rz: wp.float64, php: wp.float64, rz0: wp.float64, scale: wp.float64
     return alpha
 
 
+@wp.func
+def apply_hessian(fixed: wp.int32, contact_block: wp.mat33d, p: wp.vec3d, minus_kp: wp.vec3d):
+    """One node's row of (K + C) p from -K p and its contact block (zero on a fixed node)."""
+    if fixed != 0:
+        return wp.vec3d()
+    return contact_block @ p - minus_kp
+
+
 @wp.kernel
 def dot_kernel(
     # Inputs:
@@ -54,10 +62,7 @@ def hessian_apply_kernel(
 ):
     """(K + C) p from -K p (the elastic force kernel applied to p) and the contact blocks C."""
     d, i = wp.tid()
-    if fixed[i] != 0:
-        out[d, i] = wp.vec3d()
-    else:
-        out[d, i] = contact_block[d, i] @ p[d, i] - minus_kp[d, i]
+    out[d, i] = apply_hessian(fixed[i], contact_block[d, i], p[d, i], minus_kp[d, i])
 
 
 @wp.kernel
@@ -277,9 +282,7 @@ def apply_dot_kernel(
 ):
     """hp = (K + C) p as ``hessian_apply_kernel`` and php[d] += p . hp (``php_out`` zeroed)."""
     d, i = wp.tid()
-    hp = wp.vec3d()
-    if fixed[i] == 0:
-        hp = contact_block[d, i] @ p[d, i] - minus_kp[d, i]
+    hp = apply_hessian(fixed[i], contact_block[d, i], p[d, i], minus_kp[d, i])
     hp_out[d, i] = hp
     wp.atomic_add(php_out, d, wp.dot(p[d, i], hp))
 

@@ -25,7 +25,7 @@ from warpmask.sweep import ShellResolution
 
 
 def _pressed_box(material=Material()):
-    """A 10 x 10 x 5 mm box on its base pressed 0.5 mm by a plane, and a point inside the fit."""
+    """A 10 x 10 x 5 mm box on its base pressed 0.5 mm by a plane: the model and its rest nodes."""
     nodes, tets = box_mesh((10.0, 10.0, 5.0), (4, 4, 2))
     model = tet_mesh_model(nodes, tets, np.isclose(nodes[:, 2], 0.0), plane_face(4.5, up=False), material=material, device="cpu")
     return model, nodes

@@ -52,8 +52,11 @@ def fit_variants(scene, device: str, repeat: int) -> list:
         ("block-Jacobi, no graph replay", scene.material, replace(base, preconditioner=Preconditioner.BLOCK_JACOBI, cuda_graphs=False)),
     ]
     rows = []
+    setups = {}  # one placed and meshed cushion per material
     for label, material, settings in variants:
-        setup = setup_scene(replace(scene, material=material), device=device)
+        if material not in setups:
+            setups[material] = setup_scene(replace(scene, material=material), device=device)
+        setup = setups[material]
         solver = SolverQuasiStatic(setup.model, settings)
         _, report = solver.solve(setup.model.state())
         times = []

@@ -49,6 +49,7 @@ class PcgWorkspace:
         self.step, self.r, self.z, self.p, self.hp, self.kp = (vec() for _ in range(6))
         self.energy, self.php, self.rz0, self.scale = (scalar() for _ in range(4))
         self.rz = (scalar(), scalar())  # r.z of the current and the next iteration (ping-pong)
+        self.exact_hessian = solver._neo_hookean and solver.settings.exact_hessian  # H(x), not K
         self.graphs = graphs
         self._graph = {}  # per preconditioner (True: slices)
         self._warm = False
@@ -74,7 +75,8 @@ class PcgWorkspace:
         m = s.model
         dev = self.device
         slices = slices and self.slices is not None
-        wp.copy(self.x, x)
+        if self.exact_hessian:
+            wp.copy(self.x, x)
         wp.copy(self.block, block)
         wp.copy(self.r, r0)
         self.step.zero_()
@@ -154,7 +156,7 @@ class PcgWorkspace:
         for k in range(count):
             rz, rz_next = self.rz[k % 2], self.rz[(k + 1) % 2]
             self.kp.zero_()
-            if s._neo_hookean and s.settings.exact_hessian:
+            if self.exact_hessian:
                 wp.launch(neohookean_kernels.neohookean_hessian_kernel, dim=(m.design_count, m.tet_count), inputs=[*s._tet_inputs(), self.x, self.p], outputs=[self.kp], device=dev)
             else:
                 self.energy.zero_()
@@ -185,18 +187,24 @@ class SliceLayout:
 
     def __init__(self, topology, device):
         ijk = topology.node_ijk
-        free = ~topology.fixed
-        n_t = topology.resolution.n_t
-        per_slice = [np.flatnonzero(free & (ijk[:, 1] == j)) for j in range(n_t)]
-        nodes = np.stack(per_slice)  # every slice has the same free nodes (a swept shell)
+        nodes = np.stack([_slice_nodes(topology, j) for j in range(topology.resolution.n_t)])  # (S, P)
         slot = np.full(ijk.shape[0], -1, dtype=np.int32)
         slot[nodes] = np.arange(nodes.shape[1])[None, :]
-        self.block_shape = (n_t, 3 * nodes.shape[1], 3 * nodes.shape[1])
+        self.block_shape = (nodes.shape[0], 3 * nodes.shape[1], 3 * nodes.shape[1])
         # Where each slot's 3x3 contact block sits in its slice's block: rows, cols (P, 3, 3).
         k = 3 * np.arange(nodes.shape[1])[:, None, None]
-        self.rows = k + np.arange(3)[None, :, None] + 0 * np.arange(3)[None, None, :]
-        self.cols = k + np.arange(3)[None, None, :] + 0 * np.arange(3)[None, :, None]
+        self.rows, self.cols = np.broadcast_arrays(k + np.arange(3)[None, :, None], k + np.arange(3)[None, None, :])
         self.slice_nodes_np = nodes
         self.slice_nodes = wp.array(nodes.astype(np.int32), dtype=wp.int32, device=device)
         self.node_slice = wp.array(ijk[:, 1].astype(np.int32), dtype=wp.int32, device=device)
         self.node_slot = wp.array(slot, dtype=wp.int32, device=device)
+
+
+def slice_unknowns(topology) -> int:
+    """Unknowns of one t-slice of a swept shell (every slice has the same free nodes)."""
+    return 3 * _slice_nodes(topology, 0).size
+
+
+def _slice_nodes(topology, j: int) -> np.ndarray:
+    """The free nodes of t-slice j, in (h, u) order."""
+    return np.flatnonzero(~topology.fixed & (topology.node_ijk[:, 1] == j))

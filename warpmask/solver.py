@@ -1,4 +1,4 @@
-"""Quasi-static mask-face fit (paper Eq. 7): Newton's method with a matrix-free block-Jacobi PCG.
+"""Quasi-static mask-face fit (paper Eq. 7): Newton's method with a matrix-free PCG.
 
 The equilibrium minimises E(x) = 1/2 (x - X)^T K (x - X) + w_c sum_free min(phi(x_i), 0)^2 [N mm]
 over the free nodes (connector nodes fixed).  Each Newton step solves (K + C) p = -g with the
@@ -32,7 +32,7 @@ from .kernels import elastic as elastic_kernels
 from .kernels import neohookean as neohookean_kernels
 from .kernels import pcg as pcg_kernels
 from .model import Model, State
-from .pcg import PcgWorkspace, SliceLayout
+from .pcg import PcgWorkspace, SliceLayout, slice_unknowns
 from .scene import MaterialModel
 
 FIXED_LINE_SEARCH_STEPS = 12  # trial steps 1, 1/2, ..., 1/2048 of the fixed-iteration solve
@@ -180,8 +180,7 @@ class SolverQuasiStatic:
         self.fixed_mask = model.fixed_mask
         self.slices = None
         if model.topology is not None and settings.preconditioner is not Preconditioner.BLOCK_JACOBI:
-            res = model.topology.resolution
-            if settings.preconditioner is Preconditioner.SLICE or 3 * (res.n_u - 1) * res.n_h <= SLICE_MAX_UNKNOWNS:
+            if settings.preconditioner is Preconditioner.SLICE or slice_unknowns(model.topology) <= SLICE_MAX_UNKNOWNS:
                 self.slices = SliceLayout(model.topology, dev)
 
     @property
@@ -425,28 +424,26 @@ class SolverQuasiStatic:
             report = self.report(x, s.newton_iterations, s.newton_iterations * s.cg_iterations, time.perf_counter() - start)
             return State(positions=x), report
         slices = self.slices is not None
-        x, newton, cg_total, rel = self._newton(state.positions, slices=slices)
-        stalled = rel > s.tolerance
+        x, newton, cg_total = self._newton(state.positions, slices=slices)
+        report = self.report(x, newton, cg_total, time.perf_counter() - start)
+        stalled = report.relative_residual > s.tolerance
         if slices and stalled.any():
             # The slice preconditioner's loose Newton steps can walk into a trap of a contact
             # field with a cliff (beside the rim of a hole in the scan, where the contact stops);
             # the designs that stalled start again with block-Jacobi, whose steps do not.
             restart = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.select_kernel, dim=x.shape, inputs=[wp.array(stalled.astype(np.int32), dtype=wp.int32, device=self.model.device), state.positions, x], outputs=[restart], device=self.model.device)
-            x, more_newton, more_cg, _ = self._newton(restart, slices=False)
-            newton, cg_total = newton + more_newton, cg_total + more_cg
-        report = self.report(x, newton, cg_total, time.perf_counter() - start)
+            x, more_newton, more_cg = self._newton(restart, slices=False)
+            report = self.report(x, newton + more_newton, cg_total + more_cg, time.perf_counter() - start)
         return State(positions=x), report
 
     def _newton(self, x: wp.array, *, slices: bool):
-        """Newton to tolerance from ``x``; returns positions, Newton and PCG iterations and the
-        relative residual per design at the start of the last step."""
+        """Newton to tolerance from ``x``; returns the positions and the Newton and PCG iterations."""
         s = self.settings
         m = self.model
         cg_total = 0
         newton = 0
         curvature = False
-        rel = np.full(m.design_count, np.inf)
         for newton in range(1, s.newton_iterations + 1):
             g, block, energy, phi, f = self.gradient(x, curvature=curvature)
             rel, res, _, _ = self._residual(g, phi, f)
@@ -469,9 +466,7 @@ class SolverQuasiStatic:
             x_new = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[x_new], device=m.device)
             x = x_new
-        else:
-            rel = self._residual(*[self.gradient(x)[k] for k in (0, 3, 4)])[0]
-        return x, newton, cg_total, rel
+        return x, newton, cg_total
 
     def iterate_fixed(self, x: wp.array, *, requires_grad: bool = False) -> wp.array:
         """Exactly ``newton_iterations`` full Newton steps of ``cg_iterations`` PCG iterations
