@@ -25,6 +25,10 @@ TINY = wp.constant(wp.float64(1.0e-12))
 # Marks grid samples whose closest skin point is on the open rim (and samples with no skin
 # within the search radius): no contact near them.
 RIM_VALUE = wp.constant(wp.float64(1.0e6))
+# The contact block of a Newton step, per design (see contact_kernel).
+BLOCK_GAUSS_NEWTON = wp.constant(0)
+BLOCK_PROJECTED = wp.constant(1)
+BLOCK_EXACT = wp.constant(2)
 
 
 @wp.struct
@@ -257,7 +261,7 @@ def contact_kernel(
     weight: wp.float64,
     margin: wp.float64,
     max_dist: wp.float64,
-    curvature: int,
+    block_kind: wp.array(dtype=wp.int32),
     # Inputs:
     x: wp.array2d(dtype=wp.vec3d),
     # Outputs:
@@ -269,10 +273,11 @@ def contact_kernel(
     """Write the contact gradient [N] and Newton block [N/mm] of every node, add the contact
     energy [N mm] per design, write phi [mm].
 
-    The block is Gauss-Newton's 2 w_c n n^T (active for phi < margin [mm]); with ``curvature``,
-    where phi < 0 it is the positive semi-definite part of the exact Hessian
-    2 w_c (n n^T + phi Hess phi): deep in the skin the curvature term is what keeps Newton's
-    convergence quadratic.
+    The block of design d is, by ``block_kind[d]``: BLOCK_GAUSS_NEWTON, 2 w_c n n^T (active for
+    phi < margin [mm]); BLOCK_PROJECTED, where phi < 0 the positive semi-definite part of the
+    exact Hessian 2 w_c (n n^T + phi Hess phi) (deep in the skin the curvature term is what
+    keeps Newton's convergence fast); BLOCK_EXACT, that Hessian itself (near an equilibrium,
+    where K plus it is positive definite: Newton's convergence is then quadratic).
 
     Each output entry is written once (never read back and updated), so the kernel's adjoint on
     a ``wp.Tape`` is exact.
@@ -295,8 +300,11 @@ def contact_kernel(
     block = wp.mat33d()
     if phi < margin:
         block = (TWO * weight) * wp.outer(normal, normal)
-    if curvature != 0 and phi < ZERO:
-        block = psd_part((TWO * weight) * (wp.outer(normal, normal) + phi * grid_distance_hessian(grids[design_face[d]], x[d, i])))
+    kind = block_kind[d]
+    if kind != BLOCK_GAUSS_NEWTON and phi < ZERO:
+        block = (TWO * weight) * (wp.outer(normal, normal) + phi * grid_distance_hessian(grids[design_face[d]], x[d, i]))
+        if kind == BLOCK_PROJECTED:
+            block = psd_part(block)
     block_out[d, i] = block
 
 

@@ -29,12 +29,13 @@ def _read_rrd(path):
 
 
 def _steps(batches, column=None):
-    """The step values of the rows (that have ``column``) of an entity's chunks."""
+    """The step values of the rows (that have ``column``) of an entity's chunks, sorted (the
+    recording's batcher may write a later step's chunk first; the viewer orders by the timeline)."""
     steps = []
     for static, batch in batches:
         if column is None or column in batch.schema.names:
             steps += [None] * batch.num_rows if static else batch.column("step").to_pylist()
-    return steps
+    return sorted(steps, key=lambda s: -1 if s is None else s)
 
 
 def _scalars(batches):

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from enum import Enum
+from enum import Enum, IntEnum
 
 import numpy as np
 import warp as wp
@@ -42,6 +42,14 @@ DEFAULT_CONTACT_WEIGHT = 300.0  # [N/mm]: the least weight whose measures are wi
 class SolveMode(Enum):
     TOLERANCE = "tolerance"
     FIXED = "fixed"
+
+
+class ContactBlock(IntEnum):
+    """The contact block of a Newton step (the kernel's BLOCK_* constants, per design)."""
+
+    GAUSS_NEWTON = 0  # 2 w_c n n^T
+    PROJECTED = 1  # the positive semi-definite part of 2 w_c (n n^T + phi Hess phi)
+    EXACT = 2  # 2 w_c (n n^T + phi Hess phi)
 
 
 class Preconditioner(Enum):
@@ -80,6 +88,11 @@ class SolverSettings:
     skin's curvature (the positive semi-definite part of the exact contact Hessian): the
     Gauss-Newton blocks alone converge only linearly where the cushion sits deep in a curved
     skin, and the curvature far from the solution can steer Newton into a worse local minimum.
+    Below ``exact_below`` they are the exact contact Hessian: the projection drops the skin's
+    (negative) tangential curvature, and Newton with it converges only linearly, at about 0.4
+    a step; with the exact blocks near the equilibrium (where K plus them is positive definite)
+    the convergence is quadratic.  A design whose exact step is not a descent direction goes
+    back to the projected blocks for the rest of its solve.
     A PCG that is not on a tape runs in place (:mod:`warpmask.pcg`), replayed as graphs unless
     ``cuda_graphs`` is off (same results; off only to measure the gain; on the CPU, Warp's CPU
     graphs).  The tolerance and adjoint solves of a swept shell use the ``preconditioner``; a
@@ -101,6 +114,7 @@ class SolverSettings:
     activation_margin: float = 0.0
     exact_hessian: bool = False
     curvature_below: float = 0.1
+    exact_below: float = 1e-2
     cuda_graphs: bool = True
     preconditioner: Preconditioner = Preconditioner.AUTO
 
@@ -159,6 +173,7 @@ class SolverQuasiStatic:
         self._grad = False  # allocate gradient buffers (set by solve / iterate_fixed)
         self._neo_hookean = model.material.model is MaterialModel.NEO_HOOKEAN
         self.allocated_bytes = 0  # bytes of the arrays the solver allocated (a tape keeps them all)
+        self._gauss_newton = None  # (D,) int32 zeros: Gauss-Newton contact blocks everywhere
         self.set_rest(model.rest)
         dev = model.device
         rest = model.rest.numpy()
@@ -273,10 +288,17 @@ class SolverQuasiStatic:
         )
         return f, energy
 
-    def gradient(self, x: wp.array, *, curvature: bool = False):
-        """Energy gradient g [N] (elastic + contact), contact blocks (Gauss-Newton's, or with the
-        skin's ``curvature``), energy [N mm] and phi [mm]."""
+    def gradient(self, x: wp.array, *, blocks: np.ndarray | None = None):
+        """Energy gradient g [N] (elastic + contact), contact blocks [N/mm] (per design the
+        :class:`ContactBlock` of ``blocks`` (D,), default Gauss-Newton's), energy [N mm] and
+        phi [mm]."""
         m = self.model
+        if blocks is None:
+            if self._gauss_newton is None:
+                self._gauss_newton = wp.zeros(m.design_count, dtype=wp.int32, device=m.device)
+            kinds = self._gauss_newton
+        else:
+            kinds = wp.array(np.asarray(blocks, dtype=np.int32), dtype=wp.int32, device=m.device)
         f, energy = self.elastic_forces(x)
         contact = self._zeros(wp.vec3d)
         block = self._zeros(wp.mat33d)
@@ -291,7 +313,7 @@ class SolverQuasiStatic:
                 wp.float64(self.settings.contact_weight),
                 wp.float64(self.settings.activation_margin),
                 wp.float64(self.settings.max_distance),
-                int(curvature),
+                kinds,
                 x,
             ],
             outputs=[contact, block, energy, phi],
@@ -444,21 +466,34 @@ class SolverQuasiStatic:
         cg_total = 0
         newton = 0
         curvature = False
+        kinds = np.full(m.design_count, ContactBlock.GAUSS_NEWTON)
+        exact_ok = np.ones(m.design_count, dtype=bool)  # no exact step of this design failed yet
         for newton in range(1, s.newton_iterations + 1):
-            g, block, energy, phi, f = self.gradient(x, curvature=curvature)
+            g, block, energy, phi, f = self.gradient(x, blocks=kinds if curvature else None)
             rel, res, _, _ = self._residual(g, phi, f)
             if not curvature and np.all(rel <= s.curvature_below):
                 curvature = True
-                g, block, energy, phi, f = self.gradient(x, curvature=True)
             if np.all(rel <= s.tolerance):
                 newton -= 1
                 break
+            wanted = np.where(curvature, np.where((rel <= s.exact_below) & exact_ok, ContactBlock.EXACT, ContactBlock.PROJECTED), ContactBlock.GAUSS_NEWTON)
+            if (wanted != kinds).any():
+                kinds = wanted
+                g, block, energy, phi, f = self.gradient(x, blocks=kinds)
             # Inexact Newton (Eisenstat-Walker): solve loosely far from the solution.
             cg_tol = float(np.clip(0.1 * rel.max(), s.cg_tolerance, 1e-2))
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=m.device)
             p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices)
             cg_total += its
+            failed = (kinds == ContactBlock.EXACT) & ~_descends(g, p)
+            if failed.any():
+                # K plus the exact blocks is not positive definite there yet: project again.
+                exact_ok &= ~failed
+                kinds = np.where(failed, ContactBlock.PROJECTED, kinds)
+                block = self.gradient(x, blocks=kinds)[1]
+                p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices)
+                cg_total += its
             # A design of a batch that has converged stays where it is while the others go on.
             step = self._line_search(x, p, g, energy.numpy(), res, active=rel > s.tolerance)
             if not step.numpy().any():
@@ -612,3 +647,9 @@ def _skin_grid(field, lo: np.ndarray, hi: np.ndarray, spacing: float, device):
     grid.origin = wp.vec3d(*origin)
     grid.inv_h = wp.float64(1.0 / spacing)
     return grid, values
+
+
+def _descends(g: wp.array, p: wp.array) -> np.ndarray:
+    """Per design (D,): whether the step p is finite and a descent direction (g . p < 0)."""
+    gp = np.einsum("dnc,dnc->d", g.numpy(), p.numpy())
+    return np.isfinite(gp) & (gp < 0.0)
