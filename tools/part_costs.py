@@ -84,14 +84,19 @@ def design_variants(scene, device: str, steps: int) -> list:
     from warpmask.design import design_settings, run_design
     from warpmask.fit import solver_settings
     from warpmask.pipeline import setup_scene
-    from warpmask.records import open_recorders
+    from warpmask.records import RecordError, open_recorders
 
     rows = []
     with tempfile.TemporaryDirectory(prefix="part_costs_") as tmp:
         for label, records in [("no records", {}), ("Rerun .rrd", {"rerun": f"{tmp}/run.rrd"}), ("USD stage", {"usd": f"{tmp}/run.usdc"}), ("Rerun and USD", {"rerun": f"{tmp}/both.rrd", "usd": f"{tmp}/both.usdc"})]:
             setup = setup_scene(scene, device=device)
             start = time.perf_counter()
-            recorders = open_recorders(setup, kind="design", **records)
+            try:
+                recorders = open_recorders(setup, kind="design", **records)
+            except RecordError as exc:  # a machine without the record packages measures the rest
+                rows.append({"part": label, "time_s": None, "steps": None, "skipped": str(exc)})
+                print(json.dumps(rows[-1]), flush=True)
+                continue
             try:
                 result = run_design(setup, design_settings(scene.design, steps=steps), solver_settings(scene.solver), on_step=recorders.on_step)
             finally:
@@ -120,7 +125,10 @@ def render(bench: Path = BENCH) -> None:
         base = data["design"][0]["time_s"]
         lines += ["", f"| design ({data['design'][0]['steps']} steps, set-up included) | time [s] | x no records |", "| :--- | ---: | ---: |"]
         for r in data["design"]:
-            lines.append(f"| {r['part']} | {r['time_s']:.2f} | {r['time_s'] / base:.2f} |")
+            if r["time_s"] is None:
+                lines.append(f"| {r['part']} | not measured: {r['skipped']} | |")
+            else:
+                lines.append(f"| {r['part']} | {r['time_s']:.2f} | {r['time_s'] / base:.2f} |")
         lines.append("")
     (bench / "section_parts.md").write_text("\n".join(lines))
     assemble_benchmarks()

@@ -2,7 +2,8 @@
 
 ``warpmask mesh SCENE --out DIR`` builds the scene's cushion and writes its tet mesh, the cushion
 surface and the watertight shell; ``warpmask fit SCENE --out DIR`` presses it onto the face and
-measures leakage and comfort; ``warpmask design SCENE --out DIR`` optimises it; ``warpmask batch FACES --out DIR`` designs
+measures leakage and comfort; ``warpmask design SCENE --out DIR`` optimises it; ``warpmask compare SCENE --out DIR``
+evaluates it beside the generic and inverted-face baselines; ``warpmask batch FACES --out DIR`` designs
 one template's cushion on many faces; ``warpmask scenes`` lists the shipped scenes.  SCENE is a TOML
 file or the name of a shipped scene (``default`` is the built-in headform with a full-face cushion).
 """
@@ -209,6 +210,32 @@ def _cmd_design(args) -> int:
     return 0
 
 
+def _cmd_compare(args) -> int:
+    from .compare import CompareError, compare_scene, write_compare
+    from .scene import load_scene
+
+    if not args.no_plots and importlib.util.find_spec("matplotlib") is None:
+        print('warpmask: error: the pressure picture needs matplotlib; install it with `pip install "warpmask[plots]"` or pass --no-plots', file=sys.stderr)
+        return 2
+    scene = load_scene(args.scene)
+    progress = None if args.quiet or args.design else _Progress(args.steps or scene.design.get("steps", 30))
+    try:
+        comparison = compare_scene(scene, device=args.device, steps=args.steps, designed=_design_file(args.design), reference_surface=args.reference_surface, on_step=progress)
+    except CompareError as exc:
+        print(f"warpmask: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if progress is not None:
+            progress.close()
+    summary = write_compare(comparison, Path(args.out), plots=not args.no_plots)
+    for c in summary["cushions"]:
+        state = c["error"] or f"E_leak {c['E_leak']:.4g}, E_comf {c['E_comf']:.4g}"
+        print(f"{scene.name} {c['label']}: {state}")
+    w = summary["winners"]
+    print(f"{scene.name}: least E_leak {w['E_leak']}, least E_comf {w['E_comf']} -> {args.out}")
+    return 0
+
+
 class _BatchProgress(_Bar):
     """Faces finished / total, failures, and the current batch's optimisation step."""
 
@@ -320,6 +347,16 @@ def build_parser() -> argparse.ArgumentParser:
     _record_args(p)
     _device_arg(p)
     p.set_defaults(func=_cmd_design)
+    p = sub.add_parser("compare", help="evaluate the generic, inverted-face and designed cushions (and a reference surface) in one FEM")
+    p.add_argument("scene", help="scene TOML file or shipped scene name")
+    p.add_argument("--out", required=True, help="output folder (compare.json, compare.md, pressure.png)")
+    p.add_argument("--steps", type=int, default=None, help="optimisation steps of the designed cushion (default: the scene's or 30)")
+    p.add_argument("--design", default=None, help="a design.json whose optimised cushion is the designed one (no design is run)")
+    p.add_argument("--reference-surface", default=None, help="a cushion surface OBJ to fit and evaluate too (the paper's output/custom_cushion_surface.obj; needs a scene on the paper's data)")
+    p.add_argument("--no-plots", action="store_true", help="no pressure picture (no matplotlib needed)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _device_arg(p)
+    p.set_defaults(func=_cmd_compare)
     p = sub.add_parser("batch", help="design (or evaluate) one template's cushion on many faces in batches: resumable, failures isolated")
     p.add_argument("faces", nargs="*", help="face meshes (OBJ, PLY, STL) and folders of them")
     p.add_argument("--out", required=True, help="output folder: faces/NAME/ per face, summary.{csv,json,md}")

@@ -69,6 +69,7 @@ GENERIC_FRAME_COUNT = 300
 """Frames the paper code samples the generic cushion with (u = k/300)."""
 
 CUSTOM_FRAME_COUNT = 50
+MAX_LEG_RATIO = 0.9  # longest tangent leg of a fitted profile, per mm of its chord
 """Frames of the custom design during the optimisation (u = k/50); custom keys sit on them."""
 
 FRAME_PROFILE_SAMPLES = 11
@@ -750,6 +751,16 @@ def _foot_points(params: np.ndarray, data: np.ndarray):
     return u, ((profile_points(params, u) - data) * normal).sum(1), normal
 
 
+def _legs_ok(prm: np.ndarray) -> bool:
+    """Whether both tangent legs are positive and at most MAX_LEG_RATIO of their chords: near
+    the chord the Bezier's middle control point reaches its end, the curve stalls there (its
+    samples bunch up and the shell's end tets degenerate), and beyond it doubles back."""
+    b0 = prm[[ProfileParam.B0_X, ProfileParam.B0_Y]]
+    wall = np.linalg.norm(prm[[ProfileParam.WALL_END_X, ProfileParam.WALL_END_Y]] - b0)
+    flap = np.linalg.norm(prm[[ProfileParam.FLAP_END_X, ProfileParam.FLAP_END_Y]] - b0)
+    return bool(0.0 < prm[ProfileParam.WALL_LENGTH] < MAX_LEG_RATIO * wall and 0.0 < prm[ProfileParam.FLAP_LENGTH] < MAX_LEG_RATIO * flap)
+
+
 def fit_profile(
     polyline: np.ndarray, wall_end: np.ndarray, initial: np.ndarray, *, iterations: int = 30, end_weight: float = 3.0
 ) -> tuple[np.ndarray, float, float]:
@@ -758,7 +769,7 @@ def fit_profile(
     The wall end is fixed at ``wall_end`` (2,) [mm]; b0, theta, l_wall, l_flap and the flap end
     are fitted (Levenberg-Marquardt on the orthogonal point-to-curve distances of the polyline
     resampled at equal arc length, plus ``end_weight`` times the flap-end mismatch to the
-    polyline's last point).  Returns (params (9,), rms distance [mm], max distance [mm]).
+    polyline's last point; each tangent leg kept shorter than its chord).  Returns (params (9,), rms distance [mm], max distance [mm]).
     """
     data = _resample(np.asarray(polyline, dtype=np.float64), 200)
     p = np.asarray(initial, dtype=np.float64).copy()
@@ -789,7 +800,7 @@ def fit_profile(
             step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jtr)
             trial = p.copy()
             trial[_FREE] += step
-            if trial[ProfileParam.WALL_LENGTH] > 0.0 and trial[ProfileParam.FLAP_LENGTH] > 0.0:
+            if _legs_ok(trial):
                 rt, ut, nt = residuals(trial)
                 if float(rt @ rt) < cost:
                     p, r, u, normal, cost = trial, rt, ut, nt, float(rt @ rt)
@@ -830,9 +841,16 @@ def fit_initial_custom(
     frames: str = "relaxed",
     frame_count: int = CUSTOM_FRAME_COUNT,
     generic: CushionDesign | None = None,
+    surface: np.ndarray | None = None,
     device: str = "cpu",
 ) -> InitialCustomFit:
-    """The paper's Sec. 5.2 initialisation for a face, with its fit errors (see :func:`initial_custom_design`)."""
+    """The paper's Sec. 5.2 initialisation for a face, with its fit errors (see :func:`initial_custom_design`).
+
+    ``surface``: a cushion surface grid (n_t, n_u, 3) [mm], periodic in t, each profile ordered
+    from the connector rim to the flap edge with the ridge in the middle column, to cut the key
+    profiles from instead of the generic cushion (e.g. the paper's shipped result,
+    :func:`read_reference_surface` with its profile axis reversed).
+    """
     if anchor not in ("rail", "cut"):
         raise ValueError(f"anchor must be 'rail' or 'cut', got {anchor!r}")
     data = _as_data(root)
@@ -845,12 +863,16 @@ def fit_initial_custom(
     cp = knots.fit(t, line)
     err = np.linalg.norm(knots.evaluate(cp, t) - line, axis=1)
     # 2. Dense generic surface (its own frames at GENERIC_FRAME_COUNT, contact layer h = 0).
-    gres = ShellResolution(n_u=101, n_t=GENERIC_FRAME_COUNT, n_h=2)
-    gsurf = SweptSurface.for_design(generic, gres, device)
-    gsweeps = shell_sweeps(generic, GENERIC_FRAME_COUNT, device) if frames == "relaxed" else 0
-    gcp, gkp = gsurf.design_arrays([generic])
-    grid = gsurf.evaluate(gcp, gkp, np.array([gsweeps])).nodes.numpy()[0][: gres.n_t * gres.n_u]
-    grid = grid.astype(np.float64).reshape(gres.n_t, gres.n_u, 3)
+    if surface is None:
+        gres = ShellResolution(n_u=101, n_t=GENERIC_FRAME_COUNT, n_h=2)
+        gsurf = SweptSurface.for_design(generic, gres, device)
+        gsweeps = shell_sweeps(generic, GENERIC_FRAME_COUNT, device) if frames == "relaxed" else 0
+        gcp, gkp = gsurf.design_arrays([generic])
+        grid = gsurf.evaluate(gcp, gkp, np.array([gsweeps])).nodes.numpy()[0][: gres.n_t * gres.n_u]
+        grid = grid.astype(np.float64).reshape(gres.n_t, gres.n_u, 3)
+    else:
+        grid = np.asarray(surface, dtype=np.float64)
+    ridge = grid.shape[1] // 2
     # 3. Key profiles on the new rail's frames (the frames depend on the profiles: iterate).
     key_t = custom_key_t(keys, frame_count)
     nearest = np.argmin(np.abs(((key_t[:, None] - generic.key_t[None, :]) + 0.5) % 1.0 - 0.5), axis=1)
@@ -870,7 +892,7 @@ def fit_initial_custom(
             cut3 = cut_surface(grid, q, fr.tangents[j])
             cut = np.stack([(cut3 - q) @ r1, (cut3 - q) @ Z_AXIS], axis=1)
             guess = generic.key_profiles[nearest[k]].copy()
-            guess[[ProfileParam.B0_X, ProfileParam.B0_Y]] = cut[gres.n_u // 2]
+            guess[[ProfileParam.B0_X, ProfileParam.B0_Y]] = cut[ridge]
             guess[[ProfileParam.FLAP_END_X, ProfileParam.FLAP_END_Y]] = cut[-1]
             prm, e_rms, e_max = fit_profile(cut, ends[k], guess)
             b0 = prm[[ProfileParam.B0_X, ProfileParam.B0_Y]].copy()

@@ -38,17 +38,18 @@ TERM_KEYS = ("E_leak", "E_comf", "E_regu")
 def write_plots(result, out: Path) -> dict:
     """Write the design's plots into ``out``; returns {name: path}."""
     out = Path(out)
-    files = {"plot_terms": _save(_terms_figure(result), out / "terms.png")}
+    files = {"plot_terms": save_figure(_terms_figure(result), out / "terms.png")}
     designs = len(result.initial.measures)
     for d in range(designs):
         suffix = "" if designs == 1 else f"_expression_{d}"
-        files[f"plot_trajectory{suffix}"] = _save(_trajectory_figure(result, d), out / f"trajectory{suffix}.png")
-        files[f"plot_pressure{suffix}"] = _save(_pressure_figure(result, d), out / f"pressure{suffix}.png")
-        files[f"plot_cushion{suffix}"] = _save(_front_view_figure(result, d), out / f"cushion{suffix}.png")
+        files[f"plot_trajectory{suffix}"] = save_figure(_trajectory_figure(result, d), out / f"trajectory{suffix}.png")
+        files[f"plot_pressure{suffix}"] = save_figure(_pressure_figure(result, d), out / f"pressure{suffix}.png")
+        files[f"plot_cushion{suffix}"] = save_figure(_front_view_figure(result, d), out / f"cushion{suffix}.png")
     return files
 
 
-def _save(fig, path: Path) -> str:
+def save_figure(fig, path: Path) -> str:
+    """Write ``fig`` as a PNG at ``path`` (atomically) and close it; returns the path."""
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
     return str(path)
@@ -102,24 +103,31 @@ def _pressure_figure(result, d: int):
 
 
 def _front_view_figure(result, d: int):
-    """Front view of the face (triangles shaded by their normal) with the deformed cushion's
-    contact surface drawn over it, coloured by the mean pressure of each triangle's nodes."""
+    """Front views of the initial and the optimised cushion at equilibrium (see :func:`comparison_figure`)."""
+    panels = [
+        (label, e.positions.numpy()[d], e.measures[d].pressure, f"E_leak {e.terms[d]['E_leak']:.4g}, E_comf {e.terms[d]['E_comf']:.3g} MPa^2")
+        for e, label in ((result.initial, "initial"), (result.final, "optimised"))
+    ]
+    return comparison_figure(result.setup.faces[d], result.setup.model.topology.contact_faces, panels)
+
+
+def comparison_figure(face, tris: np.ndarray, panels: list):
+    """Front views (looking along -Z) of cushions at equilibrium on one face, side by side on
+    one pressure scale: the face's triangles shaded by their normal, each deformed contact
+    surface (triangles ``tris``) over it coloured by the mean pressure of each triangle's nodes.
+    ``panels``: (label, positions (N, 3) [mm], pressure (N,) [MPa], subtitle) per cushion."""
     from matplotlib.collections import PolyCollection
 
-    face = result.setup.faces[d]
-    tris = result.setup.model.topology.contact_faces
-    states = [(result.initial, "initial"), (result.final, "optimised")]
-    top = colour_scale(np.concatenate([e.measures[d].pressure for e, _ in states]))
+    top = colour_scale(np.concatenate([p for _, _, p, _ in panels]))
     cmap = plt.get_cmap("viridis")
     fv, ft = face.vertices, face.triangles
     fn = np.cross(fv[ft[:, 1]] - fv[ft[:, 0]], fv[ft[:, 2]] - fv[ft[:, 0]])
     shade = 0.35 + 0.6 * np.clip(fn[:, 2] / np.maximum(np.linalg.norm(fn, axis=1), 1e-30), 0.0, 1.0)
     face_rgba = np.column_stack([shade * 0.96, shade * 0.86, shade * 0.78, np.ones_like(shade)])
     face_order = np.argsort(fv[ft][:, :, 2].mean(axis=1))  # farthest from the viewer (smallest z) first
-    fig, axes = plt.subplots(1, 2, figsize=(9, 5), layout="constrained")
-    for ax, (evaluation, label) in zip(axes, states):
-        x = evaluation.positions.numpy()[d]
-        p = evaluation.measures[d].pressure[tris].mean(axis=1)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 5), layout="constrained", squeeze=False)
+    for ax, (label, x, pressure, subtitle) in zip(axes[0], panels):
+        p = pressure[tris].mean(axis=1)
         rgba = cmap(np.clip(p / top, 0.0, 1.0))
         rgba[p <= 0.0] = (0.72, 0.76, 0.84, 1.0)
         ax.add_collection(PolyCollection(fv[ft][face_order][:, :, :2], facecolors=face_rgba[face_order], edgecolors="none", antialiased=False))
@@ -131,9 +139,9 @@ def _front_view_figure(result, d: int):
         ax.set_xlim(lo[0] - pad, hi[0] + pad)
         ax.set_ylim(lo[1] - pad, hi[1] + pad)
         ax.set_aspect("equal")
-        ax.set_title(f"{label}: E_leak {evaluation.terms[d]['E_leak']:.4g}, E_comf {evaluation.terms[d]['E_comf']:.3g} MPa^2", fontsize=9)
+        ax.set_title(f"{label}: {subtitle}", fontsize=9)
         ax.set_xlabel("x [mm]")
-    axes[0].set_ylabel("y [mm]")
+    axes[0][0].set_ylabel("y [mm]")
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0.0, top))
-    fig.colorbar(sm, ax=axes, label="contact pressure [MPa] (grey: no contact)", shrink=0.8, extend="max")
+    fig.colorbar(sm, ax=axes[0].tolist(), label="contact pressure [MPa] (grey: no contact)", shrink=0.8, extend="max")
     return fig

@@ -14,7 +14,8 @@ the tets that lie in that layer.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -107,7 +108,15 @@ def grid_tets(shape: tuple[int, int, int], *, periodic_j: bool = False) -> np.nd
 
 
 def build_topology(resolution: ShellResolution) -> ShellTopology:
-    """Tets, node indices and named sets of the shell for ``resolution``."""
+    """Tets, node indices and named sets of the shell for ``resolution`` (arrays of the
+    caller's own: the topology of each resolution is built once per process, as its boundary
+    search sorts every tet face, about 0.3 s at the export resolution)."""
+    cached = _topology(resolution)
+    return replace(cached, **{f.name: getattr(cached, f.name).copy() for f in fields(cached) if isinstance(getattr(cached, f.name), np.ndarray)})
+
+
+@lru_cache(maxsize=8)
+def _topology(resolution: ShellResolution) -> ShellTopology:
     res = resolution
     tets = grid_tets((res.n_u, res.n_t, res.n_h), periodic_j=True)
     kk, jj, ii = np.meshgrid(np.arange(res.n_h), np.arange(res.n_t), np.arange(res.n_u), indexing="ij")
