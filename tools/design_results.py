@@ -10,7 +10,13 @@ its outputs go to ``--runs DIR/<case>/`` and a case whose ``design.json`` is alr
 read, not rerun (delete the folder to rerun it), so an interrupted sweep resumes.  A case that
 fails or times out is recorded with its error and the sweep goes on.
 
-Writes the markdown table ``--out`` and a JSON of the same results beside it, atomically,
+Each designed case is then compared (``warpmask compare --design``) with the generic cushion
+(the scene's, placed) and the inverted-face baseline in the same FEM, and for the paper's face1
+cases with the paper's own shipped design (``maskdesign/output/custom_cushion_surface.obj``,
+our swept surface fitted to it); outputs in ``--runs DIR/<case>/compare/``, resumable the same
+way.  The pressure pictures of the shipped scenes are copied to ``docs/images/compare_<case>.png``.
+
+Writes the markdown tables ``--out`` and a JSON of the same results beside it, atomically,
 after every case.  Times are wall-clock seconds of the whole design (set-up, the initial
 equilibrium and the optimisation), as the paper's "Optim." column.
 """
@@ -30,6 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_faces import list_cases, load_average, public_path, run_header  # noqa: E402
 
 SHIPPED = ("default", "face1_paper_generic", "face1_paper_initial")
+PAPER_SURFACE = ("maskdesign", "output", "custom_cushion_surface.obj")  # under WARPMASK_DATA
+CUSHIONS = ("generic", "inverted-face", "designed", "reference")
+IMAGES = Path(__file__).resolve().parent.parent / "docs" / "images"
 PAPER_MEDIAN_REDUCTION = {"E_leak": 65.0, "E_comf": 26.0}  # [%], the paper's Table 1 (13 results)
 
 
@@ -84,7 +93,32 @@ def run_case(case: dict, runs: Path, args) -> dict:
     )
     for key in ("E_leak", "E_comf"):
         row[f"{key}_reduction_pct"] = 100.0 * (1.0 - t[f"optimised_{key}"] / t[f"initial_{key}"])
+    row["compare"] = run_compare(case, folder, args)
     return row
+
+
+def run_compare(case: dict, folder: Path, args) -> dict:
+    """The case's cushions side by side (``warpmask compare`` with the designed cushion given)."""
+    out = folder / "compare"
+    done = out / "compare.json"
+    if not done.exists():
+        command = [sys.executable, "-m", "warpmask.cli", "compare", scene_argument(case, folder), "--design", str(folder / "design.json"), "--out", str(out), "--quiet", "--device", args.device]
+        data = os.environ.get("WARPMASK_DATA")
+        if case.get("scene", "").startswith("face1_paper") and data:
+            command += ["--reference-surface", str(Path(data).joinpath(*PAPER_SURFACE))]
+        try:
+            proc = subprocess.run(command, capture_output=True, text=True, timeout=args.timeout)
+        except subprocess.TimeoutExpired:
+            return {"status": "error", "error": f"timed out after {args.timeout} s"}
+        if not done.exists():
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
+            return {"status": "error", "error": tail[0]}
+    summary = json.loads(done.read_text())
+    if case["label"] in SHIPPED and (out / "pressure.png").exists():
+        IMAGES.mkdir(parents=True, exist_ok=True)
+        (IMAGES / f"compare_{case['label']}.png").write_bytes((out / "pressure.png").read_bytes())
+    cushions = {c["label"]: {k: c.get(k) for k in ("E_leak", "E_comf", "total_force_N", "max_pressure_MPa", "error", "fit_error_mm")} for c in summary["cushions"]}
+    return {"status": "done", "winners": summary["winners"], "cushions": cushions}
 
 
 def _fmt(v, spec):
@@ -137,8 +171,51 @@ def write_report(rows: list, out: Path, header: dict, finished: bool) -> None:
             "Our E_leak and E_comf are the paper's Eq. 12-13 in our units (forces in N, areas in mm²); the paper's absolute values",
             "use scales of its own, so compare the reductions, not the values.",
         ]
+    lines += compare_tables(rows)
     atomic_text(out, "\n".join(lines) + "\n")
     atomic_text(out.with_suffix(".json"), json.dumps({"header": header, "finished": finished, "cases": rows}, indent=2))
+
+
+def compare_tables(rows: list) -> list:
+    """The baselines tables: per case, E_leak and E_comf of each cushion and which one wins."""
+    compared = [r for r in rows if r.get("compare", {}).get("status") == "done"]
+    if not compared:
+        return []
+    lines = [
+        "",
+        "## Baselines side by side (`warpmask compare`)",
+        "",
+        "Every cushion of a case evaluated in the same FEM with the same measures, from rest, to a relative residual of 1e-8:",
+        "**generic**: the scene's cushion as placed (the full-face template, or the paper's generic or initial cushion), not customised;",
+        "**inverted-face**: the baseline of Martelly et al. 2021 as the paper describes it, the cushion's face side at rest being the face",
+        "(flaps fitted to the skin's section, see `warpmask.compare`); **designed**: our optimised cushion above;",
+        "**paper**: for the paper's face1, the paper's own shipped design `output/custom_cushion_surface.obj`, our swept surface fitted",
+        "to it (a key profile on each of the 50 frames; its distance to the mesh in the last column). – : the cushion could not be",
+        "evaluated (the row's notes say why).",
+        "",
+        "| case | E_leak generic | inverted-face | designed | paper | least E_leak | E_comf generic | inverted-face | designed | paper | least E_comf | notes |",
+        "|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---|",
+    ]
+    wins = {"E_leak": {}, "E_comf": {}}
+    for r in compared:
+        c = r["compare"]["cushions"]
+        cells = {key: [_fmt(c.get(label, {}).get(key), ".4g") for label in CUSHIONS] for key in ("E_leak", "E_comf")}
+        w = r["compare"]["winners"]
+        for key in wins:
+            wins[key][w[key]] = wins[key].get(w[key], 0) + 1
+        notes = [f"{label}: {v['error']}" for label, v in c.items() if v.get("error")]
+        ref = c.get("reference", {}).get("fit_error_mm")
+        if ref:
+            notes.append(f"paper's design fitted: RMS {ref['surface_rms']:.2f} mm, max {ref['surface_max']:.2f} mm")
+        name = lambda label: "paper" if label == "reference" else label  # noqa: E731
+        lines.append(
+            f"| {r['label']} | {' | '.join(cells['E_leak'])} | {name(w['E_leak'])} | {' | '.join(cells['E_comf'])} | {name(w['E_comf'])} | {'; '.join(n.replace('|', '/') for n in notes)} |"
+        )
+    for key in wins:
+        counts = ", ".join(f"{('paper' if k == 'reference' else k)} {v}" for k, v in sorted(wins[key].items(), key=lambda kv: -kv[1]))
+        lines.append("")
+        lines.append(f"Least {key} in {len(compared)} cases: {counts}.")
+    return lines
 
 
 def main(argv=None) -> int:
