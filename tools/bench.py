@@ -31,7 +31,7 @@ STUDIES = {
     "parts": "part_costs.py",
     "batch": "batch_throughput.py",
 }
-RENDERS = [["fit_speed_error.py"], ["scaling.py", "--render"], ["part_costs.py", "--render"], ["batch_throughput.py", "--render"]]
+RENDERS = [["fit_speed_error.py"], ["gradient_study.py", "--render"], ["scaling.py", "--render"], ["part_costs.py", "--render"], ["batch_throughput.py", "--render"]]
 
 
 def main() -> int:

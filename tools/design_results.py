@@ -38,6 +38,7 @@ from fit_faces import list_cases, load_average, public_path, run_header  # noqa:
 SHIPPED = ("default", "face1_paper_generic", "face1_paper_initial")
 PAPER_SURFACE = ("maskdesign", "output", "custom_cushion_surface.obj")  # under WARPMASK_DATA
 CUSHIONS = ("generic", "inverted-face", "designed", "reference")
+PATH_TOLERANCE = 0.05  # designed from rest vs the design run's own E_leak: beyond this, say so
 IMAGES = Path(__file__).resolve().parent.parent / "docs" / "images"
 PAPER_MEDIAN_REDUCTION = {"E_leak": 65.0, "E_comf": 26.0}  # [%], the paper's Table 1 (13 results)
 
@@ -191,7 +192,8 @@ def compare_tables(rows: list) -> list:
         "(flaps fitted to the skin's section, see `warpmask.compare`); **designed**: our optimised cushion above;",
         "**paper**: for the paper's face1, the paper's own shipped design `output/custom_cushion_surface.obj`, our swept surface fitted",
         "to it (a key profile on each of the 50 frames; its distance to the mesh in the last column). – : the cushion could not be",
-        "evaluated (the row's notes say why).",
+        "evaluated (the row's notes say why). The design run warm-starts every equilibrium from the last accepted one; where",
+        "the cushion solved from rest lands elsewhere, the notes give both.",
         "",
         "| case | E_leak generic | inverted-face | designed | paper | least E_leak | E_comf generic | inverted-face | designed | paper | least E_comf | notes |",
         "|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---|",
@@ -204,6 +206,12 @@ def compare_tables(rows: list) -> list:
         for key in wins:
             wins[key][w[key]] = wins[key].get(w[key], 0) + 1
         notes = [f"{label}: {v['error']}" for label, v in c.items() if v.get("error")]
+        own = c.get("designed", {}).get("E_leak")
+        if own is not None and abs(own / r["optimised_E_leak"] - 1.0) > PATH_TOLERANCE:
+            notes.append(
+                f"designed from rest: E_leak {own:.4g}, where the design run's warm-started equilibrium had {r['optimised_E_leak']:.4g} "
+                "(this contact problem has more than one equilibrium)"
+            )
         ref = c.get("reference", {}).get("fit_error_mm")
         if ref:
             notes.append(f"paper's design fitted: RMS {ref['surface_rms']:.2f} mm, max {ref['surface_max']:.2f} mm")

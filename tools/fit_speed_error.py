@@ -242,6 +242,17 @@ def main(argv: list[str] | None = None) -> int:
     if files and not args.no_plot:
         lines += ["## Plot", "", plot(files, png), ""]
     atomic_write(out, lambda tmp: tmp.write_text("\n".join(lines)))
+    if not args.files:
+        section = [
+            "## The fit: speed against error (`tools/bench_fit.py`, `tools/fit_speed_error.py`)",
+            "",
+            "The default scene's fit, every device's tolerance solve and fixed-iteration solves against a converged reference; the",
+            "per-device tables: `docs/fit_speed_error.md`.",
+            "",
+            *compare(files),
+            f"![error against solve time]({png.name})" if files and not args.no_plot else "",
+        ]
+        atomic_write(Path("docs/bench/section_fit.md"), lambda tmp: tmp.write_text("\n".join(section) + "\n"))
     print(f"wrote {out}" + ("" if args.no_plot or not files else f" (plot: {png} if matplotlib is available)"))
     return 0 if files else 1
 

@@ -16,6 +16,12 @@ the start (z = 0.2 N(0, 1), fixed seed, so every objective term is active):
   arrays the recorded solve allocated, gradients included).
 
 Writes ``--out`` (markdown) and a JSON beside it; every number is measured by the run.
+
+    python tools/gradient_study.py --render
+
+writes the gradients section of ``docs/benchmarks.md`` (``docs/bench/section_gradients.md``,
+with ``docs/bench/gradients.png``) from ``docs/gradients.json`` and every
+``docs/bench/gradients_*.json`` (runs on other devices), and assembles ``docs/benchmarks.md``.
 """
 
 from __future__ import annotations
@@ -29,7 +35,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import run_header  # noqa: E402
+from fit_faces import assemble_benchmarks, run_header  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
 
 TAPE_ITERATIONS = ((1, 10), (2, 30), (4, 60), (8, 100), (8, 200), (16, 200), (32, 400))
 
@@ -47,7 +55,11 @@ def main(argv=None) -> int:
     parser.add_argument("--scene", default="default")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--directions", type=int, default=3)
+    parser.add_argument("--render", action="store_true", help="write docs/bench/section_gradients.md from the stored runs")
     args = parser.parse_args(argv)
+    if args.render:
+        render()
+        return 0
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
@@ -139,6 +151,57 @@ def main(argv=None) -> int:
     args.out.write_text("\n".join(lines) + "\n")
     args.out.with_suffix(".json").write_text(json.dumps({"header": header, "adjoint": adjoint_row, "tape": tape_rows}, indent=2))
     return 0
+
+
+def render() -> None:
+    """docs/bench/section_gradients.md (and gradients.png) from every stored gradient study."""
+    runs = [ROOT / "docs" / "gradients.json", *sorted((ROOT / "docs" / "bench").glob("gradients_*.json"))]
+    runs = [(p, json.loads(p.read_text())) for p in runs if p.exists()]
+    lines = [
+        "## Gradients: error against time and memory (`tools/gradient_study.py`)",
+        "",
+        "The design objective's gradient on the default scene (105 variables) at a point 0.2 σ from the start: the adjoint at an",
+        "equilibrium solved to 1e-10, and the tape through the fixed-iteration solve (Newton x PCG), each against central",
+        "differences (the adjoint) or against the adjoint (the tape). The full tables and their reading: `docs/gradients.md`.",
+        "",
+    ]
+    for path, data in runs:
+        h, a = data["header"], data["adjoint"]
+        lines += [
+            f"### {h['device']} ({h['machine']['cpu_model'] if h['device'] == 'cpu' else 'GPU'}): `{path.relative_to(ROOT)}`",
+            "",
+            f"- `{h['command']}`; {h['date']}; code {h['provenance']}",
+            f"- adjoint: {a['seconds']:.2f} s a gradient (the solve {a['solve_seconds']:.2f} s), error against central differences {a['fd_relative_error']:.1e}",
+            "",
+            "| tape: Newton x PCG | time [s] | tape memory [MB] | error vs adjoint |",
+            "|---|---:|---:|---:|",
+            *(f"| {r['newton_iterations']} x {r['cg_iterations']} | {r['seconds']:.2f} | {r['tape_MB']:.0f} | {r['error_vs_adjoint']:.1e} |" for r in data["tape"]),
+            "",
+        ]
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        lines.append("(no plot: matplotlib is not installed)")
+    else:
+        fig, ax = plt.subplots(figsize=(6.5, 4))
+        for k, (path, data) in enumerate(runs):
+            label = data["header"]["device"]
+            tape = data["tape"]
+            ax.loglog([r["seconds"] for r in tape], [r["error_vs_adjoint"] for r in tape], "o-", color=f"C{k}", label=f"tape, {label}")
+            ax.loglog([data["adjoint"]["seconds"]], [data["adjoint"]["fd_relative_error"]], "*", ms=14, color=f"C{k}", label=f"adjoint, {label} (vs central differences)")
+        ax.set_xlabel("time of one gradient [s]")
+        ax.set_ylabel("relative gradient error")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(ROOT / "docs" / "bench" / "gradients.png", dpi=110)
+        plt.close(fig)
+        lines.append("![gradient error against time, tape and adjoint, per device](bench/gradients.png)")
+    (ROOT / "docs" / "bench" / "section_gradients.md").write_text("\n".join(lines) + "\n")
+    assemble_benchmarks(ROOT)
 
 
 if __name__ == "__main__":

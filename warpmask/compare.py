@@ -89,6 +89,8 @@ def compare_scene(scene, *, device=None, steps: int | None = None, designed: Cus
     from .fit import solver_settings
     from .pipeline import scene_face, setup_scene
 
+    if reference_surface is not None and scene.cushion.paper_data is None:
+        raise CompareError(f"{scene.source}: a reference surface is fitted on the paper's rail: the scene's [cushion] needs paper_data (e.g. scenes/face1_paper_initial.toml)")
     setup = setup_scene(scene, device=device)
     placement = ScenePlacement(scene=scene, face=setup.face, landmarks=setup.landmarks, design=setup.design, faces=setup.faces, expression_weights=setup.expression_weights)
     ds = design_settings(scene.design, steps=steps)
@@ -112,8 +114,6 @@ def compare_scene(scene, *, device=None, steps: int | None = None, designed: Cus
         source = f"given ({designed.name})"
     candidates.append(Candidate(label="designed", design=designed, source=source))
     if reference_surface is not None:
-        if scene.cushion.paper_data is None:
-            raise CompareError(f"{scene.source}: a reference surface is fitted on the paper's rail: the scene's [cushion] needs paper_data (e.g. scenes/face1_paper_initial.toml)")
         candidates.append(
             reference_candidate(scene.cushion.paper_data, scene_face(scene).to_device(device), reference_surface, thickness=setup.design.thickness, device=device)
         )

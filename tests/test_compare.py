@@ -1,0 +1,137 @@
+"""The baselines side by side (``warpmask compare``): the inverted-face cushion, the batched
+evaluation, failure isolation, the command's outputs, and the fit of the paper's own design."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from design_scenes import coarse_setup, scene_file
+from warpmask.cli import main
+from warpmask.compare import Candidate, evaluate_candidates, inverted_face_design, winners
+from warpmask.cushion import ProfileParam, profile_points
+from warpmask.fit import fit
+from warpmask.pipeline import ScenePlacement
+from warpmask.solver import SolverSettings
+from warpmask.templates import FLAP_RISE
+
+SETTINGS = SolverSettings(tolerance=1e-8)
+
+
+def _placement(setup):
+    return ScenePlacement(scene=setup.scene, face=setup.face, landmarks=setup.landmarks, design=setup.design, faces=setup.faces, expression_weights=setup.expression_weights)
+
+
+def _flap_depth_spread(design, face):
+    """Per key profile: how unevenly the flap is pressed into the skin at rest [mm] (the spread
+    of the penetration along the flap, where the skin does not climb past the FLAP_RISE cap)."""
+    n = design.normal
+    q = design.trajectory(design.key_t)
+    dq = design.trajectory(design.key_t, 1)
+    dq -= (dq @ n)[:, None] * n
+    r1 = np.cross(n[None, :], dq / np.linalg.norm(dq, axis=1, keepdims=True))
+    spreads = []
+    for k, prm in enumerate(design.key_profiles):
+        flap = profile_points(prm, np.linspace(0.5, 1.0, 21))
+        points = q[k] + flap[:, :1] * r1[k] + flap[:, 1:] * n
+        hit, skin, _ = face.raycast(points + 150.0 * n, np.broadcast_to(-n, points.shape), 450.0)
+        assert hit.all()
+        depth = (skin - q[k]) @ n - flap[:, 1]
+        width = abs(prm[ProfileParam.FLAP_END_X] - prm[ProfileParam.B0_X])
+        uncapped = (skin - q[k]) @ n - depth[0] < prm[ProfileParam.B0_Y] + FLAP_RISE * width
+        spreads.append(float(np.ptp(depth[uncapped])) if uncapped.sum() > 3 else np.nan)
+    return np.array(spreads)
+
+
+def test_inverted_face_flap_follows_the_skin():
+    """The inverted-face cushion's flap lies on the skin pressed in as deep as its ridge, where
+    the placed template's flap rises off it (its clearance); both shells can be meshed."""
+    setup = coarse_setup()
+    face = setup.face.to_device("cpu")
+    baseline = inverted_face_design(setup.design, face)
+    placed = _flap_depth_spread(setup.design, face)
+    inverted = _flap_depth_spread(baseline, face)
+    ok = np.isfinite(placed) & np.isfinite(inverted)
+    assert ok.sum() >= setup.design.key_t.size // 2
+    assert np.median(inverted[ok]) < 1.0, inverted
+    assert np.median(placed[ok]) > 3.0 * np.median(inverted[ok]), (placed, inverted)
+    # The rest of the profile is the template's: ridge, wall and connector end.
+    keep = [ProfileParam.B0_X, ProfileParam.B0_Y, ProfileParam.WALL_LENGTH, ProfileParam.WALL_END_X, ProfileParam.WALL_END_Y, ProfileParam.FLAP_END_X]
+    np.testing.assert_array_equal(baseline.key_profiles[:, keep], setup.design.key_profiles[:, keep])
+    evaluated, topology = evaluate_candidates(_placement(setup), [Candidate(label="inverted-face", design=baseline, source="test")], SETTINGS, resolution=setup.scene.resolution, material=setup.scene.material)
+    assert topology is not None and not evaluated[0].candidate.error
+
+
+def test_batched_evaluation_equals_separate_fits():
+    """Every cushion of the batch gets the measures of its own fit (to 1e-6 relative)."""
+    setup = coarse_setup()
+    baseline = inverted_face_design(setup.design, setup.face.to_device("cpu"))
+    candidates = [Candidate(label="generic", design=setup.design, source="test"), Candidate(label="inverted-face", design=baseline, source="test")]
+    results, _ = evaluate_candidates(_placement(setup), candidates, SETTINGS, resolution=setup.scene.resolution, material=setup.scene.material)
+    for r in results:
+        alone = fit(coarse_setup() if r.candidate.label == "generic" else _with_design(baseline), SETTINGS)
+        assert r.terms["E_leak"] == pytest.approx(alone.measures.e_leak, rel=1e-6)
+        assert r.terms["E_comf"] == pytest.approx(alone.measures.e_comf, rel=1e-6)
+        assert r.solves[0]["status"] == "converged"
+    assert results[0].terms["E_leak"] != pytest.approx(results[1].terms["E_leak"], rel=1e-3)
+
+
+def _with_design(design):
+    from warpmask.pipeline import setup_scene
+
+    return setup_scene(coarse_setup().scene, design=design)
+
+
+def test_a_cushion_that_cannot_be_meshed_fails_alone():
+    """A shell that folds is recorded with its error; the others are evaluated and win."""
+    setup = coarse_setup()
+    folded = setup.design.copy(name="folded")
+    folded.key_profiles[:, ProfileParam.FLAP_LENGTH] = 40.0  # far past the flap end: the flap doubles back
+    candidates = [Candidate(label="generic", design=setup.design, source="test"), Candidate(label="folded", design=folded, source="test")]
+    results, _ = evaluate_candidates(_placement(setup), candidates, SETTINGS, resolution=setup.scene.resolution, material=setup.scene.material)
+    assert not results[0].candidate.error and results[0].terms["E_leak"] > 0.0
+    assert "cannot be meshed" in results[1].candidate.error and not results[1].terms
+    assert winners(results) == {"E_leak": "generic", "E_comf": "generic"}
+
+
+def test_compare_command_reevaluates_the_design_it_is_given(tmp_path):
+    """``warpmask compare --design`` evaluates the given optimised cushion to the measures its
+    design run reported, beside the generic and inverted-face cushions; tables and picture."""
+    scene = scene_file(tmp_path)
+    assert main(["design", str(scene), "--out", str(tmp_path / "d"), "--steps", "3", "--quiet", "--format", "obj"]) == 0
+    table = json.loads((tmp_path / "d" / "design.json").read_text())["table1"]
+    assert main(["compare", str(scene), "--design", str(tmp_path / "d" / "design.json"), "--out", str(tmp_path / "c"), "--quiet"]) == 0
+    summary = json.loads((tmp_path / "c" / "compare.json").read_text())
+    by = {c["label"]: c for c in summary["cushions"]}
+    assert list(by) == ["generic", "inverted-face", "designed"]
+    assert by["designed"]["E_leak"] == pytest.approx(table["optimised_E_leak"], rel=1e-4)
+    assert by["generic"]["E_leak"] == pytest.approx(table["initial_E_leak"], rel=1e-4)
+    assert summary["winners"]["E_leak"] == min(by, key=lambda k: by[k]["E_leak"])
+    text = (tmp_path / "c" / "compare.md").read_text()
+    assert all(f"| {label} |" in text for label in by)
+    assert (tmp_path / "c" / "pressure.png").stat().st_size > 10_000
+
+
+def test_reference_surface_needs_the_papers_data(tmp_path, capsys):
+    """A reference surface on a scene without the paper's data is one clear error."""
+    mesh = tmp_path / "ref.obj"
+    mesh.write_text("v 0 0 0\n")
+    assert main(["compare", str(scene_file(tmp_path)), "--out", str(tmp_path / "c"), "--steps", "1", "--quiet", "--no-plots", "--reference-surface", str(mesh)]) == 2
+    assert "paper_data" in capsys.readouterr().err
+
+
+def test_the_papers_design_is_fitted_closely(maskdesign_dir):
+    """Our swept surface fitted to the paper's shipped face1 design lies within 0.15 mm RMS of
+    its mesh, and its shell can be meshed."""
+    from warpmask.compare import reference_candidate
+    from warpmask.face import load_face
+    from warpmask.model import ModelBuilder
+
+    face = load_face(maskdesign_dir / "data" / "human_face" / "face1.obj")
+    c = reference_candidate(maskdesign_dir, face.to_device("cpu"), maskdesign_dir / "output" / "custom_cushion_surface.obj", thickness=3.0)
+    assert c.fit_error_mm["surface_rms"] < 0.15 and c.fit_error_mm["surface_max"] < 1.5, c.fit_error_mm
+    builder = ModelBuilder()
+    builder.add_cushion(c.design, builder.add_face(face))
+    assert builder.finalize().tet_count > 0
