@@ -73,6 +73,14 @@ def tet_nodes(tets: wp.array2d(dtype=wp.int32), e: int):
     return wp.vec4i(tets[e, 0], tets[e, 1], tets[e, 2], tets[e, 3])
 
 
+@wp.func
+def strain(u: wp.array2d(dtype=wp.vec3d), d: int, t: wp.vec4i, inv_dm: wp.mat33d):
+    """The small strain (H + H^T) / 2 of a tet from its nodes' displacements u."""
+    g0, g1, g2, g3 = shape_gradients(inv_dm)
+    h = wp.outer(u[d, t[0]], g0) + wp.outer(u[d, t[1]], g1) + wp.outer(u[d, t[2]], g2) + wp.outer(u[d, t[3]], g3)
+    return HALF * (h + wp.transpose(h))
+
+
 @wp.kernel
 def elastic_forces_kernel(
     # Model:
@@ -90,15 +98,37 @@ def elastic_forces_kernel(
     """Accumulate f = -K u [N] into ``force_out`` and the energy 1/2 u^T K u [N mm] per design."""
     d, e = wp.tid()
     t = tet_nodes(tets, e)
-    g0, g1, g2, g3 = shape_gradients(inv_dm[d, e])
-    h = wp.outer(u[d, t[0]], g0) + wp.outer(u[d, t[1]], g1) + wp.outer(u[d, t[2]], g2) + wp.outer(u[d, t[3]], g3)
-    eps = HALF * (h + wp.transpose(h))
+    eps = strain(u, d, t, inv_dm[d, e])
     mu, lam = lame(young, poisson)
     tr = wp.trace(eps)
-    sigma = lam * tr * wp.identity(n=3, dtype=wp.float64) + TWO * mu * eps
     vol = volume[d, e]
     wp.atomic_add(energy_out, d, vol * (mu * wp.ddot(eps, eps) + HALF * lam * tr * tr))
-    scatter_stress(force_out, d, t, vol, sigma, inv_dm[d, e])
+    scatter_stress(force_out, d, t, vol, lam * tr * wp.identity(n=3, dtype=wp.float64) + TWO * mu * eps, inv_dm[d, e])
+
+
+@wp.kernel
+def elastic_product_kernel(
+    # Model:
+    tets: wp.array2d(dtype=wp.int32),
+    inv_dm: wp.array2d(dtype=wp.mat33d),
+    volume: wp.array2d(dtype=wp.float64),
+    young: wp.float64,
+    poisson: wp.float64,
+    # Inputs:
+    running: wp.array(dtype=wp.int32),
+    u: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    force_out: wp.array2d(dtype=wp.vec3d),
+):
+    """Accumulate f = -K u [N] into ``force_out`` for the designs with ``running[d] != 0`` (the
+    PCG's product: no energy, whose one sum per design every tet would add to)."""
+    d, e = wp.tid()
+    if running[d] == 0:
+        return
+    t = tet_nodes(tets, e)
+    eps = strain(u, d, t, inv_dm[d, e])
+    mu, lam = lame(young, poisson)
+    scatter_stress(force_out, d, t, volume[d, e], lam * wp.trace(eps) * wp.identity(n=3, dtype=wp.float64) + TWO * mu * eps, inv_dm[d, e])
 
 
 @wp.func

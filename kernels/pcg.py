@@ -99,6 +99,7 @@ def precondition_kernel(
 @wp.kernel
 def cg_step_kernel(
     # Inputs:
+    running: wp.array(dtype=wp.int32),
     x: wp.array2d(dtype=wp.vec3d),
     r: wp.array2d(dtype=wp.vec3d),
     p: wp.array2d(dtype=wp.vec3d),
@@ -111,8 +112,11 @@ def cg_step_kernel(
     x_out: wp.array2d(dtype=wp.vec3d),
     r_out: wp.array2d(dtype=wp.vec3d),
 ):
-    """x += alpha p, r -= alpha H p with alpha = (r.z) / (p.Hp); alpha = 0 once converged."""
+    """x += alpha p, r -= alpha H p with alpha = (r.z) / (p.Hp); alpha = 0 once converged
+    (designs with ``running[d] == 0`` are left as they are)."""
     d, i = wp.tid()
+    if running[d] == 0:
+        return
     alpha = cg_alpha(rz[d], php[d], rz0[d], scale[d])
     x_out[d, i] = x[d, i] + alpha * p[d, i]
     r_out[d, i] = r[d, i] - alpha * hp[d, i]
@@ -121,6 +125,7 @@ def cg_step_kernel(
 @wp.kernel
 def cg_direction_kernel(
     # Inputs:
+    running: wp.array(dtype=wp.int32),
     z: wp.array2d(dtype=wp.vec3d),
     p: wp.array2d(dtype=wp.vec3d),
     rz_new: wp.array(dtype=wp.float64),
@@ -130,8 +135,11 @@ def cg_direction_kernel(
     # Outputs:
     p_out: wp.array2d(dtype=wp.vec3d),
 ):
-    """p = z + beta p with beta = rz_new / rz_old (0 once converged, see ``cg_step_kernel``)."""
+    """p = z + beta p with beta = rz_new / rz_old (0 once converged, see ``cg_step_kernel``;
+    designs with ``running[d] == 0`` are left as they are)."""
     d, i = wp.tid()
+    if running[d] == 0:
+        return
     beta = wp.float64(0.0)
     if active(rz_old[d], rz0[d], scale[d]):
         beta = rz_new[d] / rz_old[d]
@@ -273,6 +281,7 @@ def apply_dot_kernel(
     # Model:
     fixed: wp.array(dtype=wp.int32),
     # Inputs:
+    running: wp.array(dtype=wp.int32),
     p: wp.array2d(dtype=wp.vec3d),
     minus_kp: wp.array2d(dtype=wp.vec3d),
     contact_block: wp.array2d(dtype=wp.mat33d),
@@ -280,8 +289,11 @@ def apply_dot_kernel(
     hp_out: wp.array2d(dtype=wp.vec3d),
     php_out: wp.array(dtype=wp.float64),
 ):
-    """hp = (K + C) p as ``hessian_apply_kernel`` and php[d] += p . hp (``php_out`` zeroed)."""
+    """hp = (K + C) p as ``hessian_apply_kernel`` and php[d] += p . hp (``php_out`` zeroed), for
+    the designs with ``running[d] != 0``."""
     d, i = wp.tid()
+    if running[d] == 0:
+        return
     hp = apply_hessian(fixed[i], contact_block[d, i], p[d, i], minus_kp[d, i])
     hp_out[d, i] = hp
     wp.atomic_add(php_out, d, wp.dot(p[d, i], hp))
@@ -290,6 +302,7 @@ def apply_dot_kernel(
 @wp.kernel
 def step_precondition_kernel(
     # Inputs:
+    running: wp.array(dtype=wp.int32),
     p: wp.array2d(dtype=wp.vec3d),
     hp: wp.array2d(dtype=wp.vec3d),
     rz: wp.array(dtype=wp.float64),
@@ -304,8 +317,11 @@ def step_precondition_kernel(
     z_out: wp.array2d(dtype=wp.vec3d),
     rz_out: wp.array(dtype=wp.float64),
 ):
-    """``cg_step_kernel`` in place, then z = M^-1 r and rz_out[d] += r . z (``rz_out`` zeroed)."""
+    """``cg_step_kernel`` in place, then z = M^-1 r and rz_out[d] += r . z (``rz_out`` zeroed),
+    for the designs with ``running[d] != 0``."""
     d, i = wp.tid()
+    if running[d] == 0:
+        return
     alpha = cg_alpha(rz[d], php[d], rz0[d], scale[d])
     x[d, i] = x[d, i] + alpha * p[d, i]
     r_new = r[d, i] - alpha * hp[d, i]
@@ -313,6 +329,22 @@ def step_precondition_kernel(
     z = inverse_block[d, i] @ r_new
     z_out[d, i] = z
     wp.atomic_add(rz_out, d, wp.dot(r_new, z))
+
+
+@wp.kernel
+def mask_kernel(
+    # Inputs:
+    running: wp.array(dtype=wp.int32),
+    # Outputs:
+    z_out: wp.array2d(dtype=wp.vec3d),
+    rz_out: wp.array(dtype=wp.float64),
+):
+    """z = 0 and r.z = 0 for the designs with ``running[d] == 0`` (left out of a PCG solve)."""
+    d, i = wp.tid()
+    if running[d] == 0:
+        z_out[d, i] = wp.vec3d()
+        if i == 0:
+            rz_out[d] = wp.float64(0.0)
 
 
 @wp.kernel

@@ -123,6 +123,7 @@ def slice_inverse_kernel(
 @wp.kernel
 def slice_precondition_kernel(
     # Inputs:
+    running: wp.array(dtype=wp.int32),
     inverse_block: wp.array4d(dtype=wp.float64),
     slice_nodes: wp.array2d(dtype=wp.int32),
     r: wp.array2d(dtype=wp.vec3d),
@@ -130,8 +131,11 @@ def slice_precondition_kernel(
     z_out: wp.array2d(dtype=wp.vec3d),
     rz_out: wp.array(dtype=wp.float64),
 ):
-    """z = M^-1 r slice by slice and rz_out[d] += r . z (``rz_out`` zeroed; fixed nodes untouched)."""
+    """z = M^-1 r slice by slice and rz_out[d] += r . z (``rz_out`` zeroed; fixed nodes untouched),
+    for the designs with ``running[d] != 0``."""
     d, s, a = wp.tid()
+    if running[d] == 0:
+        return
     z = wp.vec3d()
     for k in range(slice_nodes.shape[1]):
         rk = r[d, slice_nodes[s, k]]

@@ -181,3 +181,55 @@ def test_auto_preconditioner_uses_slices_only_for_small_cross_sections():
     assert SolverQuasiStatic(large).slices is None
     assert SolverQuasiStatic(large, SolverSettings(preconditioner=Preconditioner.SLICE)).slices is not None
     assert SolverQuasiStatic(small, SolverSettings(preconditioner=Preconditioner.BLOCK_JACOBI)).slices is None
+
+
+def _cushions_at_two_depths(which):
+    """The coarse default cushion on the headform and on the headform moved 1.5 mm toward it
+    (pressed deeper), one design per entry of ``which`` (0: as placed, 1: deeper)."""
+    from design_scenes import coarse_setup
+    from warpmask.model import ModelBuilder
+
+    setup = coarse_setup()
+    faces = [setup.face, setup.face.translated(np.array([0.0, 0.0, 1.5]))]
+    builder = ModelBuilder()
+    for f in which:
+        builder.add_cushion(setup.design, builder.add_face(faces[f]))
+    return builder.finalize(resolution=setup.scene.resolution, material=setup.scene.material, device="cpu")
+
+
+def test_a_batch_design_takes_the_steps_it_takes_alone():
+    """In a batch, a design whose PCG has converged stops iterating (its kernels return): its
+    step equals the one it gets solved alone, where without the stop it would go on iterating
+    with the slowest design of the batch.  A design left out gets a zero step."""
+
+    def steps(m, **kw):
+        solver = SolverQuasiStatic(m)
+        x = solver.pin(m.state().positions)
+        g, block, _, _, _ = solver.gradient(x)
+        r = wp.zeros_like(g)
+        wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device="cpu")
+        step, done, _ = solver._cg(x, r, block, 2000, 1e-6, slices=True, **kw)
+        return step.numpy(), done
+
+    batch, done = steps(_cushions_at_two_depths([0, 1]))
+    alone = [steps(_cushions_at_two_depths([f])) for f in (0, 1)]
+    assert alone[0][1] != alone[1][1]  # the two converge at different iterations
+    assert done == max(a[1] for a in alone)
+    for d, (step, _) in enumerate(alone):
+        np.testing.assert_allclose(batch[d], step[0], rtol=0, atol=1e-12 * np.abs(step).max())
+    left_out, _ = steps(_cushions_at_two_depths([0, 1]), active=np.array([True, False]))
+    np.testing.assert_allclose(left_out[0], alone[0][0][0], rtol=0, atol=1e-12 * np.abs(alone[0][0]).max())
+    assert not left_out[1].any()
+
+
+def test_a_batch_solve_finds_each_design_s_own_equilibrium():
+    """Every choice of the tolerance solve (inexact-Newton tolerance, curvature and exact contact
+    blocks, line search, stop) is made per design: a batch's equilibria are the designs' own."""
+    settings = SolverSettings(tolerance=1e-8)
+    m = _cushions_at_two_depths([0, 1])
+    state, report = SolverQuasiStatic(m, settings).solve(m.state())
+    assert report.converged
+    for d in (0, 1):
+        single = _cushions_at_two_depths([d])
+        alone, _ = SolverQuasiStatic(single, settings).solve(single.state())
+        np.testing.assert_allclose(state.positions.numpy()[d], alone.positions.numpy()[0], rtol=0, atol=1e-9)

@@ -47,8 +47,9 @@ class PcgWorkspace:
         self.block = wp.zeros(self.shape, dtype=wp.mat33d, device=m.device)  # contact blocks [N/mm]
         self.inverse = wp.zeros(self.shape, dtype=wp.mat33d, device=m.device)  # block-Jacobi [mm/N]
         self.step, self.r, self.z, self.p, self.hp, self.kp = (vec() for _ in range(6))
-        self.energy, self.php, self.rz0, self.scale = (scalar() for _ in range(4))
+        self.php, self.rz0, self.scale = (scalar() for _ in range(3))
         self.rz = (scalar(), scalar())  # r.z of the current and the next iteration (ping-pong)
+        self.running_flags = wp.ones(self.dims, dtype=wp.int32, device=m.device)  # designs still iterating
         self.exact_hessian = solver._neo_hookean and solver.settings.exact_hessian  # H(x), not K
         self.graphs = graphs
         self._graph = {}  # per preconditioner (True: slices)
@@ -67,10 +68,18 @@ class PcgWorkspace:
                 device=m.device,
             )
 
-    def solve(self, x, r0, block, iterations: int, tolerance: float | None, scale=None, *, slices: bool = False):
+    def solve(self, x, r0, block, iterations: int, tolerance, scale=None, *, slices: bool = False, active=None):
         """As :meth:`SolverQuasiStatic._cg` (with the slice preconditioner if ``slices``);
         returns a copy of the step, the iterations and the scale (this workspace's buffer: pass
-        it back to the next call of the same solve)."""
+        it back to the next call of the same solve).
+
+        ``tolerance``: None (a fixed count), or the relative reduction of r.z's square root, one
+        for all or one per design (D,).  With a tolerance, a design of a batch stops iterating (its kernels return at once)
+        from the convergence check at which it has converged, so it takes the steps it would
+        take alone and the batch costs the sum of its designs' work, not its slowest design's
+        count times the batch; ``active`` (D,) bool leaves designs out from the start (their
+        step is zero).
+        """
         s = self.solver
         m = s.model
         dev = self.device
@@ -82,6 +91,11 @@ class PcgWorkspace:
         self.step.zero_()
         rz = self.rz[0]
         rz.zero_()
+        running = np.ones(self.dims, dtype=bool) if active is None or tolerance is None else np.asarray(active, dtype=bool).copy()
+        if running.all():
+            self.running_flags.fill_(1)  # a memset: a fixed solve may be inside a caller's capture
+        else:
+            self.running_flags.assign(running.astype(np.int32))
         if slices:
             self._invert_slices()
             self._slice_precondition(rz)
@@ -89,6 +103,8 @@ class PcgWorkspace:
             wp.launch(pcg_kernels.invert_blocks_kernel, dim=self.shape, inputs=[m.fixed, s.elastic_block, self.block], outputs=[self.inverse], device=dev)
             wp.launch(pcg_kernels.precondition_kernel, dim=self.shape, inputs=[self.inverse, self.r], outputs=[self.z], device=dev)
             wp.launch(pcg_kernels.dot_kernel, dim=self.shape, inputs=[self.r, self.z], outputs=[rz], device=dev)
+        if not running.all():  # a design left out keeps a zero step and a zero r.z
+            wp.launch(pcg_kernels.mask_kernel, dim=self.shape, inputs=[self.running_flags], outputs=[self.z, rz], device=dev)
         wp.copy(self.p, self.z)
         if tolerance is not None:
             # A solve that reads back stops at its tolerance instead (zeros disable the freeze).
@@ -117,8 +133,12 @@ class PcgWorkspace:
                 self._warm = True
             done += chunk
             if tolerance is not None and done % CHUNK == 0:
-                if (self.rz[0].numpy() <= (tolerance**2) * rz_start.clip(min=1e-300)).all():
+                converged = self.rz[0].numpy() <= (tolerance**2) * rz_start.clip(min=1e-300)
+                if converged.all():
                     break
+                if (running & converged).any():
+                    running &= ~converged
+                    self.running_flags.assign(running.astype(np.int32))
         return wp.clone(self.step), done, self.scale
 
     def _invert_slices(self) -> None:
@@ -143,7 +163,7 @@ class PcgWorkspace:
         wp.launch(
             slice_kernels.slice_precondition_kernel,
             dim=(self.shape[0], *layout.slice_nodes.shape),
-            inputs=[self.slice_inverse, layout.slice_nodes, self.r],
+            inputs=[self.running_flags, self.slice_inverse, layout.slice_nodes, self.r],
             outputs=[self.z, rz_out],
             device=self.device,
         )
@@ -159,23 +179,22 @@ class PcgWorkspace:
             if self.exact_hessian:
                 wp.launch(neohookean_kernels.neohookean_hessian_kernel, dim=(m.design_count, m.tet_count), inputs=[*s._tet_inputs(), self.x, self.p], outputs=[self.kp], device=dev)
             else:
-                self.energy.zero_()
-                wp.launch(elastic_kernels.elastic_forces_kernel, dim=(m.design_count, m.tet_count), inputs=[*s._tet_inputs(), self.p], outputs=[self.kp, self.energy], device=dev)
+                wp.launch(elastic_kernels.elastic_product_kernel, dim=(m.design_count, m.tet_count), inputs=[*s._tet_inputs(), self.running_flags, self.p], outputs=[self.kp], device=dev)
             self.php.zero_()
-            wp.launch(pcg_kernels.apply_dot_kernel, dim=self.shape, inputs=[m.fixed, self.p, self.kp, self.block], outputs=[self.hp, self.php], device=dev)
+            wp.launch(pcg_kernels.apply_dot_kernel, dim=self.shape, inputs=[m.fixed, self.running_flags, self.p, self.kp, self.block], outputs=[self.hp, self.php], device=dev)
             rz_next.zero_()
             if slices:
-                wp.launch(pcg_kernels.cg_step_kernel, dim=self.shape, inputs=[self.step, self.r, self.p, self.hp, rz, self.php, self.rz0, self.scale], outputs=[self.step, self.r], device=dev)
+                wp.launch(pcg_kernels.cg_step_kernel, dim=self.shape, inputs=[self.running_flags, self.step, self.r, self.p, self.hp, rz, self.php, self.rz0, self.scale], outputs=[self.step, self.r], device=dev)
                 self._slice_precondition(rz_next)
             else:
                 wp.launch(
                     pcg_kernels.step_precondition_kernel,
                     dim=self.shape,
-                    inputs=[self.p, self.hp, rz, self.php, self.rz0, self.scale, self.inverse],
+                    inputs=[self.running_flags, self.p, self.hp, rz, self.php, self.rz0, self.scale, self.inverse],
                     outputs=[self.step, self.r, self.z, rz_next],
                     device=dev,
                 )
-            wp.launch(pcg_kernels.cg_direction_kernel, dim=self.shape, inputs=[self.z, self.p, rz_next, rz, self.rz0, self.scale], outputs=[self.p], device=dev)
+            wp.launch(pcg_kernels.cg_direction_kernel, dim=self.shape, inputs=[self.running_flags, self.z, self.p, rz_next, rz, self.rz0, self.scale], outputs=[self.p], device=dev)
 
 
 class SliceLayout:

@@ -359,8 +359,9 @@ class SolverQuasiStatic:
         scale = np.linalg.norm(rn)
         return lam, float(np.linalg.norm(rn - hn) / scale) if scale > 0 else 0.0
 
-    def _cg(self, x: wp.array, r0: wp.array, block: wp.array, iterations: int, tolerance: float | None, scale: wp.array | None = None, *, slices: bool = False):
-        """Solve (H(x) + C) p = r0 from p = 0; with a tolerance, stop early (reads back).
+    def _cg(self, x: wp.array, r0: wp.array, block: wp.array, iterations: int, tolerance, scale: wp.array | None = None, *, slices: bool = False, active=None):
+        """Solve (H(x) + C) p = r0 from p = 0; with a tolerance (one, or one per design), stop
+        early (reads back).
 
         Without a tolerance, the iteration freezes once r.z falls 1e16-fold from its start or
         1e20-fold below ``scale`` (default: its own start), where the steps are round-off; a fixed-iteration solve
@@ -370,16 +371,19 @@ class SolverQuasiStatic:
 
         The preconditioner uses the rest stiffness's diagonal blocks (exact for the linear model).
         Off a tape, the same iteration runs in place in a :class:`~warpmask.pcg.PcgWorkspace`,
-        with the slice preconditioner if ``slices`` (and the model is a swept shell).
+        with the slice preconditioner if ``slices`` (and the model is a swept shell); there a
+        design of a batch stops iterating once it has converged, and ``active`` (D,) bool
+        leaves designs out from the start.
         """
         if not self._grad:
             if self._workspace is None:
                 self._workspace = PcgWorkspace(self, graphs=self.settings.cuda_graphs, slices=self.slices)
-            return self._workspace.solve(x, r0, block, iterations, tolerance, scale, slices=slices)
+            return self._workspace.solve(x, r0, block, iterations, tolerance, scale, slices=slices, active=active)
         m = self.model
         dev = m.device
         shape = r0.shape
         dims = (m.design_count,)
+        every = wp.ones(dims, dtype=wp.int32, device=dev)
         inv = self._zeros(wp.mat33d)
         wp.launch(pcg_kernels.invert_blocks_kernel, dim=shape, inputs=[m.fixed, self.elastic_block, block], outputs=[inv], device=dev)
         step = self._zeros(wp.vec3d)
@@ -404,14 +408,14 @@ class SolverQuasiStatic:
             php = self._zeros(wp.float64, dims)
             wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[p, hp], outputs=[php], device=dev)
             step_new, r_new = self._zeros(wp.vec3d), self._zeros(wp.vec3d)
-            wp.launch(pcg_kernels.cg_step_kernel, dim=shape, inputs=[step, r, p, hp, rz, php, rz_start, scale], outputs=[step_new, r_new], device=dev)
+            wp.launch(pcg_kernels.cg_step_kernel, dim=shape, inputs=[every, step, r, p, hp, rz, php, rz_start, scale], outputs=[step_new, r_new], device=dev)
             step, r = step_new, r_new
             z = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.precondition_kernel, dim=shape, inputs=[inv, r], outputs=[z], device=dev)
             rz_new = self._zeros(wp.float64, dims)
             wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[r, z], outputs=[rz_new], device=dev)
             p_new = self._zeros(wp.vec3d)
-            wp.launch(pcg_kernels.cg_direction_kernel, dim=shape, inputs=[z, p, rz_new, rz, rz_start, scale], outputs=[p_new], device=dev)
+            wp.launch(pcg_kernels.cg_direction_kernel, dim=shape, inputs=[every, z, p, rz_new, rz, rz_start, scale], outputs=[p_new], device=dev)
             p, rz = p_new, rz_new
             done = it + 1
             if tolerance is not None and done % 10 == 0:
@@ -463,36 +467,38 @@ class SolverQuasiStatic:
         """Newton to tolerance from ``x``; returns the positions and the Newton and PCG iterations."""
         s = self.settings
         m = self.model
+        # Every choice below is made per design, so a design of a batch takes the Newton steps
+        # it takes alone (a batch-wide choice would make its equilibrium depend on the others
+        # wherever the contact problem has more than one).
         cg_total = 0
         newton = 0
-        curvature = False
+        curved = np.zeros(m.design_count, dtype=bool)  # the skin's curvature is in the blocks
         kinds = np.full(m.design_count, ContactBlock.GAUSS_NEWTON)
         exact_ok = np.ones(m.design_count, dtype=bool)  # no exact step of this design failed yet
         for newton in range(1, s.newton_iterations + 1):
-            g, block, energy, phi, f = self.gradient(x, blocks=kinds if curvature else None)
+            g, block, energy, phi, f = self.gradient(x, blocks=kinds)
             rel, res, _, _ = self._residual(g, phi, f)
-            if not curvature and np.all(rel <= s.curvature_below):
-                curvature = True
+            curved |= rel <= s.curvature_below
             if np.all(rel <= s.tolerance):
                 newton -= 1
                 break
-            wanted = np.where(curvature, np.where((rel <= s.exact_below) & exact_ok, ContactBlock.EXACT, ContactBlock.PROJECTED), ContactBlock.GAUSS_NEWTON)
+            wanted = np.where(curved, np.where((rel <= s.exact_below) & exact_ok, ContactBlock.EXACT, ContactBlock.PROJECTED), ContactBlock.GAUSS_NEWTON)
             if (wanted != kinds).any():
                 kinds = wanted
                 g, block, energy, phi, f = self.gradient(x, blocks=kinds)
             # Inexact Newton (Eisenstat-Walker): solve loosely far from the solution.
-            cg_tol = float(np.clip(0.1 * rel.max(), s.cg_tolerance, 1e-2))
+            cg_tol = np.clip(0.1 * rel, s.cg_tolerance, 1e-2)
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=m.device)
-            p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices)
+            p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices, active=rel > s.tolerance)
             cg_total += its
-            failed = (kinds == ContactBlock.EXACT) & ~_descends(g, p)
+            failed = (kinds == ContactBlock.EXACT) & (rel > s.tolerance) & ~_descends(g, p)
             if failed.any():
                 # K plus the exact blocks is not positive definite there yet: project again.
                 exact_ok &= ~failed
                 kinds = np.where(failed, ContactBlock.PROJECTED, kinds)
                 block = self.gradient(x, blocks=kinds)[1]
-                p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices)
+                p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices, active=rel > s.tolerance)
                 cg_total += its
             # A design of a batch that has converged stays where it is while the others go on.
             step = self._line_search(x, p, g, energy.numpy(), res, active=rel > s.tolerance)
