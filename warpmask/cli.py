@@ -361,7 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("faces", nargs="*", help="face meshes (OBJ, PLY, STL) and folders of them")
     p.add_argument("--out", required=True, help="output folder: faces/NAME/ per face, summary.{csv,json,md}")
     p.add_argument("--template", default="full-face", choices=["nasal", "full-face", "total-face"], help="cushion template placed on every face")
-    p.add_argument("--batch-size", type=int, default=None, help="faces solved together in one batch (default: 1 on the CPU, where a batch only waits for its slowest face; 64 on a GPU)")
+    p.add_argument("--batch-size", type=int, default=None, help="faces solved together in one batch (default: 1 on the CPU, where a batch gains little and a killed run loses one face at most; 64 on a GPU)")
     p.add_argument("--steps", type=int, default=None, help="optimisation steps at most (default: the scene's or 30)")
     p.add_argument("--evaluate", action="store_true", help="evaluate the placed template only (no optimisation): a population study")
     p.add_argument("--scene", default=None, help="a scene file whose tables (discretisation, material, solver, design, ...) every face shares")
