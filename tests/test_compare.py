@@ -107,6 +107,7 @@ def test_compare_command_reevaluates_the_design_it_is_given(tmp_path):
     by = {c["label"]: c for c in summary["cushions"]}
     assert list(by) == ["generic", "inverted-face", "designed"]
     assert by["designed"]["E_leak"] == pytest.approx(table["optimised_E_leak"], rel=1e-4)
+    assert by["designed"]["design_run"] == {"E_leak": table["optimised_E_leak"], "E_comf": table["optimised_E_comf"]}
     assert by["generic"]["E_leak"] == pytest.approx(table["initial_E_leak"], rel=1e-4)
     assert summary["winners"]["E_leak"] == min(by, key=lambda k: by[k]["E_leak"])
     text = (tmp_path / "c" / "compare.md").read_text()

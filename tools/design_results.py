@@ -34,11 +34,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_faces import list_cases, load_average, public_path, run_header  # noqa: E402
+from warpmask.compare import PATH_TOLERANCE  # noqa: E402
 
 SHIPPED = ("default", "face1_paper_generic", "face1_paper_initial")
 PAPER_SURFACE = ("maskdesign", "output", "custom_cushion_surface.obj")  # under WARPMASK_DATA
 CUSHIONS = ("generic", "inverted-face", "designed", "reference")
-PATH_TOLERANCE = 0.05  # designed from rest vs the design run's own E_leak: beyond this, say so
 IMAGES = Path(__file__).resolve().parent.parent / "docs" / "images"
 PAPER_MEDIAN_REDUCTION = {"E_leak": 65.0, "E_comf": 26.0}  # [%], the paper's Table 1 (13 results)
 
@@ -118,7 +118,7 @@ def run_compare(case: dict, folder: Path, args) -> dict:
     if case["label"] in SHIPPED and (out / "pressure.png").exists():
         IMAGES.mkdir(parents=True, exist_ok=True)
         (IMAGES / f"compare_{case['label']}.png").write_bytes((out / "pressure.png").read_bytes())
-    cushions = {c["label"]: {k: c.get(k) for k in ("E_leak", "E_comf", "total_force_N", "max_pressure_MPa", "error", "fit_error_mm")} for c in summary["cushions"]}
+    cushions = {c["label"]: {k: c.get(k) for k in ("E_leak", "E_comf", "total_force_N", "max_pressure_MPa", "error", "fit_error_mm", "design_run")} for c in summary["cushions"]}
     return {"status": "done", "winners": summary["winners"], "cushions": cushions}
 
 
@@ -206,10 +206,10 @@ def compare_tables(rows: list) -> list:
         for key in wins:
             wins[key][w[key]] = wins[key].get(w[key], 0) + 1
         notes = [f"{label}: {v['error']}" for label, v in c.items() if v.get("error")]
-        own = c.get("designed", {}).get("E_leak")
-        if own is not None and abs(own / r["optimised_E_leak"] - 1.0) > PATH_TOLERANCE:
+        own, run = c.get("designed", {}).get("E_leak"), c.get("designed", {}).get("design_run")
+        if own is not None and run and abs(own / run["E_leak"] - 1.0) > PATH_TOLERANCE:
             notes.append(
-                f"designed from rest: E_leak {own:.4g}, where the design run's warm-started equilibrium had {r['optimised_E_leak']:.4g} "
+                f"designed from rest: E_leak {own:.4g}, where the design run's warm-started equilibrium had {run['E_leak']:.4g} "
                 "(this contact problem has more than one equilibrium)"
             )
         ref = c.get("reference", {}).get("fit_error_mm")

@@ -139,6 +139,14 @@ def _design_file(path):
     return load_design(path)
 
 
+def _reported(path):
+    """{E_leak, E_comf} a design.json's run ended with (weighted over its faces), or None."""
+    if path is None:
+        return None
+    table = json.loads(Path(path).read_text()).get("table1")
+    return None if table is None else {"E_leak": table["optimised_E_leak"], "E_comf": table["optimised_E_comf"]}
+
+
 class _Bar:
     """A one-line progress bar on stderr, redrawn in place."""
 
@@ -220,7 +228,7 @@ def _cmd_compare(args) -> int:
     scene = load_scene(args.scene)
     progress = None if args.quiet or args.design else _Progress(args.steps or scene.design.get("steps", 30))
     try:
-        comparison = compare_scene(scene, device=args.device, steps=args.steps, designed=_design_file(args.design), reference_surface=args.reference_surface, on_step=progress)
+        comparison = compare_scene(scene, device=args.device, steps=args.steps, designed=_design_file(args.design), reported=_reported(args.design), reference_surface=args.reference_surface, on_step=progress)
     except CompareError as exc:
         print(f"warpmask: error: {exc}", file=sys.stderr)
         return 2

@@ -41,6 +41,7 @@ from .tetmesh import ShellGeometryError
 
 INVERTED_FACE_SAMPLES = 16  # skin samples across each flap for the fit
 MIN_OFFSET = 0.3  # least 1 + tau kappa of an inverted-face profile (a designed one keeps > 0)
+PATH_TOLERANCE = 0.05  # a designed cushion's E_leak from rest vs its design run's, noted beyond this
 REFERENCE_KEYS = 50  # key profiles of a fitted reference surface (one per frame)
 SKIN_REACH = 150.0  # [mm] rays start this far above the profile plane's points
 
@@ -58,6 +59,7 @@ class Candidate:
     source: str  # how it was built
     error: str = ""  # why it could not be built or meshed ('' where it was)
     fit_error_mm: dict = field(default_factory=dict)  # {rms, max} of a fitted reference
+    reported: dict = field(default_factory=dict)  # {E_leak, E_comf} its design run reported
 
 
 @dataclass(kw_only=True)
@@ -79,10 +81,12 @@ class Comparison:
     design_seconds: float | None = None  # the designed cushion's optimisation (None: given)
 
 
-def compare_scene(scene, *, device=None, steps: int | None = None, designed: CushionDesign | None = None, reference_surface=None, on_step=None) -> Comparison:
+def compare_scene(scene, *, device=None, steps: int | None = None, designed: CushionDesign | None = None, reported: dict | None = None, reference_surface=None, on_step=None) -> Comparison:
     """Build the generic, inverted-face and designed cushions of ``scene`` (and the reference,
     for a scene on the paper's data) and evaluate them together.  ``designed``: an optimised
-    cushion to use instead of running the design (``steps`` at most, ``on_step`` progress)."""
+    cushion to use instead of running the design (``steps`` at most, ``on_step`` progress),
+    with ``reported`` the {E_leak, E_comf} its design run ended with (compared with its
+    equilibrium from rest)."""
     import time
 
     from .design import design_settings, design_solver_settings, run_design
@@ -107,12 +111,13 @@ def compare_scene(scene, *, device=None, steps: int | None = None, designed: Cus
         result = run_design(setup, ds, base, on_step=on_step)
         seconds = time.perf_counter() - start
         designed = result.design
+        reported = {"E_leak": result.final.terms[0]["E_leak"], "E_comf": result.final.terms[0]["E_comf"]}
         source = f"optimised by warpmask design ({len(result.optimiser.history) - 1} steps, {result.optimiser.stop.value})"
         if result.violations:
             source += "; violates " + "; ".join(result.violations)
     else:
         source = f"given ({designed.name})"
-    candidates.append(Candidate(label="designed", design=designed, source=source))
+    candidates.append(Candidate(label="designed", design=designed, source=source, reported=dict(reported or {})))
     if reference_surface is not None:
         candidates.append(
             reference_candidate(scene.cushion.paper_data, scene_face(scene).to_device(device), reference_surface, thickness=setup.design.thickness, device=device)
@@ -324,6 +329,7 @@ def write_compare(comparison: Comparison, out: Path, *, plots: bool = True) -> d
                 "status": "failed" if r.candidate.error else "evaluated",
                 "error": r.candidate.error or None,
                 "fit_error_mm": r.candidate.fit_error_mm or None,
+                "design_run": r.candidate.reported or None,
                 **r.terms,
                 "solves": r.solves,
             }
@@ -352,6 +358,9 @@ def compare_markdown(summary: dict, *, heading: bool = True) -> str:
     for c in summary["cushions"]:
         residual = max((s["relative_residual"] for s in c["solves"]), default=None)
         status = c["error"] or "evaluated"
+        run = c.get("design_run")
+        if run and c.get("E_leak") is not None and abs(c["E_leak"] / run["E_leak"] - 1.0) > PATH_TOLERANCE:
+            status += f" (its design run, each step warm-started from the last, ended on another equilibrium: E_leak {run['E_leak']:.4g})"
         if c.get("fit_error_mm"):
             status += f" (our surface to the mesh: RMS {c['fit_error_mm']['surface_rms']:.2f} mm, max {c['fit_error_mm']['surface_max']:.2f} mm)"
         lines.append(
