@@ -135,7 +135,8 @@ def write_report(rows: list, out: Path, header: dict, finished: bool) -> None:
         + ("" if finished else " **In progress.**"),
         "",
         f"- command: `{header['command']}`",
-        f"- date: {header['date']}; code: {header['provenance']}",
+        f"- date: {header['date']}; code: {header['provenance']}"
+        + (f" ({sum('command' not in r for r in ok)} of the designs were read from an earlier run's `--runs` folder, with the numbers that run measured)" if any("command" not in r for r in ok) else ""),
         f"- machine: {header['machine']['cpu_model']}, {header['machine']['logical_cpus']} logical CPUs ({header['machine']['usable_cpus']} usable), {header['machine']['platform']}",
         f"- software: Python {header['machine']['python']}, Warp {header['machine']['warp']}, device `{header['device']}`",
         f"- load average (1, 5, 15 min) at start: {header['load_start']}" + (f" / end: {header['load_end']}" if finished else ""),
