@@ -168,8 +168,10 @@ class _Ready:
     setup_seconds: float
 
 
-def run_batch(jobs: list, out: Path, settings: BatchSettings, *, device=None, progress=None) -> list:
-    """Design (or evaluate) every face of ``jobs``; returns the summary rows (one per job)."""
+def run_batch(jobs: list, out: Path, settings: BatchSettings, *, device=None, progress=None, summary: bool = True) -> list:
+    """Design (or evaluate) every face of ``jobs``; returns the summary rows (one per job).
+    Without ``summary`` no ``summary.*`` is written (a shard of a larger run, whose driver
+    writes it) and the rows are not read."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     todo = [j for j in jobs if not _finished(out, j, settings.retry_failed)]
@@ -179,8 +181,9 @@ def run_batch(jobs: list, out: Path, settings: BatchSettings, *, device=None, pr
         chunk = todo[start : start + settings.batch_size]
         ready = [r for r in (_prepare(out, j, settings, device, progress) for j in chunk) if r is not None]
         _run_isolated(out, ready, settings, device, progress)
-        write_summary(out, jobs)
-    rows = write_summary(out, jobs)
+        if summary:
+            write_summary(out, jobs)
+    rows = write_summary(out, jobs) if summary else []
     if progress:
         progress.close()
     return rows

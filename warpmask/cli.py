@@ -4,7 +4,7 @@
 surface and the watertight shell; ``warpmask fit SCENE --out DIR`` presses it onto the face and
 measures leakage and comfort; ``warpmask design SCENE --out DIR`` optimises it; ``warpmask compare SCENE --out DIR``
 evaluates it beside the generic and inverted-face baselines; ``warpmask batch FACES --out DIR`` designs
-one template's cushion on many faces; ``warpmask scenes`` lists the shipped scenes.  SCENE is a TOML
+one template's cushion on many faces (``--ray``: on a Ray cluster); ``warpmask scenes`` lists the shipped scenes.  SCENE is a TOML
 file or the name of a shipped scene (``default`` is the built-in headform with a full-face cushion).
 """
 
@@ -315,7 +315,12 @@ def _cmd_batch(args) -> int:
     )
     progress = None if args.quiet else _BatchProgress()
     start = time.perf_counter()
-    rows = run_batch(jobs, out, settings, device=args.device, progress=progress)
+    if args.ray is not None:
+        from .ray_batch import run_batch_ray
+
+        rows = run_batch_ray(jobs, out, settings, address=args.ray or None, device=args.device, workers=args.workers, progress=progress)
+    else:
+        rows = run_batch(jobs, out, settings, device=args.device, progress=progress)
     failed = [r for r in rows if r["status"] == "failed"]
     invalid = [r for r in rows if r["status"] == "done" and r["valid"] is False]
     print(f"{len(rows)} faces: {len(rows) - len(failed)} done ({len(invalid)} invalid), {len(failed)} failed, in {time.perf_counter() - start:.1f} s -> {out / 'summary.md'}")
@@ -381,6 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sigma", type=float, default=1.0, help="standard deviation of the identity weights (default: 1)")
     p.add_argument("--expressions", default=None, help="an .npz with expression_basis, for --expression-scale")
     p.add_argument("--expression-scale", type=float, default=0.0, help="expression weights U(0, this) (default: 0, neutral)")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS", help='shard the faces into Ray tasks, one per GPU (or CPU): on the cluster at ADDRESS (e.g. auto), or on a local one started here; OUT must be visible to every node (pip install "warpmask[ray]")')
+    p.add_argument("--workers", type=int, default=None, help="Ray tasks (default: the cluster's GPUs with a CUDA --device, else its CPUs)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _device_arg(p)
     p.set_defaults(func=_cmd_batch)

@@ -1,0 +1,114 @@
+"""Batch design sharded into Ray tasks on a local cluster of CPU workers: the same results as
+the single-process batch, and a worker killed mid-batch loses no finished face."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from design_scenes import COARSE
+from test_batch import _coarse_tables, _faces, _results
+
+ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'warpmask[ray]')")
+
+ARGS = ["--steps", "2", "--format", "none", "--quiet", "--batch-size", "1"]
+
+
+def _cli(folder, out, tables, *extra):
+    return [sys.executable, "-m", "warpmask.cli", "batch", str(folder), "--out", str(out), "--scene", str(tables), *ARGS, *extra]
+
+
+def test_a_ray_batch_gives_the_single_process_results(tmp_path):
+    folder, tables = _faces(tmp_path, n_good=3), _coarse_tables(tmp_path)
+    assert subprocess.run(_cli(folder, tmp_path / "single", tables), cwd=tmp_path, capture_output=True).returncode == 0
+    run = subprocess.run(_cli(folder, tmp_path / "ray", tables, "--ray", "--workers", "2"), cwd=tmp_path, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    single, sharded = _results(tmp_path / "single"), _results(tmp_path / "ray")
+    assert set(sharded) == set(single) == {"small", "medium", "large"}
+    for name, r in sharded.items():
+        assert r["status"] == "done" and r["valid"]
+        for key in ("initial_E_leak", "optimised_E_leak", "initial_E_comf", "optimised_E_comf"):
+            assert r[key] == pytest.approx(single[name][key], rel=1e-9)
+    summary = json.loads((tmp_path / "ray" / "summary.json").read_text())
+    assert summary["totals"] == {"faces": 3, "done": 3, "failed": 0, "pending": 0}
+
+
+def _kill_a_shard_after_a_face(root, out, deadline_s=600):
+    """Wait for the first finished face under ``out``, then kill one running shard's worker
+    (a descendant process of ``root`` titled ray::_shard); returns the faces finished before."""
+    import psutil
+
+    deadline = time.monotonic() + deadline_s
+    while not list((out / "faces").glob("*/result.json")) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    finished = set(_results(out))
+    shards = [p for p in psutil.Process(root).children(recursive=True) if "_shard" in " ".join(_cmdline(p))]
+    assert shards and finished, "a shard's worker is running and a face has finished"
+    shards[0].kill()
+    return finished
+
+
+def test_a_killed_ray_worker_is_retried_without_redoing_finished_faces(tmp_path):
+    """``warpmask batch --ray``: a shard whose worker is killed runs again (Ray's retry), skips
+    the faces already finished, and the run completes."""
+    folder, tables = _faces(tmp_path, n_good=3), _coarse_tables(tmp_path)
+    out = tmp_path / "out"
+    driver = subprocess.Popen(_cli(folder, out, tables, "--ray", "--workers", "2"), cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    finished = _kill_a_shard_after_a_face(driver.pid, out)
+    stamps = {name: (out / "faces" / name / "result.json").stat().st_mtime_ns for name in finished}
+    _, err = driver.communicate(timeout=600)
+    assert driver.returncode == 0, err[-2000:]
+    final = _results(out)
+    assert set(final) == {"small", "medium", "large"} and all(r["status"] == "done" for r in final.values())
+    for name, stamp in stamps.items():
+        assert (out / "faces" / name / "result.json").stat().st_mtime_ns == stamp
+
+
+def test_a_lost_ray_shard_leaves_its_faces_pending_and_the_run_resumes(tmp_path, capsys):
+    """Without retries the killed shard's unfinished faces stay pending (said on stderr, none
+    of the finished ones lost), and running the batch again designs exactly those."""
+    import threading
+
+    from warpmask.batch import BatchSettings, face_jobs
+    from warpmask.ray_batch import run_batch_ray
+
+    folder = _faces(tmp_path, n_good=3)
+    jobs = face_jobs([folder])
+    settings = BatchSettings(batch_size=1, steps=2, formats=(), tables={"discretisation": dict(COARSE)})
+    out = tmp_path / "out"
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
+    try:
+        rows = []
+        run = threading.Thread(target=lambda: rows.extend(run_batch_ray(jobs, out, settings, workers=2, retries=0)))
+        run.start()
+        finished = _kill_a_shard_after_a_face(os.getpid(), out)
+        run.join(timeout=600)
+        stamps = {name: (out / "faces" / name / "result.json").stat().st_mtime_ns for name in finished}
+        pending = {r["face"] for r in rows if r["status"] == "pending"}
+        assert pending and finished.isdisjoint(pending)
+        err = capsys.readouterr().err
+        assert "a Ray worker was lost" in err and "run the same command again" in err
+        again = run_batch_ray(jobs, out, settings, workers=2, retries=0)
+        assert all(r["status"] == "done" for r in again)
+        for name, stamp in stamps.items():
+            assert (out / "faces" / name / "result.json").stat().st_mtime_ns == stamp
+    finally:
+        ray.shutdown()
+
+
+def _cmdline(process) -> list:
+    try:
+        return process.cmdline()
+    except Exception:  # noqa: BLE001 - a process that is gone has no command line
+        return []
+
+
+def test_a_ray_batch_without_gpus_refuses_a_cuda_device(tmp_path):
+    folder, tables = _faces(tmp_path, n_good=1), _coarse_tables(tmp_path)
+    run = subprocess.run(_cli(folder, tmp_path / "out", tables, "--ray", "--device", "cuda:0"), cwd=tmp_path, capture_output=True, text=True, env={**os.environ, "CUDA_VISIBLE_DEVICES": ""})
+    assert run.returncode == 2 and "has no GPU" in run.stderr
