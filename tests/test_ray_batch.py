@@ -11,7 +11,6 @@ import time
 
 import pytest
 
-from design_scenes import COARSE
 from test_batch import _coarse_tables, _faces, _results
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'warpmask[ray]')")
@@ -69,36 +68,27 @@ def test_a_killed_ray_worker_is_retried_without_redoing_finished_faces(tmp_path)
         assert (out / "faces" / name / "result.json").stat().st_mtime_ns == stamp
 
 
-def test_a_lost_ray_shard_leaves_its_faces_pending_and_the_run_resumes(tmp_path, capsys):
+def test_a_lost_ray_shard_leaves_its_faces_pending_and_the_run_resumes(tmp_path):
     """Without retries the killed shard's unfinished faces stay pending (said on stderr, none
-    of the finished ones lost), and running the batch again designs exactly those."""
-    import threading
-
-    from warpmask.batch import BatchSettings, face_jobs
-    from warpmask.ray_batch import run_batch_ray
-
-    folder = _faces(tmp_path, n_good=3)
-    jobs = face_jobs([folder])
-    settings = BatchSettings(batch_size=1, steps=2, formats=(), tables={"discretisation": dict(COARSE)})
+    of the finished ones lost), and running the same command again designs exactly those."""
+    folder, tables = _faces(tmp_path, n_good=3), _coarse_tables(tmp_path)
     out = tmp_path / "out"
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
-    try:
-        rows = []
-        run = threading.Thread(target=lambda: rows.extend(run_batch_ray(jobs, out, settings, workers=2, retries=0)))
-        run.start()
-        finished = _kill_a_shard_after_a_face(os.getpid(), out)
-        run.join(timeout=600)
-        stamps = {name: (out / "faces" / name / "result.json").stat().st_mtime_ns for name in finished}
-        pending = {r["face"] for r in rows if r["status"] == "pending"}
-        assert pending and finished.isdisjoint(pending)
-        err = capsys.readouterr().err
-        assert "a Ray worker was lost" in err and "run the same command again" in err
-        again = run_batch_ray(jobs, out, settings, workers=2, retries=0)
-        assert all(r["status"] == "done" for r in again)
-        for name, stamp in stamps.items():
-            assert (out / "faces" / name / "result.json").stat().st_mtime_ns == stamp
-    finally:
-        ray.shutdown()
+    argv = _cli(folder, out, tables, "--ray", "--workers", "2", "--ray-retries", "0")
+    driver = subprocess.Popen(argv, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    finished = _kill_a_shard_after_a_face(driver.pid, out)
+    _, err = driver.communicate(timeout=600)
+    assert driver.returncode == 3  # the run did not finish: some faces are pending
+    first = _results(out)
+    stamps = {name: (out / "faces" / name / "result.json").stat().st_mtime_ns for name in first}
+    pending = {r["face"] for r in json.loads((out / "summary.json").read_text())["faces"] if r["status"] == "pending"}
+    assert pending and finished <= set(first) and finished.isdisjoint(pending)
+    assert "a Ray worker was lost" in err and "run the same command again" in err
+    rerun = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    final = _results(out)
+    assert set(final) == {"small", "medium", "large"} and all(r["status"] == "done" for r in final.values())
+    for name, stamp in stamps.items():
+        assert (out / "faces" / name / "result.json").stat().st_mtime_ns == stamp
 
 
 def _cmdline(process) -> list:

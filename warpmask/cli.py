@@ -318,15 +318,17 @@ def _cmd_batch(args) -> int:
     if args.ray is not None:
         from .ray_batch import run_batch_ray
 
-        rows = run_batch_ray(jobs, out, settings, address=args.ray or None, device=args.device, workers=args.workers, progress=progress)
+        rows = run_batch_ray(jobs, out, settings, address=args.ray or None, device=args.device, workers=args.workers, retries=args.ray_retries, progress=progress)
     else:
         rows = run_batch(jobs, out, settings, device=args.device, progress=progress)
     failed = [r for r in rows if r["status"] == "failed"]
+    pending = [r for r in rows if r["status"] == "pending"]  # a Ray shard lost with its faces
     invalid = [r for r in rows if r["status"] == "done" and r["valid"] is False]
-    print(f"{len(rows)} faces: {len(rows) - len(failed)} done ({len(invalid)} invalid), {len(failed)} failed, in {time.perf_counter() - start:.1f} s -> {out / 'summary.md'}")
+    done = len(rows) - len(failed) - len(pending)
+    print(f"{len(rows)} faces: {done} done ({len(invalid)} invalid), {len(failed)} failed, {len(pending)} pending, in {time.perf_counter() - start:.1f} s -> {out / 'summary.md'}")
     for r in failed:
         print(f"warpmask: {r['face']} failed at {r['stage']}: {r['error']}", file=sys.stderr)
-    return 3 if failed or invalid else 0
+    return 3 if failed or invalid or pending else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -388,6 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--expression-scale", type=float, default=0.0, help="expression weights U(0, this) (default: 0, neutral)")
     p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS", help='shard the faces into Ray tasks, one per GPU (or CPU): on the cluster at ADDRESS (e.g. auto), or on a local one started here; OUT must be visible to every node (pip install "warpmask[ray]")')
     p.add_argument("--workers", type=int, default=None, help="Ray tasks (default: the cluster's GPUs with a CUDA --device, else its CPUs)")
+    p.add_argument("--ray-retries", type=int, default=2, help="times Ray runs a shard again whose worker died (default: 2; then its faces stay pending)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _device_arg(p)
     p.set_defaults(func=_cmd_batch)
