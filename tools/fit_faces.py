@@ -118,7 +118,7 @@ def assemble_benchmarks(root: Path = Path(__file__).resolve().parent.parent) -> 
         "# Benchmarks\n\nEvery number here was measured by the script named with it; regenerate with the commands given "
         "(each study is also `python tools/bench.py STUDY`, and `python tools/bench.py render` rebuilds this page). "
         "Elsewhere: the fit's speed against error, `docs/fit_speed_error.md`; the gradients' error, time and memory, "
-        "`docs/gradients.md`; the GPU runs of the in-place PCG, verbatim, `docs/bench/h100_pcg_session.md`.\n",
+        "`docs/gradients.md`; the GPU runs, verbatim: `docs/bench/h100_exact_newton_session.md` (these numbers) and `docs/bench/h100_pcg_session.md` (the in-place PCG, before).\n",
         *(p.read_text().strip() + "\n" for p in sorted((root / "docs" / "bench").glob("section_*.md"))),
     ]
     reading = root / "docs" / "benchmarks_reading.md"

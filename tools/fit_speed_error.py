@@ -3,7 +3,7 @@
     python tools/fit_speed_error.py --out docs/fit_speed_error.md [FILE.json ...]
 
 Without files it reads ``docs/bench/fit_cpu.json`` and every other ``docs/bench/fit_*.json`` (not the L-BFGS baseline's)
-(GPU files such as ``fit_h200.json``, written on the device); an absent CPU file is listed as such.  Produce a file with, e.g.::
+(GPU files such as ``fit_h100.json``, written on the device); an absent CPU file is listed as such.  Produce a file with, e.g.::
 
     python tools/bench_fit.py --device cpu --out docs/bench/fit_cpu.json
 
