@@ -488,20 +488,26 @@ class SolverQuasiStatic:
                 g, block, energy, phi, f = self.gradient(x, blocks=kinds)
             # Inexact Newton (Eisenstat-Walker): solve loosely far from the solution.
             cg_tol = np.clip(0.1 * rel, s.cg_tolerance, 1e-2)
+            running = rel > s.tolerance  # a design of a batch that has converged stays where it is
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=m.device)
-            p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices, active=rel > s.tolerance)
+            p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices, active=running)
             cg_total += its
-            failed = (kinds == ContactBlock.EXACT) & (rel > s.tolerance) & ~_descends(g, p)
+            slope = _slopes(g, p)
+            failed = (kinds == ContactBlock.EXACT) & running & ~(np.isfinite(slope) & (slope < 0.0))
             if failed.any():
-                # K plus the exact blocks is not positive definite there yet: project again.
+                # K plus the exact blocks is not positive definite there yet: those designs
+                # project again and solve once more, the others keep their step.
                 exact_ok &= ~failed
                 kinds = np.where(failed, ContactBlock.PROJECTED, kinds)
                 block = self.gradient(x, blocks=kinds)[1]
-                p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices, active=rel > s.tolerance)
+                again, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices, active=failed)
                 cg_total += its
-            # A design of a batch that has converged stays where it is while the others go on.
-            step = self._line_search(x, p, g, energy.numpy(), res, active=rel > s.tolerance)
+                merged = self._zeros(wp.vec3d)
+                wp.launch(pcg_kernels.select_kernel, dim=p.shape, inputs=[wp.array(failed.astype(np.int32), dtype=wp.int32, device=m.device), again, p], outputs=[merged], device=m.device)
+                p = merged
+                slope = np.where(failed, _slopes(g, p), slope)
+            step = self._line_search(x, p, energy.numpy(), res, np.minimum(slope, 0.0), active=running)
             if not step.numpy().any():
                 break  # no step lowers the energy or the residual: stagnation, reported below
             x_new = self._zeros(wp.vec3d)
@@ -543,14 +549,13 @@ class SolverQuasiStatic:
             x = x_new
         return x
 
-    def _line_search(self, x, p, g, e0: np.ndarray, r0: np.ndarray, *, active: np.ndarray) -> wp.array:
+    def _line_search(self, x, p, e0: np.ndarray, r0: np.ndarray, slope: np.ndarray, *, active: np.ndarray) -> wp.array:
         """Backtracking: per ``active`` design the largest step 2^-k (k < line_search_steps) that
-        meets Armijo's condition E(x + a p) <= E(x) + 1e-4 a g.p; where none does (near the
-        solution, where the energy no longer resolves the decrease), the largest that lowers the
-        residual norm; else 0 (and 0 for the designs not active).
+        meets Armijo's condition E(x + a p) <= E(x) + 1e-4 a ``slope`` (min(g.p, 0) per design);
+        where none does (near the solution, where the energy no longer resolves the decrease),
+        the largest that lowers the residual norm; else 0 (and 0 for the designs not active).
         """
         m = self.model
-        slope = np.minimum(np.einsum("dnc,dnc->d", g.numpy(), p.numpy()), 0.0)
         trials = 0.5 ** np.arange(self.settings.line_search_steps)
         armijo = np.zeros(m.design_count)
         lower = np.zeros(m.design_count)
@@ -655,7 +660,6 @@ def _skin_grid(field, lo: np.ndarray, hi: np.ndarray, spacing: float, device):
     return grid, values
 
 
-def _descends(g: wp.array, p: wp.array) -> np.ndarray:
-    """Per design (D,): whether the step p is finite and a descent direction (g . p < 0)."""
-    gp = np.einsum("dnc,dnc->d", g.numpy(), p.numpy())
-    return np.isfinite(gp) & (gp < 0.0)
+def _slopes(g: wp.array, p: wp.array) -> np.ndarray:
+    """g . p per design (D,): the energy's slope along the step (< 0: a descent direction)."""
+    return np.einsum("dnc,dnc->d", g.numpy(), p.numpy())
