@@ -30,12 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .cushion import CushionDesign, ProfileParam
+from .cushion import CushionDesign, ProfileParam, coronal_frames, profile_points
 from .export import atomic_write
 from .measures import compute_measures
 from .model import ModelBuilder
 from .pipeline import ScenePlacement
 from .solver import SolverQuasiStatic, SolverSettings
+from .maskdesign import MAX_LEG_RATIO
 from .templates import FLAP_RISE
 from .tetmesh import ShellGeometryError
 
@@ -141,11 +142,7 @@ def inverted_face_design(design: CushionDesign, face, *, samples: int = INVERTED
     and n with r3 the trajectory's tangent projected on the coronal plane (unrelaxed frames).
     """
     n = design.normal
-    q = design.trajectory(design.key_t)
-    dq = design.trajectory(design.key_t, 1)
-    dq -= (dq @ n)[:, None] * n
-    r1 = np.cross(n[None, :], dq / np.linalg.norm(dq, axis=1, keepdims=True))
-    r1 /= np.linalg.norm(r1, axis=1, keepdims=True)
+    q, r1 = coronal_frames(design.knots, design.control_points, design.key_t, n)
     profiles = design.key_profiles.copy()
     for k, prm in enumerate(profiles):
         b0 = prm[[ProfileParam.B0_X, ProfileParam.B0_Y]]
@@ -167,20 +164,17 @@ def _fitted_flap(prm: np.ndarray, section: np.ndarray, thickness: float) -> np.n
     """``prm`` with its flap end on the section's last point and the (joint tangent, flap
     length) that fit the section best among the shell-valid ones (``prm`` unchanged but for the
     flap end where none is valid)."""
-    from .cushion import profile_points
-
     best, best_misfit = prm.copy(), np.inf
     best[ProfileParam.FLAP_END_Y] = section[-1, 1]
     b0 = prm[[ProfileParam.B0_X, ProfileParam.B0_Y]]
     chord = np.linalg.norm(section[-1] - b0)
-    wall_chord = np.linalg.norm(prm[[ProfileParam.WALL_END_X, ProfileParam.WALL_END_Y]] - b0)
+    if prm[ProfileParam.WALL_LENGTH] >= MAX_LEG_RATIO * np.linalg.norm(prm[[ProfileParam.WALL_END_X, ProfileParam.WALL_END_Y]] - b0):
+        return best  # the wall's own leg reaches its chord: no flap makes this profile valid
     u = np.linspace(0.0, 1.0, 201)
     for theta in prm[ProfileParam.THETA] + np.linspace(-0.6, 0.6, 25):
-        for length in np.linspace(0.1, 0.9, 33) * chord:
+        for length in np.linspace(0.1, MAX_LEG_RATIO, 33) * chord:
             trial = best.copy()
             trial[ProfileParam.THETA], trial[ProfileParam.FLAP_LENGTH] = theta, length
-            if trial[ProfileParam.WALL_LENGTH] >= 0.9 * wall_chord:
-                continue
             curve = profile_points(trial, u)
             if _offset_margin(curve, thickness) < MIN_OFFSET:
                 continue

@@ -172,6 +172,17 @@ class CushionDesign:
         )
 
 
+def coronal_frames(knots, control_points: np.ndarray, t: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Trajectory points q(t) (S, 3) [mm] and the outward unit r1 = n x r3 (S, 3) of the profile
+    planes at ``t``, with r3 the trajectory's tangent projected on the coronal plane (Eq. 3,
+    unrelaxed frames)."""
+    n = np.asarray(normal, dtype=np.float64)
+    q = knots.evaluate(control_points, t)
+    dq = knots.evaluate(control_points, t, 1)
+    dq -= (dq @ n)[:, None] * n
+    return q, np.cross(n[None, :], dq / np.linalg.norm(dq, axis=1, keepdims=True))
+
+
 def profile_points(params: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Host reference of the profile curve: params (9,) and u (S,) -> 2-D points (S, 2) [mm].
 

@@ -25,7 +25,7 @@ from enum import Enum
 import numpy as np
 
 from .bspline import PeriodicKnots, periodic_interpolation_matrix
-from .cushion import DEFAULT_THICKNESS_MM, PROFILE_PARAM_COUNT, CushionDesign, ProfileParam
+from .cushion import DEFAULT_THICKNESS_MM, PROFILE_PARAM_COUNT, CushionDesign, ProfileParam, coronal_frames
 
 
 class TemplateKind(Enum):
@@ -267,10 +267,7 @@ def _project(face_query, points: np.ndarray, n: np.ndarray, label: str, reach: f
 def _key_profiles(kind, face_query, knots, control, key_t, alignment: Alignment, n: np.ndarray, thickness: float) -> np.ndarray:
     spec = TEMPLATES[kind]
     standoff = spec.standoff if alignment.standoff is None else alignment.standoff
-    q = knots.evaluate(control, key_t)
-    dq = knots.evaluate(control, key_t, 1)
-    dq -= (dq @ n)[:, None] * n
-    r1 = np.cross(n[None, :], dq / np.linalg.norm(dq, axis=1, keepdims=True))
+    q, r1 = coronal_frames(knots, control, key_t, n)
     # Skin height (along n, relative to the ridge q) under the flap and wall ends.
     flap_xy = q - spec.flap_width * r1
     wall_xy = q + spec.wall_out * r1
