@@ -32,6 +32,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_faces import assemble_benchmarks, run_header  # noqa: E402
+from warpmask.export import atomic_write  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "docs" / "bench"
@@ -151,9 +152,7 @@ def main() -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
 
     def write(rows):  # after every batch size: a run cut short keeps what it measured
-        tmp = out.with_name(f".{out.name}.tmp")
-        tmp.write_text(json.dumps({"header": header, "rows": rows}, indent=2))
-        os.replace(tmp, out)
+        atomic_write(out, lambda tmp: tmp.write_text(json.dumps({"header": header, "rows": rows}, indent=2)))
 
     measure(args.device, args.batch_sizes, args.steps, args.seed, model, on_row=write)
     print(f"wrote {out}")

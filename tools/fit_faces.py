@@ -98,6 +98,16 @@ def public_path(text: str) -> str:
     return text.replace(root + "/", "").replace(root, ".")
 
 
+def device_name(device: str) -> str:
+    """The GPU's name, or the CPU's model and usable cores, for a Warp device string."""
+    import warp as wp
+
+    d = wp.get_device(device)
+    if d.is_cuda:
+        return d.name
+    return f"CPU ({machine_info()['cpu_model']}, {machine_info()['usable_cpus']} usable CPUs)"
+
+
 def run_header(**extra) -> dict:
     """The command (with the WARPMASK_DATA it needs), date, code and machine of a run, with
     ``extra`` entries."""

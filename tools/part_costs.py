@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 import time
@@ -26,8 +25,8 @@ from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import assemble_benchmarks, run_header  # noqa: E402
-from scaling import _device_name  # noqa: E402
+from fit_faces import assemble_benchmarks, device_name, run_header  # noqa: E402
+from warpmask.export import atomic_write  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "docs" / "bench"
@@ -153,12 +152,10 @@ def main() -> int:
     wp.config.quiet = True
     wp.init()
     scene = load_scene(args.scene)
-    data = {"header": run_header(device=args.device, device_name=_device_name(args.device)), "fit": fit_variants(scene, args.device, args.repeat)}
+    data = {"header": run_header(device=args.device, device_name=device_name(args.device)), "fit": fit_variants(scene, args.device, args.repeat)}
     data["design"] = design_variants(scene, args.device, args.steps)
     out = Path(args.out or BENCH / f"parts_{args.device.replace(':', '')}.json")
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, out)
+    atomic_write(out, lambda tmp: tmp.write_text(json.dumps(data, indent=2)))
     print(f"wrote {out}")
     return 0
 

@@ -20,14 +20,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import assemble_benchmarks, run_header  # noqa: E402
+from fit_faces import assemble_benchmarks, device_name, run_header  # noqa: E402
+from warpmask.export import atomic_write  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "docs" / "bench"
@@ -180,7 +180,7 @@ def main() -> int:
 
     wp.config.quiet = True
     wp.init()
-    header = run_header(device=args.device, device_name=_device_name(args.device), steps=args.steps, preconditioner=args.preconditioner)
+    header = run_header(device=args.device, device_name=device_name(args.device), steps=args.steps, preconditioner=args.preconditioner)
     suffix = "" if args.preconditioner == "slice" else f"_{args.preconditioner}"
     out = Path(args.out or BENCH / f"scaling_{args.device.replace(':', '')}{suffix}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -190,22 +190,11 @@ def main() -> int:
         row = measure_size(scene, args.device, ShellResolution(**dict(zip(('n_u', 'n_t', 'n_h'), SIZES[tets]))), args.repeat, args.steps, tets <= args.design_limit, args.preconditioner)
         rows.append(row)
         print(json.dumps(row), flush=True)
-        tmp = out.with_name(f".{out.name}.tmp")
-        tmp.write_text(json.dumps({"header": header, "rows": rows}, indent=2))
-        os.replace(tmp, out)
+        atomic_write(out, lambda tmp: tmp.write_text(json.dumps({"header": header, "rows": rows}, indent=2)))
     print(f"wrote {out}")
     return 0
 
 
-def _device_name(device: str) -> str:
-    import warp as wp
-
-    d = wp.get_device(device)
-    if d.is_cuda:
-        return d.name
-    from fit_faces import machine_info
-
-    return f"CPU ({machine_info()['cpu_model']}, {machine_info()['usable_cpus']} usable CPUs)"
 
 
 if __name__ == "__main__":
