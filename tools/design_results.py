@@ -35,18 +35,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_faces import list_cases, load_average, public_path, run_header  # noqa: E402
 from warpmask.compare import PATH_TOLERANCE  # noqa: E402
+from warpmask.export import atomic_write  # noqa: E402
 
 SHIPPED = ("default", "face1_paper_generic", "face1_paper_initial")
 PAPER_SURFACE = ("maskdesign", "output", "custom_cushion_surface.obj")  # under WARPMASK_DATA
 CUSHIONS = ("generic", "inverted-face", "designed", "reference")
 IMAGES = Path(__file__).resolve().parent.parent / "docs" / "images"
 PAPER_MEDIAN_REDUCTION = {"E_leak": 65.0, "E_comf": 26.0}  # [%], the paper's Table 1 (13 results)
-
-
-def atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def scene_argument(case: dict, work: Path) -> str:
@@ -174,8 +169,8 @@ def write_report(rows: list, out: Path, header: dict, finished: bool) -> None:
             "use scales of its own, so compare the reductions, not the values.",
         ]
     lines += compare_tables(rows)
-    atomic_text(out, "\n".join(lines) + "\n")
-    atomic_text(out.with_suffix(".json"), json.dumps({"header": header, "finished": finished, "cases": rows}, indent=2))
+    atomic_write(out, lambda tmp: tmp.write_text("\n".join(lines) + "\n"))
+    atomic_write(out.with_suffix(".json"), lambda tmp: tmp.write_text(json.dumps({"header": header, "finished": finished, "cases": rows}, indent=2)))
 
 
 def compare_tables(rows: list) -> list:
