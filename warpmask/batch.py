@@ -189,15 +189,21 @@ def run_batch(jobs: list, out: Path, settings: BatchSettings, *, device=None, pr
     return rows
 
 
-def _finished(out: Path, job: FaceJob, retry_failed: bool) -> bool:
+def result_status(out: Path, job: FaceJob) -> str | None:
+    """The status of the face's ``result.json`` (done, failed), or None where it has none (or
+    one that cannot be read: that is not finished work)."""
     path = out / "faces" / job.name / RESULT_FILE
     if not path.exists():
-        return False
+        return None
     try:
-        status = json.loads(path.read_text()).get("status")
+        return json.loads(path.read_text()).get("status")
     except (OSError, json.JSONDecodeError):
-        return False  # a result that cannot be read is not finished work
-    return not (retry_failed and status == "failed")
+        return None
+
+
+def _finished(out: Path, job: FaceJob, retry_failed: bool) -> bool:
+    status = result_status(out, job)
+    return status is not None and not (retry_failed and status == "failed")
 
 
 def _scene_of(job: FaceJob, settings: BatchSettings):

@@ -17,12 +17,11 @@ cluster from the ``result.json`` files and writes ``OUT/summary.*`` at the end.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
 
-from .batch import RESULT_FILE, BatchError, BatchSettings, _finished, run_batch, write_summary
+from .batch import BatchError, BatchSettings, _finished, result_status, run_batch, write_summary
 
 POLL_S = 1.0  # how often the driver counts finished faces for the progress bar
 
@@ -62,28 +61,21 @@ def run_batch_ray(jobs: list, out: Path, settings: BatchSettings, *, address: st
             try:
                 ray.get(ref)
             except Exception as exc:  # noqa: BLE001 - a lost worker loses its shard's unfinished faces only
-                unfinished = [j.name for j in shard if not (out / "faces" / j.name / RESULT_FILE).exists()]
+                unfinished = [j.name for j in shard if result_status(out, j) is None]
                 lost += unfinished
                 print(f"warpmask: a Ray worker was lost ({type(exc).__name__}); {len(unfinished)} of its faces stay pending", file=sys.stderr)
         if progress:
             for j in jobs:
-                path = out / "faces" / j.name / RESULT_FILE
-                if j.name not in seen and path.exists():
+                status = None if j.name in seen else result_status(out, j)
+                if status is not None:
                     seen.add(j.name)
-                    progress.face(_status(path) == "done")
+                    progress.face(status == "done")
     rows = write_summary(out, jobs)
     if progress:
         progress.close()
     if lost:
         print(f"warpmask: {len(lost)} faces were not designed ({', '.join(lost[:5])}{', ...' if len(lost) > 5 else ''}); run the same command again to resume", file=sys.stderr)
     return rows
-
-
-def _status(path: Path) -> str:
-    try:
-        return json.loads(path.read_text()).get("status", "")
-    except (OSError, ValueError):
-        return ""
 
 
 def _shard(jobs: list, out: str, settings: BatchSettings, device: str) -> int:
