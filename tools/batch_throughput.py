@@ -38,8 +38,9 @@ ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "docs" / "bench"
 
 
-def measure(device: str, batch_sizes: list, steps: int, seed: int, model: Path, on_row=None) -> list:
-    """Time ``warpmask batch --sample B`` (a fresh process and folder) for every batch size B."""
+def measure(device: str, batch_sizes: list, steps: int, seed: int, model: Path, on_row=None, keep: Path | None = None) -> list:
+    """Time ``warpmask batch --sample B`` (a fresh process and folder) for every batch size B;
+    with ``keep``, each run's summary table (CSV, JSON, markdown) is kept in ``keep/b<B>/``."""
     rows = []
     work = Path(tempfile.mkdtemp(prefix="batch_throughput_"))
 
@@ -77,6 +78,10 @@ def measure(device: str, batch_sizes: list, steps: int, seed: int, model: Path, 
             print(json.dumps(row), flush=True)
             if on_row:
                 on_row(rows)
+            if keep is not None:
+                (keep / f"b{b}").mkdir(parents=True, exist_ok=True)
+                for summary in out.glob("summary.*"):
+                    shutil.copy2(summary, keep / f"b{b}" / summary.name)
             shutil.rmtree(out, ignore_errors=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -138,6 +143,7 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--model", default=None, help="face model .npz (default: $WARPMASK_DATA/faces/ict_facekit_face_model.npz)")
     parser.add_argument("--out", default=None)
+    parser.add_argument("--keep", default=None, help="keep each batch size's summary table in KEEP/b<B>/")
     parser.add_argument("--render", action="store_true", help="only write docs/benchmarks.md from docs/bench/batch_*.json")
     args = parser.parse_args()
     if args.render:
@@ -154,7 +160,7 @@ def main() -> int:
     def write(rows):  # after every batch size: a run cut short keeps what it measured
         atomic_write(out, lambda tmp: tmp.write_text(json.dumps({"header": header, "rows": rows}, indent=2)))
 
-    measure(args.device, args.batch_sizes, args.steps, args.seed, model, on_row=write)
+    measure(args.device, args.batch_sizes, args.steps, args.seed, model, on_row=write, keep=Path(args.keep) if args.keep else None)
     print(f"wrote {out}")
     return 0
 
