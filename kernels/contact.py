@@ -1,7 +1,8 @@
 """Warp kernels of the penalty contact between the cushion and the rigid face (paper Eq. 9).
 
-C(x) = w_c sum_{free i} min(phi(x_i), 0)^2 with w_c the contact weight [N/mm].  Its gradient is
-2 w_c min(phi, 0) grad phi and its Gauss-Newton Hessian block 2 w_c grad phi grad phi^T where
+C(x) = sum_{free i} w_i min(phi(x_i), 0)^2 with w_i the contact weight of node i [N/mm] (the
+penalty w_c everywhere, or a soft-tissue layer's, see :mod:`warpmask.tissue`).  Its gradient is
+2 w_i min(phi, 0) grad phi and its Gauss-Newton Hessian block 2 w_i grad phi grad phi^T where
 phi < 0.  Nodes whose closest skin point lies on the scan's open rim feel no contact.
 
 phi [mm] comes in two stages, as in the paper's code (which samples the face's signed distance
@@ -258,7 +259,7 @@ def contact_kernel(
     grids: wp.array(dtype=SkinGrid),
     design_face: wp.array(dtype=wp.int32),
     fixed: wp.array(dtype=wp.int32),
-    weight: wp.float64,
+    weights: wp.array2d(dtype=wp.float64),
     margin: wp.float64,
     max_dist: wp.float64,
     block_kind: wp.array(dtype=wp.int32),
@@ -273,9 +274,9 @@ def contact_kernel(
     """Write the contact gradient [N] and Newton block [N/mm] of every node, add the contact
     energy [N mm] per design, write phi [mm].
 
-    The block of design d is, by ``block_kind[d]``: BLOCK_GAUSS_NEWTON, 2 w_c n n^T (active for
+    The block of design d is, by ``block_kind[d]``: BLOCK_GAUSS_NEWTON, 2 w_i n n^T (active for
     phi < margin [mm]); BLOCK_PROJECTED, where phi < 0 the positive semi-definite part of the
-    exact Hessian 2 w_c (n n^T + phi Hess phi) (deep in the skin the curvature term is what
+    exact Hessian 2 w_i (n n^T + phi Hess phi) (deep in the skin the curvature term is what
     keeps Newton's convergence fast); BLOCK_EXACT, that Hessian itself (near an equilibrium,
     where K plus it is positive definite: Newton's convergence is then quadratic).
 
@@ -288,6 +289,7 @@ def contact_kernel(
         gradient_out[d, i] = wp.vec3d()
         block_out[d, i] = wp.mat33d()
         return
+    weight = weights[d, i]
     phi, normal = grid_distance(grids[design_face[d]], x[d, i], max_dist)
     phi_out[d, i] = phi
     gradient = wp.vec3d()
@@ -314,14 +316,14 @@ def contact_hessian_kernel(
     grids: wp.array(dtype=SkinGrid),
     design_face: wp.array(dtype=wp.int32),
     fixed: wp.array(dtype=wp.int32),
-    weight: wp.float64,
+    weights: wp.array2d(dtype=wp.float64),
     max_dist: wp.float64,
     # Inputs:
     x: wp.array2d(dtype=wp.vec3d),
     # Outputs:
     block_out: wp.array2d(dtype=wp.mat33d),
 ):
-    """The exact contact Hessian block 2 w_c (grad phi grad phi^T + phi Hess phi) [N/mm] where
+    """The exact contact Hessian block 2 w_i (grad phi grad phi^T + phi Hess phi) [N/mm] where
     phi < 0 (the adjoint of the equilibrium needs the true Hessian, not Gauss-Newton's)."""
     d, i = wp.tid()
     block = wp.mat33d()
@@ -329,7 +331,7 @@ def contact_hessian_kernel(
         grid = grids[design_face[d]]
         phi, normal = grid_distance(grid, x[d, i], max_dist)
         if phi < ZERO:
-            block = (TWO * weight) * (wp.outer(normal, normal) + phi * grid_distance_hessian(grid, x[d, i]))
+            block = (TWO * weights[d, i]) * (wp.outer(normal, normal) + phi * grid_distance_hessian(grid, x[d, i]))
     block_out[d, i] = block
 
 

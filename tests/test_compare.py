@@ -93,7 +93,7 @@ def test_a_cushion_that_cannot_be_meshed_fails_alone():
     results, _ = evaluate_candidates(_placement(setup), candidates, SETTINGS, resolution=setup.scene.resolution, material=setup.scene.material)
     assert not results[0].candidate.error and results[0].terms["E_leak"] > 0.0
     assert "cannot be meshed" in results[1].candidate.error and not results[1].terms
-    assert winners(results) == {"E_leak": "generic", "E_comf": "generic"}
+    assert winners(results) == {"E_leak": "generic", "E_comf": "generic", "seal": None}  # no therapy asked: no seal winner
 
 
 def test_compare_command_reevaluates_the_design_it_is_given(tmp_path):
@@ -136,3 +136,23 @@ def test_the_papers_design_is_fitted_closely(maskdesign_dir):
     builder = ModelBuilder()
     builder.add_cushion(c.design, builder.add_face(face))
     assert builder.finalize().tet_count > 0
+
+
+def test_compare_reports_each_cushions_seal_and_the_least_strap_winner():
+    """With therapy conditions every cushion gets its seal columns; the seal winner is the one
+    of least finite sealing strap force."""
+    from warpmask.therapy import TherapySettings
+
+    setup = coarse_setup()
+    other = setup.design.copy(name="lower ridge")
+    other.key_profiles[:, ProfileParam.B0_Y] -= 0.5  # a shallower ridge: less contact
+    candidates = [Candidate(label="generic", design=setup.design, source="test"), Candidate(label="lower", design=other, source="test")]
+    therapy = TherapySettings(pressure=4.0, seal_target=4.0, bisections=4)
+    results, _ = evaluate_candidates(_placement(setup), candidates, SETTINGS, resolution=setup.scene.resolution, material=setup.scene.material, therapy=therapy)
+    for r in results:
+        t = r.therapy
+        assert 0.0 <= t["highest_sealed_pressure_cmH2O"] <= therapy.seal_pressure_max
+        assert t["least_sealing_strap_force_N"] > 0.0
+        assert len(t["per_expression"][0]["seal"]["margin_along_trajectory_MPa"]) == setup.scene.resolution.n_t
+    finite = {r.candidate.label: r.therapy["least_sealing_strap_force_N"] for r in results if np.isfinite(r.therapy["least_sealing_strap_force_N"])}
+    assert winners(results)["seal"] == (min(finite, key=finite.get) if finite else None)

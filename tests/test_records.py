@@ -222,3 +222,31 @@ def test_plots_without_matplotlib_is_a_clear_error_before_any_work(tmp_path, cap
     assert main(["design", "default", "--out", str(tmp_path), "--plots", "--quiet"]) == 2
     assert 'pip install "warpmask[plots]"' in capsys.readouterr().err
     assert not (tmp_path / "design.json").exists()
+
+
+def test_therapy_records_the_seal_margin_of_every_step(tmp_path):
+    """With [therapy], each design step's seal margin along the trajectory [cmH2O] reaches the
+    Rerun recording and the USD stage, and equals the seal check of the step's own pressure."""
+    from warpmask.seal import seal_report
+    from warpmask.therapy import CMH2O_MPA
+
+    scene = scene_file(tmp_path, therapy={"pressure": 12.0})
+    out = tmp_path / "design"
+    assert main(["design", str(scene), "--out", str(out), "--steps", "2", "--quiet", "--rerun", str(out / "d.rrd"), "--usd", str(out / "d.usda")]) == 0
+    data = json.loads((out / "design.json").read_text())
+    chunks, _ = _read_rrd(out / "d.rrd")
+    assert _steps(chunks["/profiles/seal_margin"]) == list(range(data["steps"] + 1))
+    stage = Usd.Stage.Open(str(out / "d.usda"))
+    margin = stage.GetAttributeAtPath("/World/Cushion/Deformed.warpmask:sealMargin")
+    assert list(margin.GetTimeSamples()) == list(range(data["steps"] + 1))
+    # The last step against the seal check of the written deformed shell and its pressure.
+    ply = trimesh.load(out / "deformed.ply", process=False)
+    pressure = np.asarray(ply.metadata["_ply_raw"]["vertex"]["data"]["pressure"])
+    from design_scenes import coarse_setup
+
+    grid = coarse_setup().model.topology.surface_grid
+    expected = seal_report(grid, pressure, ply.vertices, 12.0 * CMH2O_MPA).margin / CMH2O_MPA
+    assert np.allclose(np.asarray(margin.Get(data["steps"])), expected, rtol=1e-5, atol=1e-4)
+    assert _validation_errors(stage) == []
+    assert data["therapy"]["optimised"]["seal"]["air_pressure_cmH2O"] == pytest.approx(12.0)
+    assert "## Seal under therapy" in (out / "report.md").read_text()

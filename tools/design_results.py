@@ -113,8 +113,16 @@ def run_compare(case: dict, folder: Path, args) -> dict:
     if case["label"] in SHIPPED and (out / "pressure.png").exists():
         IMAGES.mkdir(parents=True, exist_ok=True)
         (IMAGES / f"compare_{case['label']}.png").write_bytes((out / "pressure.png").read_bytes())
-    cushions = {c["label"]: {k: c.get(k) for k in ("E_leak", "E_comf", "total_force_N", "max_pressure_MPa", "error", "fit_error_mm", "design_run")} for c in summary["cushions"]}
-    return {"status": "done", "winners": summary["winners"], "cushions": cushions}
+    keys = ("E_leak", "E_comf", "total_force_N", "max_pressure_MPa", "error", "fit_error_mm", "design_run")
+    cushions = {c["label"]: {**{k: c.get(k) for k in keys}, "seal": _seal_cells(c.get("therapy"))} for c in summary["cushions"]}
+    return {"status": "done", "winners": summary["winners"], "therapy": summary.get("therapy"), "cushions": cushions}
+
+
+def _seal_cells(therapy: dict | None) -> dict | None:
+    """A cushion's seal columns of compare.json (without the per-expression detail)."""
+    if not therapy:
+        return None
+    return {k: v for k, v in therapy.items() if k != "per_expression"}
 
 
 def _fmt(v, spec):
@@ -219,7 +227,46 @@ def compare_tables(rows: list) -> list:
         counts = ", ".join(f"{('paper' if k == 'reference' else k)} {v}" for k, v in sorted(wins[key].items(), key=lambda kv: -kv[1]))
         lines.append("")
         lines.append(f"Least {key} in {len(compared)} cases: {counts}.")
-    return lines
+    return lines + seal_table(compared)
+
+
+def seal_table(compared: list) -> list:
+    """Per case: each cushion's predicted highest sealed pressure and least strap force sealing
+    the target (``warpmask compare``'s seal columns, :mod:`warpmask.seal`)."""
+    sealed = [r for r in compared if r["compare"].get("therapy")]
+    if not sealed:
+        return []
+    t = sealed[0]["compare"]["therapy"]
+    frame = "with the scene's frame where the scene places it (displacement control)" if t["strap_force_N"] is None else f"with a {t['strap_force_N']:.3g} N strap"
+    lines = [
+        "",
+        "## Seal under therapy (`warpmask compare`, `warpmask.seal`)",
+        "",
+        f"The same cushions fitted under the CPAP pressure on their air side ({t['load']} load). **Highest sealed pressure**: the",
+        "highest pressure [cmH2O] at which every profile's peak contact pressure exceeds the air pressure and the sealed bands close",
+        f"into a ring, {frame}, by bisection over 0-40 cmH2O (0: it leaks at any pressure, because some profile has no contact",
+        f"pressure left). **Least strap force**: the least strap force [N] with which it seals {t['seal_target_cmH2O']:.3g} cmH2O, the frame",
+        "sliding along the mask axis until the strap force balances the cushion's reaction plus the air on the connector opening,",
+        "by bisection over 0-60 N (– : it does not seal in that range).",
+        "",
+        f"| case | highest sealed [cmH2O] generic | inverted-face | designed | paper | least strap [N] for {t['seal_target_cmH2O']:.3g} cmH2O generic | inverted-face | designed | paper | seals with least strap |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    wins = {}
+    for r in sealed:
+        c = r["compare"]["cushions"]
+        seal = lambda label: (c.get(label) or {}).get("seal") or {}  # noqa: E731
+        high = [_fmt(seal(label).get("highest_sealed_pressure_cmH2O"), ".3g") for label in CUSHIONS]
+        least = [_strap(seal(label).get("least_sealing_strap_force_N")) for label in CUSHIONS]
+        w = r["compare"]["winners"].get("seal")
+        wins[w] = wins.get(w, 0) + 1
+        lines.append(f"| {r['label']} | {' | '.join(high)} | {' | '.join(least)} | {('paper' if w == 'reference' else w) or 'none'} |")
+    counts = ", ".join(f"{('paper' if k == 'reference' else k) or 'none'} {v}" for k, v in sorted(wins.items(), key=lambda kv: -kv[1]))
+    return lines + ["", f"Seals {t['seal_target_cmH2O']:.3g} cmH2O with the least strap force in {len(sealed)} cases: {counts}."]
+
+
+def _strap(value) -> str:
+    return "–" if value is None or value == float("inf") else format(value, ".3g")
 
 
 def main(argv=None) -> int:

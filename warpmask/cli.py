@@ -20,6 +20,11 @@ from pathlib import Path
 import numpy as np
 
 
+def _therapy_args(p) -> None:
+    p.add_argument("--pressure", type=float, default=None, help="CPAP pressure [cmH2O] on the cushion's air side (sets the scene's [therapy] pressure)")
+    p.add_argument("--strap-force", type=float, default=None, help="strap force [N] along the mask axis: the frame slides until it balances (default: the scene's, else the frame stays placed)")
+
+
 def _device_arg(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="Warp device, e.g. cpu or cuda:0 (default: cpu)")
 
@@ -106,7 +111,7 @@ def _cmd_fit(args) -> int:
 
     start = time.perf_counter()
     _check_records(args)
-    scene = load_scene(args.scene)
+    scene = _with_therapy(load_scene(args.scene), args)
     setup = setup_scene(scene, device=args.device, design=_design_file(args.design))
     settings = solver_settings(scene.solver, contact_weight=args.contact_weight, tolerance=args.tolerance)
     recorders = _open_recorders(args, setup, "fit")
@@ -124,10 +129,41 @@ def _cmd_fit(args) -> int:
         f"max penetration {solve['max_penetration_mm']:.3f} mm, {solve['newton_iterations']} Newton / "
         f"{solve['cg_iterations']} CG iterations in {solve['time_s']:.2f} s; E_leak {meas['E_leak']:.4g}, E_comf {comf} -> {args.out}"
     )
+    if "therapy" in summary:
+        print(_therapy_line(summary["therapy"]))
     if result.report.status[0].value == "non-finite":
         print("warpmask: error: the solve produced non-finite values", file=sys.stderr)
         return 3
     return 0
+
+
+def _with_therapy(scene, args):
+    """The scene with ``--pressure`` and ``--strap-force`` put into its [therapy] table."""
+    from dataclasses import replace
+
+    from .therapy import TherapySettings
+
+    if args.pressure is None and args.strap_force is None:
+        return scene
+    if args.pressure is not None and not 0.0 <= args.pressure <= 100.0:
+        raise SystemExit(f"warpmask: error: --pressure {args.pressure} must be in [0, 100] cmH2O")
+    if args.strap_force is not None and not args.strap_force > 0.0:
+        raise SystemExit(f"warpmask: error: --strap-force {args.strap_force} must be a positive force [N]")
+    therapy = scene.therapy or TherapySettings()
+    changes = {k: v for k, v in (("pressure", args.pressure), ("strap_force", args.strap_force)) if v is not None}
+    return replace(scene, therapy=replace(therapy, **changes))
+
+
+def _therapy_line(t: dict) -> str:
+    """One line on a therapy fit: the seal and the two searches."""
+    seal, high, least = t["seal"], t["highest_sealed_pressure"], t["least_sealing_strap_force"]
+    strap = "the scene's fixed frame" if high["strap_force_N"] is None else f"{high['strap_force_N']:.3g} N strap"
+    verdict = "seals" if seal["sealed"] else f"leaks at {seal['unsealed_profiles']} profiles (weakest t = {seal['weakest_t']:.2f})"
+    return (
+        f"  therapy: at {seal['air_pressure_cmH2O']:.3g} cmH2O the cushion {verdict}, least margin {seal['min_margin_cmH2O']:.3g} cmH2O; "
+        f"highest sealed pressure with {strap} {high['value_cmH2O']:.3g} cmH2O ({high['status']}); "
+        f"least strap force sealing {least['pressure_cmH2O']:.3g} cmH2O {least['value_N']:.3g} N ({least['status']})"
+    )
 
 
 def _design_file(path):
@@ -189,7 +225,7 @@ def _cmd_design(args) -> int:
         print('warpmask: error: --plots needs matplotlib; install it with `pip install "warpmask[plots]"`', file=sys.stderr)
         return 2
     _check_records(args)
-    scene = load_scene(args.scene)
+    scene = _with_therapy(load_scene(args.scene), args)
     setup = setup_scene(scene, device=args.device, design=_design_file(args.start))
     settings = design_settings(scene.design, steps=args.steps, gradient=args.gradient)
     recorders = _open_recorders(args, setup, "design")
@@ -212,6 +248,9 @@ def _cmd_design(args) -> int:
         f"{scene.name}: {summary['steps']} steps ({summary['stop']}) in {t['time_s']:.1f} s; "
         f"E_leak {t['initial_E_leak']:.4g} -> {t['optimised_E_leak']:.4g}, E_comf {t['initial_E_comf']:.4g} -> {t['optimised_E_comf']:.4g} -> {args.out}"
     )
+    if "therapy" in summary:
+        print(_therapy_line(summary["therapy"]["initial"]).replace("therapy:", "therapy, initial:"))
+        print(_therapy_line(summary["therapy"]["optimised"]).replace("therapy:", "therapy, optimised:"))
     if result.violations:
         print("warpmask: error: the optimised design violates: " + "; ".join(result.violations), file=sys.stderr)
         return 3
@@ -225,7 +264,7 @@ def _cmd_compare(args) -> int:
     if not args.no_plots and importlib.util.find_spec("matplotlib") is None:
         print('warpmask: error: the pressure picture needs matplotlib; install it with `pip install "warpmask[plots]"` or pass --no-plots', file=sys.stderr)
         return 2
-    scene = load_scene(args.scene)
+    scene = _with_therapy(load_scene(args.scene), args)
     progress = None if args.quiet or args.design else _Progress(args.steps or scene.design.get("steps", 30))
     try:
         comparison = compare_scene(scene, device=args.device, steps=args.steps, designed=_design_file(args.design), reported=_reported(args.design), reference_surface=args.reference_surface, on_step=progress)
@@ -347,6 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--contact-weight", type=float, default=None, help="penalty weight w_c [N/mm] (default: the scene's or 100)")
     p.add_argument("--tolerance", type=float, default=None, help="relative residual to reach (default: the scene's or 1e-6)")
     p.add_argument("--design", default=None, help="a design.json (from `warpmask design`) whose cushion replaces the scene's")
+    _therapy_args(p)
     _record_args(p)
     _device_arg(p)
     p.set_defaults(func=_cmd_fit)
@@ -359,6 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", nargs="+", default=["stl"], choices=["stl", "ply", "obj"], help="mesh formats (default: stl)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--plots", action="store_true", help='also write PNG plots next to design.json (needs matplotlib: pip install "warpmask[plots]")')
+    _therapy_args(p)
     _record_args(p)
     _device_arg(p)
     p.set_defaults(func=_cmd_design)
@@ -369,6 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--design", default=None, help="a design.json whose optimised cushion is the designed one (no design is run)")
     p.add_argument("--reference-surface", default=None, help="a cushion surface OBJ to fit and evaluate too (the paper's output/custom_cushion_surface.obj; needs a scene on the paper's data)")
     p.add_argument("--no-plots", action="store_true", help="no pressure picture (no matplotlib needed)")
+    _therapy_args(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _device_arg(p)
     p.set_defaults(func=_cmd_compare)

@@ -35,10 +35,13 @@ from .export import atomic_write
 from .measures import compute_measures
 from .model import ModelBuilder
 from .pipeline import ScenePlacement
+from .seal import therapy_outcome
 from .solver import SolverQuasiStatic, SolverSettings
 from .maskdesign import MAX_LEG_RATIO
 from .templates import FLAP_RISE
 from .tetmesh import ShellGeometryError
+from .therapy import TherapySettings
+from .tissue import apply_tissue
 
 INVERTED_FACE_SAMPLES = 16  # skin samples across each flap for the fit
 MIN_OFFSET = 0.3  # least 1 + tau kappa of an inverted-face profile (a designed one keeps > 0)
@@ -70,6 +73,7 @@ class CandidateResult:
     solves: list = field(default_factory=list)  # per expression: status, residual, penetration
     positions: list = field(default_factory=list)  # per expression (N, 3) [mm]
     pressure: list = field(default_factory=list)  # per expression (N,) [MPa]
+    therapy: dict = field(default_factory=dict)  # the seal under therapy (see evaluate_candidates)
 
 
 @dataclass(kw_only=True)
@@ -79,6 +83,7 @@ class Comparison:
     topology: object  # the shells' ShellTopology (None where nothing could be built)
     placement: ScenePlacement
     settings: SolverSettings
+    therapy: TherapySettings | None = None  # the therapy conditions of the seal columns
     design_seconds: float | None = None  # the designed cushion's optimisation (None: given)
 
 
@@ -124,8 +129,9 @@ def compare_scene(scene, *, device=None, steps: int | None = None, designed: Cus
             reference_candidate(scene.cushion.paper_data, scene_face(scene).to_device(device), reference_surface, thickness=setup.design.thickness, device=device)
         )
     settings = design_solver_settings(base, ds)
-    results, topology = evaluate_candidates(placement, candidates, settings, resolution=scene.resolution, material=scene.material, device=device)
-    return Comparison(scene_name=scene.name, results=results, topology=topology, placement=placement, settings=settings, design_seconds=seconds)
+    therapy = scene.therapy or TherapySettings()
+    results, topology = evaluate_candidates(placement, candidates, settings, resolution=scene.resolution, material=scene.material, device=device, therapy=therapy, tissue=scene.tissue)
+    return Comparison(scene_name=scene.name, results=results, topology=topology, placement=placement, settings=settings, therapy=therapy, design_seconds=seconds)
 
 
 def inverted_face_design(design: CushionDesign, face, *, samples: int = INVERTED_FACE_SAMPLES) -> CushionDesign:
@@ -234,11 +240,17 @@ def surface_distance(design: CushionDesign, points: np.ndarray, *, device=None) 
     return np.abs(phi)
 
 
-def evaluate_candidates(placement: ScenePlacement, candidates: list, settings: SolverSettings, *, resolution, material, device=None) -> tuple:
+def evaluate_candidates(placement: ScenePlacement, candidates: list, settings: SolverSettings, *, resolution, material, device=None, therapy: TherapySettings | None = None, tissue=None) -> tuple:
     """Solve every buildable candidate on every face of ``placement``, one batch per key-profile
     layout (cushions with the same knots and key parameters share a batch); returns a
     :class:`CandidateResult` per candidate (a candidate whose shell cannot be meshed carries the
-    error and no measures) and the shells' topology (None where nothing could be built)."""
+    error and no measures) and the shells' topology (None where nothing could be built).
+
+    The paper's measures come from the fit without air (the frame where the scene places it).
+    With ``therapy``, each candidate also gets its seal under those conditions
+    (:func:`warpmask.seal.therapy_outcome`): its highest sealed pressure (the least over the
+    expressions) and least strap force sealing the target (the largest).  ``tissue``: the
+    scene's soft-tissue layer (:class:`warpmask.tissue.TissueSettings`), for every fit."""
     usable = [c for c in candidates if c.design is not None and not c.error]
     for c in usable:  # a shell that cannot be meshed fails alone, before the batch
         try:
@@ -258,10 +270,12 @@ def evaluate_candidates(placement: ScenePlacement, candidates: list, settings: S
         model = _builder(group, placement).finalize(resolution=resolution, material=material, device=device)
         topology = model.topology
         solver = SolverQuasiStatic(model, settings)
+        apply_tissue(solver, tissue)
         state, report = solver.solve(model.state())
         forces, _ = solver.elastic_forces(state.positions)
         measures = compute_measures(model, state.positions, forces)
         x = state.positions.numpy()
+        outcome = None if therapy is None else therapy_outcome(solver, model.state(), therapy)
         for c_index, c in enumerate(group):
             r = results[id(c)]
             rows = range(c_index * faces, (c_index + 1) * faces)
@@ -270,6 +284,8 @@ def evaluate_candidates(placement: ScenePlacement, candidates: list, settings: S
             r.positions = [x[d] for d in rows]
             r.pressure = [mm.pressure for mm in m]
             touching = all(mm.in_contact for mm in m)
+            if outcome is not None:
+                r.therapy = _seal_columns(outcome, therapy, rows)
             r.terms = {
                 "E_leak": float(sum(w * mm.e_leak for w, mm in zip(weights, m))),
                 "E_comf": float(sum(w * mm.e_comf for w, mm in zip(weights, m))) if touching else None,
@@ -282,6 +298,18 @@ def evaluate_candidates(placement: ScenePlacement, candidates: list, settings: S
             elif not all(s["status"] == "converged" for s in r.solves):
                 c.error = "the fit did not converge (" + ", ".join(f"{s['status']} at {s['relative_residual']:.2e}" for s in r.solves) + ")"
     return [results[id(c)] for c in candidates], topology
+
+
+def _seal_columns(outcome, therapy: TherapySettings, rows) -> dict:
+    """A candidate's seal over its expressions (rows of the batch): the worst of them."""
+    maps = [outcome.to_mapping(therapy, d) for d in rows]
+    return {
+        "sealed_at_scene_pressure": all(m["seal"]["sealed"] for m in maps),
+        "min_margin_cmH2O": min(m["seal"]["min_margin_cmH2O"] for m in maps),
+        "highest_sealed_pressure_cmH2O": min(m["highest_sealed_pressure"]["value_cmH2O"] for m in maps),
+        "least_sealing_strap_force_N": max(m["least_sealing_strap_force"]["value_N"] for m in maps),
+        "per_expression": maps,
+    }
 
 
 def _builder(candidates: list, placement: ScenePlacement) -> ModelBuilder:
@@ -301,6 +329,9 @@ def winners(results: list) -> dict:
     for key in ("E_leak", "E_comf"):
         scored = [r for r in ok if r.terms.get(key) is not None]
         out[key] = min(scored, key=lambda r: r.terms[key]).candidate.label if scored else None
+    # The seal: the cushion that seals the target pressure with the least strap force.
+    sealing = [r for r in ok if r.therapy and np.isfinite(r.therapy["least_sealing_strap_force_N"])]
+    out["seal"] = min(sealing, key=lambda r: r.therapy["least_sealing_strap_force_N"]).candidate.label if sealing else None
     return out
 
 
@@ -315,6 +346,7 @@ def write_compare(comparison: Comparison, out: Path, *, plots: bool = True) -> d
         "units": {"length": "mm", "force": "N", "pressure": "MPa", "E_leak": "N^4 + mm^4 (paper Eq. 12)", "E_comf": "MPa^2"},
         "solver": {"tolerance": settings.tolerance, "contact_weight_N_per_mm": settings.contact_weight},
         "winners": best,
+        "therapy": None if comparison.therapy is None else comparison.therapy.to_mapping(),
         "cushions": [
             {
                 "label": r.candidate.label,
@@ -326,6 +358,7 @@ def write_compare(comparison: Comparison, out: Path, *, plots: bool = True) -> d
                 "design_run": r.candidate.reported or None,
                 **r.terms,
                 "solves": r.solves,
+                "therapy": r.therapy or None,
             }
             for r in results
         ],
@@ -363,7 +396,28 @@ def compare_markdown(summary: dict, *, heading: bool = True) -> str:
         )
     w = summary["winners"]
     lines += ["", f"Least E_leak: **{w['E_leak']}**; least E_comf: **{w['E_comf']}**.", ""]
+    t = summary.get("therapy")
+    if t is not None:
+        strap = "the scene's fixed frame" if t["strap_force_N"] is None else f"a {t['strap_force_N']:.3g} N strap"
+        lines += [
+            f"Seal under therapy ({t['pressure_cmH2O']:.3g} cmH2O on the air side, {t['load']} load; highest sealed pressure with {strap}; "
+            f"least strap force sealing {t['seal_target_cmH2O']:.3g} cmH2O):",
+            "",
+            f"| cushion | seals at {t['pressure_cmH2O']:.3g} cmH2O | least seal margin [cmH2O] | highest sealed pressure [cmH2O] | least strap force sealing {t['seal_target_cmH2O']:.3g} cmH2O [N] |",
+            "| --- | --- | ---: | ---: | ---: |",
+        ]
+        for c in summary["cushions"]:
+            s = c.get("therapy")
+            if s:
+                lines.append(
+                    f"| {c['label']} | {'yes' if s['sealed_at_scene_pressure'] else 'no'} | {s['min_margin_cmH2O']:.3g} | {s['highest_sealed_pressure_cmH2O']:.3g} | {_strap(s['least_sealing_strap_force_N'])} |"
+                )
+        lines += ["", f"Seals {t['seal_target_cmH2O']:.3g} cmH2O with the least strap force: **{w.get('seal') or 'none of them'}**.", ""]
     return "\n".join(lines)
+
+
+def _strap(value: float) -> str:
+    return "does not seal" if not np.isfinite(value) else f"{value:.3g}"
 
 
 def _fmt(value, spec: str) -> str:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, replace
+from enum import Enum
 from pathlib import Path
 
 import numpy as np
@@ -27,10 +28,27 @@ from .design_map import Coupling, DesignError, DesignMap, Evaluation, GradientMe
 from .export import EXPORT_RESOLUTION, atomic_write, export_cushion
 from .objective import ConstraintSettings, ObjectiveWeights, hard_violations
 from .optimizer import OptimiserResult, OptimiserSettings, StepRecord, minimise, minimise_batch
-from .pipeline import SceneSetup
+from .model import ModelBuilder
+from .pipeline import SceneSetup, setup_scene
 from .report import write_report
-from .solver import SolveMode, SolverSettings
+from .seal import therapy_outcome
+from .solver import SolveMode, SolverQuasiStatic, SolverSettings
 from .tetmesh import ShellGeometryError
+from .therapy import CMH2O_MPA, PressureLoad, TherapySettings
+from .therapy_fit import solve_therapy
+from .tissue import apply_tissue, tissue_weights
+
+
+class DesignObjective(Enum):
+    """What the design minimises (the scene's [design] objective)."""
+
+    PAPER = "paper"  # Eq. 14: E_leak, E_comf and the regularisation
+    SEAL = "seal"  # the strap force needed and the seal deficit at the seal target (warpmask.seal_objective)
+
+
+SEAL_WEIGHT = 10.0
+"""The seal objective's default weight on the deficit (about 1 per leaking profile over n_t),
+against 1 on the normalised strap force."""
 
 
 @dataclass(kw_only=True, frozen=True)
@@ -59,11 +77,14 @@ def design_settings(scene_design: dict, *, steps: int | None = None, gradient: s
         values["steps"] = steps
     if gradient is not None:
         values["gradient"] = gradient
+    seal = DesignObjective(values.get("objective", DesignObjective.PAPER.value)) is DesignObjective.SEAL
     weights = ObjectiveWeights(
-        leak=values.get("leak_weight", 1.0),
-        comfort=values.get("comfort_weight", 1.0),
+        leak=values.get("leak_weight", 0.0 if seal else 1.0),
+        comfort=values.get("comfort_weight", 0.0 if seal else 1.0),
         regularisation=values.get("regularisation_weight", 1.0),
         normalise=values.get("normalise", True),
+        strap=values.get("strap_weight", 1.0 if seal else 0.0),
+        seal=values.get("seal_weight", SEAL_WEIGHT if seal else 0.0),
     )
     base = DesignSettings()
     return replace(
@@ -97,6 +118,7 @@ class DesignResult:
     violations: list
     setup_seconds: float  # building the design map (the initial equilibrium included)
     seconds: float  # the whole design: set-up and optimisation
+    therapy: dict | None = None  # the scene's [therapy]: frame offset, initial and optimised seal
 
 
 def _design_map(model, settings: DesignSettings, solver_settings: SolverSettings, **kw) -> DesignMap:
@@ -116,16 +138,39 @@ def _violations(evaluation: Evaluation, settings: DesignSettings) -> list:
 
 
 def run_design(setup: SceneSetup, settings: DesignSettings, solver_settings: SolverSettings, *, on_step=None) -> DesignResult:
-    """Optimise the scene's cushion; ``on_step(StepRecord)`` reports progress."""
+    """Optimise the scene's cushion; ``on_step(StepRecord)`` reports progress.
+
+    With the scene's ``[therapy]``, every solve of the design carries the therapy pressure (the
+    seal objective's: its seal target) on each step's rest air side, a dead load, so that the
+    gradient stays exact (a follower load would make the adjoint system non-symmetric; the
+    final fits use the scene's load); with a strap force, the cushion is first
+    moved along the mask axis to the frame position where the strap force balances the initial
+    design (the design then keeps that frame).  The initial and the optimised cushions are
+    then fitted under the full therapy conditions, with their seal and seal searches."""
     start = time.perf_counter()
-    design_map = _design_map(setup.model, settings, solver_settings, expression_weights=setup.expression_weights)
+    therapy = setup.scene.therapy
+    sealing = settings.weights.strap > 0.0 or settings.weights.seal > 0.0
+    if sealing and therapy is None:
+        therapy = TherapySettings(pressure=TherapySettings().seal_target)  # report the seal it is designed for
+    offset = None
+    if therapy is not None and therapy.strap_force is not None:
+        setup, offset = _strap_placed(setup, therapy, solver_settings)
+    # The seal objective's solves carry the target pressure whose seal it designs for.
+    pressure = 0.0 if therapy is None else (therapy.seal_target if sealing else therapy.pressure) * CMH2O_MPA
+    tissue = setup.scene.tissue
+    weights = None if tissue is None else tissue_weights(setup.model, tissue, solver_settings.contact_weight)
+    design_map = _design_map(setup.model, settings, solver_settings, expression_weights=setup.expression_weights, pressure=pressure, contact_weights=weights, seal_pressure=pressure if sealing else None)
     setup_seconds = time.perf_counter() - start
     result = minimise(design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, on_accept=design_map.accept)
     final = result.best
     violations = _violations(final, settings)
     design = design_map.design_at(result.z)
     design.name = f"{setup.design.name} (optimised)"
+    outcome = None
+    if therapy is not None:
+        outcome = {"frame_offset_mm": offset, "design_pressure_cmH2O": pressure / CMH2O_MPA, **_therapy_outcomes(setup, [setup.design, design], therapy, solver_settings, ("initial", "optimised"))}
     return DesignResult(
+        therapy=outcome,
         setup=setup,
         settings=settings,
         solver_settings=design_map.solver.settings,
@@ -137,6 +182,33 @@ def run_design(setup: SceneSetup, settings: DesignSettings, solver_settings: Sol
         setup_seconds=setup_seconds,
         seconds=time.perf_counter() - start,
     )
+
+
+def _strap_placed(setup: SceneSetup, therapy: TherapySettings, solver_settings: SolverSettings) -> tuple:
+    """The scene moved to the frame position where the strap force balances its initial
+    cushion (under the design's pressure load, on the rest air side), and that offset [mm]."""
+    solver = SolverQuasiStatic(setup.model, solver_settings)
+    apply_tissue(solver, setup.scene.tissue)
+    fit = solve_therapy(solver, setup.model.state(), replace(therapy, load=PressureLoad.REST))
+    if not fit.balanced[0]:
+        raise DesignError(f"{setup.scene.source}: the strap force cannot be balanced for the initial cushion: {fit.reason[0]}")
+    offset = float(fit.offset[0])
+    moved = setup.design.copy(control_points=setup.design.control_points - offset * setup.design.normal)
+    return setup_scene(setup.scene, device=setup.model.device, design=moved), offset
+
+
+def _therapy_outcomes(setup: SceneSetup, designs: list, therapy: TherapySettings, solver_settings: SolverSettings, labels: tuple) -> dict:
+    """{label: seal summary} of each design on the scene's [face], fitted together under the
+    therapy conditions (:func:`warpmask.seal.therapy_outcome`)."""
+    builder = ModelBuilder()
+    face = builder.add_face(setup.face)
+    for d in designs:
+        builder.add_cushion(d, face)
+    model = builder.finalize(resolution=setup.scene.resolution, material=setup.scene.material, device=setup.model.device)
+    solver = SolverQuasiStatic(model, solver_settings)
+    apply_tissue(solver, setup.scene.tissue)
+    outcome = therapy_outcome(solver, model.state(), therapy)
+    return {label: outcome.to_mapping(therapy, k) for k, label in enumerate(labels)}
 
 
 def run_design_batch(model, setups: list, settings: DesignSettings, solver_settings: SolverSettings, *, on_step=None) -> list:
@@ -230,7 +302,14 @@ def write_design(result: DesignResult, out: Path, *, formats=("stl",), plots: bo
         "table1": table,
         "settings": {
             "gradient": s.gradient.value,
-            "weights": {"leak": s.weights.leak, "comfort": s.weights.comfort, "regularisation": s.weights.regularisation, "normalise": s.weights.normalise},
+            "weights": {
+                "leak": s.weights.leak,
+                "comfort": s.weights.comfort,
+                "regularisation": s.weights.regularisation,
+                "normalise": s.weights.normalise,
+                "strap": s.weights.strap,
+                "seal": s.weights.seal,
+            },
             "regularisation_parts": vars(s.weights.regularisation_parts),
             "constraints": vars(s.constraints),
             "optimiser": vars(s.optimiser),
@@ -258,6 +337,10 @@ def write_design(result: DesignResult, out: Path, *, formats=("stl",), plots: bo
         "design": result.design.to_mapping(),
         "files": dict(records or {}),
     }
+    if result.therapy is not None:
+        summary["therapy"] = result.therapy
+    if setup.scene.tissue is not None:
+        summary["tissue"] = setup.scene.tissue.to_mapping()
 
     def write_summary():
         atomic_write(out / "design.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))

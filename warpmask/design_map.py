@@ -37,6 +37,7 @@ from .kernels import elastic as elastic_kernels
 from .kernels import shape_terms as terms_kernels
 from .measures import Measures, host_measures, measure_arrays
 from .model import Model, State
+from .seal_objective import SealObjective
 from .objective import TERM_NAMES, ConstraintSettings, ObjectiveWeights, ShapeTerms, constraint_margins, flap_steps
 from .solver import SolveMode, SolverQuasiStatic, SolverSettings, SolveReport, SolveStatus
 from .sweep import SweptSurface, footprint_crossings
@@ -163,6 +164,15 @@ class DesignMap:
         Also vary the trajectory control points (the frames then move with it).
     expression_weights : (D,) float or None
         Weight of each design (face) in the objective; normalised to sum 1 (SHARED only).
+    pressure : float
+        Therapy pressure [MPa] on the air side of every step's rest shell (a dead load, so the
+        gradient is exact); 0: none (the paper's fit).
+    seal_pressure : float or None
+        The seal objective's target pressure [MPa] (default ``pressure``), used where
+        ``weights.strap`` or ``weights.seal`` > 0 (:mod:`warpmask.seal_objective`).
+    contact_weights : (D, N) float or None
+        Per-node contact weights [N/mm] (a soft-tissue layer's, :mod:`warpmask.tissue`, from the
+        initial rest shell and held through the design); None: the solver's contact weight.
     coupling : Coupling
         SHARED: z has n entries, one cushion for all designs.  INDEPENDENT: z is (D, n), each
         design its own cushion, objective and gradient (rows), each invalid on its own: an
@@ -181,6 +191,9 @@ class DesignMap:
         free_trajectory: bool = False,
         expression_weights=None,
         coupling: Coupling = Coupling.SHARED,
+        pressure: float = 0.0,
+        contact_weights: np.ndarray | None = None,
+        seal_pressure: float | None = None,
     ):
         if model.topology is None or not model.designs:
             raise DesignError("design needs a swept cushion model (built by ModelBuilder)")
@@ -208,6 +221,14 @@ class DesignMap:
             raise DesignError(f"expression weights must be {dc} non-negative numbers, not all zero; got {w}")
         self.expression_weights = w / w.sum() if coupling is Coupling.SHARED else w
         self.solver = SolverQuasiStatic(model, solver_settings)
+        if contact_weights is not None:
+            self.solver.set_contact_weights(contact_weights)
+        self.seal = None
+        if weights.strap > 0.0 or weights.seal > 0.0:
+            self.seal = SealObjective(model, pressure=seal_pressure or pressure, strap_weight=weights.strap, seal_weight=weights.seal)
+        if pressure > 0.0:
+            # The pressure on each step's rest air side, recomputed by set_rest (on its tape).
+            self.solver.set_pressure(pressure)
         self.surface = model.surface
         self.sweeps = model.sweeps
         self.key_profiles0 = np.stack([d.key_profiles for d in model.designs]).astype(np.float64)  # (D, P, 9)
@@ -253,6 +274,8 @@ class DesignMap:
         if weights.normalise:
             self.leak_scale = wp.array([max(t["E_leak"], 1e-300) for t in start.terms], dtype=wp.float64, device=self.device)
             self.comfort_scale = wp.array([max(t["E_comf"], 1e-300) for t in start.terms], dtype=wp.float64, device=self.device)
+            if self.seal is not None:
+                self.seal.set_scale(np.array([t["strap_N"] for t in start.terms]))
         self.accept(start)
 
     # -- variables -----------------------------------------------------------------------------
@@ -354,12 +377,12 @@ class DesignMap:
         if self.method is GradientMethod.ADJOINT:
             state, report = solver.solve(State(positions=solver.pin(self.warm)))
             x = state.positions
-            objective, forces, arrays = self._objective(x, terms, False)
+            objective, forces, arrays, seal = self._objective(x, terms, False)
         else:
             with _recording(tape):
                 x0 = solver.pin(self.warm)
                 x = solver.iterate_fixed(x0, requires_grad=record)
-                objective, forces, arrays = self._objective(x, terms, record)
+                objective, forces, arrays, seal = self._objective(x, terms, record)
             solver.requires_grad = False
             s = solver.settings
             report = solver.report(x, s.newton_iterations, s.newton_iterations * s.cg_iterations, 0.0)
@@ -369,6 +392,7 @@ class DesignMap:
         reasons = [r or p for r, p in zip(reasons, problems)]
         design_valid = np.array([not r for r in reasons])
         term_rows = terms.numpy()
+        strap, deficit = (None, None) if seal is None else (seal[0].numpy(), seal[1].numpy())
         dist = None if distance is None else distance.numpy()
         term_maps, margins = [], []
         for d in range(dc):
@@ -376,6 +400,8 @@ class DesignMap:
             row = {"E_leak": m.e_leak, "E_comf": m.e_comf}
             row.update({name: float(term_rows[d, i]) for i, name in enumerate(TERM_NAMES)})
             row["E_regu"] = float(term_rows[d, : terms_kernels.CONVEXITY].sum())
+            if strap is not None:
+                row["strap_N"], row["seal_deficit"] = float(strap[d]), float(deficit[d])
             term_maps.append(row)
             margins.append(constraint_margins(kp_host[d], samples[d], ratio[d], offset_host[d], None if dist is None else dist[d]))
         all_valid = bool(design_valid.all())
@@ -418,9 +444,13 @@ class DesignMap:
 
     def _objective(self, x: wp.array, terms: wp.array, requires_grad: bool):
         """Launch the measures and Eq. 14 at positions x (on the current rest) with the shape
-        ``terms``; returns the objective (D,), the elastic forces and the measure arrays."""
+        ``terms``, and the seal terms where asked; returns the objective (D,), the elastic
+        forces, the measure arrays and (strap force, seal deficit) (D,) or None."""
         solver, model, dev = self.solver, self.model, self.device
-        forces, _ = solver.elastic_forces(x)
+        if self.seal is None:
+            forces, _ = solver.elastic_forces(x)
+        else:
+            _, _, _, phi, forces = solver.gradient(x)  # the seal terms need the distances to the skin too
         arrays = measure_arrays(model, x, forces, requires_grad=requires_grad)
         objective = wp.zeros(model.design_count, dtype=wp.float64, device=dev, requires_grad=requires_grad)
         w = self.weights
@@ -431,7 +461,8 @@ class DesignMap:
             outputs=[objective],
             device=dev,
         )
-        return objective, forces, arrays
+        seal = None if self.seal is None else self.seal.launch(forces, arrays.area, phi, objective, requires_grad=requires_grad)
+        return objective, forces, arrays, seal
 
     def _design_arrays(self, kp_host: np.ndarray, cp_host: np.ndarray, requires_grad: bool):
         """Device arrays of key profiles (D, P, 9) and control points (D, K, 3)."""
@@ -461,7 +492,7 @@ class DesignMap:
         tape = wp.Tape()
         with tape:
             _, _, (terms, _, _) = self._shell(cp, kp, True)
-            objective, forces, _ = self._objective(solver.pin(x_star), terms, True)
+            objective, forces, _, _ = self._objective(solver.pin(x_star), terms, True)
         tape.backward(grads={objective: self._seed(), forces: lam})
         self._finish_gradient(result, kp, cp)
         tape.reset()

@@ -18,6 +18,12 @@ the device; ``deformed.ply`` the deformed shell with a per-vertex ``pressure`` [
 ``forces``            (N, 3) f8      -dU/dx at the equilibrium [N]
 ====================  =============  ==================================================
 
+With a scene's ``[therapy]`` table, ``fit.json`` also has a ``therapy`` section: the pressure
+and strap force, the frame offset and strap balance, the seal check (margin per profile, the
+weakest place), the highest sealed pressure [cmH2O] and the least sealing strap force [N]
+(:mod:`warpmask.seal`); ``rest`` is then the rest shell at the solved frame position and the
+energy below has the pressure's potential too.
+
 The solved energy is 1/2 (x - X)^T K (x - X) + contact_weight * sum_free min(phi(x_i), 0)^2 [N mm]
 with K the linear-elastic stiffness of the tets and phi the signed distance to the face (the
 solver interpolates it from a grid of exact distances; see :mod:`warpmask.kernels.contact`).
@@ -35,7 +41,9 @@ import trimesh
 from .export import atomic_write
 from .measures import Measures, compute_measures
 from .pipeline import SceneSetup
+from .seal import TherapyOutcome, therapy_outcome
 from .solver import SolveMode, SolverQuasiStatic, SolverSettings, SolveReport
+from .tissue import apply_tissue
 
 
 @dataclass(kw_only=True)
@@ -46,6 +54,7 @@ class FitResult:
     deformed: np.ndarray  # (N, 3) [mm]
     forces: np.ndarray  # (N, 3) [N]
     measures: Measures
+    therapy: TherapyOutcome | None = None  # the scene's [therapy]: pressure, strap force, seal
 
 
 def solver_settings(scene_solver: dict, **overrides) -> SolverSettings:
@@ -58,11 +67,18 @@ def solver_settings(scene_solver: dict, **overrides) -> SolverSettings:
 
 
 def fit(setup: SceneSetup, settings: SolverSettings) -> FitResult:
-    """Solve the equilibrium of the scene's cushion and measure it."""
+    """Solve the equilibrium of the scene's cushion and measure it; with the scene's
+    ``[therapy]``, under its pressure and strap force, with the seal check and searches."""
     model = setup.model
     solver = SolverQuasiStatic(model, settings)
-    state, report = solver.solve(model.state())
-    forces, _ = solver.elastic_forces(state.positions)
+    apply_tissue(solver, setup.scene.tissue)
+    therapy = None
+    if setup.scene.therapy is None:
+        state, report = solver.solve(model.state())
+        forces, _ = solver.elastic_forces(state.positions)
+    else:
+        therapy = therapy_outcome(solver, model.state(), setup.scene.therapy)
+        state, report, forces = therapy.fit.state, therapy.fit.report, therapy.fit.forces
     measures = compute_measures(model, state.positions, forces)[0]
     return FitResult(
         setup=setup,
@@ -71,6 +87,7 @@ def fit(setup: SceneSetup, settings: SolverSettings) -> FitResult:
         deformed=state.positions.numpy()[0],
         forces=forces.numpy()[0],
         measures=measures,
+        therapy=therapy,
     )
 
 
@@ -91,7 +108,7 @@ def write_fit(result: FitResult, out: Path, *, dump: bool = False, extra: dict |
             with open(tmp, "wb") as fh:
                 np.savez(
                     fh,
-                    rest=model.rest_numpy(0),
+                    rest=model.rest_numpy(0) if result.therapy is None else result.therapy.fit.rest.numpy()[0],
                     deformed=result.deformed,
                     tets=topo.tets.astype(np.int32),
                     fixed=topo.fixed.astype(bool),
@@ -124,6 +141,10 @@ def write_fit(result: FitResult, out: Path, *, dump: bool = False, extra: dict |
         "measures": result.measures.to_mapping(),
         "files": files,
     }
+    if result.therapy is not None:
+        summary["therapy"] = result.therapy.to_mapping(setup.scene.therapy)
+    if setup.scene.tissue is not None:
+        summary["tissue"] = setup.scene.tissue.to_mapping()
     if extra:
         summary.update(extra)
     atomic_write(out / "fit.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))

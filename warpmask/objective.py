@@ -86,12 +86,15 @@ class ConstraintSettings:
 
 @dataclass(kw_only=True, frozen=True)
 class ObjectiveWeights:
-    """w1, w2, w3 of Eq. 14, the measure constants, and whether to normalise the measures."""
+    """w1, w2, w3 of Eq. 14, the measure constants, and whether to normalise the measures; with
+    ``strap`` or ``seal`` > 0 also the seal objective's terms (beyond the paper)."""
 
     leak: float = 1.0
     comfort: float = 1.0
     regularisation: float = 1.0
     normalise: bool = True
+    strap: float = 0.0  # the strap force an equilibrium needs (:mod:`warpmask.seal_objective`)
+    seal: float = 0.0  # the seal deficit at the seal pressure
     regularisation_parts: RegularisationWeights = RegularisationWeights()
 
     @classmethod

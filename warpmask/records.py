@@ -3,7 +3,8 @@
 A :class:`RecordScene` holds what does not change during a run (the faces, the cushion's
 boundary triangles, the connector nodes, the pressure colour scale); a :class:`RecordFrame` holds
 one step (rest and deformed shells, contact pressure and forces, the objective terms, constraint
-margins and the solve report).  :func:`open_recorders` returns the writers a command line asks
+margins, the solve report and, with a scene's ``[therapy]``, the seal margin along the
+trajectory [cmH2O] and the weakest place).  :func:`open_recorders` returns the writers a command line asks
 for; the Rerun and USD writers live in :mod:`warpmask.rerun_record` and
 :mod:`warpmask.usd_record` and are imported only here, when asked for, so ``import warpmask``
 needs neither ``rerun`` nor ``pxr``.
@@ -21,6 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from .therapy import CMH2O_MPA
 
 #: Viridis at 0, 1/4, 1/2, 3/4 and 1 (sRGB, 0-255); colours are interpolated linearly between.
 PRESSURE_RAMP = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=np.float64)
@@ -119,6 +122,18 @@ class RecordFrame:
     margins: list = field(default_factory=list)  # per design: constraint name -> margin (>= 0 holds)
     solve: list = field(default_factory=list)  # per design: relative_residual, max_penetration_mm
     objective: float | None = None
+    seal_margin: np.ndarray | None = None  # (D, n_t) [cmH2O] peak contact pressure - air pressure per profile (with [therapy])
+    seal_weakest: np.ndarray | None = None  # (D, 3) [mm] the pressure peak of each design's weakest profile
+
+
+def _seal(surface_grid: np.ndarray, pressure: np.ndarray, deformed: np.ndarray, air_pressure: float | None) -> dict:
+    """The frame's seal fields (:mod:`warpmask.seal`) at ``air_pressure`` [MPa]; {} without therapy."""
+    if air_pressure is None:
+        return {}
+    from .seal import seal_report
+
+    reports = [seal_report(surface_grid, pressure[d], deformed[d], air_pressure) for d in range(pressure.shape[0])]
+    return {"seal_margin": np.stack([r.margin / CMH2O_MPA for r in reports]), "seal_weakest": np.stack([r.weakest_point for r in reports])}
 
 
 def record_scene(setup, *, pressure: np.ndarray) -> RecordScene:
@@ -143,15 +158,18 @@ def record_scene(setup, *, pressure: np.ndarray) -> RecordScene:
     )
 
 
-def frame_from_evaluation(step: int, evaluation) -> RecordFrame:
-    """The frame of one accepted design evaluation (:class:`~warpmask.design_map.Evaluation`)."""
+def frame_from_evaluation(step: int, evaluation, *, surface_grid: np.ndarray | None = None, air_pressure: float | None = None) -> RecordFrame:
+    """The frame of one accepted design evaluation (:class:`~warpmask.design_map.Evaluation`);
+    with ``air_pressure`` [MPa] (and the model's ``surface_grid``) its seal margins too."""
     m = evaluation.measures
     report = evaluation.report
+    pressure, deformed = np.stack([k.pressure for k in m]), evaluation.positions.numpy()
     return RecordFrame(
+        **_seal(surface_grid, pressure, deformed, air_pressure),
         step=step,
         rest=evaluation.rest.numpy(),
-        deformed=evaluation.positions.numpy(),
-        pressure=np.stack([k.pressure for k in m]),
+        deformed=deformed,
+        pressure=pressure,
         contact_force=-evaluation.forces.numpy(),
         force_sum=np.stack([k.force_sum for k in m]),
         area_sum=np.stack([k.area_sum for k in m]),
@@ -172,9 +190,15 @@ def frame_from_fit(result) -> RecordFrame:
     terms = {"E_leak": m.e_leak, "V_force": m.v_force, "V_contact": m.v_contact, "total_force_N": m.total_force}
     if m.e_comf is not None:
         terms["E_comf"] = m.e_comf
+    seal = {}
+    if result.therapy is not None:
+        report0 = result.therapy.seals[0]
+        seal = {"seal_margin": report0.margin[None] / CMH2O_MPA, "seal_weakest": report0.weakest_point[None]}
+        terms["seal_min_margin_cmH2O"] = report0.min_margin / CMH2O_MPA
     return RecordFrame(
+        **seal,
         step=0,
-        rest=result.setup.model.rest_numpy(0)[None],
+        rest=(result.setup.model.rest_numpy(0) if result.therapy is None else result.therapy.fit.rest.numpy()[0])[None],
         deformed=result.deformed[None],
         pressure=m.pressure[None],
         contact_force=-result.forces[None],
@@ -210,7 +234,9 @@ class Recorders:
     def on_step(self, record) -> None:
         """The optimiser's ``on_step``: record an accepted step (a :class:`StepRecord`)."""
         if self.writers:
-            self.step(frame_from_evaluation(record.step, record.evaluation))
+            therapy = self.setup.scene.therapy
+            air = None if therapy is None else therapy.pressure * CMH2O_MPA
+            self.step(frame_from_evaluation(record.step, record.evaluation, surface_grid=self.setup.model.topology.surface_grid, air_pressure=air))
 
     def close(self) -> dict:
         """Close every writer; returns {kind: path or address} of what was written."""

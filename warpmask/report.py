@@ -58,11 +58,34 @@ def design_report(summary: dict) -> str:
         for key in ("status", "relative_residual", "max_penetration_mm", "contact_force_norm_N", "newton_iterations", "cg_iterations"):
             if a["solve"] and key in a["solve"]:
                 lines.append(f"| {key} | {_fmt(a['solve'][key])} | {_fmt(b['solve'].get(key))} |")
+    if summary.get("therapy"):
+        lines += therapy_lines(summary["therapy"])
     pictures = [(k, v) for k, v in summary["files"].items() if k.startswith("plot_")]
     if pictures:
         lines += ["", "## Plots", ""]
         lines += [f"![{k[5:]}]({Path(v).name})" for k, v in pictures]
     return "\n".join(lines) + "\n"
+
+
+def therapy_lines(therapy: dict) -> list:
+    """The seal section of a report: the initial and optimised cushions under therapy."""
+    a, b = therapy["initial"], therapy["optimised"]
+    t = a["settings"]
+    strap = "the scene's fixed frame" if t["strap_force_N"] is None else f"a {t['strap_force_N']:.3g} N strap"
+    lines = ["", "## Seal under therapy", ""]
+    lines.append(f"{t['pressure_cmH2O']:.3g} cmH2O on the air side ({t['load']} load), {strap}" + (f", frame offset {therapy['frame_offset_mm']:.3f} mm toward the face." if therapy.get("frame_offset_mm") is not None else "."))
+    lines += ["", "| | initial | optimised |", "| --- | ---: | ---: |"]
+    rows = [
+        ("seals", lambda m: "yes" if m["seal"]["sealed"] else "no"),
+        ("unsealed profiles", lambda m: str(m["seal"]["unsealed_profiles"])),
+        ("least seal margin [cmH2O]", lambda m: f"{m['seal']['min_margin_cmH2O']:.3g}"),
+        ("weakest place (t)", lambda m: f"{m['seal']['weakest_t']:.2f}"),
+        ("strap force needed [N]", lambda m: f"{m['fit']['strap_force_N']:.3g}"),
+        ("highest sealed pressure [cmH2O]", lambda m: f"{m['highest_sealed_pressure']['value_cmH2O']:.3g} ({m['highest_sealed_pressure']['status']})"),
+        (f"least strap force sealing {t['seal_target_cmH2O']:.3g} cmH2O [N]", lambda m: f"{m['least_sealing_strap_force']['value_N']:.3g} ({m['least_sealing_strap_force']['status']})"),
+    ]
+    lines += [f"| {name} | {get(a)} | {get(b)} |" for name, get in rows]
+    return lines
 
 
 def write_report(summary: dict, out: Path) -> Path:

@@ -13,6 +13,8 @@ Entity paths (``{p}`` is empty for one face and ``expression_k/`` for design k o
 ``solve/{p}relative_residual``     and ``solve/{p}max_penetration_mm`` per step
 ``profiles/{p}force_sum``          F_j [N^2] along the trajectory per step (bar chart)
 ``profiles/{p}area_sum``           S_j [mm^2] along the trajectory per step (bar chart)
+``profiles/{p}seal_margin``        with [therapy]: seal margin [cmH2O] per profile (bar chart)
+``world/{p}cushion/weakest_seal``  with [therapy]: the pressure peak of the weakest profile
 ``legend``                         units and the pressure colour scale (text)
 =================================  =========================================================
 
@@ -129,6 +131,9 @@ class RerunRecorder:
                 rec.log(f"solve/{p}{name}", rr.Scalars(float(value)))
             rec.log(f"profiles/{p}force_sum", rr.BarChart(frame.force_sum[d]))
             rec.log(f"profiles/{p}area_sum", rr.BarChart(frame.area_sum[d]))
+            if frame.seal_margin is not None:
+                rec.log(f"profiles/{p}seal_margin", rr.BarChart(frame.seal_margin[d]))
+                rec.log(f"world/{p}cushion/weakest_seal", rr.Points3D(frame.seal_weakest[d][None], colors=[230, 30, 200], radii=1.5))
         self.steps += 1
 
     def close(self) -> dict:

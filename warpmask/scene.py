@@ -44,6 +44,19 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
     # comfort_weight = 1.0
     # regularisation_weight = 1.0
     # free_trajectory = false      # also move the trajectory (the connector edge is then a penalty)
+    # objective = "paper"          # or "seal": the strap force needed to seal [therapy] seal_target
+    # strap_weight = 1.0           # the seal objective's weights (strap force / initial, seal deficit)
+    # seal_weight = 10.0
+
+    # [therapy]                    # see warpmask.therapy.TherapySettings (off when absent)
+    # pressure = 12.0              # [cmH2O] CPAP pressure on the cushion's air side
+    # strap_force = 20.0           # [N] along the mask axis; absent: the frame stays placed
+    # load = "follower"            # or "rest" (the pressure on the rest shell)
+    # seal_target = 20.0           # [cmH2O] report the least strap force sealing this
+
+    # [tissue]                     # see warpmask.tissue (off when absent: a rigid face)
+    # young = 0.05                 # [MPa] the layer's modulus (or map = "moduli.npy", one per face vertex)
+    # thickness = 5.0              # [mm]
 
     # [solver]                     # see warpmask.solver.SolverSettings
     # contact_weight = 300.0       # [N/mm]
@@ -64,6 +77,8 @@ import numpy as np
 from .paths import expand
 from .sweep import ShellResolution
 from .templates import Alignment, TemplateKind
+from .therapy import PressureLoad, TherapySettings
+from .tissue import TissueSettings
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -143,6 +158,8 @@ class Scene:
     design: dict = field(default_factory=dict)
     expressions: tuple = ()  # (path, weight) of each further face of the same person
     face_weight: float = 1.0  # the [face]'s weight among the expressions
+    therapy: TherapySettings | None = None  # [therapy]: pressure and strap force (None: the paper's fit)
+    tissue: TissueSettings | None = None  # [tissue]: a soft layer over the face (None: rigid, the paper's)
 
 
 DESIGN_KEYS = {
@@ -156,6 +173,9 @@ DESIGN_KEYS = {
     "tolerance": float,
     "tape_newton_iterations": int,
     "tape_cg_iterations": int,
+    "objective": str,
+    "strap_weight": float,
+    "seal_weight": float,
 }
 
 _TABLES = {
@@ -169,6 +189,8 @@ _TABLES = {
     "solver": {"contact_weight", "tolerance", "mode", "newton_iterations", "cg_iterations", "grid_spacing"},
     "expressions": {"paths", "weights"},
     "design": set(DESIGN_KEYS),
+    "tissue": {"young", "thickness", "map"},
+    "therapy": {"pressure", "strap_force", "load", "seal_target", "seal_pressure_max", "strap_force_max"},
 }
 
 
@@ -311,10 +333,15 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
         elif kind is str:
             value = get.str("design", key, None)
         design[key] = value
+    if design.get("objective", "paper") not in ("paper", "seal"):
+        raise SceneError(f"{where}: [design] objective = {design['objective']!r}; use paper (Eq. 14) or seal (the strap force needed to seal [therapy] seal_target)")
     if design.get("gradient", "adjoint") not in ("adjoint", "tape"):
         raise SceneError(f"{where}: [design] gradient = {design['gradient']!r}; use adjoint or tape")
     name = get.str("scene", "name", source.stem if source else "scene")
+    therapy = _therapy(where, get, data.get("therapy"))
     return Scene(
+        therapy=therapy,
+        tissue=_tissue(where, base, get, data.get("tissue")),
         name=name,
         source=source,
         face=face,
@@ -326,6 +353,45 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
         design=design,
         expressions=expressions,
         face_weight=face_weight,
+    )
+
+
+def _tissue(where: str, base: Path, get: "_Getter", table: dict | None) -> TissueSettings | None:
+    """The [tissue] table: a soft layer of Young's modulus [MPa] (or a per-vertex map) and thickness [mm]."""
+    if table is None:
+        return None
+    young = get.positive("tissue", "young", 0.05)
+    if young > 10.0:
+        raise SceneError(f"{where}: [tissue] young = {young} MPa is not soft tissue; give E in MPa (skin and fat: 0.005-0.5 MPa)")
+    path = get.str("tissue", "map", None)
+    try:
+        mapped = None if path is None else expand(path, base)
+    except FileNotFoundError as exc:
+        raise SceneError(f"{where}: [tissue] map: {exc}") from None
+    if mapped is not None and not mapped.is_file():
+        raise SceneError(f"{where}: [tissue] map {mapped} does not exist; give a .npy file of one Young's modulus [MPa] per face vertex")
+    return TissueSettings(young=young, thickness=get.positive("tissue", "thickness", 5.0), map=mapped)
+
+
+def _therapy(where: str, get: "_Getter", table: dict | None) -> TherapySettings | None:
+    """The [therapy] table: CPAP pressure [cmH2O], strap force [N] and the seal searches."""
+    if table is None:
+        return None
+    pressure = get.number("therapy", "pressure", 0.0)
+    if pressure < 0.0 or pressure > 100.0:
+        raise SceneError(f"{where}: [therapy] pressure = {pressure} must be in [0, 100] cmH2O (CPAP runs at 4-20 cmH2O; 1 cmH2O = 98.07 Pa)")
+    load = get.str("therapy", "load", PressureLoad.FOLLOWER.value)
+    try:
+        load = PressureLoad(load)
+    except ValueError:
+        raise SceneError(f"{where}: [therapy] load = {load!r}; use follower or rest") from None
+    return TherapySettings(
+        pressure=pressure,
+        strap_force=get.positive("therapy", "strap_force", None),
+        load=load,
+        seal_target=get.positive("therapy", "seal_target", 20.0),
+        seal_pressure_max=get.positive("therapy", "seal_pressure_max", 40.0),
+        strap_force_max=get.positive("therapy", "strap_force_max", 60.0),
     )
 
 

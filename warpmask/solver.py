@@ -31,6 +31,7 @@ from .kernels import contact as contact_kernels
 from .kernels import elastic as elastic_kernels
 from .kernels import neohookean as neohookean_kernels
 from .kernels import pcg as pcg_kernels
+from .kernels import pressure as pressure_kernels
 from .model import Model, State
 from .pcg import PcgWorkspace, SliceLayout, slice_unknowns
 from .scene import MaterialModel
@@ -174,6 +175,9 @@ class SolverQuasiStatic:
         self._neo_hookean = model.material.model is MaterialModel.NEO_HOOKEAN
         self.allocated_bytes = 0  # bytes of the arrays the solver allocated (a tape keeps them all)
         self._gauss_newton = None  # (D,) int32 zeros: Gauss-Newton contact blocks everywhere
+        self.load = None  # (D, N) vec3d [N]: the therapy pressure's nodal forces (set_pressure)
+        self.set_contact_weights(None)
+        self._pressure = None  # (pressure (D,) [MPa], air-side triangles, positions or None for rest)
         self.set_rest(model.rest)
         dev = model.device
         rest = model.rest.numpy()
@@ -223,6 +227,47 @@ class SolverQuasiStatic:
         wp.launch(elastic_kernels.rest_shape_kernel, dim=shape, inputs=[rest, m.tets], outputs=[self.inv_dm, self.volume], device=m.device)
         self.elastic_block = self._zeros(wp.mat33d)
         wp.launch(elastic_kernels.elastic_diagonal_kernel, dim=shape, inputs=self._tet_inputs(), outputs=[self.elastic_block], device=m.device)
+        if self._pressure is not None and self._pressure[2] is None:
+            self._apply_pressure(rest)
+
+    def set_contact_weights(self, weights: np.ndarray | None) -> None:
+        """Per-node contact weights w_i ((D, N) [N/mm]; None: the settings' ``contact_weight`` on
+        every node), e.g. a soft-tissue layer's (:mod:`warpmask.tissue`)."""
+        m = self.model
+        w = np.full((m.design_count, m.node_count), self.settings.contact_weight) if weights is None else np.asarray(weights, dtype=np.float64)
+        if w.shape != (m.design_count, m.node_count) or not np.isfinite(w).all() or (w <= 0.0).any():
+            raise ValueError(f"contact weights must be ({m.design_count}, {m.node_count}) finite positive numbers [N/mm]")
+        self._weights_host = w
+        self.contact_weights = wp.array(w, dtype=wp.float64, device=m.device)
+
+    def set_pressure(self, pressure, *, on: wp.array | None = None, triangles: np.ndarray | None = None) -> None:
+        """Load the cushion's air side with the therapy pressure ``pressure`` [MPa] (a number or
+        (D,); ``None``: no load).
+
+        The load is the pressure on the air-side triangles (``triangles`` (A, 3), default the
+        shell's ``air_faces``) of the rest shell, recomputed by every :meth:`set_rest` (on its
+        tape, so a design's gradient covers it), or of positions ``on`` ((D, N) vec3d [mm]: a
+        follower load lagged by one solve), held until the next call.
+        """
+        m = self.model
+        if pressure is None:
+            self._pressure, self.load = None, None
+            return
+        values = np.broadcast_to(np.asarray(pressure, dtype=np.float64), (m.design_count,))
+        if not np.isfinite(values).all() or (values < 0.0).any():
+            raise ValueError(f"the therapy pressure must be finite and >= 0 [MPa], got {values.tolist()}")
+        if triangles is None:
+            if m.topology is None:
+                raise ValueError("a plain tet mesh has no air side: pass the loaded triangles")
+            triangles = m.topology.air_faces
+        tris = wp.array(np.asarray(triangles, dtype=np.int32), dtype=wp.int32, device=m.device)
+        self._pressure = (wp.array(values, dtype=wp.float64, device=m.device), tris, on)
+        self._apply_pressure(self.rest if on is None else on)
+
+    def _apply_pressure(self, positions: wp.array) -> None:
+        pressure, tris, _ = self._pressure
+        self.load = self._zeros(wp.vec3d)
+        wp.launch(pressure_kernels.pressure_load_kernel, dim=(self.model.design_count, tris.shape[0]), inputs=[tris, pressure, positions], outputs=[self.load], device=self.model.device)
 
     def pin(self, x: wp.array) -> wp.array:
         """``x`` with the fixed nodes moved to the current rest positions."""
@@ -243,7 +288,17 @@ class SolverQuasiStatic:
         return out
 
     def elastic_forces(self, x: wp.array) -> tuple[wp.array, wp.array]:
-        """-dU/dx [N] per node (-K (x - X) for the linear model) and U [N mm] per design."""
+        """-dU/dx [N] per node (-K (x - X) for the linear model) and U [N mm] per design; under a
+        therapy pressure (:meth:`set_pressure`) its nodal forces are added to both (the load's
+        potential -f . (x - X)): the forces are then the out-of-balance of all but contact."""
+        f, energy = self._internal_forces(x)
+        if self.load is None:
+            return f, energy
+        total = self._zeros(wp.vec3d)
+        wp.launch(pressure_kernels.external_load_kernel, dim=total.shape, inputs=[self.load, self.rest, x, f], outputs=[total, energy], device=self.model.device)
+        return total, energy
+
+    def _internal_forces(self, x: wp.array) -> tuple[wp.array, wp.array]:
         m = self.model
         if self._neo_hookean:
             f = self._zeros(wp.vec3d)
@@ -310,7 +365,7 @@ class SolverQuasiStatic:
                 self.grid_array,
                 self.design_face,
                 m.fixed,
-                wp.float64(self.settings.contact_weight),
+                self.contact_weights,
                 wp.float64(self.settings.activation_margin),
                 wp.float64(self.settings.max_distance),
                 kinds,
@@ -330,7 +385,7 @@ class SolverQuasiStatic:
         wp.launch(
             contact_kernels.contact_hessian_kernel,
             dim=block.shape,
-            inputs=[self.grid_array, self.design_face, m.fixed, wp.float64(self.settings.contact_weight), wp.float64(self.settings.max_distance), x],
+            inputs=[self.grid_array, self.design_face, m.fixed, self.contact_weights, wp.float64(self.settings.max_distance), x],
             outputs=[block],
             device=m.device,
         )
@@ -585,7 +640,7 @@ class SolverQuasiStatic:
         gn = g.numpy()[:, free]
         ph = phi.numpy()[:, free]
         res = np.linalg.norm(gn.reshape(m.design_count, -1), axis=1)
-        fc = 2.0 * self.settings.contact_weight * np.minimum(ph, 0.0)
+        fc = 2.0 * self._weights_host[:, free] * np.minimum(ph, 0.0)
         contact = np.sqrt(np.sum(fc * fc, axis=1))
         reaction = np.linalg.norm(f.numpy()[:, ~free].reshape(m.design_count, -1), axis=1)
         scale = np.where(contact > 0.0, contact, reaction)

@@ -9,7 +9,8 @@ t direction this needs n_t even (see :class:`warpmask.sweep.ShellResolution`).
 
 Named node sets: the fixed connector nodes are the u = 0 edge (i = 0, all j, k); the contact
 surface is the layer h = 0 (k = 0, the paper's k = 1); its triangles are the boundary faces of
-the tets that lie in that layer.
+the tets that lie in that layer.  The air side, where the therapy pressure acts, is the other
+layer (k = n_h - 1).
 """
 
 from __future__ import annotations
@@ -62,6 +63,8 @@ class ShellTopology:
         Boundary triangles of the contact surface (k = 0).
     surface_grid : (n_t, n_u) int32
         Node ids of the contact surface, row j = profile at t_j, column i = u_i.
+    air_faces : (A, 3) int32
+        Boundary triangles of the air side (k = n_h - 1), oriented outward of the cushion.
     """
 
     resolution: ShellResolution
@@ -71,6 +74,7 @@ class ShellTopology:
     boundary_faces: np.ndarray
     contact_faces: np.ndarray
     surface_grid: np.ndarray
+    air_faces: np.ndarray
 
     @property
     def node_count(self) -> int:
@@ -122,10 +126,10 @@ def _topology(resolution: ShellResolution) -> ShellTopology:
     kk, jj, ii = np.meshgrid(np.arange(res.n_h), np.arange(res.n_t), np.arange(res.n_u), indexing="ij")
     node_ijk = np.stack([ii.ravel(), jj.ravel(), kk.ravel()], axis=1).astype(np.int32)
     boundary = boundary_faces(tets)
-    on_contact = node_ijk[:, 2] == 0
-    contact = boundary[on_contact[boundary].all(axis=1)]
+    contact = _layer_faces(boundary, node_ijk, 0)
     grid = res.node_index(np.arange(res.n_u)[None, :], np.arange(res.n_t)[:, None], 0).astype(np.int32)
     return ShellTopology(
+        air_faces=_layer_faces(boundary, node_ijk, res.n_h - 1),
         resolution=res,
         tets=tets,
         node_ijk=node_ijk,
@@ -134,6 +138,11 @@ def _topology(resolution: ShellResolution) -> ShellTopology:
         contact_faces=contact,
         surface_grid=grid,
     )
+
+
+def _layer_faces(boundary: np.ndarray, node_ijk: np.ndarray, k: int) -> np.ndarray:
+    """The boundary triangles whose three nodes lie in layer k."""
+    return boundary[(node_ijk[:, 2] == k)[boundary].all(axis=1)]
 
 
 _TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])  # outward for a positive tet
@@ -188,5 +197,5 @@ def checked_topology(nodes: np.ndarray, topology: ShellTopology, *, name: str = 
     if tets is topology.tets:
         return topology
     boundary = boundary_faces(tets)
-    on_contact = topology.node_ijk[:, 2] == 0
-    return replace(topology, tets=tets, boundary_faces=boundary, contact_faces=boundary[on_contact[boundary].all(axis=1)])
+    ijk, top = topology.node_ijk, topology.resolution.n_h - 1
+    return replace(topology, tets=tets, boundary_faces=boundary, contact_faces=_layer_faces(boundary, ijk, 0), air_faces=_layer_faces(boundary, ijk, top))

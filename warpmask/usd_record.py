@@ -10,7 +10,8 @@ one face and ``/Expression_k`` for design k of several)::
     /World{P}/Cushion/Deformed      Mesh, equilibrium shell, points, extent, primvars:pressure
                                     [MPa] (vertex, float) and primvars:displayColor (vertex,
                                     the fixed pressure colour scale of :mod:`warpmask.records`)
-                                    time-sampled per step
+                                    time-sampled per step; with [therapy] also
+                                    warpmask:sealMargin [cmH2O] (float per profile)
     /World{P}/Cushion/Connector     Points, the fixed connector nodes
 
 The stage is written again (atomically) after every step, so an interrupted design keeps the
@@ -86,6 +87,10 @@ class UsdRecorder:
             UsdGeom.PrimvarsAPI(deformed).GetPrimvar("pressure").Set(Vt.FloatArray.FromNumpy(pressure.astype(np.float32)), t)
             colours = pressure_colours(pressure, scene.pressure_scale).astype(np.float32) / 255.0
             deformed.GetDisplayColorPrimvar().Set(_vec3f(colours), t)
+            if frame.seal_margin is not None:
+                attr = deformed.GetPrim().CreateAttribute("warpmask:sealMargin", Sdf.ValueTypeNames.FloatArray)
+                attr.SetDocumentation("seal margin per profile along the trajectory [cmH2O]: peak contact pressure - air pressure (< 0 leaks)")
+                attr.Set(Vt.FloatArray.FromNumpy(frame.seal_margin[d].astype(np.float32)), t)
         self.last = max(self.last, frame.step)
         stage.SetEndTimeCode(self.last)
         self._save()

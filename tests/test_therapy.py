@@ -1,0 +1,284 @@
+"""Therapy pressure, strap force and the seal check (issue: beyond the paper, 10).
+
+The pressure load against p x area on a block and on the cushion's air side, its potential
+against its forces, the frame's force balance at the solved strap position (against an
+independent sum of the contact and pressure forces), the seal check on built pressure fields,
+the bisections, the design gradient under pressure against central differences, and the scene
+table and CLI.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import warp as wp
+from design_scenes import coarse_setup, scene_file
+from meshes import box_mesh, plane_face
+from test_design_gradients import TIGHT, _directional_errors
+
+from warpmask.design_map import DesignMap
+from warpmask.model import tet_mesh_model
+from warpmask.scene import SceneError, scene_from_mapping
+from warpmask.seal import _bisect, seal_report
+from warpmask.solver import SolverQuasiStatic, SolverSettings
+from warpmask.therapy import CMH2O_MPA, PressureLoad, TherapySettings
+from warpmask.therapy_fit import connector_areas, mask_axes, solve_therapy
+from warpmask.tetmesh import boundary_faces
+
+P20 = 20.0 * CMH2O_MPA  # [MPa]
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return coarse_setup()
+
+
+def test_pressure_on_a_block_face_is_p_times_area_and_the_fixed_base_carries_it():
+    """A 10 x 10 x 5 mm block, base fixed, p on its top: the load sums to -p A e_z, and at the
+    equilibrium the fixed base nodes carry p A."""
+    nodes, tets = box_mesh(size=(10.0, 10.0, 5.0), cells=(4, 4, 2))
+    fixed = nodes[:, 2] < 1e-9
+    model = tet_mesh_model(nodes, tets, fixed, plane_face(-50.0), device="cpu")
+    faces = boundary_faces(tets)
+    top = faces[(nodes[faces][:, :, 2] > 5.0 - 1e-9).all(axis=1)]
+    p = 0.01  # [MPa]
+    solver = SolverQuasiStatic(model, SolverSettings(tolerance=1e-10))
+    solver.set_pressure(p, triangles=top)
+    load = solver.load.numpy()[0]
+    assert np.allclose(load.sum(axis=0), [0.0, 0.0, -p * 100.0], atol=1e-12)
+    assert np.all(load[~(nodes[:, 2] > 5.0 - 1e-9)] == 0.0)  # only the top nodes are loaded
+    state, report = solver.solve(model.state())
+    f, _ = solver.elastic_forces(state.positions)
+    base = f.numpy()[0][fixed].sum(axis=0)
+    assert np.allclose(base, [0.0, 0.0, -p * 100.0], atol=1e-8)  # the base holds the block down against p A
+    # The load is dead: its potential -f . u is the energy the solver minimises.
+    u = state.positions.numpy()[0] - nodes
+    assert u[:, 2].min() < 0.0  # pressed down
+    assert report.residual_norm[0] < 1e-8
+
+
+def test_pressure_load_is_the_gradient_of_its_potential(setup):
+    """-dE/dx = f with the load's potential in E (central differences of the energy)."""
+    solver = SolverQuasiStatic(setup.model, SolverSettings())
+    solver.set_pressure(P20)
+    rng = np.random.default_rng(0)
+    rest = setup.model.rest.numpy()
+    x0 = rest + 0.1 * rng.normal(size=rest.shape)
+    v = rng.normal(size=x0.shape)
+    h = 1e-5
+
+    def energy(x):
+        return solver.elastic_forces(wp.array(x, dtype=wp.vec3d))[1].numpy()[0]
+
+    f, _ = solver.elastic_forces(wp.array(x0, dtype=wp.vec3d))
+    fd = (energy(x0 + h * v) - energy(x0 - h * v)) / (2 * h)
+    assert np.isclose(-np.sum(f.numpy() * v), fd, rtol=1e-7)
+
+
+def test_air_side_pressure_is_p_times_its_vector_area_and_a_closed_shell_nets_zero(setup):
+    model = setup.model
+    topo = model.topology
+    x = model.rest.numpy()[0]
+    solver = SolverQuasiStatic(model, SolverSettings())
+    solver.set_pressure(P20)
+    tri = x[topo.air_faces]
+    vector_area = 0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).sum(axis=0)
+    assert np.allclose(solver.load.numpy()[0].sum(axis=0), -P20 * vector_area, rtol=1e-12, atol=1e-12)
+    # The air presses the flap onto the face (-n), less than it pushes the frame off (+n).
+    push = -P20 * vector_area @ setup.design.normal
+    opening = P20 * connector_areas(model, model.rest.numpy(), mask_axes(model))[0]
+    assert push < 0.0 and opening + push > 0.0
+    solver.set_pressure(P20, triangles=topo.boundary_faces)
+    load = solver.load.numpy()[0]
+    scale = P20 * np.abs(tri).max() ** 2
+    assert np.abs(load.sum(axis=0)).max() < 1e-12 * scale
+    assert np.abs(np.cross(x, load).sum(axis=0)).max() < 1e-12 * scale * np.abs(x).max()
+
+
+def test_no_pressure_and_no_strap_is_the_plain_fit(setup):
+    solver = SolverQuasiStatic(setup.model, SolverSettings())
+    plain, _ = solver.solve(setup.model.state())
+    fit = solve_therapy(SolverQuasiStatic(setup.model, SolverSettings()), setup.model.state(), TherapySettings())
+    assert fit.solves == 1 and fit.offset[0] == 0.0
+    assert np.array_equal(fit.state.positions.numpy(), plain.positions.numpy())
+
+
+@pytest.mark.parametrize("load", [PressureLoad.REST, PressureLoad.FOLLOWER])
+def test_strap_force_balances_the_frame_at_the_solved_position(setup, load):
+    """At the solved offset the strap force equals R + p A_conn within the tolerance, and R (read
+    at the connector nodes) equals the contact plus the pressure forces along the axis, summed
+    over the cushion (an independent sum: the internal forces cancel)."""
+    model = setup.model
+    solver = SolverQuasiStatic(model, SolverSettings(tolerance=1e-9))
+    settings = TherapySettings(pressure=20.0, strap_force=20.0, load=load)
+    fit = solve_therapy(solver, model.state(), settings)
+    assert fit.balanced[0], fit.reason
+    assert fit.report.status[0].value == "converged"
+    assert abs(fit.strap_force[0] - 20.0) <= settings.strap_tolerance * 20.0
+    assert fit.offset[0] != 0.0  # the frame moved from the displacement-controlled placement
+    axis = mask_axes(model)[0]
+    solver.set_rest(fit.rest)
+    g, _, _, phi, _ = solver.gradient(fit.state.positions)
+    free = ~solver.fixed_mask
+    contact = -(g.numpy()[0] + fit.forces.numpy()[0])  # -grad C at the free nodes: g = grad C - f
+    total = contact[free].sum(axis=0) @ axis + solver.load.numpy()[0].sum(axis=0) @ axis
+    assert total == pytest.approx(fit.reaction[0], rel=1e-6)
+    assert fit.connector_area[0] > 1000.0  # a full-face opening [mm^2]
+    # Pressing with more strap force moves the frame further toward the face.
+    harder = solve_therapy(SolverQuasiStatic(model, SolverSettings(tolerance=1e-9)), model.state(), TherapySettings(pressure=20.0, strap_force=35.0, load=load))
+    assert harder.offset[0] > fit.offset[0]
+
+
+def test_a_strap_too_weak_for_the_air_is_reported_not_raised(setup):
+    model = setup.model
+    settings = TherapySettings(pressure=20.0, strap_force=1.0)  # p A_conn alone is about 12 N
+    fit = solve_therapy(SolverQuasiStatic(model, SolverSettings()), model.state(), settings)
+    assert not fit.balanced[0]
+    assert "lift the mask" in fit.reason[0] and "strap force" in fit.reason[0]
+
+
+def _band_field(n_t=12, n_u=8, lo=2, hi=5, value=0.01):
+    grid = np.arange(n_t * n_u).reshape(n_t, n_u)
+    pressure = np.zeros(n_t * n_u)
+    for j in range(n_t):
+        pressure[grid[j, lo:hi]] = value
+    positions = np.stack([grid.ravel() % n_u, grid.ravel() // n_u, np.zeros(n_t * n_u)], axis=1).astype(float)
+    return grid, pressure, positions
+
+
+def test_seal_check_of_a_sealing_band():
+    grid, pressure, x = _band_field()
+    report = seal_report(grid, pressure, x, P20)
+    assert report.sealed and report.ring_closed
+    assert np.allclose(report.margin, 0.01 - P20)
+    assert np.all(report.band == [2, 4]) and np.allclose(report.band_width, 2.0)
+
+
+def test_seal_check_finds_a_gap_and_its_place():
+    grid, pressure, x = _band_field()
+    pressure[grid[7]] = 0.5 * P20  # profile 7 touches, but below the air pressure
+    report = seal_report(grid, pressure, x, P20)
+    assert not report.sealed
+    assert report.weakest == 7 and report.margin[7] == pytest.approx(-0.5 * P20)
+    assert np.all(report.band[7] == -1)
+    assert np.allclose(report.weakest_point, x[grid[7, 1]])  # the peak of a flat row: its first node past the connector
+    mapping = report.to_mapping()
+    assert mapping["unsealed_profiles"] == 1 and mapping["min_margin_cmH2O"] == pytest.approx(-10.0)
+
+
+def test_seal_check_needs_the_bands_to_join_around_the_mask():
+    """Every profile seals, but the bands jump across the profile between two neighbours: air
+    leaks between them."""
+    grid, pressure, x = _band_field()
+    pressure[grid[6:]] = 0.0
+    for j in range(6, 12):
+        pressure[grid[j, 6:8]] = 0.01  # u = 6..7: no overlap with 2..4 of profiles 0..5
+    report = seal_report(grid, pressure, x, P20)
+    assert np.all(report.margin > 0.0) and not report.ring_closed and not report.sealed
+
+
+def test_bisections_find_the_threshold_and_say_when_it_is_out_of_range(setup):
+    solver = SolverQuasiStatic(setup.model, SolverSettings())
+    for threshold, increasing, expected in ((13.7, False, "found"), (45.0, False, "above-range"), (-1.0, False, "below-range"), (22.0, True, "found"), (70.0, True, "below-range")):
+
+        def sealed_at(values, _state, t=threshold, inc=increasing):
+            return ((values >= t) if inc else (values <= t)), [""]
+
+        hi = 40.0 if not increasing else 60.0
+        search = _bisect(sealed_at, None, 0.0, hi, 10, increasing=increasing, solver=solver)
+        assert search.status[0] == expected
+        if expected == "found":
+            assert abs(search.value[0] - threshold) <= hi / 2**10
+            assert (search.value[0] <= threshold) != increasing or search.value[0] == threshold
+
+
+def test_design_gradient_under_pressure_matches_central_differences(setup):
+    """The pressure on the rest air side is part of the adjoint gradient (through set_rest on
+    the tape): the gradient with the load matches differences, and differs from the one without."""
+    design_map = DesignMap(setup.model, solver_settings=TIGHT, pressure=P20)
+    rng = np.random.default_rng(0)
+    z = 0.3 * rng.normal(size=design_map.variable_count)
+    directions = rng.normal(size=(3, z.size))
+    base, errors = _directional_errors(design_map, z, directions)
+    assert errors.max() < 1e-3, errors
+    dry = DesignMap(setup.model, solver_settings=TIGHT).evaluate(z, True)
+    assert not np.allclose(dry.gradient, base.gradient, rtol=1e-3)
+
+
+def test_therapy_table_is_validated(tmp_path):
+    base = {"face": {"headform": "medium"}}
+    scene = scene_from_mapping({**base, "therapy": {"pressure": 12.0, "strap_force": 20.0, "load": "rest"}})
+    assert scene.therapy.pressure == 12.0 and scene.therapy.strap_force == 20.0 and scene.therapy.load is PressureLoad.REST
+    assert scene_from_mapping(base).therapy is None
+    for bad, words in (({"pressure": -1.0}, "cmH2O"), ({"pressure": 2000.0}, "cmH2O"), ({"load": "wind"}, "follower or rest"), ({"strap_force": 0.0}, "positive"), ({"psi": 3}, "unknown key")):
+        with pytest.raises(SceneError, match=words):
+            scene_from_mapping({**base, "therapy": bad})
+
+
+def test_fit_cli_reports_the_seal_and_the_searches(tmp_path, capsys):
+    from warpmask.cli import main
+
+    scene = scene_file(tmp_path, therapy={"pressure": 12.0, "strap_force": 30.0})
+    out = tmp_path / "fit"
+    assert main(["fit", str(scene), "--out", str(out), "--device", "cpu"]) == 0
+    t = json.loads((out / "fit.json").read_text())["therapy"]
+    assert t["settings"]["control"] == "force" and t["fit"]["balanced"]
+    assert t["fit"]["strap_force_N"] == pytest.approx(30.0, rel=2e-3)
+    assert len(t["seal"]["margin_along_trajectory_MPa"]) == 16
+    assert t["highest_sealed_pressure"]["status"] in ("found", "below-range", "above-range")
+    assert t["least_sealing_strap_force"]["pressure_cmH2O"] == 20.0
+    assert "therapy: at 12 cmH2O" in capsys.readouterr().out
+    # --pressure overrides the scene's.
+    assert main(["fit", str(scene), "--out", str(tmp_path / "fit2"), "--pressure", "4", "--device", "cpu"]) == 0
+    assert json.loads((tmp_path / "fit2" / "fit.json").read_text())["therapy"]["fit"]["pressure_cmH2O"] == pytest.approx(4.0)
+
+
+def test_seal_objective_gradient_matches_central_differences(setup):
+    """The strap force and the seal deficit at 20 cmH2O (the distances to the skin on the tape
+    too) against central differences of the whole objective."""
+    from warpmask.objective import ObjectiveWeights
+
+    weights = ObjectiveWeights(leak=0.0, comfort=0.0, strap=1.0, seal=10.0)
+    design_map = DesignMap(setup.model, solver_settings=TIGHT, weights=weights, pressure=P20)
+    rng = np.random.default_rng(0)
+    z = 0.3 * rng.normal(size=design_map.variable_count)
+    base, errors = _directional_errors(design_map, z, rng.normal(size=(3, z.size)))
+    assert errors.max() < 1e-4, errors
+    assert base.terms[0]["seal_deficit"] > 0.0 and base.terms[0]["strap_N"] > 0.0
+
+
+def test_seal_deficit_counts_the_profiles_below_the_target():
+    """On built fields: a profile whose peak pressure is twice the target adds nothing, one
+    without contact 0.5 mm from the skin adds about 1 + margin + 0.5 (over n_t)."""
+    from warpmask.seal_objective import GAP_SCALE, MARGIN, SealObjective
+
+    setup = coarse_setup()
+    model = setup.model
+    grid = model.topology.surface_grid
+    n_t = grid.shape[0]
+    area = np.full((1, model.node_count), 2.0)
+    force = np.zeros((1, model.node_count, 3))
+    phi = np.full((1, model.node_count), 5.0)  # far from the skin ...
+    force[0, grid[:, 3], 2] = 2.0 * P20 * 2.0  # ... but each profile's node 3 presses at twice the target
+    phi[0, grid[:, 3]] = 0.0
+    gap = 0.5
+    force[0, grid[4, 3]] = 0.0  # profile 4: no contact, its nearest node 0.5 mm off
+    phi[0, grid[4, 3]] = gap
+    objective = wp.zeros(1, dtype=wp.float64)
+    seal = SealObjective(model, pressure=P20, strap_weight=0.0, seal_weight=1.0)
+    strap, deficit = seal.launch(*(wp.array(a, dtype=t) for a, t in ((force, wp.vec3d), (area, wp.float64), (phi, wp.float64))), objective, requires_grad=False)
+    expected = (1.0 + MARGIN + gap / GAP_SCALE) / n_t
+    assert deficit.numpy()[0] == pytest.approx(expected, rel=2e-2)
+    assert objective.numpy()[0] == pytest.approx(deficit.numpy()[0])
+
+
+def test_seal_objective_settings_from_the_scene():
+    from warpmask.design import design_settings
+
+    s = design_settings({"objective": "seal"})
+    assert (s.weights.leak, s.weights.comfort, s.weights.strap, s.weights.seal) == (0.0, 0.0, 1.0, 10.0)
+    assert design_settings({}).weights.strap == 0.0
+    with pytest.raises(SceneError, match="objective"):
+        scene_from_mapping({"face": {"headform": "medium"}, "design": {"objective": "comfort"}})
