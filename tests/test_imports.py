@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+from pathlib import Path
+
+import warpmask
 
 
 def test_the_library_does_not_import_rerun_or_usd(tmp_path):
     code = (
-        "import sys, warpmask, warpmask.design, warpmask.cli, warpmask.fit, warpmask.pipeline, warpmask.records, warpmask.report, warpmask.ray_batch, warpmask.compare; "
+        "import sys, warpmask, warpmask.design, warpmask.cli, warpmask.fit, warpmask.pipeline, warpmask.records, warpmask.report, warpmask.ray_batch, warpmask.compare, warpmask.mould, warpmask.mould_checks, warpmask.mould_report; "
         "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('rerun', 'pxr', 'matplotlib', 'ray')); "
         "print(','.join(heavy))"
     )
-    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
+    # The package under test, wherever it is imported from (a checkout or an install).
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(warpmask.__file__).resolve().parent.parent), os.environ.get("PYTHONPATH", "")]))
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "", out.stdout

@@ -3,7 +3,8 @@
 ``warpmask mesh SCENE --out DIR`` builds the scene's cushion and writes its tet mesh, the cushion
 surface and the watertight shell; ``warpmask fit SCENE --out DIR`` presses it onto the face and
 measures leakage and comfort; ``warpmask design SCENE --out DIR`` optimises it; ``warpmask compare SCENE --out DIR``
-evaluates it beside the generic and inverted-face baselines; ``warpmask batch FACES --out DIR`` designs
+evaluates it beside the generic and inverted-face baselines; ``warpmask mould DESIGN_DIR --out DIR`` builds a
+casting mould for a designed cushion; ``warpmask batch FACES --out DIR`` designs
 one template's cushion on many faces (``--ray``: on a Ray cluster); ``warpmask scenes`` lists the shipped scenes.  SCENE is a TOML
 file or the name of a shipped scene (``default`` is the built-in headform with a full-face cushion).
 """
@@ -244,6 +245,30 @@ def _cmd_compare(args) -> int:
     return 0
 
 
+def _cmd_mould(args) -> int:
+    if importlib.util.find_spec("manifold3d") is None:
+        print('warpmask: error: the mould needs manifold3d; install it with `pip install "warpmask[mould]"`', file=sys.stderr)
+        return 2
+    if args.picture and importlib.util.find_spec("matplotlib") is None:
+        print('warpmask: error: --picture needs matplotlib; install it with `pip install "warpmask[plots]"`', file=sys.stderr)
+        return 2
+    from .mould import MouldError, MouldSettings
+    from .mould_report import mould_design_dir
+
+    try:
+        settings = MouldSettings(wall=args.wall, clearance=args.clearance, pour_diameter=args.pour_diameter, vent_diameter=args.vent_diameter, profile_samples=args.profile_samples, trajectory_samples=args.trajectory_samples)
+        summary = mould_design_dir(Path(args.design_dir), Path(args.out), settings, picture=args.picture, device=args.device)
+    except MouldError as exc:
+        print(f"warpmask: error: {exc}", file=sys.stderr)
+        return 2
+    for p in summary["pieces"]:
+        r = p["release"]
+        print(f"{p['name']}: {p['volume_mm3']:.0f} mm^3, watertight {p['watertight']}, release {r['status']} (undercut {r['undercut_volume_mm3']:.1f} mm^3, mean depth {r['mean_undercut_depth_mm']:.2f} mm)")
+    b = summary["balance"]
+    print(f"volume balance: relative error {b['relative_error']:.2e} (tolerance {b['tolerance']:.0e}); {'valid' if summary['valid'] else 'INVALID'} -> {args.out}")
+    return 0 if summary["valid"] else 3
+
+
 class _BatchProgress(_Bar):
     """Faces finished / total, failures, and the current batch's optimisation step."""
 
@@ -372,6 +397,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _device_arg(p)
     p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser("mould", help="a 3-piece casting mould (STL) for a designed cushion: core, left and right halves, checked")
+    p.add_argument("design_dir", help="folder written by `warpmask design` (its design.json)")
+    p.add_argument("--out", required=True, help="output folder (mould_*.stl, cast_cushion.stl, mould.json, mould.md)")
+    p.add_argument("--wall", type=float, default=6.0, help="mould wall around the cushion [mm] (default 6)")
+    p.add_argument("--clearance", type=float, default=0.2, help="gap between mating pieces [mm] (default 0.2)")
+    p.add_argument("--pour-diameter", type=float, default=6.0, help="pour channel diameter [mm] (default 6)")
+    p.add_argument("--vent-diameter", type=float, default=2.0, help="vent diameter [mm] (default 2)")
+    p.add_argument("--profile-samples", type=int, default=25, help="samples along each profile of the cast shell (odd, default 25)")
+    p.add_argument("--trajectory-samples", type=int, default=150, help="profiles of the cast shell (even, divides 300; default 150)")
+    p.add_argument("--picture", action="store_true", help="also write mould.png, an exploded view (needs matplotlib)")
+    _device_arg(p)
+    p.set_defaults(func=_cmd_mould)
     p = sub.add_parser("batch", help="design (or evaluate) one template's cushion on many faces in batches: resumable, failures isolated")
     p.add_argument("faces", nargs="*", help="face meshes (OBJ, PLY, STL) and folders of them")
     p.add_argument("--out", required=True, help="output folder: faces/NAME/ per face, summary.{csv,json,md}")

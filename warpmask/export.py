@@ -93,17 +93,24 @@ def write_tetmesh(path: Path, nodes: np.ndarray, topology: ShellTopology, thickn
     return atomic_write(Path(path), write)
 
 
+def shell_nodes(design: CushionDesign, resolution: ShellResolution = EXPORT_RESOLUTION, device=None) -> tuple[np.ndarray, np.ndarray, ShellTopology]:
+    """The rest shell of ``design`` sampled at ``resolution``: nodes (N, 3) [mm], unit surface
+    normals (N, 3) and the topology oriented positively on the nodes (the shell the exporter
+    writes).  Raises :class:`ShellGeometryError` when a rest tet is inverted."""
+    topology = build_topology(resolution)
+    surface = SweptSurface.for_design(design, resolution, device)
+    # A design that carries its frames (an optimised one) is built with the same frames.
+    sweeps = design.sweeps_at(resolution.n_t)
+    nodes, normals, _ = surface.evaluate_design(design, sweeps=surface.relaxation_sweeps(design, topology.tets) if sweeps is None else sweeps)
+    return nodes, normals, checked_topology(nodes, topology, name=design.name)
+
+
 def export_cushion(design: CushionDesign, out_dir: Path, *, formats=("stl",), resolution: ShellResolution = EXPORT_RESOLUTION, device=None, stem: str = "cushion") -> dict:
     """Write the cushion surface (h = 0) and its closed shell, sampled at ``resolution``.
 
     Returns a mapping ``{"surface.<fmt>": path, "shell.<fmt>": path}``.
     """
-    topology = build_topology(resolution)
-    surface = SweptSurface.for_design(design, resolution, device)
-    # A design that carries its frames (an optimised one) is exported with the same frames.
-    sweeps = design.sweeps_at(resolution.n_t)
-    nodes, _, _ = surface.evaluate_design(design, sweeps=surface.relaxation_sweeps(design, topology.tets) if sweeps is None else sweeps)
-    topology = checked_topology(nodes, topology, name=design.name)
+    nodes, _, topology = shell_nodes(design, resolution, device)
     out = {}
     for fmt in formats:
         out[f"surface.{fmt}"] = write_mesh(Path(out_dir) / f"{stem}_surface.{fmt}", nodes, topology.contact_faces)
