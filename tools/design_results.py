@@ -40,6 +40,7 @@ from warpmask.export import atomic_write  # noqa: E402
 SHIPPED = ("default", "face1_paper_generic", "face1_paper_initial")
 PAPER_SURFACE = ("maskdesign", "output", "custom_cushion_surface.obj")  # under WARPMASK_DATA
 CUSHIONS = ("generic", "inverted-face", "designed", "reference")
+TISSUE = (0.05, 5.0)  # [MPa], [mm]: the soft-tissue layer of the second seal table
 IMAGES = Path(__file__).resolve().parent.parent / "docs" / "images"
 PAPER_MEDIAN_REDUCTION = {"E_leak": 65.0, "E_comf": 26.0}  # [%], the paper's Table 1 (13 results)
 
@@ -90,15 +91,20 @@ def run_case(case: dict, runs: Path, args) -> dict:
     for key in ("E_leak", "E_comf"):
         row[f"{key}_reduction_pct"] = 100.0 * (1.0 - t[f"optimised_{key}"] / t[f"initial_{key}"])
     row["compare"] = run_compare(case, folder, args)
+    if args.tissue:
+        row["compare_tissue"] = run_compare(case, folder, args, tissue=TISSUE)
     return row
 
 
-def run_compare(case: dict, folder: Path, args) -> dict:
-    """The case's cushions side by side (``warpmask compare`` with the designed cushion given)."""
-    out = folder / "compare"
+def run_compare(case: dict, folder: Path, args, *, tissue: tuple | None = None) -> dict:
+    """The case's cushions side by side (``warpmask compare`` with the designed cushion given);
+    with ``tissue`` (E_t [MPa], h [mm]) on that soft-tissue layer, in ``compare_tissue/``."""
+    out = folder / ("compare" if tissue is None else "compare_tissue")
     done = out / "compare.json"
     if not done.exists():
         command = [sys.executable, "-m", "warpmask.cli", "compare", scene_argument(case, folder), "--design", str(folder / "design.json"), "--out", str(out), "--quiet", "--device", args.device]
+        if tissue is not None:
+            command += ["--tissue", *map(str, tissue), "--no-plots"]
         data = os.environ.get("WARPMASK_DATA")
         if case.get("scene", "").startswith("face1_paper") and data:
             command += ["--reference-surface", str(Path(data).joinpath(*PAPER_SURFACE))]
@@ -110,7 +116,7 @@ def run_compare(case: dict, folder: Path, args) -> dict:
             tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
             return {"status": "error", "error": tail[0]}
     summary = json.loads(done.read_text())
-    if case["label"] in SHIPPED and (out / "pressure.png").exists():
+    if tissue is None and case["label"] in SHIPPED and (out / "pressure.png").exists():
         IMAGES.mkdir(parents=True, exist_ok=True)
         (IMAGES / f"compare_{case['label']}.png").write_bytes((out / "pressure.png").read_bytes())
     keys = ("E_leak", "E_comf", "total_force_N", "max_pressure_MPa", "error", "fit_error_mm", "design_run")
@@ -227,22 +233,25 @@ def compare_tables(rows: list) -> list:
         counts = ", ".join(f"{('paper' if k == 'reference' else k)} {v}" for k, v in sorted(wins[key].items(), key=lambda kv: -kv[1]))
         lines.append("")
         lines.append(f"Least {key} in {len(compared)} cases: {counts}.")
-    return lines + seal_table(compared)
+    tissue = [{**r, "compare": r["compare_tissue"]} for r in compared if r.get("compare_tissue", {}).get("status") == "done"]
+    return lines + seal_table(compared) + seal_table(tissue, tissue=TISSUE)
 
 
-def seal_table(compared: list) -> list:
+def seal_table(compared: list, *, tissue: tuple | None = None) -> list:
     """Per case: each cushion's predicted highest sealed pressure and least strap force sealing
-    the target (``warpmask compare``'s seal columns, :mod:`warpmask.seal`)."""
+    the target (``warpmask compare``'s seal columns, :mod:`warpmask.seal`); ``tissue``: the
+    fits were on that soft-tissue layer (E_t [MPa], h [mm])."""
     sealed = [r for r in compared if r["compare"].get("therapy")]
     if not sealed:
         return []
     t = sealed[0]["compare"]["therapy"]
+    face = "the rigid face" if tissue is None else f"a soft-tissue layer of {tissue[0]:g} MPa and {tissue[1]:g} mm over the face (`--tissue {tissue[0]:g} {tissue[1]:g}`)"
     frame = "with the scene's frame where the scene places it (displacement control)" if t["strap_force_N"] is None else f"with a {t['strap_force_N']:.3g} N strap"
     lines = [
         "",
-        "## Seal under therapy (`warpmask compare`, `warpmask.seal`)",
+        "## Seal under therapy (`warpmask compare`, `warpmask.seal`)" + ("" if tissue is None else ": on soft tissue"),
         "",
-        f"The same cushions fitted under the CPAP pressure on their air side ({t['load']} load). **Highest sealed pressure**: the",
+        f"The same cushions fitted on {face} under the CPAP pressure on their air side ({t['load']} load). **Highest sealed pressure**: the",
         "highest pressure [cmH2O] at which every profile's peak contact pressure exceeds the air pressure and the sealed bands close",
         f"into a ring, {frame}, by bisection over 0-40 cmH2O (0: it leaks at any pressure, because some profile has no contact",
         f"pressure left). **Least strap force**: the least strap force [N] with which it seals {t['seal_target_cmH2O']:.3g} cmH2O, the frame",
@@ -256,13 +265,21 @@ def seal_table(compared: list) -> list:
     for r in sealed:
         c = r["compare"]["cushions"]
         seal = lambda label: (c.get(label) or {}).get("seal") or {}  # noqa: E731
-        high = [_fmt(seal(label).get("highest_sealed_pressure_cmH2O"), ".3g") for label in CUSHIONS]
+        high = [_sealed(seal(label).get("highest_sealed_pressure_cmH2O")) for label in CUSHIONS]
         least = [_strap(seal(label).get("least_sealing_strap_force_N")) for label in CUSHIONS]
         w = r["compare"]["winners"].get("seal")
         wins[w] = wins.get(w, 0) + 1
         lines.append(f"| {r['label']} | {' | '.join(high)} | {' | '.join(least)} | {('paper' if w == 'reference' else w) or 'none'} |")
     counts = ", ".join(f"{('paper' if k == 'reference' else k) or 'none'} {v}" for k, v in sorted(wins.items(), key=lambda kv: -kv[1]))
     return lines + ["", f"Seals {t['seal_target_cmH2O']:.3g} cmH2O with the least strap force in {len(sealed)} cases: {counts}."]
+
+
+def _sealed(value) -> str:
+    """A highest sealed pressure: – where the cushion was not evaluated, 'fit failed' where a fit
+    of the search did not converge (NaN)."""
+    if value is None:
+        return "–"
+    return "fit failed" if value != value else format(value, ".3g")
 
 
 def _strap(value) -> str:
@@ -279,6 +296,7 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--timeout", type=float, default=1800.0)
     parser.add_argument("--only", nargs="*", default=None, help="labels of the cases to run")
+    parser.add_argument("--tissue", action="store_true", help=f"also compare every case on a soft-tissue layer (E_t, h = {TISSUE}) for the seal table")
     args = parser.parse_args(argv)
     data = Path(os.environ["WARPMASK_DATA"]) if os.environ.get("WARPMASK_DATA") else None
     faces = args.faces_dir or (data / "faces" if data and (data / "faces").is_dir() else None)

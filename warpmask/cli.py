@@ -24,6 +24,7 @@ import numpy as np
 def _therapy_args(p) -> None:
     p.add_argument("--pressure", type=float, default=None, help="CPAP pressure [cmH2O] on the cushion's air side (sets the scene's [therapy] pressure)")
     p.add_argument("--strap-force", type=float, default=None, help="strap force [N] along the mask axis: the frame slides until it balances (default: the scene's, else the frame stays placed)")
+    p.add_argument("--tissue", type=float, nargs=2, default=None, metavar=("E_T", "H"), help="a soft-tissue layer over the face: Young's modulus [MPa] and thickness [mm] (sets the scene's [tissue])")
 
 
 def _device_arg(parser: argparse.ArgumentParser) -> None:
@@ -139,11 +140,18 @@ def _cmd_fit(args) -> int:
 
 
 def _with_therapy(scene, args):
-    """The scene with ``--pressure`` and ``--strap-force`` put into its [therapy] table."""
+    """The scene with ``--pressure`` and ``--strap-force`` put into its [therapy] table and
+    ``--tissue E_T H`` into its [tissue] table."""
     from dataclasses import replace
 
     from .therapy import TherapySettings
+    from .tissue import TissueSettings
 
+    if args.tissue is not None:
+        young, thickness = args.tissue
+        if not (0.0 < young <= 10.0 and thickness > 0.0):
+            raise SystemExit(f"warpmask: error: --tissue {young} {thickness}: give the layer's Young's modulus in MPa (0-10, skin and fat 0.005-0.5) and its thickness in mm")
+        scene = replace(scene, tissue=TissueSettings(young=young, thickness=thickness))
     if args.pressure is None and args.strap_force is None:
         return scene
     if args.pressure is not None and not 0.0 <= args.pressure <= 100.0:
