@@ -282,3 +282,32 @@ def test_seal_objective_settings_from_the_scene():
     assert design_settings({}).weights.strap == 0.0
     with pytest.raises(SceneError, match="objective"):
         scene_from_mapping({"face": {"headform": "medium"}, "design": {"objective": "comfort"}})
+
+
+def test_seal_check_on_a_cushion_built_to_seal_and_one_built_to_leak():
+    """FEM cases: the coarse cushion on a soft-tissue layer seals 4 cmH2O all around; the same
+    cushion with one key profile's ridge lifted 4 mm off the skin leaks, and the weakest place is
+    at that key profile."""
+    from warpmask.cushion import ProfileParam
+    from warpmask.model import ModelBuilder
+    from warpmask.seal import seal_reports
+    from warpmask.tissue import TissueSettings, apply_tissue
+
+    setup = coarse_setup()
+    lifted = setup.design.copy(name="lifted")
+    key = 3
+    lifted.key_profiles[key, ProfileParam.B0_Y] += 4.0  # the ridge moves 4 mm toward the connector, off the skin
+    builder = ModelBuilder()
+    face = builder.add_face(setup.face)
+    for d in (setup.design, lifted):
+        builder.add_cushion(d, face)
+    model = builder.finalize(resolution=setup.model.resolution, device="cpu")
+    solver = SolverQuasiStatic(model, SolverSettings(tolerance=1e-9))
+    apply_tissue(solver, TissueSettings(young=0.05, thickness=5.0))
+    fit = solve_therapy(solver, model.state(), TherapySettings(pressure=4.0))
+    sealing, leaking = seal_reports(model, fit)
+    assert sealing.sealed and sealing.min_margin > 0.0
+    assert not leaking.sealed and leaking.min_margin < 0.0
+    t_key = lifted.key_t[key]
+    distance = min(abs(leaking.weakest_t - t_key), 1.0 - abs(leaking.weakest_t - t_key))
+    assert distance <= 1.5 / model.resolution.n_t, (leaking.weakest_t, t_key)
