@@ -61,12 +61,11 @@ def connector_areas(model, rest: np.ndarray, axes: np.ndarray) -> np.ndarray:
     return 0.5 * np.abs(np.einsum("dtc,dc->d", np.cross(p, q), axes))
 
 
-def frame_reactions(solver: SolverQuasiStatic, x: wp.array, axes: np.ndarray) -> np.ndarray:
+def frame_reactions(solver: SolverQuasiStatic, forces: wp.array, axes: np.ndarray) -> np.ndarray:
     """(D,) [N] the force the cushion puts on the frame along the mask axis: the sum over the
-    connector nodes of the internal and pressure forces (the frame balances them)."""
-    f, _ = solver.elastic_forces(x)
-    fixed = solver.fixed_mask
-    return np.einsum("dnc,dc->d", f.numpy()[:, fixed], axes)
+    connector nodes of the internal and pressure forces ``forces`` ((D, N) vec3d, the solver's
+    elastic forces; the frame balances them)."""
+    return np.einsum("dnc,dc->d", forces.numpy()[:, solver.fixed_mask], axes)
 
 
 def solve_therapy(solver: SolverQuasiStatic, state: State, settings: TherapySettings, *, pressure=None, strap_force=None) -> TherapyFit:
@@ -97,7 +96,7 @@ def solve_therapy(solver: SolverQuasiStatic, state: State, settings: TherapySett
     load_change = np.full(dc, np.inf) if follower else np.zeros(dc)
     reason = [""] * dc
     for _ in range(settings.iterations):
-        reaction = frame_reactions(solver, x.positions, axes)
+        reaction = frame_reactions(solver, solver.elastic_forces(x.positions)[0], axes)
         misfit = np.zeros(dc) if target is None else reaction - target
         done = (np.abs(misfit) <= tolerance) & (load_change <= settings.load_tolerance)
         if done.all():
@@ -129,7 +128,7 @@ def solve_therapy(solver: SolverQuasiStatic, state: State, settings: TherapySett
         if all(reason):
             break
     forces, _ = solver.elastic_forces(x.positions)
-    reaction = np.einsum("dnc,dc->d", forces.numpy()[:, solver.fixed_mask], axes)
+    reaction = frame_reactions(solver, forces, axes)
     needed = reaction + p * area
     solved_rest = solver.rest
     if target is not None:
