@@ -4,11 +4,14 @@ Per profile j of the contact surface (row j of the surface grid, columns i >= 1)
 strength of each node, its squared contact pressure over the squared seal pressure minus its
 distance to the skin in units of g, r_ij = (|f_ij| / A_ij)^2 / p^2 - phi_ij / g (smooth where a
 node leaves contact, unlike |f| / A; the distance term is what moves a profile that does not
-touch, whose pressures are all zero), its smooth maximum R_j = m_j + log(sum_i exp(beta (r_ij -
-m_j))) / beta (m_j = max_i r_ij, a constant shift: the value and derivative do not depend on
-it), and the seal deficit of the profile softplus(kappa (1 + margin - R_j)) / kappa: about 0
-where the peak contact pressure exceeds the seal pressure by the margin, about 1 + margin - R_j
-where it does not.  The design's deficit is the mean over the profiles.  The strap force the
+touch, whose pressures are all zero).  A seal needs a sealed band on every profile and the
+bands of neighbours to join, so the pair (j, j + 1) is scored at once: q_ij = softmin(r_ij,
+r_i(j+1)) = -log(exp(-beta r_ij) + exp(-beta r_i(j+1))) / beta, strong only where both
+neighbours are, its smooth maximum over the profile R_j = m_j + log(sum_i exp(beta (q_ij -
+m_j))) / beta (m_j = max_i q_ij, a constant shift: the value and derivative do not depend on it),
+and the pair's seal deficit softplus(kappa (1 + margin - R_j)) / kappa: about 0 where both
+neighbours' contact pressure exceeds the seal pressure by the margin at a common u, about
+1 + margin - R_j where it does not.  The design's deficit is the mean over the pairs.  The strap force the
 equilibrium needs is the connector nodes' force along the mask axis plus p A_conn.
 """
 
@@ -23,12 +26,35 @@ def strength(force: wp.vec3d, area: wp.float64, phi: wp.float64, target2: wp.flo
     return r
 
 
+@wp.func
+def pair_strength(
+    surface_grid: wp.array2d(dtype=wp.int32),
+    force: wp.array2d(dtype=wp.vec3d),
+    area: wp.array2d(dtype=wp.float64),
+    phi: wp.array2d(dtype=wp.float64),
+    d: int,
+    j: int,
+    i: int,
+    target2: wp.float64,
+    gap_scale: wp.float64,
+    beta: wp.float64,
+):
+    """q_ij: the smooth minimum of node i's strength on profile j and on profile j + 1."""
+    a_node = surface_grid[j, i]
+    b_node = surface_grid[(j + 1) % surface_grid.shape[0], i]
+    a = strength(force[d, a_node], area[d, a_node], phi[d, a_node], target2, gap_scale)
+    b = strength(force[d, b_node], area[d, b_node], phi[d, b_node], target2, gap_scale)
+    low = wp.min(a, b)  # the shift keeps the exponentials <= 1; the value is the same either way
+    return low - wp.log(wp.exp(-beta * (a - low)) + wp.exp(-beta * (b - low))) / beta
+
+
 @wp.kernel
 def profile_peak_kernel(
     # Model:
     surface_grid: wp.array2d(dtype=wp.int32),
     target2: wp.float64,
     gap_scale: wp.float64,
+    beta: wp.float64,
     # Inputs:
     force: wp.array2d(dtype=wp.vec3d),
     area: wp.array2d(dtype=wp.float64),
@@ -36,12 +62,11 @@ def profile_peak_kernel(
     # Outputs:
     peak_out: wp.array2d(dtype=wp.float64),
 ):
-    """m_j = max_i r_ij per design and profile (``peak_out`` zeroed; a shift, not differentiated)."""
+    """m_j = max_i q_ij per design and profile pair (``peak_out`` zeroed; a shift, not differentiated)."""
     d, j, i = wp.tid()
     if i == 0:
         return
-    node = surface_grid[j, i]
-    wp.atomic_max(peak_out, d, j, strength(force[d, node], area[d, node], phi[d, node], target2, gap_scale))
+    wp.atomic_max(peak_out, d, j, pair_strength(surface_grid, force, area, phi, d, j, i, target2, gap_scale, beta))
 
 
 @wp.kernel
@@ -59,13 +84,12 @@ def profile_softmax_sum_kernel(
     # Outputs:
     sum_out: wp.array2d(dtype=wp.float64),
 ):
-    """sum_i exp(beta (r_ij - m_j)) per design and profile (``sum_out`` zeroed)."""
+    """sum_i exp(beta (q_ij - m_j)) per design and profile pair (``sum_out`` zeroed)."""
     d, j, i = wp.tid()
     if i == 0:
         return
-    node = surface_grid[j, i]
-    r = strength(force[d, node], area[d, node], phi[d, node], target2, gap_scale)
-    wp.atomic_add(sum_out, d, j, wp.exp(beta * (r - peak[d, j])))
+    q = pair_strength(surface_grid, force, area, phi, d, j, i, target2, gap_scale, beta)
+    wp.atomic_add(sum_out, d, j, wp.exp(beta * (q - peak[d, j])))
 
 
 @wp.kernel

@@ -168,6 +168,19 @@ def test_seal_check_finds_a_gap_and_its_place():
     assert mapping["unsealed_profiles"] == 1 and mapping["min_margin_cmH2O"] == pytest.approx(-10.0)
 
 
+def test_seal_check_joins_the_ring_through_any_sealed_run_of_a_profile():
+    """Every profile seals at u = 2..4; profile 7 presses harder at u = 6..7, apart from that:
+    its peak's band does not touch its neighbours', but the ring closes through its other run.
+    Runs of one profile that do not touch are not joined (the seal line cannot cross the gap)."""
+    grid, pressure, x = _band_field(value=0.005)
+    pressure[grid[7, 6:8]] = 0.01
+    report = seal_report(grid, pressure, x, P20)
+    assert np.all(report.band[7] == [6, 7])  # the band reported is the peak's
+    assert report.ring_closed and report.sealed
+    pressure[grid[7, 2:5]] = 0.0  # now profile 7 seals only apart from its neighbours
+    assert not seal_report(grid, pressure, x, P20).ring_closed
+
+
 def test_seal_check_needs_the_bands_to_join_around_the_mask():
     """Every profile seals, but the bands jump across the profile between two neighbours: air
     leaks between them."""
@@ -249,29 +262,40 @@ def test_seal_objective_gradient_matches_central_differences(setup):
     assert base.terms[0]["seal_deficit"] > 0.0 and base.terms[0]["strap_N"] > 0.0
 
 
-def test_seal_deficit_counts_the_profiles_below_the_target():
-    """On built fields: a profile whose peak pressure is twice the target adds nothing, one
-    without contact 0.5 mm from the skin adds about 1 + margin + 0.5 (over n_t)."""
+def test_seal_deficit_counts_the_profiles_below_the_target_and_the_bands_that_do_not_join():
+    """On built fields: every profile pressing at twice the target at one node adds nothing; a
+    profile without contact 0.5 mm from the skin adds about 1 + margin + 0.5 for each of its two
+    neighbour pairs (over n_t); bands that are all sealed but jump across the profile between two
+    neighbours add for each pair where they jump."""
     from warpmask.seal_objective import GAP_SCALE, MARGIN, SealObjective
 
     setup = coarse_setup()
     model = setup.model
     grid = model.topology.surface_grid
     n_t = grid.shape[0]
-    area = np.full((1, model.node_count), 2.0)
-    force = np.zeros((1, model.node_count, 3))
-    phi = np.full((1, model.node_count), 5.0)  # far from the skin ...
-    force[0, grid[:, 3], 2] = 2.0 * P20 * 2.0  # ... but each profile's node 3 presses at twice the target
-    phi[0, grid[:, 3]] = 0.0
-    gap = 0.5
-    force[0, grid[4, 3]] = 0.0  # profile 4: no contact, its nearest node 0.5 mm off
-    phi[0, grid[4, 3]] = gap
-    objective = wp.zeros(1, dtype=wp.float64)
     seal = SealObjective(model, pressure=P20, strap_weight=0.0, seal_weight=1.0)
-    strap, deficit = seal.launch(*(wp.array(a, dtype=t) for a, t in ((force, wp.vec3d), (area, wp.float64), (phi, wp.float64))), objective, requires_grad=False)
-    expected = (1.0 + MARGIN + gap / GAP_SCALE) / n_t
-    assert deficit.numpy()[0] == pytest.approx(expected, rel=2e-2)
-    assert objective.numpy()[0] == pytest.approx(deficit.numpy()[0])
+
+    def deficit(columns, gap_profile=None):
+        area = np.full((1, model.node_count), 2.0)
+        force = np.zeros((1, model.node_count, 3))
+        phi = np.full((1, model.node_count), 5.0)  # far from the skin but for the pressing nodes
+        for j, i in enumerate(columns):
+            force[0, grid[j, i], 2] = 2.0 * P20 * 2.0  # twice the target pressure
+            phi[0, grid[j, i]] = 0.0
+        if gap_profile is not None:
+            j, gap = gap_profile
+            force[0, grid[j, columns[j]]] = 0.0
+            phi[0, grid[j, columns[j]]] = gap
+        objective = wp.zeros(1, dtype=wp.float64)
+        _, value = seal.launch(*(wp.array(a, dtype=t) for a, t in ((force, wp.vec3d), (area, wp.float64), (phi, wp.float64))), objective, requires_grad=False)
+        assert objective.numpy()[0] == pytest.approx(value.numpy()[0])
+        return value.numpy()[0]
+
+    assert deficit([2] * n_t) < 1e-6
+    gap = 0.5
+    assert deficit([2] * n_t, gap_profile=(4, gap)) == pytest.approx(2.0 * (1.0 + MARGIN + gap / GAP_SCALE) / n_t, rel=3e-2)
+    jumped = deficit([1] * (n_t // 2) + [4] * (n_t - n_t // 2))  # the bands jump at two pairs
+    assert jumped > 2.0 * (1.0 + MARGIN) / n_t
 
 
 def test_seal_objective_settings_from_the_scene():

@@ -8,8 +8,9 @@ bands of nodes whose contact pressure exceeds the air pressure p, and reports
 * the seal margin m_j = max_u p_contact(u, t_j) - p [MPa and cmH2O]: below 0 the profile leaks;
 * the sealed band around that peak (its first and last u index, its width along the deformed
   surface [mm]);
-* whether the bands of neighbouring profiles touch (their u ranges overlap, within one node), so
-  the sealed bands close into a ring around the mask.
+* whether the sealed bands close into a ring around the mask: a chain of sealed runs (any of a
+  profile's, not only the peak's), one per profile, each touching the next (their u ranges
+  overlap within one node), back to where it started.
 
 The mask seals at p when every margin is positive and the ring is closed.  The weakest place is
 the profile of the least margin.  The predicted highest sealed pressure for a strap force (and
@@ -104,19 +105,45 @@ def seal_report(surface_grid: np.ndarray, pressure: np.ndarray, positions: np.nd
             hi += 1
         band[j] = (lo + 1, hi + 1)  # indices of surface_grid's columns
         width[j] = float(np.linalg.norm(np.diff(x[j, lo : hi + 1], axis=0), axis=1).sum())
-    nxt = np.roll(band, -1, axis=0)
-    touching = (band[:, 0] >= 0) & (nxt[:, 0] >= 0) & (band[:, 0] <= nxt[:, 1] + 1) & (nxt[:, 0] <= band[:, 1] + 1)
     weakest = int(np.argmin(margin))
     return SealReport(
         air_pressure=float(air_pressure),
         margin=margin,
         band=band,
         band_width=width,
-        ring_closed=bool(touching.all()),
+        ring_closed=_ring_closed(pc > air_pressure),
         weakest=weakest,
         weakest_t=weakest / n_t,
         weakest_point=x[weakest, peak[weakest]],
     )
+
+
+def _runs(sealed: np.ndarray) -> list:
+    """(first, last) u indices of the contiguous sealed runs of one profile."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], sealed.astype(np.int8), [0]])))
+    return list(zip(edges[::2], edges[1::2] - 1))
+
+
+def _ring_closed(sealed: np.ndarray) -> bool:
+    """Whether the sealed nodes ((n_t, n_u) bool) join into a ring around the trajectory: a
+    chain of sealed runs, one per profile, each touching the next (u ranges overlapping within
+    one node), that comes back to the run it started from."""
+    runs = [_runs(row) for row in sealed]
+    if not all(runs):
+        return False
+
+    def touch(a, b):
+        return a[0] <= b[1] + 1 and b[0] <= a[1] + 1
+
+    for start in runs[0]:
+        reached = [start]
+        for j in range(1, len(runs)):
+            reached = [r for r in runs[j] if any(touch(r, q) for q in reached)]
+            if not reached:
+                break
+        if any(touch(start, q) for q in reached):
+            return True
+    return False
 
 
 def seal_reports(model, fit: TherapyFit) -> list:

@@ -3,9 +3,9 @@ pressure, as design terms (an option beyond the paper; the kernels are
 :mod:`warpmask.kernels.seal_terms`).
 
 Minimising w_strap (R + p A_conn) / s + w_seal deficit over the design, with the frame where the
-scene places it and the target pressure p on the air side, asks for the cushion that seals p on
-every profile (deficit 0: each profile's peak contact pressure exceeds p by the margin) with the
-least strap force (R: the cushion's push on the frame along the mask axis; s: its initial value
+scene places it and the target pressure p on the air side, asks for the cushion that seals p all
+around (deficit 0: every two neighbouring profiles exceed p by the margin at a common place
+across them, so the sealed bands join) with the least strap force (R: the cushion's push on the frame along the mask axis; s: its initial value
 when the measures are normalised).  A_conn is the connector opening's area of the initial
 design.  The paper's E_leak and E_comf stay reported (and weighted by w1, w2 if asked).
 Units: N, MPa.
@@ -57,9 +57,9 @@ class SealObjective:
         target2 = wp.float64(self.pressure**2)
         gap = wp.float64(GAP_SCALE)
         peak = wp.zeros((d, n_t), dtype=wp.float64, device=dev)  # the shift m_j: a constant
-        wp.launch(seal_kernels.profile_peak_kernel, dim=(d, n_t, n_u), inputs=[self.grid, target2, gap, forces, area, phi], outputs=[peak], device=dev)
-        sums = wp.zeros((d, n_t), **kw)
         beta = wp.float64(SHARPNESS)
+        wp.launch(seal_kernels.profile_peak_kernel, dim=(d, n_t, n_u), inputs=[self.grid, target2, gap, beta, forces, area, phi], outputs=[peak], device=dev)
+        sums = wp.zeros((d, n_t), **kw)
         wp.launch(seal_kernels.profile_softmax_sum_kernel, dim=(d, n_t, n_u), inputs=[self.grid, target2, gap, beta, peak, forces, area, phi], outputs=[sums], device=dev)
         deficit = wp.zeros(d, **kw)
         wp.launch(
