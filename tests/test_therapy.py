@@ -304,6 +304,11 @@ def test_seal_objective_settings_from_the_scene():
     s = design_settings({"objective": "seal"})
     assert (s.weights.leak, s.weights.comfort, s.weights.strap, s.weights.seal) == (0.0, 0.0, 1.0, 10.0)
     assert design_settings({}).weights.strap == 0.0
+    from warpmask.scene import load_scene
+
+    shipped = load_scene("seal_soft_tissue")
+    assert design_settings(shipped.design).weights.seal == 10.0
+    assert shipped.tissue.stiffness == pytest.approx(0.01) and shipped.therapy.seal_target == 20.0
     with pytest.raises(SceneError, match="objective"):
         scene_from_mapping({"face": {"headform": "medium"}, "design": {"objective": "comfort"}})
 
