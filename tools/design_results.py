@@ -91,7 +91,7 @@ def run_case(case: dict, runs: Path, args) -> dict:
     for key in ("E_leak", "E_comf"):
         row[f"{key}_reduction_pct"] = 100.0 * (1.0 - t[f"optimised_{key}"] / t[f"initial_{key}"])
     row["compare"] = run_compare(case, folder, args)
-    if args.tissue:
+    if args.tissue is not None and (not args.tissue or case["label"] in args.tissue):
         row["compare_tissue"] = run_compare(case, folder, args, tissue=TISSUE)
     return row
 
@@ -297,7 +297,7 @@ def main(argv=None) -> int:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--timeout", type=float, default=1800.0)
     parser.add_argument("--only", nargs="*", default=None, help="labels of the cases to run")
-    parser.add_argument("--tissue", action="store_true", help=f"also compare every case on a soft-tissue layer (E_t, h = {TISSUE}) for the seal table")
+    parser.add_argument("--tissue", nargs="*", default=None, metavar="LABEL", help=f"also compare the cases LABEL (none given: every case) on a soft-tissue layer (E_t, h = {TISSUE}) for a second seal table")
     args = parser.parse_args(argv)
     data = Path(os.environ["WARPMASK_DATA"]) if os.environ.get("WARPMASK_DATA") else None
     faces = args.faces_dir or (data / "faces" if data and (data / "faces").is_dir() else None)
