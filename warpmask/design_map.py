@@ -37,8 +37,8 @@ from .kernels import elastic as elastic_kernels
 from .kernels import shape_terms as terms_kernels
 from .measures import Measures, host_measures, measure_arrays
 from .model import Model, State
-from .seal_objective import SealObjective
 from .objective import TERM_NAMES, ConstraintSettings, ObjectiveWeights, ShapeTerms, constraint_margins, flap_steps
+from .seal_objective import SealObjective
 from .solver import SolveMode, SolverQuasiStatic, SolverSettings, SolveReport, SolveStatus
 from .sweep import SweptSurface, footprint_crossings
 

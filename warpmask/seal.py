@@ -87,31 +87,26 @@ def seal_report(surface_grid: np.ndarray, pressure: np.ndarray, positions: np.nd
         [MPa].
     """
     grid = np.asarray(surface_grid)[:, 1:]
-    n_t, n_u = grid.shape
+    n_t = grid.shape[0]
     pc = np.asarray(pressure, dtype=np.float64)[grid]  # (n_t, n_u)
     x = np.asarray(positions, dtype=np.float64)[grid]
     peak = np.argmax(pc, axis=1)
     margin = pc[np.arange(n_t), peak] - air_pressure
+    sealed = pc > air_pressure
     band = np.full((n_t, 2), -1, dtype=np.int64)
     width = np.zeros(n_t)
     for j in range(n_t):
-        if margin[j] <= 0.0:
-            continue
-        above = pc[j] > air_pressure
-        lo = hi = peak[j]
-        while lo > 0 and above[lo - 1]:
-            lo -= 1
-        while hi < n_u - 1 and above[hi + 1]:
-            hi += 1
-        band[j] = (lo + 1, hi + 1)  # indices of surface_grid's columns
-        width[j] = float(np.linalg.norm(np.diff(x[j, lo : hi + 1], axis=0), axis=1).sum())
+        for lo, hi in _runs(sealed[j]):
+            if lo <= peak[j] <= hi:  # the run of the profile's peak
+                band[j] = (lo + 1, hi + 1)  # indices of surface_grid's columns
+                width[j] = float(np.linalg.norm(np.diff(x[j, lo : hi + 1], axis=0), axis=1).sum())
     weakest = int(np.argmin(margin))
     return SealReport(
         air_pressure=float(air_pressure),
         margin=margin,
         band=band,
         band_width=width,
-        ring_closed=_ring_closed(pc > air_pressure),
+        ring_closed=_ring_closed(sealed),
         weakest=weakest,
         weakest_t=weakest / n_t,
         weakest_point=x[weakest, peak[weakest]],
@@ -279,11 +274,10 @@ class TherapyOutcome:
 
 def therapy_outcome(solver: SolverQuasiStatic, state: State, settings: TherapySettings) -> TherapyOutcome:
     """Fit every design of the solver at the settings' pressure and strap force from ``state``,
-    check its seal, and search its highest sealed pressure and least sealing strap force."""
+    check its seal, and search its highest sealed pressure and least sealing strap force (the
+    solver keeps the last search trial's pressure load)."""
     fit = solve_therapy(solver, state, settings)
     seals = seal_reports(solver.model, fit)
     highest = highest_sealed_pressure(solver, state, settings)
     least = least_sealing_strap_force(solver, state, settings)
-    # The searches leave the last trial's load: the scene's own is set again.
-    solver.set_pressure(fit.pressure if fit.pressure.any() else None)
     return TherapyOutcome(fit=fit, seals=seals, highest=highest, least=least)

@@ -87,6 +87,7 @@ def solve_therapy(solver: SolverQuasiStatic, state: State, settings: TherapySett
     solver.set_pressure(p if np.any(p > 0.0) else None)
     offset = np.zeros(dc)
     x, report = solver.solve(state)
+    forces, _ = solver.elastic_forces(x.positions)
     solves = 1
     strap = None if strap is None else np.broadcast_to(np.asarray(strap, dtype=np.float64), (dc,))
     target = None if strap is None else strap - p * area
@@ -96,7 +97,7 @@ def solve_therapy(solver: SolverQuasiStatic, state: State, settings: TherapySett
     load_change = np.full(dc, np.inf) if follower else np.zeros(dc)
     reason = [""] * dc
     for _ in range(settings.iterations):
-        reaction = frame_reactions(solver, solver.elastic_forces(x.positions)[0], axes)
+        reaction = frame_reactions(solver, forces, axes)
         misfit = np.zeros(dc) if target is None else reaction - target
         done = (np.abs(misfit) <= tolerance) & (load_change <= settings.load_tolerance)
         if done.all():
@@ -114,20 +115,21 @@ def solve_therapy(solver: SolverQuasiStatic, state: State, settings: TherapySett
                 )
             moved = np.where(done, offset, moved)
         shift = (moved - offset)[:, None, None] * -axes[:, None, :]
-        solver.set_rest(wp.array(placed - moved[:, None, None] * axes[:, None, :], dtype=wp.vec3d, device=model.device))
+        if np.any(moved != offset):  # a follower load alone keeps the frame, and the solver's rest with it
+            solver.set_rest(wp.array(placed - moved[:, None, None] * axes[:, None, :], dtype=wp.vec3d, device=model.device))
         if follower:
             solver.set_pressure(p, on=x.positions)
         warm = wp.array(x.positions.numpy() + shift, dtype=wp.vec3d, device=model.device)
         offset = moved
         x, report = solver.solve(State(positions=solver.pin(warm)))
+        forces, _ = solver.elastic_forces(x.positions)
         solves += 1
         if follower:
-            new = solver.load.numpy() if np.any(p > 0.0) else load
+            new = solver.load.numpy()
             scale = np.maximum(np.abs(new).max(axis=(1, 2)), 1e-300)
             load_change, load = np.abs(new - load).max(axis=(1, 2)) / scale, new
         if all(reason):
             break
-    forces, _ = solver.elastic_forces(x.positions)
     reaction = frame_reactions(solver, forces, axes)
     needed = reaction + p * area
     solved_rest = solver.rest
