@@ -303,14 +303,23 @@ def _cmd_mould(args) -> int:
     from .mould_report import mould_design_dir
 
     try:
-        settings = MouldSettings(wall=args.wall, clearance=args.clearance, pour_diameter=args.pour_diameter, vent_diameter=args.vent_diameter, profile_samples=args.profile_samples, trajectory_samples=args.trajectory_samples)
+        settings = MouldSettings(
+            wall=args.wall,
+            clearance=args.clearance,
+            pour_diameter=args.pour_diameter,
+            vent_diameter=args.vent_diameter,
+            profile_samples=args.profile_samples,
+            trajectory_samples=args.trajectory_samples,
+            ring_width=args.ring_width,
+            ring_tilt=args.ring_tilt,
+        )
         summary = mould_design_dir(Path(args.design_dir), Path(args.out), settings, picture=args.picture, device=args.device)
     except MouldError as exc:
         print(f"warpmask: error: {exc}", file=sys.stderr)
         return 2
     for p in summary["pieces"]:
         r = p["release"]
-        print(f"{p['name']}: {p['volume_mm3']:.0f} mm^3, watertight {p['watertight']}, release {r['status']} (undercut {r['undercut_volume_mm3']:.1f} mm^3, mean depth {r['mean_undercut_depth_mm']:.2f} mm)")
+        print(f"{p['name']}: {p['volume_mm3']:.0f} mm^3, watertight {p['watertight']}, release {r['status']} (blocked {r['blocked_area_mm2']:.1f} mm^2, undercut {r['undercut_volume_mm3']:.1f} mm^3)")
     b = summary["balance"]
     print(f"volume balance: relative error {b['relative_error']:.2e} (tolerance {b['tolerance']:.0e}); {'valid' if summary['valid'] else 'INVALID'} -> {args.out}")
     return 0 if summary["valid"] else 3
@@ -448,7 +457,7 @@ def build_parser() -> argparse.ArgumentParser:
     _device_arg(p)
     p.set_defaults(func=_cmd_compare)
 
-    p = sub.add_parser("mould", help="a 3-piece casting mould (STL) for a designed cushion: core, left and right halves, checked")
+    p = sub.add_parser("mould", help="a casting mould (STL) for a designed cushion: core, chamber insert (plug, keys, corners), halves; every release checked")
     p.add_argument("design_dir", help="folder written by `warpmask design` (its design.json)")
     p.add_argument("--out", required=True, help="output folder (mould_*.stl, cast_cushion.stl, mould.json, mould.md)")
     p.add_argument("--wall", type=float, default=6.0, help="mould wall around the cushion [mm] (default 6)")
@@ -457,6 +466,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vent-diameter", type=float, default=2.0, help="vent diameter [mm] (default 2)")
     p.add_argument("--profile-samples", type=int, default=25, help="samples along each profile of the cast shell (odd, default 25)")
     p.add_argument("--trajectory-samples", type=int, default=150, help="profiles of the cast shell (even, divides 300; default 150)")
+    p.add_argument("--ring-width", type=float, default=4.0, help="width of the collapsible ring inside the connector opening [mm] (default 4)")
+    p.add_argument("--ring-tilt", type=float, default=30.0, help="angle from n toward the centre at which the ring's keys and corners come off [deg] (default 30)")
     p.add_argument("--picture", action="store_true", help="also write mould.png, an exploded view (needs matplotlib)")
     _device_arg(p)
     p.set_defaults(func=_cmd_mould)

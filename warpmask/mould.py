@@ -1,4 +1,4 @@
-"""A 3-piece casting mould for a designed cushion (``warpmask mould``), in millimetres.
+"""A casting mould for a designed cushion (``warpmask mould``), in millimetres.
 
 The cushion is cast in silicone with the demoulding direction n (the coronal normal, from the
 face toward the connector) pointing up.  Its shell is rebuilt from the design (the watertight
@@ -6,7 +6,7 @@ shell of :func:`warpmask.export.shell_nodes`, sampled at :class:`MouldSettings`'
 ``profile_samples`` x ``trajectory_samples`` with the exported shell's frames) as a manifold3d
 solid C inside a block B: C's bounding box grown by ``wall`` on every side, its axes e1 (the
 head's left-right axis made normal to n), e2 = n x e1 and n.  The pieces, in the order they come
-off the cast cushion:
+off the cast cushion, each along its own direction and none with an undercut:
 
 * **core**, drawn off along -n: the cushion's face side (the flap's contact surface, the ridge and
   the wall out to its widest point).  This is where the design's height-field constraint holds
@@ -14,20 +14,20 @@ off the cast cushion:
   no undercut; a cushion whose flap is hidden from -n is a :class:`MouldError`.  It is exactly the
   part of B - C below C and not above any of it: B ∩ sweep(C, -n) - sweep(C, +n), where
   sweep(C, d) is C dragged along d (a Minkowski sum with a segment).  Its walls are the extruded
-  silhouettes of C, so it sits in a groove of the outer pieces that registers it.
-* **left**, **right**: the rest of B - C, cut by the plane through C's centre normal to e1, each
-  drawn off along +n.  They hold the chamber side of the cushion (the flap's top and the wall's
-  inner face) and the wall's outer face above its widest point.  A wall that bulges out (every
-  convex profile does) overhangs the chamber: the silicone has to flex over that undercut as
-  the halves come off, which the checks measure per piece (:mod:`warpmask.mould_checks`).
-  Tilting a half's direction toward or away from the cushion's centre only adds undercut (tried
-  at 3-10 degrees on the default design), so both keep +n.
+  silhouettes of C, so it sits in a groove of the other pieces that registers it.
+* **plug**, **key_1..4**, **corner_1..4**: the chamber insert (:mod:`warpmask.mould_chamber`),
+  everything on the chamber side of the shell's mid-surface.  The wall bulges out below the
+  connector edge, so the chamber is bottle-shaped; the plug (off along +n) leaves a collapsible
+  ring whose keys and then corners come off toward the centre, tilted ``ring_tilt`` from +n.
+* **left**, **right**: the rest of B - C, outside the chamber, cut by the plane through C's
+  centre normal to e1, each drawn off along +n: the wall's outer face above its widest point.
 
 The pour channel leads from the top of the wall's connector edge (the highest point of the
-cavity) up through the halves; vents from the flap's free edge (a high point where air would be
+cavity) up through the mould; vents from the flap's free edge (a high point where air would be
 trapped) and from the connector edge opposite the pour.  Registration: a half-round rib along n
 on the left half's parting face, at the front and the back of the block, in a groove of the right
-half; the core's groove registers the core.  Every mating face has a gap of ``clearance``.
+half; the core's groove registers the core; lips in the top ``lip`` mm hang the ring on the
+halves and the plug on the ring.  Every mating face has a gap of ``clearance``.
 
 Units: mm and mm^3 throughout; STL files are in the head frame of the design, so the pieces sit
 around the design's ``cushion_shell.stl``.
@@ -43,6 +43,7 @@ import numpy as np
 
 from .cushion import CushionDesign
 from .export import EXPORT_RESOLUTION, shell_nodes
+from .mould_chamber import split_chamber
 from .sweep import ShellResolution
 
 #: Radius [mm] of the octahedron every sweep is dragged with (a Minkowski sum needs a solid):
@@ -62,9 +63,12 @@ class MouldError(ValueError):
 
 
 class Piece(Enum):
-    """The mould pieces, in the order they come off the cast cushion."""
+    """The kinds of mould piece, in the order they come off the cast cushion."""
 
     CORE = "core"
+    PLUG = "plug"
+    KEY = "key"
+    CORNER = "corner"
     LEFT = "left"
     RIGHT = "right"
 
@@ -87,7 +91,11 @@ class MouldSettings:
     of the cast shell (``trajectory_samples`` divides the exported shell's 300 so the exported
     frames are used); ``min_component_volume`` [mm^3]: boolean slivers of a piece below it are
     dropped (and reported); ``max_flex``: the mean depth of undercut [mm] the cured silicone may
-    flex over as a piece comes off.
+    flex over as a piece comes off (a check's threshold between ``flex`` and ``blocked``; the
+    pieces themselves have none); ``ring_width``: the collapsible ring's width inside the
+    connector opening; ``ring_tilt`` [deg]: the angle from +n toward the centre at which the
+    ring's keys and corners come off; ``key_width``: the widest key; ``lip``: the height and
+    overhang of the lips that hang the ring on the halves (the plug's overhang is half the ring).
     """
 
     wall: float = 6.0
@@ -100,15 +108,23 @@ class MouldSettings:
     trajectory_samples: int = 150
     min_component_volume: float = 1.0
     max_flex: float = 3.0
+    ring_width: float = 4.0
+    ring_tilt: float = 30.0
+    key_width: float = 16.0
+    lip: float = 3.0
 
     def __post_init__(self):
-        for name in ("wall", "pour_diameter", "vent_diameter", "key_radius", "max_flex"):
+        for name in ("wall", "pour_diameter", "vent_diameter", "key_radius", "max_flex", "ring_width", "key_width", "lip"):
             if not getattr(self, name) > 0.0:
                 raise MouldError(f"mould setting {name} must be positive [mm], got {getattr(self, name)}")
         if self.clearance < 0.0:
             raise MouldError(f"mould setting clearance must be >= 0 [mm], got {self.clearance}")
         if 2.0 * (self.key_radius + self.clearance) + 1.0 > self.wall:
             raise MouldError(f"the registration ribs (radius {self.key_radius} mm + clearance {self.clearance} mm) need a wall of at least {2 * (self.key_radius + self.clearance) + 1:.3g} mm, got {self.wall} mm")
+        if not 0.0 < self.ring_tilt < 90.0:
+            raise MouldError(f"ring_tilt must be between 0 and 90 degrees from n, got {self.ring_tilt}")
+        if self.lip + self.clearance + 1.0 > self.wall:
+            raise MouldError(f"the lips ({self.lip} mm + clearance {self.clearance} mm) need a wall of at least {self.lip + self.clearance + 1:.3g} mm above the cushion, got {self.wall} mm")
         if self.vent_count < 0:
             raise MouldError(f"vent_count must be >= 0, got {self.vent_count}")
         n_t = EXPORT_RESOLUTION.n_t
@@ -136,23 +152,21 @@ class Channel:
 
 @dataclass(kw_only=True)
 class MouldPiece:
-    """One piece: its solid (local frame), release direction (unit, head frame) and the volume of
-    the boolean slivers dropped from it [mm^3]."""
+    """One piece: its kind, name (``key_2``), solid (local frame), release direction (unit, head
+    frame) and the volume of the boolean slivers dropped from it [mm^3]."""
 
     piece: Piece
+    name: str
     solid: object  # manifold3d.Manifold, local frame
     direction: np.ndarray
     dropped_volume: float = 0.0
-
-    @property
-    def name(self) -> str:
-        return self.piece.value
 
 
 @dataclass(kw_only=True)
 class Mould:
     """The built mould.  Solids are manifold3d Manifolds in the local frame (x = e1, y = e2,
     z = n, origin at the head frame's); :meth:`to_head` maps local points (N, 3) to the head frame.
+    ``pieces`` are in the order they come off the cast cushion.
 
     ``cavity``: the cushion as cast (C grown by :data:`SWEEP_RADIUS_MM`); ``above`` and ``below``:
     sweep(C, +n) and sweep(C, -n) within reach of the block; ``void``: what of B - C should be
@@ -180,7 +194,16 @@ class Mould:
         return np.asarray(points, dtype=np.float64) @ self.rotation
 
     def piece(self, which: Piece) -> MouldPiece:
+        """The first piece of a kind."""
         return next(p for p in self.pieces if p.piece is which)
+
+    def pieces_of(self, which: Piece) -> list:
+        """The pieces of a kind, in order."""
+        return [p for p in self.pieces if p.piece is which]
+
+    def after(self, piece: MouldPiece) -> list:
+        """The pieces still in place while ``piece`` comes off."""
+        return self.pieces[next(i for i, p in enumerate(self.pieces) if p is piece) + 1 :]
 
 
 def _m3d():
@@ -361,22 +384,31 @@ def build_mould(design: CushionDesign, settings: MouldSettings = MouldSettings()
     channel_solids = [_cylinder(m3d, ch.start, ch.end[2] - ch.start[2], 0.5 * ch.diameter) for ch in channels]
     channel_union = m3d.Manifold.batch_boolean(channel_solids, m3d.OpType.Add)
 
+    chamber = split_chamber(grid, outer, blo, bhi, settings, design.thickness)
+    halves = chamber.halves
     cx = 0.5 * (lo[0] + hi[0])
     rib_y = (lo[1] - 0.5 * w, hi[1] + 0.5 * w)
     height = bhi[2] - blo[2] + 2.0
     ribs = m3d.Manifold.batch_boolean([_cylinder(m3d, (cx, y, blo[2] - 1.0), height, settings.key_radius) for y in rib_y], m3d.OpType.Add)
     sockets = m3d.Manifold.batch_boolean([_cylinder(m3d, (cx, y, blo[2] - 1.0), height, settings.key_radius + c) for y in rib_y], m3d.OpType.Add)
-    left = outer.trim_by_plane((-1.0, 0.0, 0.0), -(cx - 0.5 * c)) + (ribs ^ outer)
-    right = outer.trim_by_plane((1.0, 0.0, 0.0), cx + 0.5 * c) - sockets
+    left = halves.trim_by_plane((-1.0, 0.0, 0.0), -(cx - 0.5 * c)) + (ribs ^ halves)
+    right = halves.trim_by_plane((1.0, 0.0, 0.0), cx + 0.5 * c) - sockets
     slab = m3d.Manifold.cube((c, bhi[1] - blo[1] + 2.0, height)).translate((cx - 0.5 * c, blo[1] - 1.0, blo[2] - 1.0)) if c > 0 else m3d.Manifold()
+    cut = [(Piece.CORE, "core", core, -z)]
+    counts = {}
+    for part in chamber.parts:
+        kind = Piece(part.kind)
+        counts[kind] = counts.get(kind, 0) + 1
+        cut.append((kind, kind.value if kind is Piece.PLUG else f"{kind.value}_{counts[kind]}", part.solid, part.direction))
+    cut += [(Piece.LEFT, "left", left, z), (Piece.RIGHT, "right", right, z)]
     pieces = []
-    for which, solid, direction in ((Piece.CORE, core, -z), (Piece.LEFT, left, z), (Piece.RIGHT, right, z)):
+    for which, name, solid, direction in cut:
         kept, dropped = _drop_slivers(printable(solid - channel_union), settings.min_component_volume)
         if kept.is_empty():
-            raise MouldError(f"{design.name}: the {which.value} piece is empty; the wall ({w} mm) or the cushion is degenerate")
-        pieces.append(MouldPiece(piece=which, solid=kept, direction=direction @ rotation, dropped_volume=dropped))
-    split_gap = (((slab + sockets) - ribs) ^ outer).trim_by_plane((1.0, 0.0, 0.0), cx - 0.5 * c)  # the left half keeps its side of the sockets
-    void = ((channel_union ^ block) + (groove - core_region) + split_gap) - cavity
+            raise MouldError(f"{design.name}: the {name} piece is empty; the wall ({w} mm) or the cushion is degenerate")
+        pieces.append(MouldPiece(piece=which, name=name, solid=kept, direction=np.asarray(direction, dtype=np.float64) @ rotation, dropped_volume=dropped))
+    split_gap = (((slab + sockets) - ribs) ^ halves).trim_by_plane((1.0, 0.0, 0.0), cx - 0.5 * c)  # the left half keeps its side of the sockets
+    void = ((channel_union ^ block) + (groove - core_region) + split_gap + chamber.gaps) - cavity
     return Mould(
         design=design,
         settings=settings,

@@ -7,11 +7,15 @@
   the block's volume; the cavity is the cushion grown by ``SWEEP_RADIUS_MM`` (its extra volume
   reported); no two pieces overlap (their intersection's volume below
   :data:`OVERLAP_TOLERANCE` of the block's);
-* release, per piece: rays cast from every leading triangle of the piece along its release direction
-  against the cushion (Warp ray casts): the area of the piece that would run into the cushion,
-  and the undercut volume, the piece's volume inside the cushion's sweep against that
-  direction.  ``clean``: no undercut; ``flex``: an undercut whose mean depth (volume / blocked
-  area) the silicone may flex over (``MouldSettings.max_flex``); ``blocked``: deeper;
+* release, per piece, in the order the pieces come off: rays cast from every leading triangle of
+  the piece along its release direction against the cushion and the pieces still in place, and
+  from every triangle of those that faces the piece back against it (Warp ray casts): the area
+  that would run into something (both ways); and the undercut volume, the piece's volume inside the cushion's
+  sweep against that direction.  ``clean``: an undercut volume within boolean noise
+  (:data:`UNDERCUT_TOLERANCE` of the block) and a blocked area below
+  :data:`BLOCKED_AREA_TOLERANCE_MM2` (facets of the booleans below a printer's resolution);
+  ``flex``: an undercut whose mean depth (volume / blocked area) the silicone may flex over
+  (``MouldSettings.max_flex``); ``blocked``: deeper;
 * before any piece is cut, :func:`check_height_field`: the flap's face side, which the rigid
   core forms, must be seen from -n (a height field along n), else :class:`MouldError`.
 
@@ -27,12 +31,14 @@ from itertools import combinations
 import numpy as np
 import trimesh
 
-from .mould import Mould, MouldError, MouldPiece, mesh_of, sweep, welds_watertight
+from .mould import Mould, MouldError, MouldPiece, _m3d, mesh_of, sweep, welds_watertight
 
 BALANCE_TOLERANCE = 1e-4
 OVERLAP_TOLERANCE = 1e-6
 #: Undercut volumes below this fraction of the block's are boolean noise.
 UNDERCUT_TOLERANCE = 1e-6
+#: A blocked area below this [mm^2] is facets of the booleans below a printer's resolution.
+BLOCKED_AREA_TOLERANCE_MM2 = 1.0
 #: Offset of ray origins off a surface [mm] (the ray casts are float32).
 RAY_OFFSET_MM = 0.02
 
@@ -45,15 +51,20 @@ class Release(Enum):
 
 @dataclass(kw_only=True)
 class ReleaseCheck:
-    """Release of one piece along ``direction`` (unit, head frame): ``samples`` triangles tested,
-    ``blocked`` of them run into the cushion, over ``blocked_area`` of ``area`` [mm^2];
-    ``undercut_volume`` [mm^3]; ``mean_depth`` [mm] = undercut volume / blocked area."""
+    """Release of one piece along ``direction`` (unit, head frame) past the cushion and the pieces
+    named in ``obstacles``: ``samples`` leading triangles tested, ``blocked`` of them run into
+    something, over ``blocked_area`` of ``area`` [mm^2]; ``met_area`` [mm^2]: the area of the
+    cushion's and the obstacles' triangles the piece runs into (rays cast back from them);
+    ``undercut_volume`` [mm^3] against the cushion; ``mean_depth`` [mm] = undercut volume /
+    blocked area."""
 
     direction: np.ndarray
+    obstacles: list
     samples: int
     blocked: int
     area: float
     blocked_area: float
+    met_area: float
     undercut_volume: float
     mean_depth: float
     status: Release
@@ -61,10 +72,12 @@ class ReleaseCheck:
     def to_mapping(self) -> dict:
         return {
             "direction": self.direction.tolist(),
+            "obstacles": ["cushion"] + list(self.obstacles),
             "status": self.status.value,
             "ray_samples": self.samples,
             "blocked_samples": self.blocked,
             "blocked_area_mm2": self.blocked_area,
+            "met_area_mm2": self.met_area,
             "surface_area_mm2": self.area,
             "undercut_volume_mm3": self.undercut_volume,
             "mean_undercut_depth_mm": self.mean_depth,
@@ -103,44 +116,96 @@ def solid_report(piece: MouldPiece) -> dict:
     }
 
 
-def release_check(mould: Mould, piece: MouldPiece, direction: np.ndarray | None = None) -> ReleaseCheck:
-    """Release of ``piece`` along ``direction`` (head frame; default: the piece's own)."""
-    from .face import face_from_arrays
+def first_hits(vertices: np.ndarray, triangles: np.ndarray, origins: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Whether each ray from ``origins`` (N, 3) along ``direction`` (3,) meets the triangle soup
+    (either side counts) [mm] (a Warp mesh query on the CPU; booleans' meshes may have slivers, so
+    no face validation)."""
+    import warp as wp
 
-    d_head = piece.direction if direction is None else np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
-    d = mould.rotation @ d_head
-    vertices, triangles = mesh_of(piece.solid)
+    from .kernels import face_sdf
+
+    n = len(origins)
+    if n == 0 or len(triangles) == 0:
+        return np.zeros(n, dtype=bool)
+    mesh = wp.Mesh(points=wp.array(vertices.astype(np.float32), dtype=wp.vec3, device="cpu"), indices=wp.array(triangles.astype(np.int32).ravel(), dtype=wp.int32, device="cpu"))
+    hit = wp.empty(n, dtype=wp.int32, device="cpu")
+    points = wp.empty(n, dtype=wp.vec3, device="cpu")
+    t = wp.empty(n, dtype=float, device="cpu")
+    face = wp.empty(n, dtype=wp.int32, device="cpu")
+    rays = np.ascontiguousarray(np.broadcast_to(np.asarray(direction, dtype=np.float32), (n, 3)))
+    wp.launch(
+        face_sdf.face_raycast_kernel,
+        dim=n,
+        inputs=[mesh.id, wp.array(origins.astype(np.float32), dtype=wp.vec3, device="cpu"), wp.array(rays, dtype=wp.vec3, device="cpu"), 1e4],
+        outputs=[hit, points, t, face],
+        device="cpu",
+    )
+    return hit.numpy().astype(bool)
+
+
+def _facing(vertices: np.ndarray, triangles: np.ndarray, d: np.ndarray):
+    """Centres, unit normals and areas of the triangles that face ``d`` (faces along d slide;
+    slivers have no reliable normal), and the total area of those."""
     tri = vertices[triangles]
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     area = 0.5 * np.linalg.norm(cross, axis=1)
-    # Only faces that lead as the piece moves can run into the cushion: a ray from a trailing
-    # face leaves the piece through a leading one first.  Faces along d slide; slivers have no
-    # reliable normal.
     safe = np.where(area > 0.0, 2.0 * area, 1.0)
     keep = (area > 1e-4) & (np.einsum("ij,j->i", cross / safe[:, None], d) > 1e-3)
-    normal = cross[keep] / (2.0 * area[keep, None])
-    centre = tri[keep].mean(axis=1)
-    # Just inside the piece and a hair ahead.
-    origins = centre - RAY_OFFSET_MM * normal + RAY_OFFSET_MM * d
-    query = face_from_arrays(*mould.cushion_mesh, name=mould.design.name).to_device("cpu")
-    hit, _, _ = query.raycast(origins, d, 1e4)
-    blocked_area = float(area[keep][hit].sum())
-    shadow = mould.below if np.allclose(d, [0, 0, 1]) else mould.above if np.allclose(d, [0, 0, -1]) else None
-    if shadow is None:
-        lo, hi = np.array(mould.block.bounding_box()[:3]), np.array(mould.block.bounding_box()[3:])
-        shadow = sweep(mould.cushion, -d, float(np.linalg.norm(hi - lo)) + 1.0)
-    undercut = float((piece.solid ^ shadow).volume())
-    if undercut <= UNDERCUT_TOLERANCE * mould.block.volume() and not hit.any():
+    return tri[keep].mean(axis=1), cross[keep] / (2.0 * area[keep, None]), area[keep]
+
+
+def _shadow(mould: Mould, solid, d: np.ndarray):
+    """sweep(C, -d) [local frame] as far as it can meet ``solid`` moving along d: the cushion cut
+    to the box the piece sweeps through until it is above the cushion's top."""
+    if np.allclose(d, [0, 0, 1]):
+        return mould.below
+    if np.allclose(d, [0, 0, -1]):
+        return mould.above
+    m3d = _m3d()
+    lo, hi = np.array(solid.bounding_box()[:3]), np.array(solid.bounding_box()[3:])
+    top = mould.cushion.bounding_box()[5]
+    reach = max(0.0, (top - lo[2]) / d[2]) + 1.0 if d[2] > 0 else float(np.linalg.norm(hi - lo)) + 1.0
+    box_lo, box_hi = np.minimum(lo, lo + reach * d) - 1.0, np.maximum(hi, hi + reach * d) + 1.0
+    box = m3d.Manifold.cube(tuple(box_hi - box_lo)).translate(tuple(box_lo))
+    local = mould.cushion ^ box
+    return local if local.is_empty() else sweep(local, -d, reach)
+
+
+def release_check(mould: Mould, piece: MouldPiece, direction: np.ndarray | None = None, obstacles: list | None = None) -> ReleaseCheck:
+    """Release of ``piece`` along ``direction`` (head frame; default: the piece's own) past the
+    cushion and ``obstacles`` (default: the pieces still in place when it comes off)."""
+    d_head = piece.direction if direction is None else np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
+    others = mould.after(piece) if obstacles is None else obstacles
+    d = mould.rotation @ d_head
+    vertices, triangles = mesh_of(piece.solid)
+    soup_v, soup_t, offset = [mould.cushion_mesh[0]], [mould.cushion_mesh[1]], len(mould.cushion_mesh[0])
+    for other in others:
+        v, t = mesh_of(other.solid)
+        soup_v.append(v)
+        soup_t.append(t + offset)
+        offset += len(v)
+    soup_v, soup_t = np.vstack(soup_v), np.vstack(soup_t)
+    # The piece's leading faces against everything in place, from just inside the piece and a
+    # hair ahead; and everything's faces that face the piece back against the piece.
+    centre, normal, area = _facing(vertices, triangles, d)
+    hit = first_hits(soup_v, soup_t, centre - RAY_OFFSET_MM * normal + RAY_OFFSET_MM * d, d)
+    back_centre, back_normal, back_area = _facing(soup_v, soup_t, -d)
+    back_hit = first_hits(vertices, triangles, back_centre - RAY_OFFSET_MM * back_normal - RAY_OFFSET_MM * d, -d)
+    blocked_area, met_area = float(area[hit].sum()), float(back_area[back_hit].sum())
+    undercut = float((piece.solid ^ _shadow(mould, piece.solid, d)).volume())
+    if undercut <= UNDERCUT_TOLERANCE * mould.block.volume() and max(blocked_area, met_area) <= BLOCKED_AREA_TOLERANCE_MM2:
         status, depth = Release.CLEAN, 0.0
     else:
         depth = undercut / blocked_area if blocked_area > 0 else float("inf")
         status = Release.FLEX if depth <= mould.settings.max_flex else Release.BLOCKED
     return ReleaseCheck(
         direction=d_head,
-        samples=int(keep.sum()),
+        obstacles=[o.name for o in others],
+        samples=int(len(area)),
         blocked=int(hit.sum()),
-        area=float(area[keep].sum()),
+        area=float(area.sum()),
         blocked_area=blocked_area,
+        met_area=met_area,
         undercut_volume=undercut,
         mean_depth=depth,
         status=status,

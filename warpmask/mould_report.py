@@ -2,12 +2,13 @@
 
 Files, every one written atomically, coordinates in mm in the design's head frame:
 
-* ``mould_core.stl``, ``mould_left.stl``, ``mould_right.stl``: the pieces, watertight;
+* ``mould_<piece>.stl`` (core, plug, key_1..4, corner_1..4, left, right): the pieces, watertight;
 * ``cast_cushion.stl``: the cushion as the mould casts it (the shell at the mould's sampling);
 * ``mould.json``: units, settings, the block (origin, axes, size), per piece its release
   direction, volume [mm^3], watertight flag, genus, components and release check
-  (:class:`warpmask.mould_checks.ReleaseCheck`), the channels, the registration, the volume
-  balance and ``valid`` (every piece watertight, balanced, disjoint, none blocked);
+  (:class:`warpmask.mould_checks.ReleaseCheck`, past the pieces still in place), the channels,
+  the registration, the volume balance and ``valid`` (every piece watertight, balanced, disjoint,
+  every release clean);
 * ``mould.md``: the same as tables, with how to print and cast;
 * with ``picture``: a PNG of the pieces drawn apart around the cushion (needs matplotlib).
 """
@@ -37,15 +38,15 @@ def load_design_dir(design_dir: Path):
 def mould_summary(mould: Mould) -> dict:
     """The ``mould.json`` mapping of a built mould (runs every check)."""
     pieces = []
-    for p in mould.pieces:
-        entry = {"name": p.name, "release_direction": p.direction.tolist()}
+    for order, p in enumerate(mould.pieces, start=1):
+        entry = {"name": p.name, "kind": p.piece.value, "order": order, "release_direction": p.direction.tolist()}
         entry.update(solid_report(p))
         entry["release"] = release_check(mould, p).to_mapping()
         pieces.append(entry)
     balance = volume_balance(mould)
     lo, hi = np.array(mould.block.bounding_box()[:3]), np.array(mould.block.bounding_box()[3:])
     valid = all(e["watertight"] and e["volume_mm3"] > 0 for e in pieces) and balance["balanced"] and balance["disjoint"]
-    valid = valid and all(e["release"]["status"] != Release.BLOCKED.value for e in pieces)
+    valid = valid and all(e["release"]["status"] == Release.CLEAN.value for e in pieces)
     return {
         "design": mould.design.name,
         "units": {"length": "mm", "area": "mm^2", "volume": "mm^3"},
@@ -57,8 +58,10 @@ def mould_summary(mould: Mould) -> dict:
         "channels": [c.to_mapping() for c in mould.channels],
         "registration": {
             "ribs": "two half-round ribs along n on the left half's parting face (front and back of the block) in grooves of the right half",
-            "core": "the core sits in a groove of the halves (its walls are the cushion's silhouettes along n)",
+            "core": "the core sits in a groove of the other pieces (its walls are the cushion's silhouettes along n)",
+            "insert": "the ring's keys and corners hang on the halves by a lip in the top lip_mm of the block, the plug on the ring; the halves hold the ring from outside, the plug from inside",
             "rib_radius_mm": mould.settings.key_radius,
+            "lip_mm": mould.settings.lip,
             "clearance_mm": mould.settings.clearance,
         },
         "balance": balance,
@@ -104,15 +107,18 @@ def markdown(summary: dict) -> str:
         f"Valid: **{'yes' if summary['valid'] else 'no'}**. Units: mm, mm^3. Block {' x '.join(f'{s:.1f}' for s in summary['block']['size_mm'])} mm, "
         f"cushion {summary['cushion_volume_mm3']:.0f} mm^3, built in {summary['build_time_s']:.1f} s.",
         "",
-        "| piece | release along | volume [mm^3] | watertight | genus | components | release | blocked area [mm^2] | undercut [mm^3] | mean depth [mm] |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "The pieces in the order they come off; each is checked against the cushion and the pieces still in place: "
+        "blocked area, of the piece's leading faces; met area, of the faces it would run into.",
+        "",
+        "| # | piece | release along | volume [mm^3] | watertight | genus | components | release | blocked area [mm^2] | met area [mm^2] | undercut [mm^3] | mean depth [mm] |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for p in summary["pieces"]:
         r = p["release"]
         d = ", ".join(f"{v:.3f}" for v in p["release_direction"])
         lines.append(
-            f"| {p['name']} | ({d}) | {p['volume_mm3']:.0f} | {p['watertight']} | {p['genus']} | {p['components']} | {r['status']} | "
-            f"{r['blocked_area_mm2']:.1f} | {r['undercut_volume_mm3']:.1f} | {r['mean_undercut_depth_mm']:.2f} |"
+            f"| {p['order']} | {p['name']} | ({d}) | {p['volume_mm3']:.0f} | {p['watertight']} | {p['genus']} | {p['components']} | {r['status']} | "
+            f"{r['blocked_area_mm2']:.1f} | {r['met_area_mm2']:.1f} | {r['undercut_volume_mm3']:.1f} | {r['mean_undercut_depth_mm']:.2f} |"
         )
     lines += [
         "",
@@ -121,28 +127,32 @@ def markdown(summary: dict) -> str:
         f"(relative {b['relative_error']:.2e}, tolerance {b['tolerance']:.0e}); largest overlap of two pieces "
         f"{max(b['overlaps_mm3'].values()):.2g} mm^3.",
         "",
-        "`flex`: the silicone must bend over an undercut of that mean depth as the piece comes off (the wall's bulge "
-        "overhangs the chamber side); `blocked`: deeper than the allowed flex.",
+        "`clean`: no undercut (volume within boolean noise, blocked area below 1 mm^2); `flex`: the silicone would have to "
+        "bend over an undercut of that mean depth as the piece comes off; `blocked`: deeper than the allowed flex.",
         "",
         "## Print and cast",
         "",
         "* Print each STL in a rigid resin (SLA) or PLA/PETG (FDM, 0.1-0.15 mm layers), the cushion-facing side up "
         "where the printer allows, so supports do not touch the cavity; sand or coat the cavity faces.",
         f"* The mating faces have {summary['settings']['clearance']} mm clearance; raise `--clearance` for a printer that over-extrudes.",
-        "* Spray mould release, set the core on the table (face side down), lower the halves over it (ribs into grooves), "
-        "clamp, and pour the silicone into the 'pour' channel with the vents open; cut the sprue and vents off after curing.",
-        "* Demould: the core comes off downward, then each half upward.",
+        "* Spray mould release. Assemble in the reverse of the order above: put the halves together (rib into groove) "
+        "upside down on the table, hang the corners and then the keys in the opening by their lips, drop the plug in, turn "
+        "the stack over onto the core (face side down, into its groove), clamp, and pour the silicone into the 'pour' "
+        "channel with the vents open; cut the sprue and vents off after curing.",
+        "* Demould in the order above: the core comes off downward, the plug upward, then each key and corner toward "
+        "the centre and up along its direction (into the room the plug left), then each half upward.",
         "",
     ]
     return "\n".join(lines)
 
 
-_COLOURS = {Piece.CORE: "tab:orange", Piece.LEFT: "tab:blue", Piece.RIGHT: "tab:green"}
+_COLOURS = {Piece.CORE: "tab:orange", Piece.PLUG: "tab:purple", Piece.KEY: "tab:red", Piece.CORNER: "tab:olive", Piece.LEFT: "tab:blue", Piece.RIGHT: "tab:green"}
 
 
 def write_picture(mould: Mould, path: Path) -> Path:
     """An exploded view: the cushion (grey) and the pieces moved apart along their release
-    directions (and the halves sideways), each in its own colour, cut open at the front."""
+    directions (the halves also sideways, the ring's pieces outward so they do not hide the
+    cushion), each kind in its own colour, cut open at the front."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -153,13 +163,20 @@ def write_picture(mould: Mould, path: Path) -> Path:
     size = hi - lo
     # Cut off the front quarter (local -y) so the cavity shows.
     cut = lo[1] + 0.3 * size[1]
-    offsets = {Piece.CORE: (0.0, 0.0, -0.6 * size[2]), Piece.LEFT: (-0.35 * size[0], 0.0, 0.6 * size[2]), Piece.RIGHT: (0.35 * size[0], 0.0, 0.6 * size[2])}
+    lift = {Piece.CORE: 0.6, Piece.PLUG: 2.2, Piece.KEY: 1.2, Piece.CORNER: 1.2, Piece.LEFT: 0.9, Piece.RIGHT: 0.9}
+    side = {Piece.LEFT: -0.45 * size[0], Piece.RIGHT: 0.45 * size[0]}
     fig = plt.figure(figsize=(9, 8))
     ax = fig.add_subplot(projection="3d")
-    drawn = []
+    drawn, labelled = [], set()
     for p in mould.pieces:
+        d = mould.rotation @ p.direction
+        offset = lift[p.piece] * size[2] * np.array([0.0, 0.0, np.sign(d[2])]) + np.array([side.get(p.piece, 0.0), 0.0, 0.0])
+        if p.piece in (Piece.KEY, Piece.CORNER):
+            offset[:2] -= 0.8 * size[2] * d[:2]  # outward, against the piece's inward direction
         v, t = mesh_of(p.solid.trim_by_plane((0.0, 1.0, 0.0), cut))
-        drawn.append((v + offsets[p.piece], t, _COLOURS[p.piece], 0.35, p.name))
+        label = p.piece.value if p.piece not in labelled else None
+        labelled.add(p.piece)
+        drawn.append((v + offset, t, _COLOURS[p.piece], 0.35, label))
     v, t = mould.cushion_mesh
     drawn.append((v, t, "0.35", 1.0, "cushion"))
     for v, t, colour, alpha, label in drawn:
@@ -172,7 +189,7 @@ def write_picture(mould: Mould, path: Path) -> Path:
     ax.set_zlabel("n [mm]")
     ax.view_init(elev=18, azim=-60)
     ax.legend(loc="upper left")
-    ax.set_title(f"Mould for {mould.design.name}: core (off along -n), left and right halves (off along +n)")
+    ax.set_title(f"Mould for {mould.design.name}: core (off along -n), plug, keys and corners (off toward the centre), halves (off along +n)", fontsize=9)
     path = Path(path)
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
