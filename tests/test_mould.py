@@ -141,3 +141,12 @@ def test_cli_writes_the_pieces_and_the_report(tmp_path, capsys):
     assert (out / "mould.md").read_text().startswith("# Mould for oval")
     assert main(["mould", str(tmp_path), "--out", str(out)]) == 2  # no design.json there
     assert "no design.json" in capsys.readouterr().err
+
+
+def test_without_clearance_the_pieces_still_fill_the_block():
+    # No gaps at all: the pieces touch, and block = cavity + pieces + channels exactly.
+    mould = build_mould(oval_design(), MouldSettings(profile_samples=11, trajectory_samples=50, clearance=0.0))
+    balance = volume_balance(mould)
+    assert balance["balanced"] and balance["disjoint"], balance
+    channels = balance["void_mm3"]
+    assert 0 < channels < 0.01 * balance["block_mm3"]

@@ -407,7 +407,9 @@ def build_mould(design: CushionDesign, settings: MouldSettings = MouldSettings()
         if kept.is_empty():
             raise MouldError(f"{design.name}: the {name} piece is empty; the wall ({w} mm) or the cushion is degenerate")
         pieces.append(MouldPiece(piece=which, name=name, solid=kept, direction=np.asarray(direction, dtype=np.float64) @ rotation, dropped_volume=dropped))
-    split_gap = (((slab + sockets) - ribs) ^ halves).trim_by_plane((1.0, 0.0, 0.0), cx - 0.5 * c)  # the left half keeps its side of the sockets
+    # The left half keeps its side of the sockets.  (No clearance, no gap: trimming an empty solid
+    # gives non-finite vertices.)
+    split_gap = (((slab + sockets) - ribs) ^ halves).trim_by_plane((1.0, 0.0, 0.0), cx - 0.5 * c) if c > 0 else m3d.Manifold()
     void = ((channel_union ^ block) + (groove - core_region) + split_gap + chamber.gaps) - cavity
     return Mould(
         design=design,
