@@ -12,6 +12,7 @@ Studies:
   scaling    fit and design time against the tet count (tools/scaling.py)
   parts      what each optional part costs (tools/part_costs.py)
   batch      faces per hour against the batch size (tools/batch_throughput.py)
+  ray        the batch through Ray against the plain batch, per worker count (tools/ray_throughput.py)
 """
 
 from __future__ import annotations
@@ -30,8 +31,9 @@ STUDIES = {
     "scaling": "scaling.py",
     "parts": "part_costs.py",
     "batch": "batch_throughput.py",
+    "ray": "ray_throughput.py",
 }
-RENDERS = [["fit_speed_error.py"], ["gradient_study.py", "--render"], ["scaling.py", "--render"], ["part_costs.py", "--render"], ["batch_throughput.py", "--render"]]
+RENDERS = [["fit_speed_error.py"], ["gradient_study.py", "--render"], ["scaling.py", "--render"], ["part_costs.py", "--render"], ["batch_throughput.py", "--render"], ["ray_throughput.py", "--render"]]
 
 
 def main() -> int:
