@@ -45,8 +45,7 @@ def measure(device: str, batch_sizes: list, steps: int, seed: int, model: Path, 
     work = Path(tempfile.mkdtemp(prefix="batch_throughput_"))
 
     def run(b: int, steps: int, out: Path) -> float:
-        command = [sys.executable, "-m", "warpmask.cli", "batch", "--sample", str(b), "--model", str(model), "--seed", str(seed)]
-        command += ["--batch-size", str(b), "--steps", str(steps), "--out", str(out), "--format", "none", "--quiet", "--device", device]
+        command = batch_command(model, seed, faces=b, batch_size=b, steps=steps, out=out, device=device)
         start = time.perf_counter()
         subprocess.run(command, check=False, stdout=subprocess.DEVNULL)
         return time.perf_counter() - start
@@ -86,6 +85,17 @@ def measure(device: str, batch_sizes: list, steps: int, seed: int, model: Path, 
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return rows
+
+
+def batch_command(model: Path, seed: int, *, faces: int, batch_size: int, steps: int, out: Path, device: str, extra: tuple = ()) -> list:
+    """``warpmask batch`` on ``faces`` faces drawn from ``model`` (``seed``), no meshes, quiet."""
+    command = [sys.executable, "-m", "warpmask.cli", "batch", "--sample", str(faces), "--model", str(model), "--seed", str(seed)]
+    return command + ["--batch-size", str(batch_size), "--steps", str(steps), "--out", str(out), "--format", "none", "--quiet", "--device", device, *extra]
+
+
+def face_model(path: str | None) -> Path:
+    """``path``, or the ICT-FaceKit model under $WARPMASK_DATA."""
+    return Path(path or Path(os.environ.get("WARPMASK_DATA", ROOT.parent / "shared")) / "faces" / "ict_facekit_face_model.npz")
 
 
 def _median(values: list):
@@ -149,7 +159,7 @@ def main() -> int:
     if args.render:
         render()
         return 0
-    model = Path(args.model or Path(os.environ.get("WARPMASK_DATA", ROOT.parent / "shared")) / "faces" / "ict_facekit_face_model.npz")
+    model = face_model(args.model)
     import warp as wp
 
     wp.init()

@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from batch_throughput import batch_command, face_model  # noqa: E402
 from fit_faces import assemble_benchmarks, run_header  # noqa: E402
 from warpmask.export import atomic_write  # noqa: E402
 
@@ -60,8 +61,7 @@ def measure(device: str, faces: int, workers: list, steps: int, seed: int, model
     work = Path(tempfile.mkdtemp(prefix="ray_throughput_"))
 
     def run(out: Path, n: int, batch: int, extra: list, run_steps: int = steps) -> float:
-        command = [sys.executable, "-m", "warpmask.cli", "batch", "--sample", str(n), "--model", str(model), "--seed", str(seed)]
-        command += ["--batch-size", str(batch), "--steps", str(run_steps), "--out", str(out), "--format", "none", "--quiet", "--device", device, *extra]
+        command = batch_command(model, seed, faces=n, batch_size=batch, steps=run_steps, out=out, device=device, extra=tuple(extra))
         start = time.perf_counter()
         subprocess.run(command, check=False, stdout=subprocess.DEVNULL, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
         return time.perf_counter() - start
@@ -146,7 +146,7 @@ def main() -> int:
     if args.render:
         render()
         return 0
-    model = Path(args.model or Path(os.environ.get("WARPMASK_DATA", ROOT.parent / "shared")) / "faces" / "ict_facekit_face_model.npz")
+    model = face_model(args.model)
     import warp as wp
 
     wp.init()

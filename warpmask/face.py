@@ -286,31 +286,36 @@ class FaceQuery:
         norm = np.linalg.norm(dvec, axis=1)
         if np.any(norm == 0.0):
             raise ValueError(f"raycast: direction {int(np.argmax(norm == 0.0))} is zero; give non-zero directions")
-        dvec = dvec / norm[:, None]
-        n = len(o)
-        d = self.device
-        hit = wp.empty(n, dtype=wp.int32, device=d)
-        points = wp.empty(n, dtype=wp.vec3, device=d)
-        t = wp.empty(n, dtype=float, device=d)
-        face = wp.empty(n, dtype=wp.int32, device=d)
-        wp.launch(
-            face_sdf.face_raycast_kernel,
-            dim=n,
-            inputs=[
-                self.mesh.id,
-                wp.array(o.astype(np.float32), dtype=wp.vec3, device=d),
-                wp.array(dvec.astype(np.float32), dtype=wp.vec3, device=d),
-                float(max_dist),
-            ],
-            outputs=[hit, points, t, face],
-            device=d,
-        )
-        return (
-            hit.numpy().astype(bool),
-            points.numpy().astype(np.float64),
-            t.numpy().astype(np.float64),
-            face.numpy().astype(np.int64),
-        )
+        return mesh_raycast(self.mesh, o, dvec / norm[:, None], max_dist, self.device)
+
+
+def mesh_raycast(mesh: wp.Mesh, origins: np.ndarray, directions: np.ndarray, max_dist: float, device) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """First hits of rays against any ``wp.Mesh`` (either side of a triangle counts): origins
+    (N, 3) [mm], unit directions (N, 3), rays up to ``max_dist`` [mm]; returns what
+    :meth:`FaceMesh.raycast_faces` does."""
+    n = len(origins)
+    hit = wp.empty(n, dtype=wp.int32, device=device)
+    points = wp.empty(n, dtype=wp.vec3, device=device)
+    t = wp.empty(n, dtype=float, device=device)
+    face = wp.empty(n, dtype=wp.int32, device=device)
+    wp.launch(
+        face_sdf.face_raycast_kernel,
+        dim=n,
+        inputs=[
+            mesh.id,
+            wp.array(np.asarray(origins).astype(np.float32), dtype=wp.vec3, device=device),
+            wp.array(np.ascontiguousarray(directions, dtype=np.float32), dtype=wp.vec3, device=device),
+            float(max_dist),
+        ],
+        outputs=[hit, points, t, face],
+        device=device,
+    )
+    return (
+        hit.numpy().astype(bool),
+        points.numpy().astype(np.float64),
+        t.numpy().astype(np.float64),
+        face.numpy().astype(np.int64),
+    )
 
 
 # -- loading and validation --------------------------------------------------------------------

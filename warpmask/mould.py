@@ -38,6 +38,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from enum import Enum
+from functools import cached_property
 
 import numpy as np
 
@@ -160,6 +161,11 @@ class MouldPiece:
     solid: object  # manifold3d.Manifold, local frame
     direction: np.ndarray
     dropped_volume: float = 0.0
+
+    @cached_property
+    def mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`mesh_of` the solid, once: the checks and the writer all read it."""
+        return mesh_of(self.solid)
 
 
 @dataclass(kw_only=True)

@@ -164,7 +164,11 @@ def split_chamber(grid: np.ndarray, outer, block_lo: np.ndarray, block_hi: np.nd
     z_lo, z_hi = block_lo[2] - 1.0, block_hi[2] + 1.0
     lip_lo = block_hi[2] - lip
     slab = m3d.Manifold.cube((block_hi[0] - block_lo[0] + 2.0, block_hi[1] - block_lo[1] + 2.0, z_hi - lip_lo)).translate((block_lo[0] - 1.0, block_lo[1] - 1.0, lip_lo))
-    slab_gap = slab.translate((0.0, 0.0, -c))
+
+    def with_clearance(build):
+        """A region (``build(0)``) and the same grown by the clearance all round (``build(c)``)."""
+        inner = build(0.0)
+        return inner, (build(c) if c > 0 else inner)
 
     edge_mid = 0.5 * (grid[0][:, 0, :2] + grid[1][:, 0, :2])  # the connector edge's mid-line
     opening = grid[1][:, 0, :2]  # the connector opening (the edge's chamber side)
@@ -173,8 +177,7 @@ def split_chamber(grid: np.ndarray, outer, block_lo: np.ndarray, block_hi: np.nd
     gaps = []
 
     # The insert: the sock, with the ring's lip over the halves.
-    insert_in = sock_solid(grid, z_lo, z_hi) + (slab ^ _prism(_section(edge_mid, lip), z_lo, z_hi))
-    insert_out = sock_solid(grid, z_lo, z_hi, grow=c) + (slab_gap ^ _prism(_section(edge_mid, lip + c), z_lo, z_hi)) if c > 0 else insert_in
+    insert_in, insert_out = with_clearance(lambda g: sock_solid(grid, z_lo, z_hi, grow=g) + (slab.translate((0.0, 0.0, -g)) ^ _prism(_section(edge_mid, lip + g), z_lo, z_hi)))
     halves = outer - insert_out
     insert = outer ^ insert_in
     gaps.append(outer ^ (insert_out - insert_in))
@@ -183,8 +186,12 @@ def split_chamber(grid: np.ndarray, outer, block_lo: np.ndarray, block_hi: np.nd
     plug_section = _section(opening, -width)
     if plug_section.is_empty() or len(plug_section.decompose()) != 1:
         raise MouldError(f"the connector opening is too small for a {width} mm collapsible ring inside it (ring_width); lower ring_width")
-    plug_in = _prism(plug_section, z_lo, z_hi) + (slab ^ _prism(plug_section.offset(0.5 * width, m3d.JoinType.Round), z_lo, z_hi))
-    plug_out = _prism(plug_section.offset(c, m3d.JoinType.Round), z_lo, z_hi) + (slab_gap ^ _prism(plug_section.offset(0.5 * width + c, m3d.JoinType.Round), z_lo, z_hi)) if c > 0 else plug_in
+
+    def plug_region(g: float):
+        body = _prism(plug_section.offset(g, m3d.JoinType.Round) if g else plug_section, z_lo, z_hi)
+        return body + (slab.translate((0.0, 0.0, -g)) ^ _prism(plug_section.offset(0.5 * width + g, m3d.JoinType.Round), z_lo, z_hi))
+
+    plug_in, plug_out = with_clearance(plug_region)
     plug = insert ^ plug_in
     ring = insert - plug_out
     gaps.append(insert ^ (plug_out - plug_in))
@@ -197,15 +204,14 @@ def split_chamber(grid: np.ndarray, outer, block_lo: np.ndarray, block_hi: np.nd
     for axis in np.array(KEY_AXES):
         j = int(np.argmax(opening @ axis))
         half = _key_half_width(opening, normals, j, axis, 0.5 * settings.key_width)
-        box = _box(axis, opening[j], a_range, (-half, half), (z_lo, z_hi))
-        grown = _box(axis, opening[j], a_range, (-half - c, half + c), (z_lo, z_hi)) if c > 0 else box
+        box, grown = with_clearance(lambda g: _box(axis, opening[j], a_range, (-half - g, half + g), (z_lo, z_hi)))
         direction = np.array([-axis[0] * np.sin(tilt), -axis[1] * np.sin(tilt), np.cos(tilt)])
         keys.append(InsertPart(kind="key", solid=ring ^ box, direction=direction))
         boxes.append(grown)
         gaps.append(ring ^ (grown - box))
         key_at.append(j)
     rest = ring - m3d.Manifold.batch_boolean(boxes, m3d.OpType.Add)
-    pieces = sorted((p for p in rest.decompose() if p.volume() >= settings.min_component_volume), key=lambda p: -p.volume())
+    pieces = [p for p in rest.decompose() if p.volume() >= settings.min_component_volume]
     if len(pieces) != len(KEY_AXES):
         raise MouldError(f"the collapsible ring parted into {len(pieces)} corners instead of {len(KEY_AXES)} between its keys; change key_width or ring_width")
     # A corner leaves along the mean inward normal of the opening along it.

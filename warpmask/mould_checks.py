@@ -31,7 +31,7 @@ from itertools import combinations
 import numpy as np
 import trimesh
 
-from .mould import Mould, MouldError, MouldPiece, _m3d, mesh_of, sweep, welds_watertight
+from .mould import Mould, MouldError, MouldPiece, _m3d, sweep, welds_watertight
 
 BALANCE_TOLERANCE = 1e-4
 OVERLAP_TOLERANCE = 1e-6
@@ -103,7 +103,7 @@ def check_height_field(face_side: tuple, cushion_query, name: str) -> None:
 def solid_report(piece: MouldPiece) -> dict:
     """Watertight and consistently wound once written as STL, volume [mm^3] (manifold and
     trimesh), genus, components, triangles."""
-    vertices, triangles = mesh_of(piece.solid)
+    vertices, triangles = piece.mesh
     mesh = trimesh.Trimesh(vertices.astype(np.float32), triangles)  # as a slicer reads the STL
     return {
         "watertight": welds_watertight(piece.solid),
@@ -117,30 +117,17 @@ def solid_report(piece: MouldPiece) -> dict:
 
 
 def first_hits(vertices: np.ndarray, triangles: np.ndarray, origins: np.ndarray, direction: np.ndarray) -> np.ndarray:
-    """Whether each ray from ``origins`` (N, 3) along ``direction`` (3,) meets the triangle soup
-    (either side counts) [mm] (a Warp mesh query on the CPU; booleans' meshes may have slivers, so
-    no face validation)."""
+    """Whether each ray from ``origins`` (N, 3) along the unit ``direction`` (3,) meets the
+    triangle soup (either side counts) [mm], on the CPU.  Booleans' meshes may have slivers, so
+    the soup goes into a ``wp.Mesh`` as it is, without a face's validation."""
     import warp as wp
 
-    from .kernels import face_sdf
+    from .face import mesh_raycast
 
-    n = len(origins)
-    if n == 0 or len(triangles) == 0:
-        return np.zeros(n, dtype=bool)
+    if len(origins) == 0 or len(triangles) == 0:
+        return np.zeros(len(origins), dtype=bool)
     mesh = wp.Mesh(points=wp.array(vertices.astype(np.float32), dtype=wp.vec3, device="cpu"), indices=wp.array(triangles.astype(np.int32).ravel(), dtype=wp.int32, device="cpu"))
-    hit = wp.empty(n, dtype=wp.int32, device="cpu")
-    points = wp.empty(n, dtype=wp.vec3, device="cpu")
-    t = wp.empty(n, dtype=float, device="cpu")
-    face = wp.empty(n, dtype=wp.int32, device="cpu")
-    rays = np.ascontiguousarray(np.broadcast_to(np.asarray(direction, dtype=np.float32), (n, 3)))
-    wp.launch(
-        face_sdf.face_raycast_kernel,
-        dim=n,
-        inputs=[mesh.id, wp.array(origins.astype(np.float32), dtype=wp.vec3, device="cpu"), wp.array(rays, dtype=wp.vec3, device="cpu"), 1e4],
-        outputs=[hit, points, t, face],
-        device="cpu",
-    )
-    return hit.numpy().astype(bool)
+    return mesh_raycast(mesh, origins, np.broadcast_to(direction, origins.shape), 1e4, "cpu")[0]
 
 
 def _facing(vertices: np.ndarray, triangles: np.ndarray, d: np.ndarray):
@@ -177,10 +164,10 @@ def release_check(mould: Mould, piece: MouldPiece, direction: np.ndarray | None 
     d_head = piece.direction if direction is None else np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
     others = mould.after(piece) if obstacles is None else obstacles
     d = mould.rotation @ d_head
-    vertices, triangles = mesh_of(piece.solid)
+    vertices, triangles = piece.mesh
     soup_v, soup_t, offset = [mould.cushion_mesh[0]], [mould.cushion_mesh[1]], len(mould.cushion_mesh[0])
     for other in others:
-        v, t = mesh_of(other.solid)
+        v, t = other.mesh
         soup_v.append(v)
         soup_t.append(t + offset)
         offset += len(v)

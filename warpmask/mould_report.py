@@ -76,7 +76,7 @@ def write_mould(mould: Mould, out: Path, *, picture: bool = False) -> dict:
     summary = mould_summary(mould)
     files = {}
     for p in mould.pieces:
-        vertices, triangles = mesh_of(p.solid)
+        vertices, triangles = p.mesh
         files[p.name] = str(write_mesh(out / f"mould_{p.name}.stl", mould.to_head(vertices), triangles, watertight=True))
     vertices, triangles = mould.cushion_mesh
     files["cast_cushion"] = str(write_mesh(out / "cast_cushion.stl", mould.to_head(vertices), triangles, watertight=True))
