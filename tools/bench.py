@@ -13,6 +13,7 @@ Studies:
   parts      what each optional part costs (tools/part_costs.py)
   batch      faces per hour against the batch size (tools/batch_throughput.py)
   ray        the batch through Ray against the plain batch, per worker count (tools/ray_throughput.py)
+  mould      the casting mould of designed cushions: pieces, checks, time (tools/mould_study.py)
 """
 
 from __future__ import annotations
@@ -32,8 +33,9 @@ STUDIES = {
     "parts": "part_costs.py",
     "batch": "batch_throughput.py",
     "ray": "ray_throughput.py",
+    "mould": "mould_study.py",
 }
-RENDERS = [["fit_speed_error.py"], ["gradient_study.py", "--render"], ["scaling.py", "--render"], ["part_costs.py", "--render"], ["batch_throughput.py", "--render"], ["ray_throughput.py", "--render"]]
+RENDERS = [["fit_speed_error.py"], ["gradient_study.py", "--render"], ["scaling.py", "--render"], ["part_costs.py", "--render"], ["batch_throughput.py", "--render"], ["ray_throughput.py", "--render"], ["mould_study.py", "--render"]]
 
 
 def main() -> int:

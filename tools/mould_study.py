@@ -1,0 +1,120 @@
+"""The casting mould of designed cushions (``warpmask mould``): pieces, checks and time.
+
+    python tools/mould_study.py --design default=out/default face1=out/design_results/face1_paper_initial
+    python tools/mould_study.py --render      # docs/benchmarks.md from docs/bench/mould_*.json
+
+Each ``LABEL=DIR`` is a folder written by ``warpmask design`` (its ``design.json``).  For each,
+the mould is built and every check run (:func:`warpmask.mould_report.mould_summary`) at the
+default settings, timed on this machine; the pieces' volumes, the volume balance, every piece's
+release and the largest blocked facets and undercut are recorded in
+``docs/bench/mould_<device>.json`` (``--out``), and ``--render`` writes
+``docs/bench/section_mould.md`` and assembles ``docs/benchmarks.md``.  Units: mm, mm^2, mm^3, s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fit_faces import assemble_benchmarks, public_path, run_header  # noqa: E402
+from warpmask.export import atomic_write  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+BENCH = ROOT / "docs" / "bench"
+
+
+def measure(label: str, folder: Path) -> dict:
+    """Build and check the mould of the design in ``folder``: one row."""
+    from warpmask.mould import build_mould
+    from warpmask.mould_report import load_design_dir, mould_summary
+
+    design = load_design_dir(folder)
+    start = time.perf_counter()
+    mould = build_mould(design)
+    built = time.perf_counter()
+    summary = mould_summary(mould)
+    done = time.perf_counter()
+    pieces = summary["pieces"]
+    volume = {p["name"]: p["volume_mm3"] for p in pieces}
+    return {
+        "label": label,
+        "design": public_path(str(folder)),
+        "block_mm": summary["block"]["size_mm"],
+        "pieces": len(pieces),
+        "core_mm3": volume["core"],
+        "plug_mm3": volume["plug"],
+        "ring_mm3": sum(v for k, v in volume.items() if k.startswith(("key_", "corner_"))),
+        "left_mm3": volume["left"],
+        "right_mm3": volume["right"],
+        "balance_relative_error": summary["balance"]["relative_error"],
+        "largest_overlap_mm3": max(summary["balance"]["overlaps_mm3"].values()),
+        "releases": sorted({p["release"]["status"] for p in pieces}),
+        "largest_blocked_mm2": max(max(p["release"]["blocked_area_mm2"], p["release"]["met_area_mm2"]) for p in pieces),
+        "largest_undercut_mm3": max(p["release"]["undercut_volume_mm3"] for p in pieces),
+        "valid": summary["valid"],
+        "build_s": built - start,
+        "checks_s": done - built,
+    }
+
+
+def render(bench: Path = BENCH) -> None:
+    """``docs/bench/section_mould.md`` from every ``docs/bench/mould_*.json``, then docs/benchmarks.md."""
+    lines = [
+        "## Casting mould (`tools/mould_study.py`)",
+        "",
+        "`warpmask mould` at its default settings: 12 pieces (core, plug, 4 keys, 4 corners, two halves), every",
+        "check of `mould.json`; time to build the pieces and to run the checks.",
+        "",
+    ]
+    for path in sorted(bench.glob("mould_*.json")):
+        data = json.loads(path.read_text())
+        h = data["header"]
+        m = h["machine"]
+        lines += [
+            f"### {m['cpu_model']}, {m['usable_cpus']} usable CPUs",
+            "",
+            f"- `{path.relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; Python {m['python']}, Warp {m['warp']}",
+            "",
+            "| design | block [mm] | core / plug / ring / left / right [cm³] | balance error | releases | largest blocked facets [mm²] | largest undercut [mm³] | valid | build [s] | checks [s] |",
+            "| --- | --- | --- | ---: | --- | ---: | ---: | --- | ---: | ---: |",
+        ]
+        for r in data["rows"]:
+            volumes = " / ".join(f"{r[k] / 1e3:.1f}" for k in ("core_mm3", "plug_mm3", "ring_mm3", "left_mm3", "right_mm3"))
+            lines.append(
+                f"| {r['label']} | {' × '.join(f'{s:.0f}' for s in r['block_mm'])} | {volumes} | {r['balance_relative_error']:.1e} | {', '.join(r['releases'])} | "
+                f"{r['largest_blocked_mm2']:.2f} | {r['largest_undercut_mm3']:.2f} | {r['valid']} | {r['build_s']:.0f} | {r['checks_s']:.0f} |"
+            )
+        lines.append("")
+    (bench / "section_mould.md").write_text("\n".join(lines))
+    assemble_benchmarks()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--design", nargs="+", default=[], metavar="LABEL=DIR", help="folders written by `warpmask design`")
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--render", action="store_true", help="only write docs/benchmarks.md from docs/bench/mould_*.json")
+    args = parser.parse_args()
+    if args.render:
+        render()
+        return 0
+    pairs = [item.split("=", 1) for item in args.design]
+    if not pairs or any(len(p) != 2 for p in pairs):
+        parser.error("give --design LABEL=DIR ...")
+    header = run_header(device="cpu")
+    out = Path(args.out or BENCH / "mould_cpu.json")
+    rows = []
+    for label, folder in pairs:
+        rows.append(measure(label, Path(folder)))
+        print(json.dumps(rows[-1]), flush=True)
+        atomic_write(out, lambda tmp: tmp.write_text(json.dumps({"header": header, "rows": rows}, indent=2)))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
