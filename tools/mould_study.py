@@ -7,7 +7,8 @@ Each ``LABEL=DIR`` is a folder written by ``warpmask design`` (its ``design.json
 the mould is built and every check run (:func:`warpmask.mould_report.mould_summary`) at the
 default settings, timed on this machine; the pieces' volumes, the volume balance, every piece's
 release and the largest blocked facets and undercut are recorded in
-``docs/bench/mould_<device>.json`` (``--out``), and ``--render`` writes
+``docs/bench/mould_cpu_manifold3d-<version>.json`` (``--out``; one file per manifold3d version,
+since the checks must give the same verdict on every supported one), and ``--render`` writes
 ``docs/bench/section_mould.md`` and assembles ``docs/benchmarks.md``.  Units: mm, mm^2, mm^3, s.
 """
 
@@ -75,7 +76,7 @@ def render(bench: Path = BENCH) -> None:
         h = data["header"]
         m = h["machine"]
         lines += [
-            f"### {m['cpu_model']}, {m['usable_cpus']} usable CPUs",
+            f"### manifold3d {h.get('manifold3d', 'unrecorded')}; {m['cpu_model']}, {m['usable_cpus']} usable CPUs",
             "",
             f"- `{path.relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; Python {m['python']}, Warp {m['warp']}",
             "",
@@ -105,8 +106,11 @@ def main() -> int:
     pairs = [item.split("=", 1) for item in args.design]
     if not pairs or any(len(p) != 2 for p in pairs):
         parser.error("give --design LABEL=DIR ...")
-    header = run_header(device="cpu")
-    out = Path(args.out or BENCH / "mould_cpu.json")
+    import manifold3d
+
+    version = ".".join(str(v) for v in manifold3d.version()) if callable(manifold3d.version) else str(manifold3d.version)
+    header = run_header(device="cpu", manifold3d=version)
+    out = Path(args.out or BENCH / f"mould_cpu_manifold3d-{version}.json")
     rows = []
     for label, folder in pairs:
         rows.append(measure(label, Path(folder)))

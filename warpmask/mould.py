@@ -302,7 +302,9 @@ def printable(solid):
 
 
 def _cylinder(m3d, start: np.ndarray, height: float, radius: float):
-    return m3d.Manifold.cylinder(height, radius, circular_segments=CHANNEL_SEGMENTS).translate(tuple(start))
+    # The segment count is passed by position: manifold3d 3.x names it ``circular_segments``,
+    # 4.x ``quality`` (an int is a segment count in both).
+    return m3d.Manifold.cylinder(height, radius, radius, CHANNEL_SEGMENTS).translate(tuple(start))
 
 
 def _drop_slivers(solid, min_volume: float):
@@ -311,7 +313,8 @@ def _drop_slivers(solid, min_volume: float):
     parts = solid.decompose()
     kept = [p for p in parts if p.volume() >= min_volume]
     dropped = max(0.0, float(sum(p.volume() for p in parts if p.volume() < min_volume)))
-    return (m3d.Manifold.compose(kept) if kept else m3d.Manifold()), dropped
+    # A union of the disjoint components (manifold3d 4 dropped ``Manifold.compose``).
+    return (m3d.Manifold.batch_boolean(kept, m3d.OpType.Add) if kept else m3d.Manifold()), dropped
 
 
 def _channels(grid: np.ndarray, cushion_query, top: float, settings: MouldSettings, thickness: float) -> list:

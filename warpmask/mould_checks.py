@@ -11,11 +11,11 @@
   the piece along its release direction against the cushion and the pieces still in place, and
   from every triangle of those that faces the piece back against it (Warp ray casts): the area
   that would run into something (both ways); and the undercut volume, the piece's volume inside the cushion's
-  sweep against that direction.  ``clean``: an undercut volume within boolean noise
-  (:data:`UNDERCUT_TOLERANCE` of the block) and a blocked area below
+  sweep against that direction.  ``clean``: an undercut volume within boolean noise (at most
+  :data:`UNDERCUT_DEPTH_TOLERANCE_MM` deep over the piece's surface) and a blocked area below
   :data:`BLOCKED_AREA_TOLERANCE_MM2` (facets of the booleans below a printer's resolution);
-  ``flex``: an undercut whose mean depth (volume / blocked area) the silicone may flex over
-  (``MouldSettings.max_flex``); ``blocked``: deeper;
+  ``flex``: an undercut whose mean depth (volume / blocked area, or / leading area where no ray
+  is blocked) the silicone may flex over (``MouldSettings.max_flex``); ``blocked``: deeper;
 * before any piece is cut, :func:`check_height_field`: the flap's face side, which the rigid
   core forms, must be seen from -n (a height field along n), else :class:`MouldError`.
 
@@ -35,8 +35,11 @@ from .mould import Mould, MouldError, MouldPiece, _m3d, sweep, welds_watertight
 
 BALANCE_TOLERANCE = 1e-4
 OVERLAP_TOLERANCE = 1e-6
-#: Undercut volumes below this fraction of the block's are boolean noise.
-UNDERCUT_TOLERANCE = 1e-6
+#: An undercut volume no deeper than this [mm] spread over the piece's surface is boolean noise.
+#: The noise comes from the surfaces a piece shares with the cushion, so it scales with the
+#: piece's area, not the block's volume: manifold3d 3.5 leaves 0.96 mm^3 (1.7e-4 mm deep) on
+#: the default design's plug where 4.0 leaves none, both with no ray blocked.
+UNDERCUT_DEPTH_TOLERANCE_MM = 1e-3
 #: A blocked area below this [mm^2] is facets of the booleans below a printer's resolution.
 BLOCKED_AREA_TOLERANCE_MM2 = 1.0
 #: Offset of ray origins off a surface [mm] (the ray casts are float32).
@@ -180,10 +183,10 @@ def release_check(mould: Mould, piece: MouldPiece, direction: np.ndarray | None 
     back_hit = first_hits(vertices, triangles, back_centre - RAY_OFFSET_MM * back_normal - RAY_OFFSET_MM * d, -d)
     blocked_area, met_area = float(area[hit].sum()), float(back_area[back_hit].sum())
     undercut = float((piece.solid ^ _shadow(mould, piece.solid, d)).volume())
-    if undercut <= UNDERCUT_TOLERANCE * mould.block.volume() and max(blocked_area, met_area) <= BLOCKED_AREA_TOLERANCE_MM2:
+    if undercut <= UNDERCUT_DEPTH_TOLERANCE_MM * piece.solid.surface_area() and max(blocked_area, met_area) <= BLOCKED_AREA_TOLERANCE_MM2:
         status, depth = Release.CLEAN, 0.0
     else:
-        depth = undercut / blocked_area if blocked_area > 0 else float("inf")
+        depth = undercut / (blocked_area if blocked_area > 0 else max(float(area.sum()), 1e-12))
         status = Release.FLEX if depth <= mould.settings.max_flex else Release.BLOCKED
     return ReleaseCheck(
         direction=d_head,
