@@ -1,7 +1,7 @@
 """Warp kernels of the penalty contact between the cushion and the rigid face (paper Eq. 9).
 
 C(x) = sum_{free i} w_i min(phi(x_i), 0)^2 with w_i the contact weight of node i [N/mm] (the
-penalty w_c everywhere, or a soft-tissue layer's, see :mod:`warpmask.tissue`).  Its gradient is
+penalty w_c everywhere, or a soft-tissue layer's, see :mod:`warpmask.therapy.tissue`).  Its gradient is
 2 w_i min(phi, 0) grad phi and its Gauss-Newton Hessian block 2 w_i grad phi grad phi^T where
 phi < 0.  Nodes whose closest skin point lies on the scan's open rim feel no contact.
 

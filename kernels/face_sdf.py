@@ -11,7 +11,7 @@ angle-weighted pseudo-normal (Baerentzen & Aanaes, 2005) of the closest feature 
 
 The closest point comes from ``wp.mesh_query_point_no_sign``; its closest feature is read exactly
 from the barycentric coordinates (two zero: a vertex, one zero: an edge) and its pseudo-normal from
-arrays precomputed on the host (:meth:`warpmask.face.FaceMesh.to_device`) and passed in
+arrays precomputed on the host (:meth:`warpmask.face.mesh.FaceMesh.to_device`) and passed in
 :class:`FaceField`.  (``wp.mesh_query_point_sign_normal`` accumulates normals of all candidates
 within an epsilon of 1e-3 average edge lengths instead, and cannot tell the rim.)  A closest point
 on the open rim (a boundary edge or a boundary vertex) means the query point lies beyond the scanned

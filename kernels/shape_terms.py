@@ -1,7 +1,7 @@
 """Warp kernels of the design's shape terms: regularisation, penalties and barriers (paper Sec. 5.1).
 
 Batched over designs (leading axis d).  Key profiles are (D, P, 9) arrays of the columns of
-:class:`warpmask.cushion.ProfileParam` [mm, rad]; ``initial`` holds the design the optimisation
+:class:`warpmask.geometry.cushion.ProfileParam` [mm, rad]; ``initial`` holds the design the optimisation
 started from.  Every kernel adds its terms into ``terms_out`` (D, TERM_COUNT) with atomics, each
 entry already divided by its count (profiles, samples or tets) and multiplied by its weight.
 

@@ -1,1 +1,1 @@
-"""Scenes shipped with warpmask (TOML data, loaded by :mod:`warpmask.scene`)."""
+"""Scenes shipped with warpmask (TOML data, loaded by :mod:`warpmask.io.scene`)."""

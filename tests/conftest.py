@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import warp as wp
 
-from warpmask.landmarks import Landmarks
-from warpmask.paths import DATA_ENV, data_root
+from warpmask.face.landmarks import Landmarks
+from warpmask.io.paths import DATA_ENV, data_root
 
 wp.config.log_level = wp.LOG_WARNING
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from warpmask.pipeline import setup_scene
-from warpmask.scene import scene_from_mapping
+from warpmask.commands.placement import setup_scene
+from warpmask.io.scene import scene_from_mapping
 
 #: A coarse shell (5 x 16 x 2 samples, 320 tets) of the default scene: fast, still in contact
 #: along the whole trajectory.

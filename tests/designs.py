@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from warpmask.bspline import PeriodicKnots
-from warpmask.cushion import CushionDesign
+from warpmask.geometry.bspline import PeriodicKnots
+from warpmask.geometry.cushion import CushionDesign
 
 #: b0_x, b0_y, theta, l_wall, l_flap, wall_end_x, wall_end_y, flap_end_x, flap_end_y [mm, rad]
 PROFILE = np.array([0.0, 0.0, 0.1, 8.0, 6.0, 6.0, 20.0, -10.0, 3.0])

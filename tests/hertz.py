@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from meshes import sphere_face
-from warpmask.model import tet_mesh_model
-from warpmask.scene import Material
-from warpmask.solver import SolverQuasiStatic, SolverSettings
-from warpmask.tetmesh import grid_tets
+from warpmask.sim.model import tet_mesh_model
+from warpmask.io.scene import Material
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
+from warpmask.geometry.tetmesh import grid_tets
 
 RADIUS = 10.0  # [mm] sphere
 DEPTH = 0.4  # [mm] prescribed approach of the sphere (Hertz contact radius 2 mm)

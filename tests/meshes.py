@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from warpmask.face import FaceMesh, face_from_arrays
-from warpmask.tetmesh import grid_tets
+from warpmask.face.mesh import FaceMesh, face_from_arrays
+from warpmask.geometry.tetmesh import grid_tets
 
 
 def box_mesh(size=(10.0, 10.0, 10.0), cells=(4, 4, 4), grading=None):

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from warpmask.bspline import periodic_interpolation_matrix
-from warpmask.cushion import CushionDesign, profile_points
+from warpmask.geometry.bspline import periodic_interpolation_matrix
+from warpmask.geometry.cushion import CushionDesign, profile_points
 
 
 def profile_derivative(params: np.ndarray, u: np.ndarray) -> np.ndarray:

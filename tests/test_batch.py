@@ -15,14 +15,14 @@ import trimesh
 from design_scenes import COARSE
 
 from warpmask.cli import main
-from warpmask.design import DesignSettings, run_design, run_design_batch
-from warpmask.design_map import Coupling, DesignMap
-from warpmask.headform import HeadformSize, make_headform
-from warpmask.model import ModelBuilder
-from warpmask.optimizer import OptimiserSettings
-from warpmask.pipeline import SceneSetup, place_scene, setup_scene
-from warpmask.scene import scene_from_mapping
-from warpmask.solver import SolverSettings
+from warpmask.commands.design import DesignSettings, run_design, run_design_batch
+from warpmask.design.map import Coupling, DesignMap
+from warpmask.face.headform import HeadformSize, make_headform
+from warpmask.sim.model import ModelBuilder
+from warpmask.design.optimizer import OptimiserSettings
+from warpmask.commands.placement import SceneSetup, place_scene, setup_scene
+from warpmask.io.scene import scene_from_mapping
+from warpmask.sim.solver import SolverSettings
 
 SIZES = ("small", "large")
 
@@ -145,7 +145,7 @@ def test_an_interrupted_batch_resumes_without_redoing_finished_faces(tmp_path):
 
 def _toy_model(tmp_path):
     """A linear face model in the ICT layout: the medium headform and three smooth modes."""
-    from warpmask.landmarks import detect_landmarks
+    from warpmask.face.landmarks import detect_landmarks
 
     face = make_headform(HeadformSize.MEDIUM)
     v = face.vertices
@@ -160,7 +160,7 @@ def _toy_model(tmp_path):
 
 
 def test_sampling_is_deterministic_for_a_seed(tmp_path):
-    from warpmask.batch import sampled_faces
+    from warpmask.commands.batch import sampled_faces
 
     model = _toy_model(tmp_path)
     a = sampled_faces(model, 3, seed=7, out=tmp_path / "a")
@@ -186,7 +186,7 @@ def test_evaluate_mode_matches_a_single_fit(tmp_path):
     scene = tmp_path / "one.toml"
     evaluated = json.loads((out / "faces" / name / "fit.json").read_text())
     assert evaluated["tets"] == 320 and evaluated["solve"]["status"] == "converged"
-    from warpmask.batch import sampled_faces
+    from warpmask.commands.batch import sampled_faces
 
     job = {j.name: j for j in sampled_faces(model, 2, seed=3, sigma=0.5, out=out)}[name]  # the same draw: the same landmarks
     landmarks = "".join(f"{k} = {v}\n" for k, v in job.landmarks.items())
@@ -206,8 +206,8 @@ def test_ict_model_samples_design_in_a_batch(tmp_path, faces_dir):
 
 
 def test_a_cushion_that_cannot_be_meshed_fails_alone(tmp_path, monkeypatch):
-    import warpmask.batch as batch
-    from warpmask.cushion import ProfileParam
+    import warpmask.commands.batch as batch
+    from warpmask.geometry.cushion import ProfileParam
 
     folder = _faces(tmp_path)
     place = batch.place_scene

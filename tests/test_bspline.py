@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from warpmask.bspline import PeriodicKnots, periodic_interpolation_matrix
+from warpmask.geometry.bspline import PeriodicKnots, periodic_interpolation_matrix
 
 
 @pytest.fixture(params=["uniform", "nonuniform"])

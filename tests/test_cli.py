@@ -9,7 +9,7 @@ import pytest
 import trimesh
 
 from warpmask.cli import build_parser, main
-from warpmask.tetmesh import face_usage, tet_volumes
+from warpmask.geometry.tetmesh import face_usage, tet_volumes
 
 NPZ_KEYS = {"nodes", "tets", "node_ijk", "fixed", "surface_grid", "contact_faces", "boundary_faces", "resolution", "thickness_mm"}
 

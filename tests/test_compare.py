@@ -10,12 +10,12 @@ import pytest
 
 from design_scenes import coarse_setup, scene_file
 from warpmask.cli import main
-from warpmask.compare import Candidate, evaluate_candidates, inverted_face_design, winners
-from warpmask.cushion import ProfileParam, profile_points
-from warpmask.fit import fit
-from warpmask.pipeline import ScenePlacement
-from warpmask.solver import SolverSettings
-from warpmask.templates import FLAP_RISE
+from warpmask.commands.compare import Candidate, evaluate_candidates, inverted_face_design, winners
+from warpmask.geometry.cushion import ProfileParam, profile_points
+from warpmask.commands.fit import fit
+from warpmask.commands.placement import ScenePlacement
+from warpmask.sim.solver import SolverSettings
+from warpmask.geometry.templates import FLAP_RISE
 
 SETTINGS = SolverSettings(tolerance=1e-8)
 
@@ -79,7 +79,7 @@ def test_batched_evaluation_equals_separate_fits():
 
 
 def _with_design(design):
-    from warpmask.pipeline import setup_scene
+    from warpmask.commands.placement import setup_scene
 
     return setup_scene(coarse_setup().scene, design=design)
 
@@ -126,9 +126,9 @@ def test_reference_surface_needs_the_papers_data(tmp_path, capsys):
 def test_the_papers_design_is_fitted_closely(maskdesign_dir):
     """Our swept surface fitted to the paper's shipped face1 design lies within 0.15 mm RMS of
     its mesh, and its shell can be meshed."""
-    from warpmask.compare import reference_candidate
-    from warpmask.face import load_face
-    from warpmask.model import ModelBuilder
+    from warpmask.commands.compare import reference_candidate
+    from warpmask.face.mesh import load_face
+    from warpmask.sim.model import ModelBuilder
 
     face = load_face(maskdesign_dir / "data" / "human_face" / "face1.obj")
     c = reference_candidate(maskdesign_dir, face.to_device("cpu"), maskdesign_dir / "output" / "custom_cushion_surface.obj", thickness=3.0)
@@ -141,7 +141,7 @@ def test_the_papers_design_is_fitted_closely(maskdesign_dir):
 def test_compare_reports_each_cushions_seal_and_the_least_strap_winner():
     """With therapy conditions every cushion gets its seal columns; the seal winner is the one
     of least finite sealing strap force."""
-    from warpmask.therapy import TherapySettings
+    from warpmask.therapy.settings import TherapySettings
 
     setup = coarse_setup()
     other = setup.design.copy(name="lower ridge")

@@ -10,14 +10,14 @@ import trimesh
 from design_scenes import coarse_setup, scene_file
 
 from warpmask.cli import main
-from warpmask.cushion import ProfileParam
-from warpmask.design import DesignSettings, run_design
-from warpmask.design_map import DesignError, DesignMap
-from warpmask.headform import HeadformSize, make_headform
-from warpmask.model import ModelBuilder
-from warpmask.objective import ObjectiveWeights
-from warpmask.optimizer import OptimiserSettings
-from warpmask.solver import SolverSettings
+from warpmask.geometry.cushion import ProfileParam
+from warpmask.commands.design import DesignSettings, run_design
+from warpmask.design.map import DesignError, DesignMap
+from warpmask.face.headform import HeadformSize, make_headform
+from warpmask.sim.model import ModelBuilder
+from warpmask.design.objective import ObjectiveWeights
+from warpmask.design.optimizer import OptimiserSettings
+from warpmask.sim.solver import SolverSettings
 
 
 def _run(weights=ObjectiveWeights(), steps=8):

@@ -11,10 +11,10 @@ import pytest
 import warp as wp
 from design_scenes import coarse_setup
 
-from warpmask.design_map import DesignMap, GradientMethod
-from warpmask.model import ModelBuilder
-from warpmask.objective import ConstraintSettings, ObjectiveWeights, ShapeTerms
-from warpmask.solver import SolveMode, SolverSettings
+from warpmask.design.map import DesignMap, GradientMethod
+from warpmask.sim.model import ModelBuilder
+from warpmask.design.objective import ConstraintSettings, ObjectiveWeights, ShapeTerms
+from warpmask.sim.solver import SolveMode, SolverSettings
 
 TIGHT = SolverSettings(tolerance=1e-10, newton_iterations=200)
 
@@ -149,7 +149,7 @@ def test_constraint_terms_match_central_differences_where_active():
 def test_offset_ratio_is_one_plus_thickness_times_the_profile_curvature():
     """1 + tau kappa from the kernel against the curvature of the profile curve (host formula,
     central differences in u), on both halves."""
-    from warpmask.cushion import profile_points
+    from warpmask.geometry.cushion import profile_points
     from warpmask.kernels.shape_terms import OFFSET_SAMPLES
 
     rng = np.random.default_rng(6)

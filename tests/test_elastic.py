@@ -6,10 +6,10 @@ import warp as wp
 
 from conftest import devices
 from meshes import box_mesh, plane_face
-from warpmask.model import tet_mesh_model
-from warpmask.scene import Material
-from warpmask.solver import SolveStatus, SolverQuasiStatic, SolverSettings
-from warpmask.tetmesh import tet_volumes
+from warpmask.sim.model import tet_mesh_model
+from warpmask.io.scene import Material
+from warpmask.sim.solver import SolveStatus, SolverQuasiStatic, SolverSettings
+from warpmask.geometry.tetmesh import tet_volumes
 
 E, NU = 1.11, 0.45
 
@@ -101,7 +101,7 @@ def test_patch_test_reproduces_a_uniform_strain(poisson):
 
 
 def _neo_solver(nodes, tets, poisson=0.45):
-    from warpmask.scene import MaterialModel
+    from warpmask.io.scene import MaterialModel
 
     model = tet_mesh_model(
         nodes, tets, np.zeros(len(nodes), bool), plane_face(-500.0), material=Material(young=E, poisson=poisson, model=MaterialModel.NEO_HOOKEAN)

@@ -6,12 +6,12 @@ import scipy.sparse.linalg as spla
 
 from conftest import shared_landmarks
 from test_elastic import assemble_stiffness
-from warpmask.face import load_face
-from warpmask.model import ModelBuilder
-from warpmask.scene import Material
-from warpmask.solver import SolveStatus, SolverQuasiStatic, SolverSettings
-from warpmask.sweep import ShellResolution
-from warpmask.templates import TemplateKind, place_template
+from warpmask.face.mesh import load_face
+from warpmask.sim.model import ModelBuilder
+from warpmask.io.scene import Material
+from warpmask.sim.solver import SolveStatus, SolverQuasiStatic, SolverSettings
+from warpmask.geometry.sweep import ShellResolution
+from warpmask.geometry.templates import TemplateKind, place_template
 
 
 def nrmse(value, reference):

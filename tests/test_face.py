@@ -18,7 +18,7 @@ import trimesh
 import warp as wp
 
 from conftest import devices
-from warpmask.face import (
+from warpmask.face.mesh import (
     FaceInputError,
     FaceInputWarning,
     FaceMesh,

@@ -16,15 +16,15 @@ from conftest import shared_landmarks
 from designs import oval_design
 from meshes import box_mesh, plane_face, sphere_face
 from warpmask.cli import main
-from warpmask.cushion import ProfileParam
-from warpmask.face import face_from_arrays, load_face
-from warpmask.measures import compute_measures
-from warpmask.model import ModelBuilder, tet_mesh_model
-from warpmask.scene import Material
-from warpmask.solver import SolveStatus, SolverQuasiStatic, SolverSettings
-from warpmask.sweep import ShellResolution
-from warpmask.templates import Alignment, TemplateKind, TemplatePlacementError, place_template
-from warpmask.tetmesh import ShellGeometryError, tet_volumes
+from warpmask.geometry.cushion import ProfileParam
+from warpmask.face.mesh import face_from_arrays, load_face
+from warpmask.sim.measures import compute_measures
+from warpmask.sim.model import ModelBuilder, tet_mesh_model
+from warpmask.io.scene import Material
+from warpmask.sim.solver import SolveStatus, SolverQuasiStatic, SolverSettings
+from warpmask.geometry.sweep import ShellResolution
+from warpmask.geometry.templates import Alignment, TemplateKind, TemplatePlacementError, place_template
+from warpmask.geometry.tetmesh import ShellGeometryError, tet_volumes
 
 RES = ShellResolution(n_u=7, n_t=30, n_h=2)
 RES_SMALL = ShellResolution(n_u=7, n_t=24, n_h=2)

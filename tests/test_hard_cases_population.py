@@ -13,14 +13,14 @@ import trimesh
 from design_scenes import COARSE
 
 from warpmask.cli import main
-from warpmask.cushion import ProfileParam
-from warpmask.headform import HeadformSize, make_headform
-from warpmask.measures import compute_measures
-from warpmask.model import ModelBuilder
-from warpmask.pipeline import place_scene, setup_scene
-from warpmask.scene import scene_from_mapping
-from warpmask.solver import SolveStatus, SolverQuasiStatic, SolverSettings
-from warpmask.tetmesh import ShellGeometryError, tet_volumes
+from warpmask.geometry.cushion import ProfileParam
+from warpmask.face.headform import HeadformSize, make_headform
+from warpmask.sim.measures import compute_measures
+from warpmask.sim.model import ModelBuilder
+from warpmask.commands.placement import place_scene, setup_scene
+from warpmask.io.scene import scene_from_mapping
+from warpmask.sim.solver import SolveStatus, SolverQuasiStatic, SolverSettings
+from warpmask.geometry.tetmesh import ShellGeometryError, tet_volumes
 
 FLAP = [ProfileParam.FLAP_LENGTH, ProfileParam.FLAP_END_X, ProfileParam.FLAP_END_Y]
 
@@ -71,7 +71,7 @@ def test_very_small_and_very_large_faces(tmp_path, scale):
 
 
 def test_a_strongly_misaligned_mask_converges_or_is_refused(tmp_path):
-    from warpmask.landmarks import detect_landmarks
+    from warpmask.face.landmarks import detect_landmarks
 
     face = make_headform(HeadformSize.MEDIUM)
     marks = {k: (np.asarray(v) + [12.0, 0.0, 0.0]).tolist() for k, v in detect_landmarks(face).to_mapping().items()}  # 12 mm to one side

@@ -14,9 +14,9 @@ import warnings
 import numpy as np
 import pytest
 
-from warpmask.face import FaceMesh, face_from_arrays, load_face
-from warpmask.headform import HeadformSize, make_headform
-from warpmask.landmarks import detect_landmarks
+from warpmask.face.mesh import FaceMesh, face_from_arrays, load_face
+from warpmask.face.headform import HeadformSize, make_headform
+from warpmask.face.landmarks import detect_landmarks
 
 SIZES = list(HeadformSize)
 # Design heights [mm] of the landmarks (sellion, subnasale, stomion, pogonion) of each size.

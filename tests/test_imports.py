@@ -12,7 +12,7 @@ import warpmask
 
 def test_the_library_does_not_import_rerun_or_usd(tmp_path):
     code = (
-        "import sys, warpmask, warpmask.design, warpmask.cli, warpmask.fit, warpmask.pipeline, warpmask.records, warpmask.report, warpmask.ray_batch, warpmask.compare, warpmask.mould, warpmask.mould_checks, warpmask.mould_report; "
+        "import sys, warpmask, warpmask.commands.design, warpmask.cli, warpmask.commands.fit, warpmask.commands.placement, warpmask.records.base, warpmask.records.report, warpmask.commands.ray, warpmask.commands.compare, warpmask.mould.build, warpmask.mould.checks, warpmask.mould.report; "
         "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('rerun', 'pxr', 'matplotlib', 'ray')); "
         "print(','.join(heavy))"
     )

@@ -18,8 +18,8 @@ import json
 import numpy as np
 import pytest
 
-from warpmask.face import FaceMesh, face_from_arrays, load_face
-from warpmask.landmarks import LandmarkError, Landmarks, detect_landmarks
+from warpmask.face.mesh import FaceMesh, face_from_arrays, load_face
+from warpmask.face.landmarks import LandmarkError, Landmarks, detect_landmarks
 
 FACES = [
     "ict_mean_neutral",

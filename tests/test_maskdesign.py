@@ -1,4 +1,4 @@
-"""Reader of the paper code's data (warpmask.maskdesign): formats, the generic and initial custom designs.
+"""Reader of the paper code's data (warpmask.io.maskdesign): formats, the generic and initial custom designs.
 
 Tests that need the data use the ``maskdesign_dir`` fixture (skipped when the folder is absent);
 the data is GPL and only read, never copied into the project.
@@ -9,11 +9,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from warpmask import maskdesign as md
-from warpmask.bspline import PeriodicKnots
-from warpmask.cushion import ProfileParam, profile_points
-from warpmask.sweep import ShellResolution, SweptSurface
-from warpmask.tetmesh import build_topology, checked_topology, tet_volumes
+from warpmask.io import maskdesign as md
+from warpmask.geometry.bspline import PeriodicKnots
+from warpmask.geometry.cushion import ProfileParam, profile_points
+from warpmask.geometry.sweep import ShellResolution, SweptSurface
+from warpmask.geometry.tetmesh import build_topology, checked_topology, tet_volumes
 
 
 # -- helpers ---------------------------------------------------------------------------------------
@@ -100,7 +100,7 @@ def generic(data):
 
 @pytest.fixture(scope="module")
 def face_query(data):
-    from warpmask.face import load_face
+    from warpmask.face.mesh import load_face
 
     return load_face(data.face).to_device("cpu")
 
@@ -279,7 +279,7 @@ def test_generic_shell_has_positive_volumes(generic):
 
 
 def test_face_push(face_query, boundary, data):
-    from warpmask.face import load_face
+    from warpmask.face.mesh import load_face
 
     push = md.face_push(face_query, boundary)
     assert 3.7 < push < 3.85  # d = 15.1 mm from the rim to face1 (measured push 3.776 mm)

@@ -6,7 +6,7 @@ import numpy as np
 import warp as wp
 from design_scenes import coarse_setup
 
-from warpmask.measures import DEFAULT_LEAK_WEIGHT, DEFAULT_SHARPNESS, compute_measures
+from warpmask.sim.measures import DEFAULT_LEAK_WEIGHT, DEFAULT_SHARPNESS, compute_measures
 
 
 def _reference(topology, x, f, leak_weight=DEFAULT_LEAK_WEIGHT, k=DEFAULT_SHARPNESS):

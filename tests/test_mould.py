@@ -12,9 +12,9 @@ import trimesh
 
 from designs import oval_design
 from warpmask.cli import main
-from warpmask.cushion import ProfileParam
-from warpmask.mould import SWEEP_RADIUS_MM, MouldError, MouldSettings, Piece, build_mould
-from warpmask.mould_checks import Release, release_check, solid_report, volume_balance
+from warpmask.geometry.cushion import ProfileParam
+from warpmask.mould.build import SWEEP_RADIUS_MM, MouldError, MouldSettings, Piece, build_mould
+from warpmask.mould.checks import Release, release_check, solid_report, volume_balance
 
 pytest.importorskip("manifold3d")
 

@@ -1,4 +1,4 @@
-"""BFGS-preconditioned gradient descent with backtracking (warpmask.optimizer)."""
+"""BFGS-preconditioned gradient descent with backtracking (warpmask.design.optimizer)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from warpmask.optimizer import OptimiserSettings, StopReason, minimise
+from warpmask.design.optimizer import OptimiserSettings, StopReason, minimise
 
 
 @dataclass

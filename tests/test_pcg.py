@@ -1,4 +1,4 @@
-"""The in-place PCG (warpmask.pcg) against the allocating PCG a tape records, and the slice
+"""The in-place PCG (warpmask.sim.pcg) against the allocating PCG a tape records, and the slice
 preconditioner against an independent assembly and LAPACK.
 
 The two PCGs share no kernel of the iteration's update (the in-place one fuses step,
@@ -16,12 +16,12 @@ from meshes import box_mesh, plane_face
 from test_elastic import assemble_stiffness
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.kernels import slice_pcg as slice_kernels
-from warpmask.model import tet_mesh_model
-from warpmask.pcg import CHUNK, PcgWorkspace
-from warpmask.pipeline import setup_scene
-from warpmask.scene import Material, MaterialModel, load_scene
-from warpmask.solver import Preconditioner, SolveMode, SolverQuasiStatic, SolverSettings
-from warpmask.sweep import ShellResolution
+from warpmask.sim.model import tet_mesh_model
+from warpmask.sim.pcg import CHUNK, PcgWorkspace
+from warpmask.commands.placement import setup_scene
+from warpmask.io.scene import Material, MaterialModel, load_scene
+from warpmask.sim.solver import Preconditioner, SolveMode, SolverQuasiStatic, SolverSettings
+from warpmask.geometry.sweep import ShellResolution
 
 
 def _pressed_box(material=Material()):
@@ -187,7 +187,7 @@ def _cushions_at_two_depths(which):
     """The coarse default cushion on the headform and on the headform moved 1.5 mm toward it
     (pressed deeper), one design per entry of ``which`` (0: as placed, 1: deeper)."""
     from design_scenes import coarse_setup
-    from warpmask.model import ModelBuilder
+    from warpmask.sim.model import ModelBuilder
 
     setup = coarse_setup()
     faces = [setup.face, setup.face.translated(np.array([0.0, 0.0, 1.5]))]

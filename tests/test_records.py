@@ -12,7 +12,7 @@ import trimesh
 from design_scenes import scene_file
 
 from warpmask.cli import main
-from warpmask.records import NO_CONTACT_COLOUR, PRESSURE_RAMP, nice_ceiling, pressure_colours
+from warpmask.records.base import NO_CONTACT_COLOUR, PRESSURE_RAMP, nice_ceiling, pressure_colours
 
 rr_chunk = pytest.importorskip("rerun.chunk")
 pxr = pytest.importorskip("pxr")
@@ -170,7 +170,7 @@ def test_fit_records_one_frame(tmp_path):
 
 
 def test_multi_expression_records_every_face(tmp_path):
-    from warpmask.headform import HeadformSize, make_headform
+    from warpmask.face.headform import HeadformSize, make_headform
 
     face = make_headform(HeadformSize.MEDIUM)
     trimesh.Trimesh(face.vertices + [0.0, 0.0, 0.8], face.triangles, process=False).export(tmp_path / "closer.ply")
@@ -208,7 +208,7 @@ def test_pressure_colour_scale():
 
 
 def test_rerun_viewer_address():
-    from warpmask.rerun_record import viewer_url
+    from warpmask.records.rerun import viewer_url
 
     assert viewer_url("10.0.0.2:9877") == "rerun+http://10.0.0.2:9877/proxy"
     assert viewer_url("rerun+https://viewer.example/proxy") == "rerun+https://viewer.example/proxy"
@@ -227,8 +227,8 @@ def test_plots_without_matplotlib_is_a_clear_error_before_any_work(tmp_path, cap
 def test_therapy_records_the_seal_margin_of_every_step(tmp_path):
     """With [therapy], each design step's seal margin along the trajectory [cmH2O] reaches the
     Rerun recording and the USD stage, and equals the seal check of the step's own pressure."""
-    from warpmask.seal import seal_report
-    from warpmask.therapy import CMH2O_MPA
+    from warpmask.therapy.seal import seal_report
+    from warpmask.therapy.settings import CMH2O_MPA
 
     scene = scene_file(tmp_path, therapy={"pressure": 12.0})
     out = tmp_path / "design"

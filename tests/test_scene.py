@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from warpmask.face import FaceInputError
-from warpmask.pipeline import scene_face
-from warpmask.scene import CushionSource, SceneError, builtin_scenes, load_scene
+from warpmask.face.mesh import FaceInputError
+from warpmask.commands.placement import scene_face
+from warpmask.io.scene import CushionSource, SceneError, builtin_scenes, load_scene
 
 
 def test_shipped_scenes_load():
@@ -56,7 +56,7 @@ def test_malformed_scenes_are_reported_with_the_file(tmp_path, text, match):
 
 
 def test_a_missing_expression_face_names_its_file(tmp_path):
-    from warpmask.pipeline import setup_scene
+    from warpmask.commands.placement import setup_scene
 
     p = _write(tmp_path, '[face]\nheadform = "medium"\n[expressions]\npaths = ["missing.ply"]\n')
     scene = load_scene(p)

@@ -7,8 +7,8 @@ import warp as wp
 from conftest import devices
 from designs import oval_design
 from sweep_reference import profile_derivative, shell_nodes
-from warpmask.cushion import ProfileParam, profile_points
-from warpmask.sweep import ShellResolution, SweptSurface, footprint_crossings
+from warpmask.geometry.cushion import ProfileParam, profile_points
+from warpmask.geometry.sweep import ShellResolution, SweptSurface, footprint_crossings
 
 RES = ShellResolution(n_u=11, n_t=24, n_h=2)
 

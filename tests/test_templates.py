@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from conftest import shared_landmarks
-from warpmask.face import load_face
-from warpmask.model import ModelBuilder
-from warpmask.sweep import ShellResolution, footprint_crossings
-from warpmask.templates import Alignment, TemplateKind, TemplatePlacementError, place_template, sketch
-from warpmask.tetmesh import tet_volumes
+from warpmask.face.mesh import load_face
+from warpmask.sim.model import ModelBuilder
+from warpmask.geometry.sweep import ShellResolution, footprint_crossings
+from warpmask.geometry.templates import Alignment, TemplateKind, TemplatePlacementError, place_template, sketch
+from warpmask.geometry.tetmesh import tet_volumes
 
 RES = ShellResolution()
 COMPRESSION = 2.0
@@ -51,7 +51,7 @@ def test_every_template_on_every_shared_face(faces_dir, kind):
 
 @pytest.mark.parametrize("kind", list(TemplateKind))
 def test_every_template_on_face1_with_detected_landmarks(maskdesign_dir, kind):
-    from warpmask.landmarks import detect_landmarks
+    from warpmask.face.landmarks import detect_landmarks
 
     face = load_face(maskdesign_dir / "data/human_face/face1.obj")
     _check_placement(face, detect_landmarks(face), kind)

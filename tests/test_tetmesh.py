@@ -5,9 +5,9 @@ import pytest
 import trimesh
 
 from designs import oval_design
-from warpmask.cushion import ProfileParam
-from warpmask.sweep import ShellResolution, SweptSurface
-from warpmask.tetmesh import ShellGeometryError, build_topology, checked_topology, face_usage, tet_volumes
+from warpmask.geometry.cushion import ProfileParam
+from warpmask.geometry.sweep import ShellResolution, SweptSurface
+from warpmask.geometry.tetmesh import ShellGeometryError, build_topology, checked_topology, face_usage, tet_volumes
 
 
 @pytest.fixture(scope="module", params=[(11, 50, 2), (5, 12, 3)])

@@ -18,14 +18,14 @@ from design_scenes import coarse_setup, scene_file
 from meshes import box_mesh, plane_face
 from test_design_gradients import TIGHT, _directional_errors
 
-from warpmask.design_map import DesignMap
-from warpmask.model import tet_mesh_model
-from warpmask.scene import SceneError, scene_from_mapping
-from warpmask.seal import _bisect, seal_report
-from warpmask.solver import SolverQuasiStatic, SolverSettings
-from warpmask.therapy import CMH2O_MPA, PressureLoad, TherapySettings
-from warpmask.therapy_fit import connector_areas, mask_axes, solve_therapy
-from warpmask.tetmesh import boundary_faces
+from warpmask.design.map import DesignMap
+from warpmask.sim.model import tet_mesh_model
+from warpmask.io.scene import SceneError, scene_from_mapping
+from warpmask.therapy.seal import _bisect, seal_report
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
+from warpmask.therapy.settings import CMH2O_MPA, PressureLoad, TherapySettings
+from warpmask.therapy.fit import connector_areas, mask_axes, solve_therapy
+from warpmask.geometry.tetmesh import boundary_faces
 
 P20 = 20.0 * CMH2O_MPA  # [MPa]
 
@@ -251,7 +251,7 @@ def test_fit_cli_reports_the_seal_and_the_searches(tmp_path, capsys):
 def test_seal_objective_gradient_matches_central_differences(setup):
     """The strap force and the seal deficit at 20 cmH2O (the distances to the skin on the tape
     too) against central differences of the whole objective."""
-    from warpmask.objective import ObjectiveWeights
+    from warpmask.design.objective import ObjectiveWeights
 
     weights = ObjectiveWeights(leak=0.0, comfort=0.0, strap=1.0, seal=10.0)
     design_map = DesignMap(setup.model, solver_settings=TIGHT, weights=weights, pressure=P20)
@@ -267,7 +267,7 @@ def test_seal_deficit_counts_the_profiles_below_the_target_and_the_bands_that_do
     profile without contact 0.5 mm from the skin adds about 1 + margin + 0.5 for each of its two
     neighbour pairs (over n_t); bands that are all sealed but jump across the profile between two
     neighbours add for each pair where they jump."""
-    from warpmask.seal_objective import GAP_SCALE, MARGIN, SealObjective
+    from warpmask.design.seal_objective import GAP_SCALE, MARGIN, SealObjective
 
     setup = coarse_setup()
     model = setup.model
@@ -299,12 +299,12 @@ def test_seal_deficit_counts_the_profiles_below_the_target_and_the_bands_that_do
 
 
 def test_seal_objective_settings_from_the_scene():
-    from warpmask.design import design_settings
+    from warpmask.commands.design import design_settings
 
     s = design_settings({"objective": "seal"})
     assert (s.weights.leak, s.weights.comfort, s.weights.strap, s.weights.seal) == (0.0, 0.0, 1.0, 10.0)
     assert design_settings({}).weights.strap == 0.0
-    from warpmask.scene import load_scene
+    from warpmask.io.scene import load_scene
 
     shipped = load_scene("seal_soft_tissue")
     assert design_settings(shipped.design).weights.seal == 10.0
@@ -317,10 +317,10 @@ def test_seal_check_on_a_cushion_built_to_seal_and_one_built_to_leak():
     """FEM cases: the coarse cushion on a soft-tissue layer seals 4 cmH2O all around; the same
     cushion with one key profile's ridge lifted 4 mm off the skin leaks, and the weakest place is
     at that key profile."""
-    from warpmask.cushion import ProfileParam
-    from warpmask.model import ModelBuilder
-    from warpmask.seal import seal_reports
-    from warpmask.tissue import TissueSettings, apply_tissue
+    from warpmask.geometry.cushion import ProfileParam
+    from warpmask.sim.model import ModelBuilder
+    from warpmask.therapy.seal import seal_reports
+    from warpmask.therapy.tissue import TissueSettings, apply_tissue
 
     setup = coarse_setup()
     lifted = setup.design.copy(name="lifted")

@@ -10,12 +10,12 @@ from design_scenes import coarse_setup
 from meshes import box_mesh, plane_face
 from test_design_gradients import TIGHT, _directional_errors
 
-from warpmask.design_map import DesignMap
-from warpmask.model import tet_mesh_model
-from warpmask.scene import Material, SceneError, scene_from_mapping
-from warpmask.solver import SolverQuasiStatic, SolverSettings
-from warpmask.tetmesh import boundary_faces
-from warpmask.tissue import TissueError, TissueSettings, apply_tissue, contact_areas, tissue_weights
+from warpmask.design.map import DesignMap
+from warpmask.sim.model import tet_mesh_model
+from warpmask.io.scene import Material, SceneError, scene_from_mapping
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
+from warpmask.geometry.tetmesh import boundary_faces
+from warpmask.therapy.tissue import TissueError, TissueSettings, apply_tissue, contact_areas, tissue_weights
 
 
 def test_block_on_a_tissue_layer_is_two_springs_in_series():
@@ -79,7 +79,7 @@ def test_tissue_table_is_validated(tmp_path):
 def test_a_soft_layer_spreads_the_contact():
     """On the cushion, a soft layer lowers the peak pressure and widens the contact; the rigid
     limit (a very stiff layer) gives back the rigid fit."""
-    from warpmask.measures import compute_measures
+    from warpmask.sim.measures import compute_measures
 
     setup = coarse_setup()
     model = setup.model

@@ -32,7 +32,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_faces import assemble_benchmarks, run_header  # noqa: E402
-from warpmask.export import atomic_write  # noqa: E402
+from warpmask.io.export import atomic_write  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "docs" / "bench"

@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from warpmask.pipeline import setup_scene
-from warpmask.scene import load_scene
-from warpmask.solver import SolveMode, SolverQuasiStatic, SolverSettings
+from warpmask.commands.placement import setup_scene
+from warpmask.io.scene import load_scene
+from warpmask.sim.solver import SolveMode, SolverQuasiStatic, SolverSettings
 
 
 def _cpu_name() -> str:

@@ -47,8 +47,8 @@ OK = "converged"
 def solve_row(setup, scene, w: float, overrides: dict, repeat: int) -> dict:
     import warp as wp
 
-    from warpmask.fit import fit, solver_settings
-    from warpmask.solver import SolverQuasiStatic
+    from warpmask.commands.fit import fit, solver_settings
+    from warpmask.sim.solver import SolverQuasiStatic
 
     row = {"contact_weight": w}
     try:
@@ -88,8 +88,8 @@ def solve_row(setup, scene, w: float, overrides: dict, repeat: int) -> dict:
 
 
 def study_scene(name: str, weights: list[float], passes: list[dict], device: str, repeat: int) -> dict:
-    from warpmask.pipeline import setup_scene
-    from warpmask.scene import load_scene
+    from warpmask.commands.placement import setup_scene
+    from warpmask.io.scene import load_scene
 
     entry = {"scene": name, "passes": {}}
     try:
@@ -349,8 +349,8 @@ def main(argv: list[str] | None = None) -> int:
 
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
-    from warpmask.export import atomic_write
-    from warpmask.solver import DEFAULT_CONTACT_WEIGHT, SolverSettings
+    from warpmask.io.export import atomic_write
+    from warpmask.sim.solver import DEFAULT_CONTACT_WEIGHT, SolverSettings
 
     weights = sorted(float(w) for w in args.weights)
     md_path = Path(args.out)

@@ -34,8 +34,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_faces import list_cases, load_average, public_path, run_header  # noqa: E402
-from warpmask.compare import PATH_TOLERANCE  # noqa: E402
-from warpmask.export import atomic_write  # noqa: E402
+from warpmask.commands.compare import PATH_TOLERANCE  # noqa: E402
+from warpmask.io.export import atomic_write  # noqa: E402
 
 SHIPPED = ("default", "face1_paper_generic", "face1_paper_initial")
 PAPER_SURFACE = ("maskdesign", "output", "custom_cushion_surface.obj")  # under WARPMASK_DATA
@@ -151,7 +151,7 @@ def write_report(rows: list, out: Path, header: dict, finished: bool) -> None:
         f"- load average (1, 5, 15 min) at start: {header['load_start']}" + (f" / end: {header['load_end']}" if finished else ""),
         f"- design: the library defaults (`warpmask design --steps {header['steps']} --gradient {header['gradient']}`): "
         "key-profile parameters (7 per key profile) with the trajectory and frames fixed, E = E_leak / E_leak0 + E_comf / E_comf0 + E_regu "
-        "with the convexity penalty and the height-field and tet-volume barriers (see `warpmask.objective`); every equilibrium to a relative residual of 1e-8",
+        "with the convexity penalty and the height-field and tet-volume barriers (see `warpmask.design.objective`); every equilibrium to a relative residual of 1e-8",
         "- cushion #tri: the exported cushion surface (51 x 300 samples); #tet: the simulated shell (n_u x n_t x n_h = 11 x 50 x 2 unless the scene says otherwise)",
         "",
         "| case | face #tri | cushion #tri | #tet | initial E_leak | initial E_comf | optimised E_leak | optimised E_comf | E_leak change | E_comf change | steps | time [s] | status |",
@@ -199,7 +199,7 @@ def compare_tables(rows: list) -> list:
         "Every cushion of a case evaluated in the same FEM with the same measures, from rest, to a relative residual of 1e-8:",
         "**generic**: the scene's cushion as placed (the full-face template, or the paper's generic or initial cushion), not customised;",
         "**inverted-face**: the baseline of Martelly et al. 2021 as the paper describes it, the cushion's face side at rest being the face",
-        "(flaps fitted to the skin's section, see `warpmask.compare`); **designed**: our optimised cushion above;",
+        "(flaps fitted to the skin's section, see `warpmask.commands.compare`); **designed**: our optimised cushion above;",
         "**paper**: for the paper's face1, the paper's own shipped design `output/custom_cushion_surface.obj`, our swept surface fitted",
         "to it (a key profile on each of the 50 frames; its distance to the mesh in the last column). – : the cushion could not be",
         "evaluated (the row's notes say why). The design run warm-starts every equilibrium from the last accepted one; where",
@@ -239,7 +239,7 @@ def compare_tables(rows: list) -> list:
 
 def seal_table(compared: list, *, tissue: tuple | None = None) -> list:
     """Per case: each cushion's predicted highest sealed pressure and least strap force sealing
-    the target (``warpmask compare``'s seal columns, :mod:`warpmask.seal`); ``tissue``: the
+    the target (``warpmask compare``'s seal columns, :mod:`warpmask.therapy.seal`); ``tissue``: the
     fits were on that soft-tissue layer (E_t [MPa], h [mm])."""
     sealed = [r for r in compared if r["compare"].get("therapy")]
     if not sealed:
@@ -249,7 +249,7 @@ def seal_table(compared: list, *, tissue: tuple | None = None) -> list:
     frame = "with the scene's frame where the scene places it (displacement control)" if t["strap_force_N"] is None else f"with a {t['strap_force_N']:.3g} N strap"
     lines = [
         "",
-        "## Seal under therapy (`warpmask compare`, `warpmask.seal`)" + ("" if tissue is None else ": on soft tissue"),
+        "## Seal under therapy (`warpmask compare`, `warpmask.therapy.seal`)" + ("" if tissue is None else ": on soft tissue"),
         "",
         f"The same cushions fitted on {face} under the CPAP pressure on their air side ({t['load']} load). **Highest sealed pressure**: the",
         "highest pressure [cmH2O] at which every profile's peak contact pressure exceeds the air pressure and the sealed bands close",

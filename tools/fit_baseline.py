@@ -99,9 +99,9 @@ def lbfgs_baseline(model, solver, reference: np.ndarray, time_limit: float) -> l
 def measure(scene_name: str, repeat: int, time_limit: float) -> dict:
     import warp as wp
 
-    from warpmask.pipeline import setup_scene
-    from warpmask.scene import load_scene
-    from warpmask.solver import SolverQuasiStatic, SolverSettings
+    from warpmask.commands.placement import setup_scene
+    from warpmask.io.scene import load_scene
+    from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
 
     wp.config.log_level = wp.LOG_WARNING
     setup = setup_scene(load_scene(scene_name), device="cpu")

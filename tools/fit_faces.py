@@ -7,14 +7,14 @@ Cases, in order:
 * the shipped ``default`` scene (the synthetic medium headform, full-face template);
 * the shipped ``face1_paper_generic`` and ``face1_paper_initial`` scenes (need ``WARPMASK_DATA``);
 * every ``$WARPMASK_DATA/faces/*.ply`` mesh (or ``--faces-dir``) with the full-face template, each
-  scene built with :func:`warpmask.scene.scene_from_mapping` from ``[face] path`` and
+  scene built with :func:`warpmask.io.scene.scene_from_mapping` from ``[face] path`` and
   ``[cushion] template = "full-face"`` alone, so the landmarks are detected from the geometry as
   a user's scene would have them.
 
 Every case runs in its own Python process (``--isolate none`` runs them in this one), so an
 exception, a crash inside a native kernel or a time-out (``--timeout``) of one face is recorded
 in the table and the sweep goes on.  The solve is the library's default: the scene's ``[solver]``
-table over :class:`warpmask.solver.SolverSettings` (tolerance mode, w_c = DEFAULT_CONTACT_WEIGHT).
+table over :class:`warpmask.sim.solver.SolverSettings` (tolerance mode, w_c = DEFAULT_CONTACT_WEIGHT).
 
 Writes the markdown table ``--out`` and a JSON of the same results beside it (same stem,
 ``.json``), both atomically; they are rewritten after each case (marked "in progress") so that
@@ -185,7 +185,7 @@ def reference_landmarks(face_file: str | None) -> dict:
         entry = json.loads(path.read_text())["files"][Path(face_file).stem]["landmarks"]
     except (OSError, KeyError, ValueError, TypeError):
         return {}
-    from warpmask.landmarks import Landmarks
+    from warpmask.face.landmarks import Landmarks
 
     names = {f: f for f in Landmarks.names()} | dict(Landmarks.ALIASES)
     import numpy as np
@@ -220,9 +220,9 @@ def run_case(case: dict, device: str) -> dict:
 
             wp.config.quiet = True
             wp.config.log_level = wp.LOG_WARNING
-            from warpmask.fit import fit, solver_settings
-            from warpmask.pipeline import setup_scene
-            from warpmask.scene import load_scene, scene_from_mapping
+            from warpmask.commands.fit import fit, solver_settings
+            from warpmask.commands.placement import setup_scene
+            from warpmask.io.scene import load_scene, scene_from_mapping
 
             if "scene" in case:
                 scene = load_scene(case["scene"])
@@ -430,7 +430,7 @@ def to_markdown(doc: dict) -> str:
         "- **max pen.**: the deepest node below the skin (-min phi over free nodes, phi from the solver's distance grid).",
         "- **Newton / PCG**: Newton iterations and PCG iterations summed over them; **solve**: wall-clock time of the "
         "solve alone (the distance grid, the set-up and the measures are in the JSON: `setup_time_s`, `fit_time_s`).",
-        "- **E_leak**, **E_comf**: the paper's Eq. 12 and 13 (`warpmask.measures`); **total force**: the magnitude of the "
+        "- **E_leak**, **E_comf**: the paper's Eq. 12 and 13 (`warpmask.sim.measures`); **total force**: the magnitude of the "
         "summed elastic nodal forces on the contact surface; **max pressure**: the largest nodal |f| / A there.",
         "",
         f"JSON with every field (landmarks, set-up and fit times, energies, errors): `{doc['json']}`.",
@@ -440,7 +440,7 @@ def to_markdown(doc: dict) -> str:
 
 
 def write_outputs(doc: dict, md_path: Path, json_path: Path) -> None:
-    from warpmask.export import atomic_write
+    from warpmask.io.export import atomic_write
 
     atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(doc, indent=2)))
     atomic_write(md_path, lambda tmp: tmp.write_text(to_markdown(doc)))
@@ -464,8 +464,8 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.worker[1]).write_text(json.dumps(record))
         return 0
 
-    from warpmask.paths import data_root
-    from warpmask.solver import SolverSettings
+    from warpmask.io.paths import data_root
+    from warpmask.sim.solver import SolverSettings
 
     root = data_root()
     faces_dir = Path(args.faces_dir) if args.faces_dir else (root / "faces" if root is not None else None)

@@ -175,7 +175,7 @@ def plot(files: list[dict], png: Path) -> str:
         import matplotlib.pyplot as plt
     except ImportError:
         return "matplotlib is not installed (it is optional, not a warpmask dependency): no plot was written; `pip install matplotlib` and rerun for one."
-    from warpmask.export import atomic_write
+    from warpmask.io.export import atomic_write
 
     fig, ax = plt.subplots(figsize=(7.5, 5.0))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--png", default=None, help="plot file (default: the markdown's stem + .png)")
     parser.add_argument("--no-plot", action="store_true")
     args = parser.parse_args(argv)
-    from warpmask.export import atomic_write
+    from warpmask.io.export import atomic_write
 
     files, missing = load(args.files, defaults=not args.files)
     out = Path(args.out)

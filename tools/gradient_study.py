@@ -63,10 +63,10 @@ def main(argv=None) -> int:
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
-    from warpmask.design_map import DesignMap, GradientMethod
-    from warpmask.pipeline import setup_scene
-    from warpmask.scene import load_scene
-    from warpmask.solver import SolveMode, SolverSettings
+    from warpmask.design.map import DesignMap, GradientMethod
+    from warpmask.commands.placement import setup_scene
+    from warpmask.io.scene import load_scene
+    from warpmask.sim.solver import SolveMode, SolverSettings
 
     setup = setup_scene(load_scene(args.scene), device=args.device)
     rng = np.random.default_rng(0)

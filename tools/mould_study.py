@@ -4,7 +4,7 @@
     python tools/mould_study.py --render      # docs/benchmarks.md from docs/bench/mould_*.json
 
 Each ``LABEL=DIR`` is a folder written by ``warpmask design`` (its ``design.json``).  For each,
-the mould is built and every check run (:func:`warpmask.mould_report.mould_summary`) at the
+the mould is built and every check run (:func:`warpmask.mould.report.mould_summary`) at the
 default settings, timed on this machine; the pieces' volumes, the volume balance, every piece's
 release and the largest blocked facets and undercut are recorded in
 ``docs/bench/mould_cpu_manifold3d-<version>.json`` (``--out``; one file per manifold3d version,
@@ -22,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_faces import assemble_benchmarks, public_path, run_header  # noqa: E402
-from warpmask.export import atomic_write  # noqa: E402
+from warpmask.io.export import atomic_write  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "docs" / "bench"
@@ -30,8 +30,8 @@ BENCH = ROOT / "docs" / "bench"
 
 def measure(label: str, folder: Path) -> dict:
     """Build and check the mould of the design in ``folder``: one row."""
-    from warpmask.mould import build_mould
-    from warpmask.mould_report import load_design_dir, mould_summary
+    from warpmask.mould.build import build_mould
+    from warpmask.mould.report import load_design_dir, mould_summary
 
     design = load_design_dir(folder)
     start = time.perf_counter()

@@ -26,7 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_faces import assemble_benchmarks, device_name, run_header  # noqa: E402
-from warpmask.export import atomic_write  # noqa: E402
+from warpmask.io.export import atomic_write  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "docs" / "bench"
@@ -36,10 +36,10 @@ def fit_variants(scene, device: str, repeat: int) -> list:
     import numpy as np
     import warp as wp
 
-    from warpmask.fit import solver_settings
-    from warpmask.pipeline import setup_scene
-    from warpmask.scene import MaterialModel
-    from warpmask.solver import Preconditioner, SolverQuasiStatic
+    from warpmask.commands.fit import solver_settings
+    from warpmask.commands.placement import setup_scene
+    from warpmask.io.scene import MaterialModel
+    from warpmask.sim.solver import Preconditioner, SolverQuasiStatic
 
     base = solver_settings(scene.solver)
     variants = [
@@ -80,10 +80,10 @@ def fit_variants(scene, device: str, repeat: int) -> list:
 
 
 def design_variants(scene, device: str, steps: int) -> list:
-    from warpmask.design import design_settings, run_design
-    from warpmask.fit import solver_settings
-    from warpmask.pipeline import setup_scene
-    from warpmask.records import RecordError, open_recorders
+    from warpmask.commands.design import design_settings, run_design
+    from warpmask.commands.fit import solver_settings
+    from warpmask.commands.placement import setup_scene
+    from warpmask.records.base import RecordError, open_recorders
 
     rows = []
     with tempfile.TemporaryDirectory(prefix="part_costs_") as tmp:
@@ -147,7 +147,7 @@ def main() -> int:
         return 0
     import warp as wp
 
-    from warpmask.scene import load_scene
+    from warpmask.io.scene import load_scene
 
     wp.config.quiet = True
     wp.init()

@@ -27,7 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_faces import assemble_benchmarks, device_name, run_header  # noqa: E402
-from warpmask.export import atomic_write  # noqa: E402
+from warpmask.io.export import atomic_write  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "docs" / "bench"
@@ -45,10 +45,10 @@ def measure_size(scene, device: str, resolution, repeat: int, steps: int, design
     import numpy as np
     import warp as wp
 
-    from warpmask.design import design_settings, run_design
-    from warpmask.fit import solver_settings
-    from warpmask.pipeline import setup_scene
-    from warpmask.solver import Preconditioner, SolverQuasiStatic
+    from warpmask.commands.design import design_settings, run_design
+    from warpmask.commands.fit import solver_settings
+    from warpmask.commands.placement import setup_scene
+    from warpmask.sim.solver import Preconditioner, SolverQuasiStatic
 
     scene = replace(scene, resolution=resolution)
     setup = setup_scene(scene, device=device)
@@ -175,8 +175,8 @@ def main() -> int:
         return 0
     import warp as wp
 
-    from warpmask.scene import load_scene
-    from warpmask.sweep import ShellResolution
+    from warpmask.io.scene import load_scene
+    from warpmask.geometry.sweep import ShellResolution
 
     wp.config.quiet = True
     wp.init()

@@ -1,4 +1,4 @@
-"""What a soft-tissue layer over the face changes and costs (``warpmask.tissue``).
+"""What a soft-tissue layer over the face changes and costs (``warpmask.therapy.tissue``).
 
     python tools/tissue_study.py --device cpu            # docs/bench/tissue_cpu.json + section
     python tools/tissue_study.py --render                # the section from the JSONs
@@ -25,7 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_faces import assemble_benchmarks, device_name, run_header  # noqa: E402
-from warpmask.export import atomic_write  # noqa: E402
+from warpmask.io.export import atomic_write  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "docs" / "bench"
@@ -33,13 +33,13 @@ LAYERS = [None, (0.02, 5.0), (0.05, 5.0), (0.2, 5.0), (10.0, 0.5)]  # (E_t [MPa]
 
 
 def measure(device: str, repeat: int) -> list:
-    from warpmask.measures import compute_measures
-    from warpmask.pipeline import setup_scene
-    from warpmask.scene import load_scene
-    from warpmask.seal import highest_sealed_pressure
-    from warpmask.solver import SolverQuasiStatic, SolverSettings
-    from warpmask.therapy import TherapySettings
-    from warpmask.tissue import TissueSettings, apply_tissue
+    from warpmask.sim.measures import compute_measures
+    from warpmask.commands.placement import setup_scene
+    from warpmask.io.scene import load_scene
+    from warpmask.therapy.seal import highest_sealed_pressure
+    from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
+    from warpmask.therapy.settings import TherapySettings
+    from warpmask.therapy.tissue import TissueSettings, apply_tissue
 
     setup = setup_scene(load_scene("default"), device=device)
     model = setup.model
@@ -94,7 +94,7 @@ def render(bench: Path = BENCH) -> None:
         "## Soft-tissue layer (`tools/tissue_study.py`)",
         "",
         "The default scene (2,500 tets) on the rigid face and on a Winkler layer of thickness h and modulus E_t",
-        "(`warpmask.tissue`): what the layer changes in the fit and what it costs (time as a ratio to the rigid",
+        "(`warpmask.therapy.tissue`): what the layer changes in the fit and what it costs (time as a ratio to the rigid",
         "fit measured in the same run). Penetration: the deepest node behind the undeformed skin (the layer's",
         "indentation; on the rigid face the penalty's). Highest sealed pressure: the scene's fixed frame.",
         "",

@@ -32,7 +32,7 @@ def _device_arg(parser: argparse.ArgumentParser) -> None:
 
 
 def _record_args(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("records (see warpmask.rerun_record and warpmask.usd_record)")
+    g = parser.add_argument_group("records (see warpmask.records.rerun and warpmask.records.usd)")
     g.add_argument("--rerun", metavar="FILE.rrd", default=None, help="write a Rerun recording (open it with `rerun FILE.rrd`)")
     g.add_argument("--rerun-spawn", action="store_true", help="start a Rerun viewer and stream the run to it")
     g.add_argument("--rerun-connect", metavar="ADDR", default=None, help="stream to a running Rerun viewer (host:port or a rerun+http:// URL)")
@@ -40,19 +40,19 @@ def _record_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _check_records(args) -> None:
-    from .records import check_record_paths
+    from warpmask.records.base import check_record_paths
 
     check_record_paths(rerun=args.rerun, usd=args.usd)
 
 
 def _open_recorders(args, setup, kind: str):
-    from .records import open_recorders
+    from warpmask.records.base import open_recorders
 
     return open_recorders(setup, kind=kind, rerun=args.rerun, rerun_spawn=args.rerun_spawn, rerun_connect=args.rerun_connect, usd=args.usd)
 
 
 def _cmd_scenes(args) -> int:
-    from .scene import builtin_scenes
+    from warpmask.io.scene import builtin_scenes
 
     for name in builtin_scenes():
         print(name)
@@ -60,10 +60,10 @@ def _cmd_scenes(args) -> int:
 
 
 def _cmd_mesh(args) -> int:
-    from .export import atomic_write, export_cushion, write_tetmesh
-    from .pipeline import setup_scene
-    from .scene import load_scene
-    from .tetmesh import tet_volumes
+    from warpmask.io.export import atomic_write, export_cushion, write_tetmesh
+    from warpmask.commands.placement import setup_scene
+    from warpmask.io.scene import load_scene
+    from warpmask.geometry.tetmesh import tet_volumes
 
     start = time.perf_counter()
     scene = load_scene(args.scene)
@@ -107,9 +107,9 @@ def _cmd_mesh(args) -> int:
 
 
 def _cmd_fit(args) -> int:
-    from .fit import fit, solver_settings, write_fit
-    from .pipeline import setup_scene
-    from .scene import load_scene
+    from warpmask.commands.fit import fit, solver_settings, write_fit
+    from warpmask.commands.placement import setup_scene
+    from warpmask.io.scene import load_scene
 
     start = time.perf_counter()
     _check_records(args)
@@ -119,7 +119,7 @@ def _cmd_fit(args) -> int:
     recorders = _open_recorders(args, setup, "fit")
     result = fit(setup, settings)
     if recorders:
-        from .records import frame_from_fit
+        from warpmask.records.base import frame_from_fit
 
         recorders.step(frame_from_fit(result))
     records = recorders.close()
@@ -144,8 +144,8 @@ def _with_therapy(scene, args):
     ``--tissue E_T H`` into its [tissue] table."""
     from dataclasses import replace
 
-    from .therapy import TherapySettings
-    from .tissue import TissueSettings
+    from warpmask.therapy.settings import TherapySettings
+    from warpmask.therapy.tissue import TissueSettings
 
     if args.tissue is not None:
         young, thickness = args.tissue
@@ -179,7 +179,7 @@ def _design_file(path):
     """The cushion of a design.json given on the command line, or None."""
     if path is None:
         return None
-    from .design import load_design
+    from warpmask.commands.design import load_design
 
     return load_design(path)
 
@@ -225,10 +225,10 @@ class _Progress(_Bar):
 
 
 def _cmd_design(args) -> int:
-    from .design import design_settings, run_design, write_design
-    from .fit import solver_settings
-    from .pipeline import setup_scene
-    from .scene import load_scene
+    from warpmask.commands.design import design_settings, run_design, write_design
+    from warpmask.commands.fit import solver_settings
+    from warpmask.commands.placement import setup_scene
+    from warpmask.io.scene import load_scene
 
     if args.plots and importlib.util.find_spec("matplotlib") is None:
         print('warpmask: error: --plots needs matplotlib; install it with `pip install "warpmask[plots]"`', file=sys.stderr)
@@ -267,8 +267,8 @@ def _cmd_design(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from .compare import CompareError, compare_scene, write_compare
-    from .scene import load_scene
+    from warpmask.commands.compare import CompareError, compare_scene, write_compare
+    from warpmask.io.scene import load_scene
 
     if not args.no_plots and importlib.util.find_spec("matplotlib") is None:
         print('warpmask: error: the pressure picture needs matplotlib; install it with `pip install "warpmask[plots]"` or pass --no-plots', file=sys.stderr)
@@ -299,8 +299,8 @@ def _cmd_mould(args) -> int:
     if args.picture and importlib.util.find_spec("matplotlib") is None:
         print('warpmask: error: --picture needs matplotlib; install it with `pip install "warpmask[plots]"`', file=sys.stderr)
         return 2
-    from .mould import MouldError, MouldSettings
-    from .mould_report import mould_design_dir
+    from warpmask.mould.build import MouldError, MouldSettings
+    from warpmask.mould.report import mould_design_dir
 
     try:
         settings = MouldSettings(
@@ -357,7 +357,7 @@ def _batch_tables(path) -> dict:
     """The tables of a scene file that every face of a batch shares (not its face or expressions)."""
     if path is None:
         return {}
-    from .scene import load_scene_tables
+    from warpmask.io.scene import load_scene_tables
 
     tables = load_scene_tables(path)
     for key in ("scene", "expressions", "landmarks"):
@@ -365,7 +365,7 @@ def _batch_tables(path) -> dict:
     face = {k: v for k, v in tables.get("face", {}).items() if k not in ("path", "headform", "landmarks", "offset")}
     tables["face"] = face
     tables.get("cushion", {}).pop("template", None)
-    from .scene import resolve_scene_path, scene_from_mapping
+    from warpmask.io.scene import resolve_scene_path, scene_from_mapping
 
     # Checked once here, so that a bad table is one clear error, not one failure per face.
     scene_from_mapping({**tables, "face": {**face, "headform": "medium"}}, source=resolve_scene_path(path))
@@ -373,7 +373,7 @@ def _batch_tables(path) -> dict:
 
 
 def _cmd_batch(args) -> int:
-    from .batch import BatchSettings, face_jobs, run_batch, sampled_faces
+    from warpmask.commands.batch import BatchSettings, face_jobs, run_batch, sampled_faces
 
     out = Path(args.out)
     jobs = face_jobs(args.faces) if args.faces else []
@@ -397,7 +397,7 @@ def _cmd_batch(args) -> int:
     progress = None if args.quiet else _BatchProgress()
     start = time.perf_counter()
     if args.ray is not None:
-        from .ray_batch import run_batch_ray
+        from warpmask.commands.ray import run_batch_ray
 
         rows = run_batch_ray(jobs, out, settings, address=args.ray or None, device=args.device, workers=args.workers, retries=args.ray_retries, progress=progress)
     else:
@@ -504,13 +504,13 @@ def main(argv: list[str] | None = None) -> int:
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING  # Warp's start-up banner and module loads are not our output
-    from .face import FaceInputError
-    from .scene import SceneError
-    from .design_map import DesignError
-    from .templates import TemplatePlacementError
-    from .tetmesh import ShellGeometryError
-    from .records import RecordError
-    from .batch import BatchError
+    from warpmask.face.mesh import FaceInputError
+    from warpmask.io.scene import SceneError
+    from warpmask.design.map import DesignError
+    from warpmask.geometry.templates import TemplatePlacementError
+    from warpmask.geometry.tetmesh import ShellGeometryError
+    from warpmask.records.base import RecordError
+    from warpmask.commands.batch import BatchError
 
     try:
         return args.func(args)

@@ -1,0 +1,467 @@
+"""Many-face batch design (``warpmask batch``): one template, many faces, one batch per launch.
+
+Faces come from mesh files or folders, or are drawn from a linear morphable face model
+(:func:`sampled_faces`).  Each face gets a folder ``OUT/faces/NAME/`` with the outputs of
+``warpmask design`` (or, with ``evaluate_only``, of ``warpmask fit``) and, written last and
+atomically, ``result.json``: the face's status (``done`` or ``failed``, with the error and the
+stage it failed at), its initial and optimised measures and its time.  A face with a
+``result.json`` is finished: running the same batch again skips it (``retry_failed`` runs the
+failed ones again), so an interrupted batch resumes and never loses a finished face.
+
+Failures stay with their face: a mesh that cannot be read, landmarks or a template that cannot
+be placed, a cushion that cannot be meshed (its shell folds), or an initial design that cannot
+be evaluated (no contact, no convergence) is recorded with the stage it failed at and the batch
+goes on without it; an error inside a batch's optimisation reruns that
+batch's faces one at a time, so only the face that causes it fails.
+
+``OUT/summary.{csv,json,md}``: one row per face of the run (units: mm, N, MPa), rewritten
+after every batch.  Times per face are the batch's wall time divided by its size (amortised);
+the set-up of each face (loading, landmarks, template placement) is timed on its own.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import re
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from warpmask.io.export import atomic_write
+from warpmask.face.mesh import SUPPORTED_SUFFIXES
+from warpmask.sim.model import ModelBuilder
+from warpmask.commands.placement import SceneSetup, place_scene
+from warpmask.io.scene import scene_from_mapping
+from warpmask.geometry.tetmesh import ShellGeometryError
+
+RESULT_FILE = "result.json"
+#: Landmarks of :func:`sampled_faces` given by vertex index in the model file (the rest detected).
+MODEL_LANDMARKS = {"nose_tip": "nose_tip_vertex", "sellion": "sellion_vertex"}
+#: 68-point (Multi-PIE) indices: subnasale (33), the subject's right (48) and left (54) mouth corners.
+LANDMARK68 = {"subnasale": 33, "mouth_right": 48, "mouth_left": 54}
+
+
+class BatchError(ValueError):
+    """A batch cannot start (no faces, a bad face model file, clashing names)."""
+
+
+@dataclass(kw_only=True)
+class FaceJob:
+    """One face of a batch: ``name`` (its folder), the mesh file, landmarks given [mm]."""
+
+    name: str
+    path: Path
+    landmarks: dict = field(default_factory=dict)
+    source: str = ""
+
+
+@dataclass(kw_only=True, frozen=True)
+class BatchSettings:
+    """``tables``: scene tables every face shares (discretisation, material, alignment, solver,
+    design, ...), as in a scene file; ``template``: the cushion template placed on each face."""
+
+    template: str = "full-face"
+    batch_size: int = 16
+    evaluate_only: bool = False
+    retry_failed: bool = False
+    tables: dict = field(default_factory=dict)
+    steps: int | None = None
+    formats: tuple = ("stl",)  # of each optimised cushion's surface and shell; () writes none (the shell is still checked)
+
+
+def face_jobs(paths: list) -> list:
+    """Jobs from mesh files and folders (their ``*.ply``, ``*.obj``, ``*.stl``, sorted)."""
+    files = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            files += sorted(f for f in p.iterdir() if f.suffix.lower() in SUPPORTED_SUFFIXES)
+        elif p.exists():
+            files.append(p)
+        else:
+            raise BatchError(f"{p}: no such face file or folder")
+    if not files:
+        raise BatchError(f"no face meshes ({', '.join(SUPPORTED_SUFFIXES)}) in {', '.join(map(str, paths))}")
+    jobs, seen = [], {}
+    for f in files:
+        name = _safe(f.stem)
+        if name in seen:
+            name = _safe(f"{f.parent.name}_{f.stem}")
+        if name in seen:
+            raise BatchError(f"{f} and {seen[name]} would share the output folder {name}: rename one")
+        seen[name] = f
+        jobs.append(FaceJob(name=name, path=f, source=str(f)))
+    return jobs
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._") or "face"
+
+
+def sampled_faces(model_file: Path, count: int, *, seed: int, out: Path, sigma: float = 1.0, expressions: Path | None = None, expression_scale: float = 0.0) -> list:
+    """Draw ``count`` faces from a linear face model and write each as ``OUT/faces/NAME/face.ply``.
+
+    The model file (``.npz``, mm) holds ``mean`` (V, 3), ``identity_basis`` (K, V, 3) (the change
+    per unit weight, weights ~ N(0, 1)), ``triangles`` (T, 3), ``nose_tip_vertex``,
+    ``sellion_vertex`` and ``landmark68_vertices`` (68,): the layout of the ICT-FaceKit model.
+    Identity weights are N(0, ``sigma``^2); with ``expressions`` (a file holding
+    ``expression_basis`` (E, V, 3)) and ``expression_scale`` > 0, expression weights are
+    U(0, ``expression_scale``).  Each face is moved so that its nose tip is at the origin.  The
+    same ``seed`` gives the same faces (face k uses ``default_rng([seed, k])``, so a larger
+    ``count`` keeps the first faces).  The landmarks of :data:`MODEL_LANDMARKS` and
+    :data:`LANDMARK68` come from the file's vertex indices; the pogonion, which has none, is
+    detected once on the mean face and carried to every sample by its nearest vertex (the
+    samples share the mean's topology), so that no sample depends on detecting it again."""
+    model_file = Path(model_file)
+    try:
+        data = np.load(model_file)
+        mean = data["mean"].astype(np.float64)
+        basis = data["identity_basis"].astype(np.float64)  # once, not per sample (the file stores float16)
+        triangles = data["triangles"].astype(np.int32)
+        index = {k: int(data[v]) for k, v in MODEL_LANDMARKS.items()}
+        l68 = data["landmark68_vertices"]
+        index.update({k: int(l68[i]) for k, i in LANDMARK68.items()})
+    except (OSError, KeyError, ValueError) as exc:
+        raise BatchError(f"{model_file}: not a face model with mean, identity_basis, triangles, nose_tip_vertex, sellion_vertex and landmark68_vertices ({exc})") from None
+    if basis.ndim != 3 or basis.shape[1:] != mean.shape or triangles.max() >= len(mean):
+        raise BatchError(f"{model_file}: identity_basis {basis.shape} and triangles do not match mean {mean.shape}")
+    if "pogonion" not in index:
+        from warpmask.face.mesh import face_from_arrays
+        from warpmask.face.landmarks import detect_landmarks
+
+        chin = detect_landmarks(face_from_arrays(mean, triangles, name=f"{model_file.stem} mean")).pogonion
+        index["pogonion"] = int(np.argmin(np.linalg.norm(mean - chin, axis=1)))
+    ebasis = None
+    if expressions is not None and expression_scale > 0.0:
+        try:
+            ebasis = np.load(expressions)["expression_basis"].astype(np.float64)
+        except (OSError, KeyError, ValueError) as exc:
+            raise BatchError(f"{expressions}: no expression_basis ({exc})") from None
+    jobs = []
+    for k in range(count):
+        rng = np.random.default_rng([seed, k])
+        w = sigma * rng.standard_normal(basis.shape[0])
+        vertices = mean + np.tensordot(w, basis, axes=1)
+        if ebasis is not None:
+            vertices += np.tensordot(rng.uniform(0.0, expression_scale, ebasis.shape[0]), ebasis, axes=1)
+        vertices -= vertices[index["nose_tip"]]
+        vertices = vertices.astype(np.float32).astype(np.float64)  # what the PLY file holds: the landmarks agree with it
+        name = f"sample_{seed}_{k:05d}"
+        path = Path(out) / "faces" / name / "face.ply"
+        if not path.exists():
+            atomic_write(path, lambda tmp: trimesh.Trimesh(vertices, triangles, process=False).export(tmp, file_type="ply"))
+        jobs.append(FaceJob(name=name, path=path, landmarks={k2: vertices[i].tolist() for k2, i in index.items()}, source=f"{model_file.name} seed {seed} sample {k}"))
+    return jobs
+
+
+# -- running -------------------------------------------------------------------------------------
+@dataclass(kw_only=True)
+class _Ready:
+    job: FaceJob
+    setup: SceneSetup  # model filled in per batch
+    setup_seconds: float
+
+
+def run_batch(jobs: list, out: Path, settings: BatchSettings, *, device=None, progress=None, summary: bool = True) -> list:
+    """Design (or evaluate) every face of ``jobs``; returns the summary rows (one per job).
+    Without ``summary`` no ``summary.*`` is written (a shard of a larger run, whose driver
+    writes it) and the rows are not read."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    todo = [j for j in jobs if not _finished(out, j, settings.retry_failed)]
+    if progress:
+        progress.start(len(jobs), len(jobs) - len(todo))
+    for start in range(0, len(todo), settings.batch_size):
+        chunk = todo[start : start + settings.batch_size]
+        ready = [r for r in (_prepare(out, j, settings, device, progress) for j in chunk) if r is not None]
+        _run_isolated(out, ready, settings, device, progress)
+        if summary:
+            write_summary(out, jobs)
+    rows = write_summary(out, jobs) if summary else []
+    if progress:
+        progress.close()
+    return rows
+
+
+def result_status(out: Path, job: FaceJob) -> str | None:
+    """The status of the face's ``result.json`` (done, failed), or None where it has none (or
+    one that cannot be read: that is not finished work)."""
+    path = out / "faces" / job.name / RESULT_FILE
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text()).get("status")
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _finished(out: Path, job: FaceJob, retry_failed: bool) -> bool:
+    status = result_status(out, job)
+    return status is not None and not (retry_failed and status == "failed")
+
+
+def _scene_of(job: FaceJob, settings: BatchSettings):
+    data = {k: dict(v) for k, v in settings.tables.items()}
+    data["scene"] = {"name": job.name}
+    face = dict(data.get("face", {}))
+    face.pop("headform", None)
+    face["path"] = str(job.path)
+    data["face"] = face
+    if job.landmarks:
+        data["landmarks"] = dict(job.landmarks)
+    data["cushion"] = {**data.get("cushion", {}), "template": settings.template}
+    if settings.steps is not None:
+        data["design"] = {**data.get("design", {}), "steps": settings.steps}
+    return scene_from_mapping(data)
+
+
+def _prepare(out: Path, job: FaceJob, settings: BatchSettings, device, progress):
+    start = time.perf_counter()
+    try:
+        scene = _scene_of(job, settings)
+        placed = place_scene(scene, device=device)
+    except Exception as exc:  # noqa: BLE001 - every failure of one face is that face's record
+        _fail(out, job, "setup", exc, progress)
+        return None
+    setup = SceneSetup(scene=scene, face=placed.face, landmarks=placed.landmarks, design=placed.design, model=None, faces=[placed.face])
+    return _Ready(job=job, setup=setup, setup_seconds=time.perf_counter() - start)
+
+
+def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progress) -> None:
+    """Run a batch; faces whose shell cannot be meshed or whose design cannot start are recorded
+    and the rest rerun; any other error reruns the faces one at a time."""
+    from warpmask.design.map import DesignError
+
+    while ready:
+        try:
+            _run(out, ready, settings, device, progress)
+            return
+        except _MeshError as exc:
+            for k, error in exc.failed.items():
+                _fail(out, ready[k].job, "mesh", error, progress)
+            ready = [r for k, r in enumerate(ready) if k not in exc.failed]
+        except DesignError as exc:
+            if not exc.invalid:
+                raise
+            for k, reason in exc.invalid.items():
+                _fail(out, ready[k].job, "initial evaluation", DesignError(reason), progress)
+            ready = [r for k, r in enumerate(ready) if k not in exc.invalid]
+        except Exception as exc:  # noqa: BLE001
+            if len(ready) == 1:
+                _fail(out, ready[0].job, "design" if not settings.evaluate_only else "evaluation", exc, progress)
+                return
+            print(f"warpmask: a batch of {len(ready)} faces failed ({type(exc).__name__}: {exc}); running them one at a time", file=sys.stderr)
+            for r in ready:
+                _run_isolated(out, [r], settings, device, progress)
+            return
+
+
+class _MeshError(Exception):
+    """Faces of a batch whose cushion cannot be meshed: {index in the batch: error}."""
+
+    def __init__(self, failed: dict):
+        super().__init__(f"{len(failed)} cushions cannot be meshed")
+        self.failed = failed
+
+
+def _model(ready: list, device):
+    """The batch model; where it cannot be built, the faces that cannot alone (a shell that
+    folds, an inverted tet) are named in a :class:`_MeshError`."""
+
+    def build(items):
+        scene = items[0].setup.scene
+        builder = ModelBuilder()
+        for r in items:
+            builder.add_cushion(r.setup.design, builder.add_face(r.setup.face))
+        return builder.finalize(resolution=scene.resolution, material=scene.material, device=device)
+
+    try:
+        model = build(ready)
+    except ShellGeometryError:
+        failed = {}
+        for k, r in enumerate(ready):
+            try:
+                build([r])
+            except ShellGeometryError as exc:
+                failed[k] = exc
+        if not failed:
+            raise
+        raise _MeshError(failed) from None
+    for r in ready:
+        r.setup.model = model
+    return model
+
+
+def _run(out: Path, ready: list, settings: BatchSettings, device, progress) -> None:
+    from warpmask.commands.design import design_settings, run_design_batch, write_design
+    from warpmask.commands.fit import solver_settings, write_fit
+
+    start = time.perf_counter()
+    model = _model(ready, device)
+    scene = ready[0].setup.scene
+    solver = solver_settings(scene.solver)
+    batch_info = {"size": len(ready), "device": str(model.device)}
+    if settings.evaluate_only:
+        results = _evaluate(model, ready, solver)
+    else:
+        design = design_settings(scene.design)
+        on_step = (lambda k, record: progress.step(record.step, design.optimiser.max_steps)) if progress else None
+        results = run_design_batch(model, [r.setup for r in ready], design, solver, on_step=on_step)
+    batch_info["wall_s"] = time.perf_counter() - start
+    if model.device.is_cuda:
+        import warp as wp
+
+        batch_info["mempool_peak_GiB"] = wp.get_mempool_used_mem_high(model.device) / 2**30  # since the process started
+    for r, result in zip(ready, results):
+        folder = out / "faces" / r.job.name
+        problem = _evaluation_problem(result) if settings.evaluate_only else ""
+        if problem:
+            _fail(out, r.job, "evaluation", ValueError(problem), progress)
+            continue
+        try:
+            if settings.evaluate_only:
+                summary = write_fit(result, folder)
+            else:
+                summary = write_design(result, folder, formats=settings.formats)
+        except Exception as exc:  # noqa: BLE001
+            _fail(out, r.job, "writing", exc, progress)
+            continue
+        _done(out, r, summary, batch_info, settings, progress)
+
+
+def _evaluate(model, ready: list, solver_settings) -> list:
+    """One batched solve of the placed templates (no optimisation): FitResults per face."""
+    from warpmask.commands.fit import FitResult
+    from warpmask.sim.measures import compute_measures
+    from warpmask.sim.solver import SolverQuasiStatic
+
+    solver = SolverQuasiStatic(model, solver_settings)
+    state, report = solver.solve(model.state())
+    forces, _ = solver.elastic_forces(state.positions)
+    measures = compute_measures(model, state.positions, forces)
+    deformed, f = state.positions.numpy(), forces.numpy()
+    return [FitResult(setup=r.setup, settings=solver_settings, report=report.select(k), deformed=deformed[k], forces=f[k], measures=measures[k]) for k, r in enumerate(ready)]
+
+
+def _evaluation_problem(result) -> str:
+    """Why an evaluated fit cannot be scored, or ''."""
+    from warpmask.sim.solver import SolveStatus
+
+    status = result.report.status[0]
+    if not result.measures.in_contact:
+        return "the cushion does not touch the face"
+    if status is not SolveStatus.CONVERGED:
+        return f"the fit did not converge ({status.value}, relative residual {result.report.relative_residual[0]:.2e})"
+    return ""
+
+
+def _done(out: Path, ready: _Ready, summary: dict, batch_info: dict, settings: BatchSettings, progress) -> None:
+    per_face = batch_info["wall_s"] / batch_info["size"]
+    if settings.evaluate_only:
+        m = summary["measures"]
+        measures = {"initial_E_leak": m["E_leak"], "initial_E_comf": m["E_comf"], "optimised_E_leak": None, "optimised_E_comf": None}
+        extra = {"valid": True, "steps": 0, "violations": [], "solve": summary["solve"]}
+    else:
+        t = summary["table1"]
+        measures = {k: t[k] for k in ("initial_E_leak", "initial_E_comf", "optimised_E_leak", "optimised_E_comf")}
+        extra = {"valid": summary["valid"], "steps": summary["steps"], "stop": summary["stop"], "violations": summary["violations"]}
+    record = {
+        "face": ready.job.name,
+        "source": ready.job.source,
+        "status": "done",
+        "mode": "evaluate" if settings.evaluate_only else "design",
+        "error": None,
+        "stage": None,
+        **measures,
+        **extra,
+        "setup_time_s": ready.setup_seconds,
+        "time_per_face_s": per_face,
+        "batch": batch_info,
+        "units": {"length": "mm", "force": "N", "pressure": "MPa", "E_comf": "MPa^2"},
+    }
+    _write_result(out, ready.job, record)
+    if progress:
+        progress.face(ok=True)
+
+
+def _fail(out: Path, job: FaceJob, stage: str, exc: BaseException, progress) -> None:
+    message = str(exc) or type(exc).__name__
+    record = {
+        "face": job.name,
+        "source": job.source,
+        "status": "failed",
+        "stage": stage,
+        "error": f"{type(exc).__name__}: {message}",
+        "traceback": "".join(traceback.format_exception_only(type(exc), exc)).strip(),
+    }
+    _write_result(out, job, record)
+    if progress:
+        progress.face(ok=False)
+
+
+def _write_result(out: Path, job: FaceJob, record: dict) -> None:
+    atomic_write(out / "faces" / job.name / RESULT_FILE, lambda tmp: tmp.write_text(json.dumps(record, indent=2)))
+
+
+# -- summary -------------------------------------------------------------------------------------
+SUMMARY_COLUMNS = (
+    "face", "status", "valid", "initial_E_leak", "optimised_E_leak", "initial_E_comf", "optimised_E_comf",
+    "steps", "setup_time_s", "time_per_face_s", "stage", "error", "source",
+)  # fmt: skip
+
+
+def write_summary(out: Path, jobs: list) -> list:
+    """``summary.csv``, ``summary.json`` and ``summary.md`` of every job's result (pending: no result yet)."""
+    out = Path(out)
+    rows = []
+    for job in jobs:
+        path = out / "faces" / job.name / RESULT_FILE
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            record = {"face": job.name, "status": "pending", "source": job.source}
+        rows.append({c: record.get(c) for c in SUMMARY_COLUMNS})
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=SUMMARY_COLUMNS)
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write(out / "summary.csv", lambda tmp: tmp.write_text(buffer.getvalue()))
+    done = [r for r in rows if r["status"] == "done"]
+    totals = {"faces": len(rows), "done": len(done), "failed": sum(r["status"] == "failed" for r in rows), "pending": sum(r["status"] == "pending" for r in rows)}
+    atomic_write(out / "summary.json", lambda tmp: tmp.write_text(json.dumps({"totals": totals, "units": {"length": "mm", "force": "N", "pressure": "MPa", "E_comf": "MPa^2", "time": "s"}, "faces": rows}, indent=2)))
+    atomic_write(out / "summary.md", lambda tmp: tmp.write_text(_markdown(rows, totals)))
+    return rows
+
+
+def _num(value, spec: str = ".4g") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def _change(a, b) -> str:
+    return "-" if a in (None, 0) or b is None else f"{100.0 * (b / a - 1.0):+.0f} %"
+
+
+def _markdown(rows: list, totals: dict) -> str:
+    lines = [
+        "# Batch summary",
+        "",
+        f"{totals['faces']} faces: {totals['done']} done, {totals['failed']} failed, {totals['pending']} pending. "
+        "Units: mm, N, MPa; times in seconds (per face: the batch's wall time / its size).",
+        "",
+        "| face | status | E_leak initial | E_leak optimised | change | E_comf initial [MPa²] | E_comf optimised | change | steps | time/face [s] | error |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
+    for r in rows:
+        status = r["status"] if r["valid"] in (None, True) else "done (invalid)"
+        lines.append(
+            f"| {r['face']} | {status} | {_num(r['initial_E_leak'])} | {_num(r['optimised_E_leak'])} | {_change(r['initial_E_leak'], r['optimised_E_leak'])} "
+            f"| {_num(r['initial_E_comf'])} | {_num(r['optimised_E_comf'])} | {_change(r['initial_E_comf'], r['optimised_E_comf'])} "
+            f"| {_num(r['steps'], 'd')} | {_num(r['time_per_face_s'], '.2f')} | {(r['error'] or '').replace('|', '/')} |"
+        )
+    return "\n".join(lines) + "\n"

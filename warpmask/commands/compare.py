@@ -1,0 +1,424 @@
+"""Baselines side by side (``warpmask compare``): the generic cushion, the inverted-face cushion,
+our designed cushion and, where given, a reference cushion surface (the paper's own result),
+all evaluated in one FEM with one set of measures.
+
+* **generic**: the scene's cushion as placed on the face, not customised (the template, or the
+  paper's generic or initial cushion);
+* **inverted-face**: the approach of Martelly et al. 2021 that the paper compares with (its
+  Sec. 6): the cushion's face side at rest is the face's own shape.  Within our swept shell
+  (same trajectory, connector end and wall as the generic cushion) every key profile's flap is
+  fitted to the skin's section under it, pressed into the skin by as much as the generic
+  cushion's ridge is, and the joint's tangent follows the skin's slope: a U whose bottom is the
+  face, concave wherever the skin is (our convexity constraint does not apply to a baseline);
+* **designed**: the cushion optimised by :func:`warpmask.commands.design.run_design` (or one given);
+* **reference** (``--reference-surface``): a cushion surface mesh, e.g. the paper's shipped
+  ``output/custom_cushion_surface.obj``; our swept surface is fitted to it (the rail of the
+  paper's initialisation, key profiles cut from the mesh, :func:`maskdesign.fit_initial_custom`)
+  and the fit's RMS and largest distance [mm] are reported with it.
+
+Every cushion is solved in one batch (one design per cushion and face expression) with the same
+solver settings (the design's tolerance), from rest, so the measures compare like with like.
+``compare.json`` (units: mm, N, MPa) and ``compare.md`` hold the table; ``pressure.png`` the
+front views of the cushions at equilibrium on one pressure scale.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from warpmask.geometry.cushion import CushionDesign, ProfileParam, coronal_frames, profile_points
+from warpmask.io.export import atomic_write
+from warpmask.sim.measures import compute_measures
+from warpmask.sim.model import ModelBuilder
+from warpmask.commands.placement import ScenePlacement
+from warpmask.therapy.seal import therapy_outcome
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
+from warpmask.io.maskdesign import MAX_LEG_RATIO
+from warpmask.geometry.templates import FLAP_RISE
+from warpmask.geometry.tetmesh import ShellGeometryError
+from warpmask.therapy.settings import TherapySettings
+from warpmask.therapy.tissue import apply_tissue
+
+INVERTED_FACE_SAMPLES = 16  # skin samples across each flap for the fit
+MIN_OFFSET = 0.3  # least 1 + tau kappa of an inverted-face profile (a designed one keeps > 0)
+PATH_TOLERANCE = 0.05  # a designed cushion's E_leak from rest vs its design run's, noted beyond this
+REFERENCE_KEYS = 50  # key profiles of a fitted reference surface (one per frame)
+SKIN_REACH = 150.0  # [mm] rays start this far above the profile plane's points
+
+
+class CompareError(ValueError):
+    """A cushion of the comparison cannot be built (the message names it and why)."""
+
+
+@dataclass(kw_only=True)
+class Candidate:
+    """One cushion of the comparison."""
+
+    label: str  # generic | inverted-face | designed | reference
+    design: CushionDesign | None
+    source: str  # how it was built
+    error: str = ""  # why it could not be built or meshed ('' where it was)
+    fit_error_mm: dict = field(default_factory=dict)  # {rms, max} of a fitted reference
+    reported: dict = field(default_factory=dict)  # {E_leak, E_comf} its design run reported
+
+
+@dataclass(kw_only=True)
+class CandidateResult:
+    candidate: Candidate
+    terms: dict = field(default_factory=dict)  # weighted over the expressions: E_leak, E_comf, ...
+    solves: list = field(default_factory=list)  # per expression: status, residual, penetration
+    positions: list = field(default_factory=list)  # per expression (N, 3) [mm]
+    pressure: list = field(default_factory=list)  # per expression (N,) [MPa]
+    therapy: dict = field(default_factory=dict)  # the seal under therapy (see evaluate_candidates)
+
+
+@dataclass(kw_only=True)
+class Comparison:
+    scene_name: str
+    results: list  # CandidateResult per cushion
+    topology: object  # the shells' ShellTopology (None where nothing could be built)
+    placement: ScenePlacement
+    settings: SolverSettings
+    therapy: TherapySettings | None = None  # the therapy conditions of the seal columns
+    design_seconds: float | None = None  # the designed cushion's optimisation (None: given)
+
+
+def compare_scene(scene, *, device=None, steps: int | None = None, designed: CushionDesign | None = None, reported: dict | None = None, reference_surface=None, on_step=None) -> Comparison:
+    """Build the generic, inverted-face and designed cushions of ``scene`` (and the reference,
+    for a scene on the paper's data) and evaluate them together.  ``designed``: an optimised
+    cushion to use instead of running the design (``steps`` at most, ``on_step`` progress),
+    with ``reported`` the {E_leak, E_comf} its design run ended with (compared with its
+    equilibrium from rest)."""
+    import time
+
+    from warpmask.commands.design import design_settings, design_solver_settings, run_design
+    from warpmask.commands.fit import solver_settings
+    from warpmask.commands.placement import scene_face, setup_scene
+
+    if reference_surface is not None and scene.cushion.paper_data is None:
+        raise CompareError(f"{scene.source}: a reference surface is fitted on the paper's rail: the scene's [cushion] needs paper_data (e.g. scenes/face1_paper_initial.toml)")
+    setup = setup_scene(scene, device=device)
+    placement = ScenePlacement(scene=scene, face=setup.face, landmarks=setup.landmarks, design=setup.design, faces=setup.faces, expression_weights=setup.expression_weights)
+    ds = design_settings(scene.design, steps=steps)
+    base = solver_settings(scene.solver)
+    candidates = [Candidate(label="generic", design=setup.design, source=f"the scene's cushion as placed ({setup.design.name}), not customised")]
+    try:
+        baseline = inverted_face_design(setup.design, setup.face.to_device(device))
+        candidates.append(Candidate(label="inverted-face", design=baseline, source="flaps fitted to the face's own section, pressed in as deep as the generic ridge (Martelly et al. 2021)"))
+    except CompareError as exc:
+        candidates.append(Candidate(label="inverted-face", design=None, source="Martelly et al. 2021", error=str(exc)))
+    seconds = None
+    if designed is None:
+        start = time.perf_counter()
+        result = run_design(setup, ds, base, on_step=on_step)
+        seconds = time.perf_counter() - start
+        designed = result.design
+        reported = {"E_leak": result.final.terms[0]["E_leak"], "E_comf": result.final.terms[0]["E_comf"]}
+        source = f"optimised by warpmask design ({len(result.optimiser.history) - 1} steps, {result.optimiser.stop.value})"
+        if result.violations:
+            source += "; violates " + "; ".join(result.violations)
+    else:
+        source = f"given ({designed.name})"
+    candidates.append(Candidate(label="designed", design=designed, source=source, reported=dict(reported or {})))
+    if reference_surface is not None:
+        candidates.append(
+            reference_candidate(scene.cushion.paper_data, scene_face(scene).to_device(device), reference_surface, thickness=setup.design.thickness, device=device)
+        )
+    settings = design_solver_settings(base, ds)
+    therapy = scene.therapy or TherapySettings()
+    results, topology = evaluate_candidates(placement, candidates, settings, resolution=scene.resolution, material=scene.material, device=device, therapy=therapy, tissue=scene.tissue)
+    return Comparison(scene_name=scene.name, results=results, topology=topology, placement=placement, settings=settings, therapy=therapy, design_seconds=seconds)
+
+
+def inverted_face_design(design: CushionDesign, face, *, samples: int = INVERTED_FACE_SAMPLES) -> CushionDesign:
+    """The inverted-face (Martelly et al. 2021) cushion on ``face`` from a placed ``design``.
+
+    Each key profile keeps its ridge point b0, wall end and wall length; its flap runs from b0
+    to the skin under the flap end, pressed in by the ridge's depth (the rest penetration at
+    b0), and the joint tangent and flap length are the pair (on a grid) whose flap best fits
+    the skin's section pressed in as deep: the cushion's face side at rest is the face.  Only
+    profiles a shell can follow are considered: no offset of the shell's thickness folds
+    (1 + tau kappa >= ``MIN_OFFSET`` along the profile) and no tangent leg reaches its chord;
+    where the skin climbs steeper (the side of the nose) the flap end is capped as the
+    templates cap it (``FLAP_RISE`` per mm of flap width).  Profile planes: q(t), r1 = n x r3
+    and n with r3 the trajectory's tangent projected on the coronal plane (unrelaxed frames).
+    """
+    n = design.normal
+    q, r1 = coronal_frames(design.knots, design.control_points, design.key_t, n)
+    profiles = design.key_profiles.copy()
+    for k, prm in enumerate(profiles):
+        b0 = prm[[ProfileParam.B0_X, ProfileParam.B0_Y]]
+        end_x = prm[ProfileParam.FLAP_END_X]
+        xs = np.linspace(b0[0], end_x, samples + 1)
+        points = q[k] + xs[:, None] * r1[k] + b0[1] * n
+        hit, skin, _ = face.raycast(points + SKIN_REACH * n, np.broadcast_to(-n, points.shape), 3.0 * SKIN_REACH)
+        if not hit.all():
+            raise CompareError(f"{design.name}: key profile {k} (t = {design.key_t[k]:.3f}): the skin is missing under its flap; no inverted-face cushion")
+        height = (skin - q[k]) @ n  # skin height across the flap, relative to the ridge's plane
+        depth = height[0] - b0[1]  # how far the ridge is pressed into the skin at rest
+        width = abs(end_x - b0[0])
+        section = np.stack([xs, np.minimum(height - depth, b0[1] + FLAP_RISE * width)], axis=1)  # the face, pressed in as deep
+        profiles[k] = _fitted_flap(prm, section, design.thickness)
+    return design.copy(key_profiles=profiles, name=f"{design.name} (inverted face)", frame_sweeps={})
+
+
+def _fitted_flap(prm: np.ndarray, section: np.ndarray, thickness: float) -> np.ndarray:
+    """``prm`` with its flap end on the section's last point and the (joint tangent, flap
+    length) that fit the section best among the shell-valid ones (``prm`` unchanged but for the
+    flap end where none is valid)."""
+    best, best_misfit = prm.copy(), np.inf
+    best[ProfileParam.FLAP_END_Y] = section[-1, 1]
+    b0 = prm[[ProfileParam.B0_X, ProfileParam.B0_Y]]
+    chord = np.linalg.norm(section[-1] - b0)
+    if prm[ProfileParam.WALL_LENGTH] >= MAX_LEG_RATIO * np.linalg.norm(prm[[ProfileParam.WALL_END_X, ProfileParam.WALL_END_Y]] - b0):
+        return best  # the wall's own leg reaches its chord: no flap makes this profile valid
+    u = np.linspace(0.0, 1.0, 201)
+    for theta in prm[ProfileParam.THETA] + np.linspace(-0.6, 0.6, 25):
+        for length in np.linspace(0.1, MAX_LEG_RATIO, 33) * chord:
+            trial = best.copy()
+            trial[ProfileParam.THETA], trial[ProfileParam.FLAP_LENGTH] = theta, length
+            curve = profile_points(trial, u)
+            if _offset_margin(curve, thickness) < MIN_OFFSET:
+                continue
+            flap = curve[u >= 0.5]
+            order = np.argsort(flap[:, 0])
+            misfit = float(np.mean((np.interp(section[:, 0], flap[order, 0], flap[order, 1]) - section[:, 1]) ** 2))
+            if misfit < best_misfit:
+                best_misfit, chosen = misfit, trial
+    return chosen if np.isfinite(best_misfit) else best
+
+
+def _offset_margin(curve: np.ndarray, thickness: float) -> float:
+    """Least 1 + tau kappa along a sampled profile (S, 2) [mm] (<= 0: the shell's offset folds)."""
+    d1 = np.gradient(curve, axis=0)
+    d2 = np.gradient(d1, axis=0)
+    kappa = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(np.linalg.norm(d1, axis=1), 1e-12) ** 3
+    return float((1.0 + thickness * kappa).min())
+
+
+def reference_candidate(paper_data, face_query, surface_path, *, thickness: float, keys: int = REFERENCE_KEYS, device=None) -> Candidate:
+    """Our swept surface fitted to a reference cushion surface (the paper's 300 x 51 grid OBJ),
+    with a key profile on each of the rail's 50 frames (15 keys leave 0.8 mm RMS between them
+    on the paper's face1 result, 50 keys 0.08 mm)."""
+    from warpmask.io import maskdesign
+
+    grid = maskdesign.read_reference_surface(surface_path)[:, ::-1]  # (rail, profile wall -> flap)
+    # The fitted joint stays where the mesh has it (anchor "cut"): moving it onto the rail, as the
+    # initialisation does, would change the shape being evaluated.
+    fitted = maskdesign.fit_initial_custom(paper_data, face_query, keys=keys, thickness=thickness, surface=grid, anchor="cut", device=device)
+    design = fitted.design.copy(name=f"reference: {Path(surface_path).name}")
+    distance = surface_distance(design, grid.reshape(-1, 3), device=device)
+    return Candidate(
+        label="reference",
+        design=design,
+        source=f"our swept surface fitted to {Path(surface_path).name} (the paper initialisation's rail, {keys} key profiles cut from the mesh)",
+        fit_error_mm={
+            "surface_rms": float(np.sqrt(np.mean(distance**2))),
+            "surface_max": float(distance.max()),
+            "key_profile_rms": float(np.sqrt(np.mean(fitted.key_rms**2))),
+            "key_profile_max": float(fitted.key_max.max()),
+        },
+    )
+
+
+def surface_distance(design: CushionDesign, points: np.ndarray, *, device=None) -> np.ndarray:
+    """Distance [mm] of points (M, 3) [mm] to ``design``'s contact surface (h = 0), sampled at
+    the export resolution (51 x 300) -> (M,)."""
+    from warpmask.io.export import EXPORT_RESOLUTION
+    from warpmask.face.mesh import FaceMesh
+    from warpmask.geometry.sweep import SweptSurface
+    from warpmask.geometry.tetmesh import build_topology
+
+    topology = build_topology(EXPORT_RESOLUTION)
+    nodes, _, _ = SweptSurface.for_design(design, EXPORT_RESOLUTION, device).evaluate_design(design)
+    surface = FaceMesh(vertices=nodes, triangles=topology.contact_faces, name=design.name)
+    phi, _, _ = surface.to_device(device).signed_distance(np.asarray(points, dtype=np.float64), max_dist=100.0)
+    return np.abs(phi)
+
+
+def evaluate_candidates(placement: ScenePlacement, candidates: list, settings: SolverSettings, *, resolution, material, device=None, therapy: TherapySettings | None = None, tissue=None) -> tuple:
+    """Solve every buildable candidate on every face of ``placement``, one batch per key-profile
+    layout (cushions with the same knots and key parameters share a batch); returns a
+    :class:`CandidateResult` per candidate (a candidate whose shell cannot be meshed carries the
+    error and no measures) and the shells' topology (None where nothing could be built).
+
+    The paper's measures come from the fit without air (the frame where the scene places it).
+    With ``therapy``, each candidate also gets its seal under those conditions
+    (:func:`warpmask.therapy.seal.therapy_outcome`): its highest sealed pressure (the least over the
+    expressions) and least strap force sealing the target (the largest).  ``tissue``: the
+    scene's soft-tissue layer (:class:`warpmask.therapy.tissue.TissueSettings`), for every fit."""
+    usable = [c for c in candidates if c.design is not None and not c.error]
+    for c in usable:  # a shell that cannot be meshed fails alone, before the batch
+        try:
+            _builder([c], placement).finalize(resolution=resolution, material=material, device=device)
+        except ShellGeometryError as exc:
+            c.error = f"the shell cannot be meshed: {exc}"
+    groups = {}
+    for c in usable:
+        if not c.error:
+            groups.setdefault((tuple(np.round(c.design.key_t, 9)), tuple(np.round(c.design.knots.tau, 9))), []).append(c)
+    results = {id(c): CandidateResult(candidate=c) for c in candidates}
+    topology = None
+    weights = np.asarray(placement.expression_weights, dtype=float)
+    weights = weights / weights.sum()
+    faces = len(placement.faces)
+    for group in groups.values():
+        model = _builder(group, placement).finalize(resolution=resolution, material=material, device=device)
+        topology = model.topology
+        solver = SolverQuasiStatic(model, settings)
+        apply_tissue(solver, tissue)
+        state, report = solver.solve(model.state())
+        forces, _ = solver.elastic_forces(state.positions)
+        measures = compute_measures(model, state.positions, forces)
+        x = state.positions.numpy()
+        outcome = None if therapy is None else therapy_outcome(solver, model.state(), therapy)
+        for c_index, c in enumerate(group):
+            r = results[id(c)]
+            rows = range(c_index * faces, (c_index + 1) * faces)
+            m = [measures[d] for d in rows]
+            r.solves = [report.select(d).to_mapping() for d in rows]
+            r.positions = [x[d] for d in rows]
+            r.pressure = [mm.pressure for mm in m]
+            touching = all(mm.in_contact for mm in m)
+            if outcome is not None:
+                r.therapy = _seal_columns(outcome, therapy, rows)
+            r.terms = {
+                "E_leak": float(sum(w * mm.e_leak for w, mm in zip(weights, m))),
+                "E_comf": float(sum(w * mm.e_comf for w, mm in zip(weights, m))) if touching else None,
+                "total_force_N": float(sum(w * mm.total_force for w, mm in zip(weights, m))),
+                "max_pressure_MPa": float(max(mm.pressure.max() for mm in m)),
+                "contact_area_mm2": float(sum(w * mm.area_sum.sum() for w, mm in zip(weights, m))),
+            }
+            if not touching:
+                c.error = "the cushion does not touch the face"
+            elif not all(s["status"] == "converged" for s in r.solves):
+                c.error = "the fit did not converge (" + ", ".join(f"{s['status']} at {s['relative_residual']:.2e}" for s in r.solves) + ")"
+    return [results[id(c)] for c in candidates], topology
+
+
+def _seal_columns(outcome, therapy: TherapySettings, rows) -> dict:
+    """A candidate's seal over its expressions (rows of the batch): the worst of them."""
+    maps = [outcome.to_mapping(therapy, d) for d in rows]
+    return {
+        "sealed_at_scene_pressure": all(m["seal"]["sealed"] for m in maps),
+        "min_margin_cmH2O": min(m["seal"]["min_margin_cmH2O"] for m in maps),
+        "highest_sealed_pressure_cmH2O": min(m["highest_sealed_pressure"]["value_cmH2O"] for m in maps),
+        "least_sealing_strap_force_N": max(m["least_sealing_strap_force"]["value_N"] for m in maps),
+        "per_expression": maps,
+    }
+
+
+def _builder(candidates: list, placement: ScenePlacement) -> ModelBuilder:
+    builder = ModelBuilder()
+    faces = [builder.add_face(f) for f in placement.faces]
+    for c in candidates:
+        for f in faces:
+            builder.add_cushion(c.design, f)
+    return builder
+
+
+def winners(results: list) -> dict:
+    """{measure: label} of the cushion with the least E_leak and the least E_comf (among the
+    cushions that were evaluated without error)."""
+    ok = [r for r in results if not r.candidate.error and r.terms]
+    out = {}
+    for key in ("E_leak", "E_comf"):
+        scored = [r for r in ok if r.terms.get(key) is not None]
+        out[key] = min(scored, key=lambda r: r.terms[key]).candidate.label if scored else None
+    # The seal: the cushion that seals the target pressure with the least strap force.
+    sealing = [r for r in ok if r.therapy and np.isfinite(r.therapy["least_sealing_strap_force_N"])]
+    out["seal"] = min(sealing, key=lambda r: r.therapy["least_sealing_strap_force_N"]).candidate.label if sealing else None
+    return out
+
+
+def write_compare(comparison: Comparison, out: Path, *, plots: bool = True) -> dict:
+    """Write ``compare.json``, ``compare.md`` and (``plots``) ``pressure.png`` into ``out``;
+    returns the summary mapping (``compare.json``'s)."""
+    out = Path(out)
+    results, topology, settings = comparison.results, comparison.topology, comparison.settings
+    best = winners(results)
+    summary = {
+        "scene": comparison.scene_name,
+        "units": {"length": "mm", "force": "N", "pressure": "MPa", "E_leak": "N^4 + mm^4 (paper Eq. 12)", "E_comf": "MPa^2"},
+        "solver": {"tolerance": settings.tolerance, "contact_weight_N_per_mm": settings.contact_weight},
+        "winners": best,
+        "therapy": None if comparison.therapy is None else comparison.therapy.to_mapping(),
+        "cushions": [
+            {
+                "label": r.candidate.label,
+                "name": r.candidate.design.name if r.candidate.design is not None else None,
+                "source": r.candidate.source,
+                "status": "failed" if r.candidate.error else "evaluated",
+                "error": r.candidate.error or None,
+                "fit_error_mm": r.candidate.fit_error_mm or None,
+                "design_run": r.candidate.reported or None,
+                **r.terms,
+                "solves": r.solves,
+                "therapy": r.therapy or None,
+            }
+            for r in results
+        ],
+        "design_time_s": comparison.design_seconds,
+    }
+    if plots and topology is not None:
+        from warpmask.records.plots import comparison_figure, save_figure
+
+        shown = [r for r in results if r.positions]
+        panels = [(r.candidate.label, r.positions[0], r.pressure[0], f"E_leak {r.terms['E_leak']:.4g}, E_comf {_fmt(r.terms['E_comf'], '.3g')}") for r in shown]
+        summary["pressure_picture"] = Path(save_figure(comparison_figure(comparison.placement.faces[0], topology.contact_faces, panels), out / "pressure.png")).name
+    atomic_write(out / "compare.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))
+    atomic_write(out / "compare.md", lambda tmp: tmp.write_text(compare_markdown(summary)))
+    return summary
+
+
+def compare_markdown(summary: dict, *, heading: bool = True) -> str:
+    """The comparison table of ``compare.json``'s mapping."""
+    lines = [f"# {summary['scene']}: generic, inverted-face and designed cushions", ""] if heading else []
+    lines += [
+        "| cushion | E_leak | E_comf [MPa²] | total force [N] | peak pressure [MPa] | contact area [mm²] | fit residual | status |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
+    for c in summary["cushions"]:
+        residual = max((s["relative_residual"] for s in c["solves"]), default=None)
+        status = c["error"] or "evaluated"
+        run = c.get("design_run")
+        if run and c.get("E_leak") is not None and abs(c["E_leak"] / run["E_leak"] - 1.0) > PATH_TOLERANCE:
+            status += f" (its design run, each step warm-started from the last, ended on another equilibrium: E_leak {run['E_leak']:.4g})"
+        if c.get("fit_error_mm"):
+            status += f" (our surface to the mesh: RMS {c['fit_error_mm']['surface_rms']:.2f} mm, max {c['fit_error_mm']['surface_max']:.2f} mm)"
+        lines.append(
+            f"| {c['label']} | {_fmt(c.get('E_leak'), '.4g')} | {_fmt(c.get('E_comf'), '.4g')} | {_fmt(c.get('total_force_N'), '.3g')} | "
+            f"{_fmt(c.get('max_pressure_MPa'), '.3g')} | {_fmt(c.get('contact_area_mm2'), '.4g')} | {_fmt(residual, '.1e')} | {status} |"
+        )
+    w = summary["winners"]
+    lines += ["", f"Least E_leak: **{w['E_leak']}**; least E_comf: **{w['E_comf']}**.", ""]
+    t = summary.get("therapy")
+    if t is not None:
+        strap = "the scene's fixed frame" if t["strap_force_N"] is None else f"a {t['strap_force_N']:.3g} N strap"
+        lines += [
+            f"Seal under therapy ({t['pressure_cmH2O']:.3g} cmH2O on the air side, {t['load']} load; highest sealed pressure with {strap}; "
+            f"least strap force sealing {t['seal_target_cmH2O']:.3g} cmH2O):",
+            "",
+            f"| cushion | seals at {t['pressure_cmH2O']:.3g} cmH2O | least seal margin [cmH2O] | highest sealed pressure [cmH2O] | least strap force sealing {t['seal_target_cmH2O']:.3g} cmH2O [N] |",
+            "| --- | --- | ---: | ---: | ---: |",
+        ]
+        for c in summary["cushions"]:
+            s = c.get("therapy")
+            if s:
+                lines.append(
+                    f"| {c['label']} | {'yes' if s['sealed_at_scene_pressure'] else 'no'} | {s['min_margin_cmH2O']:.3g} | {s['highest_sealed_pressure_cmH2O']:.3g} | {_strap(s['least_sealing_strap_force_N'])} |"
+                )
+        lines += ["", f"Seals {t['seal_target_cmH2O']:.3g} cmH2O with the least strap force: **{w.get('seal') or 'none of them'}**.", ""]
+    return "\n".join(lines)
+
+
+def _strap(value: float) -> str:
+    return "does not seal" if not np.isfinite(value) else f"{value:.3g}"
+
+
+def _fmt(value, spec: str) -> str:
+    return "–" if value is None else format(value, spec)

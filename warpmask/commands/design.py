@@ -1,0 +1,378 @@
+"""Design a scene's cushion (``warpmask design``): optimise it and write the results.
+
+``design.json`` (units: mm, N, MPa) holds the paper's Table 1 columns (face #tri, cushion #tri,
+#tet, initial and optimised E_leak and E_comf, time), the initial and optimised evaluations
+(every objective term, every constraint margin, the solve's residual and penetration), the
+per-step history, the stop reason, the hard-constraint violations (none for a valid design) and
+the optimised design's parameters (``CushionDesign.to_mapping``: reload with
+:func:`load_design` to re-evaluate it with ``warpmask fit --design`` or to go on optimising it
+with ``warpmask design --start``).  Beside it: the optimised cushion's surface and watertight
+shell (STL by default), ``deformed.ply``, the optimised cushion at equilibrium with a
+per-vertex ``pressure`` [MPa], and ``report.md`` (:mod:`warpmask.records.report`); on request the PNG
+plots of :mod:`warpmask.records.plots`.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, replace
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from warpmask.geometry.cushion import CushionDesign
+from warpmask.design.map import Coupling, DesignError, DesignMap, Evaluation, GradientMethod
+from warpmask.io.export import EXPORT_RESOLUTION, atomic_write, export_cushion
+from warpmask.design.objective import ConstraintSettings, ObjectiveWeights, hard_violations
+from warpmask.design.optimizer import OptimiserResult, OptimiserSettings, StepRecord, minimise, minimise_batch
+from warpmask.sim.model import ModelBuilder
+from warpmask.commands.placement import SceneSetup, setup_scene
+from warpmask.records.report import write_report
+from warpmask.therapy.seal import therapy_outcome
+from warpmask.sim.solver import SolveMode, SolverQuasiStatic, SolverSettings
+from warpmask.geometry.tetmesh import ShellGeometryError
+from warpmask.therapy.settings import CMH2O_MPA, PressureLoad, TherapySettings
+from warpmask.therapy.fit import solve_therapy
+from warpmask.therapy.tissue import apply_tissue, tissue_weights
+
+
+class DesignObjective(Enum):
+    """What the design minimises (the scene's [design] objective)."""
+
+    PAPER = "paper"  # Eq. 14: E_leak, E_comf and the regularisation
+    SEAL = "seal"  # the strap force needed and the seal deficit at the seal target (warpmask.design.seal_objective)
+
+
+SEAL_WEIGHT = 10.0
+"""The seal objective's default weight on the deficit (about 1 per leaking profile over n_t),
+against 1 on the normalised strap force."""
+
+
+@dataclass(kw_only=True, frozen=True)
+class DesignSettings:
+    """Settings of a design run.
+
+    ``tolerance``: the relative residual of every equilibrium on the adjoint path (tighter than a
+    fit's: the adjoint assumes equilibrium).  ``tape_newton_iterations`` x ``tape_cg_iterations``:
+    the fixed-iteration solve the tape path records, warm-started from the last accepted design.
+    """
+
+    gradient: GradientMethod = GradientMethod.ADJOINT
+    weights: ObjectiveWeights = ObjectiveWeights()
+    constraints: ConstraintSettings = ConstraintSettings()
+    optimiser: OptimiserSettings = OptimiserSettings()
+    free_trajectory: bool = False
+    tolerance: float = 1e-8
+    tape_newton_iterations: int = 10
+    tape_cg_iterations: int = 100
+
+
+def design_settings(scene_design: dict, *, steps: int | None = None, gradient: str | None = None) -> DesignSettings:
+    """Design settings from a scene's [design] table and command-line overrides."""
+    values = dict(scene_design)
+    if steps is not None:
+        values["steps"] = steps
+    if gradient is not None:
+        values["gradient"] = gradient
+    seal = DesignObjective(values.get("objective", DesignObjective.PAPER.value)) is DesignObjective.SEAL
+    weights = ObjectiveWeights(
+        leak=values.get("leak_weight", 0.0 if seal else 1.0),
+        comfort=values.get("comfort_weight", 0.0 if seal else 1.0),
+        regularisation=values.get("regularisation_weight", 1.0),
+        normalise=values.get("normalise", True),
+        strap=values.get("strap_weight", 1.0 if seal else 0.0),
+        seal=values.get("seal_weight", SEAL_WEIGHT if seal else 0.0),
+    )
+    base = DesignSettings()
+    return replace(
+        base,
+        gradient=GradientMethod(values.get("gradient", base.gradient.value)),
+        weights=weights,
+        optimiser=replace(base.optimiser, max_steps=values.get("steps", base.optimiser.max_steps)),
+        free_trajectory=values.get("free_trajectory", False),
+        tolerance=values.get("tolerance", base.tolerance),
+        tape_newton_iterations=values.get("tape_newton_iterations", base.tape_newton_iterations),
+        tape_cg_iterations=values.get("tape_cg_iterations", base.tape_cg_iterations),
+    )
+
+
+def design_solver_settings(base: SolverSettings, settings: DesignSettings) -> SolverSettings:
+    """The solver settings a gradient path needs, from a scene's solver settings."""
+    if settings.gradient is GradientMethod.ADJOINT:
+        return replace(base, mode=SolveMode.TOLERANCE, tolerance=min(base.tolerance, settings.tolerance), newton_iterations=max(base.newton_iterations, 200))
+    return replace(base, mode=SolveMode.FIXED, newton_iterations=settings.tape_newton_iterations, cg_iterations=settings.tape_cg_iterations)
+
+
+@dataclass(kw_only=True)
+class DesignResult:
+    setup: SceneSetup
+    settings: DesignSettings
+    solver_settings: SolverSettings
+    initial: Evaluation
+    final: Evaluation
+    optimiser: OptimiserResult
+    design: CushionDesign
+    violations: list
+    setup_seconds: float  # building the design map (the initial equilibrium included)
+    seconds: float  # the whole design: set-up and optimisation
+    therapy: dict | None = None  # the scene's [therapy]: frame offset, initial and optimised seal
+
+
+def _design_map(model, settings: DesignSettings, solver_settings: SolverSettings, **kw) -> DesignMap:
+    return DesignMap(
+        model,
+        solver_settings=design_solver_settings(solver_settings, settings),
+        weights=settings.weights,
+        constraints=settings.constraints,
+        method=settings.gradient,
+        free_trajectory=settings.free_trajectory,
+        **kw,
+    )
+
+
+def _violations(evaluation: Evaluation, settings: DesignSettings) -> list:
+    return sorted({v for margins in evaluation.margins for v in hard_violations(margins, settings.constraints)})
+
+
+def run_design(setup: SceneSetup, settings: DesignSettings, solver_settings: SolverSettings, *, on_step=None) -> DesignResult:
+    """Optimise the scene's cushion; ``on_step(StepRecord)`` reports progress.
+
+    With the scene's ``[therapy]``, every solve of the design carries the therapy pressure (the
+    seal objective's: its seal target) on each step's rest air side, a dead load, so that the
+    gradient stays exact (a follower load would make the adjoint system non-symmetric; the
+    final fits use the scene's load); with a strap force, the cushion is first
+    moved along the mask axis to the frame position where the strap force balances the initial
+    design (the design then keeps that frame).  The initial and the optimised cushions are
+    then fitted under the full therapy conditions, with their seal and seal searches."""
+    start = time.perf_counter()
+    therapy = setup.scene.therapy
+    sealing = settings.weights.strap > 0.0 or settings.weights.seal > 0.0
+    if sealing and therapy is None:
+        therapy = TherapySettings(pressure=TherapySettings().seal_target)  # report the seal it is designed for
+    offset = None
+    if therapy is not None and therapy.strap_force is not None:
+        setup, offset = _strap_placed(setup, therapy, solver_settings)
+    # The seal objective's solves carry the target pressure whose seal it designs for.
+    pressure = 0.0 if therapy is None else (therapy.seal_target if sealing else therapy.pressure) * CMH2O_MPA
+    tissue = setup.scene.tissue
+    weights = None if tissue is None else tissue_weights(setup.model, tissue, solver_settings.contact_weight)
+    design_map = _design_map(setup.model, settings, solver_settings, expression_weights=setup.expression_weights, pressure=pressure, contact_weights=weights, seal_pressure=pressure if sealing else None)
+    setup_seconds = time.perf_counter() - start
+    result = minimise(design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, on_accept=design_map.accept)
+    final = result.best
+    violations = _violations(final, settings)
+    design = design_map.design_at(result.z)
+    design.name = f"{setup.design.name} (optimised)"
+    outcome = None
+    if therapy is not None:
+        outcome = {"frame_offset_mm": offset, "design_pressure_cmH2O": pressure / CMH2O_MPA, **_therapy_outcomes(setup, [setup.design, design], therapy, solver_settings, ("initial", "optimised"))}
+    return DesignResult(
+        therapy=outcome,
+        setup=setup,
+        settings=settings,
+        solver_settings=design_map.solver.settings,
+        initial=result.history[0].evaluation,
+        final=final,
+        optimiser=result,
+        design=design,
+        violations=violations,
+        setup_seconds=setup_seconds,
+        seconds=time.perf_counter() - start,
+    )
+
+
+def _strap_placed(setup: SceneSetup, therapy: TherapySettings, solver_settings: SolverSettings) -> tuple:
+    """The scene moved to the frame position where the strap force balances its initial
+    cushion (under the design's pressure load, on the rest air side), and that offset [mm]."""
+    solver = SolverQuasiStatic(setup.model, solver_settings)
+    apply_tissue(solver, setup.scene.tissue)
+    fit = solve_therapy(solver, setup.model.state(), replace(therapy, load=PressureLoad.REST))
+    if not fit.balanced[0]:
+        raise DesignError(f"{setup.scene.source}: the strap force cannot be balanced for the initial cushion: {fit.reason[0]}")
+    offset = float(fit.offset[0])
+    moved = setup.design.copy(control_points=setup.design.control_points - offset * setup.design.normal)
+    return setup_scene(setup.scene, device=setup.model.device, design=moved), offset
+
+
+def _therapy_outcomes(setup: SceneSetup, designs: list, therapy: TherapySettings, solver_settings: SolverSettings, labels: tuple) -> dict:
+    """{label: seal summary} of each design on the scene's [face], fitted together under the
+    therapy conditions (:func:`warpmask.therapy.seal.therapy_outcome`)."""
+    builder = ModelBuilder()
+    face = builder.add_face(setup.face)
+    for d in designs:
+        builder.add_cushion(d, face)
+    model = builder.finalize(resolution=setup.scene.resolution, material=setup.scene.material, device=setup.model.device)
+    solver = SolverQuasiStatic(model, solver_settings)
+    apply_tissue(solver, setup.scene.tissue)
+    outcome = therapy_outcome(solver, model.state(), therapy)
+    return {label: outcome.to_mapping(therapy, k) for k, label in enumerate(labels)}
+
+
+def run_design_batch(model, setups: list, settings: DesignSettings, solver_settings: SolverSettings, *, on_step=None) -> list:
+    """Optimise one cushion per face of a batch ``model`` (design k on ``setups[k]``'s face, one
+    template topology) together: the solves, gradients and line searches of all the faces run
+    as one batch (:class:`Coupling.INDEPENDENT`, :func:`minimise_batch`).  ``on_step(k,
+    StepRecord)`` reports face k's steps.  Returns one :class:`DesignResult` per face; its
+    times are the batch's divided by the batch size (amortised).
+
+    Raises :class:`DesignError` whose ``invalid`` names the faces that cannot start."""
+    start = time.perf_counter()
+    design_map = _design_map(model, settings, solver_settings, coupling=Coupling.INDEPENDENT)
+    setup_seconds = time.perf_counter() - start
+    results = minimise_batch(design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, on_accept=design_map.accept)
+    designs = design_map.designs_at(np.stack([r.z for r in results]))
+    share = 1.0 / len(setups)
+    seconds = time.perf_counter() - start
+    out = []
+    for setup, result, design in zip(setups, results, designs):
+        design.name = f"{setup.design.name} (optimised)"
+        out.append(
+            DesignResult(
+                setup=setup,
+                settings=settings,
+                solver_settings=design_map.solver.settings,
+                initial=result.history[0].evaluation,
+                final=result.best,
+                optimiser=result,
+                design=design,
+                violations=_violations(result.best, settings),
+                setup_seconds=setup_seconds * share,
+                seconds=seconds * share,
+            )
+        )
+    return out
+
+
+def _step_row(record: StepRecord) -> dict:
+    e = record.evaluation
+    return {
+        "step": record.step,
+        "objective": record.objective,
+        "step_size": record.step_size,
+        "gradient_norm_inf": record.gradient_norm,
+        "evaluations": record.evaluations,
+        "time_s": record.seconds,
+        "terms": e.terms,
+        "margins": e.margins,
+        "solve": [
+            {
+                "relative_residual": float(e.report.relative_residual[d]),
+                "max_penetration_mm": float(e.report.max_penetration[d]),
+                "newton_iterations": e.report.newton_iterations,
+            }
+            for d in range(len(e.terms))
+        ],
+    }
+
+
+def _weighted(evaluation: Evaluation, key: str, weights) -> float:
+    return float(sum(w * t[key] for w, t in zip(weights, evaluation.terms)))
+
+
+def write_design(result: DesignResult, out: Path, *, formats=("stl",), plots: bool = False, records: dict | None = None) -> dict:
+    """Write ``design.json``, the optimised cushion's meshes, ``deformed.ply`` and ``report.md``
+    into ``out``; with ``plots`` also the PNGs of :mod:`warpmask.records.plots` (needs matplotlib).
+    ``records``: {kind: path} of the Rerun and USD records written during the run."""
+    out = Path(out)
+    setup = result.setup
+    model = setup.model
+    weights = list(np.asarray(setup.expression_weights, dtype=float) / np.sum(setup.expression_weights))
+    initial, final = result.initial, result.final
+    grid = EXPORT_RESOLUTION
+    table = {
+        "face_triangles": int(setup.face.triangles.shape[0]),
+        "cushion_triangles": int(2 * (grid.n_u - 1) * grid.n_t),
+        "tets": int(model.tet_count),
+        "initial_E_leak": _weighted(initial, "E_leak", weights),
+        "initial_E_comf": _weighted(initial, "E_comf", weights),
+        "optimised_E_leak": _weighted(final, "E_leak", weights),
+        "optimised_E_comf": _weighted(final, "E_comf", weights),
+        "time_s": result.seconds,
+    }
+    s = result.settings
+    summary = {
+        "scene": setup.scene.name,
+        "device": str(model.device),
+        "units": {"length": "mm", "force": "N", "pressure": "MPa", "E_comf": "MPa^2", "E_leak": "lambda N^4 + mm^4"},
+        "faces": [f.name for f in setup.faces],
+        "expression_weights": weights,
+        "table1": table,
+        "settings": {
+            "gradient": s.gradient.value,
+            "weights": {
+                "leak": s.weights.leak,
+                "comfort": s.weights.comfort,
+                "regularisation": s.weights.regularisation,
+                "normalise": s.weights.normalise,
+                "strap": s.weights.strap,
+                "seal": s.weights.seal,
+            },
+            "regularisation_parts": vars(s.weights.regularisation_parts),
+            "constraints": vars(s.constraints),
+            "optimiser": vars(s.optimiser),
+            "free_trajectory": s.free_trajectory,
+            "solver": {
+                "mode": result.solver_settings.mode.value,
+                "tolerance": result.solver_settings.tolerance,
+                "newton_iterations": result.solver_settings.newton_iterations,
+                "cg_iterations": result.solver_settings.cg_iterations,
+                "contact_weight_N_per_mm": result.solver_settings.contact_weight,
+            },
+        },
+        "stop": result.optimiser.stop.value,
+        "steps": len(result.optimiser.history) - 1,
+        "evaluations": result.optimiser.evaluations,
+        "setup_time_s": result.setup_seconds,
+        "optimisation_time_s": result.optimiser.seconds,
+        "valid": not result.violations,
+        "violations": result.violations,
+        "initial": initial.summary(),
+        "optimised": final.summary(),
+        "history": [_step_row(r) for r in result.optimiser.history],
+        "variables": result.optimiser.z.tolist(),
+        "initial_design": setup.design.to_mapping(),
+        "design": result.design.to_mapping(),
+        "files": dict(records or {}),
+    }
+    if result.therapy is not None:
+        summary["therapy"] = result.therapy
+    if setup.scene.tissue is not None:
+        summary["tissue"] = setup.scene.tissue.to_mapping()
+
+    def write_summary():
+        atomic_write(out / "design.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))
+
+    write_summary()  # first: the run is never lost to a failing export
+    deformed = result.final.positions.numpy()[0]
+    shell = trimesh.Trimesh(deformed, model.topology.boundary_faces, process=False)
+    shell.vertex_attributes["pressure"] = result.final.measures[0].pressure
+    summary["files"]["deformed"] = str(atomic_write(out / "deformed.ply", lambda tmp: shell.export(tmp, file_type="ply", include_attributes=True)))
+    try:
+        summary["files"].update({k: str(v) for k, v in export_cushion(result.design, out, formats=formats, device=model.device).items()})
+    except ShellGeometryError as exc:
+        result.violations.append(f"the exported shell ({EXPORT_RESOLUTION.n_u} x {EXPORT_RESOLUTION.n_t}) is invalid: {exc}")
+        summary["valid"], summary["violations"] = False, result.violations
+    if plots:
+        from warpmask.records.plots import write_plots
+
+        summary["files"].update(write_plots(result, out))
+    summary["files"]["report"] = str(out / "report.md")
+    write_report(summary, out)
+    write_summary()
+    return summary
+
+
+def load_design(path: Path) -> CushionDesign:
+    """The optimised design of a ``design.json`` (or a bare ``CushionDesign.to_mapping`` JSON)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DesignError(f"{path}: cannot read a design ({exc})") from None
+    try:
+        return CushionDesign.from_mapping(data.get("design", data))
+    except (KeyError, ValueError, TypeError) as exc:
+        raise DesignError(f"{path}: not a warpmask design ({exc}); give a design.json written by `warpmask design`") from None

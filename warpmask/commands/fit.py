@@ -1,0 +1,151 @@
+"""Fit a scene's cushion onto its face and write the results (``warpmask fit``).
+
+``fit.json`` holds the measures, the solve report (residual, penetration, iterations, time) and
+the device; ``deformed.ply`` the deformed shell with a per-vertex ``pressure`` [MPa] attribute.
+``fit.npz`` (``--dump``) holds exactly these arrays, the input other tools rely on:
+
+====================  =============  ==================================================
+``rest``              (N, 3) f8      rest node positions X [mm]
+``deformed``          (N, 3) f8      equilibrium positions x [mm]
+``tets``              (M, 4) i4      positively oriented tets
+``fixed``             (N,) bool      connector nodes (held at X)
+``face_vertices``     (F, 3) f8      the rigid face used for contact [mm]
+``face_triangles``    (T, 3) i4      its triangles (counter-clockwise from outside)
+``young``             () f8          Young's modulus E [MPa]
+``poisson``           () f8          Poisson's ratio
+``contact_weight``    () f8          w_c [N/mm]
+``surface_grid``      (n_t, n_u) i4  contact-surface node ids (row j = profile at t_j)
+``forces``            (N, 3) f8      -dU/dx at the equilibrium [N]
+====================  =============  ==================================================
+
+With a scene's ``[therapy]`` table, ``fit.json`` also has a ``therapy`` section: the pressure
+and strap force, the frame offset and strap balance, the seal check (margin per profile, the
+weakest place), the highest sealed pressure [cmH2O] and the least sealing strap force [N]
+(:mod:`warpmask.therapy.seal`); ``rest`` is then the rest shell at the solved frame position and the
+energy below has the pressure's potential too.
+
+The solved energy is 1/2 (x - X)^T K (x - X) + contact_weight * sum_free min(phi(x_i), 0)^2 [N mm]
+with K the linear-elastic stiffness of the tets and phi the signed distance to the face (the
+solver interpolates it from a grid of exact distances; see :mod:`warpmask.kernels.contact`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from warpmask.io.export import atomic_write
+from warpmask.sim.measures import Measures, compute_measures
+from warpmask.commands.placement import SceneSetup
+from warpmask.therapy.seal import TherapyOutcome, therapy_outcome
+from warpmask.sim.solver import SolveMode, SolverQuasiStatic, SolverSettings, SolveReport
+from warpmask.therapy.tissue import apply_tissue
+
+
+@dataclass(kw_only=True)
+class FitResult:
+    setup: SceneSetup
+    settings: SolverSettings
+    report: SolveReport
+    deformed: np.ndarray  # (N, 3) [mm]
+    forces: np.ndarray  # (N, 3) [N]
+    measures: Measures
+    therapy: TherapyOutcome | None = None  # the scene's [therapy]: pressure, strap force, seal
+
+
+def solver_settings(scene_solver: dict, **overrides) -> SolverSettings:
+    """Solver settings from a scene's [solver] table and explicit overrides."""
+    values = dict(scene_solver)
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    if "mode" in values:
+        values["mode"] = SolveMode(values["mode"])
+    return replace(SolverSettings(), **values)
+
+
+def fit(setup: SceneSetup, settings: SolverSettings) -> FitResult:
+    """Solve the equilibrium of the scene's cushion and measure it; with the scene's
+    ``[therapy]``, under its pressure and strap force, with the seal check and searches."""
+    model = setup.model
+    solver = SolverQuasiStatic(model, settings)
+    apply_tissue(solver, setup.scene.tissue)
+    therapy = None
+    if setup.scene.therapy is None:
+        state, report = solver.solve(model.state())
+        forces, _ = solver.elastic_forces(state.positions)
+    else:
+        therapy = therapy_outcome(solver, model.state(), setup.scene.therapy)
+        state, report, forces = therapy.fit.state, therapy.fit.report, therapy.fit.forces
+    measures = compute_measures(model, state.positions, forces)[0]
+    return FitResult(
+        setup=setup,
+        settings=settings,
+        report=report,
+        deformed=state.positions.numpy()[0],
+        forces=forces.numpy()[0],
+        measures=measures,
+        therapy=therapy,
+    )
+
+
+def write_fit(result: FitResult, out: Path, *, dump: bool = False, extra: dict | None = None, records: dict | None = None) -> dict:
+    """Write ``fit.json``, ``deformed.ply`` and, with ``dump``, ``fit.npz`` into ``out``;
+    ``records``: {kind: path} of the Rerun and USD records written for the fit."""
+    out = Path(out)
+    setup = result.setup
+    model = setup.model
+    topo = model.topology
+    files = dict(records or {})
+    shell = trimesh.Trimesh(result.deformed, topo.boundary_faces, process=False)
+    shell.vertex_attributes["pressure"] = result.measures.pressure
+    files["deformed"] = str(atomic_write(out / "deformed.ply", lambda tmp: shell.export(tmp, file_type="ply", include_attributes=True)))
+    if dump:
+
+        def write_npz(tmp: Path):
+            with open(tmp, "wb") as fh:
+                np.savez(
+                    fh,
+                    rest=model.rest_numpy(0) if result.therapy is None else result.therapy.fit.rest.numpy()[0],
+                    deformed=result.deformed,
+                    tets=topo.tets.astype(np.int32),
+                    fixed=topo.fixed.astype(bool),
+                    face_vertices=setup.face.vertices.astype(np.float64),
+                    face_triangles=setup.face.triangles.astype(np.int32),
+                    young=np.float64(model.material.young),
+                    poisson=np.float64(model.material.poisson),
+                    contact_weight=np.float64(result.settings.contact_weight),
+                    surface_grid=topo.surface_grid.astype(np.int32),
+                    forces=result.forces,
+                )
+
+        files["dump"] = str(atomic_write(out / "fit.npz", write_npz))
+    summary = {
+        "scene": setup.scene.name,
+        "device": str(model.device),
+        "units": {"length": "mm", "force": "N", "pressure": "MPa", "energy": "N mm"},
+        "cushion": setup.design.name,
+        "face": setup.face.name,
+        "tets": int(model.tet_count),
+        "nodes": int(model.node_count),
+        "material": {"young_MPa": model.material.young, "poisson": model.material.poisson, "model": model.material.model.value},
+        "solver": {
+            "mode": result.settings.mode.value,
+            "contact_weight_N_per_mm": result.settings.contact_weight,
+            "tolerance": result.settings.tolerance,
+            "grid_spacing_mm": result.settings.grid_spacing,
+        },
+        "solve": result.report.to_mapping(0),
+        "measures": result.measures.to_mapping(),
+        "files": files,
+    }
+    if result.therapy is not None:
+        summary["therapy"] = result.therapy.to_mapping(setup.scene.therapy)
+    if setup.scene.tissue is not None:
+        summary["tissue"] = setup.scene.tissue.to_mapping()
+    if extra:
+        summary.update(extra)
+    atomic_write(out / "fit.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))
+    return summary

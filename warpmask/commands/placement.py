@@ -1,0 +1,124 @@
+"""From a scene to a model: load or build the face, find its landmarks, place the cushion.
+
+This is the one place that turns a :class:`~warpmask.io.scene.Scene` into the objects the solvers
+use; the CLI and the tests go through it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from warpmask.io import maskdesign
+from warpmask.geometry.cushion import CushionDesign
+from warpmask.face.mesh import FaceMesh, load_face
+from warpmask.face.headform import HeadformSize, make_headform
+from warpmask.face.landmarks import Landmarks, detect_landmarks
+from warpmask.sim.model import Model, ModelBuilder
+from warpmask.io.scene import LANDMARK_NAMES, CushionSource, Scene, SceneError
+from warpmask.geometry.templates import place_template
+
+
+@dataclass(kw_only=True)
+class SceneSetup:
+    """Everything a scene resolves to."""
+
+    scene: Scene
+    face: FaceMesh
+    landmarks: Landmarks | None
+    design: CushionDesign
+    model: Model
+    faces: list = field(default_factory=list)  # every face of the model: [face] and the expressions
+    expression_weights: tuple = (1.0,)  # one per face
+
+
+def scene_face(scene: Scene) -> FaceMesh:
+    """The scene's face mesh [mm], scaled and offset as the scene says."""
+    spec = scene.face
+    if spec.headform is not None:
+        face = make_headform(HeadformSize[spec.headform.upper()])
+    else:
+        face = load_face(spec.path, scale=spec.scale)
+    if any(spec.offset):
+        face = face.translated(np.asarray(spec.offset))
+    return face
+
+
+def scene_landmarks(scene: Scene, face: FaceMesh) -> Landmarks:
+    """Landmarks from the scene where given, detected from the face for the rest."""
+    given = scene.face.landmarks
+    if set(given) == set(LANDMARK_NAMES):
+        return Landmarks.from_mapping(given)
+    detected = detect_landmarks(face, forward=scene.alignment.normal, up=scene.alignment.up).to_mapping()
+    detected.update({k: np.asarray(v, dtype=np.float64) for k, v in given.items()})
+    return Landmarks.from_mapping(detected)
+
+
+@dataclass(kw_only=True)
+class ScenePlacement:
+    """A scene's faces, landmarks and placed cushion, before any model is built."""
+
+    scene: Scene
+    face: FaceMesh
+    landmarks: Landmarks | None
+    design: CushionDesign
+    faces: list  # [face] and the expressions
+    expression_weights: tuple
+
+
+def place_scene(scene: Scene, *, device=None, design: CushionDesign | None = None) -> ScenePlacement:
+    """Load the scene's faces, find the landmarks and place the cushion (no model yet).
+
+    ``design`` replaces the scene's initial cushion (e.g. an optimised one, to re-evaluate or to
+    go on optimising it).  The same cushion sits on every face of ``[expressions]``.
+    """
+    face = scene_face(scene)
+    extra = [load_face(path, scale=scene.face.scale) for path, _ in scene.expressions]
+    if any(scene.face.offset):
+        extra = [f.translated(np.asarray(scene.face.offset)) for f in extra]
+    spec = scene.cushion
+    landmarks = None
+    given = design
+    if spec.source.template is not None:
+        landmarks = scene_landmarks(scene, face)
+        design = place_template(
+            spec.source.template,
+            face.to_device(device),
+            landmarks,
+            alignment=scene.alignment,
+            control_count=spec.control_count,
+            key_count=spec.key_count,
+            thickness=spec.thickness,
+        )
+    else:
+        data = maskdesign.MaskdesignData.from_root(spec.paper_data)
+        query = face.to_device(device)
+        if spec.source is CushionSource.PAPER_GENERIC:
+            design = maskdesign.generic_cushion(data.root, thickness=spec.thickness)
+        else:
+            # The rail is projected onto the face as scanned ...
+            design = maskdesign.initial_custom_design(data.root, query, keys=spec.key_count, thickness=spec.thickness)
+        # ... and, as in the paper's code, the face used for contact is pressed toward the
+        # connector by a quarter of the rim's gap: that gap is the cushion's initial squeeze.
+        push = maskdesign.face_push(query, maskdesign.read_boundary(data.outside_boundary))
+        face = face.translated(np.array([0.0, 0.0, push]))
+        extra = [f.translated(np.array([0.0, 0.0, push])) for f in extra]
+    if given is not None:
+        design = given
+    if not np.allclose(design.normal, np.asarray(scene.alignment.normal) / np.linalg.norm(scene.alignment.normal)):
+        raise SceneError(f"{scene.source}: the cushion's coronal normal differs from [alignment] normal")
+    weights = (scene.face_weight, *(w for _, w in scene.expressions))
+    return ScenePlacement(scene=scene, face=face, landmarks=landmarks, design=design, faces=[face, *extra], expression_weights=weights)
+
+
+def setup_scene(scene: Scene, *, device=None, design: CushionDesign | None = None) -> SceneSetup:
+    """Resolve a scene into its faces, landmarks, cushion design and model (see :func:`place_scene`)."""
+    placed = place_scene(scene, device=device, design=design)
+    builder = ModelBuilder()
+    for f in placed.faces:
+        builder.add_cushion(placed.design, builder.add_face(f))
+    model = builder.finalize(resolution=scene.resolution, material=scene.material, device=device)
+    return SceneSetup(
+        scene=scene, face=placed.face, landmarks=placed.landmarks, design=placed.design, model=model, faces=placed.faces, expression_weights=placed.expression_weights
+    )

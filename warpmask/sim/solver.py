@@ -1,0 +1,720 @@
+"""Quasi-static mask-face fit (paper Eq. 7): Newton's method with a matrix-free PCG.
+
+The equilibrium minimises E(x) = 1/2 (x - X)^T K (x - X) + w_c sum_free min(phi(x_i), 0)^2 [N mm]
+over the free nodes (connector nodes fixed).  Each Newton step solves (K + C) p = -g with the
+Gauss-Newton contact blocks C; K is applied tet by tet (no assembled matrix), so the cost of an
+iteration is linear in the tet count.  Nearly incompressible silicone (nu = 0.49) makes K badly
+conditioned for gradient methods; a Newton step with an inner PCG solve is insensitive to that.
+
+Two modes (:class:`SolveMode`):
+
+* ``TOLERANCE``: Newton until the relative residual ||f_free|| / ||f_contact|| is below
+  ``tolerance``, inner PCG to a relative reduction ``cg_tolerance``, backtracking on the energy;
+* ``FIXED``: exactly ``newton_iterations`` x ``cg_iterations``, each Newton step taking the
+  least-energy step of {1, 1/2, ..., 1/2048, 0} chosen on the device, with no read-back, so the
+  whole solve can be recorded on a ``wp.Tape`` or captured in a CUDA graph.
+
+Every solve returns a :class:`SolveReport` with the residual, the deepest penetration, the
+iterations and the time; a solve that did not reach its tolerance says so, and NaNs are caught.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from enum import Enum, IntEnum
+
+import numpy as np
+import warp as wp
+
+from warpmask.kernels import contact as contact_kernels
+from warpmask.kernels import elastic as elastic_kernels
+from warpmask.kernels import neohookean as neohookean_kernels
+from warpmask.kernels import pcg as pcg_kernels
+from warpmask.kernels import pressure as pressure_kernels
+from warpmask.sim.model import Model, State
+from warpmask.sim.pcg import PcgWorkspace, SliceLayout, slice_unknowns
+from warpmask.io.scene import MaterialModel
+
+FIXED_LINE_SEARCH_STEPS = 12  # trial steps 1, 1/2, ..., 1/2048 of the fixed-iteration solve
+DEFAULT_CONTACT_WEIGHT = 300.0  # [N/mm]: the least weight whose measures are within 5 % of a stiff limit (docs/contact_weight.md)
+
+
+class SolveMode(Enum):
+    TOLERANCE = "tolerance"
+    FIXED = "fixed"
+
+
+class ContactBlock(IntEnum):
+    """The contact block of a Newton step (the kernel's BLOCK_* constants, per design)."""
+
+    GAUSS_NEWTON = 0  # 2 w_c n n^T
+    PROJECTED = 1  # the positive semi-definite part of 2 w_c (n n^T + phi Hess phi)
+    EXACT = 2  # 2 w_c (n n^T + phi Hess phi)
+
+
+class Preconditioner(Enum):
+    """The PCG's preconditioner (see :mod:`warpmask.sim.pcg`)."""
+
+    BLOCK_JACOBI = "block-jacobi"  # the 3x3 diagonal blocks of K + C
+    SLICE = "slice"  # the exact inverse of each t-slice's block of K + C (a swept shell)
+    AUTO = "auto"  # SLICE where a slice has at most SLICE_MAX_UNKNOWNS unknowns, else BLOCK_JACOBI
+
+
+# A slice block costs (3P)^2 per PCG iteration and (3P)^3 per Newton step: at the default 60
+# unknowns it saves 40 % of a CPU fit, at 90 (n_u = 11, n_h = 3) block-Jacobi is already faster
+# (docs/bench/section_scaling.md).
+SLICE_MAX_UNKNOWNS = 64
+
+
+class SolveStatus(Enum):
+    CONVERGED = "converged"
+    NOT_CONVERGED = "not-converged"
+    NO_CONTACT = "no-contact"
+    NON_FINITE = "non-finite"
+
+
+@dataclass(kw_only=True, frozen=True)
+class SolverSettings:
+    """Settings of :class:`SolverQuasiStatic` (lengths in mm, weights in N/mm).
+
+    The face's signed distance is sampled every ``grid_spacing`` mm over the box of the rest
+    nodes within ``grid_band`` mm of the skin, grown by ``grid_margin`` mm (a node outside the
+    box feels no contact).  The Newton step
+    treats nodes within ``activation_margin`` mm outside the skin as touching (their Hessian
+    block only; forces act where phi < 0).  For the Neo-Hookean model the Newton steps use the
+    rest stiffness K (symmetric positive definite, so every PCG step is a descent direction)
+    unless ``exact_hessian``, whose Hessian may be indefinite far from the solution.  Once the
+    relative residual is below ``curvature_below``, the tolerance solve's contact blocks add the
+    skin's curvature (the positive semi-definite part of the exact contact Hessian): the
+    Gauss-Newton blocks alone converge only linearly where the cushion sits deep in a curved
+    skin, and the curvature far from the solution can steer Newton into a worse local minimum.
+    Below ``exact_below`` they are the exact contact Hessian: the projection drops the skin's
+    (negative) tangential curvature, and Newton with it converges only linearly, at about 0.4
+    a step; with the exact blocks near the equilibrium (where K plus them is positive definite)
+    the convergence is quadratic.  A design whose exact step is not a descent direction goes
+    back to the projected blocks for the rest of its solve.
+    A PCG that is not on a tape runs in place (:mod:`warpmask.sim.pcg`), replayed as graphs unless
+    ``cuda_graphs`` is off (same results; off only to measure the gain; on the CPU, Warp's CPU
+    graphs).  The tolerance and adjoint solves of a swept shell use the ``preconditioner``; a
+    fixed-iteration solve always uses block-Jacobi (so the solve a tape records and the same
+    solve unrecorded are one function), as does a plain tet mesh.
+    """
+
+    mode: SolveMode = SolveMode.TOLERANCE
+    contact_weight: float = DEFAULT_CONTACT_WEIGHT
+    tolerance: float = 1e-6
+    newton_iterations: int = 200
+    cg_iterations: int = 400
+    cg_tolerance: float = 1e-6
+    line_search_steps: int = 12
+    max_distance: float = 1.0e3
+    grid_spacing: float = 1.0
+    grid_margin: float = 10.0
+    grid_band: float = 25.0
+    activation_margin: float = 0.0
+    exact_hessian: bool = False
+    curvature_below: float = 0.1
+    exact_below: float = 1e-2
+    cuda_graphs: bool = True
+    preconditioner: Preconditioner = Preconditioner.AUTO
+
+
+@dataclass(kw_only=True)
+class SolveReport:
+    """Outcome of a solve, per design where an array."""
+
+    status: list
+    relative_residual: np.ndarray
+    residual_norm: np.ndarray  # [N]
+    contact_force_norm: np.ndarray  # [N]
+    max_penetration: np.ndarray  # [mm], >= 0
+    newton_iterations: int
+    cg_iterations: int
+    time_s: float
+    energy: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [N mm]
+
+    @property
+    def converged(self) -> bool:
+        return all(s is SolveStatus.CONVERGED for s in self.status)
+
+    def select(self, design: int) -> "SolveReport":
+        """The report of one design alone."""
+        k = slice(design, design + 1)
+        return replace(
+            self,
+            status=self.status[k],
+            relative_residual=self.relative_residual[k],
+            residual_norm=self.residual_norm[k],
+            contact_force_norm=self.contact_force_norm[k],
+            max_penetration=self.max_penetration[k],
+            energy=self.energy[k] if self.energy.size else self.energy,
+        )
+
+    def to_mapping(self, design: int = 0) -> dict:
+        return {
+            "status": self.status[design].value,
+            "relative_residual": float(self.relative_residual[design]),
+            "residual_norm_N": float(self.residual_norm[design]),
+            "contact_force_norm_N": float(self.contact_force_norm[design]),
+            "max_penetration_mm": float(self.max_penetration[design]),
+            "energy_Nmm": float(self.energy[design]) if self.energy.size else None,
+            "newton_iterations": self.newton_iterations,
+            "cg_iterations": self.cg_iterations,
+            "time_s": self.time_s,
+        }
+
+
+class SolverQuasiStatic:
+    """Equilibrium of every cushion of a :class:`~warpmask.sim.model.Model` pressed onto its face."""
+
+    def __init__(self, model: Model, settings: SolverSettings = SolverSettings()):
+        self.model = model
+        self.settings = settings
+        self._grad = False  # allocate gradient buffers (set by solve / iterate_fixed)
+        self._neo_hookean = model.material.model is MaterialModel.NEO_HOOKEAN
+        self.allocated_bytes = 0  # bytes of the arrays the solver allocated (a tape keeps them all)
+        self._gauss_newton = None  # (D,) int32 zeros: Gauss-Newton contact blocks everywhere
+        self.load = None  # (D, N) vec3d [N]: the therapy pressure's nodal forces (set_pressure)
+        self.set_contact_weights(None)
+        self._pressure = None  # (pressure (D,) [MPa], air-side triangles, positions or None for rest)
+        self.set_rest(model.rest)
+        dev = model.device
+        rest = model.rest.numpy()
+        self.skins = [_skin_field(q, dev) for q in model.faces]
+        self.grids = []
+        for f, (field_, _) in enumerate(self.skins):
+            nodes = rest[model.design_face == f].reshape(-1, 3)
+            if nodes.size:
+                # Only nodes within grid_band of the skin at rest can touch it during the fit.
+                phi, _, _ = model.faces[f].signed_distance(nodes, max_dist=2.0 * settings.grid_band)
+                near = nodes[np.abs(phi) < settings.grid_band]
+                nodes = near if near.size else nodes[:1]
+                lo, hi = nodes.min(axis=0) - settings.grid_margin, nodes.max(axis=0) + settings.grid_margin
+            else:
+                lo = hi = np.zeros(3)
+            self.grids.append(_skin_grid(field_, lo, hi, settings.grid_spacing, dev))
+        self.grid_array = wp.array([g for g, _ in self.grids], dtype=contact_kernels.SkinGrid, device=dev)
+        self.design_face = wp.array(model.design_face.astype(np.int32), dtype=wp.int32, device=dev)
+        self.fixed_mask = model.fixed_mask
+        self.slices = None
+        if model.topology is not None and settings.preconditioner is not Preconditioner.BLOCK_JACOBI:
+            if settings.preconditioner is Preconditioner.SLICE or slice_unknowns(model.topology) <= SLICE_MAX_UNKNOWNS:
+                self.slices = SliceLayout(model.topology, dev)
+
+    @property
+    def requires_grad(self) -> bool:
+        """Whether the arrays the solver allocates get gradient buffers (for a ``wp.Tape``)."""
+        return self._grad
+
+    @requires_grad.setter
+    def requires_grad(self, value: bool) -> None:
+        self._grad = bool(value)
+
+    def set_rest(self, rest: wp.array, *, requires_grad: bool = False) -> None:
+        """Use rest positions ``rest`` ((D, N) vec3d [mm]) from now on: a design step moves them.
+
+        Recomputes Dm^-1, the rest volumes and the preconditioner's elastic blocks with Warp
+        launches, so on a ``wp.Tape`` (``requires_grad``) gradients reach ``rest``.
+        """
+        m = self.model
+        self._grad = requires_grad
+        self.rest = rest
+        self._workspace = None  # the in-place PCG's buffers belong to one rest shape
+        shape = (m.design_count, m.tet_count)
+        self.inv_dm = self._zeros(wp.mat33d, shape)
+        self.volume = self._zeros(wp.float64, shape)
+        wp.launch(elastic_kernels.rest_shape_kernel, dim=shape, inputs=[rest, m.tets], outputs=[self.inv_dm, self.volume], device=m.device)
+        self.elastic_block = self._zeros(wp.mat33d)
+        wp.launch(elastic_kernels.elastic_diagonal_kernel, dim=shape, inputs=self._tet_inputs(), outputs=[self.elastic_block], device=m.device)
+        if self._pressure is not None and self._pressure[2] is None:
+            self._apply_pressure(rest)
+
+    def set_contact_weights(self, weights: np.ndarray | None) -> None:
+        """Per-node contact weights w_i ((D, N) [N/mm]; None: the settings' ``contact_weight`` on
+        every node), e.g. a soft-tissue layer's (:mod:`warpmask.therapy.tissue`)."""
+        m = self.model
+        w = np.full((m.design_count, m.node_count), self.settings.contact_weight) if weights is None else np.asarray(weights, dtype=np.float64)
+        if w.shape != (m.design_count, m.node_count) or not np.isfinite(w).all() or (w <= 0.0).any():
+            raise ValueError(f"contact weights must be ({m.design_count}, {m.node_count}) finite positive numbers [N/mm]")
+        self._weights_host = w
+        self.contact_weights = wp.array(w, dtype=wp.float64, device=m.device)
+
+    def set_pressure(self, pressure, *, on: wp.array | None = None, triangles: np.ndarray | None = None) -> None:
+        """Load the cushion's air side with the therapy pressure ``pressure`` [MPa] (a number or
+        (D,); ``None``: no load).
+
+        The load is the pressure on the air-side triangles (``triangles`` (A, 3), default the
+        shell's ``air_faces``) of the rest shell, recomputed by every :meth:`set_rest` (on its
+        tape, so a design's gradient covers it), or of positions ``on`` ((D, N) vec3d [mm]: a
+        follower load lagged by one solve), held until the next call.
+        """
+        m = self.model
+        if pressure is None:
+            self._pressure, self.load = None, None
+            return
+        values = np.broadcast_to(np.asarray(pressure, dtype=np.float64), (m.design_count,))
+        if not np.isfinite(values).all() or (values < 0.0).any():
+            raise ValueError(f"the therapy pressure must be finite and >= 0 [MPa], got {values.tolist()}")
+        if triangles is None:
+            if m.topology is None:
+                raise ValueError("a plain tet mesh has no air side: pass the loaded triangles")
+            triangles = m.topology.air_faces
+        tris = wp.array(np.asarray(triangles, dtype=np.int32), dtype=wp.int32, device=m.device)
+        self._pressure = (wp.array(values, dtype=wp.float64, device=m.device), tris, on)
+        self._apply_pressure(self.rest if on is None else on)
+
+    def _apply_pressure(self, positions: wp.array) -> None:
+        pressure, tris, _ = self._pressure
+        self.load = self._zeros(wp.vec3d)
+        wp.launch(pressure_kernels.pressure_load_kernel, dim=(self.model.design_count, tris.shape[0]), inputs=[tris, pressure, positions], outputs=[self.load], device=self.model.device)
+
+    def pin(self, x: wp.array) -> wp.array:
+        """``x`` with the fixed nodes moved to the current rest positions."""
+        out = self._zeros(wp.vec3d)
+        wp.launch(pcg_kernels.pin_fixed_kernel, dim=out.shape, inputs=[self.model.fixed, x, self.rest], outputs=[out], device=self.model.device)
+        return out
+
+    # -- building blocks (each a few launches, no read-back) --------------------------------
+    def _tet_inputs(self) -> list:
+        """The model inputs every per-tet elastic kernel takes: tets, Dm^-1, volumes, E, nu."""
+        m = self.model
+        return [m.tets, self.inv_dm, self.volume, wp.float64(m.material.young), wp.float64(m.material.poisson)]
+
+    def _zeros(self, dtype, shape=None):
+        m = self.model
+        out = wp.zeros(shape or (m.design_count, m.node_count), dtype=dtype, device=m.device, requires_grad=self._grad)
+        self.allocated_bytes += out.capacity * (2 if self._grad else 1)
+        return out
+
+    def elastic_forces(self, x: wp.array) -> tuple[wp.array, wp.array]:
+        """-dU/dx [N] per node (-K (x - X) for the linear model) and U [N mm] per design; under a
+        therapy pressure (:meth:`set_pressure`) its nodal forces are added to both (the load's
+        potential -f . (x - X)): the forces are then the out-of-balance of all but contact."""
+        f, energy = self._internal_forces(x)
+        if self.load is None:
+            return f, energy
+        total = self._zeros(wp.vec3d)
+        wp.launch(pressure_kernels.external_load_kernel, dim=total.shape, inputs=[self.load, self.rest, x, f], outputs=[total, energy], device=self.model.device)
+        return total, energy
+
+    def _internal_forces(self, x: wp.array) -> tuple[wp.array, wp.array]:
+        m = self.model
+        if self._neo_hookean:
+            f = self._zeros(wp.vec3d)
+            energy = self._zeros(wp.float64, (m.design_count,))
+            wp.launch(
+                neohookean_kernels.neohookean_forces_kernel,
+                dim=(m.design_count, m.tet_count),
+                inputs=[*self._tet_inputs(), x],
+                outputs=[f, energy],
+                device=m.device,
+            )
+            return f, energy
+        u = self._zeros(wp.vec3d)
+        wp.launch(pcg_kernels.difference_kernel, dim=u.shape, inputs=[x, self.rest], outputs=[u], device=m.device)
+        return self._minus_k(u)
+
+    def _minus_hessian(self, x: wp.array, v: wp.array) -> wp.array:
+        """-H_elastic(x) v [N]: -K v for the linear model."""
+        if not self._neo_hookean or not self.settings.exact_hessian:
+            return self._minus_k(v)[0]
+        m = self.model
+        out = self._zeros(wp.vec3d)
+        wp.launch(
+            neohookean_kernels.neohookean_hessian_kernel,
+            dim=(m.design_count, m.tet_count),
+            inputs=[*self._tet_inputs(), x, v],
+            outputs=[out],
+            device=m.device,
+        )
+        return out
+
+    def _minus_k(self, v: wp.array) -> tuple[wp.array, wp.array]:
+        m = self.model
+        f = self._zeros(wp.vec3d)
+        energy = self._zeros(wp.float64, (m.design_count,))
+        wp.launch(
+            elastic_kernels.elastic_forces_kernel,
+            dim=(m.design_count, m.tet_count),
+            inputs=[*self._tet_inputs(), v],
+            outputs=[f, energy],
+            device=m.device,
+        )
+        return f, energy
+
+    def gradient(self, x: wp.array, *, blocks: np.ndarray | None = None):
+        """Energy gradient g [N] (elastic + contact), contact blocks [N/mm] (per design the
+        :class:`ContactBlock` of ``blocks`` (D,), default Gauss-Newton's), energy [N mm] and
+        phi [mm]."""
+        m = self.model
+        if blocks is None:
+            if self._gauss_newton is None:
+                self._gauss_newton = wp.zeros(m.design_count, dtype=wp.int32, device=m.device)
+            kinds = self._gauss_newton
+        else:
+            kinds = wp.array(np.asarray(blocks, dtype=np.int32), dtype=wp.int32, device=m.device)
+        f, energy = self.elastic_forces(x)
+        contact = self._zeros(wp.vec3d)
+        block = self._zeros(wp.mat33d)
+        phi = self._zeros(wp.float64)
+        wp.launch(
+            contact_kernels.contact_kernel,
+            dim=contact.shape,
+            inputs=[
+                self.grid_array,
+                self.design_face,
+                m.fixed,
+                self.contact_weights,
+                wp.float64(self.settings.activation_margin),
+                wp.float64(self.settings.max_distance),
+                kinds,
+                x,
+            ],
+            outputs=[contact, block, energy, phi],
+            device=m.device,
+        )
+        g = self._zeros(wp.vec3d)
+        wp.launch(pcg_kernels.balance_kernel, dim=g.shape, inputs=[f, contact], outputs=[g], device=m.device)
+        return g, block, energy, phi, f
+
+    def contact_hessian(self, x: wp.array) -> wp.array:
+        """The exact contact Hessian blocks at ``x`` ((D, N) mat33d [N/mm])."""
+        m = self.model
+        block = self._zeros(wp.mat33d)
+        wp.launch(
+            contact_kernels.contact_hessian_kernel,
+            dim=block.shape,
+            inputs=[self.grid_array, self.design_face, m.fixed, self.contact_weights, wp.float64(self.settings.max_distance), x],
+            outputs=[block],
+            device=m.device,
+        )
+        return block
+
+    def adjoint_solve(self, x: wp.array, rhs: wp.array, *, tolerance: float = 1e-10, iterations: int = 4000) -> tuple[wp.array, float]:
+        """Solve H(x) lam = rhs on the free nodes (lam = 0 on fixed ones), H the exact Hessian of
+        the energy at ``x`` (K plus the exact contact blocks); the adjoint of the equilibrium.
+
+        Returns lam and the relative residual ||rhs - H lam|| / ||rhs|| actually reached.
+        """
+        m = self.model
+        grad, self._grad = self._grad, False
+        try:
+            block = self.contact_hessian(x)
+            minus = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.negate_masked_kernel, dim=minus.shape, inputs=[m.fixed, rhs], outputs=[minus], device=m.device)
+            r = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.negate_kernel, dim=r.shape, inputs=[minus], outputs=[r], device=m.device)
+            lam, _, _ = self._cg(x, r, block, iterations, tolerance, slices=True)
+            hl = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.hessian_apply_kernel, dim=r.shape, inputs=[m.fixed, lam, self._minus_hessian(x, lam), block], outputs=[hl], device=m.device)
+        finally:
+            self._grad = grad
+        rn, hn = r.numpy(), hl.numpy()
+        scale = np.linalg.norm(rn)
+        return lam, float(np.linalg.norm(rn - hn) / scale) if scale > 0 else 0.0
+
+    def _cg(self, x: wp.array, r0: wp.array, block: wp.array, iterations: int, tolerance, scale: wp.array | None = None, *, slices: bool = False, active=None):
+        """Solve (H(x) + C) p = r0 from p = 0; with a tolerance (one, or one per design), stop
+        early (reads back).
+
+        Without a tolerance, the iteration freezes once r.z falls 1e16-fold from its start or
+        1e20-fold below ``scale`` (default: its own start), where the steps are round-off; a fixed-iteration solve
+        passes its first residual's r.z as the scale, so that converged Newton steps stop too
+        (their round-off would swamp a tape's gradient).  Returns the step, the iterations and
+        the scale.
+
+        The preconditioner uses the rest stiffness's diagonal blocks (exact for the linear model).
+        Off a tape, the same iteration runs in place in a :class:`~warpmask.sim.pcg.PcgWorkspace`,
+        with the slice preconditioner if ``slices`` (and the model is a swept shell); there a
+        design of a batch stops iterating once it has converged, and ``active`` (D,) bool
+        leaves designs out from the start.
+        """
+        if not self._grad:
+            if self._workspace is None:
+                self._workspace = PcgWorkspace(self, graphs=self.settings.cuda_graphs, slices=self.slices)
+            return self._workspace.solve(x, r0, block, iterations, tolerance, scale, slices=slices, active=active)
+        m = self.model
+        dev = m.device
+        shape = r0.shape
+        dims = (m.design_count,)
+        every = wp.ones(dims, dtype=wp.int32, device=dev)
+        inv = self._zeros(wp.mat33d)
+        wp.launch(pcg_kernels.invert_blocks_kernel, dim=shape, inputs=[m.fixed, self.elastic_block, block], outputs=[inv], device=dev)
+        step = self._zeros(wp.vec3d)
+        r = r0
+        z = self._zeros(wp.vec3d)
+        wp.launch(pcg_kernels.precondition_kernel, dim=shape, inputs=[inv, r], outputs=[z], device=dev)
+        rz = self._zeros(wp.float64, dims)
+        wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[r, z], outputs=[rz], device=dev)
+        p = z
+        if tolerance is not None:
+            # A solve that reads back stops at its tolerance instead (zeros disable the freeze).
+            rz_start = scale = wp.zeros_like(rz, requires_grad=False)
+        else:
+            rz_start = wp.clone(rz, requires_grad=False)
+            scale = rz_start if scale is None else scale
+        rz0 = rz.numpy().copy() if tolerance is not None else None
+        done = 0
+        for it in range(iterations):
+            minus_kp = self._minus_hessian(x, p)
+            hp = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.hessian_apply_kernel, dim=shape, inputs=[m.fixed, p, minus_kp, block], outputs=[hp], device=dev)
+            php = self._zeros(wp.float64, dims)
+            wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[p, hp], outputs=[php], device=dev)
+            step_new, r_new = self._zeros(wp.vec3d), self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.cg_step_kernel, dim=shape, inputs=[every, step, r, p, hp, rz, php, rz_start, scale], outputs=[step_new, r_new], device=dev)
+            step, r = step_new, r_new
+            z = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.precondition_kernel, dim=shape, inputs=[inv, r], outputs=[z], device=dev)
+            rz_new = self._zeros(wp.float64, dims)
+            wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[r, z], outputs=[rz_new], device=dev)
+            p_new = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.cg_direction_kernel, dim=shape, inputs=[every, z, p, rz_new, rz, rz_start, scale], outputs=[p_new], device=dev)
+            p, rz = p_new, rz_new
+            done = it + 1
+            if tolerance is not None and done % 10 == 0:
+                if np.all(rz.numpy() <= (tolerance**2) * np.maximum(rz0, 1e-300)):
+                    break
+        return step, done, scale
+
+    def contact_field(self, points: np.ndarray, face: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """The contact distance phi (P,) [mm] and its gradient (P, 3) at points (P, 3) [mm]."""
+        dev = self.model.device
+        x = wp.array(np.asarray(points, dtype=np.float64), dtype=wp.vec3d, device=dev)
+        phi = wp.empty(x.shape[0], dtype=wp.float64, device=dev)
+        grad = wp.empty(x.shape[0], dtype=wp.vec3d, device=dev)
+        wp.launch(
+            contact_kernels.grid_distance_kernel,
+            dim=x.shape[0],
+            inputs=[self.grids[face][0], wp.float64(self.settings.max_distance), x],
+            outputs=[phi, grad],
+            device=dev,
+        )
+        return phi.numpy(), grad.numpy()
+
+    # -- the solve -----------------------------------------------------------------------------
+    def solve(self, state: State, *, requires_grad: bool = False) -> tuple[State, SolveReport]:
+        """Equilibrium from ``state`` (warm start; the fixed nodes stay where the state has them,
+        see :meth:`pin`); returns the new state and its report."""
+        self._grad = requires_grad
+        s = self.settings
+        start = time.perf_counter()
+        if s.mode is SolveMode.FIXED:
+            x = self.iterate_fixed(state.positions, requires_grad=requires_grad)
+            report = self.report(x, s.newton_iterations, s.newton_iterations * s.cg_iterations, time.perf_counter() - start)
+            return State(positions=x), report
+        slices = self.slices is not None
+        x, newton, cg_total = self._newton(state.positions, slices=slices)
+        report = self.report(x, newton, cg_total, time.perf_counter() - start)
+        stalled = report.relative_residual > s.tolerance
+        if slices and stalled.any():
+            # The slice preconditioner's loose Newton steps can walk into a trap of a contact
+            # field with a cliff (beside the rim of a hole in the scan, where the contact stops);
+            # the designs that stalled start again with block-Jacobi, whose steps do not.
+            restart = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.select_kernel, dim=x.shape, inputs=[wp.array(stalled.astype(np.int32), dtype=wp.int32, device=self.model.device), state.positions, x], outputs=[restart], device=self.model.device)
+            x, more_newton, more_cg = self._newton(restart, slices=False)
+            report = self.report(x, newton + more_newton, cg_total + more_cg, time.perf_counter() - start)
+        return State(positions=x), report
+
+    def _newton(self, x: wp.array, *, slices: bool):
+        """Newton to tolerance from ``x``; returns the positions and the Newton and PCG iterations."""
+        s = self.settings
+        m = self.model
+        # Every choice below is made per design, so a design of a batch takes the Newton steps
+        # it takes alone (a batch-wide choice would make its equilibrium depend on the others
+        # wherever the contact problem has more than one).
+        cg_total = 0
+        newton = 0
+        curved = np.zeros(m.design_count, dtype=bool)  # the skin's curvature is in the blocks
+        kinds = np.full(m.design_count, ContactBlock.GAUSS_NEWTON)
+        exact_ok = np.ones(m.design_count, dtype=bool)  # no exact step of this design failed yet
+        for newton in range(1, s.newton_iterations + 1):
+            g, block, energy, phi, f = self.gradient(x, blocks=kinds)
+            rel, res, _, _ = self._residual(g, phi, f)
+            curved |= rel <= s.curvature_below
+            if np.all(rel <= s.tolerance):
+                newton -= 1
+                break
+            wanted = np.where(curved, np.where((rel <= s.exact_below) & exact_ok, ContactBlock.EXACT, ContactBlock.PROJECTED), ContactBlock.GAUSS_NEWTON)
+            if (wanted != kinds).any():
+                kinds = wanted
+                g, block, energy, phi, f = self.gradient(x, blocks=kinds)
+            # Inexact Newton (Eisenstat-Walker): solve loosely far from the solution.
+            cg_tol = np.clip(0.1 * rel, s.cg_tolerance, 1e-2)
+            running = rel > s.tolerance  # a design of a batch that has converged stays where it is
+            r = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=m.device)
+            p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices, active=running)
+            cg_total += its
+            slope = _slopes(g, p)
+            failed = (kinds == ContactBlock.EXACT) & running & ~(np.isfinite(slope) & (slope < 0.0))
+            if failed.any():
+                # K plus the exact blocks is not positive definite there yet: those designs
+                # project again and solve once more, the others keep their step.
+                exact_ok &= ~failed
+                kinds = np.where(failed, ContactBlock.PROJECTED, kinds)
+                block = self.gradient(x, blocks=kinds)[1]
+                again, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices, active=failed)
+                cg_total += its
+                merged = self._zeros(wp.vec3d)
+                wp.launch(pcg_kernels.select_kernel, dim=p.shape, inputs=[wp.array(failed.astype(np.int32), dtype=wp.int32, device=m.device), again, p], outputs=[merged], device=m.device)
+                p = merged
+                slope = np.where(failed, _slopes(g, p), slope)
+            step = self._line_search(x, p, energy.numpy(), res, np.minimum(slope, 0.0), active=running)
+            if not step.numpy().any():
+                break  # no step lowers the energy or the residual: stagnation, reported below
+            x_new = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[x_new], device=m.device)
+            x = x_new
+        return x, newton, cg_total
+
+    def iterate_fixed(self, x: wp.array, *, requires_grad: bool = False) -> wp.array:
+        """Exactly ``newton_iterations`` full Newton steps of ``cg_iterations`` PCG iterations
+        from ``x`` (the fixed nodes stay where ``x`` has them; see :meth:`pin`).
+
+        Nothing is read back to the host, so the whole solve can be recorded on a ``wp.Tape`` or
+        captured in a CUDA graph (``wp.ScopedCapture``).  Returns the final positions.
+        """
+        self._grad = requires_grad
+        s = self.settings
+        m = self.model
+        dev = m.device
+        trial_steps = [0.0] + [0.5**k for k in range(FIXED_LINE_SEARCH_STEPS)]
+        steps = wp.array(trial_steps, dtype=wp.float64, device=dev)
+        constant = [wp.full(m.design_count, a, dtype=wp.float64, device=dev) for a in trial_steps]
+        scale = None
+        for _ in range(s.newton_iterations):
+            g, block, energy, _, _ = self.gradient(x)
+            r = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=dev)
+            p, _, scale = self._cg(x, r, block, s.cg_iterations, None, scale)
+            # Line search on the device: the least energy among a fixed set of steps.
+            table = self._zeros(wp.float64, (m.design_count, len(trial_steps)))
+            wp.launch(pcg_kernels.store_energy_kernel, dim=m.design_count, inputs=[energy, 0], outputs=[table], device=dev)
+            for k in range(1, len(trial_steps)):
+                trial = self._zeros(wp.vec3d)
+                wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, constant[k]], outputs=[trial], device=dev)
+                wp.launch(pcg_kernels.store_energy_kernel, dim=m.design_count, inputs=[self.gradient(trial)[2], k], outputs=[table], device=dev)
+            step = self._zeros(wp.float64, (m.design_count,))
+            wp.launch(pcg_kernels.select_step_kernel, dim=m.design_count, inputs=[table, steps], outputs=[step], device=dev)
+            x_new = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[x_new], device=dev)
+            x = x_new
+        return x
+
+    def _line_search(self, x, p, e0: np.ndarray, r0: np.ndarray, slope: np.ndarray, *, active: np.ndarray) -> wp.array:
+        """Backtracking: per ``active`` design the largest step 2^-k (k < line_search_steps) that
+        meets Armijo's condition E(x + a p) <= E(x) + 1e-4 a ``slope`` (min(g.p, 0) per design);
+        where none does (near the solution, where the energy no longer resolves the decrease),
+        the largest that lowers the residual norm; else 0 (and 0 for the designs not active).
+        """
+        m = self.model
+        trials = 0.5 ** np.arange(self.settings.line_search_steps)
+        armijo = np.zeros(m.design_count)
+        lower = np.zeros(m.design_count)
+        for a in trials:
+            trial = self._zeros(wp.vec3d)
+            step = wp.full(m.design_count, a, dtype=wp.float64, device=m.device)
+            wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[trial], device=m.device)
+            gt, _, energy, phi, ft = self.gradient(trial)
+            e = energy.numpy()
+            _, r, _, _ = self._residual(gt, phi, ft)
+            finite = np.isfinite(e) & np.isfinite(r)
+            armijo = np.where((armijo == 0) & finite & (e <= e0 + 1e-4 * a * slope), a, armijo)
+            lower = np.where((lower == 0) & finite & (r < r0), a, lower)
+            if np.all((armijo > 0) | ~active):
+                break
+        step = np.where(armijo > 0, armijo, lower)
+        return wp.array(np.where(active, step, 0.0), dtype=wp.float64, device=m.device)
+
+    def _residual(self, g: wp.array, phi: wp.array, f: wp.array):
+        """Relative residual per design, with its parts.
+
+        ||f_free|| / ||f_contact|| (the out-of-balance force on the free nodes over the contact
+        forces); where nothing touches, the reaction forces on the fixed nodes are the scale.
+        """
+        m = self.model
+        free = ~self.fixed_mask
+        gn = g.numpy()[:, free]
+        ph = phi.numpy()[:, free]
+        res = np.linalg.norm(gn.reshape(m.design_count, -1), axis=1)
+        fc = 2.0 * self._weights_host[:, free] * np.minimum(ph, 0.0)
+        contact = np.sqrt(np.sum(fc * fc, axis=1))
+        reaction = np.linalg.norm(f.numpy()[:, ~free].reshape(m.design_count, -1), axis=1)
+        scale = np.where(contact > 0.0, contact, reaction)
+        rel = np.where(scale > 0.0, res / np.where(scale > 0.0, scale, 1.0), res)
+        return rel, res, contact, ph
+
+    def report(self, x: wp.array, newton: int, cg: int, seconds: float) -> SolveReport:
+        """The residual, penetration and status of positions ``x``."""
+        g, _, energy, phi, f = self.gradient(x)
+        rel, res, contact, ph = self._residual(g, phi, f)
+        xn = x.numpy()
+        status = []
+        for d in range(self.model.design_count):
+            if not (np.isfinite(xn[d]).all() and np.isfinite(res[d])):
+                status.append(SolveStatus.NON_FINITE)
+            elif rel[d] > self.settings.tolerance:
+                status.append(SolveStatus.NOT_CONVERGED)
+            elif contact[d] == 0.0:
+                status.append(SolveStatus.NO_CONTACT)
+            else:
+                status.append(SolveStatus.CONVERGED)
+        return SolveReport(
+            status=status,
+            relative_residual=rel,
+            residual_norm=res,
+            contact_force_norm=contact,
+            max_penetration=np.maximum(0.0, -np.nan_to_num(ph, nan=0.0).min(axis=1)),
+            newton_iterations=newton,
+            cg_iterations=cg,
+            time_s=seconds,
+            energy=energy.numpy().astype(np.float64),
+        )
+
+
+def _skin_field(query, device):
+    """The float64 contact view of a face (and the arrays it references, kept alive)."""
+    face = query.face
+    arrays = (
+        wp.array(face.vertices.astype(np.float64), dtype=wp.vec3d, device=device),
+        wp.array(face.triangles.astype(np.int32), dtype=wp.int32, device=device),
+        wp.array(face.vertex_pseudo_normals.astype(np.float64), dtype=wp.vec3d, device=device),
+        wp.array(face.edge_pseudo_normals.astype(np.float64), dtype=wp.vec3d, device=device),
+        wp.array(face.rim_flags.astype(np.int32), dtype=wp.int32, device=device),
+        wp.array(face.boundary_vertices.astype(np.int32), dtype=wp.int32, device=device),
+    )
+    field = contact_kernels.SkinField()
+    field.mesh = query.mesh.id
+    field.points, field.triangles, field.normals, field.edge_normals, field.tri_rim, field.vertex_rim = arrays
+    return field, arrays
+
+
+def _skin_grid(field, lo: np.ndarray, hi: np.ndarray, spacing: float, device):
+    """Sample the exact signed distance on a grid covering [lo, hi] (plus the stencil's pad).
+
+    The samples sit on the face's lattice h Z^3, wherever the box lies: every solver on one face
+    (a fit, a design step, a re-evaluation) then interpolates the same samples.
+    """
+    origin = np.floor(np.asarray(lo, dtype=np.float64) / spacing - 2.0) * spacing
+    shape = tuple(int(np.ceil((hi[c] - origin[c]) / spacing)) + 3 for c in range(3))
+    values = wp.empty(shape, dtype=wp.float64, device=device)
+    wp.launch(
+        contact_kernels.sample_grid_kernel,
+        dim=shape,
+        inputs=[field, wp.vec3d(*origin), wp.float64(spacing)],
+        outputs=[values],
+        device=device,
+    )
+    grid = contact_kernels.SkinGrid()
+    grid.values = values
+    grid.origin = wp.vec3d(*origin)
+    grid.inv_h = wp.float64(1.0 / spacing)
+    return grid, values
+
+
+def _slopes(g: wp.array, p: wp.array) -> np.ndarray:
+    """g . p per design (D,): the energy's slope along the step (< 0: a descent direction)."""
+    return np.einsum("dnc,dnc->d", g.numpy(), p.numpy())
