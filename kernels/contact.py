@@ -8,7 +8,7 @@ phi < 0.  Nodes whose closest skin point lies on the scan's open rim feel no con
 phi [mm] comes in two stages, as in the paper's code (which samples the face's signed distance
 on a grid and interpolates it with cubic polynomials):
 
-1. ``skin_distance``: the exact signed distance to the triangle mesh, |x - c| with c the closest
+1. ``face_signed_distance64``: the exact signed distance to the triangle mesh, |x - c| with c the closest
    point, signed by the angle-weighted pseudo-normal of the closest feature.  The float32
    ``wp.Mesh`` finds the closest triangle; the closest point on it is computed in float64.
 2. ``grid_distance``: a tricubic Catmull-Rom interpolation of the exact distance sampled on a
@@ -19,10 +19,11 @@ on a grid and interpolates it with cubic polynomials):
 
 import warp as wp
 
+from warpmask.kernels.face_distance import FaceField, face_signed_distance64
+
 ZERO = wp.constant(wp.float64(0.0))
 ONE = wp.constant(wp.float64(1.0))
 TWO = wp.constant(wp.float64(2.0))
-TINY = wp.constant(wp.float64(1.0e-12))
 # Marks grid samples whose closest skin point is on the open rim (and samples with no skin
 # within the search radius): no contact near them.
 RIM_VALUE = wp.constant(wp.float64(1.0e6))
@@ -30,109 +31,6 @@ RIM_VALUE = wp.constant(wp.float64(1.0e6))
 BLOCK_GAUSS_NEWTON = wp.constant(0)
 BLOCK_PROJECTED = wp.constant(1)
 BLOCK_EXACT = wp.constant(2)
-
-
-@wp.struct
-class SkinField:
-    """A face for the float64 contact query."""
-
-    mesh: wp.uint64
-    """``wp.Mesh`` (float32) of the skin, for the closest-triangle search."""
-    points: wp.array(dtype=wp.vec3d)
-    """(V,) vertices [mm]."""
-    triangles: wp.array2d(dtype=wp.int32)
-    """(T, 3) vertex ids, counter-clockwise seen from outside the head."""
-    normals: wp.array(dtype=wp.vec3d)
-    """(V,) unit angle-weighted vertex pseudo-normals."""
-    edge_normals: wp.array2d(dtype=wp.vec3d)
-    """(T, 3) unit pseudo-normal of edge e of each triangle."""
-    tri_rim: wp.array(dtype=wp.int32)
-    """(T,) bit e set when edge e = (v_e, v_{e+1}) is on the open rim."""
-    vertex_rim: wp.array(dtype=wp.int32)
-    """(V,) 1 for a vertex on the open rim."""
-
-
-@wp.func
-def closest_on_triangle(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d):
-    """Barycentric (wa, wb, wc) of the point of triangle abc closest to p, and its feature:
-    0 interior, 1/2/3 vertex a/b/c, 4/5/6 edge ab/bc/ca (Ericson, Real-Time Collision Detection 5.1.5)."""
-    ab = b - a
-    ac = c - a
-    ap = p - a
-    d1 = wp.dot(ab, ap)
-    d2 = wp.dot(ac, ap)
-    if d1 <= ZERO and d2 <= ZERO:
-        return wp.vec3d(ONE, ZERO, ZERO), 1
-    bp = p - b
-    d3 = wp.dot(ab, bp)
-    d4 = wp.dot(ac, bp)
-    if d3 >= ZERO and d4 <= d3:
-        return wp.vec3d(ZERO, ONE, ZERO), 2
-    vc = d1 * d4 - d3 * d2
-    if vc <= ZERO and d1 >= ZERO and d3 <= ZERO:
-        v = d1 / (d1 - d3)
-        return wp.vec3d(ONE - v, v, ZERO), 4
-    cp = p - c
-    d5 = wp.dot(ab, cp)
-    d6 = wp.dot(ac, cp)
-    if d6 >= ZERO and d5 <= d6:
-        return wp.vec3d(ZERO, ZERO, ONE), 3
-    vb = d5 * d2 - d1 * d6
-    if vb <= ZERO and d2 >= ZERO and d6 <= ZERO:
-        w = d2 / (d2 - d6)
-        return wp.vec3d(ONE - w, ZERO, w), 6
-    va = d3 * d6 - d5 * d4
-    if va <= ZERO and (d4 - d3) >= ZERO and (d5 - d6) >= ZERO:
-        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        return wp.vec3d(ZERO, ONE - w, w), 5
-    denom = ONE / (va + vb + vc)
-    v = vb * denom
-    w = vc * denom
-    return wp.vec3d(ONE - v - w, v, w), 0
-
-
-@wp.func
-def skin_distance(field: SkinField, x: wp.vec3d, max_dist: wp.float64):
-    """(phi [mm], unit gradient of phi) at x; (max_dist, 0) on the rim or with no skin near."""
-    query = wp.mesh_query_point_no_sign(field.mesh, wp.vec3(float(x[0]), float(x[1]), float(x[2])), float(max_dist))
-    if not query.result:
-        return max_dist, wp.vec3d()
-    f = query.face
-    i0 = field.triangles[f, 0]
-    i1 = field.triangles[f, 1]
-    i2 = field.triangles[f, 2]
-    bary, feature = closest_on_triangle(x, field.points[i0], field.points[i1], field.points[i2])
-    rim = 0
-    if feature == 1:
-        rim = field.vertex_rim[i0]
-    elif feature == 2:
-        rim = field.vertex_rim[i1]
-    elif feature == 3:
-        rim = field.vertex_rim[i2]
-    elif feature >= 4:
-        rim = (field.tri_rim[f] >> (feature - 4)) & 1
-    if rim != 0:
-        return max_dist, wp.vec3d()
-    p0 = field.points[i0]
-    p1 = field.points[i1]
-    p2 = field.points[i2]
-    closest = bary[0] * p0 + bary[1] * p1 + bary[2] * p2
-    pseudo = wp.normalize(wp.cross(p1 - p0, p2 - p0))
-    if feature == 1:
-        pseudo = field.normals[i0]
-    elif feature == 2:
-        pseudo = field.normals[i1]
-    elif feature == 3:
-        pseudo = field.normals[i2]
-    elif feature >= 4:
-        pseudo = field.edge_normals[f, feature - 4]
-    offset = x - closest
-    dist = wp.length(offset)
-    if dist < TINY:
-        return ZERO, pseudo
-    if wp.dot(offset, pseudo) < ZERO:
-        return -dist, -offset / dist
-    return dist, offset / dist
 
 
 @wp.struct
@@ -154,8 +52,18 @@ def catmull_rom(t: wp.float64):
     t2 = t * t
     t3 = t2 * t
     h = wp.float64(0.5)
-    w = wp.vec4d(h * (-t3 + TWO * t2 - t), h * (wp.float64(3.0) * t3 - wp.float64(5.0) * t2 + TWO), h * (wp.float64(-3.0) * t3 + wp.float64(4.0) * t2 + t), h * (t3 - t2))
-    dw = wp.vec4d(h * (wp.float64(-3.0) * t2 + wp.float64(4.0) * t - ONE), h * (wp.float64(9.0) * t2 - wp.float64(10.0) * t), h * (wp.float64(-9.0) * t2 + wp.float64(8.0) * t + ONE), h * (wp.float64(3.0) * t2 - TWO * t))
+    w = wp.vec4d(
+        h * (-t3 + TWO * t2 - t),
+        h * (wp.float64(3.0) * t3 - wp.float64(5.0) * t2 + TWO),
+        h * (wp.float64(-3.0) * t3 + wp.float64(4.0) * t2 + t),
+        h * (t3 - t2),
+    )
+    dw = wp.vec4d(
+        h * (wp.float64(-3.0) * t2 + wp.float64(4.0) * t - ONE),
+        h * (wp.float64(9.0) * t2 - wp.float64(10.0) * t),
+        h * (wp.float64(-9.0) * t2 + wp.float64(8.0) * t + ONE),
+        h * (wp.float64(3.0) * t2 - TWO * t),
+    )
     return w, dw
 
 
@@ -167,7 +75,14 @@ def grid_cell(grid: SkinGrid, x: wp.vec3d):
     ix = int(wp.floor(g[0]))
     iy = int(wp.floor(g[1]))
     iz = int(wp.floor(g[2]))
-    inside = not (ix < 1 or iy < 1 or iz < 1 or ix > grid.values.shape[0] - 3 or iy > grid.values.shape[1] - 3 or iz > grid.values.shape[2] - 3)
+    inside = not (
+        ix < 1
+        or iy < 1
+        or iz < 1
+        or ix > grid.values.shape[0] - 3
+        or iy > grid.values.shape[1] - 3
+        or iz > grid.values.shape[2] - 3
+    )
     return ix, iy, iz, g - wp.vec3d(wp.float64(ix), wp.float64(iy), wp.float64(iz)), inside
 
 
@@ -196,7 +111,7 @@ def grid_distance(grid: SkinGrid, x: wp.vec3d, max_dist: wp.float64):
 @wp.kernel
 def sample_grid_kernel(
     # Model:
-    field: SkinField,
+    field: FaceField,
     origin: wp.vec3d,
     h: wp.float64,
     # Outputs:
@@ -205,7 +120,7 @@ def sample_grid_kernel(
     """Exact signed distance [mm] at every grid sample; RIM_VALUE on the open rim."""
     i, j, k = wp.tid()
     x = origin + h * wp.vec3d(wp.float64(i), wp.float64(j), wp.float64(k))
-    phi, n = skin_distance(field, x, RIM_VALUE)
+    phi, n = face_signed_distance64(field, x, RIM_VALUE)
     values_out[i, j, k] = phi
 
 
@@ -213,7 +128,12 @@ def sample_grid_kernel(
 def catmull_rom_second(t: wp.float64):
     """Second derivatives of the Catmull-Rom weights of samples -1, 0, 1, 2 at t in [0, 1)."""
     h = wp.float64(0.5)
-    return wp.vec4d(h * (wp.float64(-6.0) * t + wp.float64(4.0)), h * (wp.float64(18.0) * t - wp.float64(10.0)), h * (wp.float64(-18.0) * t + wp.float64(8.0)), h * (wp.float64(6.0) * t - TWO))
+    return wp.vec4d(
+        h * (wp.float64(-6.0) * t + wp.float64(4.0)),
+        h * (wp.float64(18.0) * t - wp.float64(10.0)),
+        h * (wp.float64(-18.0) * t + wp.float64(8.0)),
+        h * (wp.float64(6.0) * t - TWO),
+    )
 
 
 @wp.func
@@ -239,9 +159,15 @@ def grid_distance_hessian(grid: SkinGrid, x: wp.vec3d):
                 xz = v * dx[a] * wy[b] * dz[c]
                 yz = v * wx[a] * dy[b] * dz[c]
                 hess += wp.mat33d(
-                    v * ddx[a] * wy[b] * wz[c], xy, xz,
-                    xy, v * wx[a] * ddy[b] * wz[c], yz,
-                    xz, yz, v * wx[a] * wy[b] * ddz[c],
+                    v * ddx[a] * wy[b] * wz[c],
+                    xy,
+                    xz,
+                    xy,
+                    v * wx[a] * ddy[b] * wz[c],
+                    yz,
+                    xz,
+                    yz,
+                    v * wx[a] * wy[b] * ddz[c],
                 )
     return hess * (grid.inv_h * grid.inv_h)
 
@@ -304,7 +230,9 @@ def contact_kernel(
         block = (TWO * weight) * wp.outer(normal, normal)
     kind = block_kind[d]
     if kind != BLOCK_GAUSS_NEWTON and phi < ZERO:
-        block = (TWO * weight) * (wp.outer(normal, normal) + phi * grid_distance_hessian(grids[design_face[d]], x[d, i]))
+        block = (TWO * weight) * (
+            wp.outer(normal, normal) + phi * grid_distance_hessian(grids[design_face[d]], x[d, i])
+        )
         if kind == BLOCK_PROJECTED:
             block = psd_part(block)
     block_out[d, i] = block

@@ -128,7 +128,14 @@ def elastic_product_kernel(
     t = tet_nodes(tets, e)
     eps = strain(u, d, t, inv_dm[d, e])
     mu, lam = lame(young, poisson)
-    scatter_stress(force_out, d, t, volume[d, e], lam * wp.trace(eps) * wp.identity(n=3, dtype=wp.float64) + TWO * mu * eps, inv_dm[d, e])
+    scatter_stress(
+        force_out,
+        d,
+        t,
+        volume[d, e],
+        lam * wp.trace(eps) * wp.identity(n=3, dtype=wp.float64) + TWO * mu * eps,
+        inv_dm[d, e],
+    )
 
 
 @wp.func

@@ -42,7 +42,9 @@ def neohookean_forces_kernel(
     f_inv_t = wp.transpose(wp.inverse(f))
     p = mu * (f - f_inv_t) + lam * log_j * f_inv_t
     vol = volume[d, e]
-    wp.atomic_add(energy_out, d, vol * (HALF * mu * (wp.ddot(f, f) - wp.float64(3.0)) - mu * log_j + HALF * lam * log_j * log_j))
+    wp.atomic_add(
+        energy_out, d, vol * (HALF * mu * (wp.ddot(f, f) - wp.float64(3.0)) - mu * log_j + HALF * lam * log_j * log_j)
+    )
     scatter_stress(force_out, d, t, vol, p, inv_dm[d, e])
 
 

@@ -2,8 +2,10 @@
 
 Batched over designs (leading axis d).  Key profiles are (D, P, 9) arrays of the columns of
 :class:`warpmask.geometry.cushion.ProfileParam` [mm, rad]; ``initial`` holds the design the optimisation
-started from.  Every kernel adds its terms into ``terms_out`` (D, TERM_COUNT) with atomics, each
-entry already divided by its count (profiles, samples or tets) and multiplied by its weight.
+started from.  Every kernel adds its terms into ``terms_out`` (D, T) with atomics, each entry already
+divided by its count (profiles, samples or tets) and multiplied by its weight; the columns, and the
+weights ``weights`` (T,) by column, are those of the registered terms (:mod:`warpmask.design.terms`),
+passed in as column indices.
 
 Profile coordinates: x along r1 (outward), y along the coronal normal n (toward the connector).
 Control points: wall b2 = wall end (on the connector), b1 = b0 + l_wall t; flap b1 = b0 - l_flap t,
@@ -12,18 +14,11 @@ b2 = flap end (free edge), t = (cos theta, sin theta).
 
 import warp as wp
 
-# Columns of terms_out.
-LENGTH = 0  # regularisation: control-polygon length change of each key profile
-SIMILARITY = 1  # regularisation: change of each key profile from the initial one
-NEIGHBOUR = 2  # regularisation: change of the difference between neighbouring key profiles
-SIZE = 3  # regularisation: mean ridge height change (the squeeze onto the face)
-WIDTH = 4  # regularisation: mean flap width change
-CONVEXITY = 5  # quadratic penalty: convex control polygons (Eq. 15-16)
-HEIGHT_FIELD = 6  # barrier: the flap a height field over the coronal plane
-VOLUME = 7  # barrier: positive rest volume of every tet
-BOUNDARY = 8  # quadratic penalty: the connector edge on its curve (free trajectory only)
-OFFSET = 9  # barrier: the shell's thickness offset does not fold (1 + tau kappa > 0)
-TERM_COUNT = 10
+# Columns of the role sums (D, ROLE_COUNT) that Eq. 14 combines (warpmask.design.terms.TermRole).
+REGULARISER = 0  # the parts of E_regu
+CONSTRAINT = 1  # penalties and barriers
+GOAL = 2  # terms of their own
+ROLE_COUNT = 3
 OFFSET_SAMPLES = 16  # samples of each profile half at which the offset barrier is evaluated
 
 ZERO = wp.constant(wp.float64(0.0))
@@ -36,7 +31,13 @@ def control_polygon(p: wp.array3d(dtype=wp.float64), d: int, k: int):
     """(wall end, wall b1, b0, flap b1, flap end) of key profile k [mm]."""
     b0 = wp.vec2d(p[d, k, 0], p[d, k, 1])
     t = wp.vec2d(wp.cos(p[d, k, 2]), wp.sin(p[d, k, 2]))
-    return wp.vec2d(p[d, k, 5], p[d, k, 6]), b0 + p[d, k, 3] * t, b0, b0 - p[d, k, 4] * t, wp.vec2d(p[d, k, 7], p[d, k, 8])
+    return (
+        wp.vec2d(p[d, k, 5], p[d, k, 6]),
+        b0 + p[d, k, 3] * t,
+        b0,
+        b0 - p[d, k, 4] * t,
+        wp.vec2d(p[d, k, 7], p[d, k, 8]),
+    )
 
 
 @wp.func
@@ -53,7 +54,7 @@ def turn(a: wp.vec2d, b: wp.vec2d):
 
 
 @wp.func
-def convexity(p: wp.array3d(dtype=wp.float64), d: int, k: int):
+def corner_turns(p: wp.array3d(dtype=wp.float64), d: int, k: int):
     """(wall, flap) convexity of key profile k: Eq. 15 det(b0 - b1, b2 - b1) and Eq. 16
     det(b2 - b1, b0 - b1) of the paper, as the sine of the corner's turn."""
     w2, w1, b0, f1, f2 = control_polygon(p, d, k)
@@ -76,34 +77,39 @@ def key_profile_terms_kernel(
     scale: wp.array(dtype=wp.float64),
     weights: wp.array(dtype=wp.float64),
     convex_margin: wp.float64,
+    length: int,
+    similarity: int,
+    neighbour: int,
+    convexity: int,
     # Inputs:
     profiles: wp.array3d(dtype=wp.float64),
     # Outputs:
     terms_out: wp.array2d(dtype=wp.float64),
     means_out: wp.array2d(dtype=wp.float64),
 ):
-    """Per key profile k: the length, similarity, neighbour and convexity terms; and the sums of
-    the ridge height and flap width changes over the profiles (``means_out`` (D, 2) [mm])."""
+    """Per key profile k: the length, similarity, neighbour and convexity terms (into the columns
+    ``length`` ... ``convexity``); and the sums of the ridge height and flap width changes over the
+    profiles (``means_out`` (D, 2) [mm])."""
     d, k = wp.tid()
     count = profiles.shape[1]
     inv = ONE / wp.float64(count)
     nxt = (k + 1) % count
     l0 = polygon_length(initial, d, k)
     rel = (polygon_length(profiles, d, k) - l0) / l0
-    wp.atomic_add(terms_out, d, LENGTH, weights[LENGTH] * inv * rel * rel)
-    similarity = ZERO
-    neighbour = ZERO
+    wp.atomic_add(terms_out, d, length, weights[length] * inv * rel * rel)
+    similarity_sum = ZERO
+    neighbour_sum = ZERO
     for c in range(9):  # a constant range is unrolled, so the accumulations differentiate exactly
         a = (profiles[d, k, c] - initial[d, k, c]) / scale[c]
         b = (profiles[d, nxt, c] - profiles[d, k, c] - (initial[d, nxt, c] - initial[d, k, c])) / scale[c]
-        similarity += a * a
-        neighbour += b * b
-    wp.atomic_add(terms_out, d, SIMILARITY, weights[SIMILARITY] * inv * similarity)
-    wp.atomic_add(terms_out, d, NEIGHBOUR, weights[NEIGHBOUR] * inv * neighbour)
-    wall, flap = convexity(profiles, d, k)
+        similarity_sum += a * a
+        neighbour_sum += b * b
+    wp.atomic_add(terms_out, d, similarity, weights[similarity] * inv * similarity_sum)
+    wp.atomic_add(terms_out, d, neighbour, weights[neighbour] * inv * neighbour_sum)
+    wall, flap = corner_turns(profiles, d, k)
     shortfall = wp.max(convex_margin - wall, ZERO) * wp.max(convex_margin - wall, ZERO)
     shortfall += wp.max(convex_margin - flap, ZERO) * wp.max(convex_margin - flap, ZERO)
-    wp.atomic_add(terms_out, d, CONVEXITY, weights[CONVEXITY] * inv * shortfall)
+    wp.atomic_add(terms_out, d, convexity, weights[convexity] * inv * shortfall)
     wp.atomic_add(means_out, d, 0, inv * (profiles[d, k, 1] - initial[d, k, 1]))
     width = (profiles[d, k, 0] - profiles[d, k, 7]) - (initial[d, k, 0] - initial[d, k, 7])
     wp.atomic_add(means_out, d, 1, inv * width)
@@ -113,15 +119,18 @@ def key_profile_terms_kernel(
 def mean_terms_kernel(
     # Model:
     weights: wp.array(dtype=wp.float64),
+    size: int,
+    width: int,
     # Inputs:
     means: wp.array2d(dtype=wp.float64),
     # Outputs:
     terms_out: wp.array2d(dtype=wp.float64),
 ):
-    """The size and width terms: squares of the mean ridge height and flap width changes [1/mm^2]."""
+    """The size and width terms (columns ``size``, ``width``): squares of the mean ridge height and
+    flap width changes [1/mm^2]."""
     d = wp.tid()
-    wp.atomic_add(terms_out, d, SIZE, weights[SIZE] * means[d, 0] * means[d, 0])
-    wp.atomic_add(terms_out, d, WIDTH, weights[WIDTH] * means[d, 1] * means[d, 1])
+    wp.atomic_add(terms_out, d, size, weights[size] * means[d, 0] * means[d, 0])
+    wp.atomic_add(terms_out, d, width, weights[width] * means[d, 1] * means[d, 1])
 
 
 @wp.func
@@ -139,17 +148,18 @@ def flap_steps(p: wp.array3d(dtype=wp.float64), d: int, j: int):
 def height_field_kernel(
     # Model:
     weights: wp.array(dtype=wp.float64),
+    column: int,
     threshold: wp.float64,
     # Inputs:
     sample_profiles: wp.array3d(dtype=wp.float64),
     # Outputs:
     terms_out: wp.array2d(dtype=wp.float64),
 ):
-    """The height-field barrier on the flap of every sampled profile j (threshold [mm])."""
+    """The height-field barrier (into ``column``) on the flap of every sampled profile j (threshold [mm])."""
     d, j = wp.tid()
     a, b = flap_steps(sample_profiles, d, j)
     inv = ONE / wp.float64(sample_profiles.shape[1])
-    wp.atomic_add(terms_out, d, HEIGHT_FIELD, weights[HEIGHT_FIELD] * inv * (log_barrier(a, threshold) + log_barrier(b, threshold)))
+    wp.atomic_add(terms_out, d, column, weights[column] * inv * (log_barrier(a, threshold) + log_barrier(b, threshold)))
 
 
 @wp.func
@@ -179,6 +189,7 @@ def offset_ratio(p: wp.array3d(dtype=wp.float64), d: int, j: int, q: int, thickn
 def offset_barrier_kernel(
     # Model:
     weights: wp.array(dtype=wp.float64),
+    column: int,
     threshold: wp.float64,
     thickness: wp.float64,
     # Inputs:
@@ -187,19 +198,20 @@ def offset_barrier_kernel(
     terms_out: wp.array2d(dtype=wp.float64),
     ratio_out: wp.array3d(dtype=wp.float64),
 ):
-    """The barrier on 1 + tau kappa along both halves of every sampled profile (written to
-    ``ratio_out`` (D, n_t, 2 OFFSET_SAMPLES) for the margins)."""
+    """The barrier (into ``column``) on 1 + tau kappa along both halves of every sampled profile
+    (written to ``ratio_out`` (D, n_t, 2 OFFSET_SAMPLES) for the margins)."""
     d, j, q = wp.tid()
     r = offset_ratio(sample_profiles, d, j, q, thickness)
     ratio_out[d, j, q] = r
     inv = ONE / wp.float64(sample_profiles.shape[1] * 2 * OFFSET_SAMPLES)
-    wp.atomic_add(terms_out, d, OFFSET, weights[OFFSET] * inv * log_barrier(r, threshold))
+    wp.atomic_add(terms_out, d, column, weights[column] * inv * log_barrier(r, threshold))
 
 
 @wp.kernel
 def volume_barrier_kernel(
     # Model:
     weights: wp.array(dtype=wp.float64),
+    column: int,
     threshold: wp.float64,
     sign: wp.float64,
     initial_volume: wp.array2d(dtype=wp.float64),
@@ -208,11 +220,12 @@ def volume_barrier_kernel(
     # Outputs:
     terms_out: wp.array2d(dtype=wp.float64),
 ):
-    """The barrier on every tet's rest volume (times ``sign``, the mesh's orientation) relative to
-    its initial volume (threshold: a ratio)."""
+    """The barrier (into ``column``) on every tet's rest volume (times ``sign``, the mesh's
+    orientation) relative to its initial volume (threshold: a ratio)."""
     d, e = wp.tid()
     inv = ONE / wp.float64(volume.shape[1])
-    wp.atomic_add(terms_out, d, VOLUME, weights[VOLUME] * inv * log_barrier(sign * volume[d, e] / initial_volume[d, e], threshold))
+    ratio = sign * volume[d, e] / initial_volume[d, e]
+    wp.atomic_add(terms_out, d, column, weights[column] * inv * log_barrier(ratio, threshold))
 
 
 @wp.kernel
@@ -247,6 +260,7 @@ def closest_segment_kernel(
 def boundary_penalty_kernel(
     # Model:
     weights: wp.array(dtype=wp.float64),
+    column: int,
     edge_nodes: wp.array(dtype=wp.int32),
     curve: wp.array2d(dtype=wp.vec3d),
     segment: wp.array2d(dtype=wp.int32),
@@ -257,8 +271,8 @@ def boundary_penalty_kernel(
     distance_out: wp.array2d(dtype=wp.float64),
 ):
     """Squared distance [mm^2] of each connector-edge node to its closest curve segment (written
-    to ``distance_out``, a length's adjoint being undefined at 0) and its penalty: Eq. 17
-    as a penalty, for designs whose trajectory moves."""
+    to ``distance_out``, a length's adjoint being undefined at 0) and its penalty (into ``column``):
+    Eq. 17 as a penalty, for designs whose trajectory moves."""
     d, i = wp.tid()
     x = rest[d, edge_nodes[i]]
     c = segment[d, i]
@@ -267,7 +281,22 @@ def boundary_penalty_kernel(
     s = wp.clamp(wp.dot(x - a, seg) / wp.dot(seg, seg), ZERO, ONE)
     r = x - (a + s * seg)
     distance_out[d, i] = wp.dot(r, r)
-    wp.atomic_add(terms_out, d, BOUNDARY, weights[BOUNDARY] * wp.dot(r, r) / wp.float64(edge_nodes.shape[0]))
+    wp.atomic_add(terms_out, d, column, weights[column] * wp.dot(r, r) / wp.float64(edge_nodes.shape[0]))
+
+
+@wp.kernel
+def role_sum_kernel(
+    # Model:
+    role: wp.array(dtype=wp.int32),
+    # Inputs:
+    terms: wp.array2d(dtype=wp.float64),
+    # Outputs:
+    sums_out: wp.array2d(dtype=wp.float64),
+):
+    """sums_out[d, role[c]] += terms[d, c]: the terms (D, T) summed by role (REGULARISER, CONSTRAINT,
+    GOAL) into ``sums_out`` (D, ROLE_COUNT) (zeroed)."""
+    d, c = wp.tid()
+    wp.atomic_add(sums_out, d, role[c], terms[d, c])
 
 
 @wp.kernel
@@ -281,13 +310,14 @@ def objective_kernel(
     # Inputs:
     leak: wp.array(dtype=wp.float64),
     comfort: wp.array(dtype=wp.float64),
-    terms: wp.array2d(dtype=wp.float64),
+    role_sums: wp.array2d(dtype=wp.float64),
     # Outputs:
     objective_out: wp.array(dtype=wp.float64),
 ):
-    """Eq. 14 per design, w1 E_leak / s1 + w2 E_comf / s2 + w3 E_regu + penalties + barriers
-    (s: the initial design's measures when normalised, else 1)."""
+    """Eq. 14 per design, w1 E_leak / s1 + w2 E_comf / s2 + w3 E_regu + penalties + barriers + goals
+    (s: the initial design's measures when normalised, else 1; ``role_sums`` (D, ROLE_COUNT) the shape
+    terms by role)."""
     d = wp.tid()
-    regu = terms[d, LENGTH] + terms[d, SIMILARITY] + terms[d, NEIGHBOUR] + terms[d, SIZE] + terms[d, WIDTH]
-    constraints = terms[d, CONVEXITY] + terms[d, HEIGHT_FIELD] + terms[d, VOLUME] + terms[d, BOUNDARY] + terms[d, OFFSET]
-    objective_out[d] = leak_weight * leak[d] / leak_scale[d] + comfort_weight * comfort[d] / comfort_scale[d] + regularisation_weight * regu + constraints
+    measures = leak_weight * leak[d] / leak_scale[d] + comfort_weight * comfort[d] / comfort_scale[d]
+    total = measures + regularisation_weight * role_sums[d, REGULARISER]
+    objective_out[d] = total + role_sums[d, CONSTRAINT] + role_sums[d, GOAL]

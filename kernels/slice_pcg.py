@@ -55,7 +55,11 @@ def slice_stiffness_kernel(
                 sb = node_slot[t[b]]
                 if sb >= 0 and node_slice[t[b]] == node_slice[t[a]]:
                     gb = _gradient(g0, g1, g2, g3, b)
-                    k = vol * (lam * wp.outer(ga, gb) + mu * wp.dot(ga, gb) * wp.identity(n=3, dtype=wp.float64) + mu * wp.outer(gb, ga))
+                    k = vol * (
+                        lam * wp.outer(ga, gb)
+                        + mu * wp.dot(ga, gb) * wp.identity(n=3, dtype=wp.float64)
+                        + mu * wp.outer(gb, ga)
+                    )
                     s = node_slice[t[a]]
                     for r in range(3):
                         for c in range(3):
@@ -141,7 +145,11 @@ def slice_precondition_kernel(
         rk = r[d, slice_nodes[s, k]]
         for c in range(3):
             row = 3 * a + c
-            z[c] += inverse_block[d, s, row, 3 * k] * rk[0] + inverse_block[d, s, row, 3 * k + 1] * rk[1] + inverse_block[d, s, row, 3 * k + 2] * rk[2]
+            z[c] += (
+                inverse_block[d, s, row, 3 * k] * rk[0]
+                + inverse_block[d, s, row, 3 * k + 1] * rk[1]
+                + inverse_block[d, s, row, 3 * k + 2] * rk[2]
+            )
     i = slice_nodes[s, a]
     z_out[d, i] = z
     wp.atomic_add(rz_out, d, wp.dot(r[d, i], z))

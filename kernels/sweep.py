@@ -2,7 +2,8 @@
 
 Every array has a leading design axis ``d``; all designs of a batch share one sampling (the basis
 tables).  Everything is float64, the precision of the fit: the rest shell is then the same on
-every device to round-off, and finite differences of the whole design map resolve its gradient.  Lengths are in millimetres, angles in radians.  Profile parameters per key profile or
+every device to round-off, and finite differences of the whole design map resolve its gradient.  Lengths are in
+millimetres, angles in radians.  Profile parameters per key profile or
 per sample, in this order (see :class:`warpmask.geometry.cushion.ProfileParam`)::
 
     0 b0_x, 1 b0_y        joint b0 of the two Bezier halves (the contact ridge) [mm]

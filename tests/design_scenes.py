@@ -14,14 +14,21 @@ COARSE = {"n_u": 5, "n_t": 16, "n_h": 2}
 
 def coarse_setup(device: str = "cpu", **tables):
     """The default scene on a coarse shell, with extra or replaced tables."""
-    data = {"scene": {"name": "coarse"}, "face": {"headform": "medium"}, "cushion": {"template": "full-face"}, "discretisation": dict(COARSE)}
+    data = {
+        "scene": {"name": "coarse"},
+        "face": {"headform": "medium"},
+        "cushion": {"template": "full-face"},
+        "discretisation": dict(COARSE),
+    }
     data.update(tables)
     return setup_scene(scene_from_mapping(data), device=device)
 
 
 def scene_file(tmp_path, **tables):
     """The coarse scene as a TOML file in ``tmp_path``, with extra tables."""
-    lines = ['[scene]\nname = "coarse"\n[face]\nheadform = "medium"\n[cushion]\ntemplate = "full-face"\n[discretisation]']
+    lines = [
+        '[scene]\nname = "coarse"\n[face]\nheadform = "medium"\n[cushion]\ntemplate = "full-face"\n[discretisation]'
+    ]
     lines += [f"{k} = {v}" for k, v in COARSE.items()]
     for table, values in tables.items():
         lines.append(f"[{table}]")

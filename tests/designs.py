@@ -11,7 +11,15 @@ from warpmask.geometry.cushion import CushionDesign
 PROFILE = np.array([0.0, 0.0, 0.1, 8.0, 6.0, 6.0, 20.0, -10.0, 3.0])
 
 
-def oval_design(*, control_count: int = 20, key_count: int = 15, rx: float = 40.0, ry: float = 50.0, seed: int | None = None, squeeze: float = 0.0) -> CushionDesign:
+def oval_design(
+    *,
+    control_count: int = 20,
+    key_count: int = 15,
+    rx: float = 40.0,
+    ry: float = 50.0,
+    seed: int | None = None,
+    squeeze: float = 0.0,
+) -> CushionDesign:
     """An oval trajectory run clockwise seen from +z, with mildly varying key profiles.
 
     ``squeeze`` pinches the oval's sides inward (raising the curvature at the top and bottom).

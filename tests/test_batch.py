@@ -15,20 +15,28 @@ import trimesh
 from design_scenes import COARSE
 
 from warpmask.cli import main
-from warpmask.commands.design import DesignSettings, run_design, run_design_batch
-from warpmask.design.map import Coupling, DesignMap
-from warpmask.face.headform import HeadformSize, make_headform
-from warpmask.sim.model import ModelBuilder
-from warpmask.design.optimizer import OptimiserSettings
+from warpmask.commands.design import run_design, run_design_batch
 from warpmask.commands.placement import SceneSetup, place_scene, setup_scene
+from warpmask.design.map import Coupling, DesignMap
+from warpmask.design.optimizer import OptimiserSettings
+from warpmask.design.settings import DesignSettings
+from warpmask.face.headform import HeadformSize, make_headform
 from warpmask.io.scene import scene_from_mapping
+from warpmask.sim.model import ModelBuilder
 from warpmask.sim.solver import SolverSettings
 
 SIZES = ("small", "large")
 
 
 def _scene(size: str):
-    return scene_from_mapping({"scene": {"name": size}, "face": {"headform": size}, "cushion": {"template": "full-face"}, "discretisation": dict(COARSE)})
+    return scene_from_mapping(
+        {
+            "scene": {"name": size},
+            "face": {"headform": size},
+            "cushion": {"template": "full-face"},
+            "discretisation": dict(COARSE),
+        }
+    )
 
 
 def _batch(scenes):
@@ -37,7 +45,10 @@ def _batch(scenes):
     for p in placed:
         builder.add_cushion(p.design, builder.add_face(p.face))
     model = builder.finalize(resolution=scenes[0].resolution, material=scenes[0].material)
-    return model, [SceneSetup(scene=p.scene, face=p.face, landmarks=p.landmarks, design=p.design, model=model, faces=[p.face]) for p in placed]
+    return model, [
+        SceneSetup(scene=p.scene, face=p.face, landmarks=p.landmarks, design=p.design, model=model, faces=[p.face])
+        for p in placed
+    ]
 
 
 def test_a_batch_designs_each_face_as_it_would_alone():
@@ -64,13 +75,18 @@ def test_an_invalid_design_in_a_batch_leaves_the_others_alone():
     z[0, 4::7] = -50.0  # design 0: every flap length negative, an invalid shell
     z[1, 0] = 0.3
     both = design_map.evaluate(z, True)
-    assert list(both.design_valid) == [False, True] and "inverted" in both.design_reason[0] and both.design_reason[1] == ""
+    assert (
+        list(both.design_valid) == [False, True] and "inverted" in both.design_reason[0] and both.design_reason[1] == ""
+    )
     assert not both.valid and np.isinf(both.per_design[0])
     ok = np.zeros_like(z)
     ok[1, 0] = 0.3
     reference = design_map.evaluate(ok, True)
     assert both.per_design[1] == pytest.approx(reference.per_design[1], rel=1e-7)
-    assert np.abs(both.design_gradient[1] - reference.design_gradient[1]).max() <= 1e-6 * np.abs(reference.design_gradient[1]).max()
+    assert (
+        np.abs(both.design_gradient[1] - reference.design_gradient[1]).max()
+        <= 1e-6 * np.abs(reference.design_gradient[1]).max()
+    )
 
 
 def _faces(tmp_path, n_good=2):
@@ -100,7 +116,20 @@ def test_batch_cli_isolates_a_corrupt_face_and_writes_the_summary(tmp_path, caps
     bad[10] = np.nan
     trimesh.Trimesh(bad, face.triangles, process=False).export(folder / "nan.ply")
     out = tmp_path / "out"
-    argv = ["batch", str(folder), "--out", str(out), "--scene", str(_coarse_tables(tmp_path)), "--steps", "2", "--batch-size", "4", "--format", "none"]
+    argv = [
+        "batch",
+        str(folder),
+        "--out",
+        str(out),
+        "--scene",
+        str(_coarse_tables(tmp_path)),
+        "--steps",
+        "2",
+        "--batch-size",
+        "4",
+        "--format",
+        "none",
+    ]
     assert main(argv) == 3  # some faces failed
     err = capsys.readouterr().err
     assert "corrupt failed at setup" in err and "nan failed at setup" in err
@@ -112,7 +141,9 @@ def test_batch_cli_isolates_a_corrupt_face_and_writes_the_summary(tmp_path, caps
         r = results[name]
         assert r["status"] == "done" and r["valid"] and r["steps"] == 2 and r["batch"]["size"] == 2
         assert r["optimised_E_leak"] < r["initial_E_leak"]
-        assert (out / "faces" / name / "design.json").exists() and not (out / "faces" / name / "cushion_shell.stl").exists()
+        assert (out / "faces" / name / "design.json").exists() and not (
+            out / "faces" / name / "cushion_shell.stl"
+        ).exists()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["totals"] == {"faces": 4, "done": 2, "failed": 2, "pending": 0}
     csv_rows = (out / "summary.csv").read_text().strip().splitlines()
@@ -123,7 +154,24 @@ def test_batch_cli_isolates_a_corrupt_face_and_writes_the_summary(tmp_path, caps
 def test_an_interrupted_batch_resumes_without_redoing_finished_faces(tmp_path):
     folder = _faces(tmp_path, n_good=3)
     out = tmp_path / "out"
-    argv = [sys.executable, "-m", "warpmask.cli", "batch", str(folder), "--out", str(out), "--scene", str(_coarse_tables(tmp_path)), "--steps", "2", "--batch-size", "1", "--format", "none", "--quiet"]
+    argv = [
+        sys.executable,
+        "-m",
+        "warpmask.cli",
+        "batch",
+        str(folder),
+        "--out",
+        str(out),
+        "--scene",
+        str(_coarse_tables(tmp_path)),
+        "--steps",
+        "2",
+        "--batch-size",
+        "1",
+        "--format",
+        "none",
+        "--quiet",
+    ]
     env = dict(os.environ)
     process = subprocess.Popen(argv, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 600
@@ -153,9 +201,19 @@ def _toy_model(tmp_path):
     nearest = {k: int(np.argmin(np.linalg.norm(v - np.asarray(p), axis=1))) for k, p in marks.items()}
     l68 = np.zeros(68, dtype=np.int32)
     l68[33], l68[48], l68[54] = nearest["subnasale"], nearest["mouth_right"], nearest["mouth_left"]
-    scale = np.stack([v * [0.03, 0.0, 0.0], v * [0.0, 0.03, 0.0], np.tile([0.0, 0.0, 1.0], (len(v), 1))]).astype(np.float16)
+    scale = np.stack([v * [0.03, 0.0, 0.0], v * [0.0, 0.03, 0.0], np.tile([0.0, 0.0, 1.0], (len(v), 1))]).astype(
+        np.float16
+    )
     path = tmp_path / "toy_model.npz"
-    np.savez(path, mean=v.astype(np.float32), identity_basis=scale, triangles=face.triangles, landmark68_vertices=l68, nose_tip_vertex=nearest["nose_tip"], sellion_vertex=nearest["sellion"])
+    np.savez(
+        path,
+        mean=v.astype(np.float32),
+        identity_basis=scale,
+        triangles=face.triangles,
+        landmark68_vertices=l68,
+        nose_tip_vertex=nearest["nose_tip"],
+        sellion_vertex=nearest["sellion"],
+    )
     return path
 
 
@@ -178,8 +236,31 @@ def test_evaluate_mode_matches_a_single_fit(tmp_path):
     model = _toy_model(tmp_path)
     out = tmp_path / "study"
     tables = _coarse_tables(tmp_path)
-    tables.write_text(tables.read_text() + "[solver]\ntolerance = 1e-10\n")  # both equilibria tight: the measures agree closely
-    assert main(["batch", "--sample", "2", "--model", str(model), "--seed", "3", "--sigma", "0.5", "--out", str(out), "--scene", str(tables), "--evaluate", "--quiet"]) == 0
+    tables.write_text(
+        tables.read_text() + "[solver]\ntolerance = 1e-10\n"
+    )  # both equilibria tight: the measures agree closely
+    assert (
+        main(
+            [
+                "batch",
+                "--sample",
+                "2",
+                "--model",
+                str(model),
+                "--seed",
+                "3",
+                "--sigma",
+                "0.5",
+                "--out",
+                str(out),
+                "--scene",
+                str(tables),
+                "--evaluate",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     results = _results(out)
     assert len(results) == 2 and all(r["status"] == "done" and r["mode"] == "evaluate" for r in results.values())
     name, record = sorted(results.items())[0]
@@ -188,9 +269,14 @@ def test_evaluate_mode_matches_a_single_fit(tmp_path):
     assert evaluated["tets"] == 320 and evaluated["solve"]["status"] == "converged"
     from warpmask.commands.batch import sampled_faces
 
-    job = {j.name: j for j in sampled_faces(model, 2, seed=3, sigma=0.5, out=out)}[name]  # the same draw: the same landmarks
+    job = {j.name: j for j in sampled_faces(model, 2, seed=3, sigma=0.5, out=out)}[
+        name
+    ]  # the same draw: the same landmarks
     landmarks = "".join(f"{k} = {v}\n" for k, v in job.landmarks.items())
-    scene.write_text(f'[face]\npath = "{out / "faces" / name / "face.ply"}"\n[landmarks]\n{landmarks}[cushion]\ntemplate = "full-face"\n' + tables.read_text())
+    scene.write_text(
+        f'[face]\npath = "{out / "faces" / name / "face.ply"}"\n[landmarks]\n{landmarks}[cushion]\ntemplate = '
+        '"full-face"\n' + tables.read_text()
+    )
     assert main(["fit", str(scene), "--out", str(tmp_path / "fit")]) == 0
     fit = json.loads((tmp_path / "fit" / "fit.json").read_text())
     assert record["initial_E_leak"] == pytest.approx(fit["measures"]["E_leak"], rel=1e-6)
@@ -199,10 +285,27 @@ def test_evaluate_mode_matches_a_single_fit(tmp_path):
 
 def test_ict_model_samples_design_in_a_batch(tmp_path, faces_dir):
     out = tmp_path / "ict"
-    argv = ["batch", "--sample", "2", "--model", str(faces_dir / "ict_facekit_face_model.npz"), "--out", str(out), "--scene", str(_coarse_tables(tmp_path)), "--steps", "1", "--format", "none", "--quiet"]
+    argv = [
+        "batch",
+        "--sample",
+        "2",
+        "--model",
+        str(faces_dir / "ict_facekit_face_model.npz"),
+        "--out",
+        str(out),
+        "--scene",
+        str(_coarse_tables(tmp_path)),
+        "--steps",
+        "1",
+        "--format",
+        "none",
+        "--quiet",
+    ]
     assert main(argv) == 0
     results = _results(out)
-    assert len(results) == 2 and all(r["status"] == "done" and r["optimised_E_leak"] < r["initial_E_leak"] for r in results.values())
+    assert len(results) == 2 and all(
+        r["status"] == "done" and r["optimised_E_leak"] < r["initial_E_leak"] for r in results.values()
+    )
 
 
 def test_a_cushion_that_cannot_be_meshed_fails_alone(tmp_path, monkeypatch):
@@ -222,8 +325,16 @@ def test_a_cushion_that_cannot_be_meshed_fails_alone(tmp_path, monkeypatch):
 
     monkeypatch.setattr(batch, "place_scene", place_with_a_folding_shell)
     tables = {"discretisation": dict(COARSE)}
-    rows = batch.run_batch(batch.face_jobs([folder]), tmp_path / "out", batch.BatchSettings(batch_size=2, evaluate_only=True, tables=tables))
+    rows = batch.run_batch(
+        batch.face_jobs([folder]),
+        tmp_path / "out",
+        batch.BatchSettings(batch_size=2, evaluate_only=True, tables=tables),
+    )
     by_face = {r["face"]: r for r in rows}
-    assert by_face["small"]["status"] == "failed" and by_face["small"]["stage"] == "mesh" and "cross" in by_face["small"]["error"]
+    assert (
+        by_face["small"]["status"] == "failed"
+        and by_face["small"]["stage"] == "mesh"
+        and "cross" in by_face["small"]["error"]
+    )
     assert by_face["medium"]["status"] == "done"
     assert json.loads((tmp_path / "out" / "faces" / "medium" / "result.json").read_text())["batch"]["size"] == 1

@@ -11,7 +11,17 @@ import trimesh
 from warpmask.cli import build_parser, main
 from warpmask.geometry.tetmesh import face_usage, tet_volumes
 
-NPZ_KEYS = {"nodes", "tets", "node_ijk", "fixed", "surface_grid", "contact_faces", "boundary_faces", "resolution", "thickness_mm"}
+NPZ_KEYS = {
+    "nodes",
+    "tets",
+    "node_ijk",
+    "fixed",
+    "surface_grid",
+    "contact_faces",
+    "boundary_faces",
+    "resolution",
+    "thickness_mm",
+}
 
 
 def test_help_on_every_subcommand(capsys):
@@ -64,12 +74,29 @@ def test_bad_scene_is_a_clear_error_not_a_traceback(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[face]\nheadform = "medium"\n[material]\nyoung = 1.11e6\n')
     # From tmp_path, so the installed package is imported rather than the source folder.
-    proc = subprocess.run([sys.executable, "-m", "warpmask.cli", "mesh", str(bad), "--out", str(tmp_path)], capture_output=True, text=True, cwd=tmp_path)
+    proc = subprocess.run(
+        [sys.executable, "-m", "warpmask.cli", "mesh", str(bad), "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 2
     assert "error:" in proc.stderr and "MPa" in proc.stderr and "Traceback" not in proc.stderr
 
 
-FIT_NPZ_KEYS = {"rest", "deformed", "tets", "fixed", "face_vertices", "face_triangles", "young", "poisson", "contact_weight", "surface_grid", "forces"}
+FIT_NPZ_KEYS = {
+    "rest",
+    "deformed",
+    "tets",
+    "fixed",
+    "face_vertices",
+    "face_triangles",
+    "young",
+    "poisson",
+    "contact_weight",
+    "surface_grid",
+    "forces",
+}
 
 
 def test_fit_on_the_default_scene_writes_the_documented_files(tmp_path):

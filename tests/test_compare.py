@@ -7,21 +7,29 @@ import json
 
 import numpy as np
 import pytest
-
 from design_scenes import coarse_setup, scene_file
+
 from warpmask.cli import main
 from warpmask.commands.compare import Candidate, evaluate_candidates, inverted_face_design, winners
-from warpmask.geometry.cushion import ProfileParam, profile_points
 from warpmask.commands.fit import fit
 from warpmask.commands.placement import ScenePlacement
-from warpmask.sim.solver import SolverSettings
+from warpmask.face.distance import FaceQuery
+from warpmask.geometry.cushion import ProfileParam, profile_points
 from warpmask.geometry.templates import FLAP_RISE
+from warpmask.sim.solver import SolverSettings
 
 SETTINGS = SolverSettings(tolerance=1e-8)
 
 
 def _placement(setup):
-    return ScenePlacement(scene=setup.scene, face=setup.face, landmarks=setup.landmarks, design=setup.design, faces=setup.faces, expression_weights=setup.expression_weights)
+    return ScenePlacement(
+        scene=setup.scene,
+        face=setup.face,
+        landmarks=setup.landmarks,
+        design=setup.design,
+        faces=setup.faces,
+        expression_weights=setup.expression_weights,
+    )
 
 
 def _flap_depth_spread(design, face):
@@ -49,7 +57,7 @@ def test_inverted_face_flap_follows_the_skin():
     """The inverted-face cushion's flap lies on the skin pressed in as deep as its ridge, where
     the placed template's flap rises off it (its clearance); both shells can be meshed."""
     setup = coarse_setup()
-    face = setup.face.to_device("cpu")
+    face = FaceQuery(setup.face, "cpu")
     baseline = inverted_face_design(setup.design, face)
     placed = _flap_depth_spread(setup.design, face)
     inverted = _flap_depth_spread(baseline, face)
@@ -58,18 +66,36 @@ def test_inverted_face_flap_follows_the_skin():
     assert np.median(inverted[ok]) < 1.0, inverted
     assert np.median(placed[ok]) > 3.0 * np.median(inverted[ok]), (placed, inverted)
     # The rest of the profile is the template's: ridge, wall and connector end.
-    keep = [ProfileParam.B0_X, ProfileParam.B0_Y, ProfileParam.WALL_LENGTH, ProfileParam.WALL_END_X, ProfileParam.WALL_END_Y, ProfileParam.FLAP_END_X]
+    keep = [
+        ProfileParam.B0_X,
+        ProfileParam.B0_Y,
+        ProfileParam.WALL_LENGTH,
+        ProfileParam.WALL_END_X,
+        ProfileParam.WALL_END_Y,
+        ProfileParam.FLAP_END_X,
+    ]
     np.testing.assert_array_equal(baseline.key_profiles[:, keep], setup.design.key_profiles[:, keep])
-    evaluated, topology = evaluate_candidates(_placement(setup), [Candidate(label="inverted-face", design=baseline, source="test")], SETTINGS, resolution=setup.scene.resolution, material=setup.scene.material)
+    evaluated, topology = evaluate_candidates(
+        _placement(setup),
+        [Candidate(label="inverted-face", design=baseline, source="test")],
+        SETTINGS,
+        resolution=setup.scene.resolution,
+        material=setup.scene.material,
+    )
     assert topology is not None and not evaluated[0].candidate.error
 
 
 def test_batched_evaluation_equals_separate_fits():
     """Every cushion of the batch gets the measures of its own fit (to 1e-6 relative)."""
     setup = coarse_setup()
-    baseline = inverted_face_design(setup.design, setup.face.to_device("cpu"))
-    candidates = [Candidate(label="generic", design=setup.design, source="test"), Candidate(label="inverted-face", design=baseline, source="test")]
-    results, _ = evaluate_candidates(_placement(setup), candidates, SETTINGS, resolution=setup.scene.resolution, material=setup.scene.material)
+    baseline = inverted_face_design(setup.design, FaceQuery(setup.face, "cpu"))
+    candidates = [
+        Candidate(label="generic", design=setup.design, source="test"),
+        Candidate(label="inverted-face", design=baseline, source="test"),
+    ]
+    results, _ = evaluate_candidates(
+        _placement(setup), candidates, SETTINGS, resolution=setup.scene.resolution, material=setup.scene.material
+    )
     for r in results:
         alone = fit(coarse_setup() if r.candidate.label == "generic" else _with_design(baseline), SETTINGS)
         assert r.terms["E_leak"] == pytest.approx(alone.measures.e_leak, rel=1e-6)
@@ -89,11 +115,20 @@ def test_a_cushion_that_cannot_be_meshed_fails_alone():
     setup = coarse_setup()
     folded = setup.design.copy(name="folded")
     folded.key_profiles[:, ProfileParam.FLAP_LENGTH] = 40.0  # far past the flap end: the flap doubles back
-    candidates = [Candidate(label="generic", design=setup.design, source="test"), Candidate(label="folded", design=folded, source="test")]
-    results, _ = evaluate_candidates(_placement(setup), candidates, SETTINGS, resolution=setup.scene.resolution, material=setup.scene.material)
+    candidates = [
+        Candidate(label="generic", design=setup.design, source="test"),
+        Candidate(label="folded", design=folded, source="test"),
+    ]
+    results, _ = evaluate_candidates(
+        _placement(setup), candidates, SETTINGS, resolution=setup.scene.resolution, material=setup.scene.material
+    )
     assert not results[0].candidate.error and results[0].terms["E_leak"] > 0.0
     assert "cannot be meshed" in results[1].candidate.error and not results[1].terms
-    assert winners(results) == {"E_leak": "generic", "E_comf": "generic", "seal": None}  # no therapy asked: no seal winner
+    assert winners(results) == {
+        "E_leak": "generic",
+        "E_comf": "generic",
+        "seal": None,
+    }  # no therapy asked: no seal winner
 
 
 def test_compare_command_reevaluates_the_design_it_is_given(tmp_path):
@@ -102,7 +137,20 @@ def test_compare_command_reevaluates_the_design_it_is_given(tmp_path):
     scene = scene_file(tmp_path)
     assert main(["design", str(scene), "--out", str(tmp_path / "d"), "--steps", "3", "--quiet", "--format", "obj"]) == 0
     table = json.loads((tmp_path / "d" / "design.json").read_text())["table1"]
-    assert main(["compare", str(scene), "--design", str(tmp_path / "d" / "design.json"), "--out", str(tmp_path / "c"), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "compare",
+                str(scene),
+                "--design",
+                str(tmp_path / "d" / "design.json"),
+                "--out",
+                str(tmp_path / "c"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     summary = json.loads((tmp_path / "c" / "compare.json").read_text())
     by = {c["label"]: c for c in summary["cushions"]}
     assert list(by) == ["generic", "inverted-face", "designed"]
@@ -119,7 +167,23 @@ def test_reference_surface_needs_the_papers_data(tmp_path, capsys):
     """A reference surface on a scene without the paper's data is one clear error."""
     mesh = tmp_path / "ref.obj"
     mesh.write_text("v 0 0 0\n")
-    assert main(["compare", str(scene_file(tmp_path)), "--out", str(tmp_path / "c"), "--steps", "1", "--quiet", "--no-plots", "--reference-surface", str(mesh)]) == 2
+    assert (
+        main(
+            [
+                "compare",
+                str(scene_file(tmp_path)),
+                "--out",
+                str(tmp_path / "c"),
+                "--steps",
+                "1",
+                "--quiet",
+                "--no-plots",
+                "--reference-surface",
+                str(mesh),
+            ]
+        )
+        == 2
+    )
     assert "paper_data" in capsys.readouterr().err
 
 
@@ -131,7 +195,9 @@ def test_the_papers_design_is_fitted_closely(maskdesign_dir):
     from warpmask.sim.model import ModelBuilder
 
     face = load_face(maskdesign_dir / "data" / "human_face" / "face1.obj")
-    c = reference_candidate(maskdesign_dir, face.to_device("cpu"), maskdesign_dir / "output" / "custom_cushion_surface.obj", thickness=3.0)
+    c = reference_candidate(
+        maskdesign_dir, FaceQuery(face, "cpu"), maskdesign_dir / "output" / "custom_cushion_surface.obj", thickness=3.0
+    )
     assert c.fit_error_mm["surface_rms"] < 0.15 and c.fit_error_mm["surface_max"] < 1.5, c.fit_error_mm
     builder = ModelBuilder()
     builder.add_cushion(c.design, builder.add_face(face))
@@ -146,13 +212,27 @@ def test_compare_reports_each_cushions_seal_and_the_least_strap_winner():
     setup = coarse_setup()
     other = setup.design.copy(name="lower ridge")
     other.key_profiles[:, ProfileParam.B0_Y] -= 0.5  # a shallower ridge: less contact
-    candidates = [Candidate(label="generic", design=setup.design, source="test"), Candidate(label="lower", design=other, source="test")]
+    candidates = [
+        Candidate(label="generic", design=setup.design, source="test"),
+        Candidate(label="lower", design=other, source="test"),
+    ]
     therapy = TherapySettings(pressure=4.0, seal_target=4.0, bisections=4)
-    results, _ = evaluate_candidates(_placement(setup), candidates, SETTINGS, resolution=setup.scene.resolution, material=setup.scene.material, therapy=therapy)
+    results, _ = evaluate_candidates(
+        _placement(setup),
+        candidates,
+        SETTINGS,
+        resolution=setup.scene.resolution,
+        material=setup.scene.material,
+        therapy=therapy,
+    )
     for r in results:
         t = r.therapy
         assert 0.0 <= t["highest_sealed_pressure_cmH2O"] <= therapy.seal_pressure_max
         assert t["least_sealing_strap_force_N"] > 0.0
         assert len(t["per_expression"][0]["seal"]["margin_along_trajectory_MPa"]) == setup.scene.resolution.n_t
-    finite = {r.candidate.label: r.therapy["least_sealing_strap_force_N"] for r in results if np.isfinite(r.therapy["least_sealing_strap_force_N"])}
+    finite = {
+        r.candidate.label: r.therapy["least_sealing_strap_force_N"]
+        for r in results
+        if np.isfinite(r.therapy["least_sealing_strap_force_N"])
+    }
     assert winners(results)["seal"] == (min(finite, key=finite.get) if finite else None)

@@ -10,18 +10,21 @@ import trimesh
 from design_scenes import coarse_setup, scene_file
 
 from warpmask.cli import main
-from warpmask.geometry.cushion import ProfileParam
-from warpmask.commands.design import DesignSettings, run_design
+from warpmask.commands.design import run_design
 from warpmask.design.map import DesignError, DesignMap
-from warpmask.face.headform import HeadformSize, make_headform
-from warpmask.sim.model import ModelBuilder
-from warpmask.design.objective import ObjectiveWeights
 from warpmask.design.optimizer import OptimiserSettings
+from warpmask.design.settings import DesignSettings
+from warpmask.design.weights import ObjectiveWeights
+from warpmask.face.headform import HeadformSize, make_headform
+from warpmask.geometry.cushion import ProfileParam
+from warpmask.sim.model import ModelBuilder
 from warpmask.sim.solver import SolverSettings
 
 
 def _run(weights=ObjectiveWeights(), steps=8):
-    return run_design(coarse_setup(), DesignSettings(weights=weights, optimiser=OptimiserSettings(max_steps=steps)), SolverSettings())
+    return run_design(
+        coarse_setup(), DesignSettings(weights=weights, optimiser=OptimiserSettings(max_steps=steps)), SolverSettings()
+    )
 
 
 def test_design_lowers_both_measures_and_keeps_every_constraint():
@@ -31,7 +34,13 @@ def test_design_lowers_both_measures_and_keeps_every_constraint():
     assert last["E_comf"] < first["E_comf"]
     assert result.violations == []
     m = result.final.margins[0]
-    assert m["convexity"] > 0 and m["height_field_mm"] > 0 and m["volume_ratio"] > 0 and m["offset"] > 0 and m["boundary_mm"] == 0.0
+    assert (
+        m["convexity"] > 0
+        and m["height_field_mm"] > 0
+        and m["volume_ratio"] > 0
+        and m["offset"] > 0
+        and m["boundary_mm"] == 0.0
+    )
     # The wall end (on the connector, Eq. 17) is not a design variable.
     ends = [ProfileParam.WALL_END_X, ProfileParam.WALL_END_Y]
     assert np.array_equal(result.design.key_profiles[:, ends], result.setup.design.key_profiles[:, ends])
@@ -55,7 +64,9 @@ def test_an_infeasible_initial_design_is_a_clear_error():
     setup = coarse_setup()
     design = setup.design.copy()
     # Bend every flap back up past its middle control point: not a height field along n.
-    mid = design.key_profiles[:, ProfileParam.B0_X] - design.key_profiles[:, ProfileParam.FLAP_LENGTH] * np.cos(design.key_profiles[:, ProfileParam.THETA])
+    mid = design.key_profiles[:, ProfileParam.B0_X] - design.key_profiles[:, ProfileParam.FLAP_LENGTH] * np.cos(
+        design.key_profiles[:, ProfileParam.THETA]
+    )
     design.key_profiles[:, ProfileParam.FLAP_END_X] = mid + 0.5
     builder = ModelBuilder()
     builder.add_cushion(design, builder.add_face(setup.face))
@@ -71,7 +82,16 @@ def test_cli_design_writes_table1_history_and_a_reloadable_design(tmp_path, caps
     assert "design [" in capsys.readouterr().err  # the progress bar
     data = json.loads((out / "design.json").read_text())
     table = data["table1"]
-    assert set(table) == {"face_triangles", "cushion_triangles", "tets", "initial_E_leak", "initial_E_comf", "optimised_E_leak", "optimised_E_comf", "time_s"}
+    assert set(table) == {
+        "face_triangles",
+        "cushion_triangles",
+        "tets",
+        "initial_E_leak",
+        "initial_E_comf",
+        "optimised_E_leak",
+        "optimised_E_comf",
+        "time_s",
+    }
     assert table["tets"] == 320 and table["optimised_E_leak"] < table["initial_E_leak"]
     assert len(data["history"]) == data["steps"] + 1 == 4
     assert {"objective", "terms", "margins", "step_size", "time_s", "solve"} <= set(data["history"][1])
@@ -80,13 +100,32 @@ def test_cli_design_writes_table1_history_and_a_reloadable_design(tmp_path, caps
         assert (out / name).stat().st_size > 0
     assert trimesh.load(out / "cushion_shell.stl").is_watertight
     # Re-evaluate the optimised cushion with `fit --design`: the same measures.
-    assert main(["fit", str(scene), "--design", str(out / "design.json"), "--out", str(tmp_path / "fit"), "--tolerance", "1e-9"]) == 0
+    assert (
+        main(
+            [
+                "fit",
+                str(scene),
+                "--design",
+                str(out / "design.json"),
+                "--out",
+                str(tmp_path / "fit"),
+                "--tolerance",
+                "1e-9",
+            ]
+        )
+        == 0
+    )
     fit = json.loads((tmp_path / "fit" / "fit.json").read_text())
     assert fit["measures"]["E_leak"] == pytest.approx(table["optimised_E_leak"], rel=1e-4)
     assert fit["measures"]["E_comf"] == pytest.approx(table["optimised_E_comf"], rel=1e-4)
     # Go on from it with `design --start`: it starts where the first run stopped.
     again = tmp_path / "again"
-    assert main(["design", str(scene), "--out", str(again), "--steps", "1", "--start", str(out / "design.json"), "--quiet"]) == 0
+    assert (
+        main(
+            ["design", str(scene), "--out", str(again), "--steps", "1", "--start", str(out / "design.json"), "--quiet"]
+        )
+        == 0
+    )
     resumed = json.loads((again / "design.json").read_text())
     assert resumed["table1"]["initial_E_leak"] == pytest.approx(table["optimised_E_leak"], rel=1e-6)
 

@@ -12,8 +12,9 @@ import warp as wp
 from design_scenes import coarse_setup
 
 from warpmask.design.map import DesignMap, GradientMethod
+from warpmask.design.objective import ShapeTerms
+from warpmask.design.weights import ConstraintSettings, ObjectiveWeights
 from warpmask.sim.model import ModelBuilder
-from warpmask.design.objective import ConstraintSettings, ObjectiveWeights, ShapeTerms
 from warpmask.sim.solver import SolveMode, SolverSettings
 
 TIGHT = SolverSettings(tolerance=1e-10, newton_iterations=200)
@@ -96,7 +97,11 @@ def test_tape_gradient_tends_to_the_adjoint_as_the_solve_converges(setup, adjoin
     reference = adjoint.evaluate(z, True).gradient
     errors, memory = [], []
     for newton, cg in ((1, 10), (8, 150)):
-        tape = DesignMap(setup.model, solver_settings=SolverSettings(mode=SolveMode.FIXED, newton_iterations=newton, cg_iterations=cg), method=GradientMethod.TAPE)
+        tape = DesignMap(
+            setup.model,
+            solver_settings=SolverSettings(mode=SolveMode.FIXED, newton_iterations=newton, cg_iterations=cg),
+            method=GradientMethod.TAPE,
+        )
         result = tape.evaluate(z, True)
         errors.append(np.linalg.norm(result.gradient - reference) / np.linalg.norm(reference))
         memory.append(result.tape_bytes)
@@ -107,11 +112,15 @@ def test_tape_gradient_tends_to_the_adjoint_as_the_solve_converges(setup, adjoin
 def test_constraint_terms_match_central_differences_where_active():
     """The convexity penalty and the three barriers, each pushed into its active range."""
     rng = np.random.default_rng(5)
-    profiles = np.tile([0.0, 0.0, 0.1, 8.0, 6.0, 6.0, 20.0, -10.0, 3.0], (6, 1))[None] + 0.1 * rng.normal(size=(1, 6, 9))
+    profiles = np.tile([0.0, 0.0, 0.1, 8.0, 6.0, 6.0, 20.0, -10.0, 3.0], (6, 1))[None] + 0.1 * rng.normal(
+        size=(1, 6, 9)
+    )
     samples = profiles.copy()
     volume0 = wp.array(np.full((1, 4), 2.0), dtype=wp.float64)
     # Margins and thresholds above the values, so every term is active.
-    constraints = ConstraintSettings(convex_margin=0.99, height_threshold=20.0, volume_threshold=1.5, offset_threshold=5.0)
+    constraints = ConstraintSettings(
+        convex_margin=0.99, height_threshold=20.0, volume_threshold=1.5, offset_threshold=5.0
+    )
     terms = ShapeTerms(
         initial_profiles=profiles - 0.05,
         initial_volume=volume0,

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 import warp as wp
-
 from conftest import devices
 from meshes import box_mesh, plane_face
-from warpmask.sim.model import tet_mesh_model
-from warpmask.io.scene import Material
-from warpmask.sim.solver import SolveStatus, SolverQuasiStatic, SolverSettings
+
 from warpmask.geometry.tetmesh import tet_volumes
+from warpmask.sim.material import Material
+from warpmask.sim.model import tet_mesh_model
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings, SolveStatus
 
 E, NU = 1.11, 0.45
 
@@ -42,7 +42,9 @@ def assemble_stiffness(nodes, tets, young, poisson):
 
 
 def _model(nodes, tets, fixed, device="cpu", young=E, poisson=NU):
-    return tet_mesh_model(nodes, tets, fixed, plane_face(-500.0), material=Material(young=young, poisson=poisson), device=device)
+    return tet_mesh_model(
+        nodes, tets, fixed, plane_face(-500.0), material=Material(young=young, poisson=poisson), device=device
+    )
 
 
 @pytest.mark.parametrize("device", devices())
@@ -93,7 +95,9 @@ def test_patch_test_reproduces_a_uniform_strain(poisson):
     exact = nodes + nodes @ grad_u.T + np.array([0.1, -0.2, 0.05])
     model = _model(nodes, tets, boundary, poisson=poisson)
     start = np.where(boundary[:, None], exact, nodes)  # the boundary nodes carry the prescribed field
-    solver = SolverQuasiStatic(model, SolverSettings(newton_iterations=10, tolerance=1e-12, cg_tolerance=1e-14, cg_iterations=2000))
+    solver = SolverQuasiStatic(
+        model, SolverSettings(newton_iterations=10, tolerance=1e-12, cg_tolerance=1e-14, cg_iterations=2000)
+    )
     state, report = solver.solve(type(model.state())(positions=wp.array(start[None], dtype=wp.vec3d)))
     assert report.status == [SolveStatus.NO_CONTACT]
     assert (~boundary).sum() > 10
@@ -101,10 +105,14 @@ def test_patch_test_reproduces_a_uniform_strain(poisson):
 
 
 def _neo_solver(nodes, tets, poisson=0.45):
-    from warpmask.io.scene import MaterialModel
+    from warpmask.sim.material import MaterialModel
 
     model = tet_mesh_model(
-        nodes, tets, np.zeros(len(nodes), bool), plane_face(-500.0), material=Material(young=E, poisson=poisson, model=MaterialModel.NEO_HOOKEAN)
+        nodes,
+        tets,
+        np.zeros(len(nodes), bool),
+        plane_face(-500.0),
+        material=Material(young=E, poisson=poisson, model=MaterialModel.NEO_HOOKEAN),
     )
     return SolverQuasiStatic(model, SolverSettings(exact_hessian=True))
 

@@ -3,15 +3,16 @@
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-
 from conftest import shared_landmarks
 from test_elastic import assemble_stiffness
+
+from warpmask.face.distance import FaceQuery
 from warpmask.face.mesh import load_face
-from warpmask.sim.model import ModelBuilder
-from warpmask.io.scene import Material
-from warpmask.sim.solver import SolveStatus, SolverQuasiStatic, SolverSettings
 from warpmask.geometry.sweep import ShellResolution
 from warpmask.geometry.templates import TemplateKind, place_template
+from warpmask.sim.material import Material
+from warpmask.sim.model import ModelBuilder
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings, SolveStatus
 
 
 def nrmse(value, reference):
@@ -61,7 +62,7 @@ def test_fit_matches_a_converged_sparse_direct_solve(faces_dir):
     name = "ict_mean_neutral"
     landmarks = shared_landmarks(faces_dir, name)
     face = load_face(faces_dir / f"{name}.ply")
-    design = place_template(TemplateKind.FULL_FACE, face.to_device("cpu"), landmarks)
+    design = place_template(TemplateKind.FULL_FACE, FaceQuery(face, "cpu"), landmarks)
     builder = ModelBuilder()
     builder.add_cushion(design, builder.add_face(face))
     res = ShellResolution(n_u=7, n_t=30, n_h=2)

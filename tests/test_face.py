@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 import trimesh
 import warp as wp
-
 from conftest import devices
+
+from warpmask.face.distance import FaceQuery
 from warpmask.face.mesh import (
     FaceInputError,
     FaceInputWarning,
@@ -25,7 +26,7 @@ from warpmask.face.mesh import (
     face_from_arrays,
     load_face,
 )
-from warpmask.kernels import face_sdf
+from warpmask.kernels import face_distance
 
 # Region codes of the brute-force closest point: 0..2 vertex k, 3..5 edge e, 6 interior.
 VERTEX, EDGE, INTERIOR = 0, 3, 6
@@ -159,7 +160,7 @@ def test_signed_distance_matches_brute_force(ict_crop, device):
     rim_v = face.vertices[face.boundary_vertices]
     pts = np.vstack([pts, rim_v[rng.integers(len(rim_v), size=100)] + rng.uniform(-4, 4, (100, 3))])
 
-    phi, closest, rim = face.to_device(device).signed_distance(pts)
+    phi, closest, rim = FaceQuery(face, device).signed_distance(pts)
 
     compared_sign = compared_rim = compared_point = 0
     for i, p in enumerate(pts):
@@ -194,7 +195,7 @@ def test_point_beyond_cut_rim_is_flagged(ict_crop):
     p = v[rim_idx[0]] + np.array([-6.0, 0.0, 0.0])
     dist, cp, _, ref_rim = BruteForce(face.vertices, face.triangles).query(p)
     assert ref_rim is True
-    phi, closest, rim = face.to_device("cpu").signed_distance(p[None])
+    phi, closest, rim = FaceQuery(face, "cpu").signed_distance(p[None])
     assert rim[0]
     assert phi[0] == pytest.approx(dist, abs=1e-4) and phi[0] > 0
     np.testing.assert_allclose(closest[0], cp, atol=1e-4)
@@ -222,7 +223,7 @@ def test_point_over_open_mouth_is_flagged(faces_dir):
     mouth = (np.abs(mid[:, 0]) < 4) & (mid[:, 1] < -30) & (mid[:, 1] > -85) & (mid[:, 2] > -60)
     assert mouth.sum() >= 2
     ref = BruteForce(face.vertices, face.triangles)
-    q = face.to_device("cpu")
+    q = FaceQuery(face, "cpu")
     for edge in e[mouth]:  # upper and lower lip edges of the opening
         p = _beyond_rim_edge(face, edge, 3.0)
         dist, cp, _, ref_rim = ref.query(p)
@@ -234,7 +235,7 @@ def test_point_over_open_mouth_is_flagged(faces_dir):
 
 
 def test_signed_distance_beyond_max_dist(ict_crop):
-    q = ict_crop.to_device("cpu")
+    q = FaceQuery(ict_crop, "cpu")
     p = np.array([[0.0, 0.0, 50.0]])
     phi, closest, rim = q.signed_distance(p, max_dist=10.0)
     assert phi[0] == pytest.approx(10.0) and not rim[0]
@@ -247,15 +248,15 @@ def test_device_func_gives_contact_normal(ict_crop):
     @wp.kernel
     def normals(
         # Inputs:
-        field: face_sdf.FaceField,
+        field: face_distance.FaceField,
         points: wp.array(dtype=wp.vec3),
         # Outputs:
         out: wp.array(dtype=wp.vec3),
     ):
         tid = wp.tid()
-        out[tid] = face_sdf.face_signed_distance(field, points[tid], 100.0).normal
+        out[tid] = face_distance.face_signed_distance(field, points[tid], 100.0).normal
 
-    q = ict_crop.to_device("cpu")
+    q = FaceQuery(ict_crop, "cpu")
     pts = np.array([[0.0, 0.0, 5.0], [0.0, -20.0, 0.0], [10.0, 10.0, -30.0]])
     out = wp.empty(3, dtype=wp.vec3, device="cpu")
     wp.launch(normals, dim=3, inputs=[q.field, wp.array(pts, dtype=wp.vec3, device="cpu")], outputs=[out], device="cpu")
@@ -267,18 +268,18 @@ def test_device_func_gives_contact_normal(ict_crop):
 @wp.kernel
 def _phi_kernel(
     # Inputs:
-    field: face_sdf.FaceField,
+    field: face_distance.FaceField,
     points: wp.array(dtype=wp.vec3),
     # Outputs:
     phi: wp.array(dtype=float),
 ):
     tid = wp.tid()
-    phi[tid] = face_sdf.face_signed_distance(field, points[tid], 100.0).phi
+    phi[tid] = face_distance.face_signed_distance(field, points[tid], 100.0).phi
 
 
 def test_phi_gradient_is_the_contact_normal(ict_crop):
     """Warp's autodiff through face_signed_distance: d phi / d x is the unit contact normal."""
-    q = ict_crop.to_device("cpu")
+    q = FaceQuery(ict_crop, "cpu")
     pts = np.array([[0.0, 0.0, 5.0], [0.0, -20.0, -5.0], [10.0, 10.0, -30.0], [30.0, 0.0, -10.0]])
     x = wp.array(pts, dtype=wp.vec3, device="cpu", requires_grad=True)
     phi = wp.zeros(len(pts), dtype=float, device="cpu", requires_grad=True)
@@ -312,7 +313,7 @@ def test_raycast_matches_brute_force(faces_dir):
     face = load_face(faces_dir / "ict_id02_jawopen100.ply")
     rng = np.random.default_rng(3)
     origins = np.column_stack([rng.uniform(-40, 40, 200), rng.uniform(-90, 50, 200), np.full(200, 50.0)])
-    hit, points, t = face.to_device("cpu").raycast(origins, np.array([0.0, 0.0, -1.0]), 400.0)
+    hit, points, t = FaceQuery(face, "cpu").raycast(origins, np.array([0.0, 0.0, -1.0]), 400.0)
     misses = 0
     for i, o in enumerate(origins):
         ref = moller_trumbore(o, np.array([0.0, 0.0, -1.0]), face.vertices, face.triangles)

@@ -11,27 +11,30 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
 from conftest import shared_landmarks
 from designs import oval_design
 from meshes import box_mesh, plane_face, sphere_face
+
 from warpmask.cli import main
-from warpmask.geometry.cushion import ProfileParam
+from warpmask.face.distance import FaceQuery
 from warpmask.face.mesh import face_from_arrays, load_face
-from warpmask.sim.measures import compute_measures
-from warpmask.sim.model import ModelBuilder, tet_mesh_model
-from warpmask.io.scene import Material
-from warpmask.sim.solver import SolveStatus, SolverQuasiStatic, SolverSettings
+from warpmask.geometry.cushion import ProfileParam
 from warpmask.geometry.sweep import ShellResolution
 from warpmask.geometry.templates import Alignment, TemplateKind, TemplatePlacementError, place_template
 from warpmask.geometry.tetmesh import ShellGeometryError, tet_volumes
+from warpmask.sim.material import Material
+from warpmask.sim.measures import compute_measures
+from warpmask.sim.model import ModelBuilder, tet_mesh_model
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings, SolveStatus
 
 RES = ShellResolution(n_u=7, n_t=30, n_h=2)
 RES_SMALL = ShellResolution(n_u=7, n_t=24, n_h=2)
 # Generous caps: a hard case may need more Newton steps than the default 40, never unbounded.
 SETTINGS = SolverSettings()
 # The small-mesh solves resolve the contact on a fine grid close to the obstacle.
-BOX_SETTINGS = SolverSettings(newton_iterations=60, cg_iterations=2000, grid_spacing=0.25, grid_margin=1.0, grid_band=3.0)
+BOX_SETTINGS = SolverSettings(
+    newton_iterations=60, cg_iterations=2000, grid_spacing=0.25, grid_margin=1.0, grid_band=3.0
+)
 
 
 # -- helpers ----------------------------------------------------------------------------------
@@ -67,13 +70,15 @@ def neutral(faces_dir):
     """ict_mean_neutral, its landmarks and the full-face template placed at the default compression."""
     face = load_face(faces_dir / "ict_mean_neutral.ply")
     landmarks = shared_landmarks(faces_dir, "ict_mean_neutral")
-    design = place_template(TemplateKind.FULL_FACE, face.to_device("cpu"), landmarks)
+    design = place_template(TemplateKind.FULL_FACE, FaceQuery(face, "cpu"), landmarks)
     return SimpleNamespace(face=face, landmarks=landmarks, design=design)
 
 
 # -- 1. initial penetration of two thicknesses --------------------------------------------------
 def test_initial_penetration_of_two_thicknesses_is_pushed_out(neutral):
-    design = place_template(TemplateKind.FULL_FACE, neutral.face.to_device("cpu"), neutral.landmarks, alignment=Alignment(compression=6.5))
+    design = place_template(
+        TemplateKind.FULL_FACE, FaceQuery(neutral.face, "cpu"), neutral.landmarks, alignment=Alignment(compression=6.5)
+    )
     model = _model(design, neutral.face)
     phi_rest, _, _ = model.faces[0].signed_distance(model.rest_numpy(0))
     assert -phi_rest.min() >= 2.0 * design.thickness  # the rest shell starts >= 2 tau inside the skin
@@ -191,7 +196,7 @@ def test_hole_in_the_scan_under_the_ridge(neutral):
     rest = model.rest_numpy(0)
     free = ~model.fixed_mask
     # On the intact skin some nodes over the hole start inside it: without the hole they would touch.
-    phi_intact, _, _ = neutral.face.to_device("cpu").signed_distance(rest)
+    phi_intact, _, _ = FaceQuery(neutral.face, "cpu").signed_distance(rest)
     over_rest = free & (np.linalg.norm(rest - centre, axis=1) < radius)
     assert (phi_intact[over_rest] < 0.0).any()
 
@@ -199,7 +204,7 @@ def test_hole_in_the_scan_under_the_ridge(neutral):
     _assert_converged_and_finite(report, x, measures)
     over = free & (np.linalg.norm(x - centre, axis=1) < radius)
     assert over.sum() >= 3
-    _, _, rim = holed.to_device("cpu").signed_distance(x[over])
+    _, _, rim = FaceQuery(holed, "cpu").signed_distance(x[over])
     assert rim.all()  # their closest skin point is the hole's rim
     phi, grad = solver.contact_field(x)
     assert (phi[over] >= 0.0).all()  # the rim / no-contact value (max_distance), no penalty
@@ -214,7 +219,7 @@ def test_hole_in_the_scan_under_the_ridge(neutral):
 def test_jaw_open_face_converges(faces_dir):
     name = "ict_id02_jawopen100"
     face = load_face(faces_dir / f"{name}.ply")
-    design = place_template(TemplateKind.FULL_FACE, face.to_device("cpu"), shared_landmarks(faces_dir, name))
+    design = place_template(TemplateKind.FULL_FACE, FaceQuery(face, "cpu"), shared_landmarks(faces_dir, name))
     model = _model(design, face)
     _, x, report, _, measures = _solve(model)
     _assert_converged_and_finite(report, x, measures)
@@ -241,7 +246,12 @@ def test_face_moved_away_reports_no_contact(neutral):
 
 def test_negative_compression_is_placed_in_front_or_refused_clearly(neutral):
     try:
-        design = place_template(TemplateKind.FULL_FACE, neutral.face.to_device("cpu"), neutral.landmarks, alignment=Alignment(compression=-15.0))
+        design = place_template(
+            TemplateKind.FULL_FACE,
+            FaceQuery(neutral.face, "cpu"),
+            neutral.landmarks,
+            alignment=Alignment(compression=-15.0),
+        )
     except TemplatePlacementError as exc:
         assert "compression" in str(exc)
         return

@@ -13,14 +13,14 @@ import trimesh
 from design_scenes import COARSE
 
 from warpmask.cli import main
-from warpmask.geometry.cushion import ProfileParam
+from warpmask.commands.placement import place_scene, setup_scene
 from warpmask.face.headform import HeadformSize, make_headform
+from warpmask.geometry.cushion import ProfileParam
+from warpmask.geometry.tetmesh import ShellGeometryError, tet_volumes
+from warpmask.io.scene import scene_from_mapping
 from warpmask.sim.measures import compute_measures
 from warpmask.sim.model import ModelBuilder
-from warpmask.commands.placement import place_scene, setup_scene
-from warpmask.io.scene import scene_from_mapping
-from warpmask.sim.solver import SolveStatus, SolverQuasiStatic, SolverSettings
-from warpmask.geometry.tetmesh import ShellGeometryError, tet_volumes
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings, SolveStatus
 
 FLAP = [ProfileParam.FLAP_LENGTH, ProfileParam.FLAP_END_X, ProfileParam.FLAP_END_Y]
 
@@ -74,7 +74,9 @@ def test_a_strongly_misaligned_mask_converges_or_is_refused(tmp_path):
     from warpmask.face.landmarks import detect_landmarks
 
     face = make_headform(HeadformSize.MEDIUM)
-    marks = {k: (np.asarray(v) + [12.0, 0.0, 0.0]).tolist() for k, v in detect_landmarks(face).to_mapping().items()}  # 12 mm to one side
+    marks = {
+        k: (np.asarray(v) + [12.0, 0.0, 0.0]).tolist() for k, v in detect_landmarks(face).to_mapping().items()
+    }  # 12 mm to one side
     scene = _scene({"headform": "medium"}, landmarks=marks, discretisation=dict(COARSE))
     centred = setup_scene(_scene({"headform": "medium"}, discretisation=dict(COARSE)))
     shifted = setup_scene(scene)
@@ -84,7 +86,11 @@ def test_a_strongly_misaligned_mask_converges_or_is_refused(tmp_path):
 
 
 def test_coarse_and_fine_shells_converge_and_the_contact_force_converges_under_refinement():
-    shells = (("coarse", COARSE), ("default", {"n_u": 11, "n_t": 50, "n_h": 2}), ("fine", {"n_u": 15, "n_t": 80, "n_h": 3}))
+    shells = (
+        ("coarse", COARSE),
+        ("default", {"n_u": 11, "n_t": 50, "n_h": 2}),
+        ("fine", {"n_u": 15, "n_t": 80, "n_h": 3}),
+    )
     forces = {}
     for name, disc in shells:
         setup = setup_scene(_scene({"headform": "medium"}, discretisation=dict(disc)))
@@ -109,7 +115,9 @@ def test_extreme_identities_of_the_face_model(tmp_path, faces_dir):
         for sign in (-3.0, 3.0):  # +-3 sigma along the two largest identity modes
             v = mean + sign * basis[mode]
             v -= v[int(data["nose_tip_vertex"])]
-            trimesh.Trimesh(v, tris, process=False).export(folder / f"mode{mode}_{'minus' if sign < 0 else 'plus'}3.ply")
+            trimesh.Trimesh(v, tris, process=False).export(
+                folder / f"mode{mode}_{'minus' if sign < 0 else 'plus'}3.ply"
+            )
     tables = tmp_path / "coarse.toml"
     tables.write_text("[discretisation]\n" + "".join(f"{k} = {v}\n" for k, v in COARSE.items()))
     out = tmp_path / "out"
@@ -120,5 +128,7 @@ def test_extreme_identities_of_the_face_model(tmp_path, faces_dir):
         if r["status"] == "done":
             assert r["solve"]["status"] == "converged" and np.isfinite([r["initial_E_leak"], r["initial_E_comf"]]).all()
         else:  # a clear failure: the stage and a message, not a traceback
-            assert r["stage"] in ("setup", "mesh", "evaluation") and len(r["error"]) > 20 and "Traceback" not in r["error"]
+            assert (
+                r["stage"] in ("setup", "mesh", "evaluation") and len(r["error"]) > 20 and "Traceback" not in r["error"]
+            )
     assert sum(r["status"] == "done" for r in results) >= 3

@@ -14,9 +14,10 @@ import warnings
 import numpy as np
 import pytest
 
-from warpmask.face.mesh import FaceMesh, face_from_arrays, load_face
+from warpmask.face.distance import FaceQuery
 from warpmask.face.headform import HeadformSize, make_headform
 from warpmask.face.landmarks import detect_landmarks
+from warpmask.face.mesh import FaceMesh, face_from_arrays, load_face
 
 SIZES = list(HeadformSize)
 # Design heights [mm] of the landmarks (sellion, subnasale, stomion, pogonion) of each size.
@@ -100,7 +101,7 @@ def _dims(face: FaceMesh, menton_y: float | None = None) -> dict[str, float]:
     y_alae = 0.5 * (lm.subnasale[1] + lm.nose_tip[1])
     x = np.arange(-40.0, 40.001, 0.25)
     origins = np.column_stack([x, np.full_like(x, y_alae), np.full_like(x, 50.0)])
-    _, hits, _ = face.to_device("cpu").raycast(origins, [0.0, 0.0, -1.0], 300.0)
+    _, hits, _ = FaceQuery(face, "cpu").raycast(origins, [0.0, 0.0, -1.0], 300.0)
     cheek = np.interp([-25.0, 25.0], x, hits[:, 2]).mean()
     nose = x[hits[:, 2] > cheek + 3.0]
     return {
@@ -135,7 +136,7 @@ def test_shape_matches_niosh(headforms, faces_dir, size, niosh):
     origins = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, 50.0)])
     depth = []
     for face in (load_face(faces_dir / f"{niosh}.ply"), headforms[size]):
-        hit, points, _ = face.to_device("cpu").raycast(origins, [0.0, 0.0, -1.0], 300.0)
+        hit, points, _ = FaceQuery(face, "cpu").raycast(origins, [0.0, 0.0, -1.0], 300.0)
         depth.append(np.where(hit, points[:, 2], np.nan))
     diff = depth[1] - depth[0]
     both = np.isfinite(diff)

@@ -2,7 +2,7 @@
 
 import pytest
 
-from hertz import hertz_case
+from tools.hertz import hertz_case
 
 
 @pytest.fixture(scope="module")

@@ -18,8 +18,9 @@ import json
 import numpy as np
 import pytest
 
-from warpmask.face.mesh import FaceMesh, face_from_arrays, load_face
+from warpmask.face.distance import FaceQuery
 from warpmask.face.landmarks import LandmarkError, Landmarks, detect_landmarks
+from warpmask.face.mesh import FaceMesh, face_from_arrays, load_face
 
 FACES = [
     "ict_mean_neutral",
@@ -93,7 +94,7 @@ def test_face1_whole_head_not_at_origin(maskdesign_dir):
     width = rel["mouth_left"][0] - rel["mouth_right"][0]
     assert 40 < width < 60 and abs(rel["mouth_left"][0] + rel["mouth_right"][0]) < 5
     assert rel["pogonion"][1] < rel["mouth_left"][1] < rel["subnasale"][1]
-    phi, _, _ = face.to_device("cpu").signed_distance(np.array(list(lm.to_mapping().values())))
+    phi, _, _ = FaceQuery(face, "cpu").signed_distance(np.array(list(lm.to_mapping().values())))
     np.testing.assert_allclose(phi, 0.0, atol=1e-3)  # every landmark lies on the skin
 
 

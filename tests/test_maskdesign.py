@@ -9,12 +9,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from warpmask.io import maskdesign as md
+from warpmask.face.distance import FaceQuery
 from warpmask.geometry.bspline import PeriodicKnots
 from warpmask.geometry.cushion import ProfileParam, profile_points
 from warpmask.geometry.sweep import ShellResolution, SweptSurface
 from warpmask.geometry.tetmesh import build_topology, checked_topology, tet_volumes
-
+from warpmask.io import maskdesign as md
 
 # -- helpers ---------------------------------------------------------------------------------------
 
@@ -102,7 +102,7 @@ def generic(data):
 def face_query(data):
     from warpmask.face.mesh import load_face
 
-    return load_face(data.face).to_device("cpu")
+    return FaceQuery(load_face(data.face), "cpu")
 
 
 @pytest.fixture(scope="module")

@@ -9,12 +9,14 @@ import json
 import numpy as np
 import pytest
 import trimesh
-
 from designs import oval_design
+
 from warpmask.cli import main
 from warpmask.geometry.cushion import ProfileParam
-from warpmask.mould.build import SWEEP_RADIUS_MM, MouldError, MouldSettings, Piece, build_mould
+from warpmask.mould.build import build_mould
 from warpmask.mould.checks import Release, release_check, solid_report, volume_balance
+from warpmask.mould.model import MouldSettings, Piece
+from warpmask.mould.solids import SWEEP_RADIUS_MM, MouldError
 
 pytest.importorskip("manifold3d")
 
@@ -53,13 +55,20 @@ def test_pieces_are_watertight_solids_that_fill_the_block_without_overlap(mould)
     assert len(keys) == 2 and keys[0] == pytest.approx(keys[1], rel=0.01)
     corners = mould.pieces_of(Piece.CORNER)
     for a in corners:
-        mirror = [b for b in corners if side[b.name] == -side[a.name] and abs(b.direction @ mould.rotation[1] - a.direction @ mould.rotation[1]) < 0.02]
+        mirror = [
+            b
+            for b in corners
+            if side[b.name] == -side[a.name]
+            and abs(b.direction @ mould.rotation[1] - a.direction @ mould.rotation[1]) < 0.02
+        ]
         assert len(mirror) == 1 and v[mirror[0].name] == pytest.approx(v[a.name], rel=0.01), a.name
 
 
 def test_every_piece_releases_past_the_pieces_still_in_place(mould):
     core = mould.piece(Piece.CORE)
-    assert np.allclose(core.direction, -mould.design.normal) and np.allclose(mould.piece(Piece.LEFT).direction, mould.design.normal)
+    assert np.allclose(core.direction, -mould.design.normal) and np.allclose(
+        mould.piece(Piece.LEFT).direction, mould.design.normal
+    )
     for p in mould.pieces:
         check = release_check(mould, p)
         assert check.status is Release.CLEAN and check.samples > 20, (p.name, check)
@@ -83,7 +92,11 @@ def test_a_wrong_direction_or_order_is_caught(mould):
     # Out of order: a corner cannot leave while the keys beside it are in place, nor a key
     # while the plug is.  Only the rays against the pieces see this (the cushion does not block).
     early = release_check(mould, corner, obstacles=mould.pieces_of(Piece.KEY))
-    assert early.status is not Release.CLEAN and early.blocked_area > 10.0 and early.undercut_volume == pytest.approx(0.0, abs=1.0)
+    assert (
+        early.status is not Release.CLEAN
+        and early.blocked_area > 10.0
+        and early.undercut_volume == pytest.approx(0.0, abs=1.0)
+    )
     assert release_check(mould, key, obstacles=[plug]).blocked_area > 10.0
 
 
@@ -129,11 +142,29 @@ def test_cli_writes_the_pieces_and_the_report(tmp_path, capsys):
     design.mkdir()
     (design / "design.json").write_text(json.dumps({"design": oval_design().to_mapping()}))
     out = tmp_path / "mould"
-    assert main(["mould", str(design), "--out", str(out), "--profile-samples", "11", "--trajectory-samples", "50", "--clearance", "0.3"]) == 0
+    assert (
+        main(
+            [
+                "mould",
+                str(design),
+                "--out",
+                str(out),
+                "--profile-samples",
+                "11",
+                "--trajectory-samples",
+                "50",
+                "--clearance",
+                "0.3",
+            ]
+        )
+        == 0
+    )
     assert "volume balance" in capsys.readouterr().out
     report = json.loads((out / "mould.json").read_text())
     assert report["valid"] and report["units"]["volume"] == "mm^3" and report["settings"]["clearance"] == 0.3
-    assert [p["name"] for p in report["pieces"]] == NAMES and [p["order"] for p in report["pieces"]] == list(range(1, 13))
+    assert [p["name"] for p in report["pieces"]] == NAMES and [p["order"] for p in report["pieces"]] == list(
+        range(1, 13)
+    )
     assert all(p["release"]["status"] == "clean" for p in report["pieces"])
     for p in report["pieces"]:
         mesh = trimesh.load(out / f"mould_{p['name']}.stl")

@@ -37,7 +37,9 @@ def _quadratic(condition: float, n: int = 6, feasible=None):
 
 def test_bfgs_solves_an_ill_conditioned_quadratic_in_few_steps():
     evaluate, target, _ = _quadratic(condition=1e3)
-    settings = OptimiserSettings(max_steps=60, relative_decrease=0.0, gradient_tolerance=1e-9, initial_step=0.5, max_step=10.0)
+    settings = OptimiserSettings(
+        max_steps=60, relative_decrease=0.0, gradient_tolerance=1e-9, initial_step=0.5, max_step=10.0
+    )
     result = minimise(evaluate, np.zeros(6), settings)
     assert result.stop is StopReason.GRADIENT
     assert np.allclose(result.z, target, atol=1e-6)

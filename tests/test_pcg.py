@@ -6,28 +6,31 @@ preconditioner and dot product), so a wrong fused kernel, a stale graph buffer o
 ping-pong would show up as a different step.
 """
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import warp as wp
-
-from dataclasses import replace
-
 from meshes import box_mesh, plane_face
 from test_elastic import assemble_stiffness
+
+from warpmask.commands.placement import setup_scene
+from warpmask.geometry.sweep import ShellResolution
+from warpmask.io.scene import load_scene
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.kernels import slice_pcg as slice_kernels
+from warpmask.sim.material import Material, MaterialModel
 from warpmask.sim.model import tet_mesh_model
 from warpmask.sim.pcg import CHUNK, PcgWorkspace
-from warpmask.commands.placement import setup_scene
-from warpmask.io.scene import Material, MaterialModel, load_scene
 from warpmask.sim.solver import Preconditioner, SolveMode, SolverQuasiStatic, SolverSettings
-from warpmask.geometry.sweep import ShellResolution
 
 
 def _pressed_box(material=Material()):
     """A 10 x 10 x 5 mm box on its base pressed 0.5 mm by a plane: the model and its rest nodes."""
     nodes, tets = box_mesh((10.0, 10.0, 5.0), (4, 4, 2))
-    model = tet_mesh_model(nodes, tets, np.isclose(nodes[:, 2], 0.0), plane_face(4.5, up=False), material=material, device="cpu")
+    model = tet_mesh_model(
+        nodes, tets, np.isclose(nodes[:, 2], 0.0), plane_face(4.5, up=False), material=material, device="cpu"
+    )
     return model, nodes
 
 
@@ -71,7 +74,13 @@ def test_in_place_pcg_solves_the_newton_system_and_follows_a_new_rest_shape():
         step, done, _, (r, block) = _step(solver, xw, 2000, 1e-10, taped=False)
         hp = wp.zeros_like(r)
         sw = wp.array(step, dtype=wp.vec3d, device="cpu")
-        wp.launch(pcg_kernels.hessian_apply_kernel, dim=r.shape, inputs=[model.fixed, sw, solver._minus_k(sw)[0], block], outputs=[hp], device="cpu")
+        wp.launch(
+            pcg_kernels.hessian_apply_kernel,
+            dim=r.shape,
+            inputs=[model.fixed, sw, solver._minus_k(sw)[0], block],
+            outputs=[hp],
+            device="cpu",
+        )
         rn = r.numpy()
         assert np.linalg.norm(hp.numpy() - rn) < 1e-8 * np.linalg.norm(rn)
         assert done < 2000
@@ -101,7 +110,9 @@ def test_in_place_pcg_with_the_exact_neo_hookean_hessian():
 def test_a_whole_fixed_solve_captured_as_one_graph_replays_to_the_same_positions():
     # Inside the caller's capture the in-place PCG launches into that graph (no nested capture).
     model, _ = _pressed_box()
-    solver = SolverQuasiStatic(model, SolverSettings(mode=SolveMode.FIXED, newton_iterations=3, cg_iterations=2 * CHUNK + 5))
+    solver = SolverQuasiStatic(
+        model, SolverSettings(mode=SolveMode.FIXED, newton_iterations=3, cg_iterations=2 * CHUNK + 5)
+    )
     x0 = model.state().positions
     reference = solver.iterate_fixed(x0).numpy()
     with wp.ScopedCapture(device="cpu") as capture:
@@ -149,13 +160,21 @@ def test_slice_factor_and_inverse_kernels_invert_each_block():
     wp.launch(
         slice_kernels.slice_factor_kernel,
         dim=(d, s),
-        inputs=[wp.array(stiffness, dtype=wp.float64, device="cpu"), wp.array(contact, dtype=wp.mat33d, device="cpu"), wp.array(nodes, dtype=wp.int32, device="cpu")],
+        inputs=[
+            wp.array(stiffness, dtype=wp.float64, device="cpu"),
+            wp.array(contact, dtype=wp.mat33d, device="cpu"),
+            wp.array(nodes, dtype=wp.int32, device="cpu"),
+        ],
         outputs=[factor],
         device="cpu",
     )
     wp.launch(slice_kernels.slice_inverse_kernel, dim=(d, s, 3 * p), inputs=[factor], outputs=[inverse], device="cpu")
-    np.testing.assert_allclose(np.tril(factor.numpy()), np.linalg.cholesky(expected), atol=1e-12 * np.abs(expected).max())
-    np.testing.assert_allclose(inverse.numpy(), np.linalg.inv(expected), atol=1e-12 * np.abs(np.linalg.inv(expected)).max())
+    np.testing.assert_allclose(
+        np.tril(factor.numpy()), np.linalg.cholesky(expected), atol=1e-12 * np.abs(expected).max()
+    )
+    np.testing.assert_allclose(
+        inverse.numpy(), np.linalg.inv(expected), atol=1e-12 * np.abs(np.linalg.inv(expected)).max()
+    )
 
 
 def test_slice_preconditioner_solves_the_newton_system_in_fewer_iterations():
@@ -167,7 +186,13 @@ def test_slice_preconditioner_solves_the_newton_system_in_fewer_iterations():
         step, counts[preconditioner], _, (r, block) = _step(solver, x, 5000, 1e-10, taped=False, slices=True)
         hp = wp.zeros_like(r)
         sw = wp.array(step, dtype=wp.vec3d, device="cpu")
-        wp.launch(pcg_kernels.hessian_apply_kernel, dim=r.shape, inputs=[model.fixed, sw, solver._minus_k(sw)[0], block], outputs=[hp], device="cpu")
+        wp.launch(
+            pcg_kernels.hessian_apply_kernel,
+            dim=r.shape,
+            inputs=[model.fixed, sw, solver._minus_k(sw)[0], block],
+            outputs=[hp],
+            device="cpu",
+        )
         assert np.abs(block.numpy()).max() > 1.0  # contact blocks take part
         assert np.linalg.norm(hp.numpy() - r.numpy()) < 1e-8 * np.linalg.norm(r.numpy())
     assert counts[Preconditioner.SLICE] < counts[Preconditioner.BLOCK_JACOBI] / 2, counts
@@ -187,6 +212,7 @@ def _cushions_at_two_depths(which):
     """The coarse default cushion on the headform and on the headform moved 1.5 mm toward it
     (pressed deeper), one design per entry of ``which`` (0: as placed, 1: deeper)."""
     from design_scenes import coarse_setup
+
     from warpmask.sim.model import ModelBuilder
 
     setup = coarse_setup()

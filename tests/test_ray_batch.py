@@ -10,7 +10,6 @@ import sys
 import time
 
 import pytest
-
 from test_batch import _coarse_tables, _faces, _results
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'warpmask[ray]')")
@@ -19,13 +18,27 @@ ARGS = ["--steps", "2", "--format", "none", "--quiet", "--batch-size", "1"]
 
 
 def _cli(folder, out, tables, *extra):
-    return [sys.executable, "-m", "warpmask.cli", "batch", str(folder), "--out", str(out), "--scene", str(tables), *ARGS, *extra]
+    return [
+        sys.executable,
+        "-m",
+        "warpmask.cli",
+        "batch",
+        str(folder),
+        "--out",
+        str(out),
+        "--scene",
+        str(tables),
+        *ARGS,
+        *extra,
+    ]
 
 
 def test_a_ray_batch_gives_the_single_process_results(tmp_path):
     folder, tables = _faces(tmp_path, n_good=3), _coarse_tables(tmp_path)
     assert subprocess.run(_cli(folder, tmp_path / "single", tables), cwd=tmp_path, capture_output=True).returncode == 0
-    run = subprocess.run(_cli(folder, tmp_path / "ray", tables, "--ray", "--workers", "2"), cwd=tmp_path, capture_output=True, text=True)
+    run = subprocess.run(
+        _cli(folder, tmp_path / "ray", tables, "--ray", "--workers", "2"), cwd=tmp_path, capture_output=True, text=True
+    )
     assert run.returncode == 0, run.stderr[-2000:]
     single, sharded = _results(tmp_path / "single"), _results(tmp_path / "ray")
     assert set(sharded) == set(single) == {"small", "medium", "large"}
@@ -57,7 +70,13 @@ def test_a_killed_ray_worker_is_retried_without_redoing_finished_faces(tmp_path)
     the faces already finished, and the run completes."""
     folder, tables = _faces(tmp_path, n_good=3), _coarse_tables(tmp_path)
     out = tmp_path / "out"
-    driver = subprocess.Popen(_cli(folder, out, tables, "--ray", "--workers", "2"), cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    driver = subprocess.Popen(
+        _cli(folder, out, tables, "--ray", "--workers", "2"),
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     finished = _kill_a_shard_after_a_face(driver.pid, out)
     stamps = {name: (out / "faces" / name / "result.json").stat().st_mtime_ns for name in finished}
     _, err = driver.communicate(timeout=600)
@@ -100,5 +119,11 @@ def _cmdline(process) -> list:
 
 def test_a_ray_batch_without_gpus_refuses_a_cuda_device(tmp_path):
     folder, tables = _faces(tmp_path, n_good=1), _coarse_tables(tmp_path)
-    run = subprocess.run(_cli(folder, tmp_path / "out", tables, "--ray", "--device", "cuda:0"), cwd=tmp_path, capture_output=True, text=True, env={**os.environ, "CUDA_VISIBLE_DEVICES": ""})
+    run = subprocess.run(
+        _cli(folder, tmp_path / "out", tables, "--ray", "--device", "cuda:0"),
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "CUDA_VISIBLE_DEVICES": ""},
+    )
     assert run.returncode == 2 and "has no GPU" in run.stderr

@@ -12,7 +12,7 @@ import trimesh
 from design_scenes import scene_file
 
 from warpmask.cli import main
-from warpmask.records.base import NO_CONTACT_COLOUR, PRESSURE_RAMP, nice_ceiling, pressure_colours
+from warpmask.records.frame import NO_CONTACT_COLOUR, PRESSURE_RAMP, nice_ceiling, pressure_colours
 
 rr_chunk = pytest.importorskip("rerun.chunk")
 pxr = pytest.importorskip("pxr")
@@ -57,7 +57,20 @@ def _validation_errors(stage):
 def default_design(tmp_path_factory):
     """`warpmask design default` for two steps with every record and the plots."""
     out = tmp_path_factory.mktemp("default_design")
-    argv = ["design", "default", "--out", str(out), "--steps", "2", "--quiet", "--rerun", str(out / "design.rrd"), "--usd", str(out / "design.usda"), "--plots"]
+    argv = [
+        "design",
+        "default",
+        "--out",
+        str(out),
+        "--steps",
+        "2",
+        "--quiet",
+        "--rerun",
+        str(out / "design.rrd"),
+        "--usd",
+        str(out / "design.usda"),
+        "--plots",
+    ]
     assert main(argv) == 0
     return out, json.loads((out / "design.json").read_text())
 
@@ -68,7 +81,14 @@ def test_rerun_recording_of_a_design(default_design):
     assert steps == 2
     chunks, blueprints = _read_rrd(out / "design.rrd")
     assert blueprints, "the recording carries a default blueprint"
-    expected = {"/world/face", "/world/cushion/rest", "/world/cushion/deformed", "/world/cushion/connector", "/world/cushion/contact_force", "/legend"}
+    expected = {
+        "/world/face",
+        "/world/cushion/rest",
+        "/world/cushion/deformed",
+        "/world/cushion/connector",
+        "/world/cushion/contact_force",
+        "/legend",
+    }
     expected |= {f"/terms/{k}" for k in ("E_leak", "E_comf", "E_regu", "objective", "volume", "offset")}
     expected |= {f"/margins/{k}" for k in data["optimised"]["designs"][0]["margins"]}
     expected |= {"/solve/relative_residual", "/solve/max_penetration_mm", "/profiles/force_sum", "/profiles/area_sum"}
@@ -157,7 +177,10 @@ def test_plots_and_report_of_a_design(default_design):
 def test_fit_records_one_frame(tmp_path):
     scene = scene_file(tmp_path)
     out = tmp_path / "fit"
-    assert main(["fit", str(scene), "--out", str(out), "--rerun", str(out / "fit.rrd"), "--usd", str(out / "fit.usdc")]) == 0
+    assert (
+        main(["fit", str(scene), "--out", str(out), "--rerun", str(out / "fit.rrd"), "--usd", str(out / "fit.usdc")])
+        == 0
+    )
     chunks, _ = _read_rrd(out / "fit.rrd")
     assert _steps(chunks["/world/cushion/deformed"]) == [0]
     fit = json.loads((out / "fit.json").read_text())
@@ -176,7 +199,24 @@ def test_multi_expression_records_every_face(tmp_path):
     trimesh.Trimesh(face.vertices + [0.0, 0.0, 0.8], face.triangles, process=False).export(tmp_path / "closer.ply")
     scene = scene_file(tmp_path, expressions={"paths": [str(tmp_path / "closer.ply")], "weights": [1.0, 1.0]})
     out = tmp_path / "multi"
-    assert main(["design", str(scene), "--out", str(out), "--steps", "1", "--quiet", "--rerun", str(out / "d.rrd"), "--usd", str(out / "d.usd")]) == 0
+    assert (
+        main(
+            [
+                "design",
+                str(scene),
+                "--out",
+                str(out),
+                "--steps",
+                "1",
+                "--quiet",
+                "--rerun",
+                str(out / "d.rrd"),
+                "--usd",
+                str(out / "d.usd"),
+            ]
+        )
+        == 0
+    )
     chunks, _ = _read_rrd(out / "d.rrd")
     for k in (0, 1):
         assert f"/world/expression_{k}/face" in chunks and f"/terms/expression_{k}/E_leak" in chunks
@@ -199,7 +239,12 @@ def test_bad_record_names_are_clear_errors(tmp_path, capsys, flag, name, message
 
 
 def test_pressure_colour_scale():
-    assert nice_ceiling(0.37) == 0.5 and nice_ceiling(0.5) == 0.5 and nice_ceiling(1.2e-3) == 2e-3 and nice_ceiling(7.0) == 10.0
+    assert (
+        nice_ceiling(0.37) == 0.5
+        and nice_ceiling(0.5) == 0.5
+        and nice_ceiling(1.2e-3) == 2e-3
+        and nice_ceiling(7.0) == 10.0
+    )
     c = pressure_colours(np.array([0.0, 1e-9, 0.25, 0.5, 1.0, 3.0]), 1.0)
     assert (c[0] == NO_CONTACT_COLOUR).all()
     assert np.array_equal(c[1], PRESSURE_RAMP[0].astype(np.uint8))
@@ -232,7 +277,24 @@ def test_therapy_records_the_seal_margin_of_every_step(tmp_path):
 
     scene = scene_file(tmp_path, therapy={"pressure": 12.0})
     out = tmp_path / "design"
-    assert main(["design", str(scene), "--out", str(out), "--steps", "2", "--quiet", "--rerun", str(out / "d.rrd"), "--usd", str(out / "d.usda")]) == 0
+    assert (
+        main(
+            [
+                "design",
+                str(scene),
+                "--out",
+                str(out),
+                "--steps",
+                "2",
+                "--quiet",
+                "--rerun",
+                str(out / "d.rrd"),
+                "--usd",
+                str(out / "d.usda"),
+            ]
+        )
+        == 0
+    )
     data = json.loads((out / "design.json").read_text())
     chunks, _ = _read_rrd(out / "d.rrd")
     assert _steps(chunks["/profiles/seal_margin"]) == list(range(data["steps"] + 1))

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from warpmask.face.mesh import FaceInputError
 from warpmask.commands.placement import scene_face
+from warpmask.face.mesh import FaceInputError
 from warpmask.io.scene import CushionSource, SceneError, builtin_scenes, load_scene
 
 
@@ -45,7 +45,10 @@ def _write(tmp_path, text, name="s.toml"):
         ('[face]\nheadform = "medium"\n[design]\nsteps = 0\n', "an integer >= 1"),
         ('[face]\nheadform = "medium"\n[design]\nleak_weight = -1.0\n', "must be >= 0"),
         ('[face]\nheadform = "medium"\n[design]\nfree_trajectory = 1\n', "must be true or false"),
-        ('[face]\nheadform = "medium"\n[expressions]\npaths = ["s.toml"]\nweights = [1.0]\n', r"weights must be 2 non-negative numbers"),
+        (
+            '[face]\nheadform = "medium"\n[expressions]\npaths = ["s.toml"]\nweights = [1.0]\n',
+            r"weights must be 2 non-negative numbers",
+        ),
     ],
 )
 def test_malformed_scenes_are_reported_with_the_file(tmp_path, text, match):

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 import warp as wp
-
 from conftest import devices
 from designs import oval_design
 from sweep_reference import profile_derivative, shell_nodes
+
 from warpmask.geometry.cushion import ProfileParam, profile_points
 from warpmask.geometry.sweep import ShellResolution, SweptSurface, footprint_crossings
 
@@ -71,7 +71,7 @@ def test_shell_offset_is_thickness_along_the_surface_normal():
     assert np.allclose(np.linalg.norm(offset, axis=1), design.thickness, atol=1e-12)
     assert np.allclose(offset / design.thickness, normals[:n], atol=1e-12)
     # At the contact ridge the surface normal points to the face (-n).
-    ridge = normals[: n].reshape(RES.n_t, RES.n_u, 3)[:, RES.n_u // 2]
+    ridge = normals[:n].reshape(RES.n_t, RES.n_u, 3)[:, RES.n_u // 2]
     assert (ridge @ design.normal < -0.9).all()
 
 

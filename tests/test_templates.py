@@ -4,20 +4,21 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
 from conftest import shared_landmarks
+
+from warpmask.face.distance import FaceQuery
 from warpmask.face.mesh import load_face
-from warpmask.sim.model import ModelBuilder
 from warpmask.geometry.sweep import ShellResolution, footprint_crossings
 from warpmask.geometry.templates import Alignment, TemplateKind, TemplatePlacementError, place_template, sketch
 from warpmask.geometry.tetmesh import tet_volumes
+from warpmask.sim.model import ModelBuilder
 
 RES = ShellResolution()
 COMPRESSION = 2.0
 
 
 def _check_placement(face, landmarks, kind):
-    query = face.to_device("cpu")
+    query = FaceQuery(face, "cpu")
     design = place_template(kind, query, landmarks, alignment=Alignment(compression=COMPRESSION))
     phi, _, rim = query.signed_distance(design.trajectory(np.arange(400) / 400))
     assert not rim.any()
@@ -59,8 +60,12 @@ def test_every_template_on_face1_with_detected_landmarks(maskdesign_dir, kind):
 
 def test_sketch_is_symmetric_clockwise_and_scales_with_the_face():
     lm = SimpleNamespace(
-        nose_tip=[0, 0, 0], sellion=[0, 40, -24], subnasale=[0, -13, -15],
-        mouth_right=[-25, -36, -29], mouth_left=[25, -36, -29], pogonion=[0, -69, -21],
+        nose_tip=[0, 0, 0],
+        sellion=[0, 40, -24],
+        subnasale=[0, -13, -15],
+        mouth_right=[-25, -36, -29],
+        mouth_left=[25, -36, -29],
+        pogonion=[0, -69, -21],
     )
     for kind in TemplateKind:
         s = sketch(kind, lm, Alignment(), samples=240)
@@ -68,7 +73,9 @@ def test_sketch_is_symmetric_clockwise_and_scales_with_the_face():
         area = 0.5 * np.sum(s[:, 0] * np.roll(s[:, 1], -1) - np.roll(s[:, 0], -1) * s[:, 1])
         assert area < 0.0  # clockwise seen from +n, so r1 = n x r3 points outward
     big = SimpleNamespace(**{k: 1.2 * np.asarray(v, float) for k, v in vars(lm).items()})
-    assert np.allclose(sketch(TemplateKind.FULL_FACE, big, Alignment()), 1.2 * sketch(TemplateKind.FULL_FACE, lm, Alignment()))
+    assert np.allclose(
+        sketch(TemplateKind.FULL_FACE, big, Alignment()), 1.2 * sketch(TemplateKind.FULL_FACE, lm, Alignment())
+    )
     nasal = np.ptp(sketch(TemplateKind.NASAL, lm, Alignment()), axis=0)
     full = np.ptp(sketch(TemplateKind.FULL_FACE, lm, Alignment()), axis=0)
     total = np.ptp(sketch(TemplateKind.TOTAL_FACE, lm, Alignment()), axis=0)
@@ -77,8 +84,12 @@ def test_sketch_is_symmetric_clockwise_and_scales_with_the_face():
 
 def test_bad_landmarks_are_reported():
     lm = SimpleNamespace(
-        nose_tip=[0, 0, 0], sellion=[0, 0, 0], subnasale=[0, -13, -15],
-        mouth_right=[-25, -36, -29], mouth_left=[25, -36, -29], pogonion=[0, 0, 0],
+        nose_tip=[0, 0, 0],
+        sellion=[0, 0, 0],
+        subnasale=[0, -13, -15],
+        mouth_right=[-25, -36, -29],
+        mouth_left=[25, -36, -29],
+        pogonion=[0, 0, 0],
     )
     with pytest.raises(TemplatePlacementError, match="sellion-pogonion height"):
         sketch(TemplateKind.FULL_FACE, lm, Alignment())

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 import trimesh
-
 from designs import oval_design
+
 from warpmask.geometry.cushion import ProfileParam
 from warpmask.geometry.sweep import ShellResolution, SweptSurface
 from warpmask.geometry.tetmesh import ShellGeometryError, build_topology, checked_topology, face_usage, tet_volumes

@@ -19,13 +19,13 @@ from meshes import box_mesh, plane_face
 from test_design_gradients import TIGHT, _directional_errors
 
 from warpmask.design.map import DesignMap
-from warpmask.sim.model import tet_mesh_model
-from warpmask.io.scene import SceneError, scene_from_mapping
-from warpmask.therapy.seal import _bisect, seal_report
-from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
-from warpmask.therapy.settings import CMH2O_MPA, PressureLoad, TherapySettings
-from warpmask.therapy.fit import connector_areas, mask_axes, solve_therapy
 from warpmask.geometry.tetmesh import boundary_faces
+from warpmask.io.scene import SceneError, scene_from_mapping
+from warpmask.sim.model import tet_mesh_model
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
+from warpmask.therapy.fit import connector_areas, mask_axes, solve_therapy
+from warpmask.therapy.seal import _bisect, seal_report
+from warpmask.therapy.settings import CMH2O_MPA, PressureLoad, TherapySettings
 
 P20 = 20.0 * CMH2O_MPA  # [MPa]
 
@@ -127,7 +127,11 @@ def test_strap_force_balances_the_frame_at_the_solved_position(setup, load):
     assert total == pytest.approx(fit.reaction[0], rel=1e-6)
     assert fit.connector_area[0] > 1000.0  # a full-face opening [mm^2]
     # Pressing with more strap force moves the frame further toward the face.
-    harder = solve_therapy(SolverQuasiStatic(model, SolverSettings(tolerance=1e-9)), model.state(), TherapySettings(pressure=20.0, strap_force=35.0, load=load))
+    harder = solve_therapy(
+        SolverQuasiStatic(model, SolverSettings(tolerance=1e-9)),
+        model.state(),
+        TherapySettings(pressure=20.0, strap_force=35.0, load=load),
+    )
     assert harder.offset[0] > fit.offset[0]
 
 
@@ -194,7 +198,13 @@ def test_seal_check_needs_the_bands_to_join_around_the_mask():
 
 def test_bisections_find_the_threshold_and_say_when_it_is_out_of_range(setup):
     solver = SolverQuasiStatic(setup.model, SolverSettings())
-    for threshold, increasing, expected in ((13.7, False, "found"), (45.0, False, "above-range"), (-1.0, False, "below-range"), (22.0, True, "found"), (70.0, True, "below-range")):
+    for threshold, increasing, expected in (
+        (13.7, False, "found"),
+        (45.0, False, "above-range"),
+        (-1.0, False, "below-range"),
+        (22.0, True, "found"),
+        (70.0, True, "below-range"),
+    ):
 
         def sealed_at(values, _state, t=threshold, inc=increasing):
             return ((values >= t) if inc else (values <= t)), [""]
@@ -223,9 +233,17 @@ def test_design_gradient_under_pressure_matches_central_differences(setup):
 def test_therapy_table_is_validated(tmp_path):
     base = {"face": {"headform": "medium"}}
     scene = scene_from_mapping({**base, "therapy": {"pressure": 12.0, "strap_force": 20.0, "load": "rest"}})
-    assert scene.therapy.pressure == 12.0 and scene.therapy.strap_force == 20.0 and scene.therapy.load is PressureLoad.REST
+    assert (
+        scene.therapy.pressure == 12.0 and scene.therapy.strap_force == 20.0 and scene.therapy.load is PressureLoad.REST
+    )
     assert scene_from_mapping(base).therapy is None
-    for bad, words in (({"pressure": -1.0}, "cmH2O"), ({"pressure": 2000.0}, "cmH2O"), ({"load": "wind"}, "follower or rest"), ({"strap_force": 0.0}, "positive"), ({"psi": 3}, "unknown key")):
+    for bad, words in (
+        ({"pressure": -1.0}, "cmH2O"),
+        ({"pressure": 2000.0}, "cmH2O"),
+        ({"load": "wind"}, "follower or rest"),
+        ({"strap_force": 0.0}, "positive"),
+        ({"psi": 3}, "unknown key"),
+    ):
         with pytest.raises(SceneError, match=words):
             scene_from_mapping({**base, "therapy": bad})
 
@@ -245,13 +263,15 @@ def test_fit_cli_reports_the_seal_and_the_searches(tmp_path, capsys):
     assert "therapy: at 12 cmH2O" in capsys.readouterr().out
     # --pressure overrides the scene's.
     assert main(["fit", str(scene), "--out", str(tmp_path / "fit2"), "--pressure", "4", "--device", "cpu"]) == 0
-    assert json.loads((tmp_path / "fit2" / "fit.json").read_text())["therapy"]["fit"]["pressure_cmH2O"] == pytest.approx(4.0)
+    assert json.loads((tmp_path / "fit2" / "fit.json").read_text())["therapy"]["fit"][
+        "pressure_cmH2O"
+    ] == pytest.approx(4.0)
 
 
 def test_seal_objective_gradient_matches_central_differences(setup):
     """The strap force and the seal deficit at 20 cmH2O (the distances to the skin on the tape
     too) against central differences of the whole objective."""
-    from warpmask.design.objective import ObjectiveWeights
+    from warpmask.design.weights import ObjectiveWeights
 
     weights = ObjectiveWeights(leak=0.0, comfort=0.0, strap=1.0, seal=10.0)
     design_map = DesignMap(setup.model, solver_settings=TIGHT, weights=weights, pressure=P20)
@@ -287,27 +307,33 @@ def test_seal_deficit_counts_the_profiles_below_the_target_and_the_bands_that_do
             force[0, grid[j, columns[j]]] = 0.0
             phi[0, grid[j, columns[j]]] = gap
         objective = wp.zeros(1, dtype=wp.float64)
-        _, value = seal.launch(*(wp.array(a, dtype=t) for a, t in ((force, wp.vec3d), (area, wp.float64), (phi, wp.float64))), objective, requires_grad=False)
+        _, value = seal.launch(
+            *(wp.array(a, dtype=t) for a, t in ((force, wp.vec3d), (area, wp.float64), (phi, wp.float64))),
+            objective,
+            requires_grad=False,
+        )
         assert objective.numpy()[0] == pytest.approx(value.numpy()[0])
         return value.numpy()[0]
 
     assert deficit([2] * n_t) < 1e-6
     gap = 0.5
-    assert deficit([2] * n_t, gap_profile=(4, gap)) == pytest.approx(2.0 * (1.0 + MARGIN + gap / GAP_SCALE) / n_t, rel=3e-2)
+    assert deficit([2] * n_t, gap_profile=(4, gap)) == pytest.approx(
+        2.0 * (1.0 + MARGIN + gap / GAP_SCALE) / n_t, rel=3e-2
+    )
     jumped = deficit([1] * (n_t // 2) + [4] * (n_t - n_t // 2))  # the bands jump at two pairs
     assert jumped > 2.0 * (1.0 + MARGIN) / n_t
 
 
 def test_seal_objective_settings_from_the_scene():
-    from warpmask.commands.design import design_settings
+    from warpmask.design.settings import design_settings_from_table
 
-    s = design_settings({"objective": "seal"})
+    s = design_settings_from_table({"objective": "seal"})
     assert (s.weights.leak, s.weights.comfort, s.weights.strap, s.weights.seal) == (0.0, 0.0, 1.0, 10.0)
-    assert design_settings({}).weights.strap == 0.0
+    assert design_settings_from_table({}).weights.strap == 0.0
     from warpmask.io.scene import load_scene
 
     shipped = load_scene("seal_soft_tissue")
-    assert design_settings(shipped.design).weights.seal == 10.0
+    assert shipped.design.weights.seal == 10.0
     assert shipped.tissue.stiffness == pytest.approx(0.01) and shipped.therapy.seal_target == 20.0
     with pytest.raises(SceneError, match="objective"):
         scene_from_mapping({"face": {"headform": "medium"}, "design": {"objective": "comfort"}})

@@ -11,10 +11,11 @@ from meshes import box_mesh, plane_face
 from test_design_gradients import TIGHT, _directional_errors
 
 from warpmask.design.map import DesignMap
-from warpmask.sim.model import tet_mesh_model
-from warpmask.io.scene import Material, SceneError, scene_from_mapping
-from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
 from warpmask.geometry.tetmesh import boundary_faces
+from warpmask.io.scene import SceneError, scene_from_mapping
+from warpmask.sim.material import Material
+from warpmask.sim.model import tet_mesh_model
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
 from warpmask.therapy.tissue import TissueError, TissueSettings, apply_tissue, contact_areas, tissue_weights
 
 

@@ -1,8 +1,8 @@
 """Faces designed per hour against the batch size (``warpmask batch``), on one device.
 
-    WARPMASK_DATA=/path/to/data python tools/batch_throughput.py --device cpu --batch-sizes 1 4
-    WARPMASK_DATA=/path/to/data python tools/batch_throughput.py --device cuda:0 --batch-sizes 1 16 64 256
-    python tools/batch_throughput.py --render          # docs/benchmarks.md from docs/bench/batch_*.json
+    WARPMASK_DATA=/path/to/data python tools/bench.py batch --device cpu --batch-sizes 1 4
+    WARPMASK_DATA=/path/to/data python tools/bench.py batch --device cuda:0 --batch-sizes 1 16 64 256
+    python tools/bench.py batch --render               # docs/benchmarks.md from docs/bench/batch_*.json
 
 For every batch size B the command ``warpmask batch --sample B --batch-size B`` runs in a fresh
 process and folder: B faces drawn from the ICT-FaceKit model (``--seed``; the first B of one
@@ -20,7 +20,6 @@ section of ``docs/benchmarks.md`` (``docs/bench/section_batch.md``) from every
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -30,15 +29,12 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import assemble_benchmarks, run_header  # noqa: E402
-from warpmask.io.export import atomic_write  # noqa: E402
-
-ROOT = Path(__file__).resolve().parent.parent
-BENCH = ROOT / "docs" / "bench"
+from tools.common import BENCH, REPO_ROOT, assemble_benchmarks, run_header, study_parser, write_json
 
 
-def measure(device: str, batch_sizes: list, steps: int, seed: int, model: Path, on_row=None, keep: Path | None = None) -> list:
+def measure(
+    device: str, batch_sizes: list, steps: int, seed: int, model: Path, on_row=None, keep: Path | None = None
+) -> list:
     """Time ``warpmask batch --sample B`` (a fresh process and folder) for every batch size B;
     with ``keep``, each run's summary table (CSV, JSON, markdown) is kept in ``keep/b<B>/``."""
     rows = []
@@ -70,7 +66,9 @@ def measure(device: str, batch_sizes: list, steps: int, seed: int, model: Path, 
                 "median_E_leak_change": _median([r["optimised_E_leak"] / r["initial_E_leak"] - 1.0 for r in done]),
                 "median_E_comf_change": _median([r["optimised_E_comf"] / r["initial_E_comf"] - 1.0 for r in done]),
                 "median_steps": _median([r["steps"] for r in done]),
-                "mempool_peak_GiB": max((r["batch"].get("mempool_peak_GiB", 0.0) for r in done), default=None) if device.startswith("cuda") else None,
+                "mempool_peak_GiB": max((r["batch"].get("mempool_peak_GiB", 0.0) for r in done), default=None)
+                if device.startswith("cuda")
+                else None,
                 "errors": sorted({r["error"] for r in results if r["status"] == "failed"}),
             }
             rows.append(row)
@@ -87,15 +85,44 @@ def measure(device: str, batch_sizes: list, steps: int, seed: int, model: Path, 
     return rows
 
 
-def batch_command(model: Path, seed: int, *, faces: int, batch_size: int, steps: int, out: Path, device: str, extra: tuple = ()) -> list:
+def batch_command(
+    model: Path, seed: int, *, faces: int, batch_size: int, steps: int, out: Path, device: str, extra: tuple = ()
+) -> list:
     """``warpmask batch`` on ``faces`` faces drawn from ``model`` (``seed``), no meshes, quiet."""
-    command = [sys.executable, "-m", "warpmask.cli", "batch", "--sample", str(faces), "--model", str(model), "--seed", str(seed)]
-    return command + ["--batch-size", str(batch_size), "--steps", str(steps), "--out", str(out), "--format", "none", "--quiet", "--device", device, *extra]
+    command = [
+        sys.executable,
+        "-m",
+        "warpmask.cli",
+        "batch",
+        "--sample",
+        str(faces),
+        "--model",
+        str(model),
+        "--seed",
+        str(seed),
+    ]
+    return command + [
+        "--batch-size",
+        str(batch_size),
+        "--steps",
+        str(steps),
+        "--out",
+        str(out),
+        "--format",
+        "none",
+        "--quiet",
+        "--device",
+        device,
+        *extra,
+    ]
 
 
 def face_model(path: str | None) -> Path:
     """``path``, or the ICT-FaceKit model under $WARPMASK_DATA."""
-    return Path(path or Path(os.environ.get("WARPMASK_DATA", ROOT.parent / "shared")) / "faces" / "ict_facekit_face_model.npz")
+    return Path(
+        path
+        or Path(os.environ.get("WARPMASK_DATA", REPO_ROOT.parent / "shared")) / "faces" / "ict_facekit_face_model.npz"
+    )
 
 
 def _median(values: list):
@@ -124,53 +151,67 @@ def render(bench: Path = BENCH) -> None:
             h = data["header"]
             m = h["machine"]
             machine = f"{m['cpu_model']}, {m['usable_cpus']} usable CPUs, Python {m['python']}, Warp {m['warp']}"
-            lines += [f"- `{path.relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; {machine}; steps at most {h['steps']}"]
+            lines += [
+                f"- `{path.relative_to(REPO_ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; {machine}; "
+                f"steps at most {h['steps']}"
+            ]
         lines += [
             "",
-            "| batch size | faces done | wall [s] | faces / hour | s / face | set-up s / face | median ΔE_leak | median ΔE_comf | GPU pool peak [GiB] |",
+            "| batch size | faces done | wall [s] | faces / hour | s / face | set-up s / face | median ΔE_leak | "
+            "median ΔE_comf | GPU pool peak [GiB] |",
             "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for r in sorted((r for _, data in group for r in data["rows"]), key=lambda r: r["batch_size"]):
             pool = r.get("mempool_peak_GiB")
             lines.append(
-                f"| {r['batch_size']} | {r['done']} / {r['faces']} | {r['seconds']:.1f} | {r['faces_per_hour']:.0f} | {r['seconds_per_face']:.2f} | {r['setup_seconds_per_face']:.2f} "
-                f"| {_pct(r['median_E_leak_change'])} | {_pct(r['median_E_comf_change'])} | {'-' if pool is None else f'{pool:.2f}'} |"
+                f"| {r['batch_size']} | {r['done']} / {r['faces']} | {r['seconds']:.1f} | {r['faces_per_hour']:.0f} | "
+                f"{r['seconds_per_face']:.2f} | {r['setup_seconds_per_face']:.2f} "
+                f"| {_pct(r['median_E_leak_change'])} | {_pct(r['median_E_comf_change'])} | "
+                f"{'-' if pool is None else f'{pool:.2f}'} |"
             )
         lines.append("")
     (bench / "section_batch.md").write_text("\n".join(lines))
-    assemble_benchmarks()
+    assemble_benchmarks(bench)
 
 
 def _pct(x) -> str:
     return "-" if x is None else f"{100.0 * x:+.0f} %"
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = study_parser(__doc__, prog)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 4])
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--model", default=None, help="face model .npz (default: $WARPMASK_DATA/faces/ict_facekit_face_model.npz)")
+    parser.add_argument(
+        "--model", default=None, help="face model .npz (default: $WARPMASK_DATA/faces/ict_facekit_face_model.npz)"
+    )
     parser.add_argument("--out", default=None)
     parser.add_argument("--keep", default=None, help="keep each batch size's summary table in KEEP/b<B>/")
-    parser.add_argument("--render", action="store_true", help="only write docs/benchmarks.md from docs/bench/batch_*.json")
-    args = parser.parse_args()
+    parser.add_argument(
+        "--render", action="store_true", help="only write docs/benchmarks.md from docs/bench/batch_*.json"
+    )
+    args = parser.parse_args(argv)
     if args.render:
         render()
         return 0
     model = face_model(args.model)
-    import warp as wp
-
-    wp.init()
-    header = run_header(device=args.device, device_name=wp.get_device(args.device).name, steps=args.steps, batch_sizes=args.batch_sizes, seed=args.seed)
+    header = run_header(args.device, steps=args.steps, batch_sizes=args.batch_sizes, seed=args.seed)
     out = Path(args.out or BENCH / f"batch_{args.device.replace(':', '')}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
 
     def write(rows):  # after every batch size: a run cut short keeps what it measured
-        atomic_write(out, lambda tmp: tmp.write_text(json.dumps({"header": header, "rows": rows}, indent=2)))
+        write_json(out, {"header": header, "rows": rows})
 
-    measure(args.device, args.batch_sizes, args.steps, args.seed, model, on_row=write, keep=Path(args.keep) if args.keep else None)
+    measure(
+        args.device,
+        args.batch_sizes,
+        args.steps,
+        args.seed,
+        model,
+        on_row=write,
+        keep=Path(args.keep) if args.keep else None,
+    )
     print(f"wrote {out}")
     return 0
 

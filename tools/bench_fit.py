@@ -1,44 +1,33 @@
 """Speed against error of the quasi-static fit on one device (results written to a JSON file).
 
-    python tools/bench_fit.py --device cuda:0 --out docs/bench/fit_cuda.json [--scene default]
+    python tools/bench.py fit --device cuda:0 --out docs/bench/fit_cuda.json [--scene default]
 
-Measures, on the scene's cushion:
+Measures, on the scene's cushion, with the scene's solver settings (its ``[solver]`` table over the
+library defaults, as ``warpmask fit``):
 * the solve to tolerance (time, Newton and PCG iterations, relative residual, penetration);
 * the fixed-iteration solve for a range of (Newton x PCG) iteration counts: time and the error
   of its equilibrium against a tightly converged reference (max node distance [mm] and the
   relative residual), plus, on CUDA, the same solve replayed as a captured CUDA graph;
 * the equilibrium itself (``--save`` an .npz) so that devices can be compared.
-Times are wall-clock medians over ``--repeat`` runs after one warm-up.
+Times are wall-clock medians over ``--repeat`` runs after one warm-up.  The JSON's ``header`` records
+the command, date, commit and machine.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import platform
+import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import warp as wp
 
+from tools.common import device_name, run_header, study_parser, write_json
+from warpmask.commands.fit import solver_settings
 from warpmask.commands.placement import setup_scene
 from warpmask.io.scene import load_scene
-from warpmask.sim.solver import SolveMode, SolverQuasiStatic, SolverSettings
-
-
-def _cpu_name() -> str:
-    """The CPU model from /proc/cpuinfo (where there is one) and the core count."""
-    import os
-
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return f"{line.split(':', 1)[1].strip()}, {os.cpu_count()} cores"
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+from warpmask.sim.solver import SolveMode, SolverQuasiStatic
 
 
 def _median_time(fn, repeat: int) -> float:
@@ -53,8 +42,8 @@ def _median_time(fn, repeat: int) -> float:
     return float(np.median(times))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = study_parser(__doc__, prog)
     parser.add_argument("--scene", default="default")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--out", required=True)
@@ -62,16 +51,18 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--newton", type=int, nargs="+", default=[5, 10, 20, 30])
     parser.add_argument("--cg", type=int, nargs="+", default=[50, 200])
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     device = wp.get_device(args.device)
-    setup = setup_scene(load_scene(args.scene), device=device)
+    scene = load_scene(args.scene)
+    setup = setup_scene(scene, device=device)
     model = setup.model
-    base = SolverSettings()
+    base = solver_settings(scene.solver)
     solver = SolverQuasiStatic(model, base)
     result = {
+        "header": run_header(args.device),
         "scene": args.scene,
-        "device": device.name if device.is_cuda else f"cpu ({_cpu_name()})",
+        "device": device_name(args.device),
         "tets": model.tet_count,
         "nodes": model.node_count,
         "contact_weight_N_per_mm": base.contact_weight,
@@ -79,7 +70,9 @@ def main() -> None:
         "units": {"time": "s", "error": "mm"},
     }
     # Reference: solve far beyond the default tolerance.
-    ref_solver = SolverQuasiStatic(model, replace(base, tolerance=1e-10, newton_iterations=80, cg_iterations=2000, cg_tolerance=1e-10))
+    ref_solver = SolverQuasiStatic(
+        model, replace(base, tolerance=1e-10, newton_iterations=80, cg_iterations=2000, cg_tolerance=1e-10)
+    )
     ref_state, ref_report = ref_solver.solve(model.state())
     reference = ref_state.positions.numpy()[0]
     result["reference"] = ref_report.to_mapping()
@@ -111,10 +104,10 @@ def main() -> None:
             rows.append(row)
             print(json.dumps(row))
     result["fixed_iterations"] = rows
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=2))
-    print(json.dumps({k: v for k, v in result.items() if k != "fixed_iterations"}, indent=2))
+    write_json(args.out, result)
+    print(json.dumps({k: v for k, v in result.items() if k not in ("header", "fixed_iterations")}, indent=2))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

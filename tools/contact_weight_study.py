@@ -1,6 +1,6 @@
 """Penalty contact weight w_c: penetration against cost, and what it does to the fit's measures.
 
-    WARPMASK_DATA=/path/to/data python tools/contact_weight_study.py --out docs/contact_weight.md
+    WARPMASK_DATA=/path/to/data python tools/bench.py contact-weight --out docs/contact_weight.md
 
 For each scene (default: the shipped ``default`` scene and ``ict_mean_full_face``, the ICT mean
 neutral face with the full-face template and detected landmarks) and each w_c (default 10, 30,
@@ -29,7 +29,6 @@ Writes the markdown ``--out`` and a JSON beside it (same stem), atomically.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -37,8 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import load_average, run_header  # noqa: E402  (tools/ sibling)
+from tools.common import load_average, run_header, study_parser, write_json, write_text
 
 MEASURES = ("E_leak", "E_comf", "total_force_N")
 OK = "converged"
@@ -98,7 +96,12 @@ def study_scene(name: str, weights: list[float], passes: list[dict], device: str
     except Exception as exc:
         entry["error"] = f"{type(exc).__name__}: {exc}"
         return entry
-    entry.update(face=setup.face.name, cushion=setup.design.name, tets=int(setup.model.tet_count), nodes=int(setup.model.node_count))
+    entry.update(
+        face=setup.face.name,
+        cushion=setup.design.name,
+        tets=int(setup.model.tet_count),
+        nodes=int(setup.model.node_count),
+    )
     first = None
     for p in passes:
         rows = entry["passes"].setdefault(p["name"], [])
@@ -110,7 +113,12 @@ def study_scene(name: str, weights: list[float], passes: list[dict], device: str
                 continue
             row = solve_row(setup, scene, w, p["overrides"], repeat)
             rows.append(row)
-            print(json.dumps({"scene": name, "pass": p["name"], **{k: v for k, v in row.items() if k != "solve_times_s"}}), flush=True)
+            print(
+                json.dumps(
+                    {"scene": name, "pass": p["name"], **{k: v for k, v in row.items() if k != "solve_times_s"}}
+                ),
+                flush=True,
+            )
         first = rows if first is None else first
     return entry
 
@@ -143,7 +151,13 @@ def extrapolate(rows: list[dict]) -> dict | None:
 def analyse(doc: dict, default_w: float, pen_tol: float, measure_tol: float) -> dict:
     names = [p["name"] for p in doc["passes"]]
     ref_pass = names[-1]  # the most converged pass gives the limit
-    out = {"rule": {"penetration_tol_mm": pen_tol, "measure_tol": measure_tol}, "default_weight": default_w, "reference_pass": ref_pass, "scenes": {}, "passes": {}}
+    out = {
+        "rule": {"penetration_tol_mm": pen_tol, "measure_tol": measure_tol},
+        "default_weight": default_w,
+        "reference_pass": ref_pass,
+        "scenes": {},
+        "passes": {},
+    }
     for e in doc["scenes"]:
         if "error" in e:
             continue
@@ -159,11 +173,18 @@ def analyse(doc: dict, default_w: float, pen_tol: float, measure_tol: float) -> 
             for r in rows:
                 if r.get("status") in (None, "error") or lim is None:
                     continue
-                dev[_k(r["contact_weight"])] = {m: (None if r.get(m) is None or not lim.get(m) else float(abs(r[m] - lim[m]) / abs(lim[m]))) for m in MEASURES}
+                dev[_k(r["contact_weight"])] = {
+                    m: (None if r.get(m) is None or not lim.get(m) else float(abs(r[m] - lim[m]) / abs(lim[m])))
+                    for m in MEASURES
+                }
             pi["deviation_from_limit"] = dev
             base = next((r for r in rows if r["contact_weight"] == default_w and r.get("status") != "error"), None)
             if base is not None:
-                pi["time_ratio_to_default"] = {_k(r["contact_weight"]): r["solve_time_s"] / base["solve_time_s"] for r in rows if r.get("status") != "error"}
+                pi["time_ratio_to_default"] = {
+                    _k(r["contact_weight"]): r["solve_time_s"] / base["solve_time_s"]
+                    for r in rows
+                    if r.get("status") != "error"
+                }
             info[pname] = pi
         out["scenes"][e["scene"]] = info
     for pname in names:
@@ -190,7 +211,11 @@ def analyse(doc: dict, default_w: float, pen_tol: float, measure_tol: float) -> 
                         why.append(f"{e['scene']}: " + ", ".join(bad))
             verdict[_k(w)] = why
         passing = [w for w in weights if not verdict[_k(w)]]
-        out["passes"][pname] = {"failures": verdict, "passing_weights": passing, "recommended_weight": passing[0] if passing else None}
+        out["passes"][pname] = {
+            "failures": verdict,
+            "passing_weights": passing,
+            "recommended_weight": passing[0] if passing else None,
+        }
     return out
 
 
@@ -203,13 +228,17 @@ def to_markdown(doc: dict) -> str:
     lines = [
         "# Contact penalty weight w_c: penetration against cost",
         "",
-        "Generated by `tools/contact_weight_study.py`; every number below was measured by that run (do not edit by hand).",
+        "Generated by `tools/contact_weight_study.py`; every number below was measured by that run (do not edit by "
+        "hand).",
         "",
         f"- command: `{doc['command']}`",
         f"- date: {doc['date']} (run took {doc['wall_time_s']:.0f} s); code: {doc['provenance']}",
-        f"- machine: {m['cpu_model']}, {m['logical_cpus']} logical CPUs ({m['usable_cpus']} usable); Python {m['python']}, Warp {m['warp']}, device `{doc['device']}`",
-        f"- load average (1, 5, 15 min) at start / end: {doc['load_start']} / {doc['load_end']} (a shared machine: times are indicative to ~10 %)",
-        f"- solve: tolerance mode (relative residual <= {doc['tolerance']:g}), from the rest state; solve time = median of "
+        f"- machine: {m['cpu_model']}, {m['logical_cpus']} logical CPUs ({m['usable_cpus']} usable); Python "
+        f"{m['python']}, Warp {m['warp']}, device `{doc['device']}`",
+        f"- load average (1, 5, 15 min) at start / end: {doc['load_start']} / {doc['load_end']} (a shared machine: "
+        "times are indicative to ~10 %)",
+        f"- solve: tolerance mode (relative residual <= {doc['tolerance']:g}), from the rest state; solve time = "
+        "median of "
         f"{doc['repeat']} solve(s), without the distance grid's set-up",
         "",
         "The energy is 1/2 (x - X)^T K (x - X) + w_c sum min(phi, 0)^2, so a node pressed with force f sinks "
@@ -221,7 +250,10 @@ def to_markdown(doc: dict) -> str:
         "",
     ]
     for e in doc["scenes"]:
-        lines += [f"## `{e['scene']}`" + (f": {e['face']}, {e['cushion']} cushion, {e['tets']} tets" if "face" in e else ""), ""]
+        lines += [
+            f"## `{e['scene']}`" + (f": {e['face']}, {e['cushion']} cushion, {e['tets']} tets" if "face" in e else ""),
+            "",
+        ]
         if "error" in e:
             lines += [f"Set-up failed: {e['error']}", ""]
             continue
@@ -230,18 +262,37 @@ def to_markdown(doc: dict) -> str:
         if lim:
             lines += [
                 f"Extrapolated limit (from w_c = {lim['from_weights'][0]:g}, {lim['from_weights'][1]:g}): "
-                f"E_leak {_f(lim['E_leak'], '.5g')}, E_comf {_f(lim['E_comf'], '.4e')}, total force {_f(lim['total_force_N'], '.3f')} N.",
+                f"E_leak {_f(lim['E_leak'], '.5g')}, E_comf {_f(lim['E_comf'], '.4e')}, total force "
+                f"{_f(lim['total_force_N'], '.3f')} N.",
                 "",
             ]
         for k, (pname, rows) in enumerate(e["passes"].items()):
             pi = info.get(pname, {})
             caps = sorted({r["newton_cap"] for r in rows if "from_pass" not in r and r.get("newton_cap")})
-            cap = ", ".join(map(str, caps)) or doc["passes"][k]["overrides"].get("newton_iterations", doc["default_newton_cap"])
+            cap = ", ".join(map(str, caps)) or doc["passes"][k]["overrides"].get(
+                "newton_iterations", doc["default_newton_cap"]
+            )
             lines += [f"### {pname} (Newton cap {cap})", ""]
             if rows and all("from_pass" in r for r in rows):
-                lines += [f"Every solve of the first pass ended converged (or failed outright) within its Newton cap: nothing to rerun with cap {cap}.", ""]
+                lines += [
+                    "Every solve of the first pass ended converged (or failed outright) within its Newton cap: "
+                    f"nothing to rerun with cap {cap}.",
+                    "",
+                ]
                 continue
-            head = ["w_c [N/mm]", "status", "max pen. [mm]", "solve [s]", "Newton / PCG", "rel. residual", "E_leak", "E_comf [MPa²]", "total force [N]", "max pressure [MPa]", "Δ E_leak / E_comf / force"]
+            head = [
+                "w_c [N/mm]",
+                "status",
+                "max pen. [mm]",
+                "solve [s]",
+                "Newton / PCG",
+                "rel. residual",
+                "E_leak",
+                "E_comf [MPa²]",
+                "total force [N]",
+                "max pressure [MPa]",
+                "Δ E_leak / E_comf / force",
+            ]
             lines += ["| " + " | ".join(head) + " |", "|---:|---|" + "---:|" * (len(head) - 2)]
             devs = pi.get("deviation_from_limit", {})
             for r in rows:
@@ -251,8 +302,10 @@ def to_markdown(doc: dict) -> str:
                 d = devs.get(_k(r["contact_weight"]), {})
                 dtxt = " / ".join("—" if d.get(k) is None else f"{100 * d[k]:.1f} %" for k in MEASURES)
                 lines.append(
-                    f"| {r['contact_weight']:g} | {r['status']}{' (first pass)' if 'from_pass' in r else ''} | {r['max_penetration_mm']:.4f} | {r['solve_time_s']:.2f} | "
-                    f"{r['newton_iterations']} / {r['pcg_iterations']} | {r['relative_residual']:.2e} | {r['E_leak']:.5g} | "
+                    f"| {r['contact_weight']:g} | {r['status']}{' (first pass)' if 'from_pass' in r else ''} | "
+                    f"{r['max_penetration_mm']:.4f} | {r['solve_time_s']:.2f} | "
+                    f"{r['newton_iterations']} / {r['pcg_iterations']} | {r['relative_residual']:.2e} | "
+                    f"{r['E_leak']:.5g} | "
                     f"{_f(r['E_comf'], '.4e')} | {r['total_force_N']:.3f} | {r['max_pressure_MPa']:.4f} | {dtxt} |"
                 )
             lines.append("")
@@ -260,7 +313,11 @@ def to_markdown(doc: dict) -> str:
             if "penetration_exponent" in pi:
                 notes.append(f"penetration ~ w_c^{pi['penetration_exponent']:.2f} (least squares, log-log)")
             if "time_ratio_to_default" in pi:
-                notes.append("solve time relative to w_c = " + f"{a['default_weight']:g}: " + ", ".join(f"{float(k):g}: {v:.2f}x" for k, v in pi["time_ratio_to_default"].items()))
+                notes.append(
+                    "solve time relative to w_c = "
+                    + f"{a['default_weight']:g}: "
+                    + ", ".join(f"{float(k):g}: {v:.2f}x" for k, v in pi["time_ratio_to_default"].items())
+                )
             if notes:
                 lines += ["; ".join(notes) + ".", ""]
     lines += ["## Reading", ""] + reading(doc) + ["", f"JSON with every field: `{doc['json']}`.", ""]
@@ -273,7 +330,11 @@ def reading(doc: dict) -> list[str]:
     rule, dw = a["rule"], a["default_weight"]
     names = [p["name"] for p in doc["passes"]]
     out = []
-    exps = [(s, i[names[-1]]["penetration_exponent"]) for s, i in a["scenes"].items() if "penetration_exponent" in i.get(names[-1], {})]
+    exps = [
+        (s, i[names[-1]]["penetration_exponent"])
+        for s, i in a["scenes"].items()
+        if "penetration_exponent" in i.get(names[-1], {})
+    ]
     at_default = [
         f"{r['max_penetration_mm']:.3f} mm on `{e['scene']}`"
         for e in doc["scenes"]
@@ -286,7 +347,11 @@ def reading(doc: dict) -> list[str]:
             "- **Penetration** falls as "
             + ", ".join(f"w_c^{x:.2f} on `{s}`" for s, x in exps)
             + " (the penalty law predicts w_c^-1): ten times the weight gives a tenth of the penetration."
-            + (f" At the library default w_c = {dw:g} N/mm: " + ", ".join(at_default) + "." if at_default else f" The library default w_c = {dw:g} N/mm is not in this sweep.")
+            + (
+                f" At the library default w_c = {dw:g} N/mm: " + ", ".join(at_default) + "."
+                if at_default
+                else f" The library default w_c = {dw:g} N/mm is not in this sweep."
+            )
         )
     for e in doc["scenes"]:
         if "error" in e:
@@ -296,8 +361,21 @@ def reading(doc: dict) -> list[str]:
             if len(rows) < 2 or all("from_pass" in r for r in rows):
                 continue
             bad = [r for r in rows if r["status"] != OK]
-            txt = "; ".join(f"{r['contact_weight']:g}: {r['solve_time_s']:.2f} s, {r['newton_iterations']} Newton / {r['pcg_iterations']} PCG" for r in rows)
-            tail = "every solve converged" if not bad else "not converged at " + ", ".join(f"w_c = {r['contact_weight']:g} (residual {r['relative_residual']:.1e} after {r['newton_iterations']} Newton)" for r in bad)
+            txt = "; ".join(
+                f"{r['contact_weight']:g}: {r['solve_time_s']:.2f} s, {r['newton_iterations']} Newton / "
+                f"{r['pcg_iterations']} PCG"
+                for r in rows
+            )
+            tail = (
+                "every solve converged"
+                if not bad
+                else "not converged at "
+                + ", ".join(
+                    f"w_c = {r['contact_weight']:g} (residual {r['relative_residual']:.1e} after "
+                    f"{r['newton_iterations']} Newton)"
+                    for r in bad
+                )
+            )
             out.append(f"- **Cost** on `{e['scene']}`, {pname}: {txt}. {tail[0].upper() + tail[1:]}.")
     for s, info in a["scenes"].items():
         d = info.get(names[-1], {}).get("deviation_from_limit", {}).get(_k(dw))
@@ -305,16 +383,19 @@ def reading(doc: dict) -> list[str]:
             out.append(
                 f"- **Measures** on `{s}` at the default w_c = {dw:g} differ from their w_c -> infinity limit by "
                 + ", ".join(f"{k} {100 * v:.1f} %" for k, v in d.items() if v is not None)
-                + " (E_leak counts profiles whose contact force is small, tanh(k |F|²), so it is the measure most sensitive to how "
-                "soft the contact is)."
+                + " (E_leak counts profiles whose contact force is small, tanh(k |F|²), so it is the measure most "
+                "sensitive to how soft the contact is)."
             )
     rule_txt = (
-        f"converges on every scene, keeps the penetration <= {rule['penetration_tol_mm']:g} mm and keeps E_leak, E_comf and the "
+        f"converges on every scene, keeps the penetration <= {rule['penetration_tol_mm']:g} mm and keeps E_leak, "
+        "E_comf and the "
         f"total force within {100 * rule['measure_tol']:g} % of their extrapolated limit"
     )
     out.append(f"- **Rule**: the smallest w_c that {rule_txt}.")
     for pname in names:
-        if pname != names[0] and all("from_pass" in r for e in doc["scenes"] for r in e.get("passes", {}).get(pname, [])):
+        if pname != names[0] and all(
+            "from_pass" in r for e in doc["scenes"] for r in e.get("passes", {}).get(pname, [])
+        ):
             continue  # identical to the first pass
         v = a["passes"][pname]
         rec = v["recommended_weight"]
@@ -325,16 +406,33 @@ def reading(doc: dict) -> list[str]:
             head = f"the default w_c = {dw:g} N/mm is the one the rule picks"
         else:
             head = f"the rule picks w_c = {rec:g} N/mm"
-        dtxt = "" if fails is None else (f"; the default {dw:g} passes" if not fails else f"; the default {dw:g} fails: " + "; ".join(fails))
-        out.append(f"- **Choice, {pname}**: {head}{dtxt}. Weights that pass: {', '.join(f'{w:g}' for w in v['passing_weights']) or 'none'}.")
-        below = [(w, why) for w, why in v["failures"].items() if why and (rec is None or float(w) < rec) and float(w) != dw]
+        dtxt = (
+            ""
+            if fails is None
+            else (f"; the default {dw:g} passes" if not fails else f"; the default {dw:g} fails: " + "; ".join(fails))
+        )
+        out.append(
+            f"- **Choice, {pname}**: {head}{dtxt}. Weights that pass: "
+            f"{', '.join(f'{w:g}' for w in v['passing_weights']) or 'none'}."
+        )
+        below = [
+            (w, why) for w, why in v["failures"].items() if why and (rec is None or float(w) < rec) and float(w) != dw
+        ]
         if below:
-            out.append("  Failing " + ("" if rec is None else "below it ") + "(" + pname + "): " + "; ".join(f"w_c = {w}: " + "; ".join(why) for w, why in below) + ".")
+            out.append(
+                "  Failing "
+                + ("" if rec is None else "below it ")
+                + "("
+                + pname
+                + "): "
+                + "; ".join(f"w_c = {w}: " + "; ".join(why) for w, why in below)
+                + "."
+            )
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = study_parser(__doc__, prog)
     parser.add_argument("--out", default="docs/contact_weight.md")
     parser.add_argument("--scenes", nargs="+", default=["default", "ict_mean_full_face"])
     parser.add_argument("--weights", type=float, nargs="+", default=[10, 30, 100, 300, 1000, 3000])
@@ -349,7 +447,6 @@ def main(argv: list[str] | None = None) -> int:
 
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
-    from warpmask.io.export import atomic_write
     from warpmask.sim.solver import DEFAULT_CONTACT_WEIGHT, SolverSettings
 
     weights = sorted(float(w) for w in args.weights)
@@ -359,8 +456,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.newton_cap > 0:
         passes.append({"name": "raised Newton cap", "overrides": {"newton_iterations": args.newton_cap}})
     doc = {
-        **run_header(),
-        "device": args.device,
+        **run_header(args.device),
         "repeat": args.repeat,
         "tolerance": SolverSettings().tolerance,
         "default_newton_cap": SolverSettings().newton_iterations,
@@ -374,8 +470,8 @@ def main(argv: list[str] | None = None) -> int:
     doc["wall_time_s"] = time.perf_counter() - start
     doc["load_end"] = load_average()
     doc["analysis"] = analyse(doc, DEFAULT_CONTACT_WEIGHT, args.penetration_tol, args.measure_tol)
-    atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(doc, indent=2)))
-    atomic_write(md_path, lambda tmp: tmp.write_text(to_markdown(doc)))
+    write_json(json_path, doc)
+    write_text(md_path, to_markdown(doc))
     print(f"wrote {md_path} and {json_path}")
     return 0
 

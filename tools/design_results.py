@@ -1,6 +1,6 @@
 """Design the cushion of the shipped scenes and of every shared face; a Table-1-style report.
 
-    WARPMASK_DATA=/path/to/data python tools/design_results.py --out docs/results.md
+    WARPMASK_DATA=/path/to/data python tools/bench.py design-results --out docs/results.md
 
 Cases (as ``tools/fit_faces.py``): the shipped ``default`` scene, the paper's face1 with its
 generic cushion and with its Sec. 5.2 initial custom cushion (need ``WARPMASK_DATA``), and every
@@ -14,7 +14,8 @@ Each designed case is then compared (``warpmask compare --design``) with the gen
 (the scene's, placed) and the inverted-face baseline in the same FEM, and for the paper's face1
 cases with the paper's own shipped design (``maskdesign/output/custom_cushion_surface.obj``,
 our swept surface fitted to it); outputs in ``--runs DIR/<case>/compare/``, resumable the same
-way.  The pressure pictures of the shipped scenes are copied to ``docs/images/compare_<case>.png``.
+way.  The pressure pictures of the shipped scenes are copied to ``images/compare_<case>.png`` beside
+``--out`` (``docs/images/`` by default).
 
 Writes the markdown tables ``--out`` and a JSON of the same results beside it, atomically,
 after every case.  Times are wall-clock seconds of the whole design (set-up, the initial
@@ -23,7 +24,6 @@ equilibrium and the optimisation), as the paper's "Optim." column.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shlex
@@ -32,16 +32,21 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import list_cases, load_average, public_path, run_header  # noqa: E402
-from warpmask.commands.compare import PATH_TOLERANCE  # noqa: E402
-from warpmask.io.export import atomic_write  # noqa: E402
+from tools.common import (
+    SHIPPED,
+    list_cases,
+    load_average,
+    public_path,
+    run_header,
+    study_parser,
+    write_json,
+    write_text,
+)
+from warpmask.commands.compare import PATH_TOLERANCE
 
-SHIPPED = ("default", "face1_paper_generic", "face1_paper_initial")
 PAPER_SURFACE = ("maskdesign", "output", "custom_cushion_surface.obj")  # under WARPMASK_DATA
 CUSHIONS = ("generic", "inverted-face", "designed", "reference")
 TISSUE = (0.05, 5.0)  # [MPa], [mm]: the soft-tissue layer of the second seal table
-IMAGES = Path(__file__).resolve().parent.parent / "docs" / "images"
 PAPER_MEDIAN_REDUCTION = {"E_leak": 65.0, "E_comf": 26.0}  # [%], the paper's Table 1 (13 results)
 
 
@@ -66,7 +71,22 @@ def run_case(case: dict, runs: Path, args) -> dict:
         return {**row, "status": "skipped", "error": case["missing"]}
     if not done.exists():
         folder.mkdir(parents=True, exist_ok=True)
-        command = [sys.executable, "-m", "warpmask.cli", "design", scene_argument(case, folder), "--out", str(folder), "--steps", str(args.steps), "--gradient", args.gradient, "--quiet", "--device", args.device]
+        command = [
+            sys.executable,
+            "-m",
+            "warpmask.cli",
+            "design",
+            scene_argument(case, folder),
+            "--out",
+            str(folder),
+            "--steps",
+            str(args.steps),
+            "--gradient",
+            args.gradient,
+            "--quiet",
+            "--device",
+            args.device,
+        ]
         start = time.perf_counter()
         try:
             proc = subprocess.run(command, capture_output=True, text=True, timeout=args.timeout)
@@ -102,7 +122,20 @@ def run_compare(case: dict, folder: Path, args, *, tissue: tuple | None = None) 
     out = folder / ("compare" if tissue is None else "compare_tissue")
     done = out / "compare.json"
     if not done.exists():
-        command = [sys.executable, "-m", "warpmask.cli", "compare", scene_argument(case, folder), "--design", str(folder / "design.json"), "--out", str(out), "--quiet", "--device", args.device]
+        command = [
+            sys.executable,
+            "-m",
+            "warpmask.cli",
+            "compare",
+            scene_argument(case, folder),
+            "--design",
+            str(folder / "design.json"),
+            "--out",
+            str(out),
+            "--quiet",
+            "--device",
+            args.device,
+        ]
         if tissue is not None:
             command += ["--tissue", *map(str, tissue), "--no-plots"]
         data = os.environ.get("WARPMASK_DATA")
@@ -117,10 +150,13 @@ def run_compare(case: dict, folder: Path, args, *, tissue: tuple | None = None) 
             return {"status": "error", "error": tail[0]}
     summary = json.loads(done.read_text())
     if tissue is None and case["label"] in SHIPPED and (out / "pressure.png").exists():
-        IMAGES.mkdir(parents=True, exist_ok=True)
-        (IMAGES / f"compare_{case['label']}.png").write_bytes((out / "pressure.png").read_bytes())
+        images = args.out.parent / "images"
+        images.mkdir(parents=True, exist_ok=True)
+        (images / f"compare_{case['label']}.png").write_bytes((out / "pressure.png").read_bytes())
     keys = ("E_leak", "E_comf", "total_force_N", "max_pressure_MPa", "error", "fit_error_mm", "design_run")
-    cushions = {c["label"]: {**{k: c.get(k) for k in keys}, "seal": _seal_cells(c.get("therapy"))} for c in summary["cushions"]}
+    cushions = {
+        c["label"]: {**{k: c.get(k) for k in keys}, "seal": _seal_cells(c.get("therapy"))} for c in summary["cushions"]
+    }
     return {"status": "done", "winners": summary["winners"], "therapy": summary.get("therapy"), "cushions": cushions}
 
 
@@ -145,23 +181,38 @@ def write_report(rows: list, out: Path, header: dict, finished: bool) -> None:
         "",
         f"- command: `{header['command']}`",
         f"- date: {header['date']}; code: {header['provenance']}"
-        + (f" ({sum('command' not in r for r in ok)} of the designs were read from an earlier run's `--runs` folder, with the numbers that run measured)" if any("command" not in r for r in ok) else ""),
-        f"- machine: {header['machine']['cpu_model']}, {header['machine']['logical_cpus']} logical CPUs ({header['machine']['usable_cpus']} usable), {header['machine']['platform']}",
-        f"- software: Python {header['machine']['python']}, Warp {header['machine']['warp']}, device `{header['device']}`",
-        f"- load average (1, 5, 15 min) at start: {header['load_start']}" + (f" / end: {header['load_end']}" if finished else ""),
-        f"- design: the library defaults (`warpmask design --steps {header['steps']} --gradient {header['gradient']}`): "
-        "key-profile parameters (7 per key profile) with the trajectory and frames fixed, E = E_leak / E_leak0 + E_comf / E_comf0 + E_regu "
-        "with the convexity penalty and the height-field and tet-volume barriers (see `warpmask.design.objective`); every equilibrium to a relative residual of 1e-8",
-        "- cushion #tri: the exported cushion surface (51 x 300 samples); #tet: the simulated shell (n_u x n_t x n_h = 11 x 50 x 2 unless the scene says otherwise)",
+        + (
+            f" ({sum('command' not in r for r in ok)} of the designs were read from an earlier run's `--runs` folder, "
+            "with the numbers that run measured)"
+            if any("command" not in r for r in ok)
+            else ""
+        ),
+        f"- machine: {header['machine']['cpu_model']}, {header['machine']['logical_cpus']} logical CPUs "
+        f"({header['machine']['usable_cpus']} usable), {header['machine']['platform']}",
+        f"- software: Python {header['machine']['python']}, Warp {header['machine']['warp']}, device "
+        f"`{header['device']}`",
+        f"- load average (1, 5, 15 min) at start: {header['load_start']}"
+        + (f" / end: {header['load_end']}" if finished else ""),
+        f"- design: the library defaults (`warpmask design --steps {header['steps']} --gradient "
+        f"{header['gradient']}`): "
+        "key-profile parameters (7 per key profile) with the trajectory and frames fixed, E = E_leak / E_leak0 + "
+        "E_comf / E_comf0 + E_regu "
+        "with the convexity penalty and the height-field and tet-volume barriers (see `warpmask.design.objective`); "
+        "every equilibrium to a relative residual of 1e-8",
+        "- cushion #tri: the exported cushion surface (51 x 300 samples); #tet: the simulated shell (n_u x n_t x n_h = "
+        "11 x 50 x 2 unless the scene says otherwise)",
         "",
-        "| case | face #tri | cushion #tri | #tet | initial E_leak | initial E_comf | optimised E_leak | optimised E_comf | E_leak change | E_comf change | steps | time [s] | status |",
+        "| case | face #tri | cushion #tri | #tet | initial E_leak | initial E_comf | optimised E_leak | optimised "
+        "E_comf | E_leak change | E_comf change | steps | time [s] | status |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         if "time_s" in r:
             lines.append(
-                f"| {r['label']} | {r['face_triangles']} | {r['cushion_triangles']} | {r['tets']} | {r['initial_E_leak']:.4g} | {r['initial_E_comf']:.4g} | "
-                f"{r['optimised_E_leak']:.4g} | {r['optimised_E_comf']:.4g} | {-r['E_leak_reduction_pct']:+.0f} % | {-r['E_comf_reduction_pct']:+.0f} % | "
+                f"| {r['label']} | {r['face_triangles']} | {r['cushion_triangles']} | {r['tets']} | "
+                f"{r['initial_E_leak']:.4g} | {r['initial_E_comf']:.4g} | "
+                f"{r['optimised_E_leak']:.4g} | {r['optimised_E_comf']:.4g} | {-r['E_leak_reduction_pct']:+.0f} % | "
+                f"{-r['E_comf_reduction_pct']:+.0f} % | "
                 f"{r['steps']} | {r['time_s']:.1f} | {r['status']} |"
             )
         else:
@@ -174,17 +225,20 @@ def write_report(rows: list, out: Path, header: dict, finished: bool) -> None:
         valid = sum(r["status"] == "valid" for r in ok)
         lines += [
             "",
-            f"{len(ok)} of {len(rows)} cases designed; E_leak and E_comf both fell in {both}, all constraints hold in {valid}.",
+            f"{len(ok)} of {len(rows)} cases designed; E_leak and E_comf both fell in {both}, all constraints hold in "
+            f"{valid}.",
             f"Median reduction from the initial design: E_leak {med['E_leak']:.0f} %, E_comf {med['E_comf']:.0f} % "
-            f"(the paper's Table 1: {PAPER_MEDIAN_REDUCTION['E_leak']:.0f} % and {PAPER_MEDIAN_REDUCTION['E_comf']:.0f} % over 13 results, in 30 to 294 minutes each on a laptop CPU).",
+            f"(the paper's Table 1: {PAPER_MEDIAN_REDUCTION['E_leak']:.0f} % and "
+            f"{PAPER_MEDIAN_REDUCTION['E_comf']:.0f} % over 13 results, in 30 to 294 minutes each on a laptop CPU).",
             f"Median time per design: {statistics.median(r['time_s'] for r in ok):.0f} s.",
             "",
-            "Our E_leak and E_comf are the paper's Eq. 12-13 in our units (forces in N, areas in mm²); the paper's absolute values",
+            "Our E_leak and E_comf are the paper's Eq. 12-13 in our units (forces in N, areas in mm²); the paper's "
+            "absolute values",
             "use scales of its own, so compare the reductions, not the values.",
         ]
     lines += compare_tables(rows)
-    atomic_write(out, lambda tmp: tmp.write_text("\n".join(lines) + "\n"))
-    atomic_write(out.with_suffix(".json"), lambda tmp: tmp.write_text(json.dumps({"header": header, "finished": finished, "cases": rows}, indent=2)))
+    write_text(out, "\n".join(lines) + "\n")
+    write_json(out.with_suffix(".json"), {"header": header, "finished": finished, "cases": rows})
 
 
 def compare_tables(rows: list) -> list:
@@ -196,16 +250,24 @@ def compare_tables(rows: list) -> list:
         "",
         "## Baselines side by side (`warpmask compare`)",
         "",
-        "Every cushion of a case evaluated in the same FEM with the same measures, from rest, to a relative residual of 1e-8:",
-        "**generic**: the scene's cushion as placed (the full-face template, or the paper's generic or initial cushion), not customised;",
-        "**inverted-face**: the baseline of Martelly et al. 2021 as the paper describes it, the cushion's face side at rest being the face",
-        "(flaps fitted to the skin's section, see `warpmask.commands.compare`); **designed**: our optimised cushion above;",
-        "**paper**: for the paper's face1, the paper's own shipped design `output/custom_cushion_surface.obj`, our swept surface fitted",
-        "to it (a key profile on each of the 50 frames; its distance to the mesh in the last column). – : the cushion could not be",
-        "evaluated (the row's notes say why). The design run warm-starts every equilibrium from the last accepted one; where",
+        "Every cushion of a case evaluated in the same FEM with the same measures, from rest, to a relative residual "
+        "of 1e-8:",
+        "**generic**: the scene's cushion as placed (the full-face template, or the paper's generic or initial "
+        "cushion), not customised;",
+        "**inverted-face**: the baseline of Martelly et al. 2021 as the paper describes it, the cushion's face side at "
+        "rest being the face",
+        "(flaps fitted to the skin's section, see `warpmask.commands.compare`); **designed**: our optimised cushion "
+        "above;",
+        "**paper**: for the paper's face1, the paper's own shipped design `output/custom_cushion_surface.obj`, our "
+        "swept surface fitted",
+        "to it (a key profile on each of the 50 frames; its distance to the mesh in the last column). – : the cushion "
+        "could not be",
+        "evaluated (the row's notes say why). The design run warm-starts every equilibrium from the last accepted one; "
+        "where",
         "the cushion solved from rest lands elsewhere, the notes give both.",
         "",
-        "| case | E_leak generic | inverted-face | designed | paper | least E_leak | E_comf generic | inverted-face | designed | paper | least E_comf | notes |",
+        "| case | E_leak generic | inverted-face | designed | paper | least E_leak | E_comf generic | inverted-face | "
+        "designed | paper | least E_comf | notes |",
         "|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---|",
     ]
     wins = {"E_leak": {}, "E_comf": {}}
@@ -219,7 +281,8 @@ def compare_tables(rows: list) -> list:
         own, run = c.get("designed", {}).get("E_leak"), c.get("designed", {}).get("design_run")
         if own is not None and run and abs(own / run["E_leak"] - 1.0) > PATH_TOLERANCE:
             notes.append(
-                f"designed from rest: E_leak {own:.4g}, where the design run's warm-started equilibrium had {run['E_leak']:.4g} "
+                f"designed from rest: E_leak {own:.4g}, where the design run's warm-started equilibrium had "
+                f"{run['E_leak']:.4g} "
                 "(this contact problem has more than one equilibrium)"
             )
         ref = c.get("reference", {}).get("fit_error_mm")
@@ -227,13 +290,18 @@ def compare_tables(rows: list) -> list:
             notes.append(f"paper's design fitted: RMS {ref['surface_rms']:.2f} mm, max {ref['surface_max']:.2f} mm")
         name = lambda label: "paper" if label == "reference" else label  # noqa: E731
         lines.append(
-            f"| {r['label']} | {' | '.join(cells['E_leak'])} | {name(w['E_leak'])} | {' | '.join(cells['E_comf'])} | {name(w['E_comf'])} | {'; '.join(n.replace('|', '/') for n in notes)} |"
+            f"| {r['label']} | {' | '.join(cells['E_leak'])} | {name(w['E_leak'])} | {' | '.join(cells['E_comf'])} | "
+            f"{name(w['E_comf'])} | {'; '.join(n.replace('|', '/') for n in notes)} |"
         )
     for key in wins:
-        counts = ", ".join(f"{('paper' if k == 'reference' else k)} {v}" for k, v in sorted(wins[key].items(), key=lambda kv: -kv[1]))
+        counts = ", ".join(
+            f"{('paper' if k == 'reference' else k)} {v}" for k, v in sorted(wins[key].items(), key=lambda kv: -kv[1])
+        )
         lines.append("")
         lines.append(f"Least {key} in {len(compared)} cases: {counts}.")
-    tissue = [{**r, "compare": r["compare_tissue"]} for r in compared if r.get("compare_tissue", {}).get("status") == "done"]
+    tissue = [
+        {**r, "compare": r["compare_tissue"]} for r in compared if r.get("compare_tissue", {}).get("status") == "done"
+    ]
     return lines + seal_table(compared) + seal_table(tissue, tissue=TISSUE)
 
 
@@ -245,21 +313,38 @@ def seal_table(compared: list, *, tissue: tuple | None = None) -> list:
     if not sealed:
         return []
     t = sealed[0]["compare"]["therapy"]
-    face = "the rigid face" if tissue is None else f"a soft-tissue layer of {tissue[0]:g} MPa and {tissue[1]:g} mm over the face (`--tissue {tissue[0]:g} {tissue[1]:g}`)"
-    frame = "with the scene's frame where the scene places it (displacement control)" if t["strap_force_N"] is None else f"with a {t['strap_force_N']:.3g} N strap"
+    face = (
+        "the rigid face"
+        if tissue is None
+        else f"a soft-tissue layer of {tissue[0]:g} MPa and {tissue[1]:g} mm over the face "
+        f"(`--tissue {tissue[0]:g} {tissue[1]:g}`)"
+    )
+    frame = (
+        "with the scene's frame where the scene places it (displacement control)"
+        if t["strap_force_N"] is None
+        else f"with a {t['strap_force_N']:.3g} N strap"
+    )
     lines = [
         "",
-        "## Seal under therapy (`warpmask compare`, `warpmask.therapy.seal`)" + ("" if tissue is None else ": on soft tissue"),
+        "## Seal under therapy (`warpmask compare`, `warpmask.therapy.seal`)"
+        + ("" if tissue is None else ": on soft tissue"),
         "",
-        f"The same cushions fitted on {face} under the CPAP pressure on their air side ({t['load']} load). **Highest sealed pressure**: the",
-        "highest pressure [cmH2O] at which every profile's peak contact pressure exceeds the air pressure and the sealed bands close",
-        f"into a ring, {frame}, by bisection over 0-40 cmH2O (0: it leaks at any pressure, because some profile has no contact",
-        f"pressure left). **Least strap force**: the least strap force [N] with which it seals {t['seal_target_cmH2O']:.3g} cmH2O, the frame",
-        "sliding along the mask axis until the strap force balances the cushion's reaction plus the air on the connector opening,",
-        "by bisection over 0-60 N (– : it does not seal in that range). The designed cushion is optimised for the paper's",
-        "measures on the rigid face, not for the seal; `[design] objective = \"seal\"` designs for the seal (README).",
+        f"The same cushions fitted on {face} under the CPAP pressure on their air side ({t['load']} load). **Highest "
+        "sealed pressure**: the",
+        "highest pressure [cmH2O] at which every profile's peak contact pressure exceeds the air pressure and the "
+        "sealed bands close",
+        f"into a ring, {frame}, by bisection over 0-40 cmH2O (0: it leaks at any pressure, because some profile has no "
+        "contact",
+        "pressure left). **Least strap force**: the least strap force [N] with which it seals "
+        f"{t['seal_target_cmH2O']:.3g} cmH2O, the frame",
+        "sliding along the mask axis until the strap force balances the cushion's reaction plus the air on the "
+        "connector opening,",
+        "by bisection over 0-60 N (– : it does not seal in that range). The designed cushion is optimised for the "
+        "paper's",
+        'measures on the rigid face, not for the seal; `[design] objective = "seal"` designs for the seal (README).',
         "",
-        f"| case | highest sealed [cmH2O] generic | inverted-face | designed | paper | least strap [N] for {t['seal_target_cmH2O']:.3g} cmH2O generic | inverted-face | designed | paper | seals with least strap |",
+        "| case | highest sealed [cmH2O] generic | inverted-face | designed | paper | least strap [N] for "
+        f"{t['seal_target_cmH2O']:.3g} cmH2O generic | inverted-face | designed | paper | seals with least strap |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     wins = {}
@@ -270,9 +355,17 @@ def seal_table(compared: list, *, tissue: tuple | None = None) -> list:
         least = [_strap(seal(label).get("least_sealing_strap_force_N")) for label in CUSHIONS]
         w = r["compare"]["winners"].get("seal")
         wins[w] = wins.get(w, 0) + 1
-        lines.append(f"| {r['label']} | {' | '.join(high)} | {' | '.join(least)} | {('paper' if w == 'reference' else w) or 'none'} |")
-    counts = ", ".join(f"{('paper' if k == 'reference' else k) or 'none'} {v}" for k, v in sorted(wins.items(), key=lambda kv: -kv[1]))
-    return lines + ["", f"Seals {t['seal_target_cmH2O']:.3g} cmH2O with the least strap force in {len(sealed)} cases: {counts}."]
+        lines.append(
+            f"| {r['label']} | {' | '.join(high)} | {' | '.join(least)} | "
+            f"{('paper' if w == 'reference' else w) or 'none'} |"
+        )
+    counts = ", ".join(
+        f"{('paper' if k == 'reference' else k) or 'none'} {v}" for k, v in sorted(wins.items(), key=lambda kv: -kv[1])
+    )
+    return lines + [
+        "",
+        f"Seals {t['seal_target_cmH2O']:.3g} cmH2O with the least strap force in {len(sealed)} cases: {counts}.",
+    ]
 
 
 def _sealed(value) -> str:
@@ -287,29 +380,47 @@ def _strap(value) -> str:
     return "–" if value is None or value == float("inf") else format(value, ".3g")
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = study_parser(__doc__, prog)
     parser.add_argument("--out", type=Path, default=Path("docs/results.md"))
-    parser.add_argument("--runs", type=Path, default=Path("out/design_results"), help="folder of the per-case outputs (resumable)")
+    parser.add_argument(
+        "--runs", type=Path, default=Path("out/design_results"), help="folder of the per-case outputs (resumable)"
+    )
     parser.add_argument("--faces-dir", type=Path, default=None)
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--gradient", choices=["adjoint", "tape"], default="adjoint")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--timeout", type=float, default=1800.0)
     parser.add_argument("--only", nargs="*", default=None, help="labels of the cases to run")
-    parser.add_argument("--tissue", nargs="*", default=None, metavar="LABEL", help=f"also compare the cases LABEL (none given: every case) on a soft-tissue layer (E_t, h = {TISSUE}) for a second seal table")
+    parser.add_argument(
+        "--tissue",
+        nargs="*",
+        default=None,
+        metavar="LABEL",
+        help=f"also compare the cases LABEL (none given: every case) on a soft-tissue layer (E_t, h = {TISSUE}) "
+        "for a second seal table",
+    )
     args = parser.parse_args(argv)
     data = Path(os.environ["WARPMASK_DATA"]) if os.environ.get("WARPMASK_DATA") else None
     faces = args.faces_dir or (data / "faces" if data and (data / "faces").is_dir() else None)
     cases = list_cases(faces, data, SHIPPED)
     if args.only:
         cases = [c for c in cases if c["label"] in args.only]
-    header = run_header(device=args.device, steps=args.steps, gradient=args.gradient, load_start=load_average())
+    header = run_header(args.device, steps=args.steps, gradient=args.gradient, load_start=load_average())
     rows = []
     for case in cases:
         rows.append(run_case(case, args.runs, args))
         r = rows[-1]
-        print(f"{r['label']}: {r['status']}" + (f" E_leak {-r['E_leak_reduction_pct']:+.0f} %, E_comf {-r['E_comf_reduction_pct']:+.0f} % in {r['time_s']:.0f} s" if "time_s" in r else f" {r.get('error', '')}"), flush=True)
+        print(
+            f"{r['label']}: {r['status']}"
+            + (
+                f" E_leak {-r['E_leak_reduction_pct']:+.0f} %, E_comf {-r['E_comf_reduction_pct']:+.0f} % in "
+                f"{r['time_s']:.0f} s"
+                if "time_s" in r
+                else f" {r.get('error', '')}"
+            ),
+            flush=True,
+        )
         write_report(rows, args.out, header, finished=False)
     header["load_end"] = load_average()
     write_report(rows, args.out, header, finished=True)

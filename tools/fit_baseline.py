@@ -1,6 +1,6 @@
 """The fit against a peer baseline: SciPy L-BFGS on the same energy and mesh, at equal error.
 
-    python tools/fit_baseline.py --scene default          # docs/bench/fit_baseline_cpu.{json,md}
+    python tools/bench.py baseline --scene default       # docs/bench/fit_baseline_cpu.json, section_fit_baseline.md
 
 The baseline is what a user would write with NumPy and SciPy for the paper's method: the
 linear-elastic stiffness K assembled as a sparse matrix (B^T D B per tet), the penalty contact
@@ -13,23 +13,25 @@ energy (our solver at a relative residual of 1e-11).  Ours: the tolerance solve 
 each timed as the median of ``--repeat`` runs after a warm-up.  The baseline: one L-BFGS run
 with a tight tolerance whose iterates are timed as it goes (the time of the callback's error
 evaluation is left out).  At each of our error levels the ratio at equal error is the
-baseline's time to first reach that error / ours, on the same CPU in the same run.
+baseline's time to first reach that error / ours, on the same CPU in the same run.  Our solves use the
+scene's solver settings (its ``[solver]`` table over the library defaults) with the tolerance changed.
+
+Writes ``--out`` and ``section_fit_baseline.md`` beside it, and assembles ``benchmarks.md`` one folder up
+(``docs/benchmarks.md`` by default).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import assemble_benchmarks, run_header  # noqa: E402
+from tools.common import BENCH, assemble_benchmarks, run_header, study_parser, write_json, write_text
 
-ROOT = Path(__file__).resolve().parent.parent
 TOLERANCES = (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8)
 
 
@@ -48,8 +50,12 @@ def assemble_stiffness(nodes: np.ndarray, tets: np.ndarray, young: float, poisso
     blocks = lam * ga[..., :, None] * gb[..., None, :] + mu * gb[..., :, None] * ga[..., None, :]
     blocks = blocks + mu * np.einsum("mak,mbk->mab", grads, grads)[..., None, None] * np.eye(3)
     blocks *= volume[:, None, None, None, None]
-    rows = (3 * tets[:, :, None, None, None] + np.arange(3)[None, None, None, :, None]) * np.ones((1, 1, 4, 1, 3), dtype=int)
-    cols = (3 * tets[:, None, :, None, None] + np.arange(3)[None, None, None, None, :]) * np.ones((1, 4, 1, 3, 1), dtype=int)
+    rows = (3 * tets[:, :, None, None, None] + np.arange(3)[None, None, None, :, None]) * np.ones(
+        (1, 1, 4, 1, 3), dtype=int
+    )
+    cols = (3 * tets[:, None, :, None, None] + np.arange(3)[None, None, None, None, :]) * np.ones(
+        (1, 4, 1, 3, 1), dtype=int
+    )
     n = 3 * len(nodes)
     return sp.csr_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(n, n))
 
@@ -90,7 +96,14 @@ def lbfgs_baseline(model, solver, reference: np.ndarray, time_limit: float) -> l
 
     clock["start"] = time.perf_counter()
     try:
-        minimize(energy, nodes[free].ravel(), jac=True, method="L-BFGS-B", callback=callback, options={"maxiter": 200000, "maxcor": 20, "gtol": 1e-12, "ftol": 1e-16})
+        minimize(
+            energy,
+            nodes[free].ravel(),
+            jac=True,
+            method="L-BFGS-B",
+            callback=callback,
+            options={"maxiter": 200000, "maxcor": 20, "gtol": 1e-12, "ftol": 1e-16},
+        )
     except StopIteration:
         pass
     return trace
@@ -99,19 +112,22 @@ def lbfgs_baseline(model, solver, reference: np.ndarray, time_limit: float) -> l
 def measure(scene_name: str, repeat: int, time_limit: float) -> dict:
     import warp as wp
 
+    from warpmask.commands.fit import solver_settings
     from warpmask.commands.placement import setup_scene
     from warpmask.io.scene import load_scene
     from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
 
     wp.config.log_level = wp.LOG_WARNING
-    setup = setup_scene(load_scene(scene_name), device="cpu")
+    scene = load_scene(scene_name)
+    setup = setup_scene(scene, device="cpu")
     model = setup.model
-    tight = SolverQuasiStatic(model, SolverSettings(tolerance=1e-11, newton_iterations=400))
+    base = solver_settings(scene.solver)
+    tight = SolverQuasiStatic(model, replace(base, tolerance=1e-11, newton_iterations=400))
     state, report = tight.solve(model.state())
     reference = state.positions.numpy()[0]
     ours = []
     for tol in TOLERANCES:
-        solver = SolverQuasiStatic(model, SolverSettings(tolerance=tol))
+        solver = SolverQuasiStatic(model, replace(base, tolerance=tol))
         times = []
         for _ in range(repeat + 1):
             t0 = time.perf_counter()
@@ -161,33 +177,39 @@ def markdown(doc: dict) -> str:
         "## The fit against SciPy L-BFGS on the same energy (`tools/fit_baseline.py`)",
         "",
         f"- command: `{doc['header']['command']}`; {doc['header']['date']}; code {doc['header']['provenance']}",
-        f"- scene `{r['scene']}`: {r['tets']} tets, {r['nodes']} nodes; the 2-core CPU; reference: our solve at a relative residual of {r['reference_relative_residual']:.1e}",
-        f"- SciPy L-BFGS-B (memory 20, analytic gradient) stopped by itself after {b['iterations']} iterations and {b['seconds']:.1f} s at an error of {b['final_error_mm']:.1e} mm (its line search no longer lowers the energy in float64)",
+        f"- scene `{r['scene']}`: {r['tets']} tets, {r['nodes']} nodes; the 2-core CPU; reference: our solve at a "
+        f"relative residual of {r['reference_relative_residual']:.1e}",
+        f"- SciPy L-BFGS-B (memory 20, analytic gradient) stopped by itself after {b['iterations']} iterations and "
+        f"{b['seconds']:.1f} s at an error of {b['final_error_mm']:.1e} mm (its line search no longer lowers the "
+        "energy in float64)",
         "",
-        "| error level [mm] (our tolerance solve) | ours [s] | L-BFGS [s] to reach it | L-BFGS / ours | our tolerance | Newton / PCG |",
+        "| error level [mm] (our tolerance solve) | ours [s] | L-BFGS [s] to reach it | L-BFGS / ours | our tolerance "
+        "| Newton / PCG |",
         "| ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for o in r["ours"]:
         lbfgs = "not reached" if o["lbfgs_seconds"] is None else f"{o['lbfgs_seconds']:.2f}"
         ratio = "-" if o["ratio"] is None else f"{o['ratio']:.2f}"
-        lines.append(f"| {o['error_mm']:.1e} | {o['seconds']:.2f} | {lbfgs} | {ratio} | {o['tolerance']:.0e} | {o['newton']} / {o['pcg']} |")
+        lines.append(
+            f"| {o['error_mm']:.1e} | {o['seconds']:.2f} | {lbfgs} | {ratio} | {o['tolerance']:.0e} | {o['newton']} / "
+            f"{o['pcg']} |"
+        )
     return "\n".join(lines) + "\n"
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = study_parser(__doc__, prog)
     parser.add_argument("--scene", default="default")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--time-limit", type=float, default=600.0, help="seconds the baseline may run")
-    parser.add_argument("--out", default=str(ROOT / "docs" / "bench" / "fit_baseline_cpu.json"))
-    args = parser.parse_args()
-    header = run_header(scene=args.scene)
+    parser.add_argument("--out", default=str(BENCH / "fit_baseline_cpu.json"))
+    args = parser.parse_args(argv)
+    header = run_header("cpu", scene=args.scene)
     doc = {"header": header, "result": measure(args.scene, args.repeat, args.time_limit)}
     out = Path(args.out)
-    out.write_text(json.dumps(doc, indent=2))
-    (out.parent / "section_fit_baseline.md").write_text(markdown(doc))
-    assemble_benchmarks()
-    print(f"wrote {out} and docs/benchmarks.md")
+    write_json(out, doc)
+    write_text(out.parent / "section_fit_baseline.md", markdown(doc))
+    print(f"wrote {out} and {assemble_benchmarks(out.parent)}")
     return 0
 
 

@@ -1,6 +1,6 @@
 """Fit the shipped scenes and every shared face mesh, and tabulate the results.
 
-    WARPMASK_DATA=/path/to/data python tools/fit_faces.py --out docs/fit_results.md
+    WARPMASK_DATA=/path/to/data python tools/bench.py faces --out docs/fit_results.md
 
 Cases, in order:
 
@@ -25,11 +25,8 @@ run (the machine's load average is recorded with them).
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
-import shlex
 import subprocess
 import sys
 import tempfile
@@ -38,144 +35,21 @@ import traceback
 import warnings
 from pathlib import Path
 
-SHIPPED = ("default", "face1_paper_generic", "face1_paper_initial")
+from tools.common import (
+    list_cases,
+    load_average,
+    public_path,
+    run_header,
+    study_env,
+    study_parser,
+    write_json,
+    write_text,
+)
+
 STATUS_ERROR = "error"
 
 
-# -- machine ------------------------------------------------------------------------------------
-def machine_info() -> dict:
-    """CPU model and core counts (from /proc/cpuinfo and the OS), Python, Warp and load."""
-    model = None
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        usable = os.cpu_count()
-    try:
-        import warp as wp
-
-        warp_version = wp.config.version
-    except Exception as exc:  # pragma: no cover - warp is a dependency
-        warp_version = f"unavailable ({exc})"
-    return {
-        "cpu_model": model or platform.processor() or platform.machine(),
-        "logical_cpus": os.cpu_count(),
-        "usable_cpus": usable,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "warp": warp_version,
-    }
-
-
-def provenance() -> str:
-    """The checkout's commit and whether the library's files differ from it (others edit concurrently)."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--", "warpmask", "kernels", "scenes"], cwd=root, capture_output=True, text=True, check=True
-        ).stdout.split("\n")
-    except (OSError, subprocess.CalledProcessError):
-        return "not a git checkout"
-    dirty = [line[3:] for line in dirty if line.strip()]
-    return f"commit {head}" + (f" with uncommitted changes to {', '.join(dirty)}" if dirty else " (library files clean)")
-
-
-def public_path(text: str) -> str:
-    """A path or command as the results state it: the data folder as ``${WARPMASK_DATA}``, the
-    checkout as relative paths and the interpreter as ``python`` (not the paths of one machine)."""
-    text = str(text).replace(sys.executable, "python")
-    root = str(Path(__file__).resolve().parent.parent)
-    data = os.environ.get("WARPMASK_DATA")
-    if data:
-        text = text.replace(str(Path(data).resolve()), "${WARPMASK_DATA}").replace(data, "${WARPMASK_DATA}")
-    return text.replace(root + "/", "").replace(root, ".")
-
-
-def device_name(device: str) -> str:
-    """The GPU's name, or the CPU's model and usable cores, for a Warp device string."""
-    import warp as wp
-
-    d = wp.get_device(device)
-    if d.is_cuda:
-        return d.name
-    return f"CPU ({machine_info()['cpu_model']}, {machine_info()['usable_cpus']} usable CPUs)"
-
-
-def run_header(**extra) -> dict:
-    """The command (with the WARPMASK_DATA it needs), date, code and machine of a run, with
-    ``extra`` entries."""
-    env = "WARPMASK_DATA=/path/to/data " if "WARPMASK_DATA" in os.environ else ""
-    return {
-        "command": env + public_path(shlex.join([sys.executable, *sys.argv])),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "provenance": provenance(),
-        "machine": machine_info(),
-        **extra,
-    }
-
-
-def assemble_benchmarks(root: Path = Path(__file__).resolve().parent.parent) -> Path:
-    """docs/benchmarks.md: a header, every docs/bench/section_*.md (each written by its tool)
-    and docs/benchmarks_reading.md."""
-    parts = [
-        "# Benchmarks\n\nEvery number here was measured by the script named with it; regenerate with the commands given "
-        "(each study is also `python tools/bench.py STUDY`, and `python tools/bench.py render` rebuilds this page). "
-        "Elsewhere: the fit's speed against error, `docs/fit_speed_error.md`; the gradients' error, time and memory, "
-        "`docs/gradients.md`; the GPU runs, verbatim: `docs/bench/h100_exact_newton_session.md` (these numbers) and `docs/bench/h100_pcg_session.md` (the in-place PCG, before).\n",
-        *(p.read_text().strip() + "\n" for p in sorted((root / "docs" / "bench").glob("section_*.md"))),
-    ]
-    reading = root / "docs" / "benchmarks_reading.md"
-    if reading.exists():
-        parts.append(reading.read_text().strip() + "\n")
-    out = root / "docs" / "benchmarks.md"
-    out.write_text("\n".join(parts))
-    return out
-
-
-def load_average() -> list | None:
-    try:
-        return [round(x, 2) for x in os.getloadavg()]
-    except OSError:  # pragma: no cover
-        return None
-
-
 # -- cases --------------------------------------------------------------------------------------
-def face_mapping(path: Path, data_root: Path | None) -> dict:
-    """The scene a user writes for a face file and the full-face template (nothing else)."""
-    path = path.resolve()
-    text = str(path)
-    if data_root is not None:
-        try:
-            text = "${WARPMASK_DATA}/" + path.relative_to(data_root.resolve()).as_posix()
-        except ValueError:
-            pass
-    return {
-        "scene": {"name": f"{path.stem}-full-face"},
-        "face": {"path": text},
-        "cushion": {"template": "full-face"},
-    }
-
-
-def list_cases(faces_dir: Path | None, data_root: Path | None, shipped=SHIPPED) -> list[dict]:
-    cases = [{"label": name, "kind": "shipped scene", "scene": name} for name in shipped]
-    if faces_dir is None:
-        cases.append({"label": "faces/*.ply", "kind": "face file", "missing": "no faces folder: set WARPMASK_DATA or pass --faces-dir"})
-        return cases
-    plys = sorted(faces_dir.glob("*.ply"))
-    if not plys:
-        cases.append({"label": f"{faces_dir}/*.ply", "kind": "face file", "missing": f"no .ply files in {faces_dir}"})
-    for ply in plys:
-        cases.append({"label": ply.stem, "kind": "face file", "face_file": str(ply), "mapping": face_mapping(ply, data_root)})
-    return cases
-
-
 def reference_landmarks(face_file: str | None) -> dict:
     """The landmarks of ``landmarks.json`` beside a face file (the shared faces' own), by our names."""
     if not face_file:
@@ -204,7 +78,13 @@ def _where(exc: BaseException) -> str:
 
 def run_case(case: dict, device: str) -> dict:
     """Set up, fit and measure one case; never raises (an error is part of the record)."""
-    record = {"label": case["label"], "kind": case["kind"], "face": case["label"], "cushion": None, "status": STATUS_ERROR}
+    record = {
+        "label": case["label"],
+        "kind": case["kind"],
+        "face": case["label"],
+        "cushion": None,
+        "status": STATUS_ERROR,
+    }
     if "face_file" in case:
         record["face_file"] = case["face_file"]
     if "missing" in case:
@@ -294,10 +174,10 @@ def run_isolated(case: dict, device: str, timeout: float) -> dict:
     with tempfile.TemporaryDirectory(prefix="fit_faces_") as tmp:
         spec, out = Path(tmp) / "case.json", Path(tmp) / "result.json"
         spec.write_text(json.dumps(case))
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(spec), str(out), "--device", device]
+        cmd = [sys.executable, "-m", "tools.fit_faces", "--worker", str(spec), str(out), "--device", device]
         start = time.perf_counter()
         try:
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=study_env())
             why = None if proc.returncode == 0 else f"worker exited with code {proc.returncode}"
             tail = proc.stderr[-2000:]
         except subprocess.TimeoutExpired as exc:
@@ -316,7 +196,12 @@ def run_isolated(case: dict, device: str, timeout: float) -> dict:
             "face_file": case.get("face_file"),
             "cushion": None,
             "status": STATUS_ERROR,
-            "error": {"type": "WorkerFailed", "message": f"{why}; stderr: {tail.strip()[-600:]}", "stage": "process", "where": ""},
+            "error": {
+                "type": "WorkerFailed",
+                "message": f"{why}; stderr: {tail.strip()[-600:]}",
+                "stage": "process",
+                "where": "",
+            },
             "total_time_s": time.perf_counter() - start,
         }
 
@@ -347,13 +232,18 @@ def to_markdown(doc: dict) -> str:
         f"- software: Python {m['python']}, Warp {m['warp']}, device `{doc['device']}`",
         f"- load average (1, 5, 15 min) at start / end: {doc['load_start']} / {doc.get('load_end')}",
         f"- solver: the library default per scene (tolerance mode, relative residual <= {doc['tolerance']:g}, "
-        f"w_c = {doc['contact_weight']:g} N/mm, at most {doc['newton_cap']} Newton iterations, unless a scene's [solver] says otherwise)",
+        f"w_c = {doc['contact_weight']:g} N/mm, at most {doc['newton_cap']} Newton iterations, unless a scene's "
+        "[solver] says otherwise)",
         f"- isolation: {doc['isolation']}",
         "",
     ]
     ok = [r for r in rows if r["status"] != STATUS_ERROR]
     conv = [r for r in rows if r["status"] == "converged"]
-    lines += [f"{len(rows)} cases: {len(conv)} converged, {len(ok) - len(conv)} solved without converging, {len(rows) - len(ok)} failed.", ""]
+    lines += [
+        f"{len(rows)} cases: {len(conv)} converged, {len(ok) - len(conv)} solved without converging, "
+        f"{len(rows) - len(ok)} failed.",
+        "",
+    ]
     head = [
         "face",
         "cushion",
@@ -373,7 +263,12 @@ def to_markdown(doc: dict) -> str:
     for r in rows:
         if r["status"] == STATUS_ERROR:
             err = r["error"]
-            cells = [r["face"], r.get("cushion") or "—", _num(r.get("tets"), "d"), f"**error**: {err['type']} (see Failures)"] + ["—"] * 8
+            cells = [
+                r["face"],
+                r.get("cushion") or "—",
+                _num(r.get("tets"), "d"),
+                f"**error**: {err['type']} (see Failures)",
+            ] + ["—"] * 8
         else:
             status = r["status"] + (f" ({r['note']})" if r.get("note") else "")
             cells = [
@@ -397,7 +292,10 @@ def to_markdown(doc: dict) -> str:
         for r in failed:
             e = r["error"]
             where = f" at `{e['where']}`" if e.get("where") else ""
-            lines.append(f"- **{r['face']}** ({r.get('face_file') or r['label']}): `{e['type']}` during {e['stage']}{where}: {_cell(e['message'])}")
+            lines.append(
+                f"- **{r['face']}** ({r.get('face_file') or r['label']}): `{e['type']}` during {e['stage']}{where}: "
+                f"{_cell(e['message'])}"
+            )
     warned = [r for r in rows if r.get("warnings")]
     if warned:
         lines += ["", "## Warnings", ""]
@@ -419,18 +317,24 @@ def to_markdown(doc: dict) -> str:
         ]
         for r in detected:
             d = r["landmark_deviation_mm"]
-            lines.append(f"| {r['face']} | " + " | ".join(_num(d.get(n), ".1f") for n in names) + f" | {max(d.values()):.1f} |")
+            lines.append(
+                f"| {r['face']} | " + " | ".join(_num(d.get(n), ".1f") for n in names) + f" | {max(d.values()):.1f} |"
+            )
     lines += [
         "",
         "## Columns",
         "",
-        "- **face**: the face mesh (file stem; `headform_medium` is the synthetic default face); face1 is the paper's face, "
+        "- **face**: the face mesh (file stem; `headform_medium` is the synthetic default face); face1 is the paper's "
+        "face, "
         "pressed toward the connector as the paper's code does. **cushion**: the design placed on it.",
-        "- **status**: the solve's `SolveStatus`; **rel. residual**: ||f_free|| / ||f_contact|| at the end of the solve.",
-        "- **max pen.**: the deepest node below the skin (-min phi over free nodes, phi from the solver's distance grid).",
+        "- **status**: the solve's `SolveStatus`; **rel. residual**: ||f_free|| / ||f_contact|| at the end of the "
+        "solve.",
+        "- **max pen.**: the deepest node below the skin (-min phi over free nodes, phi from the solver's distance "
+        "grid).",
         "- **Newton / PCG**: Newton iterations and PCG iterations summed over them; **solve**: wall-clock time of the "
         "solve alone (the distance grid, the set-up and the measures are in the JSON: `setup_time_s`, `fit_time_s`).",
-        "- **E_leak**, **E_comf**: the paper's Eq. 12 and 13 (`warpmask.sim.measures`); **total force**: the magnitude of the "
+        "- **E_leak**, **E_comf**: the paper's Eq. 12 and 13 (`warpmask.sim.measures`); **total force**: the magnitude "
+        "of the "
         "summed elastic nodal forces on the contact surface; **max pressure**: the largest nodal |f| / A there.",
         "",
         f"JSON with every field (landmarks, set-up and fit times, energies, errors): `{doc['json']}`.",
@@ -440,20 +344,25 @@ def to_markdown(doc: dict) -> str:
 
 
 def write_outputs(doc: dict, md_path: Path, json_path: Path) -> None:
-    from warpmask.io.export import atomic_write
-
-    atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(doc, indent=2)))
-    atomic_write(md_path, lambda tmp: tmp.write_text(to_markdown(doc)))
+    write_json(json_path, doc)
+    write_text(md_path, to_markdown(doc))
 
 
 # -- main ---------------------------------------------------------------------------------------
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = study_parser(__doc__, prog)
     parser.add_argument("--out", default="docs/fit_results.md", help="markdown file (the JSON goes beside it)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--faces-dir", default=None, help="folder of *.ply faces (default: $WARPMASK_DATA/faces)")
-    parser.add_argument("--only", nargs="+", default=None, help="run only the cases with these labels (scene names or face file stems)")
-    parser.add_argument("--isolate", choices=["process", "none"], default="process", help="one Python process per case (default) or all in this one")
+    parser.add_argument(
+        "--only", nargs="+", default=None, help="run only the cases with these labels (scene names or face file stems)"
+    )
+    parser.add_argument(
+        "--isolate",
+        choices=["process", "none"],
+        default="process",
+        help="one Python process per case (default) or all in this one",
+    )
     parser.add_argument("--timeout", type=float, default=900.0, help="seconds per case with --isolate process")
     parser.add_argument("--worker", nargs=2, metavar=("CASE_JSON", "RESULT_JSON"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -476,8 +385,7 @@ def main(argv: list[str] | None = None) -> int:
     json_path = md_path.with_suffix(".json")
     defaults = SolverSettings()
     doc = {
-        **run_header(),
-        "device": args.device,
+        **run_header(args.device),
         "isolation": "one Python process per case" if args.isolate == "process" else "all cases in one process",
         "tolerance": defaults.tolerance,
         "contact_weight": defaults.contact_weight,
@@ -492,7 +400,9 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     for case in cases:
         print(f"[{len(doc['results']) + 1}/{len(cases)}] {case['label']} ...", flush=True)
-        record = run_isolated(case, args.device, args.timeout) if args.isolate == "process" else run_case(case, args.device)
+        record = (
+            run_isolated(case, args.device, args.timeout) if args.isolate == "process" else run_case(case, args.device)
+        )
         if record.get("face_file"):
             record["face_file"] = public_path(record["face_file"])
         doc["results"].append(record)
@@ -500,7 +410,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"    error: {record['error']['type']}: {record['error']['message'][:200]}", flush=True)
         else:
             print(
-                f"    {record['status']}, residual {record['relative_residual']:.2e}, penetration {record['max_penetration_mm']:.3f} mm, "
+                f"    {record['status']}, residual {record['relative_residual']:.2e}, penetration "
+                f"{record['max_penetration_mm']:.3f} mm, "
                 f"{record['newton_iterations']}/{record['pcg_iterations']} it, {record['solve_time_s']:.2f} s",
                 flush=True,
             )

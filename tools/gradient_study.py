@@ -1,23 +1,24 @@
 """Gradients of the design objective: adjoint against tape, error against iterations, time, memory.
 
-    python tools/gradient_study.py --out docs/gradients.md [--device cpu] [--scene default]
+    python tools/bench.py gradients --out docs/gradients.md [--device cpu] [--scene default]
 
-On one scene (default: the shipped ``default`` scene, 2,500 tets) at a design point away from
-the start (z = 0.2 N(0, 1), fixed seed, so every objective term is active):
+On one scene (default: the shipped ``default`` scene, 2,500 tets; its solver settings, the
+``[solver]`` table over the library defaults, with the iterations set below) at a design point
+away from the start (z = 0.2 N(0, 1), fixed seed, so every objective term is active):
 
 * adjoint: dE/dz at an equilibrium solved to a relative residual of 1e-10, checked against
   central differences of the objective along random directions (each difference re-solves the
   equilibrium); its time and the adjoint solve's residual;
 * tape: the gradient of the fixed-iteration solve (Newton x PCG iterations, warm-started from
-  the initial design's equilibrium), for a range of iteration counts: its error against the
-  adjoint gradient (what a truncated unrolled solve costs in accuracy), its consistency with
-  central differences of the same truncated map, the truncated solve's residual, the time of one
-  recorded evaluation with its backward pass, and the memory the tape holds (the bytes of the
-  arrays the recorded solve allocated, gradients included).
+  the initial design's equilibrium), for a range of iteration counts (``--tape-iterations``): its
+  error against the adjoint gradient (what a truncated unrolled solve costs in accuracy), its
+  consistency with central differences of the same truncated map, the truncated solve's residual,
+  the time of one recorded evaluation with its backward pass, and the memory the tape holds (the
+  bytes of the arrays the recorded solve allocated, gradients included).
 
 Writes ``--out`` (markdown) and a JSON beside it; every number is measured by the run.
 
-    python tools/gradient_study.py --render
+    python tools/bench.py gradients --render
 
 writes the gradients section of ``docs/benchmarks.md`` (``docs/bench/section_gradients.md``,
 with ``docs/bench/gradients.png``) from ``docs/gradients.json`` and every
@@ -26,20 +27,26 @@ with ``docs/bench/gradients.png``) from ``docs/gradients.json`` and every
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import assemble_benchmarks, run_header  # noqa: E402
+from tools.common import BENCH, REPO_ROOT, assemble_benchmarks, run_header, study_parser, write_json, write_text
 
-ROOT = Path(__file__).resolve().parent.parent
+TAPE_ITERATIONS = ("1x10", "2x30", "4x60", "8x100", "8x200", "16x200", "32x400")  # Newton x PCG per Newton step
 
-TAPE_ITERATIONS = ((1, 10), (2, 30), (4, 60), (8, 100), (8, 200), (16, 200), (32, 400))
+
+def iteration_pair(text: str) -> tuple[int, int]:
+    """``NEWTONxPCG`` (e.g. ``8x100``) as the pair of iteration counts."""
+    try:
+        newton, cg = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"{text!r}: give Newton x PCG iterations as NxC, e.g. 8x100") from None
+    return newton, cg
 
 
 def directional_fd(design_map, z, directions, h):
@@ -49,13 +56,23 @@ def directional_fd(design_map, z, directions, h):
     return np.array(out)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = study_parser(__doc__, prog)
     parser.add_argument("--out", type=Path, default=Path("docs/gradients.md"))
     parser.add_argument("--scene", default="default")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--directions", type=int, default=3)
-    parser.add_argument("--render", action="store_true", help="write docs/bench/section_gradients.md from the stored runs")
+    parser.add_argument(
+        "--tape-iterations",
+        type=iteration_pair,
+        nargs="+",
+        default=[iteration_pair(t) for t in TAPE_ITERATIONS],
+        metavar="NxC",
+        help=f"the tape's fixed-iteration solves, Newton x PCG (default: {' '.join(TAPE_ITERATIONS)})",
+    )
+    parser.add_argument(
+        "--render", action="store_true", help="write docs/bench/section_gradients.md from the stored runs"
+    )
     args = parser.parse_args(argv)
     if args.render:
         render()
@@ -63,14 +80,17 @@ def main(argv=None) -> int:
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
-    from warpmask.design.map import DesignMap, GradientMethod
+    from warpmask.commands.fit import solver_settings
     from warpmask.commands.placement import setup_scene
+    from warpmask.design.map import DesignMap, GradientMethod
     from warpmask.io.scene import load_scene
-    from warpmask.sim.solver import SolveMode, SolverSettings
+    from warpmask.sim.solver import SolveMode
 
-    setup = setup_scene(load_scene(args.scene), device=args.device)
+    scene = load_scene(args.scene)
+    setup = setup_scene(scene, device=args.device)
+    base = solver_settings(scene.solver)
     rng = np.random.default_rng(0)
-    adjoint = DesignMap(setup.model, solver_settings=SolverSettings(tolerance=1e-10, newton_iterations=300))
+    adjoint = DesignMap(setup.model, solver_settings=replace(base, tolerance=1e-10, newton_iterations=300))
     z = 0.2 * rng.normal(size=adjoint.variable_count)
     directions = rng.normal(size=(args.directions, z.size))
     adjoint.evaluate(z, True)  # compile and warm up
@@ -90,8 +110,8 @@ def main(argv=None) -> int:
     }
     print("adjoint", {k: v for k, v in adjoint_row.items() if k != "gradient"}, flush=True)
     tape_rows = []
-    for newton, cg in TAPE_ITERATIONS:
-        settings = SolverSettings(mode=SolveMode.FIXED, newton_iterations=newton, cg_iterations=cg)
+    for newton, cg in args.tape_iterations:
+        settings = replace(base, mode=SolveMode.FIXED, newton_iterations=newton, cg_iterations=cg)
         tape = DesignMap(setup.model, solver_settings=settings, method=GradientMethod.TAPE)
         tape.evaluate(z, True)
         start = time.perf_counter()
@@ -110,7 +130,9 @@ def main(argv=None) -> int:
         }
         tape_rows.append(row)
         print("tape", row, flush=True)
-    header = run_header(device=args.device, scene=args.scene, tets=setup.model.tet_count, variables=adjoint.variable_count)
+    header = run_header(
+        device=args.device, scene=args.scene, tets=setup.model.tet_count, variables=adjoint.variable_count
+    )
     m = header["machine"]
     lines = [
         f"# Design gradients on `{args.scene}` ({header['tets']} tets, {header['variables']} variables)",
@@ -122,60 +144,80 @@ def main(argv=None) -> int:
         "",
         "## Adjoint at equilibrium",
         "",
-        f"One gradient (solve to a relative residual of {adjoint_row['relative_residual']:.1e}, {adjoint_row['newton_iterations']} Newton iterations "
-        f"from the last equilibrium, then the adjoint solve and two backward passes): {adjoint_row['seconds']:.2f} s, of which the solve {adjoint_row['solve_seconds']:.2f} s. "
-        f"Adjoint solve residual {adjoint_row['adjoint_residual']:.1e}. Largest relative error against central differences along "
+        f"One gradient (solve to a relative residual of {adjoint_row['relative_residual']:.1e}, "
+        f"{adjoint_row['newton_iterations']} Newton iterations "
+        f"from the last equilibrium, then the adjoint solve and two backward passes): {adjoint_row['seconds']:.2f} s, "
+        f"of which the solve {adjoint_row['solve_seconds']:.2f} s. "
+        f"Adjoint solve residual {adjoint_row['adjoint_residual']:.1e}. Largest relative error against central "
+        "differences along "
         f"{args.directions} random directions: **{adjoint_row['fd_relative_error']:.1e}** (the issue asks for 1e-3).",
         "",
         "## Tape through the fixed-iteration solve",
         "",
         "Warm-started from the initial design's equilibrium; the point z is 0.2 σ away from it.",
         "",
-        "| Newton x PCG | relative residual | objective error | gradient error vs adjoint | vs central differences of the same map | time [s] | tape memory [MB] |",
+        "| Newton x PCG | relative residual | objective error | gradient error vs adjoint | vs central differences of "
+        "the same map | time [s] | tape memory [MB] |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in tape_rows:
         lines.append(
-            f"| {r['newton_iterations']} x {r['cg_iterations']} | {r['relative_residual']:.1e} | {r['objective_error_vs_equilibrium']:.1e} | "
-            f"{r['error_vs_adjoint']:.1e} | {r['fd_relative_error_same_map']:.1e} | {r['seconds']:.2f} | {r['tape_MB']:.0f} |"
+            f"| {r['newton_iterations']} x {r['cg_iterations']} | {r['relative_residual']:.1e} | "
+            f"{r['objective_error_vs_equilibrium']:.1e} | "
+            f"{r['error_vs_adjoint']:.1e} | {r['fd_relative_error_same_map']:.1e} | {r['seconds']:.2f} | "
+            f"{r['tape_MB']:.0f} |"
         )
     lines += [
         "",
-        "Reading: the tape differentiates the truncated map (the column against central differences of that same map says where that",
-        "map is smooth: the line search's choice among trial steps and the contact set can switch between z - h and z + h). Against the",
-        "equilibrium's gradient its error falls as the solve converges, and may grow again with many more iterations: a tape then",
-        "differentiates the PCG's Krylov recursion at round-off (the solver freezes each PCG solve once its residual fell 1e8-fold, which",
-        "delays this but does not remove it). Its memory grows linearly with the iterations. The adjoint needs one equilibrium and one",
+        "Reading: the tape differentiates the truncated map (the column against central differences of that same map "
+        "says where that",
+        "map is smooth: the line search's choice among trial steps and the contact set can switch between z - h and z "
+        "+ h). Against the",
+        "equilibrium's gradient its error falls as the solve converges, and may grow again with many more iterations: "
+        "a tape then",
+        "differentiates the PCG's Krylov recursion at round-off (the solver freezes each PCG solve once its residual "
+        "fell 1e8-fold, which",
+        "delays this but does not remove it). Its memory grows linearly with the iterations. The adjoint needs one "
+        "equilibrium and one",
         "linear solve whatever the convergence history, and is the default gradient of `warpmask design`.",
     ]
-    args.out.write_text("\n".join(lines) + "\n")
-    args.out.with_suffix(".json").write_text(json.dumps({"header": header, "adjoint": adjoint_row, "tape": tape_rows}, indent=2))
+    write_text(args.out, "\n".join(lines) + "\n")
+    write_json(args.out.with_suffix(".json"), {"header": header, "adjoint": adjoint_row, "tape": tape_rows})
     return 0
 
 
 def render() -> None:
     """docs/bench/section_gradients.md (and gradients.png) from every stored gradient study."""
-    runs = [ROOT / "docs" / "gradients.json", *sorted((ROOT / "docs" / "bench").glob("gradients_*.json"))]
+    runs = [REPO_ROOT / "docs" / "gradients.json", *sorted(BENCH.glob("gradients_*.json"))]
     runs = [(p, json.loads(p.read_text())) for p in runs if p.exists()]
     lines = [
         "## Gradients: error against time and memory (`tools/gradient_study.py`)",
         "",
-        "The design objective's gradient on the default scene (105 variables) at a point 0.2 σ from the start: the adjoint at an",
-        "equilibrium solved to 1e-10, and the tape through the fixed-iteration solve (Newton x PCG), each against central",
-        "differences (the adjoint) or against the adjoint (the tape). The full tables and their reading: `docs/gradients.md`.",
+        "The design objective's gradient on the default scene (105 variables) at a point 0.2 σ from the start: the "
+        "adjoint at an",
+        "equilibrium solved to 1e-10, and the tape through the fixed-iteration solve (Newton x PCG), each against "
+        "central",
+        "differences (the adjoint) or against the adjoint (the tape). The full tables and their reading: "
+        "`docs/gradients.md`.",
         "",
     ]
     for path, data in runs:
         h, a = data["header"], data["adjoint"]
         lines += [
-            f"### {h['device']} ({h['machine']['cpu_model'] if h['device'] == 'cpu' else 'GPU'}): `{path.relative_to(ROOT)}`",
+            f"### {h['device']} ({h['machine']['cpu_model'] if h['device'] == 'cpu' else 'GPU'}): "
+            f"`{path.relative_to(REPO_ROOT)}`",
             "",
             f"- `{h['command']}`; {h['date']}; code {h['provenance']}",
-            f"- adjoint: {a['seconds']:.2f} s a gradient (the solve {a['solve_seconds']:.2f} s), error against central differences {a['fd_relative_error']:.1e}",
+            f"- adjoint: {a['seconds']:.2f} s a gradient (the solve {a['solve_seconds']:.2f} s), error against central "
+            f"differences {a['fd_relative_error']:.1e}",
             "",
             "| tape: Newton x PCG | time [s] | tape memory [MB] | error vs adjoint |",
             "|---|---:|---:|---:|",
-            *(f"| {r['newton_iterations']} x {r['cg_iterations']} | {r['seconds']:.2f} | {r['tape_MB']:.0f} | {r['error_vs_adjoint']:.1e} |" for r in data["tape"]),
+            *(
+                f"| {r['newton_iterations']} x {r['cg_iterations']} | {r['seconds']:.2f} | {r['tape_MB']:.0f} | "
+                f"{r['error_vs_adjoint']:.1e} |"
+                for r in data["tape"]
+            ),
             "",
         ]
     try:
@@ -190,18 +232,31 @@ def render() -> None:
         for k, (path, data) in enumerate(runs):
             label = data["header"]["device"]
             tape = data["tape"]
-            ax.loglog([r["seconds"] for r in tape], [r["error_vs_adjoint"] for r in tape], "o-", color=f"C{k}", label=f"tape, {label}")
-            ax.loglog([data["adjoint"]["seconds"]], [data["adjoint"]["fd_relative_error"]], "*", ms=14, color=f"C{k}", label=f"adjoint, {label} (vs central differences)")
+            ax.loglog(
+                [r["seconds"] for r in tape],
+                [r["error_vs_adjoint"] for r in tape],
+                "o-",
+                color=f"C{k}",
+                label=f"tape, {label}",
+            )
+            ax.loglog(
+                [data["adjoint"]["seconds"]],
+                [data["adjoint"]["fd_relative_error"]],
+                "*",
+                ms=14,
+                color=f"C{k}",
+                label=f"adjoint, {label} (vs central differences)",
+            )
         ax.set_xlabel("time of one gradient [s]")
         ax.set_ylabel("relative gradient error")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
         fig.tight_layout()
-        fig.savefig(ROOT / "docs" / "bench" / "gradients.png", dpi=110)
+        fig.savefig(BENCH / "gradients.png", dpi=110)
         plt.close(fig)
         lines.append("![gradient error against time, tape and adjoint, per device](bench/gradients.png)")
-    (ROOT / "docs" / "bench" / "section_gradients.md").write_text("\n".join(lines) + "\n")
-    assemble_benchmarks(ROOT)
+    (BENCH / "section_gradients.md").write_text("\n".join(lines) + "\n")
+    assemble_benchmarks(BENCH)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """The casting mould of designed cushions (``warpmask mould``): pieces, checks and time.
 
-    python tools/mould_study.py --design default=out/default face1=out/design_results/face1_paper_initial
-    python tools/mould_study.py --render      # docs/benchmarks.md from docs/bench/mould_*.json
+    python tools/bench.py mould --design default=out/default face1=out/design_results/face1_paper_initial
+    python tools/bench.py mould --render      # docs/benchmarks.md from docs/bench/mould_*.json
 
 Each ``LABEL=DIR`` is a folder written by ``warpmask design`` (its ``design.json``).  For each,
 the mould is built and every check run (:func:`warpmask.mould.report.mould_summary`) at the
@@ -14,24 +14,19 @@ since the checks must give the same verdict on every supported one), and ``--ren
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import assemble_benchmarks, public_path, run_header  # noqa: E402
-from warpmask.io.export import atomic_write  # noqa: E402
-
-ROOT = Path(__file__).resolve().parent.parent
-BENCH = ROOT / "docs" / "bench"
+from tools.common import BENCH, REPO_ROOT, assemble_benchmarks, public_path, run_header, study_parser, write_json
 
 
 def measure(label: str, folder: Path) -> dict:
     """Build and check the mould of the design in ``folder``: one row."""
+    from warpmask.io.design_file import load_design_dir
     from warpmask.mould.build import build_mould
-    from warpmask.mould.report import load_design_dir, mould_summary
+    from warpmask.mould.report import mould_summary
 
     design = load_design_dir(folder)
     start = time.perf_counter()
@@ -78,44 +73,54 @@ def render(bench: Path = BENCH) -> None:
         lines += [
             f"### manifold3d {h.get('manifold3d', 'unrecorded')}; {m['cpu_model']}, {m['usable_cpus']} usable CPUs",
             "",
-            f"- `{path.relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; Python {m['python']}, Warp {m['warp']}",
+            f"- `{path.relative_to(REPO_ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; Python "
+            f"{m['python']}, Warp {m['warp']}",
             "",
-            "| design | block [mm] | core / plug / ring / left / right [cm³] | balance error | releases | largest blocked facets [mm²] | largest undercut [mm³] | valid | build [s] | checks [s] |",
+            "| design | block [mm] | core / plug / ring / left / right [cm³] | balance error | releases | largest "
+            "blocked facets [mm²] | largest undercut [mm³] | valid | build [s] | checks [s] |",
             "| --- | --- | --- | ---: | --- | ---: | ---: | --- | ---: | ---: |",
         ]
         for r in data["rows"]:
-            volumes = " / ".join(f"{r[k] / 1e3:.1f}" for k in ("core_mm3", "plug_mm3", "ring_mm3", "left_mm3", "right_mm3"))
+            volumes = " / ".join(
+                f"{r[k] / 1e3:.1f}" for k in ("core_mm3", "plug_mm3", "ring_mm3", "left_mm3", "right_mm3")
+            )
             lines.append(
-                f"| {r['label']} | {' × '.join(f'{s:.0f}' for s in r['block_mm'])} | {volumes} | {r['balance_relative_error']:.1e} | {', '.join(r['releases'])} | "
-                f"{r['largest_blocked_mm2']:.2f} | {r['largest_undercut_mm3']:.2f} | {r['valid']} | {r['build_s']:.0f} | {r['checks_s']:.0f} |"
+                f"| {r['label']} | {' × '.join(f'{s:.0f}' for s in r['block_mm'])} | {volumes} | "
+                f"{r['balance_relative_error']:.1e} | {', '.join(r['releases'])} | "
+                f"{r['largest_blocked_mm2']:.2f} | {r['largest_undercut_mm3']:.2f} | {r['valid']} | {r['build_s']:.0f} "
+                f"| {r['checks_s']:.0f} |"
             )
         lines.append("")
     (bench / "section_mould.md").write_text("\n".join(lines))
-    assemble_benchmarks()
+    assemble_benchmarks(bench)
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--design", nargs="+", default=[], metavar="LABEL=DIR", help="folders written by `warpmask design`")
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = study_parser(__doc__, prog)
+    parser.add_argument(
+        "--design", nargs="+", default=[], metavar="LABEL=DIR", help="folders written by `warpmask design`"
+    )
     parser.add_argument("--out", default=None)
-    parser.add_argument("--render", action="store_true", help="only write docs/benchmarks.md from docs/bench/mould_*.json")
-    args = parser.parse_args()
+    parser.add_argument(
+        "--render", action="store_true", help="only write docs/benchmarks.md from docs/bench/mould_*.json"
+    )
+    args = parser.parse_args(argv)
     if args.render:
         render()
         return 0
     pairs = [item.split("=", 1) for item in args.design]
     if not pairs or any(len(p) != 2 for p in pairs):
         parser.error("give --design LABEL=DIR ...")
-    import manifold3d
+    from importlib.metadata import version as installed
 
-    version = ".".join(str(v) for v in manifold3d.version()) if callable(manifold3d.version) else str(manifold3d.version)
+    version = installed("manifold3d")
     header = run_header(device="cpu", manifold3d=version)
     out = Path(args.out or BENCH / f"mould_cpu_manifold3d-{version}.json")
     rows = []
     for label, folder in pairs:
         rows.append(measure(label, Path(folder)))
         print(json.dumps(rows[-1]), flush=True)
-        atomic_write(out, lambda tmp: tmp.write_text(json.dumps({"header": header, "rows": rows}, indent=2)))
+        write_json(out, {"header": header, "rows": rows})
     print(f"wrote {out}")
     return 0
 

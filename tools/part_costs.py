@@ -1,8 +1,8 @@
 """What each optional part of a fit and a design costs, so that a scene can leave it off.
 
-    python tools/part_costs.py --device cpu              # docs/bench/parts_cpu.json
-    python tools/part_costs.py --device cuda:0           # docs/bench/parts_cuda0.json
-    python tools/part_costs.py --render                  # docs/bench/section_parts.md
+    python tools/bench.py parts --device cpu             # docs/bench/parts_cpu.json
+    python tools/bench.py parts --device cuda:0          # docs/bench/parts_cuda0.json
+    python tools/bench.py parts --render                 # docs/bench/section_parts.md
 
 On the default scene, each against the library's default in the same run:
 * the fit (tolerance solve from rest; median of ``--repeat``): the material model (linear,
@@ -16,7 +16,6 @@ float32 is not a part one can switch: at nu = 0.49 it cannot resolve a relative 
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
@@ -24,12 +23,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import assemble_benchmarks, device_name, run_header  # noqa: E402
-from warpmask.io.export import atomic_write  # noqa: E402
-
-ROOT = Path(__file__).resolve().parent.parent
-BENCH = ROOT / "docs" / "bench"
+from tools.common import BENCH, REPO_ROOT, assemble_benchmarks, run_header, study_parser, write_json
 
 
 def fit_variants(scene, device: str, repeat: int) -> list:
@@ -38,17 +32,25 @@ def fit_variants(scene, device: str, repeat: int) -> list:
 
     from warpmask.commands.fit import solver_settings
     from warpmask.commands.placement import setup_scene
-    from warpmask.io.scene import MaterialModel
+    from warpmask.sim.material import MaterialModel
     from warpmask.sim.solver import Preconditioner, SolverQuasiStatic
 
     base = solver_settings(scene.solver)
     variants = [
         ("default (linear, slice preconditioner by auto, graphs)", scene.material, base),
         ("Neo-Hookean, rest-stiffness Newton", replace(scene.material, model=MaterialModel.NEO_HOOKEAN), base),
-        ("Neo-Hookean, exact Hessian", replace(scene.material, model=MaterialModel.NEO_HOOKEAN), replace(base, exact_hessian=True)),
+        (
+            "Neo-Hookean, exact Hessian",
+            replace(scene.material, model=MaterialModel.NEO_HOOKEAN),
+            replace(base, exact_hessian=True),
+        ),
         ("block-Jacobi preconditioner", scene.material, replace(base, preconditioner=Preconditioner.BLOCK_JACOBI)),
         ("no graph replay", scene.material, replace(base, cuda_graphs=False)),
-        ("block-Jacobi, no graph replay", scene.material, replace(base, preconditioner=Preconditioner.BLOCK_JACOBI, cuda_graphs=False)),
+        (
+            "block-Jacobi, no graph replay",
+            scene.material,
+            replace(base, preconditioner=Preconditioner.BLOCK_JACOBI, cuda_graphs=False),
+        ),
     ]
     rows = []
     setups = {}  # one placed and meshed cushion per material
@@ -80,14 +82,21 @@ def fit_variants(scene, device: str, repeat: int) -> list:
 
 
 def design_variants(scene, device: str, steps: int) -> list:
-    from warpmask.commands.design import design_settings, run_design
+    from warpmask.commands.design import run_design
     from warpmask.commands.fit import solver_settings
     from warpmask.commands.placement import setup_scene
-    from warpmask.records.base import RecordError, open_recorders
+    from warpmask.design.settings import design_settings
+    from warpmask.records.frame import RecordError
+    from warpmask.records.recorders import open_recorders
 
     rows = []
     with tempfile.TemporaryDirectory(prefix="part_costs_") as tmp:
-        for label, records in [("no records", {}), ("Rerun .rrd", {"rerun": f"{tmp}/run.rrd"}), ("USD stage", {"usd": f"{tmp}/run.usdc"}), ("Rerun and USD", {"rerun": f"{tmp}/both.rrd", "usd": f"{tmp}/both.usdc"})]:
+        for label, records in [
+            ("no records", {}),
+            ("Rerun .rrd", {"rerun": f"{tmp}/run.rrd"}),
+            ("USD stage", {"usd": f"{tmp}/run.usdc"}),
+            ("Rerun and USD", {"rerun": f"{tmp}/both.rrd", "usd": f"{tmp}/both.usdc"}),
+        ]:
             setup = setup_scene(scene, device=device)
             start = time.perf_counter()
             try:
@@ -97,10 +106,17 @@ def design_variants(scene, device: str, steps: int) -> list:
                 print(json.dumps(rows[-1]), flush=True)
                 continue
             try:
-                result = run_design(setup, design_settings(scene.design, steps=steps), solver_settings(scene.solver), on_step=recorders.on_step)
+                result = run_design(
+                    setup,
+                    design_settings(scene.design, steps=steps),
+                    solver_settings(scene.solver),
+                    on_step=recorders.on_step,
+                )
             finally:
                 recorders.close()
-            rows.append({"part": label, "time_s": time.perf_counter() - start, "steps": len(result.optimiser.history) - 1})
+            rows.append(
+                {"part": label, "time_s": time.perf_counter() - start, "steps": len(result.optimiser.history) - 1}
+            )
             print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -116,13 +132,28 @@ def render(bench: Path = BENCH) -> None:
     for path in sorted(bench.glob("parts_*.json")):
         data = json.loads(path.read_text())
         h = data["header"]
-        lines += [f"### {h['device_name']}", "", f"- `{path.relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}", ""]
+        lines += [
+            f"### {h['device_name']}",
+            "",
+            f"- `{path.relative_to(REPO_ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}",
+            "",
+        ]
         base = data["fit"][0]["time_s"]
-        lines += ["| fit variant | time [s] | x default | Newton / PCG | status |", "| :--- | ---: | ---: | ---: | :--- |"]
+        lines += [
+            "| fit variant | time [s] | x default | Newton / PCG | status |",
+            "| :--- | ---: | ---: | ---: | :--- |",
+        ]
         for r in data["fit"]:
-            lines.append(f"| {r['part']} | {r['time_s']:.3f} | {r['time_s'] / base:.2f} | {r['newton_iterations']} / {r['cg_iterations']} | {r['status']} |")
+            lines.append(
+                f"| {r['part']} | {r['time_s']:.3f} | {r['time_s'] / base:.2f} | {r['newton_iterations']} / "
+                f"{r['cg_iterations']} | {r['status']} |"
+            )
         base = data["design"][0]["time_s"]
-        lines += ["", f"| design ({data['design'][0]['steps']} steps, set-up included) | time [s] | x no records |", "| :--- | ---: | ---: |"]
+        lines += [
+            "",
+            f"| design ({data['design'][0]['steps']} steps, set-up included) | time [s] | x no records |",
+            "| :--- | ---: | ---: |",
+        ]
         for r in data["design"]:
             if r["time_s"] is None:
                 lines.append(f"| {r['part']} | not measured: {r['skipped']} | |")
@@ -130,18 +161,18 @@ def render(bench: Path = BENCH) -> None:
                 lines.append(f"| {r['part']} | {r['time_s']:.2f} | {r['time_s'] / base:.2f} |")
         lines.append("")
     (bench / "section_parts.md").write_text("\n".join(lines))
-    assemble_benchmarks()
+    assemble_benchmarks(bench)
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = study_parser(__doc__, prog)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--scene", default="default")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--out", default=None)
     parser.add_argument("--render", action="store_true", help="only write the section from docs/bench/parts_*.json")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.render:
         render()
         return 0
@@ -152,10 +183,10 @@ def main() -> int:
     wp.config.quiet = True
     wp.init()
     scene = load_scene(args.scene)
-    data = {"header": run_header(device=args.device, device_name=device_name(args.device)), "fit": fit_variants(scene, args.device, args.repeat)}
+    data = {"header": run_header(args.device), "fit": fit_variants(scene, args.device, args.repeat)}
     data["design"] = design_variants(scene, args.device, args.steps)
     out = Path(args.out or BENCH / f"parts_{args.device.replace(':', '')}.json")
-    atomic_write(out, lambda tmp: tmp.write_text(json.dumps(data, indent=2)))
+    write_json(out, data)
     print(f"wrote {out}")
     return 0
 

@@ -1,8 +1,8 @@
 """Faces designed per hour through Ray (``warpmask batch --ray``) against the plain batch, on one machine.
 
-    WARPMASK_DATA=/path/to/data python tools/ray_throughput.py --device cpu --faces 8 --workers 1 2
-    WARPMASK_DATA=/path/to/data python tools/ray_throughput.py --device cuda:0 --faces 64 --workers 1
-    python tools/ray_throughput.py --render      # docs/benchmarks.md from docs/bench/ray_*.json
+    WARPMASK_DATA=/path/to/data python tools/bench.py ray --device cpu --faces 8 --workers 1 2
+    WARPMASK_DATA=/path/to/data python tools/bench.py ray --device cuda:0 --faces 64 --workers 1
+    python tools/bench.py ray --render           # docs/benchmarks.md from docs/bench/ray_*.json
 
 The same ``--faces`` faces (drawn from the ICT-FaceKit model with ``--seed``) are designed by the
 plain batch (one process, ``--batch-size FACES``) and through a local Ray cluster started by the
@@ -19,7 +19,6 @@ Writes ``--out`` (default ``docs/bench/ray_<device>.json``); ``--render`` writes
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -30,13 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from batch_throughput import batch_command, face_model  # noqa: E402
-from fit_faces import assemble_benchmarks, run_header  # noqa: E402
-from warpmask.io.export import atomic_write  # noqa: E402
-
-ROOT = Path(__file__).resolve().parent.parent
-BENCH = ROOT / "docs" / "bench"
+from tools.batch_throughput import batch_command, face_model
+from tools.common import BENCH, REPO_ROOT, assemble_benchmarks, run_header, study_parser, write_json
 
 
 def _results(out: Path) -> dict:
@@ -61,9 +55,13 @@ def measure(device: str, faces: int, workers: list, steps: int, seed: int, model
     work = Path(tempfile.mkdtemp(prefix="ray_throughput_"))
 
     def run(out: Path, n: int, batch: int, extra: list, run_steps: int = steps) -> float:
-        command = batch_command(model, seed, faces=n, batch_size=batch, steps=run_steps, out=out, device=device, extra=tuple(extra))
+        command = batch_command(
+            model, seed, faces=n, batch_size=batch, steps=run_steps, out=out, device=device, extra=tuple(extra)
+        )
         start = time.perf_counter()
-        subprocess.run(command, check=False, stdout=subprocess.DEVNULL, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+        subprocess.run(
+            command, check=False, stdout=subprocess.DEVNULL, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+        )
         return time.perf_counter() - start
 
     rows = []
@@ -78,15 +76,17 @@ def measure(device: str, faces: int, workers: list, steps: int, seed: int, model
             done = sum(r["status"] == "done" for r in results.values())
             if w is None:
                 plain = results
-            rows.append({
-                "run": label,
-                "workers": w,
-                "faces": faces,
-                "done": done,
-                "seconds": seconds,
-                "faces_per_hour": 3600.0 * done / seconds,
-                "largest_difference_to_plain": None if w is None else _largest_difference(plain, results),
-            })
+            rows.append(
+                {
+                    "run": label,
+                    "workers": w,
+                    "faces": faces,
+                    "done": done,
+                    "seconds": seconds,
+                    "faces_per_hour": 3600.0 * done / seconds,
+                    "largest_difference_to_plain": None if w is None else _largest_difference(plain, results),
+                }
+            )
             print(json.dumps(rows[-1]), flush=True)
             if on_row:
                 on_row(rows)
@@ -115,7 +115,9 @@ def render(bench: Path = BENCH) -> None:
         lines += [
             f"### {h['device_name']}",
             "",
-            f"- `{path.relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; {m['cpu_model']}, {m['usable_cpus']} usable CPUs, Python {m['python']}, Warp {m['warp']}; steps at most {h['steps']}",
+            f"- `{path.relative_to(REPO_ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; "
+            f"{m['cpu_model']}, {m['usable_cpus']} usable CPUs, Python {m['python']}, Warp {m['warp']}; steps at most "
+            f"{h['steps']}",
             "",
             "| run | workers | faces done | wall [s] | faces / hour | speed-up | largest difference |",
             "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
@@ -124,38 +126,39 @@ def render(bench: Path = BENCH) -> None:
         for r in data["rows"]:
             diff = r["largest_difference_to_plain"]
             lines.append(
-                f"| {r['run']} | {r['workers'] or '-'} | {r['done']} / {r['faces']} | {r['seconds']:.1f} | {r['faces_per_hour']:.0f} | "
+                f"| {r['run']} | {r['workers'] or '-'} | {r['done']} / {r['faces']} | {r['seconds']:.1f} | "
+                f"{r['faces_per_hour']:.0f} | "
                 f"{base / r['seconds']:.2f} | {'-' if diff is None else f'{diff:.1e}'} |"
             )
         lines.append("")
     (bench / "section_ray.md").write_text("\n".join(lines))
-    assemble_benchmarks()
+    assemble_benchmarks(bench)
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = study_parser(__doc__, prog)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--faces", type=int, default=8)
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--model", default=None, help="face model .npz (default: $WARPMASK_DATA/faces/ict_facekit_face_model.npz)")
+    parser.add_argument(
+        "--model", default=None, help="face model .npz (default: $WARPMASK_DATA/faces/ict_facekit_face_model.npz)"
+    )
     parser.add_argument("--out", default=None)
-    parser.add_argument("--render", action="store_true", help="only write docs/benchmarks.md from docs/bench/ray_*.json")
-    args = parser.parse_args()
+    parser.add_argument(
+        "--render", action="store_true", help="only write docs/benchmarks.md from docs/bench/ray_*.json"
+    )
+    args = parser.parse_args(argv)
     if args.render:
         render()
         return 0
     model = face_model(args.model)
-    import warp as wp
-
-    wp.init()
-    header = run_header(device=args.device, device_name=wp.get_device(args.device).name, steps=args.steps, faces=args.faces, workers=args.workers, seed=args.seed)
+    header = run_header(args.device, steps=args.steps, faces=args.faces, workers=args.workers, seed=args.seed)
     out = Path(args.out or BENCH / f"ray_{args.device.replace(':', '')}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
 
     def write(rows):  # after every run: a study cut short keeps what it measured
-        atomic_write(out, lambda tmp: tmp.write_text(json.dumps({"header": header, "rows": rows}, indent=2)))
+        write_json(out, {"header": header, "rows": rows})
 
     measure(args.device, args.faces, args.workers, args.steps, args.seed, model, on_row=write)
     print(f"wrote {out}")

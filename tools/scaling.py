@@ -1,9 +1,9 @@
 """Fit and design time against the tet count (n_u x n_t x n_h), on one device.
 
-    python tools/scaling.py --device cpu                 # docs/bench/scaling_cpu.json
-    python tools/scaling.py --device cuda:0              # docs/bench/scaling_cuda0.json
-    python tools/scaling.py --device cpu --preconditioner block-jacobi --design-limit 0
-    python tools/scaling.py --render                     # docs/bench/section_scaling.md (+ PNG)
+    python tools/bench.py scaling --device cpu           # docs/bench/scaling_cpu.json
+    python tools/bench.py scaling --device cuda:0        # docs/bench/scaling_cuda0.json
+    python tools/bench.py scaling --device cpu --preconditioner block-jacobi --design-limit 0
+    python tools/bench.py scaling --render               # docs/bench/section_scaling.md (+ PNG)
 
 The default scene's cushion is meshed at every resolution of ``--sizes`` (1,000 to 50,000
 tets; tets = 5 (n_u - 1) n_t (n_h - 1)).  At each:
@@ -18,19 +18,14 @@ size whose design exceeds ``--design-limit`` tets is left out of the design part
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import assemble_benchmarks, device_name, run_header  # noqa: E402
-from warpmask.io.export import atomic_write  # noqa: E402
+from tools.common import BENCH, REPO_ROOT, assemble_benchmarks, run_header, study_parser, write_json
 
-ROOT = Path(__file__).resolve().parent.parent
-BENCH = ROOT / "docs" / "bench"
 SIZES = {  # tets: (n_u, n_t, n_h)
     1000: (5, 50, 2),
     2500: (11, 50, 2),
@@ -45,9 +40,10 @@ def measure_size(scene, device: str, resolution, repeat: int, steps: int, design
     import numpy as np
     import warp as wp
 
-    from warpmask.commands.design import design_settings, run_design
+    from warpmask.commands.design import run_design
     from warpmask.commands.fit import solver_settings
     from warpmask.commands.placement import setup_scene
+    from warpmask.design.settings import design_settings
     from warpmask.sim.solver import Preconditioner, SolverQuasiStatic
 
     scene = replace(scene, resolution=resolution)
@@ -106,28 +102,41 @@ def render(bench: Path = BENCH) -> None:
     ]
     for run in runs:
         h = run["header"]
-        lines += [f"### {h['device_name']}, {h.get('preconditioner', 'slice')} preconditioner", "", f"- `{run['path'].relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}", ""]
         lines += [
-            "| tets | n_u x n_t x n_h | fit [s] | Newton / PCG | ms / PCG iteration | fit status | design set-up [s] | s / design step |",
+            f"### {h['device_name']}, {h.get('preconditioner', 'slice')} preconditioner",
+            "",
+            f"- `{run['path'].relative_to(REPO_ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}",
+            "",
+        ]
+        lines += [
+            "| tets | n_u x n_t x n_h | fit [s] | Newton / PCG | ms / PCG iteration | fit status | design set-up [s] | "
+            "s / design step |",
             "| ---: | :---: | ---: | ---: | ---: | :--- | ---: | ---: |",
         ]
         for r in run["rows"]:
             f, d = r["fit"], r.get("design")
             design = f"{d['setup_s']:.2f} | {d['seconds_per_step']:.2f}" if d else "- | -"
             lines.append(
-                f"| {r['tets']} | {r['n_u']} x {r['n_t']} x {r['n_h']} | {f['time_s']:.3f} | {f['newton_iterations']} / {f['cg_iterations']} "
+                f"| {r['tets']} | {r['n_u']} x {r['n_t']} x {r['n_h']} | {f['time_s']:.3f} | {f['newton_iterations']} "
+                f"/ {f['cg_iterations']} "
                 f"| {f['ms_per_cg_iteration']:.3f} | {f['status']} | {design} |"
             )
         rows = run["rows"]
         if len(rows) >= 2:
             a, b = rows[0], rows[-1]
             growth = (b["fit"]["ms_per_cg_iteration"] / a["fit"]["ms_per_cg_iteration"]) / (b["tets"] / a["tets"])
-            lines += ["", f"From {a['tets']} to {b['tets']} tets ({b['tets'] / a['tets']:.0f}x), the cost of a PCG iteration grows {b['fit']['ms_per_cg_iteration'] / a['fit']['ms_per_cg_iteration']:.1f}x ({growth:.2f} of linear) and the PCG iterations of a fit {b['fit']['cg_iterations'] / a['fit']['cg_iterations']:.1f}x."]
+            lines += [
+                "",
+                f"From {a['tets']} to {b['tets']} tets ({b['tets'] / a['tets']:.0f}x), the cost of a PCG iteration "
+                f"grows {b['fit']['ms_per_cg_iteration'] / a['fit']['ms_per_cg_iteration']:.1f}x ({growth:.2f} of "
+                "linear) and the PCG iterations of a fit "
+                f"{b['fit']['cg_iterations'] / a['fit']['cg_iterations']:.1f}x.",
+            ]
         lines.append("")
     if _plot(runs, bench / "scaling.png"):
         lines += ["![fit time and time per PCG iteration against tets](bench/scaling.png)", ""]
     (bench / "section_scaling.md").write_text("\n".join(lines))
-    assemble_benchmarks()
+    assemble_benchmarks(bench)
 
 
 def _plot(runs: list, path: Path) -> bool:
@@ -158,8 +167,8 @@ def _plot(runs: list, path: Path) -> bool:
     return True
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = study_parser(__doc__, prog)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--scene", default="default")
     parser.add_argument("--sizes", type=int, nargs="+", default=sorted(SIZES), choices=sorted(SIZES))
@@ -169,32 +178,37 @@ def main() -> int:
     parser.add_argument("--preconditioner", default="slice", choices=["slice", "block-jacobi"])
     parser.add_argument("--out", default=None)
     parser.add_argument("--render", action="store_true", help="only write the section from docs/bench/scaling_*.json")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.render:
         render()
         return 0
     import warp as wp
 
-    from warpmask.io.scene import load_scene
     from warpmask.geometry.sweep import ShellResolution
+    from warpmask.io.scene import load_scene
 
     wp.config.quiet = True
     wp.init()
-    header = run_header(device=args.device, device_name=device_name(args.device), steps=args.steps, preconditioner=args.preconditioner)
+    header = run_header(args.device, steps=args.steps, preconditioner=args.preconditioner)
     suffix = "" if args.preconditioner == "slice" else f"_{args.preconditioner}"
     out = Path(args.out or BENCH / f"scaling_{args.device.replace(':', '')}{suffix}.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
     scene = load_scene(args.scene)
     rows = []
     for tets in args.sizes:
-        row = measure_size(scene, args.device, ShellResolution(**dict(zip(('n_u', 'n_t', 'n_h'), SIZES[tets]))), args.repeat, args.steps, tets <= args.design_limit, args.preconditioner)
+        row = measure_size(
+            scene,
+            args.device,
+            ShellResolution(**dict(zip(("n_u", "n_t", "n_h"), SIZES[tets]))),
+            args.repeat,
+            args.steps,
+            tets <= args.design_limit,
+            args.preconditioner,
+        )
         rows.append(row)
         print(json.dumps(row), flush=True)
-        atomic_write(out, lambda tmp: tmp.write_text(json.dumps({"header": header, "rows": rows}, indent=2)))
+        write_json(out, {"header": header, "rows": rows})
     print(f"wrote {out}")
     return 0
-
-
 
 
 if __name__ == "__main__":

@@ -1,52 +1,49 @@
 """What a soft-tissue layer over the face changes and costs (``warpmask.therapy.tissue``).
 
-    python tools/tissue_study.py --device cpu            # docs/bench/tissue_cpu.json + section
-    python tools/tissue_study.py --render                # the section from the JSONs
+    python tools/bench.py tissue --device cpu            # docs/bench/tissue_cpu.json + section
+    python tools/bench.py tissue --render                # the section from the JSONs
 
-The default scene fitted on the rigid face and on layers of thickness 5 mm and Young's moduli
-0.02, 0.05 and 0.2 MPa (soft fat to firm skin over bone), and on a layer so stiff it is nearly
-rigid (10 MPa, 0.5 mm).  For each: the fit's time (best of ``--repeat``, after a warm-up that
-compiles the kernels) as a ratio to the rigid fit's in the same run, its Newton and PCG
-iterations, the paper's measures, the peak pressure, the contact area, the total force, the
-deepest penetration (the layer's indentation) and the seal check at 0 cmH2O with the highest
-sealed pressure (the scene's fixed frame, 8 halvings over 0-40 cmH2O).
+The scene (``--scene``, default the shipped ``default``, with its solver settings) fitted on the
+rigid face and on layers of thickness 5 mm and Young's moduli 0.02, 0.05 and 0.2 MPa (soft fat to
+firm skin over bone), and on a layer so stiff it is nearly rigid (10 MPa, 0.5 mm).  For each: the
+fit's time (best of ``--repeat``, after a warm-up that compiles the kernels) as a ratio to the rigid
+fit's in the same run, its Newton and PCG iterations, the paper's measures, the peak pressure, the
+contact area, the total force, the deepest penetration (the layer's indentation) and the seal check
+at 0 cmH2O with the highest sealed pressure (the scene's fixed frame, 8 halvings over 0-40 cmH2O).
 
-Writes ``--out`` (default ``docs/bench/tissue_<device>.json``) and ``docs/bench/section_tissue.md``,
-and assembles ``docs/benchmarks.md``.
+Writes ``--out`` (default ``docs/bench/tissue_<device>.json``), renders ``section_tissue.md`` from every
+``tissue_*.json`` beside it and assembles ``benchmarks.md`` one folder up (``docs/benchmarks.md`` by default).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_faces import assemble_benchmarks, device_name, run_header  # noqa: E402
-from warpmask.io.export import atomic_write  # noqa: E402
+from tools.common import BENCH, assemble_benchmarks, public_path, run_header, study_parser, write_json
 
-ROOT = Path(__file__).resolve().parent.parent
-BENCH = ROOT / "docs" / "bench"
 LAYERS = [None, (0.02, 5.0), (0.05, 5.0), (0.2, 5.0), (10.0, 0.5)]  # (E_t [MPa], h [mm])
 
 
-def measure(device: str, repeat: int) -> list:
-    from warpmask.sim.measures import compute_measures
+def measure(scene_name: str, device: str, repeat: int) -> list:
+    from warpmask.commands.fit import solver_settings
     from warpmask.commands.placement import setup_scene
     from warpmask.io.scene import load_scene
+    from warpmask.sim.measures import compute_measures
+    from warpmask.sim.solver import SolverQuasiStatic
     from warpmask.therapy.seal import highest_sealed_pressure
-    from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
     from warpmask.therapy.settings import TherapySettings
     from warpmask.therapy.tissue import TissueSettings, apply_tissue
 
-    setup = setup_scene(load_scene("default"), device=device)
+    scene = load_scene(scene_name)
+    setup = setup_scene(scene, device=device)
     model = setup.model
     rows = []
 
     def fit(layer):
-        solver = SolverQuasiStatic(model, SolverSettings())
+        solver = SolverQuasiStatic(model, solver_settings(scene.solver))
         apply_tissue(solver, layer)
         state, report = solver.solve(model.state())
         return solver, state, report
@@ -94,7 +91,8 @@ def render(bench: Path = BENCH) -> None:
         "## Soft-tissue layer (`tools/tissue_study.py`)",
         "",
         "The default scene (2,500 tets) on the rigid face and on a Winkler layer of thickness h and modulus E_t",
-        "(`warpmask.therapy.tissue`): what the layer changes in the fit and what it costs (time as a ratio to the rigid",
+        "(`warpmask.therapy.tissue`): what the layer changes in the fit and what it costs (time as a ratio to the "
+        "rigid",
         "fit measured in the same run). Penetration: the deepest node behind the undeformed skin (the layer's",
         "indentation; on the rigid face the penalty's). Highest sealed pressure: the scene's fixed frame.",
         "",
@@ -102,35 +100,42 @@ def render(bench: Path = BENCH) -> None:
     for path in sorted(bench.glob("tissue_*.json")):
         data = json.loads(path.read_text())
         h = data["header"]
-        lines += [f"- `{path.relative_to(ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; {h['device_name']}", ""]
         lines += [
-            "| layer | fit [s] | time / rigid | Newton / CG | E_leak | E_comf [MPa²] | peak pressure [MPa] | contact area [mm²] | total force [N] | penetration [mm] | highest sealed [cmH2O] |",
+            f"- `{public_path(path)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; {h['device_name']}",
+            "",
+        ]
+        lines += [
+            "| layer | fit [s] | time / rigid | Newton / CG | E_leak | E_comf [MPa²] | peak pressure [MPa] | contact "
+            "area [mm²] | total force [N] | penetration [mm] | highest sealed [cmH2O] |",
             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for r in data["rows"]:
             lines.append(
-                f"| {r['layer']} | {r['fit_s']:.2f} | {r['time_ratio_to_rigid']:.2f} | {r['newton_iterations']} / {r['cg_iterations']} | {r['E_leak']:.4g} | {r['E_comf']:.4g} "
-                f"| {r['max_pressure_MPa']:.3g} | {r['contact_area_mm2']:.4g} | {r['total_force_N']:.3g} | {r['max_penetration_mm']:.3g} | {r['highest_sealed_pressure_cmH2O']:.3g} |"
+                f"| {r['layer']} | {r['fit_s']:.2f} | {r['time_ratio_to_rigid']:.2f} | {r['newton_iterations']} / "
+                f"{r['cg_iterations']} | {r['E_leak']:.4g} | {r['E_comf']:.4g} "
+                f"| {r['max_pressure_MPa']:.3g} | {r['contact_area_mm2']:.4g} | {r['total_force_N']:.3g} | "
+                f"{r['max_penetration_mm']:.3g} | {r['highest_sealed_pressure_cmH2O']:.3g} |"
             )
         lines.append("")
     (bench / "section_tissue.md").write_text("\n".join(lines))
-    assemble_benchmarks()
+    assemble_benchmarks(bench)
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    parser = study_parser(__doc__, prog)
+    parser.add_argument("--scene", default="default")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--out", default=None)
     parser.add_argument("--render", action="store_true")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    out = Path(args.out or BENCH / f"tissue_{args.device.replace(':', '')}.json")
     if not args.render:
-        rows = measure(args.device, args.repeat)
-        header = run_header(device=args.device, device_name=device_name(args.device), repeat=args.repeat)
-        out = Path(args.out or BENCH / f"tissue_{args.device.replace(':', '')}.json")
-        atomic_write(out, lambda tmp: tmp.write_text(json.dumps({"header": header, "rows": rows}, indent=2)))
+        rows = measure(args.scene, args.device, args.repeat)
+        header = run_header(args.device, scene=args.scene, repeat=args.repeat)
+        write_json(out, {"header": header, "rows": rows})
         print(f"wrote {out}")
-    render()
+    render(out.parent)
     return 0
 
 

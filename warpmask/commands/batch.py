@@ -33,13 +33,21 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+import warp as wp
 
-from warpmask.io.export import atomic_write
-from warpmask.face.mesh import SUPPORTED_SUFFIXES
-from warpmask.sim.model import ModelBuilder
+from warpmask.commands.design import run_design_batch, write_design
+from warpmask.commands.fit import FitResult, solver_settings, write_fit
 from warpmask.commands.placement import SceneSetup, place_scene
-from warpmask.io.scene import scene_from_mapping
+from warpmask.design.map import DesignError
+from warpmask.design.settings import design_settings
+from warpmask.face.landmarks import detect_landmarks
+from warpmask.face.mesh import SUPPORTED_SUFFIXES, face_from_arrays
 from warpmask.geometry.tetmesh import ShellGeometryError
+from warpmask.io.export import atomic_write
+from warpmask.io.scene import scene_from_mapping
+from warpmask.sim.measures import compute_measures
+from warpmask.sim.model import ModelBuilder
+from warpmask.sim.solver import SolverQuasiStatic, SolveStatus
 
 RESULT_FILE = "result.json"
 #: Landmarks of :func:`sampled_faces` given by vertex index in the model file (the rest detected).
@@ -73,7 +81,9 @@ class BatchSettings:
     retry_failed: bool = False
     tables: dict = field(default_factory=dict)
     steps: int | None = None
-    formats: tuple = ("stl",)  # of each optimised cushion's surface and shell; () writes none (the shell is still checked)
+    formats: tuple = (
+        "stl",
+    )  # of each optimised cushion's surface and shell; () writes none (the shell is still checked)
 
 
 def face_jobs(paths: list) -> list:
@@ -104,7 +114,16 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._") or "face"
 
 
-def sampled_faces(model_file: Path, count: int, *, seed: int, out: Path, sigma: float = 1.0, expressions: Path | None = None, expression_scale: float = 0.0) -> list:
+def sampled_faces(
+    model_file: Path,
+    count: int,
+    *,
+    seed: int,
+    out: Path,
+    sigma: float = 1.0,
+    expressions: Path | None = None,
+    expression_scale: float = 0.0,
+) -> list:
     """Draw ``count`` faces from a linear face model and write each as ``OUT/faces/NAME/face.ply``.
 
     The model file (``.npz``, mm) holds ``mean`` (V, 3), ``identity_basis`` (K, V, 3) (the change
@@ -128,13 +147,13 @@ def sampled_faces(model_file: Path, count: int, *, seed: int, out: Path, sigma: 
         l68 = data["landmark68_vertices"]
         index.update({k: int(l68[i]) for k, i in LANDMARK68.items()})
     except (OSError, KeyError, ValueError) as exc:
-        raise BatchError(f"{model_file}: not a face model with mean, identity_basis, triangles, nose_tip_vertex, sellion_vertex and landmark68_vertices ({exc})") from None
+        raise BatchError(
+            f"{model_file}: not a face model with mean, identity_basis, triangles, nose_tip_vertex, sellion_vertex "
+            f"and landmark68_vertices ({exc})"
+        ) from None
     if basis.ndim != 3 or basis.shape[1:] != mean.shape or triangles.max() >= len(mean):
         raise BatchError(f"{model_file}: identity_basis {basis.shape} and triangles do not match mean {mean.shape}")
     if "pogonion" not in index:
-        from warpmask.face.mesh import face_from_arrays
-        from warpmask.face.landmarks import detect_landmarks
-
         chin = detect_landmarks(face_from_arrays(mean, triangles, name=f"{model_file.stem} mean")).pogonion
         index["pogonion"] = int(np.argmin(np.linalg.norm(mean - chin, axis=1)))
     ebasis = None
@@ -151,12 +170,23 @@ def sampled_faces(model_file: Path, count: int, *, seed: int, out: Path, sigma: 
         if ebasis is not None:
             vertices += np.tensordot(rng.uniform(0.0, expression_scale, ebasis.shape[0]), ebasis, axes=1)
         vertices -= vertices[index["nose_tip"]]
-        vertices = vertices.astype(np.float32).astype(np.float64)  # what the PLY file holds: the landmarks agree with it
+        vertices = vertices.astype(np.float32).astype(
+            np.float64
+        )  # what the PLY file holds: the landmarks agree with it
         name = f"sample_{seed}_{k:05d}"
         path = Path(out) / "faces" / name / "face.ply"
         if not path.exists():
-            atomic_write(path, lambda tmp: trimesh.Trimesh(vertices, triangles, process=False).export(tmp, file_type="ply"))
-        jobs.append(FaceJob(name=name, path=path, landmarks={k2: vertices[i].tolist() for k2, i in index.items()}, source=f"{model_file.name} seed {seed} sample {k}"))
+            atomic_write(
+                path, lambda tmp: trimesh.Trimesh(vertices, triangles, process=False).export(tmp, file_type="ply")
+            )
+        jobs.append(
+            FaceJob(
+                name=name,
+                path=path,
+                landmarks={k2: vertices[i].tolist() for k2, i in index.items()},
+                source=f"{model_file.name} seed {seed} sample {k}",
+            )
+        )
     return jobs
 
 
@@ -168,7 +198,9 @@ class _Ready:
     setup_seconds: float
 
 
-def run_batch(jobs: list, out: Path, settings: BatchSettings, *, device=None, progress=None, summary: bool = True) -> list:
+def run_batch(
+    jobs: list, out: Path, settings: BatchSettings, *, device=None, progress=None, summary: bool = True
+) -> list:
     """Design (or evaluate) every face of ``jobs``; returns the summary rows (one per job).
     Without ``summary`` no ``summary.*`` is written (a shard of a larger run, whose driver
     writes it) and the rows are not read."""
@@ -229,15 +261,15 @@ def _prepare(out: Path, job: FaceJob, settings: BatchSettings, device, progress)
     except Exception as exc:  # noqa: BLE001 - every failure of one face is that face's record
         _fail(out, job, "setup", exc, progress)
         return None
-    setup = SceneSetup(scene=scene, face=placed.face, landmarks=placed.landmarks, design=placed.design, model=None, faces=[placed.face])
+    setup = SceneSetup(
+        scene=scene, face=placed.face, landmarks=placed.landmarks, design=placed.design, model=None, faces=[placed.face]
+    )
     return _Ready(job=job, setup=setup, setup_seconds=time.perf_counter() - start)
 
 
 def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progress) -> None:
     """Run a batch; faces whose shell cannot be meshed or whose design cannot start are recorded
     and the rest rerun; any other error reruns the faces one at a time."""
-    from warpmask.design.map import DesignError
-
     while ready:
         try:
             _run(out, ready, settings, device, progress)
@@ -256,7 +288,11 @@ def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progr
             if len(ready) == 1:
                 _fail(out, ready[0].job, "design" if not settings.evaluate_only else "evaluation", exc, progress)
                 return
-            print(f"warpmask: a batch of {len(ready)} faces failed ({type(exc).__name__}: {exc}); running them one at a time", file=sys.stderr)
+            print(
+                f"warpmask: a batch of {len(ready)} faces failed ({type(exc).__name__}: {exc}); running them one at a "
+                "time",
+                file=sys.stderr,
+            )
             for r in ready:
                 _run_isolated(out, [r], settings, device, progress)
             return
@@ -299,9 +335,6 @@ def _model(ready: list, device):
 
 
 def _run(out: Path, ready: list, settings: BatchSettings, device, progress) -> None:
-    from warpmask.commands.design import design_settings, run_design_batch, write_design
-    from warpmask.commands.fit import solver_settings, write_fit
-
     start = time.perf_counter()
     model = _model(ready, device)
     scene = ready[0].setup.scene
@@ -315,8 +348,6 @@ def _run(out: Path, ready: list, settings: BatchSettings, device, progress) -> N
         results = run_design_batch(model, [r.setup for r in ready], design, solver, on_step=on_step)
     batch_info["wall_s"] = time.perf_counter() - start
     if model.device.is_cuda:
-        import warp as wp
-
         batch_info["mempool_peak_GiB"] = wp.get_mempool_used_mem_high(model.device) / 2**30  # since the process started
     for r, result in zip(ready, results):
         folder = out / "faces" / r.job.name
@@ -337,22 +368,26 @@ def _run(out: Path, ready: list, settings: BatchSettings, device, progress) -> N
 
 def _evaluate(model, ready: list, solver_settings) -> list:
     """One batched solve of the placed templates (no optimisation): FitResults per face."""
-    from warpmask.commands.fit import FitResult
-    from warpmask.sim.measures import compute_measures
-    from warpmask.sim.solver import SolverQuasiStatic
-
     solver = SolverQuasiStatic(model, solver_settings)
     state, report = solver.solve(model.state())
     forces, _ = solver.elastic_forces(state.positions)
     measures = compute_measures(model, state.positions, forces)
     deformed, f = state.positions.numpy(), forces.numpy()
-    return [FitResult(setup=r.setup, settings=solver_settings, report=report.select(k), deformed=deformed[k], forces=f[k], measures=measures[k]) for k, r in enumerate(ready)]
+    return [
+        FitResult(
+            setup=r.setup,
+            settings=solver_settings,
+            report=report.select(k),
+            deformed=deformed[k],
+            forces=f[k],
+            measures=measures[k],
+        )
+        for k, r in enumerate(ready)
+    ]
 
 
 def _evaluation_problem(result) -> str:
     """Why an evaluated fit cannot be scored, or ''."""
-    from warpmask.sim.solver import SolveStatus
-
     status = result.report.status[0]
     if not result.measures.in_contact:
         return "the cushion does not touch the face"
@@ -365,12 +400,22 @@ def _done(out: Path, ready: _Ready, summary: dict, batch_info: dict, settings: B
     per_face = batch_info["wall_s"] / batch_info["size"]
     if settings.evaluate_only:
         m = summary["measures"]
-        measures = {"initial_E_leak": m["E_leak"], "initial_E_comf": m["E_comf"], "optimised_E_leak": None, "optimised_E_comf": None}
+        measures = {
+            "initial_E_leak": m["E_leak"],
+            "initial_E_comf": m["E_comf"],
+            "optimised_E_leak": None,
+            "optimised_E_comf": None,
+        }
         extra = {"valid": True, "steps": 0, "violations": [], "solve": summary["solve"]}
     else:
         t = summary["table1"]
         measures = {k: t[k] for k in ("initial_E_leak", "initial_E_comf", "optimised_E_leak", "optimised_E_comf")}
-        extra = {"valid": summary["valid"], "steps": summary["steps"], "stop": summary["stop"], "violations": summary["violations"]}
+        extra = {
+            "valid": summary["valid"],
+            "steps": summary["steps"],
+            "stop": summary["stop"],
+            "violations": summary["violations"],
+        }
     record = {
         "face": ready.job.name,
         "source": ready.job.source,
@@ -433,8 +478,25 @@ def write_summary(out: Path, jobs: list) -> list:
     writer.writerows(rows)
     atomic_write(out / "summary.csv", lambda tmp: tmp.write_text(buffer.getvalue()))
     done = [r for r in rows if r["status"] == "done"]
-    totals = {"faces": len(rows), "done": len(done), "failed": sum(r["status"] == "failed" for r in rows), "pending": sum(r["status"] == "pending" for r in rows)}
-    atomic_write(out / "summary.json", lambda tmp: tmp.write_text(json.dumps({"totals": totals, "units": {"length": "mm", "force": "N", "pressure": "MPa", "E_comf": "MPa^2", "time": "s"}, "faces": rows}, indent=2)))
+    totals = {
+        "faces": len(rows),
+        "done": len(done),
+        "failed": sum(r["status"] == "failed" for r in rows),
+        "pending": sum(r["status"] == "pending" for r in rows),
+    }
+    atomic_write(
+        out / "summary.json",
+        lambda tmp: tmp.write_text(
+            json.dumps(
+                {
+                    "totals": totals,
+                    "units": {"length": "mm", "force": "N", "pressure": "MPa", "E_comf": "MPa^2", "time": "s"},
+                    "faces": rows,
+                },
+                indent=2,
+            )
+        ),
+    )
     atomic_write(out / "summary.md", lambda tmp: tmp.write_text(_markdown(rows, totals)))
     return rows
 
@@ -454,14 +516,18 @@ def _markdown(rows: list, totals: dict) -> str:
         f"{totals['faces']} faces: {totals['done']} done, {totals['failed']} failed, {totals['pending']} pending. "
         "Units: mm, N, MPa; times in seconds (per face: the batch's wall time / its size).",
         "",
-        "| face | status | E_leak initial | E_leak optimised | change | E_comf initial [MPa²] | E_comf optimised | change | steps | time/face [s] | error |",
+        "| face | status | E_leak initial | E_leak optimised | change | E_comf initial [MPa²] | E_comf optimised | "
+        "change | steps | time/face [s] | error |",
         "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for r in rows:
         status = r["status"] if r["valid"] in (None, True) else "done (invalid)"
         lines.append(
-            f"| {r['face']} | {status} | {_num(r['initial_E_leak'])} | {_num(r['optimised_E_leak'])} | {_change(r['initial_E_leak'], r['optimised_E_leak'])} "
-            f"| {_num(r['initial_E_comf'])} | {_num(r['optimised_E_comf'])} | {_change(r['initial_E_comf'], r['optimised_E_comf'])} "
-            f"| {_num(r['steps'], 'd')} | {_num(r['time_per_face_s'], '.2f')} | {(r['error'] or '').replace('|', '/')} |"
+            f"| {r['face']} | {status} | {_num(r['initial_E_leak'])} | {_num(r['optimised_E_leak'])} | "
+            f"{_change(r['initial_E_leak'], r['optimised_E_leak'])} "
+            f"| {_num(r['initial_E_comf'])} | {_num(r['optimised_E_comf'])} | "
+            f"{_change(r['initial_E_comf'], r['optimised_E_comf'])} "
+            f"| {_num(r['steps'], 'd')} | {_num(r['time_per_face_s'], '.2f')} | "
+            f"{(r['error'] or '').replace('|', '/')} |"
         )
     return "\n".join(lines) + "\n"

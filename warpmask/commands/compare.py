@@ -25,21 +25,34 @@ front views of the cushions at equilibrium on one pressure scale.
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from warpmask.geometry.cushion import CushionDesign, ProfileParam, coronal_frames, profile_points
+from warpmask.commands.design import design_solver_settings, run_design
+from warpmask.commands.fit import solver_settings
+from warpmask.commands.placement import ScenePlacement, scene_face, setup_scene
+from warpmask.design.settings import design_settings
+from warpmask.face.distance import FaceQuery
+from warpmask.face.mesh import FaceMesh
+from warpmask.geometry.cushion import (
+    CushionDesign,
+    ProfileParam,
+    coronal_frames,
+    profile_points,
+)
+from warpmask.geometry.sweep import EXPORT_RESOLUTION, SweptSurface
+from warpmask.geometry.templates import FLAP_RISE
+from warpmask.geometry.tetmesh import ShellGeometryError, build_topology
+from warpmask.io import maskdesign
 from warpmask.io.export import atomic_write
+from warpmask.io.maskdesign import MAX_LEG_RATIO
 from warpmask.sim.measures import compute_measures
 from warpmask.sim.model import ModelBuilder
-from warpmask.commands.placement import ScenePlacement
-from warpmask.therapy.seal import therapy_outcome
 from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
-from warpmask.io.maskdesign import MAX_LEG_RATIO
-from warpmask.geometry.templates import FLAP_RISE
-from warpmask.geometry.tetmesh import ShellGeometryError
+from warpmask.therapy.seal import therapy_outcome
 from warpmask.therapy.settings import TherapySettings
 from warpmask.therapy.tissue import apply_tissue
 
@@ -87,28 +100,56 @@ class Comparison:
     design_seconds: float | None = None  # the designed cushion's optimisation (None: given)
 
 
-def compare_scene(scene, *, device=None, steps: int | None = None, designed: CushionDesign | None = None, reported: dict | None = None, reference_surface=None, on_step=None) -> Comparison:
+def compare_scene(
+    scene,
+    *,
+    device=None,
+    steps: int | None = None,
+    designed: CushionDesign | None = None,
+    reported: dict | None = None,
+    reference_surface=None,
+    on_step=None,
+) -> Comparison:
     """Build the generic, inverted-face and designed cushions of ``scene`` (and the reference,
     for a scene on the paper's data) and evaluate them together.  ``designed``: an optimised
     cushion to use instead of running the design (``steps`` at most, ``on_step`` progress),
     with ``reported`` the {E_leak, E_comf} its design run ended with (compared with its
     equilibrium from rest)."""
-    import time
-
-    from warpmask.commands.design import design_settings, design_solver_settings, run_design
-    from warpmask.commands.fit import solver_settings
-    from warpmask.commands.placement import scene_face, setup_scene
-
     if reference_surface is not None and scene.cushion.paper_data is None:
-        raise CompareError(f"{scene.source}: a reference surface is fitted on the paper's rail: the scene's [cushion] needs paper_data (e.g. scenes/face1_paper_initial.toml)")
+        raise CompareError(
+            f"{scene.source}: a reference surface is fitted on the paper's rail: the scene's [cushion] needs "
+            "paper_data (e.g. scenes/face1_paper_initial.toml)"
+        )
     setup = setup_scene(scene, device=device)
-    placement = ScenePlacement(scene=scene, face=setup.face, landmarks=setup.landmarks, design=setup.design, faces=setup.faces, expression_weights=setup.expression_weights)
+    placement = ScenePlacement(
+        scene=scene,
+        face=setup.face,
+        landmarks=setup.landmarks,
+        design=setup.design,
+        faces=setup.faces,
+        expression_weights=setup.expression_weights,
+    )
     ds = design_settings(scene.design, steps=steps)
     base = solver_settings(scene.solver)
-    candidates = [Candidate(label="generic", design=setup.design, source=f"the scene's cushion as placed ({setup.design.name}), not customised")]
+    candidates = [
+        Candidate(
+            label="generic",
+            design=setup.design,
+            source=f"the scene's cushion as placed ({setup.design.name}), not customised",
+        )
+    ]
     try:
-        baseline = inverted_face_design(setup.design, setup.face.to_device(device))
-        candidates.append(Candidate(label="inverted-face", design=baseline, source="flaps fitted to the face's own section, pressed in as deep as the generic ridge (Martelly et al. 2021)"))
+        baseline = inverted_face_design(setup.design, FaceQuery(setup.face, device))
+        candidates.append(
+            Candidate(
+                label="inverted-face",
+                design=baseline,
+                source=(
+                    "flaps fitted to the face's own section, pressed in as deep as the generic ridge (Martelly et "
+                    "al. 2021)"
+                ),
+            )
+        )
     except CompareError as exc:
         candidates.append(Candidate(label="inverted-face", design=None, source="Martelly et al. 2021", error=str(exc)))
     seconds = None
@@ -118,7 +159,9 @@ def compare_scene(scene, *, device=None, steps: int | None = None, designed: Cus
         seconds = time.perf_counter() - start
         designed = result.design
         reported = {"E_leak": result.final.terms[0]["E_leak"], "E_comf": result.final.terms[0]["E_comf"]}
-        source = f"optimised by warpmask design ({len(result.optimiser.history) - 1} steps, {result.optimiser.stop.value})"
+        source = (
+            f"optimised by warpmask design ({len(result.optimiser.history) - 1} steps, {result.optimiser.stop.value})"
+        )
         if result.violations:
             source += "; violates " + "; ".join(result.violations)
     else:
@@ -126,12 +169,35 @@ def compare_scene(scene, *, device=None, steps: int | None = None, designed: Cus
     candidates.append(Candidate(label="designed", design=designed, source=source, reported=dict(reported or {})))
     if reference_surface is not None:
         candidates.append(
-            reference_candidate(scene.cushion.paper_data, scene_face(scene).to_device(device), reference_surface, thickness=setup.design.thickness, device=device)
+            reference_candidate(
+                scene.cushion.paper_data,
+                FaceQuery(scene_face(scene), device),
+                reference_surface,
+                thickness=setup.design.thickness,
+                device=device,
+            )
         )
     settings = design_solver_settings(base, ds)
     therapy = scene.therapy or TherapySettings()
-    results, topology = evaluate_candidates(placement, candidates, settings, resolution=scene.resolution, material=scene.material, device=device, therapy=therapy, tissue=scene.tissue)
-    return Comparison(scene_name=scene.name, results=results, topology=topology, placement=placement, settings=settings, therapy=therapy, design_seconds=seconds)
+    results, topology = evaluate_candidates(
+        placement,
+        candidates,
+        settings,
+        resolution=scene.resolution,
+        material=scene.material,
+        device=device,
+        therapy=therapy,
+        tissue=scene.tissue,
+    )
+    return Comparison(
+        scene_name=scene.name,
+        results=results,
+        topology=topology,
+        placement=placement,
+        settings=settings,
+        therapy=therapy,
+        design_seconds=seconds,
+    )
 
 
 def inverted_face_design(design: CushionDesign, face, *, samples: int = INVERTED_FACE_SAMPLES) -> CushionDesign:
@@ -157,11 +223,16 @@ def inverted_face_design(design: CushionDesign, face, *, samples: int = INVERTED
         points = q[k] + xs[:, None] * r1[k] + b0[1] * n
         hit, skin, _ = face.raycast(points + SKIN_REACH * n, np.broadcast_to(-n, points.shape), 3.0 * SKIN_REACH)
         if not hit.all():
-            raise CompareError(f"{design.name}: key profile {k} (t = {design.key_t[k]:.3f}): the skin is missing under its flap; no inverted-face cushion")
+            raise CompareError(
+                f"{design.name}: key profile {k} (t = {design.key_t[k]:.3f}): the skin is missing under its flap; no "
+                "inverted-face cushion"
+            )
         height = (skin - q[k]) @ n  # skin height across the flap, relative to the ridge's plane
         depth = height[0] - b0[1]  # how far the ridge is pressed into the skin at rest
         width = abs(end_x - b0[0])
-        section = np.stack([xs, np.minimum(height - depth, b0[1] + FLAP_RISE * width)], axis=1)  # the face, pressed in as deep
+        section = np.stack(
+            [xs, np.minimum(height - depth, b0[1] + FLAP_RISE * width)], axis=1
+        )  # the face, pressed in as deep
         profiles[k] = _fitted_flap(prm, section, design.thickness)
     return design.copy(key_profiles=profiles, name=f"{design.name} (inverted face)", frame_sweeps={})
 
@@ -174,7 +245,9 @@ def _fitted_flap(prm: np.ndarray, section: np.ndarray, thickness: float) -> np.n
     best[ProfileParam.FLAP_END_Y] = section[-1, 1]
     b0 = prm[[ProfileParam.B0_X, ProfileParam.B0_Y]]
     chord = np.linalg.norm(section[-1] - b0)
-    if prm[ProfileParam.WALL_LENGTH] >= MAX_LEG_RATIO * np.linalg.norm(prm[[ProfileParam.WALL_END_X, ProfileParam.WALL_END_Y]] - b0):
+    if prm[ProfileParam.WALL_LENGTH] >= MAX_LEG_RATIO * np.linalg.norm(
+        prm[[ProfileParam.WALL_END_X, ProfileParam.WALL_END_Y]] - b0
+    ):
         return best  # the wall's own leg reaches its chord: no flap makes this profile valid
     u = np.linspace(0.0, 1.0, 201)
     for theta in prm[ProfileParam.THETA] + np.linspace(-0.6, 0.6, 25):
@@ -200,22 +273,27 @@ def _offset_margin(curve: np.ndarray, thickness: float) -> float:
     return float((1.0 + thickness * kappa).min())
 
 
-def reference_candidate(paper_data, face_query, surface_path, *, thickness: float, keys: int = REFERENCE_KEYS, device=None) -> Candidate:
+def reference_candidate(
+    paper_data, face_query, surface_path, *, thickness: float, keys: int = REFERENCE_KEYS, device=None
+) -> Candidate:
     """Our swept surface fitted to a reference cushion surface (the paper's 300 x 51 grid OBJ),
     with a key profile on each of the rail's 50 frames (15 keys leave 0.8 mm RMS between them
     on the paper's face1 result, 50 keys 0.08 mm)."""
-    from warpmask.io import maskdesign
-
     grid = maskdesign.read_reference_surface(surface_path)[:, ::-1]  # (rail, profile wall -> flap)
     # The fitted joint stays where the mesh has it (anchor "cut"): moving it onto the rail, as the
     # initialisation does, would change the shape being evaluated.
-    fitted = maskdesign.fit_initial_custom(paper_data, face_query, keys=keys, thickness=thickness, surface=grid, anchor="cut", device=device)
+    fitted = maskdesign.fit_initial_custom(
+        paper_data, face_query, keys=keys, thickness=thickness, surface=grid, anchor="cut", device=device
+    )
     design = fitted.design.copy(name=f"reference: {Path(surface_path).name}")
     distance = surface_distance(design, grid.reshape(-1, 3), device=device)
     return Candidate(
         label="reference",
         design=design,
-        source=f"our swept surface fitted to {Path(surface_path).name} (the paper initialisation's rail, {keys} key profiles cut from the mesh)",
+        source=(
+            f"our swept surface fitted to {Path(surface_path).name} (the paper initialisation's rail, {keys} key "
+            "profiles cut from the mesh)"
+        ),
         fit_error_mm={
             "surface_rms": float(np.sqrt(np.mean(distance**2))),
             "surface_max": float(distance.max()),
@@ -228,19 +306,24 @@ def reference_candidate(paper_data, face_query, surface_path, *, thickness: floa
 def surface_distance(design: CushionDesign, points: np.ndarray, *, device=None) -> np.ndarray:
     """Distance [mm] of points (M, 3) [mm] to ``design``'s contact surface (h = 0), sampled at
     the export resolution (51 x 300) -> (M,)."""
-    from warpmask.io.export import EXPORT_RESOLUTION
-    from warpmask.face.mesh import FaceMesh
-    from warpmask.geometry.sweep import SweptSurface
-    from warpmask.geometry.tetmesh import build_topology
-
     topology = build_topology(EXPORT_RESOLUTION)
     nodes, _, _ = SweptSurface.for_design(design, EXPORT_RESOLUTION, device).evaluate_design(design)
     surface = FaceMesh(vertices=nodes, triangles=topology.contact_faces, name=design.name)
-    phi, _, _ = surface.to_device(device).signed_distance(np.asarray(points, dtype=np.float64), max_dist=100.0)
+    phi, _, _ = FaceQuery(surface, device).signed_distance(np.asarray(points, dtype=np.float64), max_dist=100.0)
     return np.abs(phi)
 
 
-def evaluate_candidates(placement: ScenePlacement, candidates: list, settings: SolverSettings, *, resolution, material, device=None, therapy: TherapySettings | None = None, tissue=None) -> tuple:
+def evaluate_candidates(
+    placement: ScenePlacement,
+    candidates: list,
+    settings: SolverSettings,
+    *,
+    resolution,
+    material,
+    device=None,
+    therapy: TherapySettings | None = None,
+    tissue=None,
+) -> tuple:
     """Solve every buildable candidate on every face of ``placement``, one batch per key-profile
     layout (cushions with the same knots and key parameters share a batch); returns a
     :class:`CandidateResult` per candidate (a candidate whose shell cannot be meshed carries the
@@ -260,7 +343,9 @@ def evaluate_candidates(placement: ScenePlacement, candidates: list, settings: S
     groups = {}
     for c in usable:
         if not c.error:
-            groups.setdefault((tuple(np.round(c.design.key_t, 9)), tuple(np.round(c.design.knots.tau, 9))), []).append(c)
+            groups.setdefault((tuple(np.round(c.design.key_t, 9)), tuple(np.round(c.design.knots.tau, 9))), []).append(
+                c
+            )
     results = {id(c): CandidateResult(candidate=c) for c in candidates}
     topology = None
     weights = np.asarray(placement.expression_weights, dtype=float)
@@ -296,7 +381,11 @@ def evaluate_candidates(placement: ScenePlacement, candidates: list, settings: S
             if not touching:
                 c.error = "the cushion does not touch the face"
             elif not all(s["status"] == "converged" for s in r.solves):
-                c.error = "the fit did not converge (" + ", ".join(f"{s['status']} at {s['relative_residual']:.2e}" for s in r.solves) + ")"
+                c.error = (
+                    "the fit did not converge ("
+                    + ", ".join(f"{s['status']} at {s['relative_residual']:.2e}" for s in r.solves)
+                    + ")"
+                )
     return [results[id(c)] for c in candidates], topology
 
 
@@ -331,7 +420,9 @@ def winners(results: list) -> dict:
         out[key] = min(scored, key=lambda r: r.terms[key]).candidate.label if scored else None
     # The seal: the cushion that seals the target pressure with the least strap force.
     sealing = [r for r in ok if r.therapy and np.isfinite(r.therapy["least_sealing_strap_force_N"])]
-    out["seal"] = min(sealing, key=lambda r: r.therapy["least_sealing_strap_force_N"]).candidate.label if sealing else None
+    out["seal"] = (
+        min(sealing, key=lambda r: r.therapy["least_sealing_strap_force_N"]).candidate.label if sealing else None
+    )
     return out
 
 
@@ -343,7 +434,13 @@ def write_compare(comparison: Comparison, out: Path, *, plots: bool = True) -> d
     best = winners(results)
     summary = {
         "scene": comparison.scene_name,
-        "units": {"length": "mm", "force": "N", "pressure": "MPa", "E_leak": "N^4 + mm^4 (paper Eq. 12)", "E_comf": "MPa^2"},
+        "units": {
+            "length": "mm",
+            "force": "N",
+            "pressure": "MPa",
+            "E_leak": "N^4 + mm^4 (paper Eq. 12)",
+            "E_comf": "MPa^2",
+        },
         "solver": {"tolerance": settings.tolerance, "contact_weight_N_per_mm": settings.contact_weight},
         "winners": best,
         "therapy": None if comparison.therapy is None else comparison.therapy.to_mapping(),
@@ -368,8 +465,20 @@ def write_compare(comparison: Comparison, out: Path, *, plots: bool = True) -> d
         from warpmask.records.plots import comparison_figure, save_figure
 
         shown = [r for r in results if r.positions]
-        panels = [(r.candidate.label, r.positions[0], r.pressure[0], f"E_leak {r.terms['E_leak']:.4g}, E_comf {_fmt(r.terms['E_comf'], '.3g')}") for r in shown]
-        summary["pressure_picture"] = Path(save_figure(comparison_figure(comparison.placement.faces[0], topology.contact_faces, panels), out / "pressure.png")).name
+        panels = [
+            (
+                r.candidate.label,
+                r.positions[0],
+                r.pressure[0],
+                f"E_leak {r.terms['E_leak']:.4g}, E_comf {_fmt(r.terms['E_comf'], '.3g')}",
+            )
+            for r in shown
+        ]
+        summary["pressure_picture"] = Path(
+            save_figure(
+                comparison_figure(comparison.placement.faces[0], topology.contact_faces, panels), out / "pressure.png"
+            )
+        ).name
     atomic_write(out / "compare.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))
     atomic_write(out / "compare.md", lambda tmp: tmp.write_text(compare_markdown(summary)))
     return summary
@@ -379,7 +488,8 @@ def compare_markdown(summary: dict, *, heading: bool = True) -> str:
     """The comparison table of ``compare.json``'s mapping."""
     lines = [f"# {summary['scene']}: generic, inverted-face and designed cushions", ""] if heading else []
     lines += [
-        "| cushion | E_leak | E_comf [MPa²] | total force [N] | peak pressure [MPa] | contact area [mm²] | fit residual | status |",
+        "| cushion | E_leak | E_comf [MPa²] | total force [N] | peak pressure [MPa] | contact area [mm²] | fit "
+        "residual | status |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for c in summary["cushions"]:
@@ -387,12 +497,20 @@ def compare_markdown(summary: dict, *, heading: bool = True) -> str:
         status = c["error"] or "evaluated"
         run = c.get("design_run")
         if run and c.get("E_leak") is not None and abs(c["E_leak"] / run["E_leak"] - 1.0) > PATH_TOLERANCE:
-            status += f" (its design run, each step warm-started from the last, ended on another equilibrium: E_leak {run['E_leak']:.4g})"
+            status += (
+                " (its design run, each step warm-started from the last, ended on another equilibrium: E_leak "
+                f"{run['E_leak']:.4g})"
+            )
         if c.get("fit_error_mm"):
-            status += f" (our surface to the mesh: RMS {c['fit_error_mm']['surface_rms']:.2f} mm, max {c['fit_error_mm']['surface_max']:.2f} mm)"
+            status += (
+                f" (our surface to the mesh: RMS {c['fit_error_mm']['surface_rms']:.2f} mm, max "
+                f"{c['fit_error_mm']['surface_max']:.2f} mm)"
+            )
         lines.append(
-            f"| {c['label']} | {_fmt(c.get('E_leak'), '.4g')} | {_fmt(c.get('E_comf'), '.4g')} | {_fmt(c.get('total_force_N'), '.3g')} | "
-            f"{_fmt(c.get('max_pressure_MPa'), '.3g')} | {_fmt(c.get('contact_area_mm2'), '.4g')} | {_fmt(residual, '.1e')} | {status} |"
+            f"| {c['label']} | {_fmt(c.get('E_leak'), '.4g')} | {_fmt(c.get('E_comf'), '.4g')} | "
+            f"{_fmt(c.get('total_force_N'), '.3g')} | "
+            f"{_fmt(c.get('max_pressure_MPa'), '.3g')} | {_fmt(c.get('contact_area_mm2'), '.4g')} | "
+            f"{_fmt(residual, '.1e')} | {status} |"
         )
     w = summary["winners"]
     lines += ["", f"Least E_leak: **{w['E_leak']}**; least E_comf: **{w['E_comf']}**.", ""]
@@ -400,19 +518,28 @@ def compare_markdown(summary: dict, *, heading: bool = True) -> str:
     if t is not None:
         strap = "the scene's fixed frame" if t["strap_force_N"] is None else f"a {t['strap_force_N']:.3g} N strap"
         lines += [
-            f"Seal under therapy ({t['pressure_cmH2O']:.3g} cmH2O on the air side, {t['load']} load; highest sealed pressure with {strap}; "
+            f"Seal under therapy ({t['pressure_cmH2O']:.3g} cmH2O on the air side, {t['load']} load; highest sealed "
+            f"pressure with {strap}; "
             f"least strap force sealing {t['seal_target_cmH2O']:.3g} cmH2O):",
             "",
-            f"| cushion | seals at {t['pressure_cmH2O']:.3g} cmH2O | least seal margin [cmH2O] | highest sealed pressure [cmH2O] | least strap force sealing {t['seal_target_cmH2O']:.3g} cmH2O [N] |",
+            f"| cushion | seals at {t['pressure_cmH2O']:.3g} cmH2O | least seal margin [cmH2O] | highest sealed "
+            f"pressure [cmH2O] | least strap force sealing {t['seal_target_cmH2O']:.3g} cmH2O [N] |",
             "| --- | --- | ---: | ---: | ---: |",
         ]
         for c in summary["cushions"]:
             s = c.get("therapy")
             if s:
                 lines.append(
-                    f"| {c['label']} | {'yes' if s['sealed_at_scene_pressure'] else 'no'} | {s['min_margin_cmH2O']:.3g} | {s['highest_sealed_pressure_cmH2O']:.3g} | {_strap(s['least_sealing_strap_force_N'])} |"
+                    f"| {c['label']} | {'yes' if s['sealed_at_scene_pressure'] else 'no'} | "
+                    f"{s['min_margin_cmH2O']:.3g} | {s['highest_sealed_pressure_cmH2O']:.3g} | "
+                    f"{_strap(s['least_sealing_strap_force_N'])} |"
                 )
-        lines += ["", f"Seals {t['seal_target_cmH2O']:.3g} cmH2O with the least strap force: **{w.get('seal') or 'none of them'}**.", ""]
+        lines += [
+            "",
+            f"Seals {t['seal_target_cmH2O']:.3g} cmH2O with the least strap force: "
+            f"**{w.get('seal') or 'none of them'}**.",
+            "",
+        ]
     return "\n".join(lines)
 
 

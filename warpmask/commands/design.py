@@ -5,7 +5,7 @@
 (every objective term, every constraint margin, the solve's residual and penetration), the
 per-step history, the stop reason, the hard-constraint violations (none for a valid design) and
 the optimised design's parameters (``CushionDesign.to_mapping``: reload with
-:func:`load_design` to re-evaluate it with ``warpmask fit --design`` or to go on optimising it
+:func:`warpmask.io.design_file.load_design` to re-evaluate it with ``warpmask fit --design`` or to go on optimising it
 with ``warpmask design --start``).  Beside it: the optimised cushion's surface and watertight
 shell (STL by default), ``deformed.ply``, the optimised cushion at equilibrium with a
 per-vertex ``pressure`` [MPa], and ``report.md`` (:mod:`warpmask.records.report`); on request the PNG
@@ -17,93 +17,43 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, replace
-from enum import Enum
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
-from warpmask.geometry.cushion import CushionDesign
-from warpmask.design.map import Coupling, DesignError, DesignMap, Evaluation, GradientMethod
-from warpmask.io.export import EXPORT_RESOLUTION, atomic_write, export_cushion
-from warpmask.design.objective import ConstraintSettings, ObjectiveWeights, hard_violations
-from warpmask.design.optimizer import OptimiserResult, OptimiserSettings, StepRecord, minimise, minimise_batch
-from warpmask.sim.model import ModelBuilder
 from warpmask.commands.placement import SceneSetup, setup_scene
-from warpmask.records.report import write_report
-from warpmask.therapy.seal import therapy_outcome
-from warpmask.sim.solver import SolveMode, SolverQuasiStatic, SolverSettings
+from warpmask.design.map import Coupling, DesignError, DesignMap, Evaluation, GradientMethod
+from warpmask.design.objective import hard_violations
+from warpmask.design.optimizer import OptimiserResult, StepRecord, minimise, minimise_batch
+from warpmask.design.settings import DesignSettings
+from warpmask.geometry.cushion import CushionDesign
+from warpmask.geometry.sweep import EXPORT_RESOLUTION
 from warpmask.geometry.tetmesh import ShellGeometryError
-from warpmask.therapy.settings import CMH2O_MPA, PressureLoad, TherapySettings
+from warpmask.io.export import atomic_write, export_cushion, write_deformed
+from warpmask.records.report import write_report
+from warpmask.sim.model import ModelBuilder
+from warpmask.sim.solver import SolveMode, SolverQuasiStatic, SolverSettings
 from warpmask.therapy.fit import solve_therapy
+from warpmask.therapy.seal import therapy_outcome
+from warpmask.therapy.settings import CMH2O_MPA, PressureLoad, TherapySettings
 from warpmask.therapy.tissue import apply_tissue, tissue_weights
-
-
-class DesignObjective(Enum):
-    """What the design minimises (the scene's [design] objective)."""
-
-    PAPER = "paper"  # Eq. 14: E_leak, E_comf and the regularisation
-    SEAL = "seal"  # the strap force needed and the seal deficit at the seal target (warpmask.design.seal_objective)
-
-
-SEAL_WEIGHT = 10.0
-"""The seal objective's default weight on the deficit (about 1 per leaking profile over n_t),
-against 1 on the normalised strap force."""
-
-
-@dataclass(kw_only=True, frozen=True)
-class DesignSettings:
-    """Settings of a design run.
-
-    ``tolerance``: the relative residual of every equilibrium on the adjoint path (tighter than a
-    fit's: the adjoint assumes equilibrium).  ``tape_newton_iterations`` x ``tape_cg_iterations``:
-    the fixed-iteration solve the tape path records, warm-started from the last accepted design.
-    """
-
-    gradient: GradientMethod = GradientMethod.ADJOINT
-    weights: ObjectiveWeights = ObjectiveWeights()
-    constraints: ConstraintSettings = ConstraintSettings()
-    optimiser: OptimiserSettings = OptimiserSettings()
-    free_trajectory: bool = False
-    tolerance: float = 1e-8
-    tape_newton_iterations: int = 10
-    tape_cg_iterations: int = 100
-
-
-def design_settings(scene_design: dict, *, steps: int | None = None, gradient: str | None = None) -> DesignSettings:
-    """Design settings from a scene's [design] table and command-line overrides."""
-    values = dict(scene_design)
-    if steps is not None:
-        values["steps"] = steps
-    if gradient is not None:
-        values["gradient"] = gradient
-    seal = DesignObjective(values.get("objective", DesignObjective.PAPER.value)) is DesignObjective.SEAL
-    weights = ObjectiveWeights(
-        leak=values.get("leak_weight", 0.0 if seal else 1.0),
-        comfort=values.get("comfort_weight", 0.0 if seal else 1.0),
-        regularisation=values.get("regularisation_weight", 1.0),
-        normalise=values.get("normalise", True),
-        strap=values.get("strap_weight", 1.0 if seal else 0.0),
-        seal=values.get("seal_weight", SEAL_WEIGHT if seal else 0.0),
-    )
-    base = DesignSettings()
-    return replace(
-        base,
-        gradient=GradientMethod(values.get("gradient", base.gradient.value)),
-        weights=weights,
-        optimiser=replace(base.optimiser, max_steps=values.get("steps", base.optimiser.max_steps)),
-        free_trajectory=values.get("free_trajectory", False),
-        tolerance=values.get("tolerance", base.tolerance),
-        tape_newton_iterations=values.get("tape_newton_iterations", base.tape_newton_iterations),
-        tape_cg_iterations=values.get("tape_cg_iterations", base.tape_cg_iterations),
-    )
 
 
 def design_solver_settings(base: SolverSettings, settings: DesignSettings) -> SolverSettings:
     """The solver settings a gradient path needs, from a scene's solver settings."""
     if settings.gradient is GradientMethod.ADJOINT:
-        return replace(base, mode=SolveMode.TOLERANCE, tolerance=min(base.tolerance, settings.tolerance), newton_iterations=max(base.newton_iterations, 200))
-    return replace(base, mode=SolveMode.FIXED, newton_iterations=settings.tape_newton_iterations, cg_iterations=settings.tape_cg_iterations)
+        return replace(
+            base,
+            mode=SolveMode.TOLERANCE,
+            tolerance=min(base.tolerance, settings.tolerance),
+            newton_iterations=max(base.newton_iterations, 200),
+        )
+    return replace(
+        base,
+        mode=SolveMode.FIXED,
+        newton_iterations=settings.tape_newton_iterations,
+        cg_iterations=settings.tape_cg_iterations,
+    )
 
 
 @dataclass(kw_only=True)
@@ -137,7 +87,9 @@ def _violations(evaluation: Evaluation, settings: DesignSettings) -> list:
     return sorted({v for margins in evaluation.margins for v in hard_violations(margins, settings.constraints)})
 
 
-def run_design(setup: SceneSetup, settings: DesignSettings, solver_settings: SolverSettings, *, on_step=None) -> DesignResult:
+def run_design(
+    setup: SceneSetup, settings: DesignSettings, solver_settings: SolverSettings, *, on_step=None
+) -> DesignResult:
     """Optimise the scene's cushion; ``on_step(StepRecord)`` reports progress.
 
     With the scene's ``[therapy]``, every solve of the design carries the therapy pressure (the
@@ -159,16 +111,30 @@ def run_design(setup: SceneSetup, settings: DesignSettings, solver_settings: Sol
     pressure = 0.0 if therapy is None else (therapy.seal_target if sealing else therapy.pressure) * CMH2O_MPA
     tissue = setup.scene.tissue
     weights = None if tissue is None else tissue_weights(setup.model, tissue, solver_settings.contact_weight)
-    design_map = _design_map(setup.model, settings, solver_settings, expression_weights=setup.expression_weights, pressure=pressure, contact_weights=weights, seal_pressure=pressure if sealing else None)
+    design_map = _design_map(
+        setup.model,
+        settings,
+        solver_settings,
+        expression_weights=setup.expression_weights,
+        pressure=pressure,
+        contact_weights=weights,
+        seal_pressure=pressure if sealing else None,
+    )
     setup_seconds = time.perf_counter() - start
-    result = minimise(design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, on_accept=design_map.accept)
+    result = minimise(
+        design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, on_accept=design_map.accept
+    )
     final = result.best
     violations = _violations(final, settings)
     design = design_map.design_at(result.z)
     design.name = f"{setup.design.name} (optimised)"
     outcome = None
     if therapy is not None:
-        outcome = {"frame_offset_mm": offset, "design_pressure_cmH2O": pressure / CMH2O_MPA, **_therapy_outcomes(setup, [setup.design, design], therapy, solver_settings, ("initial", "optimised"))}
+        outcome = {
+            "frame_offset_mm": offset,
+            "design_pressure_cmH2O": pressure / CMH2O_MPA,
+            **_therapy_outcomes(setup, [setup.design, design], therapy, solver_settings, ("initial", "optimised")),
+        }
     return DesignResult(
         therapy=outcome,
         setup=setup,
@@ -191,27 +157,35 @@ def _strap_placed(setup: SceneSetup, therapy: TherapySettings, solver_settings: 
     apply_tissue(solver, setup.scene.tissue)
     fit = solve_therapy(solver, setup.model.state(), replace(therapy, load=PressureLoad.REST))
     if not fit.balanced[0]:
-        raise DesignError(f"{setup.scene.source}: the strap force cannot be balanced for the initial cushion: {fit.reason[0]}")
+        raise DesignError(
+            f"{setup.scene.source}: the strap force cannot be balanced for the initial cushion: {fit.reason[0]}"
+        )
     offset = float(fit.offset[0])
     moved = setup.design.copy(control_points=setup.design.control_points - offset * setup.design.normal)
     return setup_scene(setup.scene, device=setup.model.device, design=moved), offset
 
 
-def _therapy_outcomes(setup: SceneSetup, designs: list, therapy: TherapySettings, solver_settings: SolverSettings, labels: tuple) -> dict:
+def _therapy_outcomes(
+    setup: SceneSetup, designs: list, therapy: TherapySettings, solver_settings: SolverSettings, labels: tuple
+) -> dict:
     """{label: seal summary} of each design on the scene's [face], fitted together under the
     therapy conditions (:func:`warpmask.therapy.seal.therapy_outcome`)."""
     builder = ModelBuilder()
     face = builder.add_face(setup.face)
     for d in designs:
         builder.add_cushion(d, face)
-    model = builder.finalize(resolution=setup.scene.resolution, material=setup.scene.material, device=setup.model.device)
+    model = builder.finalize(
+        resolution=setup.scene.resolution, material=setup.scene.material, device=setup.model.device
+    )
     solver = SolverQuasiStatic(model, solver_settings)
     apply_tissue(solver, setup.scene.tissue)
     outcome = therapy_outcome(solver, model.state(), therapy)
     return {label: outcome.to_mapping(therapy, k) for k, label in enumerate(labels)}
 
 
-def run_design_batch(model, setups: list, settings: DesignSettings, solver_settings: SolverSettings, *, on_step=None) -> list:
+def run_design_batch(
+    model, setups: list, settings: DesignSettings, solver_settings: SolverSettings, *, on_step=None
+) -> list:
     """Optimise one cushion per face of a batch ``model`` (design k on ``setups[k]``'s face, one
     template topology) together: the solves, gradients and line searches of all the faces run
     as one batch (:class:`Coupling.INDEPENDENT`, :func:`minimise_batch`).  ``on_step(k,
@@ -222,7 +196,9 @@ def run_design_batch(model, setups: list, settings: DesignSettings, solver_setti
     start = time.perf_counter()
     design_map = _design_map(model, settings, solver_settings, coupling=Coupling.INDEPENDENT)
     setup_seconds = time.perf_counter() - start
-    results = minimise_batch(design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, on_accept=design_map.accept)
+    results = minimise_batch(
+        design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, on_accept=design_map.accept
+    )
     designs = design_map.designs_at(np.stack([r.z for r in results]))
     share = 1.0 / len(setups)
     seconds = time.perf_counter() - start
@@ -272,7 +248,9 @@ def _weighted(evaluation: Evaluation, key: str, weights) -> float:
     return float(sum(w * t[key] for w, t in zip(weights, evaluation.terms)))
 
 
-def write_design(result: DesignResult, out: Path, *, formats=("stl",), plots: bool = False, records: dict | None = None) -> dict:
+def write_design(
+    result: DesignResult, out: Path, *, formats=("stl",), plots: bool = False, records: dict | None = None
+) -> dict:
     """Write ``design.json``, the optimised cushion's meshes, ``deformed.ply`` and ``report.md``
     into ``out``; with ``plots`` also the PNGs of :mod:`warpmask.records.plots` (needs matplotlib).
     ``records``: {kind: path} of the Rerun and USD records written during the run."""
@@ -347,13 +325,17 @@ def write_design(result: DesignResult, out: Path, *, formats=("stl",), plots: bo
 
     write_summary()  # first: the run is never lost to a failing export
     deformed = result.final.positions.numpy()[0]
-    shell = trimesh.Trimesh(deformed, model.topology.boundary_faces, process=False)
-    shell.vertex_attributes["pressure"] = result.final.measures[0].pressure
-    summary["files"]["deformed"] = str(atomic_write(out / "deformed.ply", lambda tmp: shell.export(tmp, file_type="ply", include_attributes=True)))
+    summary["files"]["deformed"] = str(
+        write_deformed(out / "deformed.ply", deformed, model.topology.boundary_faces, result.final.measures[0].pressure)
+    )
     try:
-        summary["files"].update({k: str(v) for k, v in export_cushion(result.design, out, formats=formats, device=model.device).items()})
+        summary["files"].update(
+            {k: str(v) for k, v in export_cushion(result.design, out, formats=formats, device=model.device).items()}
+        )
     except ShellGeometryError as exc:
-        result.violations.append(f"the exported shell ({EXPORT_RESOLUTION.n_u} x {EXPORT_RESOLUTION.n_t}) is invalid: {exc}")
+        result.violations.append(
+            f"the exported shell ({EXPORT_RESOLUTION.n_u} x {EXPORT_RESOLUTION.n_t}) is invalid: {exc}"
+        )
         summary["valid"], summary["violations"] = False, result.violations
     if plots:
         from warpmask.records.plots import write_plots
@@ -363,16 +345,3 @@ def write_design(result: DesignResult, out: Path, *, formats=("stl",), plots: bo
     write_report(summary, out)
     write_summary()
     return summary
-
-
-def load_design(path: Path) -> CushionDesign:
-    """The optimised design of a ``design.json`` (or a bare ``CushionDesign.to_mapping`` JSON)."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise DesignError(f"{path}: cannot read a design ({exc})") from None
-    try:
-        return CushionDesign.from_mapping(data.get("design", data))
-    except (KeyError, ValueError, TypeError) as exc:
-        raise DesignError(f"{path}: not a warpmask design ({exc}); give a design.json written by `warpmask design`") from None

@@ -36,13 +36,12 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
-from warpmask.io.export import atomic_write
-from warpmask.sim.measures import Measures, compute_measures
 from warpmask.commands.placement import SceneSetup
+from warpmask.io.export import atomic_write, write_deformed
+from warpmask.sim.measures import Measures, compute_measures
+from warpmask.sim.solver import SolveReport, SolverQuasiStatic, SolverSettings
 from warpmask.therapy.seal import TherapyOutcome, therapy_outcome
-from warpmask.sim.solver import SolveMode, SolverQuasiStatic, SolverSettings, SolveReport
 from warpmask.therapy.tissue import apply_tissue
 
 
@@ -57,13 +56,9 @@ class FitResult:
     therapy: TherapyOutcome | None = None  # the scene's [therapy]: pressure, strap force, seal
 
 
-def solver_settings(scene_solver: dict, **overrides) -> SolverSettings:
-    """Solver settings from a scene's [solver] table and explicit overrides."""
-    values = dict(scene_solver)
-    values.update({k: v for k, v in overrides.items() if v is not None})
-    if "mode" in values:
-        values["mode"] = SolveMode(values["mode"])
-    return replace(SolverSettings(), **values)
+def solver_settings(base: SolverSettings, **overrides) -> SolverSettings:
+    """``base`` (a scene's solver settings) with the overrides that are not None."""
+    return replace(base, **{k: v for k, v in overrides.items() if v is not None})
 
 
 def fit(setup: SceneSetup, settings: SolverSettings) -> FitResult:
@@ -91,7 +86,9 @@ def fit(setup: SceneSetup, settings: SolverSettings) -> FitResult:
     )
 
 
-def write_fit(result: FitResult, out: Path, *, dump: bool = False, extra: dict | None = None, records: dict | None = None) -> dict:
+def write_fit(
+    result: FitResult, out: Path, *, dump: bool = False, extra: dict | None = None, records: dict | None = None
+) -> dict:
     """Write ``fit.json``, ``deformed.ply`` and, with ``dump``, ``fit.npz`` into ``out``;
     ``records``: {kind: path} of the Rerun and USD records written for the fit."""
     out = Path(out)
@@ -99,9 +96,9 @@ def write_fit(result: FitResult, out: Path, *, dump: bool = False, extra: dict |
     model = setup.model
     topo = model.topology
     files = dict(records or {})
-    shell = trimesh.Trimesh(result.deformed, topo.boundary_faces, process=False)
-    shell.vertex_attributes["pressure"] = result.measures.pressure
-    files["deformed"] = str(atomic_write(out / "deformed.ply", lambda tmp: shell.export(tmp, file_type="ply", include_attributes=True)))
+    files["deformed"] = str(
+        write_deformed(out / "deformed.ply", result.deformed, topo.boundary_faces, result.measures.pressure)
+    )
     if dump:
 
         def write_npz(tmp: Path):
@@ -130,7 +127,11 @@ def write_fit(result: FitResult, out: Path, *, dump: bool = False, extra: dict |
         "face": setup.face.name,
         "tets": int(model.tet_count),
         "nodes": int(model.node_count),
-        "material": {"young_MPa": model.material.young, "poisson": model.material.poisson, "model": model.material.model.value},
+        "material": {
+            "young_MPa": model.material.young,
+            "poisson": model.material.poisson,
+            "model": model.material.model.value,
+        },
         "solver": {
             "mode": result.settings.mode.value,
             "contact_weight_N_per_mm": result.settings.contact_weight,

@@ -10,14 +10,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from warpmask.io import maskdesign
-from warpmask.geometry.cushion import CushionDesign
-from warpmask.face.mesh import FaceMesh, load_face
+from warpmask.face.distance import FaceQuery
 from warpmask.face.headform import HeadformSize, make_headform
 from warpmask.face.landmarks import Landmarks, detect_landmarks
-from warpmask.sim.model import Model, ModelBuilder
-from warpmask.io.scene import LANDMARK_NAMES, CushionSource, Scene, SceneError
+from warpmask.face.mesh import FaceMesh, load_face
+from warpmask.geometry.cushion import CushionDesign
 from warpmask.geometry.templates import place_template
+from warpmask.io import maskdesign
+from warpmask.io.scene import LANDMARK_NAMES, CushionSource, Scene, SceneError
+from warpmask.sim.model import Model, ModelBuilder
 
 
 @dataclass(kw_only=True)
@@ -84,7 +85,7 @@ def place_scene(scene: Scene, *, device=None, design: CushionDesign | None = Non
         landmarks = scene_landmarks(scene, face)
         design = place_template(
             spec.source.template,
-            face.to_device(device),
+            FaceQuery(face, device),
             landmarks,
             alignment=scene.alignment,
             control_count=spec.control_count,
@@ -93,7 +94,7 @@ def place_scene(scene: Scene, *, device=None, design: CushionDesign | None = Non
         )
     else:
         data = maskdesign.MaskdesignData.from_root(spec.paper_data)
-        query = face.to_device(device)
+        query = FaceQuery(face, device)
         if spec.source is CushionSource.PAPER_GENERIC:
             design = maskdesign.generic_cushion(data.root, thickness=spec.thickness)
         else:
@@ -109,7 +110,9 @@ def place_scene(scene: Scene, *, device=None, design: CushionDesign | None = Non
     if not np.allclose(design.normal, np.asarray(scene.alignment.normal) / np.linalg.norm(scene.alignment.normal)):
         raise SceneError(f"{scene.source}: the cushion's coronal normal differs from [alignment] normal")
     weights = (scene.face_weight, *(w for _, w in scene.expressions))
-    return ScenePlacement(scene=scene, face=face, landmarks=landmarks, design=design, faces=[face, *extra], expression_weights=weights)
+    return ScenePlacement(
+        scene=scene, face=face, landmarks=landmarks, design=design, faces=[face, *extra], expression_weights=weights
+    )
 
 
 def setup_scene(scene: Scene, *, device=None, design: CushionDesign | None = None) -> SceneSetup:
@@ -120,5 +123,11 @@ def setup_scene(scene: Scene, *, device=None, design: CushionDesign | None = Non
         builder.add_cushion(placed.design, builder.add_face(f))
     model = builder.finalize(resolution=scene.resolution, material=scene.material, device=device)
     return SceneSetup(
-        scene=scene, face=placed.face, landmarks=placed.landmarks, design=placed.design, model=model, faces=placed.faces, expression_weights=placed.expression_weights
+        scene=scene,
+        face=placed.face,
+        landmarks=placed.landmarks,
+        design=placed.design,
+        model=model,
+        faces=placed.faces,
+        expression_weights=placed.expression_weights,
     )

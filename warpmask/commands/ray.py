@@ -21,12 +21,31 @@ import sys
 import time
 from pathlib import Path
 
-from warpmask.commands.batch import BatchError, BatchSettings, _finished, result_status, run_batch, write_summary
+import warp as wp
+
+from warpmask.commands.batch import (
+    BatchError,
+    BatchSettings,
+    _finished,
+    result_status,
+    run_batch,
+    write_summary,
+)
 
 POLL_S = 1.0  # how often the driver counts finished faces for the progress bar
 
 
-def run_batch_ray(jobs: list, out: Path, settings: BatchSettings, *, address: str | None = None, device: str = "cpu", workers: int | None = None, retries: int = 2, progress=None) -> list:
+def run_batch_ray(
+    jobs: list,
+    out: Path,
+    settings: BatchSettings,
+    *,
+    address: str | None = None,
+    device: str = "cpu",
+    workers: int | None = None,
+    retries: int = 2,
+    progress=None,
+) -> list:
     """Design (or evaluate) every face of ``jobs`` on a Ray cluster (``address``: a running
     cluster's, or None for a local one started here); returns the summary rows (one per job).
 
@@ -50,7 +69,9 @@ def run_batch_ray(jobs: list, out: Path, settings: BatchSettings, *, address: st
     if progress:
         progress.start(len(jobs), len(jobs) - len(todo))
     shards = [todo[k::count] for k in range(count) if todo[k::count]]
-    task = ray.remote(_shard).options(max_retries=retries, **({"num_gpus": 1, "num_cpus": 0} if gpus else {"num_cpus": 1}))
+    task = ray.remote(_shard).options(
+        max_retries=retries, **({"num_gpus": 1, "num_cpus": 0} if gpus else {"num_cpus": 1})
+    )
     pending = {task.remote(shard, str(out), settings, "cuda:0" if gpus else "cpu"): shard for shard in shards}
     lost = []
     seen = {j.name for j in jobs} - {j.name for j in todo}
@@ -63,7 +84,11 @@ def run_batch_ray(jobs: list, out: Path, settings: BatchSettings, *, address: st
             except Exception as exc:  # noqa: BLE001 - a lost worker loses its shard's unfinished faces only
                 unfinished = [j.name for j in shard if result_status(out, j) is None]
                 lost += unfinished
-                print(f"warpmask: a Ray worker was lost ({type(exc).__name__}); {len(unfinished)} of its faces stay pending", file=sys.stderr)
+                print(
+                    f"warpmask: a Ray worker was lost ({type(exc).__name__}); {len(unfinished)} of its faces stay "
+                    "pending",
+                    file=sys.stderr,
+                )
         if progress:
             for j in jobs:
                 status = None if j.name in seen else result_status(out, j)
@@ -74,15 +99,17 @@ def run_batch_ray(jobs: list, out: Path, settings: BatchSettings, *, address: st
     if progress:
         progress.close()
     if lost:
-        print(f"warpmask: {len(lost)} faces were not designed ({', '.join(lost[:5])}{', ...' if len(lost) > 5 else ''}); run the same command again to resume", file=sys.stderr)
+        print(
+            f"warpmask: {len(lost)} faces were not designed "
+            f"({', '.join(lost[:5])}{', ...' if len(lost) > 5 else ''}); run the same command again to resume",
+            file=sys.stderr,
+        )
     return rows
 
 
 def _shard(jobs: list, out: str, settings: BatchSettings, device: str) -> int:
     """One worker's faces, as the single-machine batch designs them (no summary: the driver
     writes it for the whole run)."""
-    import warp as wp
-
     wp.config.log_level = wp.LOG_WARNING
     start = time.perf_counter()
     run_batch(jobs, Path(out), settings, device=device, summary=False)

@@ -32,15 +32,17 @@ from enum import Enum
 import numpy as np
 import warp as wp
 
+from warpmask.design.objective import ShapeTerms, constraint_margins
+from warpmask.design.terms import TERMS, MarginInputs, Term, TermRole, build_equilibrium_terms, flap_steps
+from warpmask.design.weights import ConstraintSettings, ObjectiveWeights
 from warpmask.geometry.cushion import ProfileParam
+from warpmask.geometry.sweep import EXPORT_RESOLUTION, SweptSurface, footprint_crossings
+from warpmask.geometry.tetmesh import build_topology
 from warpmask.kernels import elastic as elastic_kernels
 from warpmask.kernels import shape_terms as terms_kernels
 from warpmask.sim.measures import Measures, host_measures, measure_arrays
 from warpmask.sim.model import Model, State
-from warpmask.design.objective import TERM_NAMES, ConstraintSettings, ObjectiveWeights, ShapeTerms, constraint_margins, flap_steps
-from warpmask.design.seal_objective import SealObjective
-from warpmask.sim.solver import SolveMode, SolverQuasiStatic, SolverSettings, SolveReport, SolveStatus
-from warpmask.geometry.sweep import SweptSurface, footprint_crossings
+from warpmask.sim.solver import SolveMode, SolveReport, SolverQuasiStatic, SolverSettings, SolveStatus
 
 #: The key-profile columns that are design variables (the wall end stays on the connector).
 VARIABLE_COLUMNS = (
@@ -168,11 +170,14 @@ class DesignMap:
         Therapy pressure [MPa] on the air side of every step's rest shell (a dead load, so the
         gradient is exact); 0: none (the paper's fit).
     seal_pressure : float or None
-        The seal objective's target pressure [MPa] (default ``pressure``), used where
-        ``weights.strap`` or ``weights.seal`` > 0 (:mod:`warpmask.design.seal_objective`).
+        The equilibrium terms' target pressure [MPa] (default ``pressure``): the seal objective's,
+        used where ``weights.strap`` or ``weights.seal`` > 0 (:mod:`warpmask.design.seal_objective`).
     contact_weights : (D, N) float or None
         Per-node contact weights [N/mm] (a soft-tissue layer's, :mod:`warpmask.therapy.tissue`, from the
         initial rest shell and held through the design); None: the solver's contact weight.
+    terms : tuple of Term
+        The objective's terms (default :data:`warpmask.design.terms.TERMS`): every shape term is
+        evaluated (a column of the terms, reported by name); an equilibrium term where weighted.
     coupling : Coupling
         SHARED: z has n entries, one cushion for all designs.  INDEPENDENT: z is (D, n), each
         design its own cushion, objective and gradient (rows), each invalid on its own: an
@@ -194,16 +199,26 @@ class DesignMap:
         pressure: float = 0.0,
         contact_weights: np.ndarray | None = None,
         seal_pressure: float | None = None,
+        terms: tuple[Term, ...] = TERMS,
     ):
         if model.topology is None or not model.designs:
             raise DesignError("design needs a swept cushion model (built by ModelBuilder)")
         first = model.designs[0]
         if coupling is Coupling.SHARED:
             for d in model.designs[1:]:
-                if not (np.allclose(d.key_profiles, first.key_profiles) and np.allclose(d.control_points, first.control_points)):
-                    raise DesignError(f"{d.name}: every design of a multi-expression problem must start from the same cushion")
-        elif {d.key_profiles.shape for d in model.designs} != {first.key_profiles.shape} or {d.control_points.shape for d in model.designs} != {first.control_points.shape}:
-            raise DesignError("every design of a batch needs the same number of key profiles and control points (one template)")
+                if not (
+                    np.allclose(d.key_profiles, first.key_profiles)
+                    and np.allclose(d.control_points, first.control_points)
+                ):
+                    raise DesignError(
+                        f"{d.name}: every design of a multi-expression problem must start from the same cushion"
+                    )
+        elif {d.key_profiles.shape for d in model.designs} != {first.key_profiles.shape} or {
+            d.control_points.shape for d in model.designs
+        } != {first.control_points.shape}:
+            raise DesignError(
+                "every design of a batch needs the same number of key profiles and control points (one template)"
+            )
         if method is GradientMethod.ADJOINT and solver_settings.mode is not SolveMode.TOLERANCE:
             raise DesignError("the adjoint gradient needs an equilibrium: use a TOLERANCE solve")
         if method is GradientMethod.TAPE and solver_settings.mode is not SolveMode.FIXED:
@@ -216,16 +231,22 @@ class DesignMap:
         self.free_trajectory = free_trajectory
         self.device = model.device
         dc = model.design_count
-        w = np.ones(dc) if expression_weights is None or coupling is Coupling.INDEPENDENT else np.asarray(expression_weights, dtype=np.float64)
+        w = (
+            np.ones(dc)
+            if expression_weights is None or coupling is Coupling.INDEPENDENT
+            else np.asarray(expression_weights, dtype=np.float64)
+        )
         if w.shape != (dc,) or np.any(w < 0) or w.sum() <= 0:
             raise DesignError(f"expression weights must be {dc} non-negative numbers, not all zero; got {w}")
         self.expression_weights = w / w.sum() if coupling is Coupling.SHARED else w
         self.solver = SolverQuasiStatic(model, solver_settings)
         if contact_weights is not None:
             self.solver.set_contact_weights(contact_weights)
-        self.seal = None
-        if weights.strap > 0.0 or weights.seal > 0.0:
-            self.seal = SealObjective(model, pressure=seal_pressure or pressure, strap_weight=weights.strap, seal_weight=weights.seal)
+        self.registry = terms
+        # The weighted equilibrium terms (the objective's kind: the seal objective's with strap or seal > 0).
+        self.equilibrium_terms = build_equilibrium_terms(
+            terms, model, weights=weights, constraints=constraints, pressure=seal_pressure or pressure
+        )
         if pressure > 0.0:
             # The pressure on each step's rest air side, recomputed by set_rest (on its tape).
             self.solver.set_pressure(pressure)
@@ -241,7 +262,7 @@ class DesignMap:
             rest = model.rest.numpy()
             curve = _densify(rest[:, edge], 8)
         self.fine = _FineShell(model.designs, self.device)
-        self.terms = ShapeTerms(
+        self.shape_terms = ShapeTerms(
             initial_profiles=self.key_profiles0,
             initial_volume=self.initial_volume,
             edge_nodes=edge,
@@ -249,17 +270,22 @@ class DesignMap:
             weights=weights,
             constraints=constraints,
             thickness=first.thickness,
-            # The fine barrier is on where every design's fine shell starts valid (a batch's mixed start turns it off; export still checks).
+            # The fine barrier is on where every design's fine shell starts valid (a batch's mixed start turns it off;
+            # export still checks).
             fine_initial_volume=self.fine.initial if self.fine.active.all() else None,
             fine_sign=self.fine.sign,
             device=self.device,
+            terms=terms,
         )
+        self.regulariser_columns = [k for k, t in enumerate(self.shape_terms.terms) if t.role is TermRole.REGULARISER]
         self.leak_scale = wp.ones(dc, dtype=wp.float64, device=self.device)
         self.comfort_scale = wp.ones(dc, dtype=wp.float64, device=self.device)
         self.warm = wp.clone(model.rest)
         if method is GradientMethod.TAPE:
             # The truncated solves start from a converged equilibrium of the initial design.
-            self.solver.settings = replace(solver_settings, mode=SolveMode.TOLERANCE, newton_iterations=max(solver_settings.newton_iterations, 80))
+            self.solver.settings = replace(
+                solver_settings, mode=SolveMode.TOLERANCE, newton_iterations=max(solver_settings.newton_iterations, 80)
+            )
             self.warm = self.solver.solve(model.state())[0].positions
             self.solver.settings = solver_settings
         self.z0 = np.zeros(self.variable_count if coupling is Coupling.SHARED else (dc, self.variable_count))
@@ -268,14 +294,21 @@ class DesignMap:
         if not start.valid:
             bad = {k: r for k, r in enumerate(start.design_reason) if r}
             raise DesignError(
-                "; ".join(f"{model.designs[k].name}: the initial design cannot be evaluated: {r}" for k, r in bad.items()) or start.reason,
+                "; ".join(
+                    f"{model.designs[k].name}: the initial design cannot be evaluated: {r}" for k, r in bad.items()
+                )
+                or start.reason,
                 invalid=bad,
             )
         if weights.normalise:
-            self.leak_scale = wp.array([max(t["E_leak"], 1e-300) for t in start.terms], dtype=wp.float64, device=self.device)
-            self.comfort_scale = wp.array([max(t["E_comf"], 1e-300) for t in start.terms], dtype=wp.float64, device=self.device)
-            if self.seal is not None:
-                self.seal.set_scale(np.array([t["strap_N"] for t in start.terms]))
+            self.leak_scale = wp.array(
+                [max(t["E_leak"], 1e-300) for t in start.terms], dtype=wp.float64, device=self.device
+            )
+            self.comfort_scale = wp.array(
+                [max(t["E_comf"], 1e-300) for t in start.terms], dtype=wp.float64, device=self.device
+            )
+            for e in self.equilibrium_terms:
+                e.normalise(start.terms)
         self.accept(start)
 
     # -- variables -----------------------------------------------------------------------------
@@ -302,7 +335,7 @@ class DesignMap:
         kp[:, :, list(VARIABLE_COLUMNS)] += rows[:, : p * len(VARIABLE_COLUMNS)].reshape(dc, p, -1) * VARIABLE_SCALE
         cp = self.control_points0.copy()
         if self.free_trajectory:
-            cp += rows[:, p * len(VARIABLE_COLUMNS):].reshape(cp.shape)
+            cp += rows[:, p * len(VARIABLE_COLUMNS) :].reshape(cp.shape)
         return kp, cp
 
     def _pack_gradient(self, grad_kp: np.ndarray, grad_cp: np.ndarray) -> np.ndarray:
@@ -316,7 +349,14 @@ class DesignMap:
         """The CushionDesign of every design at variables z."""
         kp, cp = self.unpack(z)
         return [
-            d.copy(key_profiles=kp[k], control_points=cp[k], frame_sweeps={self.model.resolution.n_t: int(self.sweeps[k]), self.fine.resolution.n_t: int(self.fine.sweeps[k])})
+            d.copy(
+                key_profiles=kp[k],
+                control_points=cp[k],
+                frame_sweeps={
+                    self.model.resolution.n_t: int(self.sweeps[k]),
+                    self.fine.resolution.n_t: int(self.fine.sweeps[k]),
+                },
+            )
             for k, d in enumerate(self.model.designs)
         ]
 
@@ -366,23 +406,32 @@ class DesignMap:
             if self.coupling is Coupling.SHARED or attempt == 1 or all(invalid):
                 reason = next(r for r in invalid if r)
                 return Evaluation(
-                    z=np.array(z), objective=np.inf, valid=False, reason=reason, per_design=np.full(dc, np.inf),
-                    design_valid=np.zeros(dc, dtype=bool), design_reason=[r or reason for r in invalid], seconds=time.perf_counter() - start,
+                    z=np.array(z),
+                    objective=np.inf,
+                    valid=False,
+                    reason=reason,
+                    per_design=np.full(dc, np.inf),
+                    design_valid=np.zeros(dc, dtype=bool),
+                    design_reason=[r or reason for r in invalid],
+                    seconds=time.perf_counter() - start,
                 )
             # The others go on: an invalid design is solved on its last accepted shell and scored invalid.
             reasons = invalid
             bad = np.array([bool(r) for r in invalid])
             kp_fb, cp_fb = self.unpack(self.accepted)  # INDEPENDENT only: a SHARED design returned above
-            kp_host, cp_host = np.where(bad[:, None, None], kp_fb, kp_host), np.where(bad[:, None, None], cp_fb, cp_host)
+            kp_host, cp_host = (
+                np.where(bad[:, None, None], kp_fb, kp_host),
+                np.where(bad[:, None, None], cp_fb, cp_host),
+            )
         if self.method is GradientMethod.ADJOINT:
             state, report = solver.solve(State(positions=solver.pin(self.warm)))
             x = state.positions
-            objective, forces, arrays, seal = self._objective(x, terms, False)
+            objective, forces, arrays, reported = self._objective(x, terms, False)
         else:
             with _recording(tape):
                 x0 = solver.pin(self.warm)
                 x = solver.iterate_fixed(x0, requires_grad=record)
-                objective, forces, arrays, seal = self._objective(x, terms, record)
+                objective, forces, arrays, reported = self._objective(x, terms, record)
             solver.requires_grad = False
             s = solver.settings
             report = solver.report(x, s.newton_iterations, s.newton_iterations * s.cg_iterations, 0.0)
@@ -392,18 +441,24 @@ class DesignMap:
         reasons = [r or p for r, p in zip(reasons, problems)]
         design_valid = np.array([not r for r in reasons])
         term_rows = terms.numpy()
-        strap, deficit = (None, None) if seal is None else (seal[0].numpy(), seal[1].numpy())
+        reported = {name: value.numpy() for name, value in reported.items()}
         dist = None if distance is None else distance.numpy()
         term_maps, margins = [], []
         for d in range(dc):
             m: Measures = measures[d]
             row = {"E_leak": m.e_leak, "E_comf": m.e_comf}
-            row.update({name: float(term_rows[d, i]) for i, name in enumerate(TERM_NAMES)})
-            row["E_regu"] = float(term_rows[d, : terms_kernels.CONVEXITY].sum())
-            if strap is not None:
-                row["strap_N"], row["seal_deficit"] = float(strap[d]), float(deficit[d])
+            row.update({name: float(term_rows[d, k]) for name, k in self.shape_terms.columns.items()})
+            row["E_regu"] = float(term_rows[d, self.regulariser_columns].sum())
+            row.update({name: float(value[d]) for name, value in reported.items()})
             term_maps.append(row)
-            margins.append(constraint_margins(kp_host[d], samples[d], ratio[d], offset_host[d], None if dist is None else dist[d]))
+            inputs = MarginInputs(
+                profiles=kp_host[d],
+                sample_profiles=samples[d],
+                volume_ratio=ratio[d],
+                offset_ratio=offset_host[d],
+                boundary_distance=None if dist is None else dist[d],
+            )
+            margins.append(constraint_margins(inputs, self.registry))
         all_valid = bool(design_valid.all())
         result = Evaluation(
             z=np.array(z),
@@ -439,30 +494,53 @@ class DesignMap:
         out = self.surface.evaluate(cp, kp, self.sweeps, requires_grad=requires_grad)
         self.solver.set_rest(out.nodes, requires_grad=requires_grad)
         fine_volume = self.fine.volumes(cp, kp, requires_grad=requires_grad)
-        shape = self.terms.launch(kp, out.sample_profiles, self.solver.volume, out.nodes, fine_volume, requires_grad=requires_grad)
+        shape = self.shape_terms.launch(
+            kp, out.sample_profiles, self.solver.volume, out.nodes, fine_volume, requires_grad=requires_grad
+        )
         return out, fine_volume, shape
 
     def _objective(self, x: wp.array, terms: wp.array, requires_grad: bool):
         """Launch the measures and Eq. 14 at positions x (on the current rest) with the shape
-        ``terms``, and the seal terms where asked; returns the objective (D,), the elastic
-        forces, the measure arrays and (strap force, seal deficit) (D,) or None."""
+        ``terms`` (D, T), and the equilibrium terms; returns the objective (D,), the elastic
+        forces, the measure arrays and the equilibrium terms' reported quantities {name: (D,)}."""
         solver, model, dev = self.solver, self.model, self.device
-        if self.seal is None:
-            forces, _ = solver.elastic_forces(x)
+        phi = None
+        if self.equilibrium_terms:
+            _, _, _, phi, forces = solver.gradient(x)  # the equilibrium terms read the distances to the skin too
         else:
-            _, _, _, phi, forces = solver.gradient(x)  # the seal terms need the distances to the skin too
+            forces, _ = solver.elastic_forces(x)
         arrays = measure_arrays(model, x, forces, requires_grad=requires_grad)
-        objective = wp.zeros(model.design_count, dtype=wp.float64, device=dev, requires_grad=requires_grad)
+        d = model.design_count
+        role_sums = wp.zeros((d, terms_kernels.ROLE_COUNT), dtype=wp.float64, device=dev, requires_grad=requires_grad)
+        wp.launch(
+            terms_kernels.role_sum_kernel,
+            dim=terms.shape,
+            inputs=[self.shape_terms.roles, terms],
+            outputs=[role_sums],
+            device=dev,
+        )
+        objective = wp.zeros(d, dtype=wp.float64, device=dev, requires_grad=requires_grad)
         w = self.weights
         wp.launch(
             terms_kernels.objective_kernel,
-            dim=model.design_count,
-            inputs=[wp.float64(w.leak), wp.float64(w.comfort), wp.float64(w.regularisation), self.leak_scale, self.comfort_scale, arrays.leak, arrays.comfort, terms],
+            dim=d,
+            inputs=[
+                wp.float64(w.leak),
+                wp.float64(w.comfort),
+                wp.float64(w.regularisation),
+                self.leak_scale,
+                self.comfort_scale,
+                arrays.leak,
+                arrays.comfort,
+                role_sums,
+            ],
             outputs=[objective],
             device=dev,
         )
-        seal = None if self.seal is None else self.seal.launch(forces, arrays.area, phi, objective, requires_grad=requires_grad)
-        return objective, forces, arrays, seal
+        reported = {}
+        for e in self.equilibrium_terms:
+            reported.update(zip(e.reported, e.launch(forces, arrays.area, phi, objective, requires_grad=requires_grad)))
+        return objective, forces, arrays, reported
 
     def _design_arrays(self, kp_host: np.ndarray, cp_host: np.ndarray, requires_grad: bool):
         """Device arrays of key profiles (D, P, 9) and control points (D, K, 3)."""
@@ -474,7 +552,9 @@ class DesignMap:
     def _seed(self) -> wp.array:
         return wp.array(self.expression_weights, dtype=wp.float64, device=self.device)
 
-    def _adjoint_gradient(self, result: Evaluation, x_star: wp.array, terms: wp.array, kp_host: np.ndarray, cp_host: np.ndarray) -> None:
+    def _adjoint_gradient(
+        self, result: Evaluation, x_star: wp.array, terms: wp.array, kp_host: np.ndarray, cp_host: np.ndarray
+    ) -> None:
         """dE/dz at the equilibrium x_star: dE/dx on one tape (on the current rest, with its shape
         ``terms``, which do not depend on x), H lam = dE/dx, then the total on a second tape with
         lam seeded on the elastic forces.  (Fresh tapes: ``Tape.zero`` does not clear the
@@ -502,7 +582,11 @@ class DesignMap:
         self.solver.requires_grad = False
         finite = np.all(np.isfinite(rows), axis=1)
         for k in np.flatnonzero(~finite & result.design_valid):
-            result.design_valid[k], result.design_reason[k], result.per_design[k] = False, "the gradient is not finite", np.inf
+            result.design_valid[k], result.design_reason[k], result.per_design[k] = (
+                False,
+                "the gradient is not finite",
+                np.inf,
+            )
         rows[~result.design_valid] = 0.0
         result.design_gradient = rows
         if self.coupling is Coupling.SHARED:
@@ -520,9 +604,6 @@ class _FineShell:
     optimised design is as valid as the simulated one."""
 
     def __init__(self, designs: list, device):
-        from warpmask.io.export import EXPORT_RESOLUTION
-        from warpmask.geometry.tetmesh import build_topology
-
         res = self.resolution = EXPORT_RESOLUTION
         self.surface = SweptSurface.for_design(designs[0], res, device)
         topology = build_topology(res)
@@ -548,7 +629,13 @@ class _FineShell:
         d, m = out.nodes.shape[0], self.tets.shape[0]
         inv_dm = wp.zeros((d, m), dtype=wp.mat33d, device=self.device, requires_grad=requires_grad)
         volume = wp.zeros((d, m), dtype=wp.float64, device=self.device, requires_grad=requires_grad)
-        wp.launch(elastic_kernels.rest_shape_kernel, dim=(d, m), inputs=[out.nodes, self.tets], outputs=[inv_dm, volume], device=self.device)
+        wp.launch(
+            elastic_kernels.rest_shape_kernel,
+            dim=(d, m),
+            inputs=[out.nodes, self.tets],
+            outputs=[inv_dm, volume],
+            device=self.device,
+        )
         return volume
 
     def ratio(self, volume: wp.array) -> np.ndarray:
@@ -577,7 +664,9 @@ def _densify(points: np.ndarray, factor: int) -> np.ndarray:
     return (points[:, :, None] * (1 - s) + nxt[:, :, None] * s).reshape(points.shape[0], -1, 3)
 
 
-def _invalid_shells(kp: np.ndarray, samples: np.ndarray, ratio: np.ndarray, offset: np.ndarray, out, design_map: DesignMap) -> list:
+def _invalid_shells(
+    kp: np.ndarray, samples: np.ndarray, ratio: np.ndarray, offset: np.ndarray, out, design_map: DesignMap
+) -> list:
     """Per design: why its rest shell is outside the feasible set (barriers infinite), or ''."""
     nodes = tangents = None
     reasons = []
@@ -590,13 +679,18 @@ def _invalid_shells(kp: np.ndarray, samples: np.ndarray, ratio: np.ndarray, offs
         elif (steps := flap_steps(samples[d].reshape(-1, samples.shape[-1])).min()) <= 0.0:
             reason = f"the flap is not a height field (x step {steps:.3g} mm)"
         elif offset[d].min() <= 0.0:
-            reason = f"a profile bends tighter than the shell thickness (1 + tau kappa = {offset[d].min():.3g}): the shell folds"
+            reason = (
+                f"a profile bends tighter than the shell thickness (1 + tau kappa = {offset[d].min():.3g}): the "
+                "shell folds"
+            )
         elif (kp[d][:, [ProfileParam.WALL_LENGTH, ProfileParam.FLAP_LENGTH]] <= 0.0).any():
             reason = "a profile tangent length is not positive"
         elif design_map.free_trajectory:
             if nodes is None:
                 nodes, tangents = out.nodes.numpy(), out.tangents.numpy()
-            if footprint_crossings(nodes[d], tangents[d], design_map.model.resolution, design_map.model.designs[d].normal):
+            if footprint_crossings(
+                nodes[d], tangents[d], design_map.model.resolution, design_map.model.designs[d].normal
+            ):
                 reason = "the rest shell folds over itself (profile planes cross)"
         reasons.append(reason)
     return reasons

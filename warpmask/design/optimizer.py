@@ -67,7 +67,9 @@ class OptimiserResult:
     seconds: float = 0.0
 
 
-def _direction(h_inv: np.ndarray, g: np.ndarray, scaled: bool, settings: OptimiserSettings) -> tuple[np.ndarray, np.ndarray]:
+def _direction(
+    h_inv: np.ndarray, g: np.ndarray, scaled: bool, settings: OptimiserSettings
+) -> tuple[np.ndarray, np.ndarray]:
     """The search direction -H g (H reset where it is not a descent direction), scaled and capped."""
     p = -h_inv @ g
     if g @ p >= 0.0:
@@ -91,7 +93,9 @@ def _bfgs_update(h_inv: np.ndarray, s: np.ndarray, y: np.ndarray, scaled: bool) 
     return h_inv, scaled
 
 
-def minimise(evaluate, z0: np.ndarray, settings: OptimiserSettings = OptimiserSettings(), *, on_step=None, on_accept=None) -> OptimiserResult:
+def minimise(
+    evaluate, z0: np.ndarray, settings: OptimiserSettings = OptimiserSettings(), *, on_step=None, on_accept=None
+) -> OptimiserResult:
     """Minimise from z0.  ``on_step(record)`` is called after every accepted step (progress);
     ``on_accept(evaluation)`` when an evaluation is accepted (e.g. to warm-start the next)."""
     start = time.perf_counter()
@@ -102,7 +106,17 @@ def minimise(evaluate, z0: np.ndarray, settings: OptimiserSettings = OptimiserSe
     count = 1
     h_inv = np.eye(z.size)
     scaled = False
-    history = [StepRecord(step=0, objective=current.objective, step_size=0.0, gradient_norm=float(np.abs(current.gradient).max()), evaluations=count, seconds=time.perf_counter() - start, evaluation=current)]
+    history = [
+        StepRecord(
+            step=0,
+            objective=current.objective,
+            step_size=0.0,
+            gradient_norm=float(np.abs(current.gradient).max()),
+            evaluations=count,
+            seconds=time.perf_counter() - start,
+            evaluation=current,
+        )
+    ]
     if on_step:
         on_step(history[-1])
     stop = StopReason.STEPS
@@ -130,16 +144,36 @@ def minimise(evaluate, z0: np.ndarray, settings: OptimiserSettings = OptimiserSe
         z, current = z + s, trial
         if on_accept:
             on_accept(trial)
-        history.append(StepRecord(step=k, objective=trial.objective, step_size=alpha, gradient_norm=float(np.abs(trial.gradient).max()), evaluations=count, seconds=time.perf_counter() - start, evaluation=trial))
+        history.append(
+            StepRecord(
+                step=k,
+                objective=trial.objective,
+                step_size=alpha,
+                gradient_norm=float(np.abs(trial.gradient).max()),
+                evaluations=count,
+                seconds=time.perf_counter() - start,
+                evaluation=trial,
+            )
+        )
         if on_step:
             on_step(history[-1])
         if decrease < settings.relative_decrease:
             stop = StopReason.RELATIVE_DECREASE
             break
-    return OptimiserResult(z=z, best=current, history=history, stop=stop, evaluations=count, seconds=time.perf_counter() - start)
+    return OptimiserResult(
+        z=z, best=current, history=history, stop=stop, evaluations=count, seconds=time.perf_counter() - start
+    )
 
 
-def minimise_batch(evaluate, z0: np.ndarray, settings: OptimiserSettings = OptimiserSettings(), *, on_step=None, on_accept=None, select=None) -> list:
+def minimise_batch(
+    evaluate,
+    z0: np.ndarray,
+    settings: OptimiserSettings = OptimiserSettings(),
+    *,
+    on_step=None,
+    on_accept=None,
+    select=None,
+) -> list:
     """Minimise B independent problems from z0 (B, n) together.
 
     ``evaluate(z, gradient)`` takes all B points and returns an object with ``per_design`` (B,),
@@ -158,13 +192,28 @@ def minimise_batch(evaluate, z0: np.ndarray, settings: OptimiserSettings = Optim
     current = evaluate(z, True)
     if not np.all(current.design_valid):
         bad = np.flatnonzero(~np.asarray(current.design_valid))
-        raise ValueError(f"start points {bad.tolist()} cannot be evaluated: " + "; ".join(current.design_reason[b] for b in bad))
+        raise ValueError(
+            f"start points {bad.tolist()} cannot be evaluated: " + "; ".join(current.design_reason[b] for b in bad)
+        )
     count = 1
     f, g = np.array(current.per_design, dtype=np.float64), np.array(current.design_gradient, dtype=np.float64)
     h_inv, scaled = np.repeat(np.eye(n)[None], batch, axis=0), np.zeros(batch, dtype=bool)
     best = [select(current, b) for b in range(batch)]
     candidate_of = [current] * batch  # the batch evaluation each problem's best came from
-    histories = [[StepRecord(step=0, objective=f[b], step_size=0.0, gradient_norm=float(np.abs(g[b]).max()), evaluations=count, seconds=time.perf_counter() - start, evaluation=best[b])] for b in range(batch)]
+    histories = [
+        [
+            StepRecord(
+                step=0,
+                objective=f[b],
+                step_size=0.0,
+                gradient_norm=float(np.abs(g[b]).max()),
+                evaluations=count,
+                seconds=time.perf_counter() - start,
+                evaluation=best[b],
+            )
+        ]
+        for b in range(batch)
+    ]
     stops, ended = [StopReason.STEPS] * batch, [0] * batch
     active = np.ones(batch, dtype=bool)
     p, slope, alpha, tries = np.zeros((batch, n)), np.zeros(batch), np.ones(batch), np.zeros(batch, dtype=int)
@@ -209,7 +258,17 @@ def minimise_batch(evaluate, z0: np.ndarray, settings: OptimiserSettings = Optim
             if len(histories[b]) > 1:  # the step before is no longer the best: keep its numbers only
                 histories[b][-1].evaluation = select(candidate_of[b], b, arrays=False)
             best[b], candidate_of[b] = select(candidate, b), candidate
-            histories[b].append(StepRecord(step=len(histories[b]), objective=f[b], step_size=float(alpha[b]), gradient_norm=float(np.abs(gb).max()), evaluations=count, seconds=time.perf_counter() - start, evaluation=best[b]))
+            histories[b].append(
+                StepRecord(
+                    step=len(histories[b]),
+                    objective=f[b],
+                    step_size=float(alpha[b]),
+                    gradient_norm=float(np.abs(gb).max()),
+                    evaluations=count,
+                    seconds=time.perf_counter() - start,
+                    evaluation=best[b],
+                )
+            )
             if on_step:
                 on_step(b, histories[b][-1])
             if decrease < settings.relative_decrease:
@@ -217,4 +276,14 @@ def minimise_batch(evaluate, z0: np.ndarray, settings: OptimiserSettings = Optim
             else:
                 next_direction(b)
     seconds = time.perf_counter() - start
-    return [OptimiserResult(z=z[b].copy(), best=best[b], history=histories[b], stop=stops[b], evaluations=ended[b] or count, seconds=seconds) for b in range(batch)]
+    return [
+        OptimiserResult(
+            z=z[b].copy(),
+            best=best[b],
+            history=histories[b],
+            stop=stops[b],
+            evaluations=ended[b] or count,
+            seconds=seconds,
+        )
+        for b in range(batch)
+    ]

@@ -5,7 +5,8 @@ pressure, as design terms (an option beyond the paper; the kernels are
 Minimising w_strap (R + p A_conn) / s + w_seal deficit over the design, with the frame where the
 scene places it and the target pressure p on the air side, asks for the cushion that seals p all
 around (deficit 0: every two neighbouring profiles exceed p by the margin at a common place
-across them, so the sealed bands join) with the least strap force (R: the cushion's push on the frame along the mask axis; s: its initial value
+across them, so the sealed bands join) with the least strap force (R: the cushion's push on the frame along the mask
+axis; s: its initial value
 when the measures are normalised).  A_conn is the connector opening's area of the initial
 design.  The paper's E_leak and E_comf stay reported (and weighted by w1, w2 if asked).
 Units: N, MPa.
@@ -26,7 +27,10 @@ GAP_SCALE = 1.0  # [mm] g: a node 1 mm from the skin counts as a squared pressur
 
 
 class SealObjective:
-    """The two seal terms of a batch of designs on ``model`` at ``pressure`` [MPa] (> 0)."""
+    """The two seal terms of a batch of designs on ``model`` at ``pressure`` [MPa] (> 0): the
+    equilibrium terms ``strap`` and ``seal`` of :data:`warpmask.design.terms.TERMS`."""
+
+    reported = ("strap_N", "seal_deficit")  # what launch returns, in the evaluation's rows
 
     def __init__(self, model, *, pressure: float, strap_weight: float, seal_weight: float):
         if not pressure > 0.0:
@@ -37,15 +41,21 @@ class SealObjective:
         self.pressure = float(pressure)
         self.strap_weight, self.seal_weight = float(strap_weight), float(seal_weight)
         self.axis = wp.array(axes, dtype=wp.vec3d, device=dev)
-        self.opening = wp.array(pressure * connector_areas(model, model.rest.numpy(), axes), dtype=wp.float64, device=dev)
+        self.opening = wp.array(
+            pressure * connector_areas(model, model.rest.numpy(), axes), dtype=wp.float64, device=dev
+        )
         self.scale = wp.ones(model.design_count, dtype=wp.float64, device=dev)
         self.grid = wp.array(model.topology.surface_grid, dtype=wp.int32, device=dev)
 
-    def set_scale(self, strap: np.ndarray) -> None:
-        """Normalise the strap term by ``strap`` (D,) [N] (the initial design's)."""
+    def normalise(self, rows: list) -> None:
+        """Normalise the strap term by the initial design's strap force (``rows``: its evaluation's
+        terms, one per design)."""
+        strap = np.array([row["strap_N"] for row in rows])
         self.scale = wp.array(np.maximum(np.abs(strap), 1e-9), dtype=wp.float64, device=self.model.device)
 
-    def launch(self, forces: wp.array, area: wp.array, phi: wp.array, objective: wp.array, *, requires_grad: bool) -> tuple[wp.array, wp.array]:
+    def launch(
+        self, forces: wp.array, area: wp.array, phi: wp.array, objective: wp.array, *, requires_grad: bool
+    ) -> tuple[wp.array, wp.array]:
         """Add the terms to ``objective`` (D,) from the elastic forces, the deformed nodal areas
         and the distances to the skin phi ((D, N) [mm]); returns the strap force (D,) [N] and the
         deficit (D,)."""
@@ -58,9 +68,21 @@ class SealObjective:
         gap = wp.float64(GAP_SCALE)
         peak = wp.zeros((d, n_t), dtype=wp.float64, device=dev)  # the shift m_j: a constant
         beta = wp.float64(SHARPNESS)
-        wp.launch(seal_kernels.profile_peak_kernel, dim=(d, n_t, n_u), inputs=[self.grid, target2, gap, beta, forces, area, phi], outputs=[peak], device=dev)
+        wp.launch(
+            seal_kernels.profile_peak_kernel,
+            dim=(d, n_t, n_u),
+            inputs=[self.grid, target2, gap, beta, forces, area, phi],
+            outputs=[peak],
+            device=dev,
+        )
         sums = wp.zeros((d, n_t), **kw)
-        wp.launch(seal_kernels.profile_softmax_sum_kernel, dim=(d, n_t, n_u), inputs=[self.grid, target2, gap, beta, peak, forces, area, phi], outputs=[sums], device=dev)
+        wp.launch(
+            seal_kernels.profile_softmax_sum_kernel,
+            dim=(d, n_t, n_u),
+            inputs=[self.grid, target2, gap, beta, peak, forces, area, phi],
+            outputs=[sums],
+            device=dev,
+        )
         deficit = wp.zeros(d, **kw)
         wp.launch(
             seal_kernels.seal_deficit_kernel,
@@ -70,12 +92,25 @@ class SealObjective:
             device=dev,
         )
         reaction = wp.zeros(d, **kw)
-        wp.launch(seal_kernels.frame_force_kernel, dim=(d, m.node_count), inputs=[m.fixed, self.axis, forces], outputs=[reaction], device=dev)
+        wp.launch(
+            seal_kernels.frame_force_kernel,
+            dim=(d, m.node_count),
+            inputs=[m.fixed, self.axis, forces],
+            outputs=[reaction],
+            device=dev,
+        )
         strap = wp.zeros(d, **kw)
         wp.launch(
             seal_kernels.seal_objective_kernel,
             dim=d,
-            inputs=[wp.float64(self.strap_weight), wp.float64(self.seal_weight), self.opening, self.scale, reaction, deficit],
+            inputs=[
+                wp.float64(self.strap_weight),
+                wp.float64(self.seal_weight),
+                self.opening,
+                self.scale,
+                reaction,
+                deficit,
+            ],
             outputs=[strap, objective],
             device=dev,
         )

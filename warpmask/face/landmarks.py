@@ -7,7 +7,7 @@ directions of the face:
 1. **Nose tip** (pronasale): the most forward vertex in the central region of the mesh (the middle
    half of its width and the middle 60 % of its height).
 2. **Midline profile**: rays cast along ``-forward`` on the vertical plane through the nose tip
-   (every ``PROFILE_STEP_MM``, with :meth:`warpmask.face.mesh.FaceQuery.raycast_faces`) give the front-most profile
+   (every ``PROFILE_STEP_MM``, with :meth:`warpmask.face.distance.FaceQuery.raycast_faces`) give the front-most profile
    depth ``z(s)`` at height ``s`` above the tip; hits on back faces count as misses (a ray that
    goes through the open mouth of a scan sees nothing or the inside).  The profile landmarks follow
    the geometric definitions of the shared face data (``faces/README.md``):
@@ -50,7 +50,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from warpmask.face.mesh import FaceMesh, FaceQuery
+from warpmask.face.distance import FaceQuery
+from warpmask.face.mesh import FaceMesh
 
 PROFILE_STEP_MM = 0.5
 """Spacing of the midline profile rays [mm]."""
@@ -137,9 +138,7 @@ class Landmarks:
                 values[name] = value
         missing = [n for n in cls.names() if n not in values]
         if unknown or missing:
-            raise ValueError(
-                f"landmarks: unknown {unknown}, missing {missing}; give exactly {list(cls.names())}"
-            )
+            raise ValueError(f"landmarks: unknown {unknown}, missing {missing}; give exactly {list(cls.names())}")
         return cls(**values)
 
     def to_mapping(self) -> dict[str, list[float]]:
@@ -223,7 +222,7 @@ def detect_landmarks(face: FaceMesh, *, forward=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0
     frame = np.stack([left, upv, fwd])  # rows: local x (left), y (up), z (forward)
 
     tip = face.vertices[_nose_tip_index(face.vertices @ frame.T, label)]
-    query = face.to_device()
+    query = FaceQuery(face)
     heights = np.arange(PROFILE_RANGE_MM[0], PROFILE_RANGE_MM[1] + PROFILE_STEP_MM / 2, PROFILE_STEP_MM)
     depth = _front_depth(face, query, tip, frame, np.column_stack([np.zeros_like(heights), heights]))
     profile = _Profile(s=heights, z=depth, label=label)
@@ -286,7 +285,7 @@ def _sellion(p: _Profile) -> float:
     z = p.z
     tip = p.index(0.0)
     top = p.index(SELLION_CHORD_MM)
-    if np.isnan(z[tip:top + 1]).any():
+    if np.isnan(z[tip : top + 1]).any():
         raise p.fail("sellion", "the nasal bridge or forehead has holes in the midline profile")
     hollows = [i for kind, i, _ in p.turns(tip, 1, top, seek_min=True, delta=GLABELLA_RISE_MM) if kind == "min"]
     hollows = [i for i in hollows if lo <= i <= hi]

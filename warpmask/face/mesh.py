@@ -1,4 +1,4 @@
-"""Face input: load and validate a face scan, and query it on a Warp device.
+"""Face input: load and validate a face scan (host side, NumPy).
 
 A face is an open triangle surface in millimetres with +Y up, +Z out of the face and +X toward the
 subject's left; triangles wind counter-clockwise seen from outside the head, so their normals point
@@ -12,8 +12,8 @@ interior edge becomes a boundary edge), warning with :class:`FaceInputWarning`. 
 degenerate triangles inside the surface whose removal would open cracks, are an error: a crack would
 read as open rim (no contact) in the middle of the skin.
 
-:meth:`FaceMesh.to_device` builds a :class:`FaceQuery`: the ``wp.Mesh`` of the skin plus the rim
-flags and pseudo-normals that :func:`warpmask.kernels.face_sdf.face_signed_distance` needs.
+Its device view, a :class:`warpmask.face.distance.FaceQuery`, holds the ``wp.Mesh`` of the skin
+plus the rim flags and pseudo-normals its signed distance needs.
 """
 
 from __future__ import annotations
@@ -24,9 +24,7 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-import warp as wp
-
-from warpmask.kernels import face_sdf
+import trimesh
 
 SUPPORTED_SUFFIXES = (".obj", ".ply", ".stl")
 """File types :func:`load_face` reads."""
@@ -178,147 +176,8 @@ class FaceMesh:
         )
 
     # -- device -----------------------------------------------------------------------------
-    def to_device(self, device: str | None = None) -> FaceQuery:
-        """Upload the surface to a Warp device (``"cpu"``, ``"cuda:0"``, ``None`` = default)."""
-        return FaceQuery(self, device)
 
 
-class FaceQuery:
-    """A :class:`FaceMesh` on a Warp device: signed distance and ray casts.
-
-    Holds the ``wp.Mesh`` and every array it and :attr:`field` reference, so they stay alive as
-    long as this object.  Pass :attr:`field` (a :class:`warpmask.kernels.face_sdf.FaceField`) to
-    kernels that call :func:`warpmask.kernels.face_sdf.face_signed_distance`.
-    """
-
-    def __init__(self, face: FaceMesh, device: str | None = None) -> None:
-        self.face = face
-        self.device = wp.get_device(device)
-        d = self.device
-        self.points = wp.array(face.vertices.astype(np.float32), dtype=wp.vec3, device=d)
-        self.indices = wp.array(face.triangles.ravel(), dtype=wp.int32, device=d)
-        self.mesh = wp.Mesh(points=self.points, indices=self.indices)
-        self.tri_rim = wp.array(face.rim_flags, dtype=wp.int32, device=d)
-        self.vertex_rim = wp.array(face.boundary_vertices.astype(np.int32), dtype=wp.int32, device=d)
-        self.vertex_normals = wp.array(face.vertex_pseudo_normals.astype(np.float32), dtype=wp.vec3, device=d)
-        self.edge_normals = wp.array(face.edge_pseudo_normals.astype(np.float32), dtype=wp.vec3, device=d)
-        field_ = face_sdf.FaceField()
-        field_.mesh = self.mesh.id
-        field_.tri_rim = self.tri_rim
-        field_.vertex_rim = self.vertex_rim
-        field_.vertex_normals = self.vertex_normals
-        field_.edge_normals = self.edge_normals
-        self.field = field_
-
-    def signed_distance(
-        self, points: np.ndarray, *, max_dist: float = 1.0e4
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Signed distance of points to the skin.
-
-        Parameters
-        ----------
-        points
-            Query points [mm], shape (N, 3).
-        max_dist
-            Search radius [mm]; points with no skin within it get ``phi = max_dist``,
-            ``closest = point`` and ``rim = False``.
-
-        Returns
-        -------
-        phi
-            Signed distance [mm], shape (N,): > 0 in front of the skin, < 0 behind it; a point whose
-            closest feature is the open rim gets ``+distance``.
-        closest
-            Closest skin point [mm], shape (N, 3).
-        rim
-            Shape (N,), bool: the closest feature lies on the open rim (no contact).
-        """
-        x = _points_arg(points, "points")
-        n = len(x)
-        d = self.device
-        phi = wp.empty(n, dtype=float, device=d)
-        closest = wp.empty(n, dtype=wp.vec3, device=d)
-        rim = wp.empty(n, dtype=wp.int32, device=d)
-        wp.launch(
-            face_sdf.face_signed_distance_kernel,
-            dim=n,
-            inputs=[self.field, wp.array(x.astype(np.float32), dtype=wp.vec3, device=d), float(max_dist)],
-            outputs=[phi, closest, rim],
-            device=d,
-        )
-        return phi.numpy().astype(np.float64), closest.numpy().astype(np.float64), rim.numpy().astype(bool)
-
-    def raycast(
-        self, origins: np.ndarray, directions: np.ndarray, max_dist: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """First intersection of rays with the skin (either side of a triangle counts).
-
-        Parameters
-        ----------
-        origins
-            Ray origins [mm], shape (N, 3) (or (3,), broadcast against ``directions``).
-        directions
-            Ray directions, shape (N, 3) (or (3,)); normalised here, must be non-zero.
-        max_dist
-            Longest ray [mm].
-
-        Returns
-        -------
-        hit
-            Shape (N,), bool.
-        points
-            Hit points [mm], shape (N, 3) (``origin + max_dist * direction`` for a miss).
-        t
-            Distance along the unit direction [mm], shape (N,) (``max_dist`` for a miss).
-        """
-        hit, points, t, _ = self.raycast_faces(origins, directions, max_dist)
-        return hit, points, t
-
-    def raycast_faces(
-        self, origins: np.ndarray, directions: np.ndarray, max_dist: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`raycast` plus the index of the triangle hit, shape (N,) int (-1 for a miss)."""
-        o = np.asarray(origins, dtype=np.float64)
-        dvec = np.asarray(directions, dtype=np.float64)
-        o, dvec = np.broadcast_arrays(o, dvec)
-        o = _points_arg(o, "origins")
-        dvec = _points_arg(dvec, "directions")
-        norm = np.linalg.norm(dvec, axis=1)
-        if np.any(norm == 0.0):
-            raise ValueError(f"raycast: direction {int(np.argmax(norm == 0.0))} is zero; give non-zero directions")
-        return mesh_raycast(self.mesh, o, dvec / norm[:, None], max_dist, self.device)
-
-
-def mesh_raycast(mesh: wp.Mesh, origins: np.ndarray, directions: np.ndarray, max_dist: float, device) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """First hits of rays against any ``wp.Mesh`` (either side of a triangle counts): origins
-    (N, 3) [mm], unit directions (N, 3), rays up to ``max_dist`` [mm]; returns what
-    :meth:`FaceMesh.raycast_faces` does."""
-    n = len(origins)
-    hit = wp.empty(n, dtype=wp.int32, device=device)
-    points = wp.empty(n, dtype=wp.vec3, device=device)
-    t = wp.empty(n, dtype=float, device=device)
-    face = wp.empty(n, dtype=wp.int32, device=device)
-    wp.launch(
-        face_sdf.face_raycast_kernel,
-        dim=n,
-        inputs=[
-            mesh.id,
-            wp.array(np.asarray(origins).astype(np.float32), dtype=wp.vec3, device=device),
-            wp.array(np.ascontiguousarray(directions, dtype=np.float32), dtype=wp.vec3, device=device),
-            float(max_dist),
-        ],
-        outputs=[hit, points, t, face],
-        device=device,
-    )
-    return (
-        hit.numpy().astype(bool),
-        points.numpy().astype(np.float64),
-        t.numpy().astype(np.float64),
-        face.numpy().astype(np.int64),
-    )
-
-
-# -- loading and validation --------------------------------------------------------------------
 def load_face(path: str | Path, *, scale: float = 1.0) -> FaceMesh:
     """Load and validate a face surface from an OBJ, PLY or STL file.
 
@@ -336,16 +195,12 @@ def load_face(path: str | Path, *, scale: float = 1.0) -> FaceMesh:
         Missing, unreadable, empty or non-triangle file, non-finite vertices, bad indices,
         too many degenerate triangles, or a size that is not a face in millimetres.
     """
-    import trimesh  # noqa: PLC0415  (heavy import, only needed here)
-
     path = Path(path)
     label = str(path)
     if not path.is_file():
         raise FaceInputError(f"{label}: file not found; check the path (and ${{WARPMASK_DATA}} in the scene)")
     if path.suffix.lower() not in SUPPORTED_SUFFIXES:
-        raise FaceInputError(
-            f"{label}: unsupported file type {path.suffix!r}; convert the scan to OBJ, PLY or STL"
-        )
+        raise FaceInputError(f"{label}: unsupported file type {path.suffix!r}; convert the scan to OBJ, PLY or STL")
     try:
         mesh = trimesh.load(path, process=False, force="mesh")
     except Exception as exc:  # trimesh raises many types for malformed files
@@ -495,14 +350,3 @@ def _open_edges(triangles: np.ndarray) -> set[tuple[int, int]]:
     net = np.zeros(len(keys), dtype=np.int64)
     np.add.at(net, inverse.ravel(), sign)
     return {(int(i), int(j)) for i, j in keys[net != 0]}
-
-
-def _points_arg(points, what: str) -> np.ndarray:
-    p = np.asarray(points, dtype=np.float64)
-    if p.ndim == 1 and p.shape == (3,):
-        p = p[None]
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise ValueError(f"{what} must have shape (N, 3) [mm], got {p.shape}")
-    if not np.isfinite(p).all():
-        raise ValueError(f"{what} must be finite [mm]; found NaN or infinity")
-    return p

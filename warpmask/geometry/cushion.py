@@ -172,7 +172,9 @@ class CushionDesign:
         )
 
 
-def coronal_frames(knots, control_points: np.ndarray, t: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def coronal_frames(
+    knots, control_points: np.ndarray, t: np.ndarray, normal: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Trajectory points q(t) (S, 3) [mm] and the outward unit r1 = n x r3 (S, 3) of the profile
     planes at ``t``, with r3 the trajectory's tangent projected on the coronal plane (Eq. 3,
     unrelaxed frames)."""

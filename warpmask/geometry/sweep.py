@@ -62,6 +62,10 @@ class ShellResolution:
         return (np.asarray(k) * self.n_t + np.asarray(j)) * self.n_u + np.asarray(i)
 
 
+#: Sampling of exported surfaces (the paper's code writes 300 x 51 samples).
+EXPORT_RESOLUTION = ShellResolution(n_u=51, n_t=300, n_h=2)
+
+
 @dataclass
 class SweepOutput:
     """Arrays of one evaluation (leading axis: design)."""
@@ -92,7 +96,9 @@ class SweptSurface:
         Warp device.
     """
 
-    def __init__(self, *, knots: PeriodicKnots, key_t, resolution: ShellResolution, thickness: float, normal, device=None):
+    def __init__(
+        self, *, knots: PeriodicKnots, key_t, resolution: ShellResolution, thickness: float, normal, device=None
+    ):
         self.knots = knots
         self.key_t = np.asarray(key_t, dtype=np.float64)
         self.resolution = resolution
@@ -138,7 +144,9 @@ class SweptSurface:
                 wp.array(kp, dtype=wp.float64, requires_grad=requires_grad),
             )
 
-    def evaluate(self, control_points: wp.array, key_profiles: wp.array, sweep_count: np.ndarray, *, requires_grad: bool = False) -> SweepOutput:
+    def evaluate(
+        self, control_points: wp.array, key_profiles: wp.array, sweep_count: np.ndarray, *, requires_grad: bool = False
+    ) -> SweepOutput:
         """Shell nodes of a batch of designs.
 
         Parameters
@@ -196,7 +204,9 @@ class SweptSurface:
             outputs=[nodes, normals],
             device=dev,
         )
-        return SweepOutput(nodes=nodes, surface_normals=normals, positions=positions, tangents=tangents, sample_profiles=samples)
+        return SweepOutput(
+            nodes=nodes, surface_normals=normals, positions=positions, tangents=tangents, sample_profiles=samples
+        )
 
     def evaluate_design(self, design: CushionDesign, sweeps: int | None = None) -> tuple[np.ndarray, np.ndarray, int]:
         """Nodes (N, 3) [mm], unit surface normals (N, 3) and the sweeps used, for one design.
@@ -267,7 +277,9 @@ def _first_sweeps(crossing, name: str) -> int:
     return hi
 
 
-def footprint_crossings(nodes: np.ndarray, tangents: np.ndarray, resolution: ShellResolution, normal: np.ndarray) -> int:
+def footprint_crossings(
+    nodes: np.ndarray, tangents: np.ndarray, resolution: ShellResolution, normal: np.ndarray
+) -> int:
     """Number of pairs of profiles whose footprints on the coronal plane cross.
 
     Every profile j lies in the plane through q(t_j) spanned by r1_j and n, so its projection on

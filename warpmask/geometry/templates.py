@@ -25,7 +25,13 @@ from enum import Enum
 import numpy as np
 
 from warpmask.geometry.bspline import PeriodicKnots, periodic_interpolation_matrix
-from warpmask.geometry.cushion import DEFAULT_THICKNESS_MM, PROFILE_PARAM_COUNT, CushionDesign, ProfileParam, coronal_frames
+from warpmask.geometry.cushion import (
+    DEFAULT_THICKNESS_MM,
+    PROFILE_PARAM_COUNT,
+    CushionDesign,
+    ProfileParam,
+    coronal_frames,
+)
 
 
 class TemplateKind(Enum):
@@ -216,7 +222,7 @@ def place_template(
     Parameters
     ----------
     kind : TemplateKind
-    face_query : warpmask.face.mesh.FaceQuery
+    face_query : warpmask.face.distance.FaceQuery
         The face on a device (ray casts).
     landmarks : warpmask.face.landmarks.Landmarks
         Given or detected landmarks [mm].
@@ -264,7 +270,9 @@ def _project(face_query, points: np.ndarray, n: np.ndarray, label: str, reach: f
     return at
 
 
-def _key_profiles(kind, face_query, knots, control, key_t, alignment: Alignment, n: np.ndarray, thickness: float) -> np.ndarray:
+def _key_profiles(
+    kind, face_query, knots, control, key_t, alignment: Alignment, n: np.ndarray, thickness: float
+) -> np.ndarray:
     spec = TEMPLATES[kind]
     standoff = spec.standoff if alignment.standoff is None else alignment.standoff
     q, r1 = coronal_frames(knots, control, key_t, n)
@@ -289,7 +297,9 @@ def _key_profiles(kind, face_query, knots, control, key_t, alignment: Alignment,
     # Tangent lengths keep the radius of curvature at the joint at least twice the thickness
     # (a quadratic Bezier whose legs meet at a right angle there has radius l^2 / y_end).
     profiles[:, ProfileParam.WALL_LENGTH] = np.maximum(spec.wall_length, np.sqrt(thickness * wall_y))
-    profiles[:, ProfileParam.FLAP_LENGTH] = np.clip(np.sqrt(thickness * flap_y), spec.flap_length, 0.9 * spec.flap_width)
+    profiles[:, ProfileParam.FLAP_LENGTH] = np.clip(
+        np.sqrt(thickness * flap_y), spec.flap_length, 0.9 * spec.flap_width
+    )
     profiles[:, ProfileParam.WALL_END_X] = spec.wall_out
     profiles[:, ProfileParam.WALL_END_Y] = wall_y
     profiles[:, ProfileParam.FLAP_END_X] = -spec.flap_width

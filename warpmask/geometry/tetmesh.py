@@ -23,7 +23,16 @@ import numpy as np
 from warpmask.geometry.cushion import ShellGeometryError
 from warpmask.geometry.sweep import ShellResolution
 
-__all__ = ["ShellGeometryError", "ShellTopology", "build_topology", "checked_topology", "grid_tets", "boundary_faces", "face_usage", "tet_volumes"]
+__all__ = [
+    "ShellGeometryError",
+    "ShellTopology",
+    "build_topology",
+    "checked_topology",
+    "grid_tets",
+    "boundary_faces",
+    "face_usage",
+    "tet_volumes",
+]
 
 # Corners of a cell as (di, dj, dk).
 _CORNERS = np.array([[a, b, c] for c in (0, 1) for b in (0, 1) for a in (0, 1)])
@@ -116,7 +125,14 @@ def build_topology(resolution: ShellResolution) -> ShellTopology:
     caller's own: the topology of each resolution is built once per process, as its boundary
     search sorts every tet face, about 0.3 s at the export resolution)."""
     cached = _topology(resolution)
-    return replace(cached, **{f.name: getattr(cached, f.name).copy() for f in fields(cached) if isinstance(getattr(cached, f.name), np.ndarray)})
+    return replace(
+        cached,
+        **{
+            f.name: getattr(cached, f.name).copy()
+            for f in fields(cached)
+            if isinstance(getattr(cached, f.name), np.ndarray)
+        },
+    )
 
 
 @lru_cache(maxsize=8)
@@ -169,7 +185,9 @@ def tet_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return np.einsum("mi,mi->m", x[:, 1] - x[:, 0], np.cross(x[:, 2] - x[:, 0], x[:, 3] - x[:, 0])) / 6.0
 
 
-def checked_topology(nodes: np.ndarray, topology: ShellTopology, *, name: str = "cushion", min_volume_fraction: float = 1e-6) -> ShellTopology:
+def checked_topology(
+    nodes: np.ndarray, topology: ShellTopology, *, name: str = "cushion", min_volume_fraction: float = 1e-6
+) -> ShellTopology:
     """Orient the tets positively on the rest nodes and check every rest volume is positive.
 
     The map from parameter space to space may reverse orientation as a whole (it depends on the
@@ -198,4 +216,10 @@ def checked_topology(nodes: np.ndarray, topology: ShellTopology, *, name: str = 
         return topology
     boundary = boundary_faces(tets)
     ijk, top = topology.node_ijk, topology.resolution.n_h - 1
-    return replace(topology, tets=tets, boundary_faces=boundary, contact_faces=_layer_faces(boundary, ijk, 0), air_faces=_layer_faces(boundary, ijk, top))
+    return replace(
+        topology,
+        tets=tets,
+        boundary_faces=boundary,
+        contact_faces=_layer_faces(boundary, ijk, 0),
+        air_faces=_layer_faces(boundary, ijk, top),
+    )

@@ -28,12 +28,10 @@ import numpy as np
 import trimesh
 
 from warpmask.geometry.cushion import CushionDesign
-from warpmask.geometry.sweep import ShellResolution, SweptSurface
+from warpmask.geometry.sweep import EXPORT_RESOLUTION, ShellResolution, SweptSurface
 from warpmask.geometry.tetmesh import ShellTopology, build_topology, checked_topology
 
 MESH_FORMATS = ("stl", "ply", "obj")
-#: Sampling of exported surfaces (the paper's code writes 300 x 51 samples).
-EXPORT_RESOLUTION = ShellResolution(n_u=51, n_t=300, n_h=2)
 
 
 def atomic_write(path: Path, write) -> Path:
@@ -71,6 +69,14 @@ def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray, *, watertigh
     return atomic_write(path, lambda tmp: mesh.export(tmp, file_type=fmt))
 
 
+def write_deformed(path: Path, positions: np.ndarray, triangles: np.ndarray, pressure: np.ndarray) -> Path:
+    """The deformed shell as a PLY: node positions (N, 3) [mm], its boundary triangles (B, 3) and
+    a per-vertex ``pressure`` [MPa] attribute (N,), every node kept so ids match the tet mesh's."""
+    shell = trimesh.Trimesh(np.asarray(positions, dtype=np.float64), np.asarray(triangles), process=False)
+    shell.vertex_attributes["pressure"] = np.asarray(pressure)
+    return atomic_write(Path(path), lambda tmp: shell.export(tmp, file_type="ply", include_attributes=True))
+
+
 def write_tetmesh(path: Path, nodes: np.ndarray, topology: ShellTopology, thickness: float) -> Path:
     """Write the tet mesh as ``.npz`` (arrays in the module docstring)."""
     res = topology.resolution
@@ -93,7 +99,9 @@ def write_tetmesh(path: Path, nodes: np.ndarray, topology: ShellTopology, thickn
     return atomic_write(Path(path), write)
 
 
-def shell_nodes(design: CushionDesign, resolution: ShellResolution = EXPORT_RESOLUTION, device=None) -> tuple[np.ndarray, np.ndarray, ShellTopology]:
+def shell_nodes(
+    design: CushionDesign, resolution: ShellResolution = EXPORT_RESOLUTION, device=None
+) -> tuple[np.ndarray, np.ndarray, ShellTopology]:
     """The rest shell of ``design`` sampled at ``resolution``: nodes (N, 3) [mm], unit surface
     normals (N, 3) and the topology oriented positively on the nodes (the shell the exporter
     writes).  Raises :class:`ShellGeometryError` when a rest tet is inverted."""
@@ -101,11 +109,21 @@ def shell_nodes(design: CushionDesign, resolution: ShellResolution = EXPORT_RESO
     surface = SweptSurface.for_design(design, resolution, device)
     # A design that carries its frames (an optimised one) is built with the same frames.
     sweeps = design.sweeps_at(resolution.n_t)
-    nodes, normals, _ = surface.evaluate_design(design, sweeps=surface.relaxation_sweeps(design, topology.tets) if sweeps is None else sweeps)
+    nodes, normals, _ = surface.evaluate_design(
+        design, sweeps=surface.relaxation_sweeps(design, topology.tets) if sweeps is None else sweeps
+    )
     return nodes, normals, checked_topology(nodes, topology, name=design.name)
 
 
-def export_cushion(design: CushionDesign, out_dir: Path, *, formats=("stl",), resolution: ShellResolution = EXPORT_RESOLUTION, device=None, stem: str = "cushion") -> dict:
+def export_cushion(
+    design: CushionDesign,
+    out_dir: Path,
+    *,
+    formats=("stl",),
+    resolution: ShellResolution = EXPORT_RESOLUTION,
+    device=None,
+    stem: str = "cushion",
+) -> dict:
     """Write the cushion surface (h = 0) and its closed shell, sampled at ``resolution``.
 
     Returns a mapping ``{"surface.<fmt>": path, "shell.<fmt>": path}``.
@@ -114,5 +132,7 @@ def export_cushion(design: CushionDesign, out_dir: Path, *, formats=("stl",), re
     out = {}
     for fmt in formats:
         out[f"surface.{fmt}"] = write_mesh(Path(out_dir) / f"{stem}_surface.{fmt}", nodes, topology.contact_faces)
-        out[f"shell.{fmt}"] = write_mesh(Path(out_dir) / f"{stem}_shell.{fmt}", nodes, topology.boundary_faces, watertight=True)
+        out[f"shell.{fmt}"] = write_mesh(
+            Path(out_dir) / f"{stem}_shell.{fmt}", nodes, topology.boundary_faces, watertight=True
+        )
     return out

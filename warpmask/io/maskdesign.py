@@ -42,8 +42,16 @@ from pathlib import Path
 
 import numpy as np
 
+from warpmask.face.distance import FaceQuery
+from warpmask.face.mesh import FaceMesh
 from warpmask.geometry.bspline import PeriodicKnots
-from warpmask.geometry.cushion import DEFAULT_THICKNESS_MM, PROFILE_PARAM_COUNT, CushionDesign, ProfileParam, profile_points
+from warpmask.geometry.cushion import (
+    DEFAULT_THICKNESS_MM,
+    PROFILE_PARAM_COUNT,
+    CushionDesign,
+    ProfileParam,
+    profile_points,
+)
 from warpmask.geometry.sweep import ShellResolution, SweptSurface
 
 # -- constants of the paper code -----------------------------------------------------------------
@@ -609,13 +617,13 @@ def face_push(face, boundary: np.ndarray) -> float:
     """The contact push of the paper code, d / 4 [mm] (the face is translated by +d/4 along z).
 
     d is the minimum signed distance [mm] from the rim points ``boundary`` (M, 3) to the face.
-    ``face``: a :class:`warpmask.face.mesh.FaceQuery` or :class:`warpmask.face.mesh.FaceMesh` (distance to the
+    ``face``: a :class:`warpmask.face.distance.FaceQuery` or :class:`warpmask.face.mesh.FaceMesh` (distance to the
     triangle surface, as the paper code) or an array of face vertices (V, 3) [mm] (distance to the
     nearest vertex: an upper bound of the surface distance, off by at most about an edge length).
     """
     b = np.asarray(boundary, dtype=np.float64)
-    if hasattr(face, "to_device") and not hasattr(face, "signed_distance"):
-        face = face.to_device("cpu")
+    if isinstance(face, FaceMesh):
+        face = FaceQuery(face, "cpu")
     if hasattr(face, "signed_distance"):
         phi, _, _ = face.signed_distance(b)
         return float(phi.min()) / 4.0
@@ -758,7 +766,10 @@ def _legs_ok(prm: np.ndarray) -> bool:
     b0 = prm[[ProfileParam.B0_X, ProfileParam.B0_Y]]
     wall = np.linalg.norm(prm[[ProfileParam.WALL_END_X, ProfileParam.WALL_END_Y]] - b0)
     flap = np.linalg.norm(prm[[ProfileParam.FLAP_END_X, ProfileParam.FLAP_END_Y]] - b0)
-    return bool(0.0 < prm[ProfileParam.WALL_LENGTH] < MAX_LEG_RATIO * wall and 0.0 < prm[ProfileParam.FLAP_LENGTH] < MAX_LEG_RATIO * flap)
+    return bool(
+        0.0 < prm[ProfileParam.WALL_LENGTH] < MAX_LEG_RATIO * wall
+        and 0.0 < prm[ProfileParam.FLAP_LENGTH] < MAX_LEG_RATIO * flap
+    )
 
 
 def fit_profile(
@@ -769,7 +780,8 @@ def fit_profile(
     The wall end is fixed at ``wall_end`` (2,) [mm]; b0, theta, l_wall, l_flap and the flap end
     are fitted (Levenberg-Marquardt on the orthogonal point-to-curve distances of the polyline
     resampled at equal arc length, plus ``end_weight`` times the flap-end mismatch to the
-    polyline's last point; each tangent leg kept shorter than its chord).  Returns (params (9,), rms distance [mm], max distance [mm]).
+    polyline's last point; each tangent leg kept shorter than its chord).  Returns (params (9,), rms distance [mm], max
+    distance [mm]).
     """
     data = _resample(np.asarray(polyline, dtype=np.float64), 200)
     p = np.asarray(initial, dtype=np.float64).copy()
@@ -941,7 +953,7 @@ def initial_custom_design(
        (b0 = 0, flap end moved with it, wall end kept), so the rail lies on the cushion surface;
        ``anchor="cut"`` keeps the fitted b0.
 
-    ``face_query`` is a :class:`warpmask.face.mesh.FaceQuery` of the unpushed face.  Options
+    ``face_query`` is a :class:`warpmask.face.distance.FaceQuery` of the unpushed face.  Options
     (``parametrization``, ``anchor``, ``frames``, ``frame_count``, ``generic``, ``device``) as in
     :func:`fit_initial_custom`, which also returns the fit errors.
     """

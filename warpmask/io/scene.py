@@ -37,7 +37,7 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
     # paths = ["${WARPMASK_DATA}/faces/ict_id01_jawopen050.ply"]   # same scale and offset as [face]
     # weights = [1.0, 1.0]         # [face] first, then each path (normalised to sum 1)
 
-    # [design]                     # see warpmask.commands.design.DesignSettings
+    # [design]                     # see warpmask.design.settings.DesignSettings
     # steps = 30                   # optimisation steps at most
     # gradient = "adjoint"         # or "tape" (through the fixed-iteration solve)
     # leak_weight = 1.0            # w1, w2, w3 of Eq. 14 (on the measures over their initial values)
@@ -67,16 +67,19 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from warpmask.io.paths import expand
+from warpmask.design.settings import DesignSettings, design_settings_from_table
 from warpmask.geometry.sweep import ShellResolution
 from warpmask.geometry.templates import Alignment, TemplateKind
+from warpmask.io.paths import expand
+from warpmask.sim.material import Material, MaterialModel
+from warpmask.sim.solver import SolveMode, SolverSettings
 from warpmask.therapy.settings import PressureLoad, TherapySettings
 from warpmask.therapy.tissue import TissueSettings
 
@@ -107,20 +110,6 @@ class CushionSource(Enum):
             return TemplateKind(self.value)
         except ValueError:
             return None
-
-
-class MaterialModel(Enum):
-    LINEAR = "linear"
-    NEO_HOOKEAN = "neo-hookean"
-
-
-@dataclass(kw_only=True, frozen=True)
-class Material:
-    """Cushion material: Young's modulus [MPa] and Poisson ratio (silicone, paper Sec. 4.1)."""
-
-    young: float = 1.11
-    poisson: float = 0.49
-    model: MaterialModel = MaterialModel.LINEAR
 
 
 @dataclass(kw_only=True, frozen=True)
@@ -154,8 +143,8 @@ class Scene:
     alignment: Alignment
     material: Material
     resolution: ShellResolution
-    solver: dict
-    design: dict = field(default_factory=dict)
+    solver: SolverSettings = SolverSettings()  # [solver], the defaults for keys it leaves out
+    design: DesignSettings = DesignSettings()  # [design], likewise
     expressions: tuple = ()  # (path, weight) of each further face of the same person
     face_weight: float = 1.0  # the [face]'s weight among the expressions
     therapy: TherapySettings | None = None  # [therapy]: pressure and strap force (None: the paper's fit)
@@ -235,14 +224,19 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
             raise SceneError(f"{where}: [{table}] must be a table")
         unknown = set(value) - _TABLES[table]
         if unknown:
-            raise SceneError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} in [{table}]; known keys are {', '.join(sorted(_TABLES[table]))}")
+            raise SceneError(
+                f"{where}: unknown key(s) {', '.join(sorted(unknown))} in [{table}]; known keys are "
+                f"{', '.join(sorted(_TABLES[table]))}"
+            )
     get = _Getter(where, data)
     if "face" not in data:
         raise SceneError(f"{where}: a scene needs a [face] table with 'path' or 'headform'")
     path = get.str("face", "path", None)
     headform = get.str("face", "headform", None)
     if (path is None) == (headform is None):
-        raise SceneError(f"{where}: [face] needs exactly one of 'path' (a mesh file) or 'headform' (small|medium|large)")
+        raise SceneError(
+            f"{where}: [face] needs exactly one of 'path' (a mesh file) or 'headform' (small|medium|large)"
+        )
     if headform is not None and headform not in ("small", "medium", "large"):
         raise SceneError(f"{where}: [face] headform = {headform!r}; use small, medium or large")
     face_path = None
@@ -262,10 +256,14 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
     try:
         src = CushionSource(template)
     except ValueError:
-        raise SceneError(f"{where}: [cushion] template = {template!r}; use one of {', '.join(s.value for s in CushionSource)}") from None
+        raise SceneError(
+            f"{where}: [cushion] template = {template!r}; use one of {', '.join(s.value for s in CushionSource)}"
+        ) from None
     paper = get.str("cushion", "paper_data", None)
     if src in (CushionSource.PAPER_GENERIC, CushionSource.PAPER_INITIAL) and paper is None:
-        raise SceneError(f"{where}: [cushion] template = {template!r} needs paper_data (the folder of the paper's data)")
+        raise SceneError(
+            f"{where}: [cushion] template = {template!r} needs paper_data (the folder of the paper's data)"
+        )
     try:
         paper_path = expand(paper, base) if paper is not None else None
     except FileNotFoundError as exc:
@@ -287,7 +285,10 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
     )
     young = get.positive("material", "young", 1.11)
     if young > 1.0e3:
-        raise SceneError(f"{where}: [material] young = {young} MPa is not a soft cushion; give E in MPa (N/mm^2), e.g. 1.11 for silicone")
+        raise SceneError(
+            f"{where}: [material] young = {young} MPa is not a soft cushion; give E in MPa (N/mm^2), e.g. 1.11 for "
+            "silicone"
+        )
     poisson = get.number("material", "poisson", 0.49)
     if not 0.0 <= poisson < 0.5:
         raise SceneError(f"{where}: [material] poisson = {poisson} must lie in [0, 0.5)")
@@ -315,7 +316,7 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
     if mode is not None:
         if mode not in ("tolerance", "fixed"):
             raise SceneError(f"{where}: [solver] mode = {mode!r}; use tolerance or fixed")
-        solver["mode"] = mode
+        solver["mode"] = SolveMode(mode)
     expressions, face_weight = _expressions(where, base, data.get("expressions", {}))
     design = {}
     for key, kind in DESIGN_KEYS.items():
@@ -334,7 +335,10 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
             value = get.str("design", key, None)
         design[key] = value
     if design.get("objective", "paper") not in ("paper", "seal"):
-        raise SceneError(f"{where}: [design] objective = {design['objective']!r}; use paper (Eq. 14) or seal (the strap force needed to seal [therapy] seal_target)")
+        raise SceneError(
+            f"{where}: [design] objective = {design['objective']!r}; use paper (Eq. 14) or seal (the strap force "
+            "needed to seal [therapy] seal_target)"
+        )
     if design.get("gradient", "adjoint") not in ("adjoint", "tape"):
         raise SceneError(f"{where}: [design] gradient = {design['gradient']!r}; use adjoint or tape")
     name = get.str("scene", "name", source.stem if source else "scene")
@@ -349,8 +353,8 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
         alignment=alignment,
         material=material,
         resolution=resolution,
-        solver=solver,
-        design=design,
+        solver=replace(SolverSettings(), **solver),
+        design=design_settings_from_table(design),
         expressions=expressions,
         face_weight=face_weight,
     )
@@ -362,14 +366,19 @@ def _tissue(where: str, base: Path, get: "_Getter", table: dict | None) -> Tissu
         return None
     young = get.positive("tissue", "young", 0.05)
     if young > 10.0:
-        raise SceneError(f"{where}: [tissue] young = {young} MPa is not soft tissue; give E in MPa (skin and fat: 0.005-0.5 MPa)")
+        raise SceneError(
+            f"{where}: [tissue] young = {young} MPa is not soft tissue; give E in MPa (skin and fat: 0.005-0.5 MPa)"
+        )
     path = get.str("tissue", "map", None)
     try:
         mapped = None if path is None else expand(path, base)
     except FileNotFoundError as exc:
         raise SceneError(f"{where}: [tissue] map: {exc}") from None
     if mapped is not None and not mapped.is_file():
-        raise SceneError(f"{where}: [tissue] map {mapped} does not exist; give a .npy file of one Young's modulus [MPa] per face vertex")
+        raise SceneError(
+            f"{where}: [tissue] map {mapped} does not exist; give a .npy file of one Young's modulus [MPa] per face "
+            "vertex"
+        )
     return TissueSettings(young=young, thickness=get.positive("tissue", "thickness", 5.0), map=mapped)
 
 
@@ -379,7 +388,10 @@ def _therapy(where: str, get: "_Getter", table: dict | None) -> TherapySettings 
         return None
     pressure = get.number("therapy", "pressure", 0.0)
     if pressure < 0.0 or pressure > 100.0:
-        raise SceneError(f"{where}: [therapy] pressure = {pressure} must be in [0, 100] cmH2O (CPAP runs at 4-20 cmH2O; 1 cmH2O = 98.07 Pa)")
+        raise SceneError(
+            f"{where}: [therapy] pressure = {pressure} must be in [0, 100] cmH2O (CPAP runs at 4-20 cmH2O; 1 cmH2O = "
+            "98.07 Pa)"
+        )
     load = get.str("therapy", "load", PressureLoad.FOLLOWER.value)
     try:
         load = PressureLoad(load)
@@ -407,7 +419,10 @@ def _expressions(where: str, base: Path, table: dict) -> tuple[tuple, float]:
         or not all(isinstance(w, (int, float)) and not isinstance(w, bool) and w >= 0 for w in weights)
         or sum(weights) <= 0
     ):
-        raise SceneError(f"{where}: [expressions] weights must be {len(paths) + 1} non-negative numbers ([face] first, then each path), not all zero")
+        raise SceneError(
+            f"{where}: [expressions] weights must be {len(paths) + 1} non-negative numbers ([face] first, then each "
+            "path), not all zero"
+        )
     resolved = []
     for p in paths:
         try:
@@ -461,6 +476,8 @@ class _Getter:
         if v is None:
             return None
         arr = np.asarray(v, dtype=object)
-        if arr.shape != (3,) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in arr):
+        if arr.shape != (3,) or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in arr
+        ):
             self._fail(table, key, "a list of 3 finite numbers [mm]", v)
         return tuple(float(x) for x in arr)

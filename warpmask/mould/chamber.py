@@ -29,6 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from warpmask.mould.solids import MouldError, manifold3d
+
 #: The axes the keys sit on: the connector opening's extreme points along +-e1, +-e2.
 KEY_AXES = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))
 #: Largest angle [deg] between a key's axis and the opening's outward normal within the key: its
@@ -58,12 +60,6 @@ class ChamberSplit:
     gaps: object
 
 
-def _m3d():
-    from warpmask.mould.build import _m3d as load
-
-    return load()
-
-
 def signed_area(polygon: np.ndarray) -> float:
     """Signed area [mm^2] of a closed polygon (N, 2): positive counter-clockwise."""
     x, y = polygon[:, 0], polygon[:, 1]
@@ -85,7 +81,7 @@ def sock_solid(grid: np.ndarray, z_bottom: float, z_top: float, grow: float = 0.
 
     ``grid``: the cast shell's nodes (2, n_t, n_u, 3), local frame, h = 0 the face and outer side.
     """
-    m3d = _m3d()
+    m3d = manifold3d()
     mid = 0.5 * (grid[0] + grid[1])
     across = grid[0][:, 0] - grid[1][:, 0]  # the connector edge's end face, chamber side to outer side
     rim = mid[:, 0] + grow * across / np.linalg.norm(across, axis=1)[:, None]
@@ -107,27 +103,30 @@ def sock_solid(grid: np.ndarray, z_bottom: float, z_top: float, grow: float = 0.
     corners = vertices[triangles]
     if np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum() < 0.0:
         triangles = triangles[:, ::-1]
-    solid = m3d.Manifold(m3d.Mesh64(np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(triangles, dtype=np.uint64)))
+    solid = m3d.Manifold(
+        m3d.Mesh64(np.ascontiguousarray(vertices, dtype=np.float64), np.ascontiguousarray(triangles, dtype=np.uint64))
+    )
     if solid.status() != m3d.Error.NoError or solid.is_empty():
-        from warpmask.mould.build import MouldError
-
-        raise MouldError(f"the chamber side of the cushion is not a simple solid ({solid.status()}): its connector edge or free edge folds over itself seen along n")
+        raise MouldError(
+            f"the chamber side of the cushion is not a simple solid ({solid.status()}): its connector edge or free "
+            "edge folds over itself seen along n"
+        )
     return solid
 
 
 def _prism(section, z_bottom: float, z_top: float):
-    return _m3d().Manifold.extrude(section, z_top - z_bottom).translate((0.0, 0.0, z_bottom))
+    return manifold3d().Manifold.extrude(section, z_top - z_bottom).translate((0.0, 0.0, z_bottom))
 
 
 def _section(polygon: np.ndarray, offset: float):
-    m3d = _m3d()
+    m3d = manifold3d()
     section = m3d.CrossSection([polygon])
     return section.offset(offset, m3d.JoinType.Round) if offset else section
 
 
 def _box(axis: np.ndarray, centre: np.ndarray, a_range: tuple, s_range: tuple, z_range: tuple):
     """A box in the frame (axis, z x axis, z) about ``centre`` (2,) over the given ranges [mm]."""
-    m3d = _m3d()
+    m3d = manifold3d()
     cube = m3d.Manifold.cube((a_range[1] - a_range[0], s_range[1] - s_range[0], z_range[1] - z_range[0]))
     cube = cube.translate((a_range[0], s_range[0], z_range[0]))
     frame = np.zeros((3, 4))
@@ -153,17 +152,19 @@ def _key_half_width(opening: np.ndarray, normals: np.ndarray, j: int, axis: np.n
     return half
 
 
-def split_chamber(grid: np.ndarray, outer, block_lo: np.ndarray, block_hi: np.ndarray, settings, thickness: float) -> ChamberSplit:
+def split_chamber(
+    grid: np.ndarray, outer, block_lo: np.ndarray, block_hi: np.ndarray, settings, thickness: float
+) -> ChamberSplit:
     """Split ``outer`` (the block less the cavity and the core's groove) into the halves' region
     and the insert (module docstring).  Raises :class:`warpmask.mould.build.MouldError` where the
     connector opening is too small for the ring or the ring does not part into keys and corners."""
-    from warpmask.mould.build import MouldError
-
-    m3d = _m3d()
+    m3d = manifold3d()
     c, lip, width = settings.clearance, settings.lip, settings.ring_width
     z_lo, z_hi = block_lo[2] - 1.0, block_hi[2] + 1.0
     lip_lo = block_hi[2] - lip
-    slab = m3d.Manifold.cube((block_hi[0] - block_lo[0] + 2.0, block_hi[1] - block_lo[1] + 2.0, z_hi - lip_lo)).translate((block_lo[0] - 1.0, block_lo[1] - 1.0, lip_lo))
+    slab = m3d.Manifold.cube(
+        (block_hi[0] - block_lo[0] + 2.0, block_hi[1] - block_lo[1] + 2.0, z_hi - lip_lo)
+    ).translate((block_lo[0] - 1.0, block_lo[1] - 1.0, lip_lo))
 
     def with_clearance(build):
         """A region (``build(0)``) and the same grown by the clearance all round (``build(c)``)."""
@@ -177,7 +178,12 @@ def split_chamber(grid: np.ndarray, outer, block_lo: np.ndarray, block_hi: np.nd
     gaps = []
 
     # The insert: the sock, with the ring's lip over the halves.
-    insert_in, insert_out = with_clearance(lambda g: sock_solid(grid, z_lo, z_hi, grow=g) + (slab.translate((0.0, 0.0, -g)) ^ _prism(_section(edge_mid, lip + g), z_lo, z_hi)))
+    insert_in, insert_out = with_clearance(
+        lambda g: (
+            sock_solid(grid, z_lo, z_hi, grow=g)
+            + (slab.translate((0.0, 0.0, -g)) ^ _prism(_section(edge_mid, lip + g), z_lo, z_hi))
+        )
+    )
     halves = outer - insert_out
     insert = outer ^ insert_in
     gaps.append(outer ^ (insert_out - insert_in))
@@ -185,11 +191,17 @@ def split_chamber(grid: np.ndarray, outer, block_lo: np.ndarray, block_hi: np.nd
     # The plug, with its lip over the ring.
     plug_section = _section(opening, -width)
     if plug_section.is_empty() or len(plug_section.decompose()) != 1:
-        raise MouldError(f"the connector opening is too small for a {width} mm collapsible ring inside it (ring_width); lower ring_width")
+        raise MouldError(
+            f"the connector opening is too small for a {width} mm collapsible ring inside it (ring_width); lower "
+            "ring_width"
+        )
 
     def plug_region(g: float):
         body = _prism(plug_section.offset(g, m3d.JoinType.Round) if g else plug_section, z_lo, z_hi)
-        return body + (slab.translate((0.0, 0.0, -g)) ^ _prism(plug_section.offset(0.5 * width + g, m3d.JoinType.Round), z_lo, z_hi))
+        return body + (
+            slab.translate((0.0, 0.0, -g))
+            ^ _prism(plug_section.offset(0.5 * width + g, m3d.JoinType.Round), z_lo, z_hi)
+        )
 
     plug_in, plug_out = with_clearance(plug_region)
     plug = insert ^ plug_in
@@ -213,7 +225,10 @@ def split_chamber(grid: np.ndarray, outer, block_lo: np.ndarray, block_hi: np.nd
     rest = ring - m3d.Manifold.batch_boolean(boxes, m3d.OpType.Add)
     pieces = [p for p in rest.decompose() if p.volume() >= settings.min_component_volume]
     if len(pieces) != len(KEY_AXES):
-        raise MouldError(f"the collapsible ring parted into {len(pieces)} corners instead of {len(KEY_AXES)} between its keys; change key_width or ring_width")
+        raise MouldError(
+            f"the collapsible ring parted into {len(pieces)} corners instead of {len(KEY_AXES)} between its keys; "
+            "change key_width or ring_width"
+        )
     # A corner leaves along the mean inward normal of the opening along it.
     corners = []
     for p in pieces:
@@ -221,8 +236,25 @@ def split_chamber(grid: np.ndarray, outer, block_lo: np.ndarray, block_hi: np.nd
         nearest = np.argmin(np.linalg.norm(vertices[:, None, :] - opening[None, :, :], axis=2), axis=1)
         inward = -normals[np.unique(nearest)].sum(axis=0)
         inward /= np.linalg.norm(inward)
-        corners.append((int(np.bincount(nearest).argmax()), InsertPart(kind="corner", solid=p, direction=np.array([inward[0] * np.sin(tilt), inward[1] * np.sin(tilt), np.cos(tilt)]))))
+        corners.append(
+            (
+                int(np.bincount(nearest).argmax()),
+                InsertPart(
+                    kind="corner",
+                    solid=p,
+                    direction=np.array([inward[0] * np.sin(tilt), inward[1] * np.sin(tilt), np.cos(tilt)]),
+                ),
+            )
+        )
     corners = [part for _, part in sorted(corners, key=lambda item: item[0])]
     keys = [keys[k] for k in np.argsort(key_at)]
-    gap = m3d.Manifold.batch_boolean([g for g in gaps if not g.is_empty()], m3d.OpType.Add) if any(not g.is_empty() for g in gaps) else m3d.Manifold()
-    return ChamberSplit(halves=halves, parts=[InsertPart(kind="plug", solid=plug, direction=np.array([0.0, 0.0, 1.0]))] + keys + corners, gaps=gap)
+    gap = (
+        m3d.Manifold.batch_boolean([g for g in gaps if not g.is_empty()], m3d.OpType.Add)
+        if any(not g.is_empty() for g in gaps)
+        else m3d.Manifold()
+    )
+    return ChamberSplit(
+        halves=halves,
+        parts=[InsertPart(kind="plug", solid=plug, direction=np.array([0.0, 0.0, 1.0]))] + keys + corners,
+        gaps=gap,
+    )

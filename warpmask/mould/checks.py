@@ -30,8 +30,11 @@ from itertools import combinations
 
 import numpy as np
 import trimesh
+import warp as wp
 
-from warpmask.mould.build import Mould, MouldError, MouldPiece, _m3d, sweep, welds_watertight
+from warpmask.face.distance import mesh_raycast
+from warpmask.mould.model import Mould, MouldPiece
+from warpmask.mould.solids import MouldError, manifold3d, sweep, welds_watertight
 
 BALANCE_TOLERANCE = 1e-4
 OVERLAP_TOLERANCE = 1e-6
@@ -96,9 +99,11 @@ def check_height_field(face_side: tuple, cushion_query, name: str) -> None:
     hit, _, _ = cushion_query.raycast(origins, np.array([0.0, 0.0, -1.0]), 1e4)
     if hit.any():
         raise MouldError(
-            f"{name}: the cushion is not a height field along n where the core forms it: {int(hit.sum())} of {hit.size} samples "
+            f"{name}: the cushion is not a height field along n where the core forms it: {int(hit.sum())} of "
+            f"{hit.size} samples "
             "of the flap's face side are hidden from -n, so the core could not be drawn off. Fix: design it with "
-            "`warpmask design` (its height-field constraint keeps the flap's x decreasing from the ridge to the free edge) "
+            "`warpmask design` (its height-field constraint keeps the flap's x decreasing from the ridge to the free "
+            "edge) "
             "and check the design's normal n"
         )
 
@@ -123,13 +128,12 @@ def first_hits(vertices: np.ndarray, triangles: np.ndarray, origins: np.ndarray,
     """Whether each ray from ``origins`` (N, 3) along the unit ``direction`` (3,) meets the
     triangle soup (either side counts) [mm], on the CPU.  Booleans' meshes may have slivers, so
     the soup goes into a ``wp.Mesh`` as it is, without a face's validation."""
-    import warp as wp
-
-    from warpmask.face.mesh import mesh_raycast
-
     if len(origins) == 0 or len(triangles) == 0:
         return np.zeros(len(origins), dtype=bool)
-    mesh = wp.Mesh(points=wp.array(vertices.astype(np.float32), dtype=wp.vec3, device="cpu"), indices=wp.array(triangles.astype(np.int32).ravel(), dtype=wp.int32, device="cpu"))
+    mesh = wp.Mesh(
+        points=wp.array(vertices.astype(np.float32), dtype=wp.vec3, device="cpu"),
+        indices=wp.array(triangles.astype(np.int32).ravel(), dtype=wp.int32, device="cpu"),
+    )
     return mesh_raycast(mesh, origins, np.broadcast_to(direction, origins.shape), 1e4, "cpu")[0]
 
 
@@ -151,7 +155,7 @@ def _shadow(mould: Mould, solid, d: np.ndarray):
         return mould.below
     if np.allclose(d, [0, 0, -1]):
         return mould.above
-    m3d = _m3d()
+    m3d = manifold3d()
     lo, hi = np.array(solid.bounding_box()[:3]), np.array(solid.bounding_box()[3:])
     top = mould.cushion.bounding_box()[5]
     reach = max(0.0, (top - lo[2]) / d[2]) + 1.0 if d[2] > 0 else float(np.linalg.norm(hi - lo)) + 1.0
@@ -161,10 +165,14 @@ def _shadow(mould: Mould, solid, d: np.ndarray):
     return local if local.is_empty() else sweep(local, -d, reach)
 
 
-def release_check(mould: Mould, piece: MouldPiece, direction: np.ndarray | None = None, obstacles: list | None = None) -> ReleaseCheck:
+def release_check(
+    mould: Mould, piece: MouldPiece, direction: np.ndarray | None = None, obstacles: list | None = None
+) -> ReleaseCheck:
     """Release of ``piece`` along ``direction`` (head frame; default: the piece's own) past the
     cushion and ``obstacles`` (default: the pieces still in place when it comes off)."""
-    d_head = piece.direction if direction is None else np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
+    d_head = (
+        piece.direction if direction is None else np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
+    )
     others = mould.after(piece) if obstacles is None else obstacles
     d = mould.rotation @ d_head
     vertices, triangles = piece.mesh
@@ -183,7 +191,10 @@ def release_check(mould: Mould, piece: MouldPiece, direction: np.ndarray | None 
     back_hit = first_hits(vertices, triangles, back_centre - RAY_OFFSET_MM * back_normal - RAY_OFFSET_MM * d, -d)
     blocked_area, met_area = float(area[hit].sum()), float(back_area[back_hit].sum())
     undercut = float((piece.solid ^ _shadow(mould, piece.solid, d)).volume())
-    if undercut <= UNDERCUT_DEPTH_TOLERANCE_MM * piece.solid.surface_area() and max(blocked_area, met_area) <= BLOCKED_AREA_TOLERANCE_MM2:
+    if (
+        undercut <= UNDERCUT_DEPTH_TOLERANCE_MM * piece.solid.surface_area()
+        and max(blocked_area, met_area) <= BLOCKED_AREA_TOLERANCE_MM2
+    ):
         status, depth = Release.CLEAN, 0.0
     else:
         depth = undercut / (blocked_area if blocked_area > 0 else max(float(area.sum()), 1e-12))

@@ -20,19 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
+from warpmask.io.design_file import load_design_dir
 from warpmask.io.export import atomic_write, write_mesh
-from warpmask.mould.build import Mould, MouldError, MouldSettings, Piece, build_mould, mesh_of
+from warpmask.mould.build import build_mould
 from warpmask.mould.checks import Release, release_check, solid_report, volume_balance
-
-
-def load_design_dir(design_dir: Path):
-    """The optimised design in ``design_dir/design.json`` (as written by ``warpmask design``)."""
-    from warpmask.commands.design import load_design
-
-    path = Path(design_dir) / "design.json"
-    if not path.is_file():
-        raise MouldError(f"{design_dir}: no design.json; give a folder written by `warpmask design`")
-    return load_design(path)
+from warpmask.mould.model import Mould, MouldSettings, Piece
+from warpmask.mould.solids import MouldError, mesh_of
 
 
 def mould_summary(mould: Mould) -> dict:
@@ -57,9 +50,11 @@ def mould_summary(mould: Mould) -> dict:
         "pieces": pieces,
         "channels": [c.to_mapping() for c in mould.channels],
         "registration": {
-            "ribs": "two half-round ribs along n on the left half's parting face (front and back of the block) in grooves of the right half",
+            "ribs": "two half-round ribs along n on the left half's parting face (front and back of the block) in "
+            "grooves of the right half",
             "core": "the core sits in a groove of the other pieces (its walls are the cushion's silhouettes along n)",
-            "insert": "the ring's keys and corners hang on the halves by a lip in the top lip_mm of the block, the plug on the ring; the halves hold the ring from outside, the plug from inside",
+            "insert": "the ring's keys and corners hang on the halves by a lip in the top lip_mm of the block, the "
+            "plug on the ring; the halves hold the ring from outside, the plug from inside",
             "rib_radius_mm": mould.settings.key_radius,
             "lip_mm": mould.settings.lip,
             "clearance_mm": mould.settings.clearance,
@@ -77,9 +72,13 @@ def write_mould(mould: Mould, out: Path, *, picture: bool = False) -> dict:
     files = {}
     for p in mould.pieces:
         vertices, triangles = p.mesh
-        files[p.name] = str(write_mesh(out / f"mould_{p.name}.stl", mould.to_head(vertices), triangles, watertight=True))
+        files[p.name] = str(
+            write_mesh(out / f"mould_{p.name}.stl", mould.to_head(vertices), triangles, watertight=True)
+        )
     vertices, triangles = mould.cushion_mesh
-    files["cast_cushion"] = str(write_mesh(out / "cast_cushion.stl", mould.to_head(vertices), triangles, watertight=True))
+    files["cast_cushion"] = str(
+        write_mesh(out / "cast_cushion.stl", mould.to_head(vertices), triangles, watertight=True)
+    )
     if picture:
         files["picture"] = str(write_picture(mould, out / "mould.png"))
     summary["files"] = files
@@ -88,7 +87,9 @@ def write_mould(mould: Mould, out: Path, *, picture: bool = False) -> dict:
     return summary
 
 
-def mould_design_dir(design_dir: Path, out: Path, settings: MouldSettings = MouldSettings(), *, picture: bool = False, device=None) -> dict:
+def mould_design_dir(
+    design_dir: Path, out: Path, settings: MouldSettings = MouldSettings(), *, picture: bool = False, device=None
+) -> dict:
     """Build and write the mould of the design in ``design_dir``; errors name the folder."""
     design = load_design_dir(design_dir)
     try:
@@ -104,39 +105,47 @@ def markdown(summary: dict) -> str:
     lines = [
         f"# Mould for {summary['design']}",
         "",
-        f"Valid: **{'yes' if summary['valid'] else 'no'}**. Units: mm, mm^3. Block {' x '.join(f'{s:.1f}' for s in summary['block']['size_mm'])} mm, "
+        f"Valid: **{'yes' if summary['valid'] else 'no'}**. Units: mm, mm^3. Block "
+        f"{' x '.join(f'{s:.1f}' for s in summary['block']['size_mm'])} mm, "
         f"cushion {summary['cushion_volume_mm3']:.0f} mm^3, built in {summary['build_time_s']:.1f} s.",
         "",
         "The pieces in the order they come off; each is checked against the cushion and the pieces still in place: "
         "blocked area, of the piece's leading faces; met area, of the faces it would run into.",
         "",
-        "| # | piece | release along | volume [mm^3] | watertight | genus | components | release | blocked area [mm^2] | met area [mm^2] | undercut [mm^3] | mean depth [mm] |",
+        "| # | piece | release along | volume [mm^3] | watertight | genus | components | release | blocked area "
+        "[mm^2] | met area [mm^2] | undercut [mm^3] | mean depth [mm] |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for p in summary["pieces"]:
         r = p["release"]
         d = ", ".join(f"{v:.3f}" for v in p["release_direction"])
         lines.append(
-            f"| {p['order']} | {p['name']} | ({d}) | {p['volume_mm3']:.0f} | {p['watertight']} | {p['genus']} | {p['components']} | {r['status']} | "
-            f"{r['blocked_area_mm2']:.1f} | {r['met_area_mm2']:.1f} | {r['undercut_volume_mm3']:.1f} | {r['mean_undercut_depth_mm']:.2f} |"
+            f"| {p['order']} | {p['name']} | ({d}) | {p['volume_mm3']:.0f} | {p['watertight']} | {p['genus']} | "
+            f"{p['components']} | {r['status']} | "
+            f"{r['blocked_area_mm2']:.1f} | {r['met_area_mm2']:.1f} | {r['undercut_volume_mm3']:.1f} | "
+            f"{r['mean_undercut_depth_mm']:.2f} |"
         )
     lines += [
         "",
-        f"Volume balance: block {b['block_mm3']:.0f} = cavity (the cushion + {b['cavity_growth_mm3']:.0f}) + pieces + void {b['void_mm3']:.0f} (channels, clearance gaps, rib sleeves) "
+        f"Volume balance: block {b['block_mm3']:.0f} = cavity (the cushion + {b['cavity_growth_mm3']:.0f}) + pieces + "
+        f"void {b['void_mm3']:.0f} (channels, clearance gaps, rib sleeves) "
         f"+ dropped slivers {b['dropped_slivers_mm3']:.2g}, residual {b['residual_mm3']:.3g} mm^3 "
         f"(relative {b['relative_error']:.2e}, tolerance {b['tolerance']:.0e}); largest overlap of two pieces "
         f"{max(b['overlaps_mm3'].values()):.2g} mm^3.",
         "",
-        "`clean`: no undercut (volume within boolean noise, blocked area below 1 mm^2); `flex`: the silicone would have to "
+        "`clean`: no undercut (volume within boolean noise, blocked area below 1 mm^2); `flex`: the silicone would "
+        "have to "
         "bend over an undercut of that mean depth as the piece comes off; `blocked`: deeper than the allowed flex.",
         "",
         "## Print and cast",
         "",
         "* Print each STL in a rigid resin (SLA) or PLA/PETG (FDM, 0.1-0.15 mm layers), the cushion-facing side up "
         "where the printer allows, so supports do not touch the cavity; sand or coat the cavity faces.",
-        f"* The mating faces have {summary['settings']['clearance']} mm clearance; raise `--clearance` for a printer that over-extrudes.",
+        f"* The mating faces have {summary['settings']['clearance']} mm clearance; raise `--clearance` for a printer "
+        "that over-extrudes.",
         "* Spray mould release. Assemble in the reverse of the order above: put the halves together (rib into groove) "
-        "upside down on the table, hang the corners and then the keys in the opening by their lips, drop the plug in, turn "
+        "upside down on the table, hang the corners and then the keys in the opening by their lips, drop the plug in, "
+        "turn "
         "the stack over onto the core (face side down, into its groove), clamp, and pour the silicone into the 'pour' "
         "channel with the vents open; cut the sprue and vents off after curing.",
         "* Demould in the order above: the core comes off downward, the plug upward, then each key and corner toward "
@@ -146,7 +155,14 @@ def markdown(summary: dict) -> str:
     return "\n".join(lines)
 
 
-_COLOURS = {Piece.CORE: "tab:orange", Piece.PLUG: "tab:purple", Piece.KEY: "tab:red", Piece.CORNER: "tab:olive", Piece.LEFT: "tab:blue", Piece.RIGHT: "tab:green"}
+_COLOURS = {
+    Piece.CORE: "tab:orange",
+    Piece.PLUG: "tab:purple",
+    Piece.KEY: "tab:red",
+    Piece.CORNER: "tab:olive",
+    Piece.LEFT: "tab:blue",
+    Piece.RIGHT: "tab:green",
+}
 
 
 def write_picture(mould: Mould, path: Path) -> Path:
@@ -170,7 +186,9 @@ def write_picture(mould: Mould, path: Path) -> Path:
     drawn, labelled = [], set()
     for p in mould.pieces:
         d = mould.rotation @ p.direction
-        offset = lift[p.piece] * size[2] * np.array([0.0, 0.0, np.sign(d[2])]) + np.array([side.get(p.piece, 0.0), 0.0, 0.0])
+        offset = lift[p.piece] * size[2] * np.array([0.0, 0.0, np.sign(d[2])]) + np.array(
+            [side.get(p.piece, 0.0), 0.0, 0.0]
+        )
         if p.piece in (Piece.KEY, Piece.CORNER):
             offset[:2] -= 0.8 * size[2] * d[:2]  # outward, against the piece's inward direction
         v, t = mesh_of(p.solid.trim_by_plane((0.0, 1.0, 0.0), cut))
@@ -183,13 +201,21 @@ def write_picture(mould: Mould, path: Path) -> Path:
         ax.add_collection3d(Poly3DCollection(v[t], facecolor=colour, edgecolor="none", alpha=alpha, label=label))
     every = np.vstack([d[0] for d in drawn])
     centre, span = 0.5 * (every.min(0) + every.max(0)), 0.5 * (every.max(0) - every.min(0)).max()
-    ax.set(xlim=(centre[0] - span, centre[0] + span), ylim=(centre[1] - span, centre[1] + span), zlim=(centre[2] - span, centre[2] + span))
+    ax.set(
+        xlim=(centre[0] - span, centre[0] + span),
+        ylim=(centre[1] - span, centre[1] + span),
+        zlim=(centre[2] - span, centre[2] + span),
+    )
     ax.set_xlabel("e1 [mm]")
     ax.set_ylabel("e2 [mm]")
     ax.set_zlabel("n [mm]")
     ax.view_init(elev=18, azim=-60)
     ax.legend(loc="upper left")
-    ax.set_title(f"Mould for {mould.design.name}: core (off along -n), plug, keys and corners (off toward the centre), halves (off along +n)", fontsize=9)
+    ax.set_title(
+        f"Mould for {mould.design.name}: core (off along -n), plug, keys and corners (off toward the centre), halves "
+        "(off along +n)",
+        fontsize=9,
+    )
     path = Path(path)
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)

@@ -19,18 +19,16 @@ from pathlib import Path
 
 import numpy as np
 
+from warpmask.io.export import atomic_write
+from warpmask.records.frame import RecordError, colour_scale
+
 try:
     import matplotlib
 
     matplotlib.use("Agg")  # files only: never open a window or need a display
     import matplotlib.pyplot as plt
 except ImportError as exc:  # pragma: no cover - depends on the environment
-    from warpmask.records.base import RecordError
-
-    raise RecordError(f"plots need matplotlib ({exc}); install it with `pip install \"warpmask[plots]\"`") from None
-
-from warpmask.io.export import atomic_write
-from warpmask.records.base import colour_scale
+    raise RecordError(f'plots need matplotlib ({exc}); install it with `pip install "warpmask[plots]"`') from None
 
 TERM_KEYS = ("E_leak", "E_comf", "E_regu")
 
@@ -62,7 +60,10 @@ def _terms_figure(result):
     objective = np.array([r.objective for r in history])
     ax.plot(steps, objective / objective[0], "k-", lw=2, label="objective E")
     for key in TERM_KEYS:
-        values = np.array([np.nan if r.evaluation.terms[0].get(key) is None else r.evaluation.terms[0][key] for r in history], dtype=float)
+        values = np.array(
+            [np.nan if r.evaluation.terms[0].get(key) is None else r.evaluation.terms[0][key] for r in history],
+            dtype=float,
+        )
         if np.isfinite(values[0]) and values[0] != 0.0:
             ax.plot(steps, values / values[0], marker=".", label=key)
     ax.set_xlabel("optimisation step")
@@ -105,7 +106,12 @@ def _pressure_figure(result, d: int):
 def _front_view_figure(result, d: int):
     """Front views of the initial and the optimised cushion at equilibrium (see :func:`comparison_figure`)."""
     panels = [
-        (label, e.positions.numpy()[d], e.measures[d].pressure, f"E_leak {e.terms[d]['E_leak']:.4g}, E_comf {e.terms[d]['E_comf']:.3g} MPa^2")
+        (
+            label,
+            e.positions.numpy()[d],
+            e.measures[d].pressure,
+            f"E_leak {e.terms[d]['E_leak']:.4g}, E_comf {e.terms[d]['E_comf']:.3g} MPa^2",
+        )
         for e, label in ((result.initial, "initial"), (result.final, "optimised"))
     ]
     return comparison_figure(result.setup.faces[d], result.setup.model.topology.contact_faces, panels)
@@ -130,10 +136,16 @@ def comparison_figure(face, tris: np.ndarray, panels: list):
         p = pressure[tris].mean(axis=1)
         rgba = cmap(np.clip(p / top, 0.0, 1.0))
         rgba[p <= 0.0] = (0.72, 0.76, 0.84, 1.0)
-        ax.add_collection(PolyCollection(fv[ft][face_order][:, :, :2], facecolors=face_rgba[face_order], edgecolors="none", antialiased=False))
+        ax.add_collection(
+            PolyCollection(
+                fv[ft][face_order][:, :, :2], facecolors=face_rgba[face_order], edgecolors="none", antialiased=False
+            )
+        )
         # The contact surface faces the skin: drawn over the face, nearest the skin last.
         order = np.argsort(-x[tris][:, :, 2].mean(axis=1))
-        ax.add_collection(PolyCollection(x[tris][order][:, :, :2], facecolors=rgba[order], edgecolors="none", antialiased=False))
+        ax.add_collection(
+            PolyCollection(x[tris][order][:, :, :2], facecolors=rgba[order], edgecolors="none", antialiased=False)
+        )
         lo, hi = x.min(axis=0), x.max(axis=0)
         pad = 0.25 * (hi - lo).max()
         ax.set_xlim(lo[0] - pad, hi[0] + pad)

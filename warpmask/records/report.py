@@ -34,28 +34,46 @@ def design_report(summary: dict) -> str:
         "",
         f"Device `{summary['device']}`; faces: {', '.join(summary['faces'])}; units: mm, N, MPa.",
         "",
-        "| face #tri | cushion #tri | #tet | initial E_leak | optimised E_leak | initial E_comf [MPa^2] | optimised E_comf [MPa^2] | time [s] |",
+        "| face #tri | cushion #tri | #tet | initial E_leak | optimised E_leak | initial E_comf [MPa^2] | optimised "
+        "E_comf [MPa^2] | time [s] |",
         "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
-        f"| {t['face_triangles']} | {t['cushion_triangles']} | {t['tets']} | {_fmt(t['initial_E_leak'])} | {_fmt(t['optimised_E_leak'])} "
+        f"| {t['face_triangles']} | {t['cushion_triangles']} | {t['tets']} | {_fmt(t['initial_E_leak'])} | "
+        f"{_fmt(t['optimised_E_leak'])} "
         f"| {_fmt(t['initial_E_comf'])} | {_fmt(t['optimised_E_comf'])} | {t['time_s']:.1f} |",
         "",
         f"Stopped after {summary['steps']} steps ({summary['stop']}), {summary['evaluations']} evaluations; "
-        f"set-up {summary['setup_time_s']:.1f} s, optimisation {summary['optimisation_time_s']:.1f} s; gradient: {summary['settings']['gradient']}.",
+        f"set-up {summary['setup_time_s']:.1f} s, optimisation {summary['optimisation_time_s']:.1f} s; gradient: "
+        f"{summary['settings']['gradient']}.",
         "",
-        "**Valid**: every hard constraint holds." if summary["valid"] else "**Invalid**: " + "; ".join(summary["violations"]),
+        "**Valid**: every hard constraint holds."
+        if summary["valid"]
+        else "**Invalid**: " + "; ".join(summary["violations"]),
     ]
     initial, final = summary["initial"]["designs"], summary["optimised"]["designs"]
     for d, (a, b) in enumerate(zip(initial, final)):
         face = summary["faces"][d] if d < len(summary["faces"]) else str(d)
-        lines += ["", f"## {face}" + (f" (weight {summary['expression_weights'][d]:.3g})" if len(initial) > 1 else ""), ""]
+        lines += [
+            "",
+            f"## {face}" + (f" (weight {summary['expression_weights'][d]:.3g})" if len(initial) > 1 else ""),
+            "",
+        ]
         lines += ["| objective term | initial | optimised | change |", "| --- | ---: | ---: | ---: |"]
         for key, value in a["terms"].items():
-            lines.append(f"| {key} | {_fmt(value)} | {_fmt(b['terms'].get(key))} | {_change(value, b['terms'].get(key))} |")
+            lines.append(
+                f"| {key} | {_fmt(value)} | {_fmt(b['terms'].get(key))} | {_change(value, b['terms'].get(key))} |"
+            )
         lines += ["", "| constraint margin (>= 0 holds) | initial | optimised |", "| --- | ---: | ---: |"]
         for key, value in a["margins"].items():
             lines.append(f"| {key} | {_fmt(value)} | {_fmt(b['margins'].get(key))} |")
         lines += ["", "| solve | initial | optimised |", "| --- | ---: | ---: |"]
-        for key in ("status", "relative_residual", "max_penetration_mm", "contact_force_norm_N", "newton_iterations", "cg_iterations"):
+        for key in (
+            "status",
+            "relative_residual",
+            "max_penetration_mm",
+            "contact_force_norm_N",
+            "newton_iterations",
+            "cg_iterations",
+        ):
             if a["solve"] and key in a["solve"]:
                 lines.append(f"| {key} | {_fmt(a['solve'][key])} | {_fmt(b['solve'].get(key))} |")
     if summary.get("therapy"):
@@ -73,7 +91,14 @@ def therapy_lines(therapy: dict) -> list:
     t = a["settings"]
     strap = "the scene's fixed frame" if t["strap_force_N"] is None else f"a {t['strap_force_N']:.3g} N strap"
     lines = ["", "## Seal under therapy", ""]
-    lines.append(f"{t['pressure_cmH2O']:.3g} cmH2O on the air side ({t['load']} load), {strap}" + (f", frame offset {therapy['frame_offset_mm']:.3f} mm toward the face." if therapy.get("frame_offset_mm") is not None else "."))
+    lines.append(
+        f"{t['pressure_cmH2O']:.3g} cmH2O on the air side ({t['load']} load), {strap}"
+        + (
+            f", frame offset {therapy['frame_offset_mm']:.3f} mm toward the face."
+            if therapy.get("frame_offset_mm") is not None
+            else "."
+        )
+    )
     lines += ["", "| | initial | optimised |", "| --- | ---: | ---: |"]
     rows = [
         ("seals", lambda m: "yes" if m["seal"]["sealed"] else "no"),
@@ -81,8 +106,14 @@ def therapy_lines(therapy: dict) -> list:
         ("least seal margin [cmH2O]", lambda m: f"{m['seal']['min_margin_cmH2O']:.3g}"),
         ("weakest place (t)", lambda m: f"{m['seal']['weakest_t']:.2f}"),
         ("strap force needed [N]", lambda m: f"{m['fit']['strap_force_N']:.3g}"),
-        ("highest sealed pressure [cmH2O]", lambda m: f"{m['highest_sealed_pressure']['value_cmH2O']:.3g} ({m['highest_sealed_pressure']['status']})"),
-        (f"least strap force sealing {t['seal_target_cmH2O']:.3g} cmH2O [N]", lambda m: f"{m['least_sealing_strap_force']['value_N']:.3g} ({m['least_sealing_strap_force']['status']})"),
+        (
+            "highest sealed pressure [cmH2O]",
+            lambda m: f"{m['highest_sealed_pressure']['value_cmH2O']:.3g} ({m['highest_sealed_pressure']['status']})",
+        ),
+        (
+            f"least strap force sealing {t['seal_target_cmH2O']:.3g} cmH2O [N]",
+            lambda m: f"{m['least_sealing_strap_force']['value_N']:.3g} ({m['least_sealing_strap_force']['status']})",
+        ),
     ]
     lines += [f"| {name} | {get(a)} | {get(b)} |" for name, get in rows]
     return lines

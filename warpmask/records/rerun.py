@@ -33,7 +33,15 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from warpmask.records.base import ARROW_MM_PER_N, FACE_COLOUR, REST_COLOUR, RecordFrame, RecordScene, pressure_colours
+from warpmask.records.frame import (
+    ARROW_MM_PER_N,
+    FACE_COLOUR,
+    REST_COLOUR,
+    Recorder,
+    RecordFrame,
+    RecordScene,
+    pressure_colours,
+)
 
 DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
 
@@ -49,7 +57,11 @@ def blueprint() -> rrb.Blueprint:
     """The 3-D view beside the time series of the terms, margins and solve, and the profiles."""
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(rrb.Spatial3DView(name="cushion on the face", origin="world"), rrb.TextDocumentView(name="legend", origin="legend"), row_shares=[5, 1]),
+            rrb.Vertical(
+                rrb.Spatial3DView(name="cushion on the face", origin="world"),
+                rrb.TextDocumentView(name="legend", origin="legend"),
+                row_shares=[5, 1],
+            ),
             rrb.Vertical(
                 rrb.TimeSeriesView(name="objective terms", origin="terms"),
                 rrb.TimeSeriesView(name="constraint margins", origin="margins"),
@@ -62,7 +74,7 @@ def blueprint() -> rrb.Blueprint:
     )
 
 
-class RerunRecorder:
+class RerunRecorder(Recorder):
     """Writes a ``.rrd`` file (renamed into place on close) and/or streams to a viewer."""
 
     def __init__(self, application: str, *, path=None, spawn: bool = False, connect: str | None = None):
@@ -97,8 +109,16 @@ class RerunRecorder:
         rec.log("legend", rr.TextDocument(scene.legend(), media_type=rr.MediaType.MARKDOWN), static=True)
         for d, (name, vertices, triangles) in enumerate(scene.faces):
             p = _prefix(scene, d)
-            rec.log(f"world/{p}face", rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles, albedo_factor=FACE_COLOUR), static=True)
-            rec.log(f"world/{p}cushion/connector", rr.Points3D(scene.connector, colors=[220, 40, 40], radii=0.3), static=True)
+            rec.log(
+                f"world/{p}face",
+                rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles, albedo_factor=FACE_COLOUR),
+                static=True,
+            )
+            rec.log(
+                f"world/{p}cushion/connector",
+                rr.Points3D(scene.connector, colors=[220, 40, 40], radii=0.3),
+                static=True,
+            )
 
     def step(self, frame: RecordFrame) -> None:
         scene, rec = self.scene, self.rec
@@ -109,17 +129,34 @@ class RerunRecorder:
             p = _prefix(scene, d)
             colours = pressure_colours(frame.pressure[d][v], scene.pressure_scale)
             if first:
-                rec.log(f"world/{p}cushion/rest", rr.Mesh3D(vertex_positions=frame.rest[d][v], triangle_indices=scene.triangles, albedo_factor=REST_COLOUR))
-                rec.log(f"world/{p}cushion/deformed", rr.Mesh3D(vertex_positions=frame.deformed[d][v], triangle_indices=scene.triangles, vertex_colors=colours))
+                rec.log(
+                    f"world/{p}cushion/rest",
+                    rr.Mesh3D(
+                        vertex_positions=frame.rest[d][v], triangle_indices=scene.triangles, albedo_factor=REST_COLOUR
+                    ),
+                )
+                rec.log(
+                    f"world/{p}cushion/deformed",
+                    rr.Mesh3D(
+                        vertex_positions=frame.deformed[d][v], triangle_indices=scene.triangles, vertex_colors=colours
+                    ),
+                )
             else:
                 rec.log(f"world/{p}cushion/rest", rr.Mesh3D.from_fields(vertex_positions=frame.rest[d][v]))
-                rec.log(f"world/{p}cushion/deformed", rr.Mesh3D.from_fields(vertex_positions=frame.deformed[d][v], vertex_colors=colours))
+                rec.log(
+                    f"world/{p}cushion/deformed",
+                    rr.Mesh3D.from_fields(vertex_positions=frame.deformed[d][v], vertex_colors=colours),
+                )
             nodes = v[scene.contact]
             force = frame.contact_force[d][nodes]
             touching = np.linalg.norm(force, axis=1) > 0.0
             rec.log(
                 f"world/{p}cushion/contact_force",
-                rr.Arrows3D(origins=frame.deformed[d][nodes][touching], vectors=ARROW_MM_PER_N * force[touching], colors=[240, 140, 20]),
+                rr.Arrows3D(
+                    origins=frame.deformed[d][nodes][touching],
+                    vectors=ARROW_MM_PER_N * force[touching],
+                    colors=[240, 140, 20],
+                ),
             )
             for name, value in frame.terms[d].items():
                 rec.log(f"terms/{p}{name}", rr.Scalars(float(value)))
@@ -133,7 +170,10 @@ class RerunRecorder:
             rec.log(f"profiles/{p}area_sum", rr.BarChart(frame.area_sum[d]))
             if frame.seal_margin is not None:
                 rec.log(f"profiles/{p}seal_margin", rr.BarChart(frame.seal_margin[d]))
-                rec.log(f"world/{p}cushion/weakest_seal", rr.Points3D(frame.seal_weakest[d][None], colors=[230, 30, 200], radii=1.5))
+                rec.log(
+                    f"world/{p}cushion/weakest_seal",
+                    rr.Points3D(frame.seal_weakest[d][None], colors=[230, 30, 200], radii=1.5),
+                )
         self.steps += 1
 
     def close(self) -> dict:

@@ -9,7 +9,7 @@ one face and ``/Expression_k`` for design k of several)::
     /World{P}/Cushion/Rest          Mesh, rest shell, points time-sampled per step
     /World{P}/Cushion/Deformed      Mesh, equilibrium shell, points, extent, primvars:pressure
                                     [MPa] (vertex, float) and primvars:displayColor (vertex,
-                                    the fixed pressure colour scale of :mod:`warpmask.records.base`)
+                                    the fixed pressure colour scale of :mod:`warpmask.records.frame`)
                                     time-sampled per step; with [therapy] also
                                     warpmask:sealMargin [cmH2O] (float per profile)
     /World{P}/Cushion/Connector     Points, the fixed connector nodes
@@ -26,12 +26,12 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
 from warpmask.io.export import atomic_write
-from warpmask.records.base import FACE_COLOUR, REST_COLOUR, RecordFrame, RecordScene, pressure_colours
+from warpmask.records.frame import FACE_COLOUR, REST_COLOUR, Recorder, RecordFrame, RecordScene, pressure_colours
 
 TIME_CODES_PER_SECOND = 4.0
 
 
-class UsdRecorder:
+class UsdRecorder(Recorder):
     def __init__(self, path: Path):
         self.path = Path(path)
         self.stage = Usd.Stage.CreateInMemory()
@@ -58,18 +58,27 @@ class UsdRecorder:
             for leaf in ("Rest", "Deformed"):
                 _triangles(UsdGeom.Mesh.Define(stage, f"{root}/Cushion/{leaf}"), scene.triangles)
             rest = UsdGeom.Mesh.Get(stage, f"{root}/Cushion/Rest")
-            rest.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(Vt.Vec3fArray([Gf.Vec3f(*(REST_COLOUR / 255.0))]))
+            rest.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(
+                Vt.Vec3fArray([Gf.Vec3f(*(REST_COLOUR / 255.0))])
+            )
             deformed = UsdGeom.Mesh.Get(stage, f"{root}/Cushion/Deformed")
-            deformed.GetPrim().SetDocumentation(f"equilibrium shell; displayColor: contact pressure 0..{scene.pressure_scale:g} MPa (viridis, grey = no contact)")
+            deformed.GetPrim().SetDocumentation(
+                f"equilibrium shell; displayColor: contact pressure 0..{scene.pressure_scale:g} MPa (viridis, grey = "
+                "no contact)"
+            )
             api = UsdGeom.PrimvarsAPI(deformed)
-            api.CreatePrimvar("pressure", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex).GetAttr().SetDocumentation("contact pressure [MPa]")
+            api.CreatePrimvar(
+                "pressure", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex
+            ).GetAttr().SetDocumentation("contact pressure [MPa]")
             deformed.CreateDisplayColorPrimvar(UsdGeom.Tokens.vertex)
             connector = UsdGeom.Points.Define(stage, f"{root}/Cushion/Connector")
             connector.CreatePointsAttr(_vec3f(scene.connector))
             connector.CreateWidthsAttr(Vt.FloatArray.FromNumpy(np.full(len(scene.connector), 0.6, dtype=np.float32)))
             connector.SetWidthsInterpolation(UsdGeom.Tokens.vertex)
             connector.CreateExtentAttr(_extent(scene.connector, pad=0.3))
-            connector.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(Vt.Vec3fArray([Gf.Vec3f(0.86, 0.16, 0.16)]))
+            connector.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(
+                Vt.Vec3fArray([Gf.Vec3f(0.86, 0.16, 0.16)])
+            )
 
     def step(self, frame: RecordFrame) -> None:
         scene, stage = self.scene, self.stage
@@ -84,12 +93,17 @@ class UsdRecorder:
             deformed.GetPointsAttr().Set(_vec3f(frame.deformed[d][v]), t)
             deformed.GetExtentAttr().Set(_extent(frame.deformed[d][v]), t)
             pressure = frame.pressure[d][v]
-            UsdGeom.PrimvarsAPI(deformed).GetPrimvar("pressure").Set(Vt.FloatArray.FromNumpy(pressure.astype(np.float32)), t)
+            UsdGeom.PrimvarsAPI(deformed).GetPrimvar("pressure").Set(
+                Vt.FloatArray.FromNumpy(pressure.astype(np.float32)), t
+            )
             colours = pressure_colours(pressure, scene.pressure_scale).astype(np.float32) / 255.0
             deformed.GetDisplayColorPrimvar().Set(_vec3f(colours), t)
             if frame.seal_margin is not None:
                 attr = deformed.GetPrim().CreateAttribute("warpmask:sealMargin", Sdf.ValueTypeNames.FloatArray)
-                attr.SetDocumentation("seal margin per profile along the trajectory [cmH2O]: peak contact pressure - air pressure (< 0 leaks)")
+                attr.SetDocumentation(
+                    "seal margin per profile along the trajectory [cmH2O]: peak contact pressure - air pressure (< 0 "
+                    "leaks)"
+                )
                 attr.Set(Vt.FloatArray.FromNumpy(frame.seal_margin[d].astype(np.float32)), t)
         self.last = max(self.last, frame.step)
         stage.SetEndTimeCode(self.last)

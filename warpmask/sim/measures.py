@@ -64,7 +64,15 @@ class MeasureArrays:
     comfort: wp.array  # (D,) E_comf [MPa^2], 0 where nothing touches
 
 
-def measure_arrays(model, positions: wp.array, forces: wp.array, *, leak_weight: float = DEFAULT_LEAK_WEIGHT, sharpness: float = DEFAULT_SHARPNESS, requires_grad: bool = False) -> MeasureArrays:
+def measure_arrays(
+    model,
+    positions: wp.array,
+    forces: wp.array,
+    *,
+    leak_weight: float = DEFAULT_LEAK_WEIGHT,
+    sharpness: float = DEFAULT_SHARPNESS,
+    requires_grad: bool = False,
+) -> MeasureArrays:
     """Launch the measure kernels on deformed positions and elastic forces ((D, N) vec3d)."""
     topo = model.topology
     if topo is None:
@@ -75,7 +83,9 @@ def measure_arrays(model, positions: wp.array, forces: wp.array, *, leak_weight:
     kw = dict(dtype=wp.float64, device=dev, requires_grad=requires_grad)
     area = wp.zeros((d, n), **kw)
     tris = wp.array(topo.contact_faces, dtype=wp.int32, device=dev)
-    wp.launch(measure_kernels.vertex_area_kernel, dim=(d, tris.shape[0]), inputs=[tris, positions], outputs=[area], device=dev)
+    wp.launch(
+        measure_kernels.vertex_area_kernel, dim=(d, tris.shape[0]), inputs=[tris, positions], outputs=[area], device=dev
+    )
     grid = wp.array(topo.surface_grid, dtype=wp.int32, device=dev)
     fsum, asum = wp.zeros((d, n_t), **kw), wp.zeros((d, n_t), **kw)
     pressure = wp.zeros((d, n), **kw)
@@ -89,11 +99,24 @@ def measure_arrays(model, positions: wp.array, forces: wp.array, *, leak_weight:
     moments = wp.zeros((d, 4), **kw)
     wp.launch(measure_kernels.profile_moments_kernel, dim=(d, n_t), inputs=[fsum, asum], outputs=[moments], device=dev)
     outs = [wp.zeros(d, **kw) for _ in range(4)]
-    wp.launch(measure_kernels.leakage_comfort_kernel, dim=d, inputs=[wp.float64(leak_weight), n_t, moments], outputs=outs, device=dev)
+    wp.launch(
+        measure_kernels.leakage_comfort_kernel,
+        dim=d,
+        inputs=[wp.float64(leak_weight), n_t, moments],
+        outputs=outs,
+        device=dev,
+    )
     return MeasureArrays(area, fsum, asum, pressure, *outs)
 
 
-def compute_measures(model, positions: wp.array, forces: wp.array, *, leak_weight: float = DEFAULT_LEAK_WEIGHT, sharpness: float = DEFAULT_SHARPNESS) -> list[Measures]:
+def compute_measures(
+    model,
+    positions: wp.array,
+    forces: wp.array,
+    *,
+    leak_weight: float = DEFAULT_LEAK_WEIGHT,
+    sharpness: float = DEFAULT_SHARPNESS,
+) -> list[Measures]:
     """Measures of every design from deformed positions and elastic forces ((D, N) vec3d)."""
     arrays = measure_arrays(model, positions, forces, leak_weight=leak_weight, sharpness=sharpness)
     return host_measures(model, arrays, forces)

@@ -13,11 +13,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
+from warpmask.face.distance import FaceQuery
+from warpmask.face.mesh import FaceMesh
 from warpmask.geometry.cushion import CushionDesign
-from warpmask.face.mesh import FaceMesh, FaceQuery
-from warpmask.io.scene import Material
 from warpmask.geometry.sweep import ShellResolution, SweptSurface, footprint_crossings
 from warpmask.geometry.tetmesh import ShellGeometryError, ShellTopology, build_topology, checked_topology, tet_volumes
+from warpmask.sim.material import Material
 
 
 @dataclass
@@ -117,7 +118,9 @@ class ModelBuilder:
         self.design_face.append(face)
         return len(self.designs) - 1
 
-    def finalize(self, *, resolution: ShellResolution = ShellResolution(), material: Material = Material(), device=None) -> Model:
+    def finalize(
+        self, *, resolution: ShellResolution = ShellResolution(), material: Material = Material(), device=None
+    ) -> Model:
         """Evaluate the rest shells on ``device`` and check them.
 
         Raises :class:`~warpmask.geometry.tetmesh.ShellGeometryError` naming the design and the worst tet
@@ -129,7 +132,12 @@ class ModelBuilder:
         surface = SweptSurface.for_design(self.designs[0], resolution, device)
         topology = build_topology(resolution)
         sweeps = np.array(
-            [surface.relaxation_sweeps(d, topology.tets) if d.sweeps_at(resolution.n_t) is None else d.sweeps_at(resolution.n_t) for d in self.designs],
+            [
+                surface.relaxation_sweeps(d, topology.tets)
+                if d.sweeps_at(resolution.n_t) is None
+                else d.sweeps_at(resolution.n_t)
+                for d in self.designs
+            ],
             dtype=np.int32,
         )
         cp, kp = surface.design_arrays(self.designs)
@@ -166,7 +174,15 @@ class ModelBuilder:
         )
 
 
-def tet_mesh_model(nodes: np.ndarray, tets: np.ndarray, fixed: np.ndarray, face: FaceMesh, *, material: Material = Material(), device=None) -> Model:
+def tet_mesh_model(
+    nodes: np.ndarray,
+    tets: np.ndarray,
+    fixed: np.ndarray,
+    face: FaceMesh,
+    *,
+    material: Material = Material(),
+    device=None,
+) -> Model:
     """A :class:`Model` of one plain tet mesh (not a swept cushion) pressed onto ``face``.
 
     Parameters
@@ -184,7 +200,9 @@ def tet_mesh_model(nodes: np.ndarray, tets: np.ndarray, fixed: np.ndarray, face:
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = np.asarray(tets, dtype=np.int32)
     if not np.isfinite(nodes).all():
-        raise ShellGeometryError(f"tet_mesh_model: {int((~np.isfinite(nodes)).any(axis=1).sum())} rest nodes are NaN or inf")
+        raise ShellGeometryError(
+            f"tet_mesh_model: {int((~np.isfinite(nodes)).any(axis=1).sum())} rest nodes are NaN or inf"
+        )
     vol = tet_volumes(nodes, tets)
     if vol.min() <= 0.0:
         worst = int(np.argmin(vol))

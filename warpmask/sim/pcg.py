@@ -58,7 +58,9 @@ class PcgWorkspace:
         if slices is not None:  # (D, S, B, B) blocks [N/mm], inverses [mm/N]
             blocks = (m.design_count, *slices.block_shape)
             self.slice_stiffness = wp.zeros(blocks, dtype=wp.float64, device=m.device)
-            self.slice_factor = wp.zeros(blocks, dtype=wp.float64, device=m.device) if wp.get_device(m.device).is_cuda else None
+            self.slice_factor = (
+                wp.zeros(blocks, dtype=wp.float64, device=m.device) if wp.get_device(m.device).is_cuda else None
+            )
             self.slice_inverse = wp.zeros(blocks, dtype=wp.float64, device=m.device)
             wp.launch(
                 slice_kernels.slice_stiffness_kernel,
@@ -74,7 +76,8 @@ class PcgWorkspace:
         it back to the next call of the same solve).
 
         ``tolerance``: None (a fixed count), or the relative reduction of r.z's square root, one
-        for all or one per design (D,).  With a tolerance, a design of a batch stops iterating (its kernels return at once)
+        for all or one per design (D,).  With a tolerance, a design of a batch stops iterating (its kernels return at
+        once)
         from the convergence check at which it has converged, so it takes the steps it would
         take alone and the batch costs the sum of its designs' work, not its slowest design's
         count times the batch; ``active`` (D,) bool leaves designs out from the start (their
@@ -91,7 +94,11 @@ class PcgWorkspace:
         self.step.zero_()
         rz = self.rz[0]
         rz.zero_()
-        running = np.ones(self.dims, dtype=bool) if active is None or tolerance is None else np.asarray(active, dtype=bool).copy()
+        running = (
+            np.ones(self.dims, dtype=bool)
+            if active is None or tolerance is None
+            else np.asarray(active, dtype=bool).copy()
+        )
         if running.all():
             self.running_flags.fill_(1)  # a memset: a fixed solve may be inside a caller's capture
         else:
@@ -100,11 +107,25 @@ class PcgWorkspace:
             self._invert_slices()
             self._slice_precondition(rz)
         else:
-            wp.launch(pcg_kernels.invert_blocks_kernel, dim=self.shape, inputs=[m.fixed, s.elastic_block, self.block], outputs=[self.inverse], device=dev)
-            wp.launch(pcg_kernels.precondition_kernel, dim=self.shape, inputs=[self.inverse, self.r], outputs=[self.z], device=dev)
+            wp.launch(
+                pcg_kernels.invert_blocks_kernel,
+                dim=self.shape,
+                inputs=[m.fixed, s.elastic_block, self.block],
+                outputs=[self.inverse],
+                device=dev,
+            )
+            wp.launch(
+                pcg_kernels.precondition_kernel,
+                dim=self.shape,
+                inputs=[self.inverse, self.r],
+                outputs=[self.z],
+                device=dev,
+            )
             wp.launch(pcg_kernels.dot_kernel, dim=self.shape, inputs=[self.r, self.z], outputs=[rz], device=dev)
         if not running.all():  # a design left out keeps a zero step and a zero r.z
-            wp.launch(pcg_kernels.mask_kernel, dim=self.shape, inputs=[self.running_flags], outputs=[self.z, rz], device=dev)
+            wp.launch(
+                pcg_kernels.mask_kernel, dim=self.shape, inputs=[self.running_flags], outputs=[self.z, rz], device=dev
+            )
         wp.copy(self.p, self.z)
         if tolerance is not None:
             # A solve that reads back stops at its tolerance instead (zeros disable the freeze).
@@ -150,8 +171,20 @@ class PcgWorkspace:
         """
         layout = self.slices
         if wp.get_device(self.device).is_cuda:
-            wp.launch(slice_kernels.slice_factor_kernel, dim=self.slice_factor.shape[:2], inputs=[self.slice_stiffness, self.block, layout.slice_nodes], outputs=[self.slice_factor], device=self.device)
-            wp.launch(slice_kernels.slice_inverse_kernel, dim=self.slice_factor.shape[:3], inputs=[self.slice_factor], outputs=[self.slice_inverse], device=self.device)
+            wp.launch(
+                slice_kernels.slice_factor_kernel,
+                dim=self.slice_factor.shape[:2],
+                inputs=[self.slice_stiffness, self.block, layout.slice_nodes],
+                outputs=[self.slice_factor],
+                device=self.device,
+            )
+            wp.launch(
+                slice_kernels.slice_inverse_kernel,
+                dim=self.slice_factor.shape[:3],
+                inputs=[self.slice_factor],
+                outputs=[self.slice_inverse],
+                device=self.device,
+            )
             return
         a = self.slice_stiffness.numpy().copy()
         a[:, :, layout.rows, layout.cols] += self.block.numpy()[:, layout.slice_nodes_np]
@@ -177,14 +210,38 @@ class PcgWorkspace:
             rz, rz_next = self.rz[k % 2], self.rz[(k + 1) % 2]
             self.kp.zero_()
             if self.exact_hessian:
-                wp.launch(neohookean_kernels.neohookean_hessian_kernel, dim=(m.design_count, m.tet_count), inputs=[*s._tet_inputs(), self.x, self.p], outputs=[self.kp], device=dev)
+                wp.launch(
+                    neohookean_kernels.neohookean_hessian_kernel,
+                    dim=(m.design_count, m.tet_count),
+                    inputs=[*s._tet_inputs(), self.x, self.p],
+                    outputs=[self.kp],
+                    device=dev,
+                )
             else:
-                wp.launch(elastic_kernels.elastic_product_kernel, dim=(m.design_count, m.tet_count), inputs=[*s._tet_inputs(), self.running_flags, self.p], outputs=[self.kp], device=dev)
+                wp.launch(
+                    elastic_kernels.elastic_product_kernel,
+                    dim=(m.design_count, m.tet_count),
+                    inputs=[*s._tet_inputs(), self.running_flags, self.p],
+                    outputs=[self.kp],
+                    device=dev,
+                )
             self.php.zero_()
-            wp.launch(pcg_kernels.apply_dot_kernel, dim=self.shape, inputs=[m.fixed, self.running_flags, self.p, self.kp, self.block], outputs=[self.hp, self.php], device=dev)
+            wp.launch(
+                pcg_kernels.apply_dot_kernel,
+                dim=self.shape,
+                inputs=[m.fixed, self.running_flags, self.p, self.kp, self.block],
+                outputs=[self.hp, self.php],
+                device=dev,
+            )
             rz_next.zero_()
             if slices:
-                wp.launch(pcg_kernels.cg_step_kernel, dim=self.shape, inputs=[self.running_flags, self.step, self.r, self.p, self.hp, rz, self.php, self.rz0, self.scale], outputs=[self.step, self.r], device=dev)
+                wp.launch(
+                    pcg_kernels.cg_step_kernel,
+                    dim=self.shape,
+                    inputs=[self.running_flags, self.step, self.r, self.p, self.hp, rz, self.php, self.rz0, self.scale],
+                    outputs=[self.step, self.r],
+                    device=dev,
+                )
                 self._slice_precondition(rz_next)
             else:
                 wp.launch(
@@ -194,7 +251,13 @@ class PcgWorkspace:
                     outputs=[self.step, self.r, self.z, rz_next],
                     device=dev,
                 )
-            wp.launch(pcg_kernels.cg_direction_kernel, dim=self.shape, inputs=[self.running_flags, self.z, self.p, rz_next, rz, self.rz0, self.scale], outputs=[self.p], device=dev)
+            wp.launch(
+                pcg_kernels.cg_direction_kernel,
+                dim=self.shape,
+                inputs=[self.running_flags, self.z, self.p, rz_next, rz, self.rz0, self.scale],
+                outputs=[self.p],
+                device=dev,
+            )
 
 
 class SliceLayout:

@@ -22,35 +22,29 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from enum import Enum, IntEnum
+from enum import Enum
 
 import numpy as np
 import warp as wp
 
-from warpmask.kernels import contact as contact_kernels
 from warpmask.kernels import elastic as elastic_kernels
 from warpmask.kernels import neohookean as neohookean_kernels
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.kernels import pressure as pressure_kernels
+from warpmask.sim.contact import Contact, ContactBlock
+from warpmask.sim.material import MaterialModel
 from warpmask.sim.model import Model, State
 from warpmask.sim.pcg import PcgWorkspace, SliceLayout, slice_unknowns
-from warpmask.io.scene import MaterialModel
 
 FIXED_LINE_SEARCH_STEPS = 12  # trial steps 1, 1/2, ..., 1/2048 of the fixed-iteration solve
-DEFAULT_CONTACT_WEIGHT = 300.0  # [N/mm]: the least weight whose measures are within 5 % of a stiff limit (docs/contact_weight.md)
+DEFAULT_CONTACT_WEIGHT = (
+    300.0  # [N/mm]: the least weight whose measures are within 5 % of a stiff limit (docs/contact_weight.md)
+)
 
 
 class SolveMode(Enum):
     TOLERANCE = "tolerance"
     FIXED = "fixed"
-
-
-class ContactBlock(IntEnum):
-    """The contact block of a Newton step (the kernel's BLOCK_* constants, per design)."""
-
-    GAUSS_NEWTON = 0  # 2 w_c n n^T
-    PROJECTED = 1  # the positive semi-definite part of 2 w_c (n n^T + phi Hess phi)
-    EXACT = 2  # 2 w_c (n n^T + phi Hess phi)
 
 
 class Preconditioner(Enum):
@@ -176,26 +170,10 @@ class SolverQuasiStatic:
         self.allocated_bytes = 0  # bytes of the arrays the solver allocated (a tape keeps them all)
         self._gauss_newton = None  # (D,) int32 zeros: Gauss-Newton contact blocks everywhere
         self.load = None  # (D, N) vec3d [N]: the therapy pressure's nodal forces (set_pressure)
-        self.set_contact_weights(None)
         self._pressure = None  # (pressure (D,) [MPa], air-side triangles, positions or None for rest)
         self.set_rest(model.rest)
+        self.contact = Contact(model, settings)
         dev = model.device
-        rest = model.rest.numpy()
-        self.skins = [_skin_field(q, dev) for q in model.faces]
-        self.grids = []
-        for f, (field_, _) in enumerate(self.skins):
-            nodes = rest[model.design_face == f].reshape(-1, 3)
-            if nodes.size:
-                # Only nodes within grid_band of the skin at rest can touch it during the fit.
-                phi, _, _ = model.faces[f].signed_distance(nodes, max_dist=2.0 * settings.grid_band)
-                near = nodes[np.abs(phi) < settings.grid_band]
-                nodes = near if near.size else nodes[:1]
-                lo, hi = nodes.min(axis=0) - settings.grid_margin, nodes.max(axis=0) + settings.grid_margin
-            else:
-                lo = hi = np.zeros(3)
-            self.grids.append(_skin_grid(field_, lo, hi, settings.grid_spacing, dev))
-        self.grid_array = wp.array([g for g, _ in self.grids], dtype=contact_kernels.SkinGrid, device=dev)
-        self.design_face = wp.array(model.design_face.astype(np.int32), dtype=wp.int32, device=dev)
         self.fixed_mask = model.fixed_mask
         self.slices = None
         if model.topology is not None and settings.preconditioner is not Preconditioner.BLOCK_JACOBI:
@@ -224,21 +202,28 @@ class SolverQuasiStatic:
         shape = (m.design_count, m.tet_count)
         self.inv_dm = self._zeros(wp.mat33d, shape)
         self.volume = self._zeros(wp.float64, shape)
-        wp.launch(elastic_kernels.rest_shape_kernel, dim=shape, inputs=[rest, m.tets], outputs=[self.inv_dm, self.volume], device=m.device)
+        wp.launch(
+            elastic_kernels.rest_shape_kernel,
+            dim=shape,
+            inputs=[rest, m.tets],
+            outputs=[self.inv_dm, self.volume],
+            device=m.device,
+        )
         self.elastic_block = self._zeros(wp.mat33d)
-        wp.launch(elastic_kernels.elastic_diagonal_kernel, dim=shape, inputs=self._tet_inputs(), outputs=[self.elastic_block], device=m.device)
+        wp.launch(
+            elastic_kernels.elastic_diagonal_kernel,
+            dim=shape,
+            inputs=self._tet_inputs(),
+            outputs=[self.elastic_block],
+            device=m.device,
+        )
         if self._pressure is not None and self._pressure[2] is None:
             self._apply_pressure(rest)
 
     def set_contact_weights(self, weights: np.ndarray | None) -> None:
-        """Per-node contact weights w_i ((D, N) [N/mm]; None: the settings' ``contact_weight`` on
-        every node), e.g. a soft-tissue layer's (:mod:`warpmask.therapy.tissue`)."""
-        m = self.model
-        w = np.full((m.design_count, m.node_count), self.settings.contact_weight) if weights is None else np.asarray(weights, dtype=np.float64)
-        if w.shape != (m.design_count, m.node_count) or not np.isfinite(w).all() or (w <= 0.0).any():
-            raise ValueError(f"contact weights must be ({m.design_count}, {m.node_count}) finite positive numbers [N/mm]")
-        self._weights_host = w
-        self.contact_weights = wp.array(w, dtype=wp.float64, device=m.device)
+        """Per-node contact weights ((D, N) [N/mm]; None: the settings' ``contact_weight``):
+        :meth:`warpmask.sim.contact.Contact.set_weights`."""
+        self.contact.set_weights(weights)
 
     def set_pressure(self, pressure, *, on: wp.array | None = None, triangles: np.ndarray | None = None) -> None:
         """Load the cushion's air side with the therapy pressure ``pressure`` [MPa] (a number or
@@ -267,12 +252,24 @@ class SolverQuasiStatic:
     def _apply_pressure(self, positions: wp.array) -> None:
         pressure, tris, _ = self._pressure
         self.load = self._zeros(wp.vec3d)
-        wp.launch(pressure_kernels.pressure_load_kernel, dim=(self.model.design_count, tris.shape[0]), inputs=[tris, pressure, positions], outputs=[self.load], device=self.model.device)
+        wp.launch(
+            pressure_kernels.pressure_load_kernel,
+            dim=(self.model.design_count, tris.shape[0]),
+            inputs=[tris, pressure, positions],
+            outputs=[self.load],
+            device=self.model.device,
+        )
 
     def pin(self, x: wp.array) -> wp.array:
         """``x`` with the fixed nodes moved to the current rest positions."""
         out = self._zeros(wp.vec3d)
-        wp.launch(pcg_kernels.pin_fixed_kernel, dim=out.shape, inputs=[self.model.fixed, x, self.rest], outputs=[out], device=self.model.device)
+        wp.launch(
+            pcg_kernels.pin_fixed_kernel,
+            dim=out.shape,
+            inputs=[self.model.fixed, x, self.rest],
+            outputs=[out],
+            device=self.model.device,
+        )
         return out
 
     # -- building blocks (each a few launches, no read-back) --------------------------------
@@ -295,7 +292,13 @@ class SolverQuasiStatic:
         if self.load is None:
             return f, energy
         total = self._zeros(wp.vec3d)
-        wp.launch(pressure_kernels.external_load_kernel, dim=total.shape, inputs=[self.load, self.rest, x, f], outputs=[total, energy], device=self.model.device)
+        wp.launch(
+            pressure_kernels.external_load_kernel,
+            dim=total.shape,
+            inputs=[self.load, self.rest, x, f],
+            outputs=[total, energy],
+            device=self.model.device,
+        )
         return total, energy
 
     def _internal_forces(self, x: wp.array) -> tuple[wp.array, wp.array]:
@@ -358,40 +361,20 @@ class SolverQuasiStatic:
         contact = self._zeros(wp.vec3d)
         block = self._zeros(wp.mat33d)
         phi = self._zeros(wp.float64)
-        wp.launch(
-            contact_kernels.contact_kernel,
-            dim=contact.shape,
-            inputs=[
-                self.grid_array,
-                self.design_face,
-                m.fixed,
-                self.contact_weights,
-                wp.float64(self.settings.activation_margin),
-                wp.float64(self.settings.max_distance),
-                kinds,
-                x,
-            ],
-            outputs=[contact, block, energy, phi],
-            device=m.device,
-        )
+        self.contact.evaluate(x, kinds, gradient=contact, block=block, energy=energy, phi=phi)
         g = self._zeros(wp.vec3d)
         wp.launch(pcg_kernels.balance_kernel, dim=g.shape, inputs=[f, contact], outputs=[g], device=m.device)
         return g, block, energy, phi, f
 
     def contact_hessian(self, x: wp.array) -> wp.array:
         """The exact contact Hessian blocks at ``x`` ((D, N) mat33d [N/mm])."""
-        m = self.model
         block = self._zeros(wp.mat33d)
-        wp.launch(
-            contact_kernels.contact_hessian_kernel,
-            dim=block.shape,
-            inputs=[self.grid_array, self.design_face, m.fixed, self.contact_weights, wp.float64(self.settings.max_distance), x],
-            outputs=[block],
-            device=m.device,
-        )
+        self.contact.hessian(x, block=block)
         return block
 
-    def adjoint_solve(self, x: wp.array, rhs: wp.array, *, tolerance: float = 1e-10, iterations: int = 4000) -> tuple[wp.array, float]:
+    def adjoint_solve(
+        self, x: wp.array, rhs: wp.array, *, tolerance: float = 1e-10, iterations: int = 4000
+    ) -> tuple[wp.array, float]:
         """Solve H(x) lam = rhs on the free nodes (lam = 0 on fixed ones), H the exact Hessian of
         the energy at ``x`` (K plus the exact contact blocks); the adjoint of the equilibrium.
 
@@ -402,19 +385,42 @@ class SolverQuasiStatic:
         try:
             block = self.contact_hessian(x)
             minus = self._zeros(wp.vec3d)
-            wp.launch(pcg_kernels.negate_masked_kernel, dim=minus.shape, inputs=[m.fixed, rhs], outputs=[minus], device=m.device)
+            wp.launch(
+                pcg_kernels.negate_masked_kernel,
+                dim=minus.shape,
+                inputs=[m.fixed, rhs],
+                outputs=[minus],
+                device=m.device,
+            )
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_kernel, dim=r.shape, inputs=[minus], outputs=[r], device=m.device)
             lam, _, _ = self._cg(x, r, block, iterations, tolerance, slices=True)
             hl = self._zeros(wp.vec3d)
-            wp.launch(pcg_kernels.hessian_apply_kernel, dim=r.shape, inputs=[m.fixed, lam, self._minus_hessian(x, lam), block], outputs=[hl], device=m.device)
+            wp.launch(
+                pcg_kernels.hessian_apply_kernel,
+                dim=r.shape,
+                inputs=[m.fixed, lam, self._minus_hessian(x, lam), block],
+                outputs=[hl],
+                device=m.device,
+            )
         finally:
             self._grad = grad
         rn, hn = r.numpy(), hl.numpy()
         scale = np.linalg.norm(rn)
         return lam, float(np.linalg.norm(rn - hn) / scale) if scale > 0 else 0.0
 
-    def _cg(self, x: wp.array, r0: wp.array, block: wp.array, iterations: int, tolerance, scale: wp.array | None = None, *, slices: bool = False, active=None):
+    def _cg(
+        self,
+        x: wp.array,
+        r0: wp.array,
+        block: wp.array,
+        iterations: int,
+        tolerance,
+        scale: wp.array | None = None,
+        *,
+        slices: bool = False,
+        active=None,
+    ):
         """Solve (H(x) + C) p = r0 from p = 0; with a tolerance (one, or one per design), stop
         early (reads back).
 
@@ -440,7 +446,13 @@ class SolverQuasiStatic:
         dims = (m.design_count,)
         every = wp.ones(dims, dtype=wp.int32, device=dev)
         inv = self._zeros(wp.mat33d)
-        wp.launch(pcg_kernels.invert_blocks_kernel, dim=shape, inputs=[m.fixed, self.elastic_block, block], outputs=[inv], device=dev)
+        wp.launch(
+            pcg_kernels.invert_blocks_kernel,
+            dim=shape,
+            inputs=[m.fixed, self.elastic_block, block],
+            outputs=[inv],
+            device=dev,
+        )
         step = self._zeros(wp.vec3d)
         r = r0
         z = self._zeros(wp.vec3d)
@@ -459,18 +471,36 @@ class SolverQuasiStatic:
         for it in range(iterations):
             minus_kp = self._minus_hessian(x, p)
             hp = self._zeros(wp.vec3d)
-            wp.launch(pcg_kernels.hessian_apply_kernel, dim=shape, inputs=[m.fixed, p, minus_kp, block], outputs=[hp], device=dev)
+            wp.launch(
+                pcg_kernels.hessian_apply_kernel,
+                dim=shape,
+                inputs=[m.fixed, p, minus_kp, block],
+                outputs=[hp],
+                device=dev,
+            )
             php = self._zeros(wp.float64, dims)
             wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[p, hp], outputs=[php], device=dev)
             step_new, r_new = self._zeros(wp.vec3d), self._zeros(wp.vec3d)
-            wp.launch(pcg_kernels.cg_step_kernel, dim=shape, inputs=[every, step, r, p, hp, rz, php, rz_start, scale], outputs=[step_new, r_new], device=dev)
+            wp.launch(
+                pcg_kernels.cg_step_kernel,
+                dim=shape,
+                inputs=[every, step, r, p, hp, rz, php, rz_start, scale],
+                outputs=[step_new, r_new],
+                device=dev,
+            )
             step, r = step_new, r_new
             z = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.precondition_kernel, dim=shape, inputs=[inv, r], outputs=[z], device=dev)
             rz_new = self._zeros(wp.float64, dims)
             wp.launch(pcg_kernels.dot_kernel, dim=shape, inputs=[r, z], outputs=[rz_new], device=dev)
             p_new = self._zeros(wp.vec3d)
-            wp.launch(pcg_kernels.cg_direction_kernel, dim=shape, inputs=[every, z, p, rz_new, rz, rz_start, scale], outputs=[p_new], device=dev)
+            wp.launch(
+                pcg_kernels.cg_direction_kernel,
+                dim=shape,
+                inputs=[every, z, p, rz_new, rz, rz_start, scale],
+                outputs=[p_new],
+                device=dev,
+            )
             p, rz = p_new, rz_new
             done = it + 1
             if tolerance is not None and done % 10 == 0:
@@ -479,19 +509,9 @@ class SolverQuasiStatic:
         return step, done, scale
 
     def contact_field(self, points: np.ndarray, face: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """The contact distance phi (P,) [mm] and its gradient (P, 3) at points (P, 3) [mm]."""
-        dev = self.model.device
-        x = wp.array(np.asarray(points, dtype=np.float64), dtype=wp.vec3d, device=dev)
-        phi = wp.empty(x.shape[0], dtype=wp.float64, device=dev)
-        grad = wp.empty(x.shape[0], dtype=wp.vec3d, device=dev)
-        wp.launch(
-            contact_kernels.grid_distance_kernel,
-            dim=x.shape[0],
-            inputs=[self.grids[face][0], wp.float64(self.settings.max_distance), x],
-            outputs=[phi, grad],
-            device=dev,
-        )
-        return phi.numpy(), grad.numpy()
+        """The contact distance phi (P,) [mm] and its gradient (P, 3) at points (P, 3) [mm]
+        (:meth:`warpmask.sim.contact.Contact.distance`)."""
+        return self.contact.distance(points, face)
 
     # -- the solve -----------------------------------------------------------------------------
     def solve(self, state: State, *, requires_grad: bool = False) -> tuple[State, SolveReport]:
@@ -502,7 +522,9 @@ class SolverQuasiStatic:
         start = time.perf_counter()
         if s.mode is SolveMode.FIXED:
             x = self.iterate_fixed(state.positions, requires_grad=requires_grad)
-            report = self.report(x, s.newton_iterations, s.newton_iterations * s.cg_iterations, time.perf_counter() - start)
+            report = self.report(
+                x, s.newton_iterations, s.newton_iterations * s.cg_iterations, time.perf_counter() - start
+            )
             return State(positions=x), report
         slices = self.slices is not None
         x, newton, cg_total = self._newton(state.positions, slices=slices)
@@ -513,7 +535,17 @@ class SolverQuasiStatic:
             # field with a cliff (beside the rim of a hole in the scan, where the contact stops);
             # the designs that stalled start again with block-Jacobi, whose steps do not.
             restart = self._zeros(wp.vec3d)
-            wp.launch(pcg_kernels.select_kernel, dim=x.shape, inputs=[wp.array(stalled.astype(np.int32), dtype=wp.int32, device=self.model.device), state.positions, x], outputs=[restart], device=self.model.device)
+            wp.launch(
+                pcg_kernels.select_kernel,
+                dim=x.shape,
+                inputs=[
+                    wp.array(stalled.astype(np.int32), dtype=wp.int32, device=self.model.device),
+                    state.positions,
+                    x,
+                ],
+                outputs=[restart],
+                device=self.model.device,
+            )
             x, more_newton, more_cg = self._newton(restart, slices=False)
             report = self.report(x, newton + more_newton, cg_total + more_cg, time.perf_counter() - start)
         return State(positions=x), report
@@ -537,7 +569,11 @@ class SolverQuasiStatic:
             if np.all(rel <= s.tolerance):
                 newton -= 1
                 break
-            wanted = np.where(curved, np.where((rel <= s.exact_below) & exact_ok, ContactBlock.EXACT, ContactBlock.PROJECTED), ContactBlock.GAUSS_NEWTON)
+            wanted = np.where(
+                curved,
+                np.where((rel <= s.exact_below) & exact_ok, ContactBlock.EXACT, ContactBlock.PROJECTED),
+                ContactBlock.GAUSS_NEWTON,
+            )
             if (wanted != kinds).any():
                 kinds = wanted
                 g, block, energy, phi, f = self.gradient(x, blocks=kinds)
@@ -559,7 +595,13 @@ class SolverQuasiStatic:
                 again, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices, active=failed)
                 cg_total += its
                 merged = self._zeros(wp.vec3d)
-                wp.launch(pcg_kernels.select_kernel, dim=p.shape, inputs=[wp.array(failed.astype(np.int32), dtype=wp.int32, device=m.device), again, p], outputs=[merged], device=m.device)
+                wp.launch(
+                    pcg_kernels.select_kernel,
+                    dim=p.shape,
+                    inputs=[wp.array(failed.astype(np.int32), dtype=wp.int32, device=m.device), again, p],
+                    outputs=[merged],
+                    device=m.device,
+                )
                 p = merged
                 slope = np.where(failed, _slopes(g, p), slope)
             step = self._line_search(x, p, energy.numpy(), res, np.minimum(slope, 0.0), active=running)
@@ -592,13 +634,23 @@ class SolverQuasiStatic:
             p, _, scale = self._cg(x, r, block, s.cg_iterations, None, scale)
             # Line search on the device: the least energy among a fixed set of steps.
             table = self._zeros(wp.float64, (m.design_count, len(trial_steps)))
-            wp.launch(pcg_kernels.store_energy_kernel, dim=m.design_count, inputs=[energy, 0], outputs=[table], device=dev)
+            wp.launch(
+                pcg_kernels.store_energy_kernel, dim=m.design_count, inputs=[energy, 0], outputs=[table], device=dev
+            )
             for k in range(1, len(trial_steps)):
                 trial = self._zeros(wp.vec3d)
                 wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, constant[k]], outputs=[trial], device=dev)
-                wp.launch(pcg_kernels.store_energy_kernel, dim=m.design_count, inputs=[self.gradient(trial)[2], k], outputs=[table], device=dev)
+                wp.launch(
+                    pcg_kernels.store_energy_kernel,
+                    dim=m.design_count,
+                    inputs=[self.gradient(trial)[2], k],
+                    outputs=[table],
+                    device=dev,
+                )
             step = self._zeros(wp.float64, (m.design_count,))
-            wp.launch(pcg_kernels.select_step_kernel, dim=m.design_count, inputs=[table, steps], outputs=[step], device=dev)
+            wp.launch(
+                pcg_kernels.select_step_kernel, dim=m.design_count, inputs=[table, steps], outputs=[step], device=dev
+            )
             x_new = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[x_new], device=dev)
             x = x_new
@@ -638,10 +690,10 @@ class SolverQuasiStatic:
         m = self.model
         free = ~self.fixed_mask
         gn = g.numpy()[:, free]
-        ph = phi.numpy()[:, free]
+        phi_host = phi.numpy()
+        ph = phi_host[:, free]
         res = np.linalg.norm(gn.reshape(m.design_count, -1), axis=1)
-        fc = 2.0 * self._weights_host[:, free] * np.minimum(ph, 0.0)
-        contact = np.sqrt(np.sum(fc * fc, axis=1))
+        contact = self.contact.force_norm(phi_host, free)
         reaction = np.linalg.norm(f.numpy()[:, ~free].reshape(m.design_count, -1), axis=1)
         scale = np.where(contact > 0.0, contact, reaction)
         rel = np.where(scale > 0.0, res / np.where(scale > 0.0, scale, 1.0), res)
@@ -673,46 +725,6 @@ class SolverQuasiStatic:
             time_s=seconds,
             energy=energy.numpy().astype(np.float64),
         )
-
-
-def _skin_field(query, device):
-    """The float64 contact view of a face (and the arrays it references, kept alive)."""
-    face = query.face
-    arrays = (
-        wp.array(face.vertices.astype(np.float64), dtype=wp.vec3d, device=device),
-        wp.array(face.triangles.astype(np.int32), dtype=wp.int32, device=device),
-        wp.array(face.vertex_pseudo_normals.astype(np.float64), dtype=wp.vec3d, device=device),
-        wp.array(face.edge_pseudo_normals.astype(np.float64), dtype=wp.vec3d, device=device),
-        wp.array(face.rim_flags.astype(np.int32), dtype=wp.int32, device=device),
-        wp.array(face.boundary_vertices.astype(np.int32), dtype=wp.int32, device=device),
-    )
-    field = contact_kernels.SkinField()
-    field.mesh = query.mesh.id
-    field.points, field.triangles, field.normals, field.edge_normals, field.tri_rim, field.vertex_rim = arrays
-    return field, arrays
-
-
-def _skin_grid(field, lo: np.ndarray, hi: np.ndarray, spacing: float, device):
-    """Sample the exact signed distance on a grid covering [lo, hi] (plus the stencil's pad).
-
-    The samples sit on the face's lattice h Z^3, wherever the box lies: every solver on one face
-    (a fit, a design step, a re-evaluation) then interpolates the same samples.
-    """
-    origin = np.floor(np.asarray(lo, dtype=np.float64) / spacing - 2.0) * spacing
-    shape = tuple(int(np.ceil((hi[c] - origin[c]) / spacing)) + 3 for c in range(3))
-    values = wp.empty(shape, dtype=wp.float64, device=device)
-    wp.launch(
-        contact_kernels.sample_grid_kernel,
-        dim=shape,
-        inputs=[field, wp.vec3d(*origin), wp.float64(spacing)],
-        outputs=[values],
-        device=device,
-    )
-    grid = contact_kernels.SkinGrid()
-    grid.values = values
-    grid.origin = wp.vec3d(*origin)
-    grid.inv_h = wp.float64(1.0 / spacing)
-    return grid, values
 
 
 def _slopes(g: wp.array, p: wp.array) -> np.ndarray:

@@ -10,7 +10,7 @@ import numpy as np
 import warp as wp
 
 from warpmask.sim.model import State
-from warpmask.sim.solver import SolverQuasiStatic, SolveReport
+from warpmask.sim.solver import SolveReport, SolverQuasiStatic
 from warpmask.therapy.settings import CMH2O_MPA, PressureLoad, TherapySettings
 
 
@@ -68,7 +68,9 @@ def frame_reactions(solver: SolverQuasiStatic, forces: wp.array, axes: np.ndarra
     return np.einsum("dnc,dc->d", forces.numpy()[:, solver.fixed_mask], axes)
 
 
-def solve_therapy(solver: SolverQuasiStatic, state: State, settings: TherapySettings, *, pressure=None, strap_force=None) -> TherapyFit:
+def solve_therapy(
+    solver: SolverQuasiStatic, state: State, settings: TherapySettings, *, pressure=None, strap_force=None
+) -> TherapyFit:
     """The equilibrium under the therapy pressure and, with a strap force, at the frame position
     that balances it, from ``state`` (the solver's current rest is the scene's placement).
 
@@ -78,7 +80,9 @@ def solve_therapy(solver: SolverQuasiStatic, state: State, settings: TherapySett
     """
     model = solver.model
     dc = model.design_count
-    p = np.broadcast_to(np.asarray(settings.pressure * CMH2O_MPA if pressure is None else pressure, dtype=np.float64), (dc,)).copy()
+    p = np.broadcast_to(
+        np.asarray(settings.pressure * CMH2O_MPA if pressure is None else pressure, dtype=np.float64), (dc,)
+    ).copy()
     strap = settings.strap_force if strap_force is None else strap_force
     axes = mask_axes(model)
     placed = solver.rest.numpy()
@@ -110,13 +114,17 @@ def solve_therapy(solver: SolverQuasiStatic, state: State, settings: TherapySett
             for k in np.flatnonzero(pinned & ~done):
                 side = "press the mask deeper than" if misfit[k] < 0 else "let the air lift the mask more than"
                 reason[k] = (
-                    f"the strap force {strap[k]:.3g} N would {side} {settings.max_offset} mm from the scene's placement "
-                    f"(the air pushes the frame off with p A_conn = {p[k] * area[k]:.3g} N); change [alignment] compression or the strap force"
+                    f"the strap force {strap[k]:.3g} N would {side} {settings.max_offset} mm from the scene's "
+                    "placement "
+                    f"(the air pushes the frame off with p A_conn = {p[k] * area[k]:.3g} N); change [alignment] "
+                    "compression or the strap force"
                 )
             moved = np.where(done, offset, moved)
         shift = (moved - offset)[:, None, None] * -axes[:, None, :]
         if np.any(moved != offset):  # a follower load alone keeps the frame, and the solver's rest with it
-            solver.set_rest(wp.array(placed - moved[:, None, None] * axes[:, None, :], dtype=wp.vec3d, device=model.device))
+            solver.set_rest(
+                wp.array(placed - moved[:, None, None] * axes[:, None, :], dtype=wp.vec3d, device=model.device)
+            )
         if follower:
             solver.set_pressure(p, on=x.positions)
         warm = wp.array(x.positions.numpy() + shift, dtype=wp.vec3d, device=model.device)
@@ -138,7 +146,11 @@ def solve_therapy(solver: SolverQuasiStatic, state: State, settings: TherapySett
     residual = np.zeros(dc) if target is None else np.abs(reaction - target)
     balanced = (residual <= tolerance) & (load_change <= settings.load_tolerance)
     for k in np.flatnonzero(~balanced):
-        reason[k] = reason[k] or f"not balanced after {settings.iterations} frame updates (strap residual {residual[k]:.3g} N, load change {load_change[k]:.3g})"
+        reason[k] = (
+            reason[k]
+            or f"not balanced after {settings.iterations} frame updates (strap residual {residual[k]:.3g} N, load "
+            f"change {load_change[k]:.3g})"
+        )
     return TherapyFit(
         state=x,
         report=report,

@@ -30,8 +30,8 @@ import numpy as np
 from warpmask.sim.measures import compute_measures
 from warpmask.sim.model import State
 from warpmask.sim.solver import SolverQuasiStatic
-from warpmask.therapy.settings import CMH2O_MPA, TherapySettings
 from warpmask.therapy.fit import TherapyFit, solve_therapy
+from warpmask.therapy.settings import CMH2O_MPA, TherapySettings
 
 
 @dataclass(kw_only=True)
@@ -72,7 +72,9 @@ class SealReport:
         }
 
 
-def seal_report(surface_grid: np.ndarray, pressure: np.ndarray, positions: np.ndarray, air_pressure: float) -> SealReport:
+def seal_report(
+    surface_grid: np.ndarray, pressure: np.ndarray, positions: np.ndarray, air_pressure: float
+) -> SealReport:
     """The seal of one design.
 
     Parameters
@@ -159,10 +161,16 @@ class SealSearch:
     fits: int  # therapy fits taken
 
     def to_mapping(self, design: int = 0, *, unit: str) -> dict:
-        return {f"value_{unit}": float(self.value[design]), f"bracket_{unit}": self.bracket[design].tolist(), "status": self.status[design]}
+        return {
+            f"value_{unit}": float(self.value[design]),
+            f"bracket_{unit}": self.bracket[design].tolist(),
+            "status": self.status[design],
+        }
 
 
-def highest_sealed_pressure(solver: SolverQuasiStatic, state: State, settings: TherapySettings, *, strap_force=None) -> SealSearch:
+def highest_sealed_pressure(
+    solver: SolverQuasiStatic, state: State, settings: TherapySettings, *, strap_force=None
+) -> SealSearch:
     """The highest therapy pressure [cmH2O] each design seals under the strap force (the
     settings', or ``strap_force`` (D,) [N]; none: the scene's fixed frame), by bisection over
     [0, ``seal_pressure_max``] in ``bisections`` halvings."""
@@ -171,10 +179,14 @@ def highest_sealed_pressure(solver: SolverQuasiStatic, state: State, settings: T
     def sealed_at(values, warm):
         return _sealed(solver, warm, settings, pressure=values * CMH2O_MPA, strap_force=strap)
 
-    return _bisect(sealed_at, state, 0.0, settings.seal_pressure_max, settings.bisections, increasing=False, solver=solver)
+    return _bisect(
+        sealed_at, state, 0.0, settings.seal_pressure_max, settings.bisections, increasing=False, solver=solver
+    )
 
 
-def least_sealing_strap_force(solver: SolverQuasiStatic, state: State, settings: TherapySettings, *, pressure_cmh2o: float | None = None) -> SealSearch:
+def least_sealing_strap_force(
+    solver: SolverQuasiStatic, state: State, settings: TherapySettings, *, pressure_cmh2o: float | None = None
+) -> SealSearch:
     """The least strap force [N] with which each design seals ``pressure_cmh2o`` (default the
     settings' ``seal_target``), by bisection over (the force on the connector opening,
     ``strap_force_max``]."""
@@ -267,8 +279,14 @@ class TherapyOutcome:
             "fit": self.fit.to_mapping(design),
             "solve": self.fit.report.to_mapping(design),
             "seal": self.seals[design].to_mapping(),
-            "highest_sealed_pressure": {**self.highest.to_mapping(design, unit="cmH2O"), "strap_force_N": settings.strap_force},
-            "least_sealing_strap_force": {**self.least.to_mapping(design, unit="N"), "pressure_cmH2O": settings.seal_target},
+            "highest_sealed_pressure": {
+                **self.highest.to_mapping(design, unit="cmH2O"),
+                "strap_force_N": settings.strap_force,
+            },
+            "least_sealing_strap_force": {
+                **self.least.to_mapping(design, unit="N"),
+                "pressure_cmH2O": settings.seal_target,
+            },
         }
 
 

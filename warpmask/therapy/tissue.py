@@ -43,7 +43,11 @@ class TissueSettings:
         return self.young / self.thickness
 
     def to_mapping(self) -> dict:
-        return {"young_MPa": None if self.map else self.young, "thickness_mm": self.thickness, "map": None if self.map is None else self.map.name}
+        return {
+            "young_MPa": None if self.map else self.young,
+            "thickness_mm": self.thickness,
+            "map": None if self.map is None else self.map.name,
+        }
 
 
 def vertex_moduli(settings: TissueSettings, face) -> np.ndarray:
@@ -54,14 +58,26 @@ def vertex_moduli(settings: TissueSettings, face) -> np.ndarray:
     try:
         values = np.load(settings.map)
     except (OSError, ValueError) as exc:
-        raise TissueError(f"{settings.map}: cannot read the tissue map ({exc}); give a .npy file of one Young's modulus [MPa] per face vertex") from None
+        raise TissueError(
+            f"{settings.map}: cannot read the tissue map ({exc}); give a .npy file of one Young's modulus [MPa] per "
+            "face vertex"
+        ) from None
     values = np.asarray(values, dtype=np.float64).ravel()
     if values.size != count:
-        raise TissueError(f"{settings.map}: {values.size} values for a face of {count} vertices ({face.name}); the map needs one Young's modulus [MPa] per face vertex")
+        raise TissueError(
+            f"{settings.map}: {values.size} values for a face of {count} vertices ({face.name}); the map needs one "
+            "Young's modulus [MPa] per face vertex"
+        )
     if not np.isfinite(values).all() or (values <= 0.0).any():
-        raise TissueError(f"{settings.map}: the tissue map has {int(np.sum(~np.isfinite(values) | (values <= 0.0)))} values that are not positive finite moduli [MPa]")
+        raise TissueError(
+            f"{settings.map}: the tissue map has {int(np.sum(~np.isfinite(values) | (values <= 0.0)))} values that "
+            "are not positive finite moduli [MPa]"
+        )
     if values.max() > 10.0:
-        raise TissueError(f"{settings.map}: moduli up to {values.max():.3g} MPa are not soft tissue; give them in MPa (skin and fat: 0.005-0.5 MPa)")
+        raise TissueError(
+            f"{settings.map}: moduli up to {values.max():.3g} MPa are not soft tissue; give them in MPa (skin and "
+            "fat: 0.005-0.5 MPa)"
+        )
     return values
 
 
@@ -79,7 +95,9 @@ def contact_areas(model, triangles: np.ndarray | None = None) -> np.ndarray:
     return out
 
 
-def tissue_weights(model, settings: TissueSettings, contact_weight: float, *, triangles: np.ndarray | None = None) -> np.ndarray:
+def tissue_weights(
+    model, settings: TissueSettings, contact_weight: float, *, triangles: np.ndarray | None = None
+) -> np.ndarray:
     """(D, N) contact weight of every node [N/mm] with the layer (module docstring); nodes off
     the contact surface (``triangles``, default the shell's contact faces) keep ``contact_weight``."""
     area = contact_areas(model, triangles)

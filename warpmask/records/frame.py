@@ -4,10 +4,9 @@ A :class:`RecordScene` holds what does not change during a run (the faces, the c
 boundary triangles, the connector nodes, the pressure colour scale); a :class:`RecordFrame` holds
 one step (rest and deformed shells, contact pressure and forces, the objective terms, constraint
 margins, the solve report and, with a scene's ``[therapy]``, the seal margin along the
-trajectory [cmH2O] and the weakest place).  :func:`open_recorders` returns the writers a command line asks
-for; the Rerun and USD writers live in :mod:`warpmask.records.rerun` and
-:mod:`warpmask.records.usd` and are imported only here, when asked for, so ``import warpmask``
-needs neither ``rerun`` nor ``pxr``.
+trajectory [cmH2O] and the weakest place).  A :class:`Recorder` writes them: the Rerun and USD
+writers (:mod:`warpmask.records.rerun`, :mod:`warpmask.records.usd`) are its implementations, and
+:func:`warpmask.records.recorders.open_recorders` opens the ones a command line asks for.
 
 Units: positions [mm], forces [N], pressure [MPa].  Pressure colours are a fixed scale for the
 whole run, from 0 to :attr:`RecordScene.pressure_scale` (:func:`colour_scale`: the initial
@@ -18,11 +17,12 @@ few peak nodes do not wash the picture out): a five-stop viridis ramp (dark purp
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
+from warpmask.therapy.seal import seal_report
 from warpmask.therapy.settings import CMH2O_MPA
 
 #: Viridis at 0, 1/4, 1/2, 3/4 and 1 (sRGB, 0-255); colours are interpolated linearly between.
@@ -32,7 +32,6 @@ REST_COLOUR = np.array([150, 170, 200], dtype=np.uint8)
 FACE_COLOUR = np.array([230, 200, 180], dtype=np.uint8)
 #: Contact force arrows in the 3-D view: millimetres of arrow per newton.
 ARROW_MM_PER_N = 20.0
-USD_SUFFIXES = (".usd", ".usda", ".usdc")
 
 
 class RecordError(ValueError):
@@ -122,7 +121,9 @@ class RecordFrame:
     margins: list = field(default_factory=list)  # per design: constraint name -> margin (>= 0 holds)
     solve: list = field(default_factory=list)  # per design: relative_residual, max_penetration_mm
     objective: float | None = None
-    seal_margin: np.ndarray | None = None  # (D, n_t) [cmH2O] peak contact pressure - air pressure per profile (with [therapy])
+    seal_margin: np.ndarray | None = (
+        None  # (D, n_t) [cmH2O] peak contact pressure - air pressure per profile (with [therapy])
+    )
     seal_weakest: np.ndarray | None = None  # (D, 3) [mm] the pressure peak of each design's weakest profile
 
 
@@ -130,10 +131,12 @@ def _seal(surface_grid: np.ndarray, pressure: np.ndarray, deformed: np.ndarray, 
     """The frame's seal fields (:mod:`warpmask.therapy.seal`) at ``air_pressure`` [MPa]; {} without therapy."""
     if air_pressure is None:
         return {}
-    from warpmask.therapy.seal import seal_report
 
     reports = [seal_report(surface_grid, pressure[d], deformed[d], air_pressure) for d in range(pressure.shape[0])]
-    return {"seal_margin": np.stack([r.margin / CMH2O_MPA for r in reports]), "seal_weakest": np.stack([r.weakest_point for r in reports])}
+    return {
+        "seal_margin": np.stack([r.margin / CMH2O_MPA for r in reports]),
+        "seal_weakest": np.stack([r.weakest_point for r in reports]),
+    }
 
 
 def record_scene(setup, *, pressure: np.ndarray) -> RecordScene:
@@ -158,7 +161,9 @@ def record_scene(setup, *, pressure: np.ndarray) -> RecordScene:
     )
 
 
-def frame_from_evaluation(step: int, evaluation, *, surface_grid: np.ndarray | None = None, air_pressure: float | None = None) -> RecordFrame:
+def frame_from_evaluation(
+    step: int, evaluation, *, surface_grid: np.ndarray | None = None, air_pressure: float | None = None
+) -> RecordFrame:
     """The frame of one accepted design evaluation (:class:`~warpmask.design.map.Evaluation`);
     with ``air_pressure`` [MPa] (and the model's ``surface_grid``) its seal margins too."""
     m = evaluation.measures
@@ -176,7 +181,10 @@ def frame_from_evaluation(step: int, evaluation, *, surface_grid: np.ndarray | N
         terms=[{k: v for k, v in t.items() if v is not None} for t in evaluation.terms],
         margins=[dict(mg) for mg in evaluation.margins],
         solve=[
-            {"relative_residual": float(report.relative_residual[d]), "max_penetration_mm": float(report.max_penetration[d])}
+            {
+                "relative_residual": float(report.relative_residual[d]),
+                "max_penetration_mm": float(report.max_penetration[d]),
+            }
             for d in range(len(m))
         ],
         objective=float(evaluation.objective),
@@ -205,71 +213,27 @@ def frame_from_fit(result) -> RecordFrame:
         force_sum=m.force_sum[None],
         area_sum=m.area_sum[None],
         terms=[terms],
-        solve=[{"relative_residual": float(report.relative_residual[0]), "max_penetration_mm": float(report.max_penetration[0])}],
+        solve=[
+            {
+                "relative_residual": float(report.relative_residual[0]),
+                "max_penetration_mm": float(report.max_penetration[0]),
+            }
+        ],
     )
 
 
-class Recorders:
-    """Several writers behind one ``step`` / ``close``; a no-op when empty.  The first frame
-    begins the record (it sets the pressure colour scale)."""
+class Recorder(ABC):
+    """A writer of a run's record: :meth:`begin` once with the fixed scene, :meth:`step` once per
+    frame (an optimisation step, or the one frame of a fit), :meth:`close` at the end."""
 
-    def __init__(self, writers: list, setup):
-        self.writers = writers
-        self.setup = setup
-        self.scene: RecordScene | None = None
+    @abstractmethod
+    def begin(self, scene: RecordScene) -> None:
+        """Write what stays fixed during the run."""
 
-    def __bool__(self) -> bool:
-        return bool(self.writers)
-
+    @abstractmethod
     def step(self, frame: RecordFrame) -> None:
-        if not self.writers:
-            return
-        if self.scene is None:
-            self.scene = record_scene(self.setup, pressure=frame.pressure[0])
-            for w in self.writers:
-                w.begin(self.scene)
-        for w in self.writers:
-            w.step(frame)
+        """Write one frame."""
 
-    def on_step(self, record) -> None:
-        """The optimiser's ``on_step``: record an accepted step (a :class:`StepRecord`)."""
-        if self.writers:
-            therapy = self.setup.scene.therapy
-            air = None if therapy is None else therapy.pressure * CMH2O_MPA
-            self.step(frame_from_evaluation(record.step, record.evaluation, surface_grid=self.setup.model.topology.surface_grid, air_pressure=air))
-
+    @abstractmethod
     def close(self) -> dict:
-        """Close every writer; returns {kind: path or address} of what was written."""
-        files = {}
-        for w in self.writers:
-            files.update(w.close())
-        return files
-
-
-def check_record_paths(*, rerun=None, usd=None) -> None:
-    """A clear error for record file names the writers cannot take (before a long run starts)."""
-    if usd is not None and Path(usd).suffix.lower() not in USD_SUFFIXES:
-        raise RecordError(f"--usd {usd}: a USD stage needs one of the suffixes {', '.join(USD_SUFFIXES)} (e.g. {Path(usd).with_suffix('.usda')})")
-    if rerun is not None and Path(rerun).suffix.lower() != ".rrd":
-        raise RecordError(f"--rerun {rerun}: a Rerun recording is a .rrd file (e.g. {Path(rerun).with_suffix('.rrd')})")
-
-
-def open_recorders(setup, *, kind: str, rerun: str | None = None, rerun_spawn: bool = False, rerun_connect: str | None = None, usd: str | None = None) -> Recorders:
-    """The writers asked for a run (``kind`` "fit" or "design") of ``setup``: Rerun (a ``.rrd``
-    file, a spawned viewer, a viewer at a gRPC address, any together) and a USD stage
-    (``.usd``, ``.usda`` or ``.usdc``)."""
-    writers = []
-    check_record_paths(rerun=rerun, usd=usd)
-    if rerun is not None or rerun_spawn or rerun_connect is not None:
-        try:
-            from warpmask.records.rerun import RerunRecorder
-        except ImportError as exc:
-            raise RecordError(f"Rerun records need the rerun-sdk package ({exc}); install it with `pip install rerun-sdk`") from None
-        writers.append(RerunRecorder(f"warpmask {kind} {setup.scene.name}", path=rerun, spawn=rerun_spawn, connect=rerun_connect))
-    if usd is not None:
-        try:
-            from warpmask.records.usd import UsdRecorder
-        except ImportError as exc:
-            raise RecordError(f"USD records need the usd-core package ({exc}); install it with `pip install usd-core`") from None
-        writers.append(UsdRecorder(Path(usd)))
-    return Recorders(writers, setup)
+        """Finish the record; returns {kind: path or address} of what was written."""

@@ -1,14 +1,18 @@
-"""Hertz contact of a rigid sphere on an elastic block, for the fit's validation (tests and tools)."""
+"""Hertz contact of a rigid sphere on an elastic block: the fit against the analytic half-space solution.
+
+Used by the study ``tools/hertz_study.py`` and by ``tests/test_hertz.py`` (the same cases).  Units: mm, N, MPa.
+"""
 
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 
-from meshes import sphere_face
-from warpmask.sim.model import tet_mesh_model
-from warpmask.io.scene import Material
-from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
+from warpmask.face.mesh import FaceMesh
 from warpmask.geometry.tetmesh import grid_tets
+from warpmask.sim.material import Material
+from warpmask.sim.model import tet_mesh_model
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
 
 RADIUS = 10.0  # [mm] sphere
 DEPTH = 0.4  # [mm] prescribed approach of the sphere (Hertz contact radius 2 mm)
@@ -23,9 +27,19 @@ def _axis(n: int, length: float, centred: bool, power: float = 1.5) -> np.ndarra
     return length * (1.0 - (1.0 - t) ** power)
 
 
-def hertz_case(cells: int, *, size: float = 20.0, poisson: float = 0.3, young: float = 1.11, weight: float = 100.0, device="cpu") -> dict:
-    """Indent a block [-size, size]^2 x [0, size] (bottom fixed) on a (cells, cells, cells/2) mesh
-    graded toward the contact; compare with Hertz's half-space solution.
+def sphere_indenter(center, radius: float, subdivisions: int = 5) -> FaceMesh:
+    """A closed sphere [mm] with outward normals as the rigid obstacle (not face-sized, so built
+    without the face-size check)."""
+    mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return FaceMesh(vertices=mesh.vertices + np.asarray(center), triangles=mesh.faces, name="sphere")
+
+
+def hertz_case(
+    cells: int, *, size: float = 20.0, poisson: float = 0.3, young: float = 1.11, weight: float = 100.0, device="cpu"
+) -> dict:
+    """Indent a block [-size, size]^2 x [0, size] [mm] (bottom fixed, Young's modulus ``young`` [MPa],
+    penalty weight ``weight`` [N/mm]) on a (cells, cells, cells/2) mesh graded toward the contact;
+    compare with Hertz's half-space solution.
 
     Returns the measured and analytic total force [N] and contact radius [mm].  A finite block
     is stiffer than the half-space by roughly 4 a / size (measured), so the half-space limit is
@@ -38,9 +52,17 @@ def hertz_case(cells: int, *, size: float = 20.0, poisson: float = 0.3, young: f
     nodes = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
     tets = grid_tets((len(xs), len(xs), len(zs)))
     fixed = nodes[:, 2] <= 1e-9
-    sphere = sphere_face([0.0, 0.0, HEIGHT + RADIUS - DEPTH], RADIUS, subdivisions=5)
+    sphere = sphere_indenter([0.0, 0.0, HEIGHT + RADIUS - DEPTH], RADIUS)
     model = tet_mesh_model(nodes, tets, fixed, sphere, material=Material(young=young, poisson=poisson), device=device)
-    settings = SolverSettings(contact_weight=weight, tolerance=1e-7, grid_spacing=0.25, grid_margin=1.0, grid_band=3.0, newton_iterations=60, cg_iterations=2000)
+    settings = SolverSettings(
+        contact_weight=weight,
+        tolerance=1e-7,
+        grid_spacing=0.25,
+        grid_margin=1.0,
+        grid_band=3.0,
+        newton_iterations=60,
+        cg_iterations=2000,
+    )
     solver = SolverQuasiStatic(model, settings)
     state, report = solver.solve(model.state())
     x = state.positions.numpy()[0]

@@ -1,0 +1,74 @@
+"""The studies of tools/: each CPU study of ``all --quick`` runs and records where its numbers come from.
+
+One run of ``python -m tools.bench all --quick --out TMP`` (tiny settings, no external data; about a
+minute on 2 CPU cores): it must exit 0, write every study's results under TMP (none in docs/), and every
+result JSON must carry the run header of tools.common: command, date, commit, device and Warp version.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+QUICK_RESULTS = (  # what each study of all --quick writes (tools/bench.py: outputs)
+    "bench/fit_cpu.json",
+    "fit_speed_error.md",
+    "bench/fit_baseline_cpu.json",
+    "gradients.json",
+    "bench/scaling_cpu.json",
+    "bench/tissue_cpu.json",
+    "contact_weight.json",
+    "fit_results.json",
+    "benchmarks.md",
+)
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench_quick")
+    command = [sys.executable, "-m", "tools.bench", "all", "--quick", "--out", str(out)]
+    proc = subprocess.run(command, cwd=REPO_ROOT, capture_output=True, text=True, timeout=600)
+    return proc, out
+
+
+def test_all_quick_exits_cleanly(quick_run):
+    proc, _ = quick_run
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+
+
+def test_every_study_wrote_its_results(quick_run):
+    _, out = quick_run
+    missing = [name for name in QUICK_RESULTS if not (out / name).is_file()]
+    assert not missing, f"not written: {missing}"
+
+
+def test_every_result_records_its_run(quick_run):
+    _, out = quick_run
+    results = sorted(out.rglob("*.json"))
+    assert results
+    for path in results:
+        data = json.loads(path.read_text())
+        header = data.get("header", data)  # a header table, or its entries at the top level
+        for key in ("command", "date", "commit", "device", "device_name"):
+            assert header.get(key), f"{path.relative_to(out)}: no {key} in its run header"
+        assert header["machine"]["warp"], f"{path.relative_to(out)}: no Warp version"
+        assert "tools.bench" in header["command"], header["command"]
+
+
+def test_fit_faces_worker_process_fits(quick_run):
+    _, out = quick_run
+    (case,) = json.loads((out / "fit_results.json").read_text())["results"]  # the default scene, in its own process
+    assert case["status"] == "converged", case.get("error")
+
+
+def test_bench_dispatches_every_study():
+    from tools.bench import STUDIES
+
+    shared = {"__init__", "bench", "common", "hertz"}  # the package's modules that are no study
+    modules = {path.stem for path in (REPO_ROOT / "tools").glob("*.py")} - shared
+    assert modules == {module for module, _ in STUDIES.values()}

@@ -1,0 +1,163 @@
+"""The penalty contact between the cushions and their faces (paper Eq. 9), on a Warp device.
+
+C(x) = sum_{free i} w_i min(phi(x_i), 0)^2 [N mm], with w_i the contact weight of node i [N/mm]
+(the solver's penalty everywhere, or a soft-tissue layer's) and phi the contact distance [mm]:
+the face's exact signed distance (:mod:`warpmask.face.distance`) sampled on a regular grid around
+the rest nodes near the skin and interpolated tricubically (:mod:`warpmask.kernels.contact`).
+
+:class:`Contact` is built once per solver: it samples one grid per face and holds the per-node
+weights; :meth:`Contact.evaluate` writes every node's contact gradient, Newton block (a
+:class:`ContactBlock` per design) and phi and adds the contact energy per design, with launches
+only (no read-back), so a solve can be recorded on a ``wp.Tape`` or captured in a graph.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+import numpy as np
+import warp as wp
+
+from warpmask.kernels import contact as contact_kernels
+
+
+class ContactBlock(IntEnum):
+    """The contact block of a Newton step, per design (the values the kernels branch on)."""
+
+    GAUSS_NEWTON = contact_kernels.BLOCK_GAUSS_NEWTON  # 2 w_c n n^T
+    PROJECTED = contact_kernels.BLOCK_PROJECTED  # the positive semi-definite part of 2 w_c (n n^T + phi Hess phi)
+    EXACT = contact_kernels.BLOCK_EXACT  # 2 w_c (n n^T + phi Hess phi)
+
+
+class Contact:
+    """The contact field of every face of a model and the per-node contact weights.
+
+    Parameters
+    ----------
+    model
+        The :class:`~warpmask.sim.model.Model` (its faces, rest shells and fixed nodes).
+    settings
+        The solver's settings: ``grid_spacing``, ``grid_band`` and ``grid_margin`` [mm] place the
+        grids, ``contact_weight`` [N/mm] is the default weight, ``activation_margin`` and
+        ``max_distance`` [mm] go to the kernels.
+    """
+
+    def __init__(self, model, settings):
+        self.model = model
+        self.settings = settings
+        dev = model.device
+        rest = model.rest.numpy()
+        self.grids = []
+        for f, query in enumerate(model.faces):
+            nodes = rest[model.design_face == f].reshape(-1, 3)
+            if nodes.size:
+                # Only nodes within grid_band of the skin at rest can touch it during the fit.
+                phi, _, _ = query.signed_distance(nodes, max_dist=2.0 * settings.grid_band)
+                near = nodes[np.abs(phi) < settings.grid_band]
+                nodes = near if near.size else nodes[:1]
+                lo, hi = nodes.min(axis=0) - settings.grid_margin, nodes.max(axis=0) + settings.grid_margin
+            else:
+                lo = hi = np.zeros(3)
+            self.grids.append(_skin_grid(query.field, lo, hi, settings.grid_spacing, dev))
+        self.grid_array = wp.array([g for g, _ in self.grids], dtype=contact_kernels.SkinGrid, device=dev)
+        self.design_face = wp.array(model.design_face.astype(np.int32), dtype=wp.int32, device=dev)
+        self.set_weights(None)
+
+    def set_weights(self, weights: np.ndarray | None) -> None:
+        """Per-node contact weights w_i ((D, N) [N/mm]; None: the settings' ``contact_weight`` on
+        every node), e.g. a soft-tissue layer's (:mod:`warpmask.therapy.tissue`)."""
+        m = self.model
+        shape = (m.design_count, m.node_count)
+        w = np.full(shape, self.settings.contact_weight) if weights is None else np.asarray(weights, dtype=np.float64)
+        if w.shape != shape or not np.isfinite(w).all() or (w <= 0.0).any():
+            raise ValueError(
+                f"contact weights must be ({m.design_count}, {m.node_count}) finite positive numbers [N/mm]"
+            )
+        self.weights_host = w
+        self.weights = wp.array(w, dtype=wp.float64, device=m.device)
+
+    def evaluate(
+        self, x: wp.array, kinds: wp.array, *, gradient: wp.array, block: wp.array, energy: wp.array, phi: wp.array
+    ) -> None:
+        """Write the contact gradient [N], Newton block [N/mm] (``kinds`` (D,) int32: a
+        :class:`ContactBlock` per design) and phi [mm] of every node at ``x`` ((D, N) vec3d [mm]),
+        and add the contact energy [N mm] into ``energy`` (D,)."""
+        m = self.model
+        s = self.settings
+        wp.launch(
+            contact_kernels.contact_kernel,
+            dim=gradient.shape,
+            inputs=[
+                self.grid_array,
+                self.design_face,
+                m.fixed,
+                self.weights,
+                wp.float64(s.activation_margin),
+                wp.float64(s.max_distance),
+                kinds,
+                x,
+            ],
+            outputs=[gradient, block, energy, phi],
+            device=m.device,
+        )
+
+    def hessian(self, x: wp.array, *, block: wp.array) -> None:
+        """Write the exact contact Hessian blocks at ``x`` into ``block`` ((D, N) mat33d [N/mm])."""
+        m = self.model
+        wp.launch(
+            contact_kernels.contact_hessian_kernel,
+            dim=block.shape,
+            inputs=[
+                self.grid_array,
+                self.design_face,
+                m.fixed,
+                self.weights,
+                wp.float64(self.settings.max_distance),
+                x,
+            ],
+            outputs=[block],
+            device=m.device,
+        )
+
+    def distance(self, points: np.ndarray, face: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """The contact distance phi (P,) [mm] and its gradient (P, 3) at points (P, 3) [mm]."""
+        dev = self.model.device
+        x = wp.array(np.asarray(points, dtype=np.float64), dtype=wp.vec3d, device=dev)
+        phi = wp.empty(x.shape[0], dtype=wp.float64, device=dev)
+        grad = wp.empty(x.shape[0], dtype=wp.vec3d, device=dev)
+        wp.launch(
+            contact_kernels.grid_distance_kernel,
+            dim=x.shape[0],
+            inputs=[self.grids[face][0], wp.float64(self.settings.max_distance), x],
+            outputs=[phi, grad],
+            device=dev,
+        )
+        return phi.numpy(), grad.numpy()
+
+    def force_norm(self, phi: np.ndarray, free: np.ndarray) -> np.ndarray:
+        """||f_contact|| [N] per design from phi (D, N) [mm] read back, on the ``free`` nodes (N,) bool."""
+        fc = 2.0 * self.weights_host[:, free] * np.minimum(phi[:, free], 0.0)
+        return np.sqrt(np.sum(fc * fc, axis=1))
+
+
+def _skin_grid(field, lo: np.ndarray, hi: np.ndarray, spacing: float, device):
+    """Sample the exact signed distance on a grid covering [lo, hi] (plus the stencil's pad).
+
+    The samples sit on the face's lattice h Z^3, wherever the box lies: every solver on one face
+    (a fit, a design step, a re-evaluation) then interpolates the same samples.
+    """
+    origin = np.floor(np.asarray(lo, dtype=np.float64) / spacing - 2.0) * spacing
+    shape = tuple(int(np.ceil((hi[c] - origin[c]) / spacing)) + 3 for c in range(3))
+    values = wp.empty(shape, dtype=wp.float64, device=device)
+    wp.launch(
+        contact_kernels.sample_grid_kernel,
+        dim=shape,
+        inputs=[field, wp.vec3d(*origin), wp.float64(spacing)],
+        outputs=[values],
+        device=device,
+    )
+    grid = contact_kernels.SkinGrid()
+    grid.values = values
+    grid.origin = wp.vec3d(*origin)
+    grid.inv_h = wp.float64(1.0 / spacing)
+    return grid, values

@@ -1,0 +1,25 @@
+"""The cushion's material (paper Sec. 4.1): silicone, linear elastic by default.
+
+Moduli in MPa (N/mm^2).  The fit's elastic energy is the linear ``1/2 (x - X)^T K (x - X)``
+(Eq. 8) or, with :attr:`MaterialModel.NEO_HOOKEAN`, a compressible Neo-Hookean energy with the
+same small-strain moduli (:mod:`warpmask.kernels.neohookean`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+
+class MaterialModel(Enum):
+    LINEAR = "linear"
+    NEO_HOOKEAN = "neo-hookean"
+
+
+@dataclass(kw_only=True, frozen=True)
+class Material:
+    """Cushion material: Young's modulus [MPa] and Poisson ratio (silicone, paper Sec. 4.1)."""
+
+    young: float = 1.11
+    poisson: float = 0.49
+    model: MaterialModel = MaterialModel.LINEAR
