@@ -28,6 +28,26 @@ def _need(sub: str) -> Path:
     return root / sub
 
 
+_DATA_SKIP = "external data folder"
+_data_skips = []
+
+
+def pytest_runtest_logreport(report):
+    if report.skipped and _DATA_SKIP in str(report.longrepr):
+        _data_skips.append(report.nodeid)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Under CI (``CI`` set), a test skipped for want of the shared data fails the run: a green CI
+    means the whole suite ran."""
+    if os.environ.get("CI") and _data_skips:
+        print(
+            f"\nCI: {len(_data_skips)} tests skipped because the shared data folder is missing (first: "
+            f"{_data_skips[0]}); put it beside the checkout as shared/ or set {DATA_ENV}",
+        )
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
 @pytest.fixture(scope="session")
 def faces_dir() -> Path:
     """Folder of real face meshes (mm, +Y up, +Z out of the face, nose tip at the origin)."""

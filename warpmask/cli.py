@@ -15,7 +15,10 @@ they fill (:class:`~warpmask.sim.solver.SolverSettings`, :class:`~warpmask.mould
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
+from pathlib import Path
 
 import warp as wp
 
@@ -28,6 +31,17 @@ from warpmask.commands.actions import (
     mould_command,
 )
 from warpmask.commands.batch import BatchError
+from warpmask.commands.checks import (
+    FlagError,
+    check_device,
+    check_out,
+    default_device,
+    fraction_value,
+    non_negative_int_value,
+    non_negative_value,
+    positive_int_value,
+    positive_value,
+)
 from warpmask.design.map import DesignError, GradientMethod
 from warpmask.design.optimizer import OptimiserSettings
 from warpmask.face.mesh import FaceInputError
@@ -45,23 +59,38 @@ _MOULD = MouldSettings()
 _STEPS = OptimiserSettings().max_steps
 
 
+class _Parser(argparse.ArgumentParser):
+    """A bad flag is one line on stderr and exit 2 (the usage is for --help)."""
+
+    def error(self, message: str):
+        print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def pressure_value(text: str) -> float:
+    value = non_negative_value(text)
+    if value > 100.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 100] cmH2O (CPAP runs at 4-20 cmH2O), got {text}")
+    return value
+
+
 def _therapy_args(p) -> None:
     p.add_argument(
         "--pressure",
-        type=float,
+        type=pressure_value,
         default=None,
         help="CPAP pressure [cmH2O] on the cushion's air side (sets the scene's [therapy] pressure)",
     )
     p.add_argument(
         "--strap-force",
-        type=float,
+        type=positive_value,
         default=None,
         help="strap force [N] along the mask axis: the frame slides until it balances (default: the scene's, else the "
         "frame stays placed)",
     )
     p.add_argument(
         "--tissue",
-        type=float,
+        type=positive_value,
         nargs=2,
         default=None,
         metavar=("E_T", "H"),
@@ -69,8 +98,24 @@ def _therapy_args(p) -> None:
     )
 
 
-def _device_arg(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--device", default="cpu", help="Warp device, e.g. cpu or cuda:0 (default: cpu)")
+def _run_args(parser: argparse.ArgumentParser, quiet: str = "no notes on stderr") -> None:
+    """The flags every working subcommand shares, with the same names everywhere."""
+    parser.add_argument(
+        "--device",
+        default=None,
+        help="Warp device, e.g. cpu or cuda:0 (default: cuda:0 where a CUDA device is present, else cpu)",
+    )
+    parser.add_argument("--quiet", action="store_true", help=quiet)
+    parser.add_argument("--verbose", action="store_true", help="also Warp's own messages (e.g. a missing CUDA driver)")
+
+
+def _plots_arg(parser: argparse.ArgumentParser, default: bool, what: str) -> None:
+    parser.add_argument(
+        "--plots",
+        action=argparse.BooleanOptionalAction,
+        default=default,
+        help=f'{what} (needs matplotlib: pip install "warpmask[plots]"; default: {"on" if default else "off"})',
+    )
 
 
 def _format_arg(parser: argparse.ArgumentParser, *extra: str) -> None:
@@ -103,15 +148,13 @@ def _scenes_command(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="warpmask", description="Design custom-fit CPAP mask cushions with Warp (units: mm, N, MPa)."
-    )
+    parser = _Parser(prog="warpmask", description="Design custom-fit CPAP mask cushions with Warp (units: mm, N, MPa).")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("mesh", help="build a scene's cushion and write its tet mesh, surface and watertight shell")
     p.add_argument("scene", help="scene TOML file or shipped scene name (see `warpmask scenes`)")
     p.add_argument("--out", required=True, help="output folder")
     _format_arg(p)
-    _device_arg(p)
+    _run_args(p)
     p.set_defaults(func=mesh_command)
     p = sub.add_parser(
         "fit", help="press a scene's cushion onto its face (quasi-static FEM) and measure leakage and comfort"
@@ -123,13 +166,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--contact-weight",
-        type=float,
+        type=positive_value,
         default=None,
         help=f"penalty weight w_c [N/mm] (default: the scene's or {_SOLVER.contact_weight:g})",
     )
     p.add_argument(
         "--tolerance",
-        type=float,
+        type=fraction_value,
         default=None,
         help=f"relative residual to reach (default: the scene's or {_SOLVER.tolerance:g})",
     )
@@ -138,13 +181,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _therapy_args(p)
     _record_args(p)
-    _device_arg(p)
+    _run_args(p)
     p.set_defaults(func=fit_command)
     p = sub.add_parser("design", help="optimise a scene's cushion for leakage and comfort (paper Sec. 5)")
     p.add_argument("scene", help="scene TOML file or shipped scene name")
     p.add_argument("--out", required=True, help="output folder (design.json, cushion meshes, deformed.ply)")
     p.add_argument(
-        "--steps", type=int, default=None, help=f"optimisation steps at most (default: the scene's or {_STEPS})"
+        "--steps",
+        type=positive_int_value,
+        default=None,
+        help=f"optimisation steps at most (default: the scene's or {_STEPS})",
     )
     p.add_argument(
         "--gradient",
@@ -156,15 +202,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--start", default=None, help="start from the design in this design.json instead of the scene's cushion"
     )
     _format_arg(p)
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--plots",
-        action="store_true",
-        help='also write PNG plots next to design.json (needs matplotlib: pip install "warpmask[plots]")',
-    )
+    _plots_arg(p, False, "also write PNG plots next to design.json")
     _therapy_args(p)
     _record_args(p)
-    _device_arg(p)
+    _run_args(p, "no progress bar and no notes on stderr")
     p.set_defaults(func=design_command)
     p = sub.add_parser(
         "compare", help="evaluate the generic, inverted-face and designed cushions (and a reference surface) in one FEM"
@@ -173,7 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (compare.json, compare.md, pressure.png)")
     p.add_argument(
         "--steps",
-        type=int,
+        type=positive_int_value,
         default=None,
         help=f"optimisation steps of the designed cushion (default: the scene's or {_STEPS})",
     )
@@ -186,10 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="a cushion surface OBJ to fit and evaluate too (the paper's output/custom_cushion_surface.obj; needs a "
         "scene on the paper's data)",
     )
-    p.add_argument("--no-plots", action="store_true", help="no pressure picture (no matplotlib needed)")
+    _plots_arg(p, True, "write the pressure picture, pressure.png")
     _therapy_args(p)
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    _device_arg(p)
+    _run_args(p, "no progress bar and no notes on stderr")
     p.set_defaults(func=compare_command)
 
     p = sub.add_parser(
@@ -200,53 +240,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("design_dir", help="folder written by `warpmask design` (its design.json)")
     p.add_argument("--out", required=True, help="output folder (mould_*.stl, cast_cushion.stl, mould.json, mould.md)")
     p.add_argument(
-        "--wall", type=float, default=_MOULD.wall, help=f"mould wall around the cushion [mm] (default {_MOULD.wall:g})"
+        "--wall",
+        type=positive_value,
+        default=_MOULD.wall,
+        help=f"mould wall around the cushion [mm] (default {_MOULD.wall:g})",
     )
     p.add_argument(
         "--clearance",
-        type=float,
+        type=non_negative_value,
         default=_MOULD.clearance,
         help=f"gap between mating pieces [mm] (default {_MOULD.clearance:g})",
     )
     p.add_argument(
         "--pour-diameter",
-        type=float,
+        type=positive_value,
         default=_MOULD.pour_diameter,
         help=f"pour channel diameter [mm] (default {_MOULD.pour_diameter:g})",
     )
     p.add_argument(
         "--vent-diameter",
-        type=float,
+        type=positive_value,
         default=_MOULD.vent_diameter,
         help=f"vent diameter [mm] (default {_MOULD.vent_diameter:g})",
     )
     p.add_argument(
         "--profile-samples",
-        type=int,
+        type=positive_int_value,
         default=_MOULD.profile_samples,
         help=f"samples along each profile of the cast shell (odd, default {_MOULD.profile_samples})",
     )
     p.add_argument(
         "--trajectory-samples",
-        type=int,
+        type=positive_int_value,
         default=_MOULD.trajectory_samples,
         help=f"profiles of the cast shell (even, divides 300; default {_MOULD.trajectory_samples})",
     )
     p.add_argument(
         "--ring-width",
-        type=float,
+        type=positive_value,
         default=_MOULD.ring_width,
         help=f"width of the collapsible ring inside the connector opening [mm] (default {_MOULD.ring_width:g})",
     )
     p.add_argument(
         "--ring-tilt",
-        type=float,
+        type=positive_value,
         default=_MOULD.ring_tilt,
         help="angle from n toward the centre at which the ring's keys and corners come off [deg] (default "
         f"{_MOULD.ring_tilt:g})",
     )
     p.add_argument("--picture", action="store_true", help="also write mould.png, an exploded view (needs matplotlib)")
-    _device_arg(p)
+    _run_args(p)
     p.set_defaults(func=mould_command)
     p = sub.add_parser(
         "batch",
@@ -262,13 +305,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--batch-size",
-        type=int,
+        type=positive_int_value,
         default=None,
         help="faces solved together in one batch (default: 1 on the CPU, where a batch gains little and a killed run "
         "loses one face at most; 64 on a GPU)",
     )
     p.add_argument(
-        "--steps", type=int, default=None, help=f"optimisation steps at most (default: the scene's or {_STEPS})"
+        "--steps",
+        type=positive_int_value,
+        default=None,
+        help=f"optimisation steps at most (default: the scene's or {_STEPS})",
     )
     p.add_argument(
         "--evaluate",
@@ -286,15 +332,26 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="run the faces that failed before again (finished ones are always skipped)",
     )
-    p.add_argument("--sample", type=int, default=0, metavar="N", help="also draw N faces from the --model face model")
+    p.add_argument(
+        "--sample",
+        type=non_negative_int_value,
+        default=0,
+        metavar="N",
+        help="also draw N faces from the --model face model",
+    )
     p.add_argument(
         "--model", default=None, help="linear face model .npz (mean, identity_basis, triangles, landmark vertices)"
     )
     p.add_argument("--seed", type=int, default=0, help="seed of --sample (default: 0)")
-    p.add_argument("--sigma", type=float, default=1.0, help="standard deviation of the identity weights (default: 1)")
+    p.add_argument(
+        "--sigma", type=positive_value, default=1.0, help="standard deviation of the identity weights (default: 1)"
+    )
     p.add_argument("--expressions", default=None, help="an .npz with expression_basis, for --expression-scale")
     p.add_argument(
-        "--expression-scale", type=float, default=0.0, help="expression weights U(0, this) (default: 0, neutral)"
+        "--expression-scale",
+        type=non_negative_value,
+        default=0.0,
+        help="expression weights U(0, this) (default: 0, neutral)",
     )
     p.add_argument(
         "--ray",
@@ -307,28 +364,80 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--workers",
-        type=int,
+        type=positive_int_value,
         default=None,
         help="Ray tasks (default: the cluster's GPUs with a CUDA --device, else its CPUs)",
     )
     p.add_argument(
         "--ray-retries",
-        type=int,
+        type=non_negative_int_value,
         default=2,
         help="times Ray runs a shard again whose worker died (default: 2; then its faces stay pending)",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    _device_arg(p)
+    _run_args(p, "no progress bar and no notes on stderr")
     p.set_defaults(func=batch_command)
     p = sub.add_parser("scenes", help="list the scenes shipped with warpmask")
     p.set_defaults(func=_scenes_command)
     return parser
 
 
+#: Warp's start-up line on a machine without an NVIDIA driver: noise where the CPU is the device.
+_NO_DRIVER = "Could not find or load the NVIDIA CUDA driver"
+
+
+def _init_warp(verbose: bool) -> None:
+    """Start Warp; its native start-up messages pass through but the missing-driver warning,
+    unless ``verbose``."""
+    if verbose:
+        wp.init()
+        return
+    sys.stderr.flush()
+    with tempfile.TemporaryFile(mode="w+") as caught:
+        saved = os.dup(2)
+        os.dup2(caught.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        caught.seek(0)
+        for line in caught:
+            if _NO_DRIVER not in line:
+                sys.stderr.write(line)
+
+
+def _first_compile() -> bool:
+    """Whether Warp's kernel cache holds none of warpmask's kernels yet (they compile on first use)."""
+    cache = Path(wp.config.kernel_cache_dir or "")
+    return not any(cache.glob("wp_warpmask.kernels.*"))
+
+
+def _check_run(args) -> None:
+    """Every value a working subcommand needs, checked before any work (a :class:`FlagError`)."""
+    if hasattr(args, "device"):
+        args.device = check_device(args.device or default_device())
+    if getattr(args, "out", None) is not None:
+        check_out(args.out)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING  # Warp's start-up banner and module loads are not our output
+    wp.config.quiet = not getattr(args, "verbose", False)
+    _init_warp(getattr(args, "verbose", False))
+    try:
+        _check_run(args)
+    except FlagError as exc:
+        print(f"warpmask {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    if hasattr(args, "device") and not args.quiet:
+        note = (
+            " (compiling warpmask's kernels first: once per install and device, about a minute)"
+            if _first_compile()
+            else ""
+        )
+        print(f"warpmask: running on {args.device}{note}", file=sys.stderr)
     try:
         return args.func(args)
     except (
@@ -340,10 +449,14 @@ def main(argv: list[str] | None = None) -> int:
         DesignFileError,
         RecordError,
         BatchError,
+        FlagError,
         FileNotFoundError,
     ) as exc:
         print(f"warpmask: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"warpmask {args.command}: interrupted; the files already written stay", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from warpmask.commands.console import (
     design_from_file,
     open_records,
     reported_measures,
+    stage_notes,
     therapy_line,
     with_therapy,
 )
@@ -30,6 +31,7 @@ from warpmask.commands.design import run_design, write_design
 from warpmask.commands.fit import fit, solver_settings, write_fit
 from warpmask.commands.placement import setup_scene
 from warpmask.commands.ray import run_batch_ray
+from warpmask.design.optimizer import StopReason
 from warpmask.design.settings import design_settings
 from warpmask.geometry.tetmesh import tet_volumes
 from warpmask.io.export import atomic_write, export_cushion, write_tetmesh
@@ -132,6 +134,8 @@ def design_command(args) -> int:
         return 2
     check_records(args)
     scene = with_therapy(load_scene(args.scene), args)
+    note = stage_notes("design", args.quiet)
+    note("placing the cushion on the face")
     setup = setup_scene(scene, device=args.device, design=design_from_file(args.start))
     settings = design_settings(scene.design, steps=args.steps, gradient=args.gradient)
     recorders = open_records(args, setup, "design")
@@ -143,6 +147,7 @@ def design_command(args) -> int:
             progress(record)
 
     try:
+        note("setting up the objective and solving the start")
         result = run_design(setup, settings, solver_settings(scene.solver), on_step=on_step)
     finally:
         if progress is not None:
@@ -158,6 +163,13 @@ def design_command(args) -> int:
     if "therapy" in summary:
         print(therapy_line(summary["therapy"]["initial"]).replace("therapy:", "therapy, initial:"))
         print(therapy_line(summary["therapy"]["optimised"]).replace("therapy:", "therapy, optimised:"))
+    if result.optimiser.stop is StopReason.INTERRUPTED:
+        print(
+            f"warpmask design: interrupted; the last accepted design (step {summary['steps']}) is in {args.out}, "
+            "marked 'interrupted'",
+            file=sys.stderr,
+        )
+        return 130
     if result.violations:
         print("warpmask: error: the optimised design violates: " + "; ".join(result.violations), file=sys.stderr)
         return 3
@@ -166,7 +178,7 @@ def design_command(args) -> int:
 
 def compare_command(args) -> int:
     """``warpmask compare``: the baselines and the designed cushion in one FEM, written and printed."""
-    if not args.no_plots and importlib.util.find_spec("matplotlib") is None:
+    if args.plots and importlib.util.find_spec("matplotlib") is None:
         print(
             'warpmask: error: the pressure picture needs matplotlib; install it with `pip install "warpmask[plots]"` '
             "or pass --no-plots",
@@ -184,6 +196,7 @@ def compare_command(args) -> int:
             reported=reported_measures(args.design),
             reference_surface=args.reference_surface,
             on_step=progress,
+            on_stage=stage_notes("compare", args.quiet, progress),
         )
     except CompareError as exc:
         print(f"warpmask: error: {exc}", file=sys.stderr)
@@ -191,7 +204,7 @@ def compare_command(args) -> int:
     finally:
         if progress is not None:
             progress.close()
-    summary = write_compare(comparison, Path(args.out), plots=not args.no_plots)
+    summary = write_compare(comparison, Path(args.out), plots=args.plots)
     for c in summary["cushions"]:
         state = c["error"] or f"E_leak {c['E_leak']:.4g}, E_comf {c['E_comf']:.4g}"
         print(f"{scene.name} {c['label']}: {state}")
@@ -226,7 +239,12 @@ def mould_command(args) -> int:
             ring_tilt=args.ring_tilt,
         )
         summary = mould_design_dir(
-            Path(args.design_dir), Path(args.out), settings, picture=args.picture, device=args.device
+            Path(args.design_dir),
+            Path(args.out),
+            settings,
+            picture=args.picture,
+            device=args.device,
+            on_stage=stage_notes("mould", args.quiet),
         )
     except MouldError as exc:
         print(f"warpmask: error: {exc}", file=sys.stderr)
@@ -282,9 +300,6 @@ def batch_command(args) -> int:
         return 2
     if args.batch_size is None:
         args.batch_size = 1 if args.device == "cpu" else 64
-    if args.batch_size < 1:
-        print("warpmask: error: --batch-size must be at least 1", file=sys.stderr)
-        return 2
     formats = tuple(f for f in args.format if f != "none")
     settings = BatchSettings(
         template=args.template,

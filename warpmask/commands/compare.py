@@ -109,17 +109,20 @@ def compare_scene(
     reported: dict | None = None,
     reference_surface=None,
     on_step=None,
+    on_stage=None,
 ) -> Comparison:
     """Build the generic, inverted-face and designed cushions of ``scene`` (and the reference,
     for a scene on the paper's data) and evaluate them together.  ``designed``: an optimised
     cushion to use instead of running the design (``steps`` at most, ``on_step`` progress),
     with ``reported`` the {E_leak, E_comf} its design run ended with (compared with its
-    equilibrium from rest)."""
+    equilibrium from rest).  ``on_stage(text)`` says what comes next."""
+    stage = on_stage or (lambda text: None)
     if reference_surface is not None and scene.cushion.paper_data is None:
         raise CompareError(
             f"{scene.source}: a reference surface is fitted on the paper's rail: the scene's [cushion] needs "
             "paper_data (e.g. scenes/face1_paper_initial.toml)"
         )
+    stage("placing the cushion on the face")
     setup = setup_scene(scene, device=device)
     placement = ScenePlacement(
         scene=scene,
@@ -138,6 +141,7 @@ def compare_scene(
             source=f"the scene's cushion as placed ({setup.design.name}), not customised",
         )
     ]
+    stage("building the inverted-face cushion")
     try:
         baseline = inverted_face_design(setup.design, FaceQuery(setup.face, device))
         candidates.append(
@@ -154,6 +158,7 @@ def compare_scene(
         candidates.append(Candidate(label="inverted-face", design=None, source="Martelly et al. 2021", error=str(exc)))
     seconds = None
     if designed is None:
+        stage(f"designing the cushion ({ds.optimiser.max_steps} steps at most)")
         start = time.perf_counter()
         result = run_design(setup, ds, base, on_step=on_step)
         seconds = time.perf_counter() - start
@@ -168,6 +173,7 @@ def compare_scene(
         source = f"given ({designed.name})"
     candidates.append(Candidate(label="designed", design=designed, source=source, reported=dict(reported or {})))
     if reference_surface is not None:
+        stage(f"fitting our surface to {Path(reference_surface).name}")
         candidates.append(
             reference_candidate(
                 scene.cushion.paper_data,
@@ -179,6 +185,7 @@ def compare_scene(
         )
     settings = design_solver_settings(base, ds)
     therapy = scene.therapy or TherapySettings()
+    stage(f"fitting the {len(candidates)} cushions from rest, with their seal checks")
     results, topology = evaluate_candidates(
         placement,
         candidates,

@@ -12,6 +12,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from warpmask.commands.checks import FlagError
 from warpmask.io.design_file import load_design
 from warpmask.records.recorders import check_record_paths, open_recorders
 from warpmask.therapy.settings import TherapySettings
@@ -34,19 +35,15 @@ def with_therapy(scene, args):
     """The scene with ``--pressure`` and ``--strap-force`` put into its [therapy] table and
     ``--tissue E_T H`` into its [tissue] table."""
     if args.tissue is not None:
-        young, thickness = args.tissue
-        if not (0.0 < young <= 10.0 and thickness > 0.0):
-            raise SystemExit(
-                f"warpmask: error: --tissue {young} {thickness}: give the layer's Young's modulus in MPa (0-10, skin "
-                "and fat 0.005-0.5) and its thickness in mm"
+        young, thickness = args.tissue  # both positive (the command line's types)
+        if young > 10.0:
+            raise FlagError(
+                f"--tissue {young:g} {thickness:g}: give the layer's Young's modulus in MPa (0-10, skin and fat "
+                "0.005-0.5) and its thickness in mm"
             )
         scene = replace(scene, tissue=TissueSettings(young=young, thickness=thickness))
     if args.pressure is None and args.strap_force is None:
         return scene
-    if args.pressure is not None and not 0.0 <= args.pressure <= 100.0:
-        raise SystemExit(f"warpmask: error: --pressure {args.pressure} must be in [0, 100] cmH2O")
-    if args.strap_force is not None and not args.strap_force > 0.0:
-        raise SystemExit(f"warpmask: error: --strap-force {args.strap_force} must be a positive force [N]")
     therapy = scene.therapy or TherapySettings()
     changes = {k: v for k, v in (("pressure", args.pressure), ("strap_force", args.strap_force)) if v is not None}
     return replace(scene, therapy=replace(therapy, **changes))
@@ -87,15 +84,20 @@ class ProgressBar:
 
     def __init__(self, stream=None):
         self.stream = stream or sys.stderr
+        self.drawn = False  # a line is on the screen, not yet ended
 
     def draw(self, label: str, fraction: float, text: str) -> None:
         done = int(30 * min(max(fraction, 0.0), 1.0))
         self.stream.write(f"\r{label} [{'#' * done}{'.' * (30 - done)}] {text}")
         self.stream.flush()
+        self.drawn = True
 
     def close(self) -> None:
-        self.stream.write("\n")
-        self.stream.flush()
+        """End the bar's line (once: a later note or close starts on a line of its own)."""
+        if self.drawn:
+            self.stream.write("\n")
+            self.stream.flush()
+            self.drawn = False
 
 
 class DesignProgress(ProgressBar):
@@ -152,3 +154,17 @@ class BatchProgress(ProgressBar):
             self.done / max(self.total, 1),
             f"{self.done}/{self.total} faces ({self.failed} failed{self.step_text})   ",
         )
+
+
+def stage_notes(command: str, quiet: bool, bar: ProgressBar | None = None):
+    """An ``on_stage(text)`` callback: one line ``command: text`` on stderr per stage (none when
+    quiet), after ending the line of ``bar`` if it has one."""
+
+    def note(text: str) -> None:
+        if quiet:
+            return
+        if bar is not None:
+            bar.close()
+        print(f"{command}: {text}", file=sys.stderr, flush=True)
+
+    return note

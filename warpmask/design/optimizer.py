@@ -26,6 +26,7 @@ class StopReason(Enum):
     RELATIVE_DECREASE = "relative decrease below tolerance"
     GRADIENT = "gradient norm below tolerance"
     LINE_SEARCH = "no step along the search direction lowers the objective"
+    INTERRUPTED = "interrupted (Ctrl-C): the last accepted step is the result"
 
 
 @dataclass(kw_only=True, frozen=True)
@@ -120,46 +121,50 @@ def minimise(
     if on_step:
         on_step(history[-1])
     stop = StopReason.STEPS
-    for k in range(1, settings.max_steps + 1):
-        g = current.gradient
-        if np.abs(g).max() < settings.gradient_tolerance:
-            stop = StopReason.GRADIENT
-            break
-        p, h_inv = _direction(h_inv, g, scaled, settings)
-        slope = float(g @ p)
-        alpha, trial = 1.0, None
-        for _ in range(settings.backtracking_steps + 1):
-            candidate = evaluate(z + alpha * p, True)
-            count += 1
-            if candidate.valid and candidate.objective <= current.objective + settings.armijo * alpha * slope:
-                trial = candidate
+    try:
+        for k in range(1, settings.max_steps + 1):
+            g = current.gradient
+            if np.abs(g).max() < settings.gradient_tolerance:
+                stop = StopReason.GRADIENT
                 break
-            alpha *= 0.5
-        if trial is None:
-            stop = StopReason.LINE_SEARCH
-            break
-        s = alpha * p
-        h_inv, scaled = _bfgs_update(h_inv, s, trial.gradient - g, scaled)
-        decrease = (current.objective - trial.objective) / max(abs(current.objective), 1e-300)
-        z, current = z + s, trial
-        if on_accept:
-            on_accept(trial)
-        history.append(
-            StepRecord(
-                step=k,
-                objective=trial.objective,
-                step_size=alpha,
-                gradient_norm=float(np.abs(trial.gradient).max()),
-                evaluations=count,
-                seconds=time.perf_counter() - start,
-                evaluation=trial,
+            p, h_inv = _direction(h_inv, g, scaled, settings)
+            slope = float(g @ p)
+            alpha, trial = 1.0, None
+            for _ in range(settings.backtracking_steps + 1):
+                candidate = evaluate(z + alpha * p, True)
+                count += 1
+                if candidate.valid and candidate.objective <= current.objective + settings.armijo * alpha * slope:
+                    trial = candidate
+                    break
+                alpha *= 0.5
+            if trial is None:
+                stop = StopReason.LINE_SEARCH
+                break
+            s = alpha * p
+            h_inv, scaled = _bfgs_update(h_inv, s, trial.gradient - g, scaled)
+            decrease = (current.objective - trial.objective) / max(abs(current.objective), 1e-300)
+            z, current = z + s, trial
+            if on_accept:
+                on_accept(trial)
+            history.append(
+                StepRecord(
+                    step=k,
+                    objective=trial.objective,
+                    step_size=alpha,
+                    gradient_norm=float(np.abs(trial.gradient).max()),
+                    evaluations=count,
+                    seconds=time.perf_counter() - start,
+                    evaluation=trial,
+                )
             )
-        )
-        if on_step:
-            on_step(history[-1])
-        if decrease < settings.relative_decrease:
-            stop = StopReason.RELATIVE_DECREASE
-            break
+            if on_step:
+                on_step(history[-1])
+            if decrease < settings.relative_decrease:
+                stop = StopReason.RELATIVE_DECREASE
+                break
+    except KeyboardInterrupt:
+        # Ctrl-C ends the run on the last accepted step, a valid design (reported as interrupted).
+        stop = StopReason.INTERRUPTED
     return OptimiserResult(
         z=z, best=current, history=history, stop=stop, evaluations=count, seconds=time.perf_counter() - start
     )

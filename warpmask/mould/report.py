@@ -28,14 +28,20 @@ from warpmask.mould.model import Mould, MouldSettings, Piece
 from warpmask.mould.solids import MouldError, mesh_of
 
 
-def mould_summary(mould: Mould) -> dict:
-    """The ``mould.json`` mapping of a built mould (runs every check)."""
+def _silent(stage: str) -> None:
+    """No progress report."""
+
+
+def mould_summary(mould: Mould, *, on_stage=_silent) -> dict:
+    """The ``mould.json`` mapping of a built mould (runs every check; ``on_stage(text)`` before each)."""
     pieces = []
     for order, p in enumerate(mould.pieces, start=1):
+        on_stage(f"checking piece {order} of {len(mould.pieces)} ({p.name}): watertight, release")
         entry = {"name": p.name, "kind": p.piece.value, "order": order, "release_direction": p.direction.tolist()}
         entry.update(solid_report(p))
         entry["release"] = release_check(mould, p).to_mapping()
         pieces.append(entry)
+    on_stage("checking the volume balance and overlaps")
     balance = volume_balance(mould)
     lo, hi = np.array(mould.block.bounding_box()[:3]), np.array(mould.block.bounding_box()[3:])
     valid = all(e["watertight"] and e["volume_mm3"] > 0 for e in pieces) and balance["balanced"] and balance["disjoint"]
@@ -65,10 +71,12 @@ def mould_summary(mould: Mould) -> dict:
     }
 
 
-def write_mould(mould: Mould, out: Path, *, picture: bool = False) -> dict:
-    """Write the pieces, ``cast_cushion.stl``, ``mould.json`` and ``mould.md`` into ``out``."""
+def write_mould(mould: Mould, out: Path, *, picture: bool = False, on_stage=_silent) -> dict:
+    """Write the pieces, ``cast_cushion.stl``, ``mould.json`` and ``mould.md`` into ``out``
+    (``on_stage(text)`` says what comes next)."""
     out = Path(out)
-    summary = mould_summary(mould)
+    summary = mould_summary(mould, on_stage=on_stage)
+    on_stage("writing the pieces")
     files = {}
     for p in mould.pieces:
         vertices, triangles = p.mesh
@@ -88,15 +96,23 @@ def write_mould(mould: Mould, out: Path, *, picture: bool = False) -> dict:
 
 
 def mould_design_dir(
-    design_dir: Path, out: Path, settings: MouldSettings = MouldSettings(), *, picture: bool = False, device=None
+    design_dir: Path,
+    out: Path,
+    settings: MouldSettings = MouldSettings(),
+    *,
+    picture: bool = False,
+    device=None,
+    on_stage=_silent,
 ) -> dict:
-    """Build and write the mould of the design in ``design_dir``; errors name the folder."""
+    """Build and write the mould of the design in ``design_dir``; errors name the folder;
+    ``on_stage(text)`` says what comes next."""
     design = load_design_dir(design_dir)
+    on_stage(f"building the {len(Piece)} kinds of piece with manifold3d booleans")
     try:
         mould = build_mould(design, settings, device=device)
     except MouldError as exc:
         raise MouldError(f"{Path(design_dir) / 'design.json'}: {exc}") from None
-    return write_mould(mould, out, picture=picture)
+    return write_mould(mould, out, picture=picture, on_stage=on_stage)
 
 
 def markdown(summary: dict) -> str:

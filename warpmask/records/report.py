@@ -26,6 +26,21 @@ def _change(a, b) -> str:
     return f"{100.0 * (b / a - 1.0):+.1f} %"
 
 
+#: One line per measure of the report: what it is, its unit, and which way is better.
+MEASURE_NOTES = [
+    "* E_leak (paper Eq. 12): how unevenly the contact is spread along the cushion's trajectory: lambda times "
+    "the variance of each profile's summed squared contact forces [N^4] (lambda = 111) plus the variance of its "
+    "contact area [mm^4]. Lower: the contact is even all round, so air is less likely to leak.",
+    "* E_comf (Eq. 13) [MPa^2]: the summed squared nodal forces over the squared contact area, a mean squared "
+    "contact pressure. Lower: the face carries less pressure.",
+    "* E_regu: the regulariser that keeps a cushion-like shape (no unit). The objective E divides E_leak and "
+    "E_comf by their initial values (each counts 1 at the start) and adds E_regu and the constraint terms.",
+    "* relative_residual: out-of-balance force on the free nodes over the contact force (the solve's error; "
+    "converged below 1e-6). max_penetration_mm [mm]: the deepest node behind the skin.",
+    "* A constraint margin of 0 or more holds.",
+]
+
+
 def design_report(summary: dict) -> str:
     """The markdown of a ``design.json`` summary (a dict from :func:`warpmask.commands.design.write_design`)."""
     t = summary["table1"]
@@ -49,6 +64,7 @@ def design_report(summary: dict) -> str:
         if summary["valid"]
         else "**Invalid**: " + "; ".join(summary["violations"]),
     ]
+    lines += ["", "What the measures say (lower is better for each):", "", *MEASURE_NOTES]
     initial, final = summary["initial"]["designs"], summary["optimised"]["designs"]
     for d, (a, b) in enumerate(zip(initial, final)):
         face = summary["faces"][d] if d < len(summary["faces"]) else str(d)

@@ -86,7 +86,15 @@ class RerunRecorder(Recorder):
         sinks = []
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.partial = self.path.with_name(f".{self.path.name}.partial.rrd")
+            # Written under a visible name with a note beside it, renamed into place on close: a
+            # killed run leaves NAME.partial.rrd (readable up to its last step) and the note says so.
+            self.partial = self.path.with_name(f"{self.path.stem}.partial.rrd")
+            self.note = self.path.with_name(f"{self.path.stem}.partial.txt")
+            self.note.write_text(
+                f"{self.partial.name} is the Rerun recording of a warpmask run still going, or killed before it ended; "
+                f"a finished run renames it to {self.path.name} and deletes this note. Open it with `rerun "
+                f"{self.partial.name}`.\n"
+            )
             sinks.append(rr.FileSink(str(self.partial)))
             self.targets["rerun"] = str(self.path)
         if spawn:
@@ -181,6 +189,7 @@ class RerunRecorder(Recorder):
         self.rec.disconnect()
         if self.partial is not None and self.partial.exists():
             os.replace(self.partial, self.path)
+            self.note.unlink(missing_ok=True)
         return dict(self.targets)
 
 
