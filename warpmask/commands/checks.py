@@ -29,32 +29,22 @@ def _number(text: str, kind):
     return value
 
 
-def positive_int_value(text: str) -> int:
-    value = _number(text, int)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text}")
-    return value
+def _at_least(kind, low, want: str, *, strict: bool = False):
+    """An argparse type: a ``kind`` number >= ``low`` (> ``low`` if ``strict``), else "must be ``want``"."""
+
+    def parse(text: str):
+        value = _number(text, kind)
+        if value < low or (strict and value == low):
+            raise argparse.ArgumentTypeError(f"must be {want}, got {text}")
+        return value
+
+    return parse
 
 
-def non_negative_int_value(text: str) -> int:
-    value = _number(text, int)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}")
-    return value
-
-
-def positive_value(text: str) -> float:
-    value = _number(text, float)
-    if value <= 0.0:
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
-
-
-def non_negative_value(text: str) -> float:
-    value = _number(text, float)
-    if value < 0.0:
-        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text}")
-    return value
+positive_int_value = _at_least(int, 1, "an integer >= 1")
+non_negative_int_value = _at_least(int, 0, "an integer >= 0")
+positive_value = _at_least(float, 0.0, "a positive number", strict=True)
+non_negative_value = _at_least(float, 0.0, "a number >= 0")
 
 
 def fraction_value(text: str) -> float:
