@@ -12,14 +12,14 @@ tiny settings into ``--out DIR``, to check that every study runs and records its
 a 400-tet cushion (5 x 20 x 2) on a 2 mm contact grid, one repeat, one design step, two weights, and
 for ``faces`` the default scene alone (tests/test_tools.py; 70-90 s on 2 busy CPU cores).
 
-Left out of ``all``: ``ray`` (needs the Ray extra and starts a cluster) and ``mould`` (needs the
-manifold3d extra and cushions designed beforehand); ``batch`` where the ICT-FaceKit model is not found
-under WARPMASK_DATA.  Left out of ``all --quick``, each too slow even at its smallest (2-core CPU):
-``parts`` (its Neo-Hookean variants run to the 400-iteration Newton cap on every mesh tried: about 45 s),
-``batch`` (two ``warpmask batch`` processes at the default 2,500 tets: about 35 s), ``design-results``
-(one design and ``warpmask compare``'s seal searches on four cushions: about 2 minutes) and ``hertz``
-(ten blocks of up to 117,000 tets: about 70 s; tests/test_hertz.py checks five of the same cases).
-"""
+Left out of ``all``: ``device-agreement`` (needs a GPU), ``ray`` (needs the Ray extra and starts a
+cluster) and ``mould`` (needs the manifold3d extra and cushions designed beforehand); ``batch``
+where the ICT-FaceKit model is not found under WARPMASK_DATA. Left out of ``all --quick``, each too
+slow even at its smallest (2-core CPU): ``parts`` (its Neo-Hookean variants run to the 400-iteration
+Newton cap on every mesh tried: about 45 s), ``batch`` (two ``warpmask batch`` processes at the
+default 2,500 tets: about 35 s), ``design-results`` (one design and ``warpmask compare``'s seal
+searches on four cushions: about 2 minutes) and ``hertz`` (ten blocks of up to 117,000 tets: about
+70 s; tests/test_hertz.py checks five of the same cases). """
 
 from __future__ import annotations
 
@@ -53,8 +53,9 @@ STUDIES = {  # command name: (module of tools, what it measures)
     "hertz": ("hertz_study", "Hertz contact: refinement, block size, Poisson's ratio (docs/hertz.md)"),
     "ray": ("ray_throughput", "the batch through Ray against the plain batch, per worker count"),
     "mould": ("mould_study", "the casting mould of designed cushions: pieces, checks, time"),
+    "device-agreement": ("device_agreement", "the fit and a design on the CPU and a GPU: their differences"),
 }
-CPU_STUDIES = tuple(name for name in STUDIES if name not in ("ray", "mould"))
+CPU_STUDIES = tuple(name for name in STUDIES if name not in ("ray", "mould", "device-agreement"))
 RENDERS = [
     ["speed-error"],
     ["gradients", "--render"],
@@ -64,6 +65,7 @@ RENDERS = [
     ["batch", "--render"],
     ["ray", "--render"],
     ["mould", "--render"],
+    ["device-agreement", "--render"],
 ]
 # The tiny scene of --quick: the default scene's cushion at 5 x 20 x 2 samples (400 tets), its contact
 # distance grid at 2 mm (the default 1 mm grid takes about 4 s to set up for every solver).
