@@ -118,6 +118,8 @@ def _cmdline(process) -> list:
 
 
 def test_a_ray_batch_without_gpus_refuses_a_cuda_device(tmp_path):
+    # With no CUDA device visible here the command line refuses the device before Ray starts (the
+    # driver's own check, for a cluster without GPUs, is for a driver that has one).
     folder, tables = _faces(tmp_path, n_good=1), _coarse_tables(tmp_path)
     run = subprocess.run(
         _cli(folder, tmp_path / "out", tables, "--ray", "--device", "cuda:0"),
@@ -126,4 +128,4 @@ def test_a_ray_batch_without_gpus_refuses_a_cuda_device(tmp_path):
         text=True,
         env={**os.environ, "CUDA_VISIBLE_DEVICES": ""},
     )
-    assert run.returncode == 2 and "has no GPU" in run.stderr
+    assert run.returncode == 2 and "--device cuda:0: this machine has no CUDA device" in run.stderr
