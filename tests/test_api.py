@@ -1,12 +1,10 @@
-"""The public API: every name of ``warpmask.__all__`` resolves from its one home, ``import
-warpmask`` imports no Warp, and the README's API example runs as written (with 2 design steps)."""
+"""The public API: every name of ``warpmask.__all__`` resolves from its one home, and the README's
+API example runs as written (with 2 design steps).  That ``import warpmask`` stays light is
+tests/test_imports.py's."""
 
 from __future__ import annotations
 
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import warpmask
@@ -20,23 +18,6 @@ def test_every_public_name_resolves_to_its_home_module():
         if name != "__version__":
             assert value.__module__ == warpmask._MODULE_OF[name], name
     assert set(dir(warpmask)) >= set(warpmask.__all__)
-
-
-def test_import_warpmask_loads_no_warp(tmp_path):
-    code = (
-        "import sys, warpmask; print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in ('warp', "
-        "'numpy', 'rerun', 'pxr'))))"
-    )
-    env = dict(
-        os.environ,
-        PYTHONPATH=os.pathsep.join(
-            [str(Path(warpmask.__file__).resolve().parent.parent), os.environ.get("PYTHONPATH", "")]
-        ),
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, check=True
-    )
-    assert out.stdout.strip() == ""
 
 
 def test_the_readme_example_runs(tmp_path, monkeypatch):
