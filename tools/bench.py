@@ -19,7 +19,7 @@ slow even at its smallest (2-core CPU): ``parts`` (its Neo-Hookean variants run 
 Newton cap on every mesh tried: about 45 s), ``batch`` (two ``warpmask batch`` processes at the
 default 2,500 tets: about 35 s), ``design-results`` (one design and ``warpmask compare``'s seal
 searches on four cushions: about 2 minutes) and ``hertz`` (ten blocks of up to 117,000 tets: about
-70 s; tests/test_hertz.py checks five of the same cases). """
+70 s; tests/test_hertz.py checks five of the same cases)."""
 
 from __future__ import annotations
 
