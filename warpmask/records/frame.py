@@ -121,9 +121,8 @@ class RecordFrame:
     margins: list = field(default_factory=list)  # per design: constraint name -> margin (>= 0 holds)
     solve: list = field(default_factory=list)  # per design: relative_residual, max_penetration_mm
     objective: float | None = None
-    seal_margin: np.ndarray | None = (
-        None  # (D, n_t) [cmH2O] peak contact pressure - air pressure per profile (with [therapy])
-    )
+    # (D, n_t) [cmH2O] peak contact pressure - air pressure per profile (with [therapy]).
+    seal_margin: np.ndarray | None = None
     seal_weakest: np.ndarray | None = None  # (D, 3) [mm] the pressure peak of each design's weakest profile
 
 

@@ -37,9 +37,8 @@ from warpmask.sim.model import Model, State
 from warpmask.sim.pcg import PcgWorkspace, SliceLayout, slice_unknowns
 
 FIXED_LINE_SEARCH_STEPS = 12  # trial steps 1, 1/2, ..., 1/2048 of the fixed-iteration solve
-DEFAULT_CONTACT_WEIGHT = (
-    300.0  # [N/mm]: the least weight whose measures are within 5 % of a stiff limit (docs/contact_weight.md)
-)
+# [N/mm]: the least weight whose measures are within 5 % of a stiff limit (docs/contact_weight.md).
+DEFAULT_CONTACT_WEIGHT = 300.0
 
 
 class SolveMode(Enum):
