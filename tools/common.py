@@ -68,12 +68,16 @@ def _git(*args: str) -> str:
     return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, check=True).stdout
 
 
+# An exported copy of the tree (no .git, e.g. on a machine the checkout was copied to) names its commit here.
+COMMIT_VARIABLE = "WARPMASK_COMMIT"
+
+
 def commit() -> str | None:
-    """The checkout's HEAD as a short hash; None outside a git checkout."""
+    """The checkout's HEAD as a short hash (outside a git checkout, $WARPMASK_COMMIT or None)."""
     try:
         return _git("rev-parse", "--short", "HEAD").strip()
     except (OSError, subprocess.CalledProcessError):
-        return None
+        return os.environ.get(COMMIT_VARIABLE) or None
 
 
 def provenance() -> str:
@@ -82,7 +86,8 @@ def provenance() -> str:
         head = _git("rev-parse", "--short", "HEAD").strip()
         changed = _git("status", "--porcelain", "--", "warpmask", "kernels", "scenes").split("\n")
     except (OSError, subprocess.CalledProcessError):
-        return "not a git checkout"
+        exported = os.environ.get(COMMIT_VARIABLE)
+        return f"commit {exported} (an exported copy of the tree)" if exported else "not a git checkout"
     dirty = [line[3:] for line in changed if line.strip()]
     state = f" with uncommitted changes to {', '.join(dirty)}" if dirty else " (library files clean)"
     return f"commit {head}{state}"

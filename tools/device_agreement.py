@@ -1,6 +1,7 @@
 """CPU against GPU on the default scene: the fit and a whole design, on both devices in one run.
 
     python tools/bench.py device-agreement --device cuda:0 [--steps 30] [--out FILE.json]
+    (in an exported copy of the tree, without .git: WARPMASK_COMMIT=HASH names the code's commit)
     python tools/bench.py device-agreement --render     # docs/bench/section_device_agreement.md
 
 For the fit: E_leak, E_comf, the total contact force [N], the relative residual and the deepest
@@ -119,7 +120,6 @@ def main(argv=None, prog=None) -> int:
     parser.add_argument("--device", default="cuda:0", help="the GPU to hold against the CPU (default: cuda:0)")
     parser.add_argument("--steps", type=int, default=30, help="design steps (default: 30)")
     parser.add_argument("--out", default=None, help="the JSON file (default: docs/bench/device_agreement_<card>.json)")
-    parser.add_argument("--commit", default=None, help="the code's commit, where the tree is an exported copy")
     parser.add_argument("--render", action="store_true", help="only write the section from the stored results")
     args = parser.parse_args(argv)
     if not args.render and not args.device.startswith("cuda"):
@@ -128,8 +128,6 @@ def main(argv=None, prog=None) -> int:
         render()
         return 0
     header = run_header(args.device)
-    if args.commit and header["commit"] is None:
-        header.update(commit=args.commit, provenance=f"commit {args.commit} (an exported copy of the tree)")
     result = measure(args.device, args.steps)
     card = header["device_name"].split("(")[0].strip().replace(" ", "_") or args.device.replace(":", "")
     out = args.out or BENCH / f"device_agreement_{card}.json"
