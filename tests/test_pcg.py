@@ -1,28 +1,22 @@
-"""The in-place PCG (warpmask.sim.pcg) against the allocating PCG a tape records, and the slice
-preconditioner against an independent assembly and LAPACK.
+"""The in-place PCG (warpmask.sim.pcg) against the allocating PCG a tape records (the band solve
+of a swept shell: tests/test_band.py).
 
 The two PCGs share no kernel of the iteration's update (the in-place one fuses step,
 preconditioner and dot product), so a wrong fused kernel, a stale graph buffer or a wrong r.z
 ping-pong would show up as a different step.
 """
 
-from dataclasses import replace
 
 import numpy as np
 import pytest
 import warp as wp
 from meshes import box_mesh, plane_face
-from test_elastic import assemble_stiffness
 
-from warpmask.commands.placement import setup_scene
-from warpmask.geometry.sweep import ShellResolution
-from warpmask.io.scene import load_scene
 from warpmask.kernels import pcg as pcg_kernels
-from warpmask.kernels import slice_pcg as slice_kernels
 from warpmask.sim.material import Material, MaterialModel
 from warpmask.sim.model import tet_mesh_model
-from warpmask.sim.pcg import CHUNK, PcgWorkspace
-from warpmask.sim.solver import Preconditioner, SolveMode, SolverQuasiStatic, SolverSettings
+from warpmask.sim.pcg import CHUNK
+from warpmask.sim.solver import SolveMode, SolverQuasiStatic, SolverSettings
 
 
 def _pressed_box(material=Material()):
@@ -34,13 +28,13 @@ def _pressed_box(material=Material()):
     return model, nodes
 
 
-def _step(solver, x, iterations, tolerance, *, taped, scale=None, slices=False):
+def _step(solver, x, iterations, tolerance, *, taped, scale=None):
     g, block, _, _, _ = solver.gradient(x)
     r = wp.zeros_like(g)
     wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[solver.model.fixed, g], outputs=[r], device="cpu")
     solver.requires_grad = taped
     try:
-        step, done, scale = solver._cg(x, r, block, iterations, tolerance, scale, slices=slices)
+        step, done, scale = solver._cg(x, r, block, iterations, tolerance, scale)
     finally:
         solver.requires_grad = False
     return step.numpy(), done, scale, (r, block)
@@ -122,92 +116,6 @@ def test_a_whole_fixed_solve_captured_as_one_graph_replays_to_the_same_positions
     np.testing.assert_array_equal(out.numpy(), reference)
 
 
-def _default_shell():
-    """The embedded default scene's cushion, coarsely meshed (a swept shell: slices apply)."""
-    scene = replace(load_scene("default"), resolution=ShellResolution(n_u=7, n_t=30, n_h=2))
-    return setup_scene(scene, device="cpu").model
-
-
-def test_slice_blocks_are_the_slices_of_an_independently_assembled_stiffness():
-    model = _default_shell()
-    solver = SolverQuasiStatic(model)
-    workspace = PcgWorkspace(solver, graphs=False, slices=solver.slices)
-    k = assemble_stiffness(model.rest_numpy(0), model.topology.tets, model.material.young, model.material.poisson)
-    nodes = solver.slices.slice_nodes.numpy()
-    blocks = workspace.slice_stiffness.numpy()[0]
-    assert blocks.shape == (30, 3 * 6 * 2, 3 * 6 * 2)
-    for j in range(nodes.shape[0]):
-        dofs = (3 * nodes[j][:, None] + np.arange(3)[None, :]).ravel()
-        np.testing.assert_allclose(blocks[j], k[np.ix_(dofs, dofs)], rtol=0, atol=1e-10 * np.abs(k).max())
-    # Every slice is a different set of free nodes, and together they are all the free nodes.
-    assert np.array_equal(np.sort(nodes.ravel()), np.flatnonzero(~model.topology.fixed))
-
-
-def test_slice_factor_and_inverse_kernels_invert_each_block():
-    # The CUDA path's kernels (the CPU path inverts with LAPACK), run here on the CPU.
-    rng = np.random.default_rng(5)
-    d, s, p = 2, 3, 4
-    m = rng.normal(size=(d, s, 3 * p, 3 * p))
-    stiffness = m @ np.swapaxes(m, 2, 3) + 3 * p * np.eye(3 * p)
-    nodes = np.arange(s * p, dtype=np.int32).reshape(s, p)
-    c = rng.normal(size=(d, s * p, 3, 3))
-    contact = c @ np.swapaxes(c, 2, 3)  # positive semi-definite 3x3 blocks
-    expected = stiffness.copy()
-    for a in range(p):
-        expected[:, :, 3 * a : 3 * a + 3, 3 * a : 3 * a + 3] += contact[:, nodes[:, a]]
-    factor = wp.zeros(stiffness.shape, dtype=wp.float64, device="cpu")
-    inverse = wp.zeros(stiffness.shape, dtype=wp.float64, device="cpu")
-    wp.launch(
-        slice_kernels.slice_factor_kernel,
-        dim=(d, s),
-        inputs=[
-            wp.array(stiffness, dtype=wp.float64, device="cpu"),
-            wp.array(contact, dtype=wp.mat33d, device="cpu"),
-            wp.array(nodes, dtype=wp.int32, device="cpu"),
-        ],
-        outputs=[factor],
-        device="cpu",
-    )
-    wp.launch(slice_kernels.slice_inverse_kernel, dim=(d, s, 3 * p), inputs=[factor], outputs=[inverse], device="cpu")
-    np.testing.assert_allclose(
-        np.tril(factor.numpy()), np.linalg.cholesky(expected), atol=1e-12 * np.abs(expected).max()
-    )
-    np.testing.assert_allclose(
-        inverse.numpy(), np.linalg.inv(expected), atol=1e-12 * np.abs(np.linalg.inv(expected)).max()
-    )
-
-
-def test_slice_preconditioner_solves_the_newton_system_in_fewer_iterations():
-    model = _default_shell()
-    counts = {}
-    for preconditioner in (Preconditioner.SLICE, Preconditioner.BLOCK_JACOBI):
-        solver = SolverQuasiStatic(model, SolverSettings(preconditioner=preconditioner))
-        x = solver.solve(model.state())[0].positions  # at the fit: contact blocks on the ridge
-        step, counts[preconditioner], _, (r, block) = _step(solver, x, 5000, 1e-10, taped=False, slices=True)
-        hp = wp.zeros_like(r)
-        sw = wp.array(step, dtype=wp.vec3d, device="cpu")
-        wp.launch(
-            pcg_kernels.hessian_apply_kernel,
-            dim=r.shape,
-            inputs=[model.fixed, sw, solver._minus_k(sw)[0], block],
-            outputs=[hp],
-            device="cpu",
-        )
-        assert np.abs(block.numpy()).max() > 1.0  # contact blocks take part
-        assert np.linalg.norm(hp.numpy() - r.numpy()) < 1e-8 * np.linalg.norm(r.numpy())
-    assert counts[Preconditioner.SLICE] < counts[Preconditioner.BLOCK_JACOBI] / 2, counts
-
-
-def test_auto_preconditioner_uses_slices_only_for_small_cross_sections():
-    small = _default_shell()  # 6 x 2 free nodes a slice: 36 unknowns
-    assert SolverQuasiStatic(small).slices is not None
-    scene = replace(load_scene("default"), resolution=ShellResolution(n_u=11, n_t=30, n_h=3))  # 90 unknowns
-    large = setup_scene(scene, device="cpu").model
-    assert SolverQuasiStatic(large).slices is None
-    assert SolverQuasiStatic(large, SolverSettings(preconditioner=Preconditioner.SLICE)).slices is not None
-    assert SolverQuasiStatic(small, SolverSettings(preconditioner=Preconditioner.BLOCK_JACOBI)).slices is None
-
-
 def _cushions_at_two_depths(which):
     """The coarse default cushion on the headform and on the headform moved 1.5 mm toward it
     (pressed deeper), one design per entry of ``which`` (0: as placed, 1: deeper)."""
@@ -234,7 +142,7 @@ def test_a_batch_design_takes_the_steps_it_takes_alone():
         g, block, _, _, _ = solver.gradient(x)
         r = wp.zeros_like(g)
         wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device="cpu")
-        step, done, _ = solver._cg(x, r, block, 2000, 1e-6, slices=True, **kw)
+        step, done, _ = solver._cg(x, r, block, 2000, 1e-6, **kw)
         return step.numpy(), done
 
     batch, done = steps(_cushions_at_two_depths([0, 1]))

@@ -175,7 +175,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--steps", type=int, default=3, help="design steps measured per size")
     parser.add_argument("--design-limit", type=int, default=50000, help="largest tet count whose design is measured")
-    parser.add_argument("--preconditioner", default="slice", choices=["slice", "block-jacobi"])
+    parser.add_argument("--preconditioner", default="auto", choices=["auto", "band", "block-jacobi"])
     parser.add_argument("--out", default=None)
     parser.add_argument("--render", action="store_true", help="only write the section from docs/bench/scaling_*.json")
     args = parser.parse_args(argv)
@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     wp.config.quiet = True
     wp.init()
     header = run_header(args.device, steps=args.steps, preconditioner=args.preconditioner)
-    suffix = "" if args.preconditioner == "slice" else f"_{args.preconditioner}"
+    suffix = "" if args.preconditioner == "auto" else f"_{args.preconditioner}"
     out = Path(args.out or BENCH / f"scaling_{args.device.replace(':', '')}{suffix}.json")
     scene = load_scene(args.scene)
     rows = []

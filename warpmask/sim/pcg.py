@@ -1,5 +1,5 @@
-"""The in-place PCG of a solve that is not recorded on a tape: preallocated buffers, fused
-kernels, CUDA graphs (CPU graphs on the CPU) and the slice preconditioner.
+"""The in-place linear solve of a solve that is not recorded on a tape: preallocated buffers,
+fused kernels, CUDA graphs (CPU graphs on the CPU), and the swept shell's exact band solve.
 
 :meth:`SolverQuasiStatic._cg` allocates new arrays every iteration so that a ``wp.Tape`` can
 replay it backwards.  A solve that needs no tape (every tolerance solve, every adjoint solve,
@@ -9,10 +9,10 @@ allocated.  :data:`CHUNK` iterations are captured once into a graph and replayed
 or Warp's CPU graph on the CPU): a small cushion (a few thousand tets) is bound by the cost of
 a launch, not by its arithmetic, and a graph launches the chunk's 80 operations at once.
 
-With ``slices`` (a swept shell whose slices are small enough, see
-:class:`~warpmask.sim.solver.Preconditioner`), the preconditioner is the exact inverse of each
-t-slice's block of K + C (``kernels/slice_pcg.py``) instead of the 3x3 block-Jacobi one: more
-work per iteration, three to four times fewer iterations.
+With ``band`` (a swept shell whose slices are small enough, see
+:class:`~warpmask.sim.solver.Preconditioner`), a system whose matrix is K + C is solved exactly
+by the factor of its periodic block band (:mod:`warpmask.sim.band`), with no PCG iteration; one
+with the Neo-Hookean model's exact Hessian H(x) + C runs the PCG preconditioned by that factor.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import warp as wp
 from warpmask.kernels import elastic as elastic_kernels
 from warpmask.kernels import neohookean as neohookean_kernels
 from warpmask.kernels import pcg as pcg_kernels
-from warpmask.kernels import slice_pcg as slice_kernels
+from warpmask.sim.band import BandFactor, BandLayout
 
 CHUNK = 10  # iterations per graph replay and per convergence check (even: r.z buffers ping-pong)
 
@@ -32,10 +32,11 @@ class PcgWorkspace:
     """Buffers of one solver's PCG for one rest shape (a new rest shape needs a new workspace).
 
     All arrays are (D, N) over designs and nodes, per-design scalars (D,), float64.
-    ``slices`` is the model's :class:`SliceLayout` or None (block-Jacobi only).
+    ``band`` is the model's :class:`~warpmask.sim.band.BandLayout` or None (block-Jacobi only).
+    ``band_solves`` counts the exact band solves made so far.
     """
 
-    def __init__(self, solver, *, graphs: bool, slices: "SliceLayout | None" = None):
+    def __init__(self, solver, *, graphs: bool, band: BandLayout | None = None):
         m = solver.model
         self.solver = solver
         self.device = m.device
@@ -52,28 +53,16 @@ class PcgWorkspace:
         self.running_flags = wp.ones(self.dims, dtype=wp.int32, device=m.device)  # designs still iterating
         self.exact_hessian = solver._neo_hookean and solver.settings.exact_hessian  # H(x), not K
         self.graphs = graphs
-        self._graph = {}  # per preconditioner (True: slices)
+        self._graph = {}  # per preconditioner (True: the band)
         self._warm = False
-        self.slices = slices
-        if slices is not None:  # (D, S, B, B) blocks [N/mm], inverses [mm/N]
-            blocks = (m.design_count, *slices.block_shape)
-            self.slice_stiffness = wp.zeros(blocks, dtype=wp.float64, device=m.device)
-            self.slice_factor = (
-                wp.zeros(blocks, dtype=wp.float64, device=m.device) if wp.get_device(m.device).is_cuda else None
-            )
-            self.slice_inverse = wp.zeros(blocks, dtype=wp.float64, device=m.device)
-            wp.launch(
-                slice_kernels.slice_stiffness_kernel,
-                dim=(m.design_count, m.tet_count),
-                inputs=[*solver._tet_inputs(), slices.node_slice, slices.node_slot],
-                outputs=[self.slice_stiffness],
-                device=m.device,
-            )
+        self.band = BandFactor(solver, band) if band is not None else None
+        self.band_solves = 0
 
-    def solve(self, x, r0, block, iterations: int, tolerance, scale=None, *, slices: bool = False, active=None):
-        """As :meth:`SolverQuasiStatic._cg` (with the slice preconditioner if ``slices``);
-        returns a copy of the step, the iterations and the scale (this workspace's buffer: pass
-        it back to the next call of the same solve).
+    def solve(self, x, r0, block, iterations: int, tolerance, scale=None, *, band: bool = False, active=None):
+        """As :meth:`SolverQuasiStatic._cg` (with the band if ``band``: exact for K + C, else the
+        PCG's preconditioner); returns a copy of the step, the PCG iterations (0 for an exact
+        band solve) and the scale (this workspace's buffer: pass it back to the next call of the
+        same solve).
 
         ``tolerance``: None (a fixed count), or the relative reduction of r.z's square root, one
         for all or one per design (D,).  With a tolerance, a design of a batch stops iterating (its kernels return at
@@ -86,7 +75,7 @@ class PcgWorkspace:
         s = self.solver
         m = s.model
         dev = self.device
-        slices = slices and self.slices is not None
+        band = band and self.band is not None
         if self.exact_hessian:
             wp.copy(self.x, x)
         wp.copy(self.block, block)
@@ -103,9 +92,13 @@ class PcgWorkspace:
             self.running_flags.fill_(1)  # a memset: a fixed solve may be inside a caller's capture
         else:
             self.running_flags.assign(running.astype(np.int32))
-        if slices:
-            self._invert_slices()
-            self._slice_precondition(rz)
+        if band:
+            self.band.factor(self.block, self.running_flags)
+            if not self.exact_hessian:  # the matrix is K + C: its band's factor solves it exactly
+                self.band.solve(self.r, self.step, self.running_flags)
+                self.band_solves += 1
+                return wp.clone(self.step), 0, self.scale
+            self._band_precondition(rz)
         else:
             wp.launch(
                 pcg_kernels.invert_blocks_kernel,
@@ -142,15 +135,15 @@ class PcgWorkspace:
         while done < iterations:
             chunk = min(CHUNK, iterations - done)
             if chunk == CHUNK and graphs and self._warm:
-                if slices not in self._graph:
+                if band not in self._graph:
                     with wp.ScopedCapture(device=dev, force_module_load=False) as capture:
-                        self._iterations(CHUNK, slices)
-                    self._graph[slices] = capture.graph
-                wp.capture_launch(self._graph[slices])
+                        self._iterations(CHUNK, band)
+                    self._graph[band] = capture.graph
+                wp.capture_launch(self._graph[band])
             else:
                 # Uncaptured: a remainder, inside a caller's capture, or the first chunk (which
                 # loads the modules).
-                self._iterations(chunk, slices)
+                self._iterations(chunk, band)
                 self._warm = True
             done += chunk
             if tolerance is not None and done % CHUNK == 0:
@@ -162,46 +155,12 @@ class PcgWorkspace:
                     self.running_flags.assign(running.astype(np.int32))
         return wp.clone(self.step), done, self.scale
 
-    def _invert_slices(self) -> None:
-        """The inverse of every slice's block of K + C (K + C from ``self.block``).
+    def _band_precondition(self, rz_out) -> None:
+        """z = M^-1 r with the band's factor and rz_out += r . z (``rz_out`` zeroed)."""
+        self.band.solve(self.r, self.z, self.running_flags)
+        wp.launch(pcg_kernels.dot_kernel, dim=self.shape, inputs=[self.r, self.z], outputs=[rz_out], device=self.device)
 
-        On a CUDA device: a Cholesky factor per slice and a column of the inverse per thread
-        (Warp kernels).  On the CPU the arrays are host memory and LAPACK (NumPy, several
-        threads) inverts the same blocks five times faster than a single-threaded Warp kernel.
-        """
-        layout = self.slices
-        if wp.get_device(self.device).is_cuda:
-            wp.launch(
-                slice_kernels.slice_factor_kernel,
-                dim=self.slice_factor.shape[:2],
-                inputs=[self.slice_stiffness, self.block, layout.slice_nodes],
-                outputs=[self.slice_factor],
-                device=self.device,
-            )
-            wp.launch(
-                slice_kernels.slice_inverse_kernel,
-                dim=self.slice_factor.shape[:3],
-                inputs=[self.slice_factor],
-                outputs=[self.slice_inverse],
-                device=self.device,
-            )
-            return
-        a = self.slice_stiffness.numpy().copy()
-        a[:, :, layout.rows, layout.cols] += self.block.numpy()[:, layout.slice_nodes_np]
-        self.slice_inverse.numpy()[...] = np.linalg.inv(a)  # a view of the Warp array on the CPU
-
-    def _slice_precondition(self, rz_out) -> None:
-        """z = M^-1 r with the slice inverses and rz_out += r . z (``rz_out`` zeroed)."""
-        layout = self.slices
-        wp.launch(
-            slice_kernels.slice_precondition_kernel,
-            dim=(self.shape[0], *layout.slice_nodes.shape),
-            inputs=[self.running_flags, self.slice_inverse, layout.slice_nodes, self.r],
-            outputs=[self.z, rz_out],
-            device=self.device,
-        )
-
-    def _iterations(self, count: int, slices: bool) -> None:
+    def _iterations(self, count: int, band: bool) -> None:
         """``count`` PCG iterations in place (an odd count leaves r.z in the other buffer)."""
         s = self.solver
         m = s.model
@@ -234,7 +193,7 @@ class PcgWorkspace:
                 device=dev,
             )
             rz_next.zero_()
-            if slices:
+            if band:
                 wp.launch(
                     pcg_kernels.cg_step_kernel,
                     dim=self.shape,
@@ -242,7 +201,7 @@ class PcgWorkspace:
                     outputs=[self.step, self.r],
                     device=dev,
                 )
-                self._slice_precondition(rz_next)
+                self._band_precondition(rz_next)
             else:
                 wp.launch(
                     pcg_kernels.step_precondition_kernel,
@@ -258,35 +217,3 @@ class PcgWorkspace:
                 outputs=[self.p],
                 device=dev,
             )
-
-
-class SliceLayout:
-    """Which slot of which t-slice every free node of a swept shell fills (device arrays).
-
-    ``slice_nodes`` (S, P) int32: the node of each slot (free nodes, in (h, u) order);
-    ``node_slice`` and ``node_slot`` (N,) int32: each node's slice and slot (-1: fixed).
-    """
-
-    def __init__(self, topology, device):
-        ijk = topology.node_ijk
-        nodes = np.stack([_slice_nodes(topology, j) for j in range(topology.resolution.n_t)])  # (S, P)
-        slot = np.full(ijk.shape[0], -1, dtype=np.int32)
-        slot[nodes] = np.arange(nodes.shape[1])[None, :]
-        self.block_shape = (nodes.shape[0], 3 * nodes.shape[1], 3 * nodes.shape[1])
-        # Where each slot's 3x3 contact block sits in its slice's block: rows, cols (P, 3, 3).
-        k = 3 * np.arange(nodes.shape[1])[:, None, None]
-        self.rows, self.cols = np.broadcast_arrays(k + np.arange(3)[None, :, None], k + np.arange(3)[None, None, :])
-        self.slice_nodes_np = nodes
-        self.slice_nodes = wp.array(nodes.astype(np.int32), dtype=wp.int32, device=device)
-        self.node_slice = wp.array(ijk[:, 1].astype(np.int32), dtype=wp.int32, device=device)
-        self.node_slot = wp.array(slot, dtype=wp.int32, device=device)
-
-
-def slice_unknowns(topology) -> int:
-    """Unknowns of one t-slice of a swept shell (every slice has the same free nodes)."""
-    return 3 * _slice_nodes(topology, 0).size
-
-
-def _slice_nodes(topology, j: int) -> np.ndarray:
-    """The free nodes of t-slice j, in (h, u) order."""
-    return np.flatnonzero(~topology.fixed & (topology.node_ijk[:, 1] == j))

@@ -1,10 +1,12 @@
-"""Quasi-static mask-face fit (paper Eq. 7): Newton's method with a matrix-free PCG.
+"""Quasi-static mask-face fit (paper Eq. 7): Newton's method with an exact band solve or a PCG.
 
 The equilibrium minimises E(x) = 1/2 (x - X)^T K (x - X) + w_c sum_free min(phi(x_i), 0)^2 [N mm]
 over the free nodes (connector nodes fixed).  Each Newton step solves (K + C) p = -g with the
-Gauss-Newton contact blocks C; K is applied tet by tet (no assembled matrix), so the cost of an
-iteration is linear in the tet count.  Nearly incompressible silicone (nu = 0.49) makes K badly
-conditioned for gradient methods; a Newton step with an inner PCG solve is insensitive to that.
+contact blocks C.  On a swept shell K + C is a periodic block band over the t-slices, factored
+exactly every Newton step (:mod:`warpmask.sim.band`); elsewhere (a plain tet mesh, slices too
+large for the band, a fixed-iteration solve) a matrix-free PCG applies K tet by tet.  Nearly
+incompressible silicone (nu = 0.49) makes K badly conditioned for gradient methods; a Newton
+step with an exact or inner PCG solve is insensitive to that.
 
 Two modes (:class:`SolveMode`):
 
@@ -31,10 +33,11 @@ from warpmask.kernels import elastic as elastic_kernels
 from warpmask.kernels import neohookean as neohookean_kernels
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.kernels import pressure as pressure_kernels
+from warpmask.sim.band import BAND_MAX_UNKNOWNS, BandLayout, band_fits
 from warpmask.sim.contact import Contact, ContactBlock
 from warpmask.sim.material import MaterialModel
 from warpmask.sim.model import Model, State
-from warpmask.sim.pcg import PcgWorkspace, SliceLayout, slice_unknowns
+from warpmask.sim.pcg import PcgWorkspace
 
 FIXED_LINE_SEARCH_STEPS = 12  # trial steps 1, 1/2, ..., 1/2048 of the fixed-iteration solve
 # [N/mm]: the least weight whose measures are within 5 % of a stiff limit (docs/contact_weight.md).
@@ -47,17 +50,11 @@ class SolveMode(Enum):
 
 
 class Preconditioner(Enum):
-    """The PCG's preconditioner (see :mod:`warpmask.sim.pcg`)."""
+    """How a tolerance or adjoint solve of a swept shell solves its linear systems."""
 
-    BLOCK_JACOBI = "block-jacobi"  # the 3x3 diagonal blocks of K + C
-    SLICE = "slice"  # the exact inverse of each t-slice's block of K + C (a swept shell)
-    AUTO = "auto"  # SLICE where a slice has at most SLICE_MAX_UNKNOWNS unknowns, else BLOCK_JACOBI
-
-
-# A slice block costs (3P)^2 per PCG iteration and (3P)^3 per Newton step: at the default 60
-# unknowns it saves 40 % of a CPU fit, at 90 (n_u = 11, n_h = 3) block-Jacobi is already faster
-# (docs/bench/section_scaling.md).
-SLICE_MAX_UNKNOWNS = 64
+    BLOCK_JACOBI = "block-jacobi"  # a PCG with the 3x3 diagonal blocks of K + C
+    BAND = "band"  # the factor of K + C's periodic block band: exact for K + C (sim.band)
+    AUTO = "auto"  # BAND where the band fits (sim.band.band_fits), else BLOCK_JACOBI
 
 
 class SolveStatus(Enum):
@@ -90,8 +87,8 @@ class SolverSettings:
     A PCG that is not on a tape runs in place (:mod:`warpmask.sim.pcg`), replayed as graphs unless
     ``cuda_graphs`` is off (same results; off only to measure the gain; on the CPU, Warp's CPU
     graphs).  The tolerance and adjoint solves of a swept shell use the ``preconditioner``; a
-    fixed-iteration solve always uses block-Jacobi (so the solve a tape records and the same
-    solve unrecorded are one function), as does a plain tet mesh.
+    fixed-iteration solve always uses the block-Jacobi PCG (so the solve a tape records and the
+    same solve unrecorded are one function), as does a plain tet mesh.
     """
 
     mode: SolveMode = SolveMode.TOLERANCE
@@ -126,6 +123,7 @@ class SolveReport:
     cg_iterations: int
     time_s: float
     energy: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [N mm]
+    band_solves: int = 0  # exact band solves (Newton steps that needed no PCG iteration)
 
     @property
     def converged(self) -> bool:
@@ -154,6 +152,7 @@ class SolveReport:
             "energy_Nmm": float(self.energy[design]) if self.energy.size else None,
             "newton_iterations": self.newton_iterations,
             "cg_iterations": self.cg_iterations,
+            "band_solves": self.band_solves,
             "time_s": self.time_s,
         }
 
@@ -174,10 +173,15 @@ class SolverQuasiStatic:
         self.contact = Contact(model, settings)
         dev = model.device
         self.fixed_mask = model.fixed_mask
-        self.slices = None
+        self.band = None  # the shell's BandLayout where its linear systems are solved by the band
         if model.topology is not None and settings.preconditioner is not Preconditioner.BLOCK_JACOBI:
-            if settings.preconditioner is Preconditioner.SLICE or slice_unknowns(model.topology) <= SLICE_MAX_UNKNOWNS:
-                self.slices = SliceLayout(model.topology, dev)
+            if band_fits(model.topology):
+                self.band = BandLayout(model.topology, dev)
+            elif settings.preconditioner is Preconditioner.BAND:
+                raise ValueError(
+                    f"preconditioner 'band' needs at least 3 t-slices and at most {BAND_MAX_UNKNOWNS} unknowns a slice "
+                    f"(this shell: {model.topology.resolution}); use 'auto' or 'block-jacobi'"
+                )
 
     @property
     def requires_grad(self) -> bool:
@@ -393,7 +397,11 @@ class SolverQuasiStatic:
             )
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_kernel, dim=r.shape, inputs=[minus], outputs=[r], device=m.device)
-            lam, _, _ = self._cg(x, r, block, iterations, tolerance, slices=True)
+            lam, _, _ = self._cg(x, r, block, iterations, tolerance, band=True)
+            if self.band is not None and not np.isfinite(lam.numpy()).all():
+                # K plus the exact contact blocks is not positive definite there: no Cholesky
+                # factor; the block-Jacobi PCG (conjugate gradients need no definiteness to start).
+                lam, _, _ = self._cg(x, r, block, iterations, tolerance)
             hl = self._zeros(wp.vec3d)
             wp.launch(
                 pcg_kernels.hessian_apply_kernel,
@@ -417,7 +425,7 @@ class SolverQuasiStatic:
         tolerance,
         scale: wp.array | None = None,
         *,
-        slices: bool = False,
+        band: bool = False,
         active=None,
     ):
         """Solve (H(x) + C) p = r0 from p = 0; with a tolerance (one, or one per design), stop
@@ -431,14 +439,14 @@ class SolverQuasiStatic:
 
         The preconditioner uses the rest stiffness's diagonal blocks (exact for the linear model).
         Off a tape, the same iteration runs in place in a :class:`~warpmask.sim.pcg.PcgWorkspace`,
-        with the slice preconditioner if ``slices`` (and the model is a swept shell); there a
+        with the band (an exact solve of K + C) if ``band`` (and the solver has one); there a
         design of a batch stops iterating once it has converged, and ``active`` (D,) bool
         leaves designs out from the start.
         """
         if not self._grad:
             if self._workspace is None:
-                self._workspace = PcgWorkspace(self, graphs=self.settings.cuda_graphs, slices=self.slices)
-            return self._workspace.solve(x, r0, block, iterations, tolerance, scale, slices=slices, active=active)
+                self._workspace = PcgWorkspace(self, graphs=self.settings.cuda_graphs, band=self.band)
+            return self._workspace.solve(x, r0, block, iterations, tolerance, scale, band=band, active=active)
         m = self.model
         dev = m.device
         shape = r0.shape
@@ -525,14 +533,15 @@ class SolverQuasiStatic:
                 x, s.newton_iterations, s.newton_iterations * s.cg_iterations, time.perf_counter() - start
             )
             return State(positions=x), report
-        slices = self.slices is not None
-        x, newton, cg_total = self._newton(state.positions, slices=slices)
+        band = self.band is not None
+        solves = self._band_solves()
+        x, newton, cg_total = self._newton(state.positions, band=band)
         report = self.report(x, newton, cg_total, time.perf_counter() - start)
         stalled = report.relative_residual > s.tolerance
-        if slices and stalled.any():
-            # The slice preconditioner's loose Newton steps can walk into a trap of a contact
-            # field with a cliff (beside the rim of a hole in the scan, where the contact stops);
-            # the designs that stalled start again with block-Jacobi, whose steps do not.
+        if band and stalled.any():
+            # Exact Newton steps can walk into a trap of a contact field with a cliff (beside the
+            # rim of a hole in the scan, where the contact stops); the designs that stalled start
+            # again with the block-Jacobi PCG, whose inexact steps (Eisenstat-Walker) do not.
             restart = self._zeros(wp.vec3d)
             wp.launch(
                 pcg_kernels.select_kernel,
@@ -545,11 +554,16 @@ class SolverQuasiStatic:
                 outputs=[restart],
                 device=self.model.device,
             )
-            x, more_newton, more_cg = self._newton(restart, slices=False)
+            x, more_newton, more_cg = self._newton(restart, band=False)
             report = self.report(x, newton + more_newton, cg_total + more_cg, time.perf_counter() - start)
+        report.band_solves = self._band_solves() - solves
         return State(positions=x), report
 
-    def _newton(self, x: wp.array, *, slices: bool):
+    def _band_solves(self) -> int:
+        """Exact band solves made so far by this solver's workspace (0 before it has one)."""
+        return self._workspace.band_solves if self._workspace is not None else 0
+
+    def _newton(self, x: wp.array, *, band: bool):
         """Newton to tolerance from ``x``; returns the positions and the Newton and PCG iterations."""
         s = self.settings
         m = self.model
@@ -581,7 +595,7 @@ class SolverQuasiStatic:
             running = rel > s.tolerance  # a design of a batch that has converged stays where it is
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=m.device)
-            p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices, active=running)
+            p, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, band=band, active=running)
             cg_total += its
             slope = _slopes(g, p)
             failed = (kinds == ContactBlock.EXACT) & running & ~(np.isfinite(slope) & (slope < 0.0))
@@ -591,7 +605,7 @@ class SolverQuasiStatic:
                 exact_ok &= ~failed
                 kinds = np.where(failed, ContactBlock.PROJECTED, kinds)
                 block = self.gradient(x, blocks=kinds)[1]
-                again, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, slices=slices, active=failed)
+                again, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, band=band, active=failed)
                 cg_total += its
                 merged = self._zeros(wp.vec3d)
                 wp.launch(

@@ -1,0 +1,272 @@
+"""Warp kernels of the exact linear solve of a swept shell: K + C as a periodic block band.
+
+A t-slice is the whole cross-section of the shell at one sample t_j: its free nodes (every u_i
+but the fixed connector row, every h_k), P of them, B = 3P unknowns.  A tet spans two
+neighbouring slices and the slices close around the cushion, so with the unknowns ordered slice
+by slice, M = K + C (C the 3x3 contact blocks of the nodes) is block cyclic tridiagonal: the
+diagonal blocks A_j = M[j, j], the neighbour blocks E_j = M[j+1, j] for j < S-1 and the seam
+E_{S-1} = M[0, S-1].  Its block Cholesky factor L has the diagonal blocks L_j, the
+sub-diagonal blocks L[j+1, j] (j < S-2) and a dense last block row L[S-1, j] (the seam's fill):
+
+    L_j L_j^T = A_j - L[j, j-1] L[j, j-1]^T                      (j < S-1)
+    L[j+1, j] = E_j L_j^-T                                       (j < S-2)
+    L[S-1, j] = (M[S-1, j] - L[S-1, j-1] L[j, j-1]^T) L_j^-T     (j < S-1)
+    L_{S-1} L_{S-1}^T = A_{S-1} - sum_j L[S-1, j] L[S-1, j]^T
+
+About 4 S B^3 flops to factor and 6 S B^2 to solve; each design of a batch is one thread
+block (Warp's tile Cholesky, triangular solves and products), walking its slices in order.
+
+Arrays (float64, a leading design axis D): band blocks (D, S, B, B) [N/mm]; the factor's
+``sub`` and ``row`` hold L[j+1, j] and L[S-1, j] at index j + 1 (index 0 stays zero, so the
+first slice takes the same path as the others); vectors are (D, S, B, 1) (``forward``, the
+forward substitution's result, is (D, S + 1, B, 1) with the same shift) [N] or [mm].
+``slice_nodes`` (S, P) names the node of every slot, ``node_slot`` (N,) the slot of every node
+(-1 for a fixed node) and ``node_slice`` (N,) its slice.  A block that is not positive definite
+(exact contact blocks far from the equilibrium) gives NaNs, which the caller detects.
+"""
+
+import functools
+
+import warp as wp
+
+from .elastic import lame, shape_gradients, tet_nodes
+
+
+@wp.func
+def _gradient(g0: wp.vec3d, g1: wp.vec3d, g2: wp.vec3d, g3: wp.vec3d, a: int):
+    if a == 0:
+        return g0
+    if a == 1:
+        return g1
+    if a == 2:
+        return g2
+    return g3
+
+
+@wp.kernel
+def band_stiffness_kernel(
+    # Model:
+    tets: wp.array2d(dtype=wp.int32),
+    inv_dm: wp.array2d(dtype=wp.mat33d),
+    volume: wp.array2d(dtype=wp.float64),
+    young: wp.float64,
+    poisson: wp.float64,
+    node_slice: wp.array(dtype=wp.int32),
+    node_slot: wp.array(dtype=wp.int32),
+    # Outputs:
+    diagonal_out: wp.array4d(dtype=wp.float64),
+    upper_out: wp.array4d(dtype=wp.float64),
+    seam_out: wp.array3d(dtype=wp.float64),
+):
+    """Accumulate K_ab = V (lam g_a g_b^T + mu (g_a . g_b) I + mu g_b g_a^T) [N/mm] of every pair
+    of free nodes of a tet into K's band: A_j where both lie in slice j, U_j = K[j, j+1] (stored
+    as the transpose of K[j+1, j]) where a lies in the slice after b's, the seam K[0, S-1] where
+    a lies in slice 0 and b in the last (outputs zeroed)."""
+    d, e = wp.tid()
+    t = tet_nodes(tets, e)
+    g0, g1, g2, g3 = shape_gradients(inv_dm[d, e])
+    mu, lam = lame(young, poisson)
+    vol = volume[d, e]
+    slices = diagonal_out.shape[1]
+    for a in range(4):
+        sa = node_slot[t[a]]
+        if sa >= 0:
+            ga = _gradient(g0, g1, g2, g3, a)
+            ja = node_slice[t[a]]
+            for b in range(4):
+                sb = node_slot[t[b]]
+                jb = node_slice[t[b]]
+                if sb >= 0 and (ja == jb or ja == (jb + 1) % slices):
+                    gb = _gradient(g0, g1, g2, g3, b)
+                    k = vol * (
+                        lam * wp.outer(ga, gb)
+                        + mu * wp.dot(ga, gb) * wp.identity(n=3, dtype=wp.float64)
+                        + mu * wp.outer(gb, ga)
+                    )
+                    for r in range(3):
+                        for c in range(3):
+                            if ja == jb:
+                                wp.atomic_add(diagonal_out, d, ja, 3 * sa + r, 3 * sb + c, k[r, c])
+                            elif ja == 0:
+                                wp.atomic_add(seam_out, d, 3 * sa + r, 3 * sb + c, k[r, c])
+                            else:
+                                wp.atomic_add(upper_out, d, jb, 3 * sb + c, 3 * sa + r, k[r, c])
+
+
+@wp.kernel
+def band_diagonal_kernel(
+    # Inputs:
+    stiffness: wp.array4d(dtype=wp.float64),
+    contact_block: wp.array2d(dtype=wp.mat33d),
+    slice_nodes: wp.array2d(dtype=wp.int32),
+    # Outputs:
+    diagonal_out: wp.array4d(dtype=wp.float64),
+):
+    """A_j = K_j + C_j: one row of a slice's diagonal block, its node's contact block added."""
+    d, s, row = wp.tid()
+    a = row // 3
+    cb = contact_block[d, slice_nodes[s, a]]
+    for c in range(diagonal_out.shape[3]):
+        v = stiffness[d, s, row, c]
+        if c // 3 == a:
+            v += cb[row - 3 * a, c - 3 * a]
+        diagonal_out[d, s, row, c] = v
+
+
+@wp.kernel
+def gather_kernel(
+    # Inputs:
+    slice_nodes: wp.array2d(dtype=wp.int32),
+    r: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    out: wp.array4d(dtype=wp.float64),
+):
+    """A nodal vector (D, N) in the band's order (D, S, B, 1)."""
+    d, s, a = wp.tid()
+    v = r[d, slice_nodes[s, a]]
+    for c in range(3):
+        out[d, s, 3 * a + c, 0] = v[c]
+
+
+@wp.kernel
+def scatter_kernel(
+    # Inputs:
+    running: wp.array(dtype=wp.int32),
+    slice_nodes: wp.array2d(dtype=wp.int32),
+    x: wp.array4d(dtype=wp.float64),
+    # Outputs:
+    out: wp.array2d(dtype=wp.vec3d),
+):
+    """A vector in the band's order (D, S, B, 1) back on its nodes (D, N); zero for a design
+    with ``running[d] == 0`` (fixed nodes are left as they are: zero)."""
+    d, s, a = wp.tid()
+    v = wp.vec3d()
+    if running[d] != 0:
+        v = wp.vec3d(x[d, s, 3 * a, 0], x[d, s, 3 * a + 1, 0], x[d, s, 3 * a + 2, 0])
+    out[d, slice_nodes[s, a]] = v
+
+
+@wp.kernel
+def finite_kernel(
+    # Inputs:
+    running: wp.array(dtype=wp.int32),
+    lower: wp.array4d(dtype=wp.float64),
+    # Outputs:
+    finite_out: wp.array(dtype=wp.int32),
+):
+    """finite_out[d] = 0 where a diagonal entry of design d's factor is not finite (a block that
+    was not positive definite) or design d is not running (``finite_out`` filled with 1)."""
+    d, s, j = wp.tid()
+    v = lower[d, s, j, j]
+    if running[d] == 0 or not wp.isfinite(v) or v <= wp.float64(0.0):
+        finite_out[d] = 0
+
+
+@functools.cache
+def factor_kernel(unknowns: int):
+    """The tiled kernel that factors each running design's band, for slices of ``unknowns``.
+
+    It keeps six B x B tiles in shared memory (28.8 kB each at B = 60), every transpose an alias
+    of one: ``sub`` and ``row`` are stored transposed, and the factor and triangular solves
+    work in place."""
+    size = unknowns
+
+    @wp.kernel(module="unique")
+    def band_factor_kernel(
+        # Inputs:
+        running: wp.array(dtype=wp.int32),
+        diagonal: wp.array4d(dtype=wp.float64),
+        upper: wp.array4d(dtype=wp.float64),
+        seam: wp.array3d(dtype=wp.float64),
+        # Outputs:
+        lower_out: wp.array4d(dtype=wp.float64),
+        sub_out: wp.array4d(dtype=wp.float64),
+        row_out: wp.array4d(dtype=wp.float64),
+    ):
+        d = wp.tid()
+        if running[d] == 0:
+            return
+        slices = diagonal.shape[1]
+        last = wp.tile_load(diagonal[d, slices - 1], shape=(size, size), storage="shared")
+        x = wp.tile_zeros(shape=(size, size), dtype=wp.float64, storage="shared")
+        y = wp.tile_zeros(shape=(size, size), dtype=wp.float64, storage="shared")
+        for j in range(slices - 1):
+            sub_t = wp.tile_load(sub_out[d, j], shape=(size, size), storage="shared")  # L[j, j-1]^T; 0 for j = 0
+            row_t = wp.tile_load(row_out[d, j], shape=(size, size), storage="shared")  # L[S-1, j-1]^T; 0 for j = 0
+            g = wp.tile_load(diagonal[d, j], shape=(size, size), storage="shared")
+            wp.tile_matmul(wp.tile_transpose(sub_t), sub_t, g, alpha=-1.0, beta=1.0)
+            wp.tile_cholesky_inplace(g)
+            wp.tile_store(lower_out[d, j], g)
+            # L[j+1, j]^T = L_j^-1 K[j, j+1]; K[S-2, S-1] lies in the last block column instead.
+            wp.tile_assign(
+                x,
+                wp.tile_load(upper[d, j], shape=(size, size))
+                * wp.where(j < slices - 2, wp.float64(1.0), wp.float64(0.0)),
+            )
+            wp.tile_lower_solve_inplace(g, x)
+            wp.tile_store(sub_out[d, j + 1], x)
+            # L[S-1, j]^T = L_j^-1 (M[j, S-1] - L[j, j-1] L[S-1, j-1]^T); M[j, S-1] is the seam for
+            # j = 0, K[S-2, S-1] for j = S-2 and zero between.
+            wp.tile_assign(
+                y,
+                wp.tile_load(seam[d], shape=(size, size)) * wp.where(j == 0, wp.float64(1.0), wp.float64(0.0))
+                + wp.tile_load(upper[d, j], shape=(size, size))
+                * wp.where(j == slices - 2, wp.float64(1.0), wp.float64(0.0)),
+            )
+            wp.tile_matmul(wp.tile_transpose(sub_t), row_t, y, alpha=-1.0, beta=1.0)
+            wp.tile_lower_solve_inplace(g, y)
+            wp.tile_store(row_out[d, j + 1], y)
+            wp.tile_matmul(wp.tile_transpose(y), y, last, alpha=-1.0, beta=1.0)
+        wp.tile_cholesky_inplace(last)
+        wp.tile_store(lower_out[d, slices - 1], last)
+
+    return band_factor_kernel
+
+
+@functools.cache
+def solve_kernel(unknowns: int):
+    """The tiled kernel that solves L L^T x = b for each running design, slices of ``unknowns``."""
+    size = unknowns
+
+    @wp.kernel(module="unique")
+    def band_solve_kernel(
+        # Inputs:
+        running: wp.array(dtype=wp.int32),
+        lower: wp.array4d(dtype=wp.float64),
+        sub: wp.array4d(dtype=wp.float64),
+        row: wp.array4d(dtype=wp.float64),
+        rhs: wp.array4d(dtype=wp.float64),
+        # Outputs:
+        forward_out: wp.array4d(dtype=wp.float64),
+        x_out: wp.array4d(dtype=wp.float64),
+    ):
+        d = wp.tid()
+        if running[d] == 0:
+            return
+        slices = lower.shape[1]
+        # Forward: L y = b, slice by slice; the last slice gathers the seam's row.
+        last = wp.tile_load(rhs[d, slices - 1], shape=(size, 1), storage="shared")
+        for j in range(slices - 1):
+            v = wp.tile_load(rhs[d, j], shape=(size, 1), storage="shared")
+            y_prev = wp.tile_load(forward_out[d, j], shape=(size, 1))  # y_{j-1}; zero for j = 0
+            sub_t = wp.tile_load(sub[d, j], shape=(size, size), storage="shared")  # L[j, j-1]^T
+            wp.tile_matmul(wp.tile_transpose(sub_t), y_prev, v, alpha=-1.0, beta=1.0)
+            y = wp.tile_lower_solve(wp.tile_load(lower[d, j], shape=(size, size), storage="shared"), v)
+            wp.tile_store(forward_out[d, j + 1], y)
+            row_t = wp.tile_load(row[d, j + 1], shape=(size, size), storage="shared")  # L[S-1, j]^T
+            wp.tile_matmul(wp.tile_transpose(row_t), y, last, alpha=-1.0, beta=1.0)
+        l_last = wp.tile_load(lower[d, slices - 1], shape=(size, size), storage="shared")
+        x_last = wp.tile_upper_solve(wp.tile_transpose(l_last), wp.tile_lower_solve(l_last, last))
+        wp.tile_store(x_out[d, slices - 1], x_last)
+        # Backward: L^T x = y, from the slice before the last down to the first.
+        for k in range(slices - 1):
+            j = slices - 2 - k
+            v = wp.tile_load(forward_out[d, j + 1], shape=(size, 1), storage="shared")
+            x_next = wp.tile_load(x_out[d, j + 1], shape=(size, 1))  # x_{j+1} (sub is zero for j = S-2)
+            wp.tile_matmul(wp.tile_load(sub[d, j + 1], shape=(size, size)), x_next, v, alpha=-1.0, beta=1.0)
+            wp.tile_matmul(wp.tile_load(row[d, j + 1], shape=(size, size)), x_last, v, alpha=-1.0, beta=1.0)
+            lj = wp.tile_load(lower[d, j], shape=(size, size), storage="shared")
+            x = wp.tile_upper_solve(wp.tile_transpose(lj), v)
+            wp.tile_store(x_out[d, j], x)
+
+    return band_solve_kernel

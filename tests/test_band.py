@@ -1,0 +1,229 @@
+"""The exact band solve of a swept shell (warpmask.sim.band) against independent NumPy references.
+
+K's band against a textbook assembly of the whole stiffness; the factor and solve kernels against
+a dense LAPACK solve of a random periodic block band and of the assembled Newton matrix K + C at a
+fit; Newton with the band against Newton with the block-Jacobi PCG (another linear solver, the
+same equilibrium); a block that is not positive definite caught, not solved.
+"""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import warp as wp
+from test_elastic import assemble_stiffness
+
+from warpmask.commands.placement import setup_scene
+from warpmask.geometry.sweep import ShellResolution
+from warpmask.io.scene import load_scene
+from warpmask.kernels import band_solve as band_kernels
+from warpmask.kernels import pcg as pcg_kernels
+from warpmask.sim.band import BLOCK_DIM, BandFactor
+from warpmask.sim.material import MaterialModel
+from warpmask.sim.solver import Preconditioner, SolverQuasiStatic, SolverSettings
+
+RES = ShellResolution(n_u=7, n_t=30, n_h=2)  # 6 x 2 free nodes a slice: 36 unknowns
+
+
+@pytest.fixture(scope="module")
+def shell():
+    """The embedded default scene's cushion, coarsely meshed."""
+    return setup_scene(replace(load_scene("default"), resolution=RES), device="cpu").model
+
+
+def _dofs(nodes):
+    return (3 * np.asarray(nodes)[:, None] + np.arange(3)[None, :]).ravel()
+
+
+def test_band_blocks_are_those_of_an_independently_assembled_stiffness(shell):
+    solver = SolverQuasiStatic(shell)
+    band = BandFactor(solver, solver.band)
+    k = assemble_stiffness(shell.rest_numpy(0), shell.topology.tets, shell.material.young, shell.material.poisson)
+    nodes = solver.band.slice_nodes_np
+    slices = nodes.shape[0]
+    tol = 1e-10 * np.abs(k).max()
+    diagonal, upper, seam = band.diagonal.numpy()[0], band.upper.numpy()[0], band.seam.numpy()[0]
+    for j in range(slices):
+        np.testing.assert_allclose(diagonal[j], k[np.ix_(_dofs(nodes[j]), _dofs(nodes[j]))], rtol=0, atol=tol)
+        if j < slices - 1:
+            np.testing.assert_allclose(upper[j], k[np.ix_(_dofs(nodes[j]), _dofs(nodes[j + 1]))], rtol=0, atol=tol)
+        # A tet spans two neighbouring slices at most: K has nothing beyond the band.
+        for far in range(j + 2, slices - (1 if j == 0 else 0)):
+            assert np.abs(k[np.ix_(_dofs(nodes[j]), _dofs(nodes[far]))]).max() <= tol
+    np.testing.assert_allclose(seam, k[np.ix_(_dofs(nodes[0]), _dofs(nodes[-1]))], rtol=0, atol=tol)
+    assert np.abs(seam).max() > 1e-3 * np.abs(k).max()  # the shell closes: the seam couples
+    # Every slice is a different set of free nodes, and together they are all the free nodes.
+    assert np.array_equal(np.sort(nodes.ravel()), np.flatnonzero(~shell.topology.fixed))
+
+
+def _random_band(rng, designs, slices, size, *, indefinite=()):
+    """A random symmetric periodic block band (dense (D, n, n)) and its blocks for the kernels."""
+    n = slices * size
+    dense = np.zeros((designs, n, n))
+    block = lambda j: slice(j * size, (j + 1) * size)  # noqa: E731
+    for d in range(designs):
+        for j in range(slices):
+            a = rng.normal(size=(size, size))
+            shift = -4.0 * size if d in indefinite and j == slices // 2 else 6.0 * size
+            dense[d, block(j), block(j)] = a @ a.T + shift * np.eye(size)
+            e = rng.normal(size=(size, size))
+            k = (j + 1) % slices
+            dense[d, block(k), block(j)] += e
+            dense[d, block(j), block(k)] += e.T
+    diagonal = np.stack([[dense[d, block(j), block(j)] for j in range(slices)] for d in range(designs)])
+    upper = np.zeros_like(diagonal)
+    for j in range(slices - 1):
+        upper[:, j] = dense[:, block(j), block(j + 1)]
+    seam = dense[:, block(0), block(slices - 1)]
+    return dense, diagonal, upper, seam
+
+
+def _factor_and_solve(diagonal, upper, seam, rhs, running):
+    designs, slices, size, _ = diagonal.shape
+    f = lambda a: wp.array(a, dtype=wp.float64, device="cpu")  # noqa: E731
+    lower, sub, row = (f(np.zeros_like(diagonal)) for _ in range(3))
+    run = wp.array(running.astype(np.int32), dtype=wp.int32, device="cpu")
+    wp.launch_tiled(
+        band_kernels.factor_kernel(size),
+        dim=[designs],
+        inputs=[run, f(diagonal), f(upper), f(seam)],
+        outputs=[lower, sub, row],
+        block_dim=BLOCK_DIM,
+        device="cpu",
+    )
+    forward, x = f(np.zeros((designs, slices + 1, size, 1))), f(np.zeros((designs, slices, size, 1)))
+    wp.launch_tiled(
+        band_kernels.solve_kernel(size),
+        dim=[designs],
+        inputs=[run, lower, sub, row, f(rhs)],
+        outputs=[forward, x],
+        block_dim=BLOCK_DIM,
+        device="cpu",
+    )
+    finite = wp.ones(designs, dtype=wp.int32, device="cpu")
+    wp.launch(band_kernels.finite_kernel, dim=lower.shape[:3], inputs=[run, lower], outputs=[finite], device="cpu")
+    return x.numpy().reshape(designs, -1), finite.numpy()
+
+
+@pytest.mark.parametrize("slices", [3, 4, 9])
+def test_factor_and_solve_kernels_solve_a_random_periodic_band(slices):
+    # 3 slices: every slice neighbours the seam; the smallest band the factor takes.
+    rng = np.random.default_rng(slices)
+    dense, diagonal, upper, seam = _random_band(rng, 2, slices, 6)
+    rhs = rng.normal(size=(2, slices, 6, 1))
+    x, finite = _factor_and_solve(diagonal, upper, seam, rhs, np.ones(2, dtype=bool))
+    expected = np.linalg.solve(dense, rhs.reshape(2, -1, 1))[..., 0]
+    np.testing.assert_allclose(x, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+    assert finite.tolist() == [1, 1]
+
+
+def test_a_band_that_is_not_positive_definite_is_flagged_and_a_stopped_design_left_alone():
+    rng = np.random.default_rng(2)
+    dense, diagonal, upper, seam = _random_band(rng, 3, 5, 6, indefinite=(1,))
+    assert np.linalg.eigvalsh(dense[1]).min() < 0 < np.linalg.eigvalsh(dense[0]).min()
+    rhs = rng.normal(size=(3, 5, 6, 1))
+    x, finite = _factor_and_solve(diagonal, upper, seam, rhs, np.array([True, True, False]))
+    assert finite.tolist() == [1, 0, 0]
+    np.testing.assert_allclose(x[0], np.linalg.solve(dense[0], rhs[0].ravel()), rtol=0, atol=1e-12)
+    assert not x[2].any()  # a design that is not running is not solved
+
+
+def _newton_system(solver, x):
+    g, block, _, _, _ = solver.gradient(x)
+    r = wp.zeros_like(g)
+    wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[solver.model.fixed, g], outputs=[r], device="cpu")
+    return r, block
+
+
+def _dense_newton_matrix(model, block):
+    """K + C on the free unknowns, assembled from the textbook stiffness and the contact blocks."""
+    k = assemble_stiffness(model.rest_numpy(0), model.topology.tets, model.material.young, model.material.poisson)
+    for i, c in enumerate(block.numpy()[0]):
+        k[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] += c
+    free = _dofs(np.flatnonzero(~model.topology.fixed))
+    return k[np.ix_(free, free)], free
+
+
+def test_the_band_solve_of_the_newton_system_is_the_dense_solve_of_the_assembled_matrix(shell):
+    solver = SolverQuasiStatic(shell)
+    x = solver.solve(shell.state())[0].positions  # at the fit: contact blocks on the ridge
+    r, block = _newton_system(solver, x)
+    before = solver._workspace.band_solves
+    step, iterations, _ = solver._cg(x, r, block, 400, 1e-6, band=True)
+    assert iterations == 0 and solver._workspace.band_solves == before + 1
+    matrix, free = _dense_newton_matrix(shell, block)
+    assert np.abs(block.numpy()).max() > 1.0  # contact blocks take part
+    expected = np.linalg.solve(matrix, r.numpy()[0].ravel()[free])
+    got = step.numpy()[0].ravel()
+    assert np.linalg.norm(got[free] - expected) <= 1e-10 * np.linalg.norm(expected)
+    assert not np.delete(got, free).any()  # the fixed nodes do not move
+
+
+def test_newton_with_the_band_reaches_the_equilibrium_of_newton_with_the_pcg(shell):
+    tolerance = 1e-8
+    band = SolverQuasiStatic(shell, SolverSettings(tolerance=tolerance))
+    pcg = SolverQuasiStatic(shell, SolverSettings(tolerance=tolerance, preconditioner=Preconditioner.BLOCK_JACOBI))
+    assert band.band is not None and pcg.band is None
+    (xb, rb), (xp, rp) = band.solve(shell.state()), pcg.solve(shell.state())
+    assert rb.converged and rp.converged
+    assert rb.cg_iterations == 0 and rb.band_solves == rb.newton_iterations > 0
+    assert rp.band_solves == 0 and rp.cg_iterations > 0
+    # Both residuals are below 1e-8 of the contact force; the stiffness turns that into a distance.
+    moved = np.abs(xp.positions.numpy() - shell.rest_numpy(0)[None]).max()
+    assert moved > 0.5
+    np.testing.assert_allclose(xb.positions.numpy(), xp.positions.numpy(), rtol=0, atol=1e-5)
+
+
+def test_the_band_preconditions_the_pcg_of_the_exact_neo_hookean_hessian(shell):
+    scene = replace(load_scene("default"), resolution=RES)
+    scene = replace(scene, material=replace(scene.material, model=MaterialModel.NEO_HOOKEAN))
+    neo = setup_scene(scene, device="cpu").model
+    # Halfway to the linear fit: compressed (H(x) is not K) and touching (contact blocks).
+    rest, fit = shell.rest_numpy(0), SolverQuasiStatic(shell).solve(shell.state())[0].positions.numpy()[0]
+    x = wp.array((0.5 * (rest + fit))[None], dtype=wp.vec3d, device="cpu")
+    counts, steps = {}, {}
+    for preconditioner in (Preconditioner.BAND, Preconditioner.BLOCK_JACOBI):
+        solver = SolverQuasiStatic(neo, SolverSettings(exact_hessian=True, preconditioner=preconditioner))
+        r, block = _newton_system(solver, x)
+        assert np.abs(block.numpy()).max() > 1.0
+        step, counts[preconditioner], _ = solver._cg(x, r, block, 5000, 1e-10, band=True)
+        steps[preconditioner] = step.numpy()
+    reference = steps[Preconditioner.BLOCK_JACOBI]
+    np.testing.assert_allclose(steps[Preconditioner.BAND], reference, rtol=0, atol=1e-7 * np.abs(reference).max())
+    assert 0 < counts[Preconditioner.BAND] < counts[Preconditioner.BLOCK_JACOBI] / 4, counts
+
+
+def test_auto_uses_the_band_where_it_fits_and_band_says_where_it_does_not(shell):
+    assert SolverQuasiStatic(shell).band is not None
+    assert SolverQuasiStatic(shell, SolverSettings(preconditioner=Preconditioner.BLOCK_JACOBI)).band is None
+    scene = replace(load_scene("default"), resolution=ShellResolution(n_u=11, n_t=12, n_h=3))  # 90 unknowns
+    large = setup_scene(scene, device="cpu").model
+    assert SolverQuasiStatic(large).band is None
+    with pytest.raises(ValueError, match="at most 64 unknowns a slice"):
+        SolverQuasiStatic(large, SolverSettings(preconditioner=Preconditioner.BAND))
+
+
+def test_a_batch_band_solve_gives_each_design_its_own_step(shell):
+    from warpmask.sim.model import ModelBuilder
+
+    setup = setup_scene(replace(load_scene("default"), resolution=RES), device="cpu")
+    faces = [setup.face, setup.face.translated(np.array([0.0, 0.0, 1.5]))]
+
+    def steps(which, active=None):
+        builder = ModelBuilder()
+        for f in which:
+            builder.add_cushion(setup.design, builder.add_face(faces[f]))
+        m = builder.finalize(resolution=RES, material=setup.scene.material, device="cpu")
+        solver = SolverQuasiStatic(m)
+        x = solver.pin(m.state().positions)
+        r, block = _newton_system(solver, x)
+        return solver._cg(x, r, block, 400, 1e-6, band=True, active=active)[0].numpy()
+
+    batch = steps([0, 1])
+    for d in (0, 1):
+        alone = steps([d])[0]
+        assert np.abs(alone).max() > 0.1
+        np.testing.assert_allclose(batch[d], alone, rtol=0, atol=1e-12 * np.abs(alone).max())
+    left_out = steps([0, 1], active=np.array([True, False]))
+    np.testing.assert_allclose(left_out[0], batch[0], rtol=0, atol=1e-12 * np.abs(batch[0]).max())
+    assert not left_out[1].any()

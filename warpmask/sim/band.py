@@ -1,0 +1,149 @@
+"""The exact linear solve of a swept shell: K + C factored as a periodic block band.
+
+Each t-slice of the shell couples only to its two neighbours, so K + C (C the contact blocks) is
+block cyclic tridiagonal in the slices (``kernels/band_solve.py``).  :class:`BandFactor` assembles
+K's band once per rest shape, factors K + C once per Newton step (a block Cholesky, one thread
+block per design) and solves with the factor: the Newton step of the linear model is then exact,
+with no PCG iteration, and for a Hessian that is not K + C (the Neo-Hookean model's exact
+Hessian) the factor of the band preconditions the PCG.
+
+Shapes: D designs, S slices, P free nodes a slice, B = 3P unknowns a slice; blocks [N/mm].
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from warpmask.kernels import band_solve as band_kernels
+
+# The factor keeps six B x B float64 tiles in shared memory (a thread block's, 256 kB at most on
+# the CPU, 227 kB on an H100): 64 unknowns a slice (21 free nodes) is the largest that fits.
+BAND_MAX_UNKNOWNS = 64
+BLOCK_DIM = 64  # threads of the thread block that factors or solves one design's band
+
+
+class BandLayout:
+    """Which slot of which t-slice every free node of a swept shell fills (device arrays).
+
+    ``slice_nodes`` (S, P) int32: the node of each slot (free nodes, in (h, u) order);
+    ``node_slice`` and ``node_slot`` (N,) int32: each node's slice and slot (-1: fixed).
+    """
+
+    def __init__(self, topology, device):
+        ijk = topology.node_ijk
+        nodes = np.stack([_slice_nodes(topology, j) for j in range(topology.resolution.n_t)])  # (S, P)
+        slot = np.full(ijk.shape[0], -1, dtype=np.int32)
+        slot[nodes] = np.arange(nodes.shape[1])[None, :]
+        self.slices, self.nodes_per_slice = nodes.shape
+        self.unknowns = 3 * nodes.shape[1]
+        self.slice_nodes_np = nodes
+        self.slice_nodes = wp.array(nodes.astype(np.int32), dtype=wp.int32, device=device)
+        self.node_slice = wp.array(ijk[:, 1].astype(np.int32), dtype=wp.int32, device=device)
+        self.node_slot = wp.array(slot, dtype=wp.int32, device=device)
+
+
+def band_fits(topology) -> bool:
+    """Whether a swept shell's band can be factored: at least 3 slices (a cycle of neighbours)
+    and at most :data:`BAND_MAX_UNKNOWNS` unknowns a slice."""
+    return topology.resolution.n_t >= 3 and slice_unknowns(topology) <= BAND_MAX_UNKNOWNS
+
+
+def slice_unknowns(topology) -> int:
+    """Unknowns of one t-slice of a swept shell (every slice has the same free nodes)."""
+    return 3 * _slice_nodes(topology, 0).size
+
+
+def _slice_nodes(topology, j: int) -> np.ndarray:
+    """The free nodes of t-slice j, in (h, u) order."""
+    return np.flatnonzero(~topology.fixed & (topology.node_ijk[:, 1] == j))
+
+
+class BandFactor:
+    """K's band for one rest shape of a solver, and the factor of K + C (preallocated buffers).
+
+    ``diagonal`` (D, S, B, B) K's diagonal blocks, ``upper`` (D, S, B, B) K[j, j+1] (j < S-1),
+    ``seam`` (D, B, B) K[0, S-1]; the factor's ``lower``, ``sub`` and ``row`` as in
+    ``kernels/band_solve.py``.
+    """
+
+    def __init__(self, solver, layout: BandLayout):
+        m = solver.model
+        self.layout = layout
+        self.device = m.device
+        d, s, b = m.design_count, layout.slices, layout.unknowns
+        blocks = lambda: wp.zeros((d, s, b, b), dtype=wp.float64, device=m.device)  # noqa: E731
+        self.diagonal, self.upper, self.shifted = blocks(), blocks(), blocks()
+        self.seam = wp.zeros((d, b, b), dtype=wp.float64, device=m.device)
+        self.lower, self.sub, self.row = blocks(), blocks(), blocks()
+        self.rhs = wp.zeros((d, s, b, 1), dtype=wp.float64, device=m.device)
+        self.forward = wp.zeros((d, s + 1, b, 1), dtype=wp.float64, device=m.device)  # index 0 stays zero
+        self.x = wp.zeros((d, s, b, 1), dtype=wp.float64, device=m.device)
+        self.finite = wp.ones(d, dtype=wp.int32, device=m.device)
+        self._factor = band_kernels.factor_kernel(b)
+        self._solve = band_kernels.solve_kernel(b)
+        wp.launch(
+            band_kernels.band_stiffness_kernel,
+            dim=(d, m.tet_count),
+            inputs=[*solver._tet_inputs(), layout.node_slice, layout.node_slot],
+            outputs=[self.diagonal, self.upper, self.seam],
+            device=m.device,
+        )
+
+    def factor(self, contact_block: wp.array, running: wp.array) -> None:
+        """Factor K + C for the designs with ``running[d] != 0`` (C: (D, N) mat33d [N/mm]); a
+        design whose K + C is not positive definite gets a non-finite factor (see :meth:`check`)."""
+        layout = self.layout
+        wp.launch(
+            band_kernels.band_diagonal_kernel,
+            dim=self.shifted.shape[:3],
+            inputs=[self.diagonal, contact_block, layout.slice_nodes],
+            outputs=[self.shifted],
+            device=self.device,
+        )
+        wp.launch_tiled(
+            self._factor,
+            dim=[self.shifted.shape[0]],
+            inputs=[running, self.shifted, self.upper, self.seam],
+            outputs=[self.lower, self.sub, self.row],
+            block_dim=BLOCK_DIM,
+            device=self.device,
+        )
+
+    def check(self, running: wp.array) -> wp.array:
+        """(D,) int32 on the device: 1 where design d's factor is finite and positive and it is
+        running, else 0."""
+        self.finite.fill_(1)
+        wp.launch(
+            band_kernels.finite_kernel,
+            dim=self.lower.shape[:3],
+            inputs=[running, self.lower],
+            outputs=[self.finite],
+            device=self.device,
+        )
+        return self.finite
+
+    def solve(self, r: wp.array, out: wp.array, running: wp.array) -> None:
+        """``out`` = (K + C)^-1 ``r`` on the free nodes for the designs with ``running[d] != 0``
+        (zero for the others; ``r`` and ``out`` (D, N) vec3d [N] and [mm]; fixed nodes of ``out``
+        are left as they are)."""
+        layout = self.layout
+        dims = (r.shape[0], layout.slices, layout.nodes_per_slice)
+        wp.launch(
+            band_kernels.gather_kernel, dim=dims, inputs=[layout.slice_nodes, r], outputs=[self.rhs], device=self.device
+        )
+        wp.launch_tiled(
+            self._solve,
+            dim=[r.shape[0]],
+            inputs=[running, self.lower, self.sub, self.row, self.rhs],
+            outputs=[self.forward, self.x],
+            block_dim=BLOCK_DIM,
+            device=self.device,
+        )
+        wp.launch(
+            band_kernels.scatter_kernel,
+            dim=dims,
+            inputs=[running, layout.slice_nodes, self.x],
+            outputs=[out],
+            device=self.device,
+        )
