@@ -6,7 +6,6 @@ preconditioner and dot product), so a wrong fused kernel, a stale graph buffer o
 ping-pong would show up as a different step.
 """
 
-
 import numpy as np
 import pytest
 import warp as wp
