@@ -17,6 +17,7 @@ import pytest
 REPO_ROOT = Path(__file__).resolve().parent.parent
 QUICK_RESULTS = (  # what each study of all --quick writes (tools/bench.py: outputs)
     "bench/fit_cpu.json",
+    "bench/band_cpu.json",
     "fit_speed_error.md",
     "bench/fit_baseline_cpu.json",
     "gradients.json",

@@ -40,6 +40,7 @@ from tools.common import REPO_ROOT  # noqa: E402
 
 STUDIES = {  # command name: (module of tools, what it measures)
     "fit": ("bench_fit", "speed against error of the fit: tolerance and fixed-iteration solves, CUDA graphs"),
+    "band": ("band_speed", "the band factor and solve kernels alone: time per batch size, error against LAPACK"),
     "speed-error": ("fit_speed_error", "the fit's tables and Pareto plot from the fit JSONs (docs/fit_speed_error.md)"),
     "baseline": ("fit_baseline", "SciPy L-BFGS on the same energy: the time ratio at equal error"),
     "gradients": ("gradient_study", "tape and adjoint gradients against central differences; time, memory"),
@@ -120,6 +121,7 @@ def outputs(docs: Path) -> dict[str, list[str]]:
     bench = docs / "bench"
     return {
         "fit": ["--out", str(bench / "fit_cpu.json")],
+        "band": ["--out", str(bench / "band_cpu.json")],
         "speed-error": [str(bench / "fit_cpu.json"), "--out", str(docs / "fit_speed_error.md")],
         "baseline": ["--out", str(bench / "fit_baseline_cpu.json")],
         "gradients": ["--out", str(docs / "gradients.md")],
@@ -139,6 +141,7 @@ def quick_settings(scene: str) -> dict[str, list[str]]:
     not named here are left out: the module docstring says why)."""
     return {
         "fit": ["--scene", scene, "--repeat", "1", "--newton", "2", "4", "--cg", "10"],
+        "band": ["--batch-sizes", "1", "--slices", "4", "--unknowns", "6", "--repeat", "1"],
         "speed-error": [],
         "baseline": ["--scene", scene, "--repeat", "1", "--time-limit", "1"],
         "gradients": ["--scene", scene, "--directions", "1", "--tape-iterations", "1x10", "2x20"],

@@ -1,0 +1,126 @@
+"""The band factor and solve kernels alone: time per batch size and error against LAPACK.
+
+    python tools/bench.py band --device cuda:0 [--batch-sizes 1 16 64 256] [--out FILE.json]
+
+A random symmetric positive definite periodic block band of the default shell's shape (50 slices
+of 60 unknowns, ``--slices``/``--unknowns``) for every design of a batch; the factor
+(``kernels/band_solve.py``) and one solve timed (wall clock, medians of ``--repeat`` after a
+warm-up, device synchronised), and the solve's relative error against ``numpy.linalg.solve`` of
+the dense matrix for the first design.  Writes ``docs/bench/band_<device>.json`` (``--out``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import warp as wp
+
+from tools.common import BENCH, run_header, study_parser, write_json
+from warpmask.kernels import band_solve as band_kernels
+from warpmask.sim.band import BLOCK_DIM
+
+
+def _band(rng, slices: int, size: int):
+    """One random SPD periodic block band: dense matrix, diagonal, upper and seam blocks."""
+    n = slices * size
+    dense = np.zeros((n, n))
+    block = lambda j: slice(j * size, (j + 1) * size)  # noqa: E731
+    for j in range(slices):
+        a = rng.normal(size=(size, size))
+        dense[block(j), block(j)] = a @ a.T + 6.0 * size * np.eye(size)
+        e = rng.normal(size=(size, size))
+        dense[block((j + 1) % slices), block(j)] += e
+        dense[block(j), block((j + 1) % slices)] += e.T
+    diagonal = np.stack([dense[block(j), block(j)] for j in range(slices)])
+    upper = np.zeros_like(diagonal)  # K[j, j+1]; the last is the seam's, kept apart
+    for j in range(slices - 1):
+        upper[j] = dense[block(j), block(j + 1)]
+    return dense, diagonal, upper, dense[block(0), block(slices - 1)]
+
+
+def _median(fn, repeat: int) -> float:
+    fn()
+    wp.synchronize()
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        wp.synchronize()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def measure(device: str, batch_sizes, slices: int, size: int, repeat: int) -> list[dict]:
+    rng = np.random.default_rng(0)
+    dense, diagonal, upper, seam = _band(rng, slices, size)
+    rhs = rng.normal(size=(slices, size, 1))
+    expected = np.linalg.solve(dense, rhs.reshape(-1))
+    factor, solve = band_kernels.factor_kernel(size), band_kernels.solve_kernel(size)
+    rows = []
+    for d in batch_sizes:
+
+        def array(a, shape=None):
+            data = np.broadcast_to(a, (d, *a.shape)) if shape is None else np.zeros(shape)
+            return wp.array(np.ascontiguousarray(data), dtype=wp.float64, device=device)
+
+        running = wp.ones(d, dtype=wp.int32, device=device)
+        diag, up, sm, b = array(diagonal), array(upper), array(seam), array(rhs)
+        lower, sub, row = (array(None, (d, slices, size, size)) for _ in range(3))
+        forward, x = array(None, (d, slices + 1, size, 1)), array(None, (d, slices, size, 1))
+
+        def run_factor():
+            wp.launch_tiled(
+                factor,
+                dim=[d],
+                inputs=[running, diag, up, sm],
+                outputs=[lower, sub, row],
+                block_dim=BLOCK_DIM,
+                device=device,
+            )
+
+        def run_solve():
+            wp.launch_tiled(
+                solve,
+                dim=[d],
+                inputs=[running, lower, sub, row, b],
+                outputs=[forward, x],
+                block_dim=BLOCK_DIM,
+                device=device,
+            )
+
+        factor_s = _median(run_factor, repeat)
+        solve_s = _median(run_solve, repeat)
+        got = x.numpy()[0].reshape(-1)
+        rows.append(
+            {
+                "designs": d,
+                "factor_s": factor_s,
+                "solve_s": solve_s,
+                "factor_per_design_s": factor_s / d,
+                "solve_per_design_s": solve_s / d,
+                "relative_error": float(np.linalg.norm(got - expected) / np.linalg.norm(expected)),
+                "designs_agree": bool(np.array_equal(x.numpy()[-1], x.numpy()[0])),
+            }
+        )
+        print(json.dumps(rows[-1]))
+    return rows
+
+
+def main(argv=None, prog=None) -> int:
+    parser = study_parser(__doc__, prog)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 4])
+    parser.add_argument("--slices", type=int, default=50)
+    parser.add_argument("--unknowns", type=int, default=60)
+    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(argv)
+    wp.config.log_level = wp.LOG_WARNING
+    header = run_header(args.device, slices=args.slices, unknowns=args.unknowns, block_dim=BLOCK_DIM)
+    rows = measure(args.device, args.batch_sizes, args.slices, args.unknowns, args.repeat)
+    out = args.out or BENCH / f"band_{args.device.replace(':', '')}.json"
+    write_json(out, {"header": header, "result": rows})
+    print(f"wrote {out}")
+    return 0
