@@ -7,7 +7,7 @@
 On the default scene, each against the library's default in the same run:
 * the fit (tolerance solve from rest; median of ``--repeat``): the material model (linear,
   Neo-Hookean with Newton steps on the rest stiffness, Neo-Hookean with its exact Hessian),
-  the preconditioner (slice, block-Jacobi) and graph replay (on, off);
+  the linear solver (the exact band solve, the block-Jacobi PCG) and graph replay (on, off);
 * the design (``--steps`` steps, set-up included): with no records, a Rerun recording, a USD
   stage, both.
 float32 is not a part one can switch: at nu = 0.49 it cannot resolve a relative residual of
@@ -37,14 +37,14 @@ def fit_variants(scene, device: str, repeat: int) -> list:
 
     base = solver_settings(scene.solver)
     variants = [
-        ("default (linear, slice preconditioner by auto, graphs)", scene.material, base),
+        ("default (linear, band solve by auto, graphs)", scene.material, base),
         ("Neo-Hookean, rest-stiffness Newton", replace(scene.material, model=MaterialModel.NEO_HOOKEAN), base),
         (
             "Neo-Hookean, exact Hessian",
             replace(scene.material, model=MaterialModel.NEO_HOOKEAN),
             replace(base, exact_hessian=True),
         ),
-        ("block-Jacobi preconditioner", scene.material, replace(base, preconditioner=Preconditioner.BLOCK_JACOBI)),
+        ("block-Jacobi PCG", scene.material, replace(base, preconditioner=Preconditioner.BLOCK_JACOBI)),
         ("no graph replay", scene.material, replace(base, cuda_graphs=False)),
         (
             "block-Jacobi, no graph replay",
@@ -75,6 +75,7 @@ def fit_variants(scene, device: str, repeat: int) -> list:
                 "relative_residual": float(report.relative_residual[0]),
                 "newton_iterations": report.newton_iterations,
                 "cg_iterations": report.cg_iterations,
+                "band_solves": report.band_solves,
             }
         )
         print(json.dumps(rows[-1]), flush=True)
@@ -140,13 +141,13 @@ def render(bench: Path = BENCH) -> None:
         ]
         base = data["fit"][0]["time_s"]
         lines += [
-            "| fit variant | time [s] | x default | Newton / PCG | status |",
+            "| fit variant | time [s] | x default | Newton / PCG / band solves | status |",
             "| :--- | ---: | ---: | ---: | :--- |",
         ]
         for r in data["fit"]:
             lines.append(
                 f"| {r['part']} | {r['time_s']:.3f} | {r['time_s'] / base:.2f} | {r['newton_iterations']} / "
-                f"{r['cg_iterations']} | {r['status']} |"
+                f"{r['cg_iterations']} / {r.get('band_solves', 0)} | {r['status']} |"
             )
         base = data["design"][0]["time_s"]
         lines += [
