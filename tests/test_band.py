@@ -16,9 +16,8 @@ from test_elastic import assemble_stiffness
 from warpmask.commands.placement import setup_scene
 from warpmask.geometry.sweep import ShellResolution
 from warpmask.io.scene import load_scene
-from warpmask.kernels import band_solve as band_kernels
 from warpmask.kernels import pcg as pcg_kernels
-from warpmask.sim.band import BLOCK_DIM, BandFactor
+from warpmask.sim.band import BandFactor, band_check, random_band, solve_band
 from warpmask.sim.material import MaterialModel
 from warpmask.sim.solver import Preconditioner, SolverQuasiStatic, SolverSettings
 
@@ -56,62 +55,14 @@ def test_band_blocks_are_those_of_an_independently_assembled_stiffness(shell):
     assert np.array_equal(np.sort(nodes.ravel()), np.flatnonzero(~shell.topology.fixed))
 
 
-def _random_band(rng, designs, slices, size, *, indefinite=()):
-    """A random symmetric periodic block band (dense (D, n, n)) and its blocks for the kernels."""
-    n = slices * size
-    dense = np.zeros((designs, n, n))
-    block = lambda j: slice(j * size, (j + 1) * size)  # noqa: E731
-    for d in range(designs):
-        for j in range(slices):
-            a = rng.normal(size=(size, size))
-            shift = -4.0 * size if d in indefinite and j == slices // 2 else 6.0 * size
-            dense[d, block(j), block(j)] = a @ a.T + shift * np.eye(size)
-            e = rng.normal(size=(size, size))
-            k = (j + 1) % slices
-            dense[d, block(k), block(j)] += e
-            dense[d, block(j), block(k)] += e.T
-    diagonal = np.stack([[dense[d, block(j), block(j)] for j in range(slices)] for d in range(designs)])
-    upper = np.zeros_like(diagonal)
-    for j in range(slices - 1):
-        upper[:, j] = dense[:, block(j), block(j + 1)]
-    seam = dense[:, block(0), block(slices - 1)]
-    return dense, diagonal, upper, seam
-
-
-def _factor_and_solve(diagonal, upper, seam, rhs, running):
-    designs, slices, size, _ = diagonal.shape
-    f = lambda a: wp.array(a, dtype=wp.float64, device="cpu")  # noqa: E731
-    lower, sub, row = (f(np.zeros_like(diagonal)) for _ in range(3))
-    run = wp.array(running.astype(np.int32), dtype=wp.int32, device="cpu")
-    wp.launch_tiled(
-        band_kernels.factor_kernel(size),
-        dim=[designs],
-        inputs=[run, f(diagonal), f(upper), f(seam)],
-        outputs=[lower, sub, row],
-        block_dim=BLOCK_DIM,
-        device="cpu",
-    )
-    forward, x = f(np.zeros((designs, slices + 1, size, 1))), f(np.zeros((designs, slices, size, 1)))
-    wp.launch_tiled(
-        band_kernels.solve_kernel(size),
-        dim=[designs],
-        inputs=[run, lower, sub, row, f(rhs)],
-        outputs=[forward, x],
-        block_dim=BLOCK_DIM,
-        device="cpu",
-    )
-    finite = wp.ones(designs, dtype=wp.int32, device="cpu")
-    wp.launch(band_kernels.finite_kernel, dim=lower.shape[:3], inputs=[run, lower], outputs=[finite], device="cpu")
-    return x.numpy().reshape(designs, -1), finite.numpy()
-
-
 @pytest.mark.parametrize("slices", [3, 4, 9])
 def test_factor_and_solve_kernels_solve_a_random_periodic_band(slices):
     # 3 slices: every slice neighbours the seam; the smallest band the factor takes.
     rng = np.random.default_rng(slices)
-    dense, diagonal, upper, seam = _random_band(rng, 2, slices, 6)
+    dense, diagonal, upper, seam = random_band(rng, 2, slices, 6)
     rhs = rng.normal(size=(2, slices, 6, 1))
-    x, finite = _factor_and_solve(diagonal, upper, seam, rhs, np.ones(2, dtype=bool))
+    x, finite = solve_band("cpu", diagonal, upper, seam, rhs)
+    x = x.reshape(2, -1)
     expected = np.linalg.solve(dense, rhs.reshape(2, -1, 1))[..., 0]
     np.testing.assert_allclose(x, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
     assert finite.tolist() == [1, 1]
@@ -119,10 +70,11 @@ def test_factor_and_solve_kernels_solve_a_random_periodic_band(slices):
 
 def test_a_band_that_is_not_positive_definite_is_flagged_and_a_stopped_design_left_alone():
     rng = np.random.default_rng(2)
-    dense, diagonal, upper, seam = _random_band(rng, 3, 5, 6, indefinite=(1,))
+    dense, diagonal, upper, seam = random_band(rng, 3, 5, 6, indefinite=(1,))
     assert np.linalg.eigvalsh(dense[1]).min() < 0 < np.linalg.eigvalsh(dense[0]).min()
     rhs = rng.normal(size=(3, 5, 6, 1))
-    x, finite = _factor_and_solve(diagonal, upper, seam, rhs, np.array([True, True, False]))
+    x, finite = solve_band("cpu", diagonal, upper, seam, rhs, running=[True, True, False])
+    x = x.reshape(3, -1)
     assert finite.tolist() == [1, 0, 0]
     np.testing.assert_allclose(x[0], np.linalg.solve(dense[0], rhs[0].ravel()), rtol=0, atol=1e-12)
     assert not x[2].any()  # a design that is not running is not solved
@@ -227,3 +179,14 @@ def test_a_batch_band_solve_gives_each_design_its_own_step(shell):
     left_out = steps([0, 1], active=np.array([True, False]))
     np.testing.assert_allclose(left_out[0], batch[0], rtol=0, atol=1e-12 * np.abs(batch[0]).max())
     assert not left_out[1].any()
+
+
+def test_the_band_check_passes_on_the_cpu_and_a_failing_check_falls_back_to_the_pcg(shell, monkeypatch):
+    assert band_check("cpu", 36) is None
+    import warpmask.sim.solver as solver_module
+
+    monkeypatch.setattr(solver_module, "band_check", lambda device, unknowns: "the band kernels failed on cpu: test")
+    with pytest.warns(RuntimeWarning, match="failed on cpu: test: the solver uses the block-Jacobi PCG"):
+        assert SolverQuasiStatic(shell).band is None
+    with pytest.raises(ValueError, match="preconditioner 'band': the band kernels failed on cpu: test"):
+        SolverQuasiStatic(shell, SolverSettings(preconditioner=Preconditioner.BAND))

@@ -19,25 +19,7 @@ import warp as wp
 
 from tools.common import BENCH, run_header, study_parser, write_json
 from warpmask.kernels import band_solve as band_kernels
-from warpmask.sim.band import BLOCK_DIM
-
-
-def _band(rng, slices: int, size: int):
-    """One random SPD periodic block band: dense matrix, diagonal, upper and seam blocks."""
-    n = slices * size
-    dense = np.zeros((n, n))
-    block = lambda j: slice(j * size, (j + 1) * size)  # noqa: E731
-    for j in range(slices):
-        a = rng.normal(size=(size, size))
-        dense[block(j), block(j)] = a @ a.T + 6.0 * size * np.eye(size)
-        e = rng.normal(size=(size, size))
-        dense[block((j + 1) % slices), block(j)] += e
-        dense[block(j), block((j + 1) % slices)] += e.T
-    diagonal = np.stack([dense[block(j), block(j)] for j in range(slices)])
-    upper = np.zeros_like(diagonal)  # K[j, j+1]; the last is the seam's, kept apart
-    for j in range(slices - 1):
-        upper[j] = dense[block(j), block(j + 1)]
-    return dense, diagonal, upper, dense[block(0), block(slices - 1)]
+from warpmask.sim.band import BLOCK_DIM, random_band
 
 
 def _median(fn, repeat: int) -> float:
@@ -54,7 +36,7 @@ def _median(fn, repeat: int) -> float:
 
 def measure(device: str, batch_sizes, slices: int, size: int, repeat: int) -> list[dict]:
     rng = np.random.default_rng(0)
-    dense, diagonal, upper, seam = _band(rng, slices, size)
+    dense, diagonal, upper, seam = (a[0] for a in random_band(rng, 1, slices, size))
     rhs = rng.normal(size=(slices, size, 1))
     expected = np.linalg.solve(dense, rhs.reshape(-1))
     factor, solve = band_kernels.factor_kernel(size), band_kernels.solve_kernel(size)

@@ -12,6 +12,8 @@ Shapes: D designs, S slices, P free nodes a slice, B = 3P unknowns a slice; bloc
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import warp as wp
 
@@ -47,6 +49,82 @@ def band_fits(topology) -> bool:
     """Whether a swept shell's band can be factored: at least 3 slices (a cycle of neighbours)
     and at most :data:`BAND_MAX_UNKNOWNS` unknowns a slice."""
     return topology.resolution.n_t >= 3 and slice_unknowns(topology) <= BAND_MAX_UNKNOWNS
+
+
+@functools.cache
+def band_check(device: str, unknowns: int) -> str | None:
+    """None where the band's kernels factor and solve a random periodic band of 4 slices of
+    ``unknowns`` on ``device`` to round-off (against LAPACK); else why not, in one line.
+
+    A solver checks once per device and slice size before it relies on the band: a device on
+    which the tile kernels do not build, launch or agree falls back to the block-Jacobi PCG
+    instead of returning wrong steps.
+    """
+    rng = np.random.default_rng(0)
+    dense, diagonal, upper, seam = random_band(rng, 1, 4, unknowns)
+    rhs = rng.normal(size=(1, 4, unknowns, 1))
+    try:
+        x = solve_band(device, diagonal, upper, seam, rhs)[0]
+    except Exception as error:  # any failure to build or launch them means: do not use them here
+        return f"the band kernels failed on {device}: {type(error).__name__}: {str(error).splitlines()[0]}"
+    expected = np.linalg.solve(dense[0], rhs.reshape(-1))
+    error = np.linalg.norm(x.reshape(-1) - expected) / np.linalg.norm(expected)
+    if not error <= 1e-10:
+        return f"the band kernels' solve on {device} is off by {error:.1e} (relative) from LAPACK's"
+    return None
+
+
+def random_band(rng, designs: int, slices: int, size: int, *, indefinite=()):
+    """A random symmetric periodic block band, positive definite but for the designs in
+    ``indefinite``: the dense matrices (D, n, n) and the diagonal, upper and seam blocks."""
+    n = slices * size
+    dense = np.zeros((designs, n, n))
+    block = lambda j: slice(j * size, (j + 1) * size)  # noqa: E731
+    for d in range(designs):
+        for j in range(slices):
+            a = rng.normal(size=(size, size))
+            shift = -4.0 * size if d in indefinite and j == slices // 2 else 6.0 * size
+            dense[d, block(j), block(j)] = a @ a.T + shift * np.eye(size)
+            e = rng.normal(size=(size, size))
+            k = (j + 1) % slices
+            dense[d, block(k), block(j)] += e
+            dense[d, block(j), block(k)] += e.T
+    diagonal = np.stack([[dense[d, block(j), block(j)] for j in range(slices)] for d in range(designs)])
+    upper = np.zeros_like(diagonal)
+    for j in range(slices - 1):
+        upper[:, j] = dense[:, block(j), block(j + 1)]
+    return dense, diagonal, upper, dense[:, block(0), block(slices - 1)]
+
+
+def solve_band(device, diagonal, upper, seam, rhs, running=None):
+    """Factor and solve bands given as NumPy blocks ((D, S, B, B), (D, S, B, B), (D, B, B),
+    (D, S, B, 1)) with the band's kernels on ``device``: x (D, S, B, 1) and the finiteness flags
+    (D,) of :meth:`BandFactor.check`."""
+    designs, slices, size, _ = diagonal.shape
+    f = lambda a: wp.array(np.ascontiguousarray(a), dtype=wp.float64, device=device)  # noqa: E731
+    run = np.ones(designs, dtype=bool) if running is None else np.asarray(running, dtype=bool)
+    run = wp.array(run.astype(np.int32), dtype=wp.int32, device=device)
+    lower, sub, row = (f(np.zeros_like(diagonal)) for _ in range(3))
+    wp.launch_tiled(
+        band_kernels.factor_kernel(size),
+        dim=[designs],
+        inputs=[run, f(diagonal), f(upper), f(seam)],
+        outputs=[lower, sub, row],
+        block_dim=BLOCK_DIM,
+        device=device,
+    )
+    forward, x = f(np.zeros((designs, slices + 1, size, 1))), f(np.zeros((designs, slices, size, 1)))
+    wp.launch_tiled(
+        band_kernels.solve_kernel(size),
+        dim=[designs],
+        inputs=[run, lower, sub, row, f(rhs)],
+        outputs=[forward, x],
+        block_dim=BLOCK_DIM,
+        device=device,
+    )
+    finite = wp.ones(designs, dtype=wp.int32, device=device)
+    wp.launch(band_kernels.finite_kernel, dim=lower.shape[:3], inputs=[run, lower], outputs=[finite], device=device)
+    return x.numpy(), finite.numpy()
 
 
 def slice_unknowns(topology) -> int:

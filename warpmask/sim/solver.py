@@ -23,6 +23,7 @@ iterations and the time; a solve that did not reach its tolerance says so, and N
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field, replace
 from enum import Enum
 
@@ -33,7 +34,7 @@ from warpmask.kernels import elastic as elastic_kernels
 from warpmask.kernels import neohookean as neohookean_kernels
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.kernels import pressure as pressure_kernels
-from warpmask.sim.band import BAND_MAX_UNKNOWNS, BandLayout, band_fits
+from warpmask.sim.band import BAND_MAX_UNKNOWNS, BandLayout, band_check, band_fits, slice_unknowns
 from warpmask.sim.contact import Contact, ContactBlock
 from warpmask.sim.material import MaterialModel
 from warpmask.sim.model import Model, State
@@ -175,13 +176,19 @@ class SolverQuasiStatic:
         self.fixed_mask = model.fixed_mask
         self.band = None  # the shell's BandLayout where its linear systems are solved by the band
         if model.topology is not None and settings.preconditioner is not Preconditioner.BLOCK_JACOBI:
-            if band_fits(model.topology):
+            asked = settings.preconditioner is Preconditioner.BAND
+            if not band_fits(model.topology):
+                if asked:
+                    raise ValueError(
+                        f"preconditioner 'band' needs at least 3 t-slices and at most {BAND_MAX_UNKNOWNS} unknowns "
+                        f"a slice (this shell: {model.topology.resolution}); use 'auto' or 'block-jacobi'"
+                    )
+            elif (problem := band_check(str(wp.get_device(dev)), slice_unknowns(model.topology))) is None:
                 self.band = BandLayout(model.topology, dev)
-            elif settings.preconditioner is Preconditioner.BAND:
-                raise ValueError(
-                    f"preconditioner 'band' needs at least 3 t-slices and at most {BAND_MAX_UNKNOWNS} unknowns a slice "
-                    f"(this shell: {model.topology.resolution}); use 'auto' or 'block-jacobi'"
-                )
+            elif asked:
+                raise ValueError(f"preconditioner 'band': {problem}; use 'auto' or 'block-jacobi'")
+            else:
+                warnings.warn(f"{problem}: the solver uses the block-Jacobi PCG instead", RuntimeWarning, stacklevel=2)
 
     @property
     def requires_grad(self) -> bool:
