@@ -54,6 +54,29 @@ def test_adjoint_gradient_matches_central_differences(adjoint_map):
     assert errors.max() < 1e-3, errors
 
 
+def test_step_study_puts_the_adjoint_s_error_below_the_central_difference_floor(adjoint_map):
+    """The gap between the adjoint and a central difference is the difference's own error: it
+    falls as h^2 (100-fold a decade of h), and a fourth-order difference agrees with the adjoint
+    to better than any central difference can (at h = 1e-5 round-off holds it at about 3e-7)."""
+    design_map = adjoint_map
+    rng = np.random.default_rng(0)
+    z = 0.3 * rng.normal(size=design_map.variable_count)
+    v = rng.normal(size=z.size)
+    exact = design_map.evaluate(z, True).gradient @ v
+
+    def objective(t):
+        return design_map.evaluate(z + t * v).objective
+
+    def central(h):
+        return (objective(h) - objective(-h)) / (2 * h)
+
+    errors = {h: abs(central(h) - exact) / abs(exact) for h in (1e-2, 1e-3)}
+    assert 50.0 < errors[1e-2] / errors[1e-3] < 200.0, errors  # second order: the difference's error
+    h = 1e-3
+    fourth = (8.0 * (objective(h) - objective(-h)) - (objective(2 * h) - objective(-2 * h))) / (12.0 * h)
+    assert abs(fourth - exact) / abs(exact) < 1e-7
+
+
 def test_adjoint_gradient_with_a_free_trajectory(setup):
     design_map = DesignMap(setup.model, solver_settings=TIGHT, free_trajectory=True)
     rng = np.random.default_rng(1)

@@ -20,7 +20,7 @@ from warpmask.face.distance import FaceQuery
 from warpmask.face.mesh import face_from_arrays, load_face
 from warpmask.geometry.cushion import ProfileParam
 from warpmask.geometry.sweep import ShellResolution
-from warpmask.geometry.templates import Alignment, TemplateKind, TemplatePlacementError, place_template
+from warpmask.geometry.templates import Alignment, TemplateKind, place_template
 from warpmask.geometry.tetmesh import ShellGeometryError, tet_volumes
 from warpmask.sim.material import Material
 from warpmask.sim.measures import compute_measures
@@ -244,17 +244,15 @@ def test_face_moved_away_reports_no_contact(neutral):
     _assert_no_contact(model, x, report, measures)
 
 
-def test_negative_compression_is_placed_in_front_or_refused_clearly(neutral):
-    try:
-        design = place_template(
-            TemplateKind.FULL_FACE,
-            FaceQuery(neutral.face, "cpu"),
-            neutral.landmarks,
-            alignment=Alignment(compression=-15.0),
-        )
-    except TemplatePlacementError as exc:
-        assert "compression" in str(exc)
-        return
+def test_negative_compression_is_placed_in_front_without_contact(neutral):
+    # A negative compression lifts the whole cushion off the skin along -n, its profile unchanged
+    # (geometry/templates.py): 15 mm in front of the face, nothing touches.
+    design = place_template(
+        TemplateKind.FULL_FACE,
+        FaceQuery(neutral.face, "cpu"),
+        neutral.landmarks,
+        alignment=Alignment(compression=-15.0),
+    )
     model = _model(design, neutral.face, resolution=RES_SMALL)
     _, x, report, _, measures = _solve(model)
     _assert_no_contact(model, x, report, measures)

@@ -123,12 +123,8 @@ def test_extreme_identities_of_the_face_model(tmp_path, faces_dir):
     out = tmp_path / "out"
     code = main(["batch", str(folder), "--out", str(out), "--scene", str(tables), "--evaluate", "--quiet"])
     results = [json.loads(p.read_text()) for p in (out / "faces").glob("*/result.json")]
-    assert len(results) == 4 and code == (0 if all(r["status"] == "done" for r in results) else 3)
+    # +-3 sigma along the two largest modes is still a face: each is placed, meshed and fitted.
+    assert code == 0 and len(results) == 4
     for r in results:
-        if r["status"] == "done":
-            assert r["solve"]["status"] == "converged" and np.isfinite([r["initial_E_leak"], r["initial_E_comf"]]).all()
-        else:  # a clear failure: the stage and a message, not a traceback
-            assert (
-                r["stage"] in ("setup", "mesh", "evaluation") and len(r["error"]) > 20 and "Traceback" not in r["error"]
-            )
-    assert sum(r["status"] == "done" for r in results) >= 3
+        assert r["status"] == "done", r
+        assert r["solve"]["status"] == "converged" and np.isfinite([r["initial_E_leak"], r["initial_E_comf"]]).all()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from distance_reference import near_triangles, unsigned_distance
 
 from warpmask.face.distance import FaceQuery
 from warpmask.geometry.bspline import PeriodicKnots
@@ -282,8 +283,16 @@ def test_face_push(face_query, boundary, data):
     from warpmask.face.mesh import load_face
 
     push = md.face_push(face_query, boundary)
-    assert 3.7 < push < 3.85  # d = 15.1 mm from the rim to face1 (measured push 3.776 mm)
-    vertex_push = md.face_push(load_face(data.face).vertices, boundary)
+    face = load_face(data.face)
+    vertex_push = md.face_push(face.vertices, boundary)
+    # The rim lies in front of face1: d is its least exact distance to the triangles (NumPy,
+    # tests/distance_reference.py), searched among the triangles near enough to hold it.
+    edges = face.vertices[face.triangles] - face.vertices[np.roll(face.triangles, 1, axis=1)]
+    radius = 4.0 * vertex_push + np.linalg.norm(edges, axis=-1).max()
+    near = near_triangles(boundary, face.vertices, face.triangles, radius)
+    d = unsigned_distance(boundary, face.vertices, near).min()
+    assert d > 5.0  # in front of the skin, not touching it
+    assert push == pytest.approx(d / 4.0, abs=1e-6)
     assert push - 1e-4 <= vertex_push < push + 0.5
 
 

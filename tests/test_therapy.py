@@ -258,8 +258,16 @@ def test_fit_cli_reports_the_seal_and_the_searches(tmp_path, capsys):
     assert t["settings"]["control"] == "force" and t["fit"]["balanced"]
     assert t["fit"]["strap_force_N"] == pytest.approx(30.0, rel=2e-3)
     assert len(t["seal"]["margin_along_trajectory_MPa"]) == 16
-    assert t["highest_sealed_pressure"]["status"] in ("found", "below-range", "above-range")
-    assert t["least_sealing_strap_force"]["pressure_cmH2O"] == 20.0
+    # The coarse cushion on the rigid headform leaks at 12 cmH2O (a profile that only grazes the
+    # skin has no contact pressure): the highest pressure it seals with 30 N is then below 12,
+    # bracketed by the search, and no strap force in the searched range seals 20 cmH2O.
+    assert not t["seal"]["sealed"] and t["seal"]["unsealed_profiles"] > 0
+    highest = t["highest_sealed_pressure"]
+    assert highest["status"] == "found" and 0.0 <= highest["value_cmH2O"] < 12.0
+    low, high = highest["bracket_cmH2O"]
+    assert low <= highest["value_cmH2O"] <= high and high - low < 1.0
+    least = t["least_sealing_strap_force"]
+    assert least["pressure_cmH2O"] == 20.0 and least["status"] == "below-range" and least["value_N"] == float("inf")
     assert "therapy: at 12 cmH2O" in capsys.readouterr().out
     # --pressure overrides the scene's.
     assert main(["fit", str(scene), "--out", str(tmp_path / "fit2"), "--pressure", "4", "--device", "cpu"]) == 0
