@@ -2,31 +2,46 @@
 
 ``fit.json`` holds the measures, the solve report (residual, penetration, iterations, time) and
 the device; ``deformed.ply`` the deformed shell with a per-vertex ``pressure`` [MPa] attribute.
-``fit.npz`` (``--dump``) holds exactly these arrays, the input other tools rely on:
+``fit.npz`` (``--dump``) holds exactly these arrays: the input other tools rely on, and all it
+takes to evaluate the solved energy (and so re-solve the fit) without the library:
 
-====================  =============  ==================================================
-``rest``              (N, 3) f8      rest node positions X [mm]
-``deformed``          (N, 3) f8      equilibrium positions x [mm]
-``tets``              (M, 4) i4      positively oriented tets
-``fixed``             (N,) bool      connector nodes (held at X)
-``face_vertices``     (F, 3) f8      the rigid face used for contact [mm]
-``face_triangles``    (T, 3) i4      its triangles (counter-clockwise from outside)
-``young``             () f8          Young's modulus E [MPa]
-``poisson``           () f8          Poisson's ratio
-``contact_weight``    () f8          w_c [N/mm]
-``surface_grid``      (n_t, n_u) i4  contact-surface node ids (row j = profile at t_j)
-``forces``            (N, 3) f8      -dU/dx at the equilibrium [N]
-====================  =============  ==================================================
+========================  =============  ==================================================
+``rest``                  (N, 3) f8      rest node positions X [mm]
+``deformed``              (N, 3) f8      equilibrium positions x [mm]
+``tets``                  (M, 4) i4      positively oriented tets
+``fixed``                 (N,) bool      connector nodes (held at X)
+``face_vertices``         (F, 3) f8      the rigid face used for contact [mm]
+``face_triangles``        (T, 3) i4      its triangles (counter-clockwise from outside)
+``young``                 () f8          Young's modulus E [MPa]
+``poisson``               () f8          Poisson's ratio
+``material_model``        () str         ``linear`` or ``neo-hookean`` (the elastic energy U)
+``contact_weight``        () f8          w_c [N/mm], the scene's penalty weight
+``contact_weights``       (N,) f8        w_i [N/mm] per node as solved (a ``[tissue]`` layer's)
+``contact_grid``          (I, J, K) f8   phi's samples [mm]: the exact signed distance to the face
+``contact_grid_origin``   (3,) f8        position of sample (0, 0, 0) [mm]
+``contact_grid_spacing``  () f8          h [mm]
+``contact_rim_value``     () f8          samples >= it lie by the scan's open rim: no contact
+``load``                  (N, 3) f8      the therapy pressure's nodal forces [N] (zeros without)
+``surface_grid``          (n_t, n_u) i4  contact-surface node ids (row j = profile at t_j)
+``forces``                (N, 3) f8      -dU/dx + load at the equilibrium [N]
+========================  =============  ==================================================
+
+The solved energy [N mm] is E(x) = U(x) - load . (x - X) + sum_free w_i min(phi(x_i), 0)^2 over
+the free nodes, x_i = X_i on the fixed ones.  U is 1/2 (x - X)^T K (x - X) for ``linear`` (K the
+linear-elastic stiffness of the tets, E and nu as given) and the compressible Neo-Hookean energy
+of :mod:`warpmask.kernels.neohookean` otherwise.  phi is the tricubic Catmull-Rom interpolant of
+``contact_grid``: with g = (x - origin) / h, (i, j, k) = floor(g) and f = g - (i, j, k),
+phi(x) = sum_{a,b,c = 0..3} w_a(f_0) w_b(f_1) w_c(f_2) grid[i - 1 + a, j - 1 + b, k - 1 + c],
+w(t) = ((-t^3 + 2t^2 - t), (3t^3 - 5t^2 + 2), (-3t^3 + 4t^2 + t), (t^3 - t^2)) / 2; a node whose
+4^3 stencil leaves the grid or holds a rim sample feels no contact.  ``tests/test_fit_file.py``
+re-solves a dumped fit from the file alone with its own NumPy stiffness and interpolant.
 
 With a scene's ``[therapy]`` table, ``fit.json`` also has a ``therapy`` section: the pressure
 and strap force, the frame offset and strap balance, the seal check (margin per profile, the
 weakest place), the highest sealed pressure [cmH2O] and the least sealing strap force [N]
-(:mod:`warpmask.therapy.seal`); ``rest`` is then the rest shell at the solved frame position and the
-energy below has the pressure's potential too.
-
-The solved energy is 1/2 (x - X)^T K (x - X) + contact_weight * sum_free min(phi(x_i), 0)^2 [N mm]
-with K the linear-elastic stiffness of the tets and phi the signed distance to the face (the
-solver interpolates it from a grid of exact distances; see :mod:`warpmask.kernels.contact`).
+(:mod:`warpmask.therapy.seal`); ``rest`` is then the rest shell at the solved frame position and
+``load`` the pressure's forces of the last solve (a follower load: taken on the positions of the
+solve before).
 """
 
 from __future__ import annotations
@@ -39,6 +54,7 @@ import numpy as np
 
 from warpmask.commands.placement import SceneSetup
 from warpmask.io.export import atomic_write, write_deformed
+from warpmask.kernels.contact import RIM_VALUE
 from warpmask.sim.measures import Measures, compute_measures
 from warpmask.sim.solver import SolveReport, SolverQuasiStatic, SolverSettings
 from warpmask.therapy.seal import TherapyOutcome, therapy_outcome
@@ -54,6 +70,7 @@ class FitResult:
     forces: np.ndarray  # (N, 3) [N]
     measures: Measures
     therapy: TherapyOutcome | None = None  # the scene's [therapy]: pressure, strap force, seal
+    contact: dict | None = None  # the contact field and weights as solved (fit.npz's contact_* arrays)
 
 
 def solver_settings(base: SolverSettings, **overrides) -> SolverSettings:
@@ -75,6 +92,14 @@ def fit(setup: SceneSetup, settings: SolverSettings) -> FitResult:
         therapy = therapy_outcome(solver, model.state(), setup.scene.therapy)
         state, report, forces = therapy.fit.state, therapy.fit.report, therapy.fit.forces
     measures = compute_measures(model, state.positions, forces)[0]
+    grid, values = solver.contact.grids[0]
+    contact = {
+        "contact_weights": solver.contact.weights_host[0].copy(),
+        "contact_grid": values.numpy().copy(),
+        "contact_grid_origin": np.array(grid.origin, dtype=np.float64),
+        "contact_grid_spacing": np.float64(1.0 / float(grid.inv_h)),
+        "contact_rim_value": np.float64(float(RIM_VALUE)),
+    }
     return FitResult(
         setup=setup,
         settings=settings,
@@ -83,6 +108,7 @@ def fit(setup: SceneSetup, settings: SolverSettings) -> FitResult:
         forces=forces.numpy()[0],
         measures=measures,
         therapy=therapy,
+        contact=contact,
     )
 
 
@@ -100,6 +126,9 @@ def write_fit(
         write_deformed(out / "deformed.ply", result.deformed, topo.boundary_faces, result.measures.pressure)
     )
     if dump:
+        if result.contact is None:
+            raise ValueError("fit.npz needs the contact field as solved: a FitResult from fit() has it")
+        load = None if result.therapy is None else result.therapy.fit.load
 
         def write_npz(tmp: Path):
             with open(tmp, "wb") as fh:
@@ -113,7 +142,10 @@ def write_fit(
                     face_triangles=setup.face.triangles.astype(np.int32),
                     young=np.float64(model.material.young),
                     poisson=np.float64(model.material.poisson),
+                    material_model=np.str_(model.material.model.value),
                     contact_weight=np.float64(result.settings.contact_weight),
+                    **result.contact,
+                    load=np.zeros_like(result.forces) if load is None else load[0],
                     surface_grid=topo.surface_grid.astype(np.int32),
                     forces=result.forces,
                 )

@@ -31,6 +31,7 @@ class TherapyFit:
     balanced: np.ndarray  # (D,) bool: the strap balance and the follower load converged
     solves: int  # Newton solves taken
     reason: list  # (D,) str: why a design did not balance ("" where it did)
+    load: np.ndarray | None = None  # (D, N, 3) [N] the pressure's nodal forces of the last solve (None: no pressure)
 
     def to_mapping(self, design: int = 0) -> dict:
         k = design
@@ -165,6 +166,7 @@ def solve_therapy(
         balanced=balanced,
         solves=solves,
         reason=[r if not b else "" for r, b in zip(reason, balanced)],
+        load=None if solver.load is None else solver.load.numpy().copy(),
     )
 
 
