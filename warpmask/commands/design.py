@@ -31,6 +31,7 @@ from warpmask.geometry.sweep import EXPORT_RESOLUTION
 from warpmask.geometry.tetmesh import ShellGeometryError
 from warpmask.io.export import atomic_write, export_cushion, write_deformed
 from warpmask.records.report import write_report
+from warpmask.sim.counters import count_device_work
 from warpmask.sim.model import ModelBuilder
 from warpmask.sim.solver import SolveMode, SolverQuasiStatic, SolverSettings
 from warpmask.therapy.fit import solve_therapy
@@ -69,6 +70,7 @@ class DesignResult:
     setup_seconds: float  # building the design map (the initial equilibrium included)
     seconds: float  # the whole design: set-up and optimisation
     therapy: dict | None = None  # the scene's [therapy]: frame offset, initial and optimised seal
+    device_work: dict | None = None  # the optimisation's launches and read-backs (sim.counters), in all and per step
 
 
 def _design_map(model, settings: DesignSettings, solver_settings: SolverSettings, **kw) -> DesignMap:
@@ -121,9 +123,16 @@ def run_design(
         seal_pressure=pressure if sealing else None,
     )
     setup_seconds = time.perf_counter() - start
-    result = minimise(
-        design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, on_accept=design_map.accept
-    )
+    with count_device_work() as work:
+        result = minimise(
+            design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, on_accept=design_map.accept
+        )
+    steps = len(result.history) - 1
+    device_work = {
+        "total": work.to_mapping(),
+        "per_step": work.per(steps),
+        "per_evaluation": work.per(result.evaluations),
+    }
     final = result.best
     violations = _violations(final, settings)
     design = design_map.design_at(result.z)
@@ -147,6 +156,7 @@ def run_design(
         violations=violations,
         setup_seconds=setup_seconds,
         seconds=time.perf_counter() - start,
+        device_work=device_work,
     )
 
 
@@ -305,6 +315,7 @@ def write_design(
         "evaluations": result.optimiser.evaluations,
         "setup_time_s": result.setup_seconds,
         "optimisation_time_s": result.optimiser.seconds,
+        "device_work": result.device_work,
         "valid": not result.violations,
         "violations": result.violations,
         "initial": initial.summary(),

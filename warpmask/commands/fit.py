@@ -1,7 +1,8 @@
 """Fit a scene's cushion onto its face and write the results (``warpmask fit``).
 
-``fit.json`` holds the measures, the solve report (residual, penetration, iterations, time) and
-the device; ``deformed.ply`` the deformed shell with a per-vertex ``pressure`` [MPa] attribute.
+``fit.json`` holds the measures, the solve report (residual, penetration, iterations, time), the
+device and its ``device_work`` (kernel and graph launches, copies and fills, host read-backs:
+:mod:`warpmask.sim.counters`); ``deformed.ply`` the deformed shell with a per-vertex ``pressure`` [MPa] attribute.
 ``fit.npz`` (``--dump``) holds exactly these arrays: the input other tools rely on, and all it
 takes to evaluate the solved energy (and so re-solve the fit) without the library:
 
@@ -55,6 +56,7 @@ import numpy as np
 from warpmask.commands.placement import SceneSetup
 from warpmask.io.export import atomic_write, write_deformed
 from warpmask.kernels.contact import RIM_VALUE
+from warpmask.sim.counters import DeviceWork, count_device_work
 from warpmask.sim.measures import Measures, compute_measures
 from warpmask.sim.solver import SolveReport, SolverQuasiStatic, SolverSettings
 from warpmask.therapy.seal import TherapyOutcome, therapy_outcome
@@ -71,6 +73,7 @@ class FitResult:
     measures: Measures
     therapy: TherapyOutcome | None = None  # the scene's [therapy]: pressure, strap force, seal
     contact: dict | None = None  # the contact field and weights as solved (fit.npz's contact_* arrays)
+    device_work: DeviceWork | None = None  # the fit's launches and read-backs (sim.counters)
 
 
 def solver_settings(base: SolverSettings, **overrides) -> SolverSettings:
@@ -85,12 +88,13 @@ def fit(setup: SceneSetup, settings: SolverSettings) -> FitResult:
     solver = SolverQuasiStatic(model, settings)
     apply_tissue(solver, setup.scene.tissue)
     therapy = None
-    if setup.scene.therapy is None:
-        state, report = solver.solve(model.state())
-        forces, _ = solver.elastic_forces(state.positions)
-    else:
-        therapy = therapy_outcome(solver, model.state(), setup.scene.therapy)
-        state, report, forces = therapy.fit.state, therapy.fit.report, therapy.fit.forces
+    with count_device_work() as work:
+        if setup.scene.therapy is None:
+            state, report = solver.solve(model.state())
+            forces, _ = solver.elastic_forces(state.positions)
+        else:
+            therapy = therapy_outcome(solver, model.state(), setup.scene.therapy)
+            state, report, forces = therapy.fit.state, therapy.fit.report, therapy.fit.forces
     measures = compute_measures(model, state.positions, forces)[0]
     grid, values = solver.contact.grids[0]
     contact = {
@@ -109,6 +113,7 @@ def fit(setup: SceneSetup, settings: SolverSettings) -> FitResult:
         measures=measures,
         therapy=therapy,
         contact=contact,
+        device_work=work,
     )
 
 
@@ -171,6 +176,7 @@ def write_fit(
             "grid_spacing_mm": result.settings.grid_spacing,
         },
         "solve": result.report.to_mapping(0),
+        "device_work": None if result.device_work is None else result.device_work.to_mapping(),
         "measures": result.measures.to_mapping(),
         "files": files,
     }
