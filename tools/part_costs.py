@@ -32,6 +32,7 @@ def fit_variants(scene, device: str, repeat: int) -> list:
 
     from warpmask.commands.fit import solver_settings
     from warpmask.commands.placement import setup_scene
+    from warpmask.sim.counters import count_device_work
     from warpmask.sim.material import MaterialModel
     from warpmask.sim.solver import Preconditioner, SolverQuasiStatic
 
@@ -59,7 +60,9 @@ def fit_variants(scene, device: str, repeat: int) -> list:
             setups[material] = setup_scene(replace(scene, material=material), device=device)
         setup = setups[material]
         solver = SolverQuasiStatic(setup.model, settings)
-        _, report = solver.solve(setup.model.state())
+        solver.solve(setup.model.state())  # warm: kernels loaded, graphs captured
+        with count_device_work() as work:
+            _, report = solver.solve(setup.model.state())
         times = []
         for _ in range(repeat):
             wp.synchronize_device(device)
@@ -76,6 +79,7 @@ def fit_variants(scene, device: str, repeat: int) -> list:
                 "newton_iterations": report.newton_iterations,
                 "cg_iterations": report.cg_iterations,
                 "band_solves": report.band_solves,
+                "device_work": work.to_mapping(),
             }
         )
         print(json.dumps(rows[-1]), flush=True)
@@ -141,13 +145,18 @@ def render(bench: Path = BENCH) -> None:
         ]
         base = data["fit"][0]["time_s"]
         lines += [
-            "| fit variant | time [s] | x default | Newton / PCG / band solves | status |",
-            "| :--- | ---: | ---: | ---: | :--- |",
+            "| fit variant | time [s] | x default | Newton / PCG / band solves | launches / graphs / read-backs "
+            "| status |",
+            "| :--- | ---: | ---: | ---: | ---: | :--- |",
         ]
         for r in data["fit"]:
+            work = r.get("device_work")
+            counts = (
+                "-" if work is None else f"{work['kernel_launches']} / {work['graph_launches']} / {work['read_backs']}"
+            )
             lines.append(
                 f"| {r['part']} | {r['time_s']:.3f} | {r['time_s'] / base:.2f} | {r['newton_iterations']} / "
-                f"{r['cg_iterations']} / {r.get('band_solves', 0)} | {r['status']} |"
+                f"{r['cg_iterations']} / {r.get('band_solves', 0)} | {counts} | {r['status']} |"
             )
         base = data["design"][0]["time_s"]
         lines += [
