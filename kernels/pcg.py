@@ -362,3 +362,27 @@ def select_kernel(
         out[d, i] = a[d, i]
     else:
         out[d, i] = b[d, i]
+
+
+@wp.kernel
+def residual_parts_kernel(
+    # Model:
+    fixed: wp.array(dtype=wp.int32),
+    weights: wp.array2d(dtype=wp.float64),
+    # Inputs:
+    g: wp.array2d(dtype=wp.vec3d),
+    phi: wp.array2d(dtype=wp.float64),
+    force: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    parts_out: wp.array2d(dtype=wp.float64),
+):
+    """Add per design the squares of the relative residual's parts into ``parts_out`` (D, 3)
+    (zeroed): |g|^2 over the free nodes [N^2], |2 w min(phi, 0)|^2 (the contact forces) over the
+    free nodes, |f|^2 over the fixed nodes (their reactions)."""
+    d, i = wp.tid()
+    if fixed[i] != 0:
+        wp.atomic_add(parts_out, d, 2, wp.dot(force[d, i], force[d, i]))
+        return
+    wp.atomic_add(parts_out, d, 0, wp.dot(g[d, i], g[d, i]))
+    c = wp.float64(2.0) * weights[d, i] * wp.min(phi[d, i], wp.float64(0.0))
+    wp.atomic_add(parts_out, d, 1, c * c)

@@ -85,8 +85,11 @@ def measure(device: str, steps: int) -> dict:
 
 def render(bench=BENCH) -> None:
     """``section_device_agreement.md`` from every ``device_agreement_*.json``, then benchmarks.md."""
+    results = sorted(bench.glob("device_agreement_*.json"))
+    if not results:  # no GPU run yet: no section
+        return
     lines = ["## CPU against GPU on the default scene (`tools/device_agreement.py`)", ""]
-    for path in sorted(bench.glob("device_agreement_*.json")):
+    for path in results:
         data = json.loads(path.read_text())
         h, r = data["header"], data["result"]
         gpu = h["device"]

@@ -134,11 +134,6 @@ class Contact:
         )
         return phi.numpy(), grad.numpy()
 
-    def force_norm(self, phi: np.ndarray, free: np.ndarray) -> np.ndarray:
-        """||f_contact|| [N] per design from phi (D, N) [mm] read back, on the ``free`` nodes (N,) bool."""
-        fc = 2.0 * self.weights_host[:, free] * np.minimum(phi[:, free], 0.0)
-        return np.sqrt(np.sum(fc * fc, axis=1))
-
 
 def _skin_grid(field, lo: np.ndarray, hi: np.ndarray, spacing: float, device):
     """Sample the exact signed distance on a grid covering [lo, hi] (plus the stencil's pad).

@@ -31,6 +31,7 @@ import numpy as np
 import warp as wp
 
 from warpmask.kernels import elastic as elastic_kernels
+from warpmask.kernels import line_search as line_search_kernels
 from warpmask.kernels import neohookean as neohookean_kernels
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.kernels import pressure as pressure_kernels
@@ -584,7 +585,7 @@ class SolverQuasiStatic:
         exact_ok = np.ones(m.design_count, dtype=bool)  # no exact step of this design failed yet
         for newton in range(1, s.newton_iterations + 1):
             g, block, energy, phi, f = self.gradient(x, blocks=kinds)
-            rel, res, _, _ = self._residual(g, phi, f)
+            rel, res, _ = self._residual(g, phi, f)
             curved |= rel <= s.curvature_below
             if np.all(rel <= s.tolerance):
                 newton -= 1
@@ -624,7 +625,10 @@ class SolverQuasiStatic:
                 )
                 p = merged
                 slope = np.where(failed, _slopes(g, p), slope)
-            step = self._line_search(x, p, energy.numpy(), res, np.minimum(slope, 0.0), active=running)
+            if self._neo_hookean:
+                step = self._line_search(x, p, energy.numpy(), res, np.minimum(slope, 0.0), active=running)
+            else:
+                step = self._line_search_on_device(x, p, f, energy, res, np.minimum(slope, 0.0), active=running)
             if not step.numpy().any():
                 break  # no step lowers the energy or the residual: stagnation, reported below
             x_new = self._zeros(wp.vec3d)
@@ -676,6 +680,59 @@ class SolverQuasiStatic:
             x = x_new
         return x
 
+    def _line_search_on_device(self, x, p, f, energy, r0: np.ndarray, slope: np.ndarray, *, active: np.ndarray):
+        """:meth:`_line_search` for the linear model, every trial at once on the device
+        (``kernels/line_search.py``): ``f`` the non-contact forces [N] and ``energy`` E [N mm] at
+        ``x`` (device arrays).  Returns the step per design (D,) on the device, nothing read back."""
+        m = self.model
+        dev = m.device
+        trials = np.concatenate([[0.0], 0.5 ** np.arange(self.settings.line_search_steps)])
+        steps = wp.array(trials, dtype=wp.float64, device=dev)
+        minus_kp, half_pkp = self._minus_k(p)  # -K p [N] and 1/2 p^T K p [N mm]
+        force_dot_p = wp.zeros(m.design_count, dtype=wp.float64, device=dev)
+        wp.launch(pcg_kernels.dot_kernel, dim=x.shape, inputs=[f, p], outputs=[force_dot_p], device=dev)
+        contact_energy = wp.zeros((m.design_count, trials.size), dtype=wp.float64, device=dev)
+        residual_squared = wp.zeros_like(contact_energy)
+        c = self.contact
+        wp.launch(
+            line_search_kernels.trial_contact_kernel,
+            dim=(m.design_count, trials.size, m.node_count),
+            inputs=[
+                c.grid_array,
+                c.design_face,
+                m.fixed,
+                c.weights,
+                wp.float64(self.settings.max_distance),
+                steps,
+                x,
+                p,
+                f,
+                minus_kp,
+            ],
+            outputs=[contact_energy, residual_squared],
+            device=dev,
+        )
+        step = wp.zeros(m.design_count, dtype=wp.float64, device=dev)
+        host = lambda a, dtype=wp.float64: wp.array(np.asarray(a), dtype=dtype, device=dev)  # noqa: E731
+        wp.launch(
+            line_search_kernels.select_trial_kernel,
+            dim=m.design_count,
+            inputs=[
+                steps,
+                energy,
+                force_dot_p,
+                half_pkp,
+                contact_energy,
+                residual_squared,
+                host(r0),
+                host(slope),
+                host(active.astype(np.int32), wp.int32),
+            ],
+            outputs=[step],
+            device=dev,
+        )
+        return step
+
     def _line_search(self, x, p, e0: np.ndarray, r0: np.ndarray, slope: np.ndarray, *, active: np.ndarray) -> wp.array:
         """Backtracking: per ``active`` design the largest step 2^-k (k < line_search_steps) that
         meets Armijo's condition E(x + a p) <= E(x) + 1e-4 a ``slope`` (min(g.p, 0) per design);
@@ -692,7 +749,7 @@ class SolverQuasiStatic:
             wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[trial], device=m.device)
             gt, _, energy, phi, ft = self.gradient(trial)
             e = energy.numpy()
-            _, r, _, _ = self._residual(gt, phi, ft)
+            _, r, _ = self._residual(gt, phi, ft)
             finite = np.isfinite(e) & np.isfinite(r)
             armijo = np.where((armijo == 0) & finite & (e <= e0 + 1e-4 * a * slope), a, armijo)
             lower = np.where((lower == 0) & finite & (r < r0), a, lower)
@@ -702,27 +759,30 @@ class SolverQuasiStatic:
         return wp.array(np.where(active, step, 0.0), dtype=wp.float64, device=m.device)
 
     def _residual(self, g: wp.array, phi: wp.array, f: wp.array):
-        """Relative residual per design, with its parts.
+        """Relative residual per design, with its parts (D,) each, in one read-back.
 
         ||f_free|| / ||f_contact|| (the out-of-balance force on the free nodes over the contact
         forces); where nothing touches, the reaction forces on the fixed nodes are the scale.
         """
         m = self.model
-        free = ~self.fixed_mask
-        gn = g.numpy()[:, free]
-        phi_host = phi.numpy()
-        ph = phi_host[:, free]
-        res = np.linalg.norm(gn.reshape(m.design_count, -1), axis=1)
-        contact = self.contact.force_norm(phi_host, free)
-        reaction = np.linalg.norm(f.numpy()[:, ~free].reshape(m.design_count, -1), axis=1)
+        parts = wp.zeros((m.design_count, 3), dtype=wp.float64, device=m.device)
+        wp.launch(
+            pcg_kernels.residual_parts_kernel,
+            dim=g.shape,
+            inputs=[m.fixed, self.contact.weights, g, phi, f],
+            outputs=[parts],
+            device=m.device,
+        )
+        res, contact, reaction = np.sqrt(parts.numpy()).T
         scale = np.where(contact > 0.0, contact, reaction)
         rel = np.where(scale > 0.0, res / np.where(scale > 0.0, scale, 1.0), res)
-        return rel, res, contact, ph
+        return rel, res, contact
 
     def report(self, x: wp.array, newton: int, cg: int, seconds: float) -> SolveReport:
         """The residual, penetration and status of positions ``x``."""
         g, _, energy, phi, f = self.gradient(x)
-        rel, res, contact, ph = self._residual(g, phi, f)
+        rel, res, contact = self._residual(g, phi, f)
+        ph = phi.numpy()[:, ~self.fixed_mask]
         xn = x.numpy()
         status = []
         for d in range(self.model.design_count):
@@ -749,4 +809,6 @@ class SolverQuasiStatic:
 
 def _slopes(g: wp.array, p: wp.array) -> np.ndarray:
     """g . p per design (D,): the energy's slope along the step (< 0: a descent direction)."""
-    return np.einsum("dnc,dnc->d", g.numpy(), p.numpy())
+    out = wp.zeros(g.shape[0], dtype=wp.float64, device=g.device)
+    wp.launch(pcg_kernels.dot_kernel, dim=g.shape, inputs=[g, p], outputs=[out], device=g.device)
+    return out.numpy()

@@ -1,0 +1,58 @@
+"""The Newton step's line search on the device (kernels/line_search.py: every trial at once, the
+non-contact energy in closed form) against the host's trial-by-trial search it replaces for the
+linear model: the same step at every stage of a fit, and a design left out gets none."""
+
+import numpy as np
+import pytest
+import warp as wp
+from design_scenes import coarse_setup
+
+from warpmask.kernels import pcg as pcg_kernels
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings, _slopes
+
+
+@pytest.fixture(scope="module")
+def solver():
+    setup = coarse_setup()
+    return SolverQuasiStatic(setup.model)
+
+
+def _searches(solver, x, active):
+    g, block, energy, phi, f = solver.gradient(x)
+    _, res, _ = solver._residual(g, phi, f)
+    r = wp.zeros_like(g)
+    wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[solver.model.fixed, g], outputs=[r], device="cpu")
+    p, _, _ = solver._cg(x, r, block, 400, 1e-8, band=True)
+    slope = np.minimum(_slopes(g, p), 0.0)
+    host = solver._line_search(x, p, energy.numpy(), res, slope, active=active).numpy()
+    device = solver._line_search_on_device(x, p, f, energy, res, slope, active=active).numpy()
+    return host, device, p
+
+
+def test_the_device_line_search_takes_the_host_s_step_along_a_fit(solver):
+    model = solver.model
+    x = model.state().positions
+    chosen = []
+    for newton in range(8):  # from rest (deep in the skin) to near the equilibrium
+        host, device, p = _searches(solver, x, np.ones(1, dtype=bool))
+        assert device.tolist() == host.tolist(), newton
+        chosen.append(float(device[0]))
+        moved = wp.zeros_like(x)
+        step = wp.array(device, dtype=wp.float64, device="cpu")
+        wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[moved], device="cpu")
+        x = moved
+    assert min(chosen) < 1.0 and max(chosen) == 1.0  # it backtracked, and took full steps
+    host, device, _ = _searches(solver, x, np.zeros(1, dtype=bool))
+    assert host.tolist() == device.tolist() == [0.0]
+
+
+def test_a_fit_reads_back_three_times_a_newton_step_or_less():
+    from warpmask.sim.counters import count_device_work
+
+    setup = coarse_setup()
+    solver = SolverQuasiStatic(setup.model, SolverSettings())
+    with count_device_work() as work:
+        _, report = solver.solve(setup.model.state())
+    assert report.converged and report.newton_iterations > 2
+    # The residual, the slope and the step taken a Newton step, the report's state at the end.
+    assert work.read_backs <= 3 * (report.newton_iterations + 1) + 6, (work, report.newton_iterations)
