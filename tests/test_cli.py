@@ -128,3 +128,21 @@ def test_fit_on_the_default_scene_writes_the_documented_files(tmp_path):
     ply = trimesh.load(tmp_path / "deformed.ply", process=False)
     pressure = np.asarray(ply.metadata["_ply_raw"]["vertex"]["data"]["pressure"])
     assert pressure.shape == (n,) and pressure.max() > 0.0 and np.isfinite(pressure).all()
+
+
+def test_a_scan_in_metres_is_scaled_with_a_note_and_the_scale_recorded(tmp_path, capsys):
+    from warpmask.face.headform import HeadformSize, make_headform
+
+    face = make_headform(HeadformSize.MEDIUM)
+    path = tmp_path / "scan_in_metres.ply"
+    trimesh.Trimesh(face.vertices * 1e-3, face.triangles, process=False).export(path)
+    scene = tmp_path / "scene.toml"
+    scene.write_text(f'[face]\npath = "{path.name}"\n[discretisation]\nn_u = 5\nn_t = 16\nn_h = 2\n')
+    assert main(["fit", str(scene), "--out", str(tmp_path / "fit"), "--device", "cpu"]) == 0
+    err = capsys.readouterr().err
+    assert "warpmask: note: " in err and "scan_in_metres.ply" in err and "in metres: scaled by 1000" in err
+    fit = json.loads((tmp_path / "fit" / "fit.json").read_text())
+    assert fit["face_scale_to_mm"] == 1000.0 and "metres" in fit["face_unit_note"]
+    assert fit["solve"]["status"] == "converged"
+    assert main(["fit", str(scene), "--out", str(tmp_path / "quiet"), "--device", "cpu", "--quiet"]) == 0
+    assert "note" not in capsys.readouterr().err

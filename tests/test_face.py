@@ -12,6 +12,8 @@ axis of two skin sheets, e.g. inside the lips, have no well-defined closest feat
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import trimesh
@@ -359,11 +361,26 @@ def test_nan_vertex(tmp_path, faces_dir):
 def test_metres_instead_of_mm(tmp_path, faces_dir):
     m = trimesh.load(faces_dir / "niosh_medium_face.ply", process=False)
     path = _write(tmp_path, "face_in_m.ply", np.array(m.vertices) * 0.001, m.faces)
+    original = load_face(faces_dir / "niosh_medium_face.ply")
+    assert original.scale == 1.0 and original.unit_note is None
+    found = load_face(path)  # no scale given: the size says metres
+    assert found.scale == 1000.0 and found.diagonal == pytest.approx(original.diagonal)
+    assert re.search(r"face_in_m\.ply: a bounding-box diagonal of 0\.\d+ says the scan is in metres", found.unit_note)
     message = r"face_in_m\.ply: .*looks like metres: scale by 1000 \(scale = 1000 in the scene\)"
     with pytest.raises(FaceInputError, match=message):
-        load_face(path)
-    original = load_face(faces_dir / "niosh_medium_face.ply")
+        load_face(path, scale=1.0)  # a scale that is given is obeyed, and checked
     assert load_face(path, scale=1000.0).diagonal == pytest.approx(original.diagonal)
+
+
+def test_units_found_from_the_size_and_sizes_that_tell_none():
+    v, t = _grid(100.0)
+    cm = face_from_arrays(v / 5.0, t, name="cm", scale=None)  # a 28 cm diagonal
+    assert cm.scale == 10.0 and "in centimetres: scaled by 10" in cm.unit_note
+    np.testing.assert_allclose(cm.vertices, 2.0 * v)
+    with pytest.raises(FaceInputError, match=r"centimetres or in inches\? set \[face\] scale = 10 or 25\.4"):
+        face_from_arrays(v / 10.0, t, name="cm or in", scale=None)  # 14 cm or 14 in
+    with pytest.raises(FaceInputError, match=r"which is a face \(80-800 mm\) in no unit"):
+        face_from_arrays(v * 100.0, t, name="huge", scale=None)
 
 
 def test_centimetres_and_implausible_sizes():

@@ -79,13 +79,18 @@ def test_face_file_errors_reach_the_user(tmp_path, faces_dir):
     src = trimesh.load(faces_dir / "ict_mean_neutral.ply", process=False)
     metres = tmp_path / "metres.ply"
     trimesh.Trimesh(src.vertices * 1e-3, src.faces, process=False).export(metres)
-    scene = load_scene(_write(tmp_path, f'[face]\npath = "{metres.name}"\n'))
+    # Without [face] scale the scan's size says metres: scaled to mm, with a note.
+    face = scene_face(load_scene(_write(tmp_path, f'[face]\npath = "{metres.name}"\n')))
+    assert face.scale == 1000.0 and "metres.ply" in face.unit_note and "in metres: scaled by 1000" in face.unit_note
+    assert np.allclose(face.vertices, src.vertices, atol=1e-3)
+    # A scale the scene gives is taken as it is: 1 says millimetres, and the size refutes it.
+    scene = load_scene(_write(tmp_path, f'[face]\npath = "{metres.name}"\nscale = 1.0\n', "mm.toml"))
     with pytest.raises(FaceInputError, match="scale by 1000") as info:
         scene_face(scene)
     assert "metres.ply" in str(info.value)
-    # With the scale given in the scene the same file loads, in mm.
     scene = load_scene(_write(tmp_path, f'[face]\npath = "{metres.name}"\nscale = 1000.0\n', "ok.toml"))
-    assert np.allclose(scene_face(scene).vertices, src.vertices, atol=1e-3)
+    face = scene_face(scene)
+    assert np.allclose(face.vertices, src.vertices, atol=1e-3) and face.unit_note is None
     missing = load_scene(_write(tmp_path, '[face]\npath = "absent.ply"\n', "m.toml"))
     with pytest.raises(FaceInputError, match="absent.ply"):
         scene_face(missing)

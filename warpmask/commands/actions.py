@@ -21,6 +21,7 @@ from warpmask.commands.console import (
     DesignProgress,
     check_records,
     design_from_file,
+    face_notes,
     open_records,
     reported_measures,
     stage_notes,
@@ -47,6 +48,7 @@ def mesh_command(args) -> int:
     start = time.perf_counter()
     scene = load_scene(args.scene)
     setup = setup_scene(scene, device=args.device)
+    face_notes(setup, args.quiet)
     model = setup.model
     out = Path(args.out)
     rest = model.rest_numpy(0)
@@ -65,6 +67,8 @@ def mesh_command(args) -> int:
         "units": {"length": "mm", "volume": "mm^3"},
         "face": {
             "name": setup.face.name,
+            "scale_to_mm": setup.face.scale,
+            "unit_note": setup.face.unit_note,
             "vertices": int(setup.face.vertices.shape[0]),
             "triangles": int(setup.face.triangles.shape[0]),
         },
@@ -99,6 +103,7 @@ def fit_command(args) -> int:
     check_records(args)
     scene = with_therapy(load_scene(args.scene), args)
     setup = setup_scene(scene, device=args.device, design=design_from_file(args.design))
+    face_notes(setup, args.quiet)
     settings = solver_settings(scene.solver, contact_weight=args.contact_weight, tolerance=args.tolerance)
     recorders = open_records(args, setup, "fit")
     result = fit(setup, settings)
@@ -137,6 +142,7 @@ def design_command(args) -> int:
     note = stage_notes("design", args.quiet)
     note("placing the cushion on the face")
     setup = setup_scene(scene, device=args.device, design=design_from_file(args.start))
+    face_notes(setup, args.quiet)
     settings = design_settings(scene.design, steps=args.steps, gradient=args.gradient)
     recorders = open_records(args, setup, "design")
     progress = None if args.quiet else DesignProgress(settings.optimiser.max_steps)

@@ -156,6 +156,15 @@ class BatchProgress(ProgressBar):
         )
 
 
+def face_notes(setup, quiet: bool) -> None:
+    """One line on stderr per face of ``setup`` whose units were found from its size (none when quiet)."""
+    if quiet:
+        return
+    for face in setup.faces:
+        if face.unit_note:
+            print(f"warpmask: note: {face.unit_note}", file=sys.stderr, flush=True)
+
+
 def stage_notes(command: str, quiet: bool, bar: ProgressBar | None = None):
     """An ``on_stage(text)`` callback: one line ``command: text`` on stderr per stage (none when
     quiet), after ending the line of ``bar`` if it has one."""

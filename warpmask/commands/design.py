@@ -286,6 +286,8 @@ def write_design(
         "device": str(model.device),
         "units": {"length": "mm", "force": "N", "pressure": "MPa", "E_comf": "MPa^2", "E_leak": "lambda N^4 + mm^4"},
         "faces": [f.name for f in setup.faces],
+        "face_scale_to_mm": setup.face.scale,  # found from the scan's size unless the scene gave it
+        "face_unit_note": setup.face.unit_note,
         "expression_weights": weights,
         "table1": table,
         "settings": {

@@ -162,6 +162,8 @@ def write_fit(
         "units": {"length": "mm", "force": "N", "pressure": "MPa", "energy": "N mm"},
         "cushion": setup.design.name,
         "face": setup.face.name,
+        "face_scale_to_mm": setup.face.scale,  # found from the scan's size unless the scene gave it
+        "face_unit_note": setup.face.unit_note,
         "tets": int(model.tet_count),
         "nodes": int(model.node_count),
         "material": {

@@ -19,7 +19,7 @@ plus the rim flags and pseudo-normals its signed distance needs.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -67,6 +67,11 @@ class FaceMesh:
         Short name for messages (the file stem, or a label).
     source
         File the face was read from, or ``None``.
+    scale
+        The factor that took the file's coordinates to millimetres (1 for a file in mm).
+    unit_note
+        Where the scale was found from the scan's size (no ``scale`` given), the one-line note
+        saying so; ``None`` where the file was in millimetres or the scale was given.
 
     Use :func:`load_face` or :func:`face_from_arrays` to get a validated mesh; the constructor
     only converts types.  Derived topology (boundary edges, rim flags, pseudo-normals) is cached:
@@ -77,6 +82,8 @@ class FaceMesh:
     triangles: np.ndarray
     name: str
     source: Path | None = None
+    scale: float = 1.0
+    unit_note: str | None = None
 
     def __post_init__(self) -> None:
         self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float64)
@@ -165,20 +172,18 @@ class FaceMesh:
     def translated(self, offset) -> FaceMesh:
         """Copy moved by ``offset`` [mm], shape (3,)."""
         offset = np.asarray(offset, dtype=np.float64).reshape(3)
-        return FaceMesh(
-            vertices=self.vertices + offset, triangles=self.triangles.copy(), name=self.name, source=self.source
-        )
+        return replace(self, vertices=self.vertices + offset, triangles=self.triangles.copy())
 
     def scaled(self, s: float) -> FaceMesh:
         """Copy scaled by ``s`` about the origin (e.g. ``1000`` for a mesh in metres)."""
-        return FaceMesh(
-            vertices=self.vertices * float(s), triangles=self.triangles.copy(), name=self.name, source=self.source
+        return replace(
+            self, vertices=self.vertices * float(s), triangles=self.triangles.copy(), scale=self.scale * float(s)
         )
 
     # -- device -----------------------------------------------------------------------------
 
 
-def load_face(path: str | Path, *, scale: float = 1.0) -> FaceMesh:
+def load_face(path: str | Path, *, scale: float | None = None) -> FaceMesh:
     """Load and validate a face surface from an OBJ, PLY or STL file.
 
     Parameters
@@ -186,14 +191,16 @@ def load_face(path: str | Path, *, scale: float = 1.0) -> FaceMesh:
     path
         File to read; its vertex order is kept (``trimesh.load(..., process=False)``).
     scale
-        Factor applied to the vertices before validation, to convert to millimetres
-        (1000 for a file in metres, 10 for centimetres).
+        Factor applied to the vertices before validation, to convert to millimetres (1000 for a
+        file in metres, 10 for centimetres, 25.4 for inches); ``None``: found from the scan's size
+        (:func:`unit_scale`: millimetres, centimetres or metres), with a ``unit_note``.
 
     Raises
     ------
     FaceInputError
         Missing, unreadable, empty or non-triangle file, non-finite vertices, bad indices,
-        too many degenerate triangles, or a size that is not a face in millimetres.
+        too many degenerate triangles, or a size that is not a face in millimetres (or, without
+        a ``scale``, in any unit it can tell).
     """
     path = Path(path)
     label = str(path)
@@ -215,7 +222,7 @@ def load_face(path: str | Path, *, scale: float = 1.0) -> FaceMesh:
     return _validated(np.asarray(vertices), np.asarray(faces), name=path.stem, source=path, label=label, scale=scale)
 
 
-def face_from_arrays(vertices, triangles, *, name: str, scale: float = 1.0) -> FaceMesh:
+def face_from_arrays(vertices, triangles, *, name: str, scale: float | None = 1.0) -> FaceMesh:
     """Validate arrays as a face surface (same checks as :func:`load_face`).
 
     Parameters
@@ -227,7 +234,8 @@ def face_from_arrays(vertices, triangles, *, name: str, scale: float = 1.0) -> F
     name
         Name of the face (messages say ``<arrays>``).
     scale
-        Factor applied to the vertices before validation.
+        Factor applied to the vertices before validation; ``None``: found from their size, as
+        :func:`load_face` does.
     """
     return _validated(
         np.asarray(vertices), np.asarray(triangles), name=name, source=None, label=ARRAYS_NAME, scale=scale
@@ -235,9 +243,9 @@ def face_from_arrays(vertices, triangles, *, name: str, scale: float = 1.0) -> F
 
 
 def _validated(
-    vertices: np.ndarray, triangles: np.ndarray, *, name: str, source: Path | None, label: str, scale: float
+    vertices: np.ndarray, triangles: np.ndarray, *, name: str, source: Path | None, label: str, scale: float | None
 ) -> FaceMesh:
-    if not np.isfinite(scale) or scale <= 0.0:
+    if scale is not None and (not np.isfinite(scale) or scale <= 0.0):
         raise FaceInputError(f"{label}: scale must be a positive number, got {scale!r}")
     if vertices.ndim != 2 or vertices.shape[1] != 3 or not np.issubdtype(vertices.dtype, np.number):
         raise FaceInputError(f"{label}: vertices must be numbers of shape (V, 3), got shape {vertices.shape}")
@@ -254,13 +262,17 @@ def _validated(
         )
     if not np.issubdtype(triangles.dtype, np.integer):
         raise FaceInputError(f"{label}: triangle indices must be integers, got {triangles.dtype}")
-    vertices = vertices.astype(np.float64) * float(scale)
+    vertices = vertices.astype(np.float64)
     bad = ~np.isfinite(vertices).all(axis=1)
     if bad.any():
         raise FaceInputError(
             f"{label}: {int(bad.sum())} vertices are NaN or infinite (first: vertex {int(np.argmax(bad))}); "
             "remove or repair them in the scan"
         )
+    note = None
+    if scale is None:
+        scale, note = unit_scale(vertices, label)
+    vertices = vertices * float(scale)
     lo, hi = int(triangles.min()), int(triangles.max())
     if lo < 0 or hi >= len(vertices):
         raise FaceInputError(
@@ -270,7 +282,36 @@ def _validated(
     triangles = triangles.astype(np.int32)
     _check_size(vertices, label)
     triangles = _drop_degenerate(vertices, triangles, label)
-    return FaceMesh(vertices=vertices, triangles=triangles, name=name, source=source)
+    return FaceMesh(vertices=vertices, triangles=triangles, name=name, source=source, scale=scale, unit_note=note)
+
+
+# Sizes [mm] a face or head scan spans (bounding-box diagonal) in the units a scan can tell by
+# its size.  Below 15 a centimetre scan could as well be in inches (a 25 cm face is 10 in): say so.
+UNIT_DIAGONALS = (("millimetres", 1.0, 80.0, 800.0), ("centimetres", 10.0, 15.0, 80.0), ("metres", 1000.0, 0.08, 0.8))
+
+
+def unit_scale(vertices: np.ndarray, label: str) -> tuple[float, str | None]:
+    """The factor to millimetres of a scan from its size, and the note that says so (None for a
+    scan already in millimetres); :class:`FaceInputError` where the size tells no unit."""
+    diag = float(np.linalg.norm(vertices.max(axis=0) - vertices.min(axis=0)))
+    for unit, factor, lo, hi in UNIT_DIAGONALS:
+        if lo <= diag <= hi:
+            if factor == 1.0:
+                return 1.0, None
+            return factor, (
+                f"{label}: a bounding-box diagonal of {diag:.4g} says the scan is in {unit}: scaled by {factor:g} "
+                f"to millimetres (set [face] scale to say otherwise)"
+            )
+    if 8.0 <= diag < 15.0:
+        raise FaceInputError(
+            f"{label}: bounding-box diagonal is {diag:.4g}: a face in centimetres or in inches? "
+            "set [face] scale = 10 or 25.4"
+        )
+    lo, hi = FACE_DIAGONAL_MM
+    raise FaceInputError(
+        f"{label}: bounding-box diagonal is {diag:.4g}, which is a face ({lo:g}-{hi:g} mm) in no unit: "
+        "check that it is a face scan, or set [face] scale to its factor to millimetres"
+    )
 
 
 def _check_size(vertices: np.ndarray, label: str) -> None:

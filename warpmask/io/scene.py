@@ -9,7 +9,7 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
 
     [face]
     headform = "medium"            # or: path = "${WARPMASK_DATA}/faces/ict_mean_neutral.ply"
-    # scale = 1.0                  # multiply the file's coordinates to get mm
+    # scale = 1.0                  # multiply the file's coordinates to get mm (default: from its size)
     # offset = [0.0, 0.0, 0.0]     # [mm] translation applied after scaling
 
     # [landmarks]                  # [mm]; detected from the geometry where not given
@@ -118,7 +118,7 @@ class FaceSpec:
 
     path: Path | None = None
     headform: str | None = None
-    scale: float = 1.0
+    scale: float | None = None  # to mm; None: found from the scan's size (mm, cm or m)
     offset: tuple = (0.0, 0.0, 0.0)
     landmarks: dict = field(default_factory=dict)
 
@@ -248,7 +248,7 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
     face = FaceSpec(
         path=face_path,
         headform=headform,
-        scale=get.positive("face", "scale", 1.0),
+        scale=get.positive("face", "scale", None),
         offset=get.vec3("face", "offset", (0.0, 0.0, 0.0)),
         landmarks={k: get.vec3("landmarks", k, None) for k in data.get("landmarks", {})},
     )
