@@ -12,26 +12,13 @@ the dense matrix for the first design.  Writes ``docs/bench/band_<device>.json``
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import warp as wp
 
-from tools.common import BENCH, run_header, study_parser, write_json
+from tools.common import BENCH, median_time, run_header, study_parser, write_json
 from warpmask.kernels import band_solve as band_kernels
 from warpmask.sim.band import BLOCK_DIM, random_band
-
-
-def _median(fn, repeat: int) -> float:
-    fn()
-    wp.synchronize()
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        wp.synchronize()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
 
 
 def measure(device: str, batch_sizes, slices: int, size: int, repeat: int) -> list[dict]:
@@ -72,8 +59,8 @@ def measure(device: str, batch_sizes, slices: int, size: int, repeat: int) -> li
                 device=device,
             )
 
-        factor_s = _median(run_factor, repeat)
-        solve_s = _median(run_solve, repeat)
+        factor_s = median_time(run_factor, repeat)
+        solve_s = median_time(run_solve, repeat)
         got = x.numpy()[0].reshape(-1)
         rows.append(
             {

@@ -17,29 +17,16 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 from dataclasses import replace
 
 import numpy as np
 import warp as wp
 
-from tools.common import device_name, run_header, study_parser, write_json
+from tools.common import device_name, median_time, run_header, study_parser, write_json
 from warpmask.commands.fit import solver_settings
 from warpmask.commands.placement import setup_scene
 from warpmask.io.scene import load_scene
 from warpmask.sim.solver import SolveMode, SolverQuasiStatic
-
-
-def _median_time(fn, repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        wp.synchronize()
-        t0 = time.perf_counter()
-        fn()
-        wp.synchronize()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
@@ -78,7 +65,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     result["reference"] = ref_report.to_mapping()
     state, report = solver.solve(model.state())
     result["tolerance_solve"] = report.to_mapping()
-    result["tolerance_solve"]["time_s"] = _median_time(lambda: solver.solve(model.state()), args.repeat)
+    result["tolerance_solve"]["time_s"] = median_time(lambda: solver.solve(model.state()), args.repeat)
     result["tolerance_solve"]["error_mm"] = float(np.abs(state.positions.numpy()[0] - reference).max())
     if args.save:
         np.savez(args.save, deformed=state.positions.numpy()[0], reference=reference, rest=model.rest_numpy(0))
@@ -87,7 +74,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         for c in args.cg:
             fixed = SolverQuasiStatic(model, replace(base, mode=SolveMode.FIXED, newton_iterations=n, cg_iterations=c))
             x0 = model.state().positions
-            t = _median_time(lambda: fixed.iterate_fixed(x0), args.repeat)
+            t = median_time(lambda: fixed.iterate_fixed(x0), args.repeat)
             out = fixed.iterate_fixed(x0)
             rep = fixed.report(out, n, n * c, t)
             row = {
@@ -100,7 +87,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             if device.is_cuda:
                 with wp.ScopedCapture(device=device) as capture:
                     fixed.iterate_fixed(x0)
-                row["graph_time_s"] = _median_time(lambda: wp.capture_launch(capture.graph), args.repeat)
+                row["graph_time_s"] = median_time(lambda: wp.capture_launch(capture.graph), args.repeat)
             rows.append(row)
             print(json.dumps(row))
     result["fixed_iterations"] = rows

@@ -13,8 +13,10 @@ import json
 import os
 import platform
 import shlex
+import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -133,6 +135,22 @@ def load_average() -> list | None:
         return [round(x, 2) for x in os.getloadavg()]
     except OSError:  # pragma: no cover
         return None
+
+
+def median_time(fn, repeat: int) -> float:
+    """The median wall time [s] of ``repeat`` calls of ``fn`` after one warm-up call, the device
+    synchronised before and after each."""
+    import warp as wp
+
+    fn()
+    times = []
+    for _ in range(repeat):
+        wp.synchronize()
+        start = time.perf_counter()
+        fn()
+        wp.synchronize()
+        times.append(time.perf_counter() - start)
+    return float(statistics.median(times))
 
 
 def study_env() -> dict:

@@ -55,7 +55,6 @@ import numpy as np
 
 from warpmask.commands.placement import SceneSetup
 from warpmask.io.export import atomic_write, write_deformed
-from warpmask.kernels.contact import RIM_VALUE
 from warpmask.sim.counters import DeviceWork, count_device_work
 from warpmask.sim.measures import Measures, compute_measures
 from warpmask.sim.solver import SolveReport, SolverQuasiStatic, SolverSettings
@@ -96,14 +95,6 @@ def fit(setup: SceneSetup, settings: SolverSettings) -> FitResult:
             therapy = therapy_outcome(solver, model.state(), setup.scene.therapy)
             state, report, forces = therapy.fit.state, therapy.fit.report, therapy.fit.forces
     measures = compute_measures(model, state.positions, forces)[0]
-    grid, values = solver.contact.grids[0]
-    contact = {
-        "contact_weights": solver.contact.weights_host[0].copy(),
-        "contact_grid": values.numpy().copy(),
-        "contact_grid_origin": np.array(grid.origin, dtype=np.float64),
-        "contact_grid_spacing": np.float64(1.0 / float(grid.inv_h)),
-        "contact_rim_value": np.float64(float(RIM_VALUE)),
-    }
     return FitResult(
         setup=setup,
         settings=settings,
@@ -112,7 +103,7 @@ def fit(setup: SceneSetup, settings: SolverSettings) -> FitResult:
         forces=forces.numpy()[0],
         measures=measures,
         therapy=therapy,
-        contact=contact,
+        contact=solver.contact.as_solved(0),
         device_work=work,
     )
 

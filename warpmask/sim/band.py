@@ -98,8 +98,9 @@ def random_band(rng, designs: int, slices: int, size: int, *, indefinite=()):
 
 def solve_band(device, diagonal, upper, seam, rhs, running=None):
     """Factor and solve bands given as NumPy blocks ((D, S, B, B), (D, S, B, B), (D, B, B),
-    (D, S, B, 1)) with the band's kernels on ``device``: x (D, S, B, 1) and the finiteness flags
-    (D,) of :meth:`BandFactor.check`."""
+    (D, S, B, 1)) with the band's kernels on ``device``: x (D, S, B, 1) and per design (D,) 1 where
+    it is running and its factor is finite and positive (``kernels/band_solve.py``'s
+    ``finite_kernel``), else 0."""
     designs, slices, size, _ = diagonal.shape
     f = lambda a: wp.array(np.ascontiguousarray(a), dtype=wp.float64, device=device)  # noqa: E731
     run = np.ones(designs, dtype=bool) if running is None else np.asarray(running, dtype=bool)
@@ -157,7 +158,6 @@ class BandFactor:
         self.rhs = wp.zeros((d, s, b, 1), dtype=wp.float64, device=m.device)
         self.forward = wp.zeros((d, s + 1, b, 1), dtype=wp.float64, device=m.device)  # index 0 stays zero
         self.x = wp.zeros((d, s, b, 1), dtype=wp.float64, device=m.device)
-        self.finite = wp.ones(d, dtype=wp.int32, device=m.device)
         self._factor = band_kernels.factor_kernel(b)
         self._solve = band_kernels.solve_kernel(b)
         wp.launch(
@@ -170,7 +170,7 @@ class BandFactor:
 
     def factor(self, contact_block: wp.array, running: wp.array) -> None:
         """Factor K + C for the designs with ``running[d] != 0`` (C: (D, N) mat33d [N/mm]); a
-        design whose K + C is not positive definite gets a non-finite factor (see :meth:`check`)."""
+        design whose K + C is not positive definite gets a non-finite factor, so a non-finite solve."""
         layout = self.layout
         wp.launch(
             band_kernels.band_diagonal_kernel,
@@ -187,19 +187,6 @@ class BandFactor:
             block_dim=BLOCK_DIM,
             device=self.device,
         )
-
-    def check(self, running: wp.array) -> wp.array:
-        """(D,) int32 on the device: 1 where design d's factor is finite and positive and it is
-        running, else 0."""
-        self.finite.fill_(1)
-        wp.launch(
-            band_kernels.finite_kernel,
-            dim=self.lower.shape[:3],
-            inputs=[running, self.lower],
-            outputs=[self.finite],
-            device=self.device,
-        )
-        return self.finite
 
     def solve(self, r: wp.array, out: wp.array, running: wp.array) -> None:
         """``out`` = (K + C)^-1 ``r`` on the free nodes for the designs with ``running[d] != 0``

@@ -19,6 +19,7 @@ import numpy as np
 import warp as wp
 
 from warpmask.kernels import contact as contact_kernels
+from warpmask.kernels import line_search as line_search_kernels
 
 
 class ContactBlock(IntEnum):
@@ -100,6 +101,54 @@ class Contact:
             outputs=[gradient, block, energy, phi],
             device=m.device,
         )
+
+    def trials(
+        self,
+        x: wp.array,
+        p: wp.array,
+        steps: wp.array,
+        force: wp.array,
+        minus_kp: wp.array,
+        *,
+        energy: wp.array,
+        residual_squared: wp.array,
+    ) -> None:
+        """At x + a_k p for every trial step a_k of ``steps`` (T,): add the contact energy [N mm]
+        into ``energy`` (D, T) and the squared out-of-balance force [N^2] into
+        ``residual_squared`` (D, T), the non-contact forces along the step being ``force`` +
+        a_k ``minus_kp`` (``kernels/line_search.py``)."""
+        m = self.model
+        wp.launch(
+            line_search_kernels.trial_contact_kernel,
+            dim=(m.design_count, steps.shape[0], m.node_count),
+            inputs=[
+                self.grid_array,
+                self.design_face,
+                m.fixed,
+                self.weights,
+                wp.float64(self.settings.max_distance),
+                steps,
+                x,
+                p,
+                force,
+                minus_kp,
+            ],
+            outputs=[energy, residual_squared],
+            device=m.device,
+        )
+
+    def as_solved(self, design: int = 0) -> dict:
+        """The field and weights one design was solved with, as NumPy arrays named as in
+        ``fit.npz`` (``contact_weights``, ``contact_grid``, ``contact_grid_origin``,
+        ``contact_grid_spacing``, ``contact_rim_value``)."""
+        grid, values = self.grids[int(self.design_face.numpy()[design])]
+        return {
+            "contact_weights": self.weights_host[design].copy(),
+            "contact_grid": values.numpy().copy(),
+            "contact_grid_origin": np.array(grid.origin, dtype=np.float64),
+            "contact_grid_spacing": np.float64(1.0 / float(grid.inv_h)),
+            "contact_rim_value": np.float64(float(contact_kernels.RIM_VALUE)),
+        }
 
     def hessian(self, x: wp.array, *, block: wp.array) -> None:
         """Write the exact contact Hessian blocks at ``x`` into ``block`` ((D, N) mat33d [N/mm])."""

@@ -169,6 +169,7 @@ class SolverQuasiStatic:
         self._neo_hookean = model.material.model is MaterialModel.NEO_HOOKEAN
         self.allocated_bytes = 0  # bytes of the arrays the solver allocated (a tape keeps them all)
         self._gauss_newton = None  # (D,) int32 zeros: Gauss-Newton contact blocks everywhere
+        self._trial_steps = None  # (T,) the device line search's step lengths, 0 first
         self.load = None  # (D, N) vec3d [N]: the therapy pressure's nodal forces (set_pressure)
         self._pressure = None  # (pressure (D,) [MPa], air-side triangles, positions or None for rest)
         self.set_rest(model.rest)
@@ -686,32 +687,16 @@ class SolverQuasiStatic:
         ``x`` (device arrays).  Returns the step per design (D,) on the device, nothing read back."""
         m = self.model
         dev = m.device
-        trials = np.concatenate([[0.0], 0.5 ** np.arange(self.settings.line_search_steps)])
-        steps = wp.array(trials, dtype=wp.float64, device=dev)
+        if self._trial_steps is None:  # 0 (the current positions), then 1, 1/2, ... (the trials)
+            trials = np.concatenate([[0.0], 0.5 ** np.arange(self.settings.line_search_steps)])
+            self._trial_steps = wp.array(trials, dtype=wp.float64, device=dev)
+        steps = self._trial_steps
         minus_kp, half_pkp = self._minus_k(p)  # -K p [N] and 1/2 p^T K p [N mm]
         force_dot_p = wp.zeros(m.design_count, dtype=wp.float64, device=dev)
         wp.launch(pcg_kernels.dot_kernel, dim=x.shape, inputs=[f, p], outputs=[force_dot_p], device=dev)
-        contact_energy = wp.zeros((m.design_count, trials.size), dtype=wp.float64, device=dev)
+        contact_energy = wp.zeros((m.design_count, steps.shape[0]), dtype=wp.float64, device=dev)
         residual_squared = wp.zeros_like(contact_energy)
-        c = self.contact
-        wp.launch(
-            line_search_kernels.trial_contact_kernel,
-            dim=(m.design_count, trials.size, m.node_count),
-            inputs=[
-                c.grid_array,
-                c.design_face,
-                m.fixed,
-                c.weights,
-                wp.float64(self.settings.max_distance),
-                steps,
-                x,
-                p,
-                f,
-                minus_kp,
-            ],
-            outputs=[contact_energy, residual_squared],
-            device=dev,
-        )
+        self.contact.trials(x, p, steps, f, minus_kp, energy=contact_energy, residual_squared=residual_squared)
         step = wp.zeros(m.design_count, dtype=wp.float64, device=dev)
         host = lambda a, dtype=wp.float64: wp.array(np.asarray(a), dtype=dtype, device=dev)  # noqa: E731
         wp.launch(
