@@ -236,3 +236,74 @@ def test_compare_reports_each_cushions_seal_and_the_least_strap_winner():
         if np.isfinite(r.therapy["least_sealing_strap_force_N"])
     }
     assert winners(results)["seal"] == (min(finite, key=finite.get) if finite else None)
+
+
+def test_fair_protocol_holds_the_strap_force_and_finds_the_sealing_one():
+    """The fair protocol solves every cushion from rest at the same strap force (its contact
+    carries that force; a deeper ridge is held further back) and at the
+    least strap force that seals the target (the same force the seal search finds, and a sealed
+    equilibrium there); the soft layer spreads the same force over more area at a lower peak."""
+    from warpmask.commands.compare import compare_markdown, fair_winners, protocol_faces
+    from warpmask.therapy.protocol import EQUAL_STRAP, SEALING_STRAP
+    from warpmask.therapy.settings import TherapySettings
+
+    setup = coarse_setup()
+    other = setup.design.copy(name="lower ridge")
+    other.key_profiles[:, ProfileParam.B0_Y] -= 0.5
+    candidates = [
+        Candidate(label="generic", design=setup.design, source="test"),
+        Candidate(label="lower", design=other, source="test"),
+    ]
+    therapy = TherapySettings(seal_target=4.0, bisections=3, compare_strap_force=15.0)
+    faces = protocol_faces(None)
+    results, _ = evaluate_candidates(
+        _placement(setup),
+        candidates,
+        SETTINGS,
+        resolution=setup.scene.resolution,
+        material=setup.scene.material,
+        therapy=therapy,
+        protocol_faces=tuple(faces.items()),
+    )
+    assert set(faces) == {"rigid face", "soft tissue"}
+    offsets = {}
+    for r in results:
+        for face in faces:
+            equal = r.fair[face][EQUAL_STRAP]
+            assert equal["error"] is None, equal
+            assert equal["strap_force_N"] == 15.0 and equal["air_pressure_cmH2O"] == 0.0
+            assert equal["solves"][0]["status"] == "converged"
+            assert 0.0 <= equal["seal_pressure_cmH2O"] <= therapy.seal_pressure_max
+            offsets[r.candidate.label, face] = equal["frame_offset_mm"][0]
+        rigid, soft = r.fair["rigid face"][EQUAL_STRAP], r.fair["soft tissue"][EQUAL_STRAP]
+        # No air, and on the rigid face only the contact surface touches: its summed contact force
+        # carries the strap (at least its axial part; displacement control would carry ~10x more).
+        assert 15.0 * (1.0 - 2.0 * therapy.strap_tolerance) <= rigid["total_force_N"] < 2.0 * 15.0
+        assert soft["max_pressure_MPa"] < rigid["max_pressure_MPa"]
+        assert soft["contact_area_mm2"] > rigid["contact_area_mm2"]
+        sealing = r.fair["rigid face"][SEALING_STRAP]
+        assert sealing["strap_force_N"] == r.therapy["least_sealing_strap_force_N"]
+        if np.isfinite(sealing["strap_force_N"]):
+            assert sealing["error"] is None and sealing["air_pressure_cmH2O"] == 4.0
+        else:
+            assert "seals" in sealing["error"]
+    for face in faces:
+        # The lower ridge sits 0.5 mm deeper in the skin: the strap holds it back, by less than
+        # 0.5 mm because the rest of the cushion is unchanged.
+        assert 0.0 < offsets["generic", face] - offsets["lower", face] < 0.55, offsets
+        w = fair_winners(results, face)
+        e = {r.candidate.label: r.fair[face][EQUAL_STRAP]["E_leak"] for r in results}
+        assert w[EQUAL_STRAP + ":E_leak"] == min(e, key=e.get)
+    summary = {
+        "scene": "coarse",
+        "protocols": {"fair_faces": {k: None if v is None else v.to_mapping() for k, v in faces.items()}},
+        "fair_winners": {face: fair_winners(results, face) for face in faces},
+        "therapy": therapy.to_mapping(),
+        "winners": winners(results),
+        "cushions": [
+            {"label": r.candidate.label, "fair": r.fair, "solves": r.solves, "error": None, **r.terms} for r in results
+        ],
+    }
+    text = compare_markdown(summary)
+    assert "## Fair protocol on the rigid face" in text and "## Fair protocol on the soft tissue" in text
+    assert "Equal displacement (the paper's protocol)" in text

@@ -155,9 +155,27 @@ def run_compare(case: dict, folder: Path, args, *, tissue: tuple | None = None) 
         (images / f"compare_{case['label']}.png").write_bytes((out / "pressure.png").read_bytes())
     keys = ("E_leak", "E_comf", "total_force_N", "max_pressure_MPa", "error", "fit_error_mm", "design_run")
     cushions = {
-        c["label"]: {**{k: c.get(k) for k in keys}, "seal": _seal_cells(c.get("therapy"))} for c in summary["cushions"]
+        c["label"]: {**{k: c.get(k) for k in keys}, "seal": _seal_cells(c.get("therapy")), "fair": _fair_cells(c)}
+        for c in summary["cushions"]
     }
-    return {"status": "done", "winners": summary["winners"], "therapy": summary.get("therapy"), "cushions": cushions}
+    return {
+        "status": "done",
+        "winners": summary["winners"],
+        "fair_winners": summary.get("fair_winners"),
+        "therapy": summary.get("therapy"),
+        "cushions": cushions,
+    }
+
+
+def _fair_cells(cushion: dict) -> dict | None:
+    """A cushion's fair-protocol columns of compare.json (without the per-expression solves)."""
+    fair = cushion.get("fair")
+    if not fair:
+        return None
+    return {
+        face: {point: {k: v for k, v in cells.items() if k != "solves"} for point, cells in points.items()}
+        for face, points in fair.items()
+    }
 
 
 def _seal_cells(therapy: dict | None) -> dict | None:
@@ -302,7 +320,83 @@ def compare_tables(rows: list) -> list:
     tissue = [
         {**r, "compare": r["compare_tissue"]} for r in compared if r.get("compare_tissue", {}).get("status") == "done"
     ]
-    return lines + seal_table(compared) + seal_table(tissue, tissue=TISSUE)
+    return lines + fair_tables(compared) + seal_table(compared) + seal_table(tissue, tissue=TISSUE)
+
+
+FAIR_FACES = ("rigid face", "soft tissue")  # warpmask.commands.compare.protocol_faces' labels
+
+
+def fair_tables(compared: list) -> list:
+    """The fair protocol's tables (``warpmask compare``, :mod:`warpmask.therapy.protocol`): per
+    face, each cushion's E_leak and E_comf at equal strap force, and its least sealing strap force
+    and peak pressure there."""
+    fair = [r for r in compared if r["compare"].get("fair_winners")]
+    if not fair:
+        return []
+    t = fair[0]["compare"]["therapy"]
+    force, target = t["compare_strap_force_N"], t["seal_target_cmH2O"]
+    lines = [
+        "",
+        "## The fair protocol (`warpmask compare`, `warpmask.therapy.protocol`)",
+        "",
+        "Every cushion from rest with its frame force-controlled along the mask axis, on the rigid face and on a "
+        "soft-tissue layer of 0.05 MPa and 5 mm. **At equal strap force**: "
+        f"{force:.3g} N for every cushion, no air, the paper's measures where each cushion carries that force. **At "
+        f"the least strap force sealing {target:.3g} cmH2O**: that pressure on the air side, the strap force found by "
+        "bisection over 0-60 N (– : none seals) and the peak contact pressure there. The tables above press every "
+        "cushion to the same frame position (the paper's protocol), where a cushion that presses less wins by "
+        "pressing less.",
+    ]
+    name = lambda label: "paper" if label == "reference" else (label or "none")  # noqa: E731
+    for face in FAIR_FACES:
+        rows = [r for r in fair if face in r["compare"]["fair_winners"]]
+        if not rows:
+            continue
+        lines += [
+            "",
+            f"### On the {face}",
+            "",
+            f"| case | E_leak at {force:.3g} N generic | inverted-face | designed | paper | least | E_comf generic | "
+            "inverted-face | designed | paper | least | strap [N] sealing generic | inverted-face | designed | paper | "
+            "least | peak [MPa] sealed generic | inverted-face | designed | paper | lowest |",
+            "|---|" + "---:|---:|---:|---:|---|" * 4,
+        ]
+        wins = {}
+        for r in rows:
+            c = r["compare"]["cushions"]
+            w = r["compare"]["fair_winners"][face]
+
+            def cell(label, point, key, spec):
+                p = ((c.get(label) or {}).get("fair") or {}).get(face, {}).get(point) or {}
+                if key == "strap_force_N" and p:
+                    return _strap(p.get(key))
+                return "–" if p.get("error") and key != "strap_force_N" else _fmt(p.get(key), spec)
+
+            groups = [
+                ("equal_strap_force", "E_leak", ".4g", "equal_strap_force:E_leak"),
+                ("equal_strap_force", "E_comf", ".4g", "equal_strap_force:E_comf"),
+                ("sealing_strap_force", "strap_force_N", ".3g", "sealing_strap_force:strap_force"),
+                ("sealing_strap_force", "max_pressure_MPa", ".3g", "sealing_strap_force:peak_pressure"),
+            ]
+            cells = []
+            for point, key, spec, winner in groups:
+                cells += [cell(label, point, key, spec) for label in CUSHIONS] + [name(w.get(winner))]
+                wins.setdefault(winner, {}).setdefault(name(w.get(winner)), 0)
+                wins[winner][name(w.get(winner))] += 1
+            lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
+        said = {
+            "equal_strap_force:E_leak": f"least E_leak at {force:.3g} N",
+            "equal_strap_force:E_comf": f"least E_comf at {force:.3g} N",
+            "sealing_strap_force:strap_force": f"seals {target:.3g} cmH2O with the least strap force",
+            "sealing_strap_force:peak_pressure": "lowest peak pressure when sealed",
+        }
+        lines += [""] + [
+            f"- {said[k]} in {len(rows)} cases: "
+            + ", ".join(f"{label} {n}" for label, n in sorted(v.items(), key=lambda kv: -kv[1]))
+            + "."
+            for k, v in wins.items()
+        ]
+    return lines
 
 
 def seal_table(compared: list, *, tissue: tuple | None = None) -> list:

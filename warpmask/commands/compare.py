@@ -17,9 +17,19 @@ all evaluated in one FEM with one set of measures.
   and the fit's RMS and largest distance [mm] are reported with it.
 
 Every cushion is solved in one batch (one design per cushion and face expression) with the same
-solver settings (the design's tolerance), from rest, so the measures compare like with like.
-``compare.json`` (units: mm, N, MPa) and ``compare.md`` hold the table; ``pressure.png`` the
-front views of the cushions at equilibrium on one pressure scale.
+solver settings (the design's tolerance), from rest, by two protocols:
+
+* **fair** (:mod:`warpmask.therapy.protocol`), on the rigid face and on a soft-tissue layer (the
+  scene's ``[tissue]``, else the default one): the frame force-controlled, at one strap force for
+  every cushion ([therapy] ``compare_strap_force``) and at each cushion's least strap force that
+  seals [therapy] ``seal_target``, with seal pressure, peak pressure, E_comf, E_leak, contact area
+  and strap force;
+* **equal displacement**, the paper's: every cushion pressed to the frame position the scene
+  places it at (a cushion that presses less wins there by pressing less), with the seal under
+  the scene's therapy conditions.
+
+``compare.json`` (units: mm, N, MPa, cmH2O where named) and ``compare.md`` hold the tables;
+``pressure.png`` the front views of the cushions at equal displacement on one pressure scale.
 """
 
 from __future__ import annotations
@@ -52,9 +62,10 @@ from warpmask.io.maskdesign import MAX_LEG_RATIO
 from warpmask.sim.measures import compute_measures
 from warpmask.sim.model import ModelBuilder
 from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
+from warpmask.therapy.protocol import EQUAL_STRAP, SEALING_STRAP, protocol_points
 from warpmask.therapy.seal import therapy_outcome
 from warpmask.therapy.settings import TherapySettings
-from warpmask.therapy.tissue import apply_tissue
+from warpmask.therapy.tissue import TissueSettings, apply_tissue
 
 INVERTED_FACE_SAMPLES = 16  # skin samples across each flap for the fit
 MIN_OFFSET = 0.3  # least 1 + tau kappa of an inverted-face profile (a designed one keeps > 0)
@@ -87,6 +98,7 @@ class CandidateResult:
     positions: list = field(default_factory=list)  # per expression (N, 3) [mm]
     pressure: list = field(default_factory=list)  # per expression (N,) [MPa]
     therapy: dict = field(default_factory=dict)  # the seal under therapy (see evaluate_candidates)
+    fair: dict = field(default_factory=dict)  # {face: {protocol point: columns}} (see evaluate_candidates)
 
 
 @dataclass(kw_only=True)
@@ -98,6 +110,7 @@ class Comparison:
     settings: SolverSettings
     therapy: TherapySettings | None = None  # the therapy conditions of the seal columns
     design_seconds: float | None = None  # the designed cushion's optimisation (None: given)
+    protocol_faces: dict = field(default_factory=dict)  # {label: TissueSettings or None} of the fair protocol
 
 
 def compare_scene(
@@ -185,7 +198,12 @@ def compare_scene(
         )
     settings = design_solver_settings(base, ds)
     therapy = scene.therapy or TherapySettings()
-    stage(f"fitting the {len(candidates)} cushions from rest, with their seal checks")
+    faces = protocol_faces(scene.tissue)
+    stage(
+        f"fitting the {len(candidates)} cushions from rest: at the scene's placement, with their seal checks, then at "
+        f"a {therapy.compare_strap_force:.3g} N strap and at the least strap force sealing "
+        f"{therapy.seal_target:.3g} cmH2O on the {' and the '.join(faces)}"
+    )
     results, topology = evaluate_candidates(
         placement,
         candidates,
@@ -195,6 +213,7 @@ def compare_scene(
         device=device,
         therapy=therapy,
         tissue=scene.tissue,
+        protocol_faces=tuple(faces.items()),
     )
     return Comparison(
         scene_name=scene.name,
@@ -204,7 +223,14 @@ def compare_scene(
         settings=settings,
         therapy=therapy,
         design_seconds=seconds,
+        protocol_faces=faces,
     )
+
+
+def protocol_faces(tissue: TissueSettings | None) -> dict:
+    """{label: layer} of the faces the fair protocol runs on: the rigid face (None) and a
+    soft-tissue layer (the scene's, else the default :class:`TissueSettings`)."""
+    return {"rigid face": None, "soft tissue": tissue or TissueSettings()}
 
 
 def inverted_face_design(design: CushionDesign, face, *, samples: int = INVERTED_FACE_SAMPLES) -> CushionDesign:
@@ -330,17 +356,21 @@ def evaluate_candidates(
     device=None,
     therapy: TherapySettings | None = None,
     tissue=None,
+    protocol_faces: tuple = (),
 ) -> tuple:
     """Solve every buildable candidate on every face of ``placement``, one batch per key-profile
     layout (cushions with the same knots and key parameters share a batch); returns a
     :class:`CandidateResult` per candidate (a candidate whose shell cannot be meshed carries the
     error and no measures) and the shells' topology (None where nothing could be built).
 
-    The paper's measures come from the fit without air (the frame where the scene places it).
-    With ``therapy``, each candidate also gets its seal under those conditions
-    (:func:`warpmask.therapy.seal.therapy_outcome`): its highest sealed pressure (the least over the
-    expressions) and least strap force sealing the target (the largest).  ``tissue``: the
-    scene's soft-tissue layer (:class:`warpmask.therapy.tissue.TissueSettings`), for every fit."""
+    The paper's measures come from the fit without air (the frame where the scene places it:
+    equal displacement).  With ``therapy``, each candidate also gets its seal under those
+    conditions (:func:`warpmask.therapy.seal.therapy_outcome`): its highest sealed pressure (the
+    least over the expressions) and least strap force sealing the target (the largest).
+    ``tissue``: the scene's soft-tissue layer (:class:`warpmask.therapy.tissue.TissueSettings`),
+    for every fit.  ``protocol_faces``: (label, layer or None for the rigid face) pairs on which
+    each candidate is also evaluated by the fair protocol (:mod:`warpmask.therapy.protocol`, needs
+    ``therapy``): at equal strap force and at its least sealing strap force."""
     usable = [c for c in candidates if c.design is not None and not c.error]
     for c in usable:  # a shell that cannot be meshed fails alone, before the batch
         try:
@@ -368,6 +398,11 @@ def evaluate_candidates(
         measures = compute_measures(model, state.positions, forces)
         x = state.positions.numpy()
         outcome = None if therapy is None else therapy_outcome(solver, model.state(), therapy)
+        fair = {}
+        for label, layer in protocol_faces:
+            solver.set_contact_weights(None)
+            apply_tissue(solver, layer)
+            fair[label] = protocol_points(solver, therapy, least=outcome.least if layer == tissue else None)
         for c_index, c in enumerate(group):
             r = results[id(c)]
             rows = range(c_index * faces, (c_index + 1) * faces)
@@ -378,13 +413,8 @@ def evaluate_candidates(
             touching = all(mm.in_contact for mm in m)
             if outcome is not None:
                 r.therapy = _seal_columns(outcome, therapy, rows)
-            r.terms = {
-                "E_leak": float(sum(w * mm.e_leak for w, mm in zip(weights, m))),
-                "E_comf": float(sum(w * mm.e_comf for w, mm in zip(weights, m))) if touching else None,
-                "total_force_N": float(sum(w * mm.total_force for w, mm in zip(weights, m))),
-                "max_pressure_MPa": float(max(mm.pressure.max() for mm in m)),
-                "contact_area_mm2": float(sum(w * mm.area_sum.sum() for w, mm in zip(weights, m))),
-            }
+            r.terms = _terms(m, weights)
+            r.fair = {label: _fair_columns(points, rows, weights) for label, points in fair.items()}
             if not touching:
                 c.error = "the cushion does not touch the face"
             elif not all(s["status"] == "converged" for s in r.solves):
@@ -394,6 +424,39 @@ def evaluate_candidates(
                     + ")"
                 )
     return [results[id(c)] for c in candidates], topology
+
+
+def _terms(measures: list, weights: np.ndarray) -> dict:
+    """A candidate's measures over its expressions (``measures``, one per face): the weighted
+    means of E_leak, E_comf, the total force and the contact area, the largest peak pressure."""
+    touching = all(m.in_contact for m in measures)
+    return {
+        "E_leak": float(sum(w * m.e_leak for w, m in zip(weights, measures))),
+        "E_comf": float(sum(w * m.e_comf for w, m in zip(weights, measures))) if touching else None,
+        "total_force_N": float(sum(w * m.total_force for w, m in zip(weights, measures))),
+        "max_pressure_MPa": float(max(m.pressure.max() for m in measures)),
+        "contact_area_mm2": float(sum(w * m.area_sum.sum() for w, m in zip(weights, measures))),
+    }
+
+
+def _fair_columns(points: dict, rows, weights: np.ndarray) -> dict:
+    """A candidate's two points of the fair protocol over its expressions (rows of the batch):
+    the measures as :func:`_terms`, the strap force the largest and the seal pressure the least
+    over the expressions; an expression's error is the candidate's."""
+    out = {}
+    for key, per_design in points.items():
+        p = [per_design[d] for d in rows]
+        errors = [q.error for q in p if q.error]
+        out[key] = {
+            "strap_force_N": float(max(q.strap_force for q in p)),
+            "air_pressure_cmH2O": float(p[0].pressure),
+            "seal_pressure_cmH2O": float(min(q.seal_pressure for q in p)),
+            **(_terms([q.measures for q in p], weights) if all(q.measures is not None for q in p) else {}),
+            "frame_offset_mm": [q.fit.get("frame_offset_mm") for q in p],
+            "error": errors[0] if errors else None,
+            "solves": [q.solve for q in p],
+        }
+    return out
 
 
 def _seal_columns(outcome, therapy: TherapySettings, rows) -> dict:
@@ -433,6 +496,26 @@ def winners(results: list) -> dict:
     return out
 
 
+def fair_winners(results: list, face: str) -> dict:
+    """The fair protocol's winners on ``face`` (a label of :func:`protocol_faces`): at equal strap
+    force the least E_leak and E_comf; at the least sealing strap force the cushion that needs the
+    least and the one of lowest peak pressure (among the points evaluated without error)."""
+    out = {}
+    for point, keys in (
+        (EQUAL_STRAP, {"E_leak": "E_leak", "E_comf": "E_comf"}),
+        (SEALING_STRAP, {"strap_force": "strap_force_N", "peak_pressure": "max_pressure_MPa"}),
+    ):
+        ok = [
+            (r.candidate.label, r.fair[face][point])
+            for r in results
+            if not r.candidate.error and face in r.fair and not r.fair[face][point]["error"]
+        ]
+        for name, key in keys.items():
+            scored = [(label, c[key]) for label, c in ok if c.get(key) is not None and np.isfinite(c[key])]
+            out[f"{point}:{name}"] = min(scored, key=lambda lc: lc[1])[0] if scored else None
+    return out
+
+
 def write_compare(comparison: Comparison, out: Path, *, plots: bool = True) -> dict:
     """Write ``compare.json``, ``compare.md`` and (``plots``) ``pressure.png`` into ``out``;
     returns the summary mapping (``compare.json``'s)."""
@@ -449,7 +532,23 @@ def write_compare(comparison: Comparison, out: Path, *, plots: bool = True) -> d
             "E_comf": "MPa^2",
         },
         "solver": {"tolerance": settings.tolerance, "contact_weight_N_per_mm": settings.contact_weight},
+        "protocols": {
+            "equal_displacement": (
+                "the paper's: every cushion pressed to the frame position the scene places it at, no air; the "
+                "top-level measures and 'winners'"
+            ),
+            "fair": (
+                "every cushion from rest with its frame force-controlled (warpmask.therapy.protocol), on each face: "
+                f"'{EQUAL_STRAP}' at the same strap force for all, no air; '{SEALING_STRAP}' at the least strap "
+                "force that seals the seal target, that pressure on the air side; per cushion under 'fair'"
+            ),
+            "fair_faces": {
+                label: None if layer is None else layer.to_mapping()
+                for label, layer in comparison.protocol_faces.items()
+            },
+        },
         "winners": best,
+        "fair_winners": {face: fair_winners(results, face) for face in comparison.protocol_faces},
         "therapy": None if comparison.therapy is None else comparison.therapy.to_mapping(),
         "cushions": [
             {
@@ -463,6 +562,7 @@ def write_compare(comparison: Comparison, out: Path, *, plots: bool = True) -> d
                 **r.terms,
                 "solves": r.solves,
                 "therapy": r.therapy or None,
+                "fair": r.fair or None,
             }
             for r in results
         ],
@@ -494,7 +594,12 @@ def write_compare(comparison: Comparison, out: Path, *, plots: bool = True) -> d
 def compare_markdown(summary: dict, *, heading: bool = True) -> str:
     """The comparison table of ``compare.json``'s mapping."""
     lines = [f"# {summary['scene']}: generic, inverted-face and designed cushions", ""] if heading else []
+    lines += fair_markdown(summary)
     lines += [
+        "Equal displacement (the paper's protocol): every cushion pressed to the frame position the scene places it "
+        "at, no air. A cushion that presses less wins E_leak and E_comf here by pressing less; the tables above "
+        "compare at equal strap force.",
+        "",
         "| cushion | E_leak | E_comf [MPa²] | total force [N] | peak pressure [MPa] | contact area [mm²] | fit "
         "residual | status |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
@@ -548,6 +653,64 @@ def compare_markdown(summary: dict, *, heading: bool = True) -> str:
             "",
         ]
     return "\n".join(lines)
+
+
+def fair_markdown(summary: dict) -> list:
+    """The fair protocol's tables of ``compare.json``'s mapping, one pair per face (no lines
+    where the comparison has none)."""
+    faces = summary.get("protocols", {}).get("fair_faces") or {}
+    t = summary.get("therapy") or {}
+    lines = []
+    for face, layer in faces.items():
+        where = face if layer is None else f"{face} ({layer['young_MPa']} MPa, {layer['thickness_mm']} mm)"
+        w = summary["fair_winners"][face]
+        lines += [
+            f"## Fair protocol on the {where}",
+            "",
+            "From rest, the frame force-controlled along the mask axis. "
+            f"At equal strap force ({t.get('compare_strap_force_N', 0):.3g} N for every cushion, no air); seal "
+            "pressure: the highest therapy pressure sealed at that strap force:",
+            "",
+            "| cushion | strap force [N] | seal pressure [cmH2O] | peak pressure [MPa] | E_comf [MPa²] | E_leak | "
+            "contact area [mm²] | total force [N] | status |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+        ]
+        for c in summary["cushions"]:
+            p = (c.get("fair") or {}).get(face, {}).get(EQUAL_STRAP)
+            if p:
+                lines.append(
+                    f"| {c['label']} | {p['strap_force_N']:.3g} | {p['seal_pressure_cmH2O']:.3g} | "
+                    f"{_fmt(p.get('max_pressure_MPa'), '.3g')} | {_fmt(p.get('E_comf'), '.4g')} | "
+                    f"{_fmt(p.get('E_leak'), '.4g')} | {_fmt(p.get('contact_area_mm2'), '.4g')} | "
+                    f"{_fmt(p.get('total_force_N'), '.3g')} | {p['error'] or 'evaluated'} |"
+                )
+        lines += [
+            "",
+            f"Least E_leak: **{w[EQUAL_STRAP + ':E_leak']}**; least E_comf: **{w[EQUAL_STRAP + ':E_comf']}**.",
+            "",
+            f"At the least strap force sealing {t.get('seal_target_cmH2O', 0):.3g} cmH2O (that pressure on the air "
+            "side):",
+            "",
+            "| cushion | strap force [N] | peak pressure [MPa] | E_comf [MPa²] | E_leak | contact area [mm²] | total "
+            "force [N] | status |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+        ]
+        for c in summary["cushions"]:
+            p = (c.get("fair") or {}).get(face, {}).get(SEALING_STRAP)
+            if p:
+                lines.append(
+                    f"| {c['label']} | {_strap(p['strap_force_N'])} | {_fmt(p.get('max_pressure_MPa'), '.3g')} | "
+                    f"{_fmt(p.get('E_comf'), '.4g')} | {_fmt(p.get('E_leak'), '.4g')} | "
+                    f"{_fmt(p.get('contact_area_mm2'), '.4g')} | {_fmt(p.get('total_force_N'), '.3g')} | "
+                    f"{p['error'] or 'sealed'} |"
+                )
+        lines += [
+            "",
+            f"Seals with the least strap force: **{w[SEALING_STRAP + ':strap_force'] or 'none of them'}**; lowest "
+            f"peak pressure when sealed: **{w[SEALING_STRAP + ':peak_pressure'] or 'none of them'}**.",
+            "",
+        ]
+    return lines
 
 
 def _strap(value: float) -> str:

@@ -53,6 +53,7 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
     # strap_force = 20.0           # [N] along the mask axis; absent: the frame stays placed
     # load = "follower"            # or "rest" (the pressure on the rest shell)
     # seal_target = 20.0           # [cmH2O] report the least strap force sealing this
+    # compare_strap_force = 20.0   # [N] `warpmask compare` sets every cushion side by side at this strap force
 
     # [tissue]                     # see warpmask.therapy.tissue (off when absent: a rigid face)
     # young = 0.05                 # [MPa] the layer's modulus (or map = "moduli.npy", one per face vertex)
@@ -179,7 +180,15 @@ _TABLES = {
     "expressions": {"paths", "weights"},
     "design": set(DESIGN_KEYS),
     "tissue": {"young", "thickness", "map"},
-    "therapy": {"pressure", "strap_force", "load", "seal_target", "seal_pressure_max", "strap_force_max"},
+    "therapy": {
+        "pressure",
+        "strap_force",
+        "load",
+        "seal_target",
+        "seal_pressure_max",
+        "strap_force_max",
+        "compare_strap_force",
+    },
 }
 
 
@@ -397,13 +406,15 @@ def _therapy(where: str, get: "_Getter", table: dict | None) -> TherapySettings 
         load = PressureLoad(load)
     except ValueError:
         raise SceneError(f"{where}: [therapy] load = {load!r}; use follower or rest") from None
+    d = TherapySettings()
     return TherapySettings(
         pressure=pressure,
         strap_force=get.positive("therapy", "strap_force", None),
         load=load,
-        seal_target=get.positive("therapy", "seal_target", 20.0),
-        seal_pressure_max=get.positive("therapy", "seal_pressure_max", 40.0),
-        strap_force_max=get.positive("therapy", "strap_force_max", 60.0),
+        seal_target=get.positive("therapy", "seal_target", d.seal_target),
+        seal_pressure_max=get.positive("therapy", "seal_pressure_max", d.seal_pressure_max),
+        strap_force_max=get.positive("therapy", "strap_force_max", d.strap_force_max),
+        compare_strap_force=get.positive("therapy", "compare_strap_force", d.compare_strap_force),
     )
 
 

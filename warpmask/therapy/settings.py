@@ -49,7 +49,10 @@ class TherapySettings:
     warm-start from each other, so the reaction is only as smooth as that allows).  The seal check's bisections search
     the pressure up to ``seal_pressure_max`` cmH2O and the strap force up to ``strap_force_max``
     N, each in ``bisections`` halvings; ``seal_target`` [cmH2O] is the pressure at which the least
-    sealing strap force is reported.
+    sealing strap force is reported.  ``compare_strap_force`` [N] is the strap force at which
+    ``warpmask compare`` sets every cushion side by side (:mod:`warpmask.therapy.protocol`): 20 N,
+    the low end of the strap forces with which the cushions of ``docs/results.md`` seal 20 cmH2O
+    on a 0.05 MPa, 5 mm soft-tissue layer (19-33 N there), well inside the 60 N searched.
     """
 
     pressure: float = 0.0
@@ -63,6 +66,7 @@ class TherapySettings:
     strap_force_max: float = 60.0
     bisections: int = 8
     seal_target: float = 20.0
+    compare_strap_force: float = 20.0
 
     @property
     def control(self) -> FrameControl:
@@ -75,4 +79,5 @@ class TherapySettings:
             "control": self.control.value,
             "load": self.load.value,
             "seal_target_cmH2O": self.seal_target,
+            "compare_strap_force_N": self.compare_strap_force,
         }
