@@ -13,6 +13,9 @@ and the pair's seal deficit softplus(kappa (1 + margin - R_j)) / kappa: about 0 
 neighbours' contact pressure exceeds the seal pressure by the margin at a common u, about
 1 + margin - R_j where it does not.  The design's deficit is the mean over the pairs.  The strap force the
 equilibrium needs is the connector nodes' force along the mask axis plus p A_conn.
+
+The held frame force (:mod:`warpmask.design.held_force`) reads the same connector force R and
+adds w (R / R0 - 1)^2 with R0 the initial design's.
 """
 
 import warp as wp
@@ -150,3 +153,19 @@ def seal_objective_kernel(
     strap = reaction[d] + opening_force[d]
     strap_out[d] = strap
     wp.atomic_add(objective_out, d, strap_weight * strap / strap_scale[d] + seal_weight * deficit[d])
+
+
+@wp.kernel
+def held_force_kernel(
+    # Model:
+    weight: wp.float64,
+    initial: wp.array(dtype=wp.float64),
+    # Inputs:
+    reaction: wp.array(dtype=wp.float64),
+    # Outputs:
+    objective_out: wp.array(dtype=wp.float64),
+):
+    """objective[d] += w (R / R0 - 1)^2: the frame force held at the initial design's R0 [N]."""
+    d = wp.tid()
+    change = reaction[d] / initial[d] - wp.float64(1.0)
+    wp.atomic_add(objective_out, d, weight * change * change)

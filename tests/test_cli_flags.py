@@ -31,6 +31,7 @@ BAD = [
     (["mould", "designdir", "--wall", "-1"], "--wall", "positive"),
     (["mould", "designdir", "--profile-samples", "0"], "--profile-samples", "integer >= 1"),
     (["fit", "default", "--device", "gpu"], "--device gpu", "not a Warp device"),
+    (["design", "default", "--hold-force", "-1"], "--hold-force", "number >= 0"),
 ]
 
 
@@ -75,6 +76,15 @@ def test_a_tissue_layer_that_is_not_soft_is_one_line(tmp_path, capsys):
     assert main(["fit", "default", "--out", str(tmp_path), "--tissue", "50", "5", "--quiet"]) == 2
     line = _one_line(capsys.readouterr().err)
     assert "--tissue 50 5" in line and "MPa" in line
+
+
+def test_a_held_force_on_unnormalised_measures_is_one_line(tmp_path, capsys):
+    scene = tmp_path / "paper_weights.toml"
+    scene.write_text('[face]\nheadform = "medium"\n[design]\nnormalise = false\n')
+    assert main(["design", str(scene), "--out", str(tmp_path / "d"), "--hold-force", "5", "--quiet"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "--hold-force 5" in line and "normalise" in line and str(scene) in line
+    assert not (tmp_path / "d" / "design.json").exists()
 
 
 def test_ctrl_c_keeps_the_last_accepted_step():

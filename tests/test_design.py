@@ -90,9 +90,12 @@ def test_cli_design_writes_table1_history_and_a_reloadable_design(tmp_path, caps
         "initial_E_comf",
         "optimised_E_leak",
         "optimised_E_comf",
+        "initial_total_force_N",
+        "optimised_total_force_N",
         "time_s",
     }
     assert table["tets"] == 320 and table["optimised_E_leak"] < table["initial_E_leak"]
+    assert table["initial_total_force_N"] == pytest.approx(data["history"][0]["terms"][0]["total_force_N"])
     assert len(data["history"]) == data["steps"] + 1 == 4
     assert {"objective", "terms", "margins", "step_size", "time_s", "solve"} <= set(data["history"][1])
     assert data["valid"] and data["violations"] == []

@@ -83,6 +83,7 @@ def run_case(case: dict, runs: Path, args) -> dict:
             str(args.steps),
             "--gradient",
             args.gradient,
+            *(["--hold-force", str(args.hold_force)] if args.hold_force else []),
             "--quiet",
             "--device",
             args.device,
@@ -108,8 +109,9 @@ def run_case(case: dict, runs: Path, args) -> dict:
         device=data["device"],
         **t,
     )
-    for key in ("E_leak", "E_comf"):
-        row[f"{key}_reduction_pct"] = 100.0 * (1.0 - t[f"optimised_{key}"] / t[f"initial_{key}"])
+    for key in ("E_leak", "E_comf", "total_force_N"):
+        if f"initial_{key}" in t:  # a design.json before the total force was reported has none
+            row[f"{key}_reduction_pct"] = 100.0 * (1.0 - t[f"optimised_{key}"] / t[f"initial_{key}"])
     row["compare"] = run_compare(case, folder, args)
     if args.tissue is not None and (not args.tissue or case["label"] in args.tissue):
         row["compare_tissue"] = run_compare(case, folder, args, tissue=TISSUE)
@@ -220,9 +222,17 @@ def write_report(rows: list, out: Path, header: dict, finished: bool) -> None:
         "- cushion #tri: the exported cushion surface (51 x 300 samples); #tet: the simulated shell (n_u x n_t x n_h = "
         "11 x 50 x 2 unless the scene says otherwise)",
         "",
+        "- total force: the summed contact force [N] at the frame position the scene places the cushion; a cushion "
+        "that presses less lowers E_leak (about as the force^4) and E_comf (as the force^2) by pressing less"
+        + (
+            f"; designed with the initial frame force held (`--hold-force {header['hold_force']:g}`)"
+            if header.get("hold_force")
+            else ""
+        ),
+        "",
         "| case | face #tri | cushion #tri | #tet | initial E_leak | initial E_comf | optimised E_leak | optimised "
-        "E_comf | E_leak change | E_comf change | steps | time [s] | status |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "E_comf | E_leak change | E_comf change | total force change | steps | time [s] | status |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         if "time_s" in r:
@@ -231,10 +241,11 @@ def write_report(rows: list, out: Path, header: dict, finished: bool) -> None:
                 f"{r['initial_E_leak']:.4g} | {r['initial_E_comf']:.4g} | "
                 f"{r['optimised_E_leak']:.4g} | {r['optimised_E_comf']:.4g} | {-r['E_leak_reduction_pct']:+.0f} % | "
                 f"{-r['E_comf_reduction_pct']:+.0f} % | "
-                f"{r['steps']} | {r['time_s']:.1f} | {r['status']} |"
+                + (f"{-r['total_force_N_reduction_pct']:+.0f} %" if "total_force_N_reduction_pct" in r else "–")
+                + f" | {r['steps']} | {r['time_s']:.1f} | {r['status']} |"
             )
         else:
-            lines.append(f"| {r['label']} | | | | | | | | | | | | {r['status']}: {r.get('error', '')} |")
+            lines.append(f"| {r['label']} | | | | | | | | | | | | | {r['status']}: {r.get('error', '')} |")
     if ok:
         import statistics
 
@@ -248,6 +259,14 @@ def write_report(rows: list, out: Path, header: dict, finished: bool) -> None:
             f"Median reduction from the initial design: E_leak {med['E_leak']:.0f} %, E_comf {med['E_comf']:.0f} % "
             f"(the paper's Table 1: {PAPER_MEDIAN_REDUCTION['E_leak']:.0f} % and "
             f"{PAPER_MEDIAN_REDUCTION['E_comf']:.0f} % over 13 results, in 30 to 294 minutes each on a laptop CPU).",
+            *(
+                [
+                    "Median change of the total contact force: "
+                    f"{-statistics.median(r['total_force_N_reduction_pct'] for r in forced):+.0f} %."
+                ]
+                if (forced := [r for r in ok if "total_force_N_reduction_pct" in r])
+                else []
+            ),
             f"Median time per design: {statistics.median(r['time_s'] for r in ok):.0f} s.",
             "",
             "Our E_leak and E_comf are the paper's Eq. 12-13 in our units (forces in N, areas in mm²); the paper's "
@@ -487,6 +506,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser.add_argument("--timeout", type=float, default=1800.0)
     parser.add_argument("--only", nargs="*", default=None, help="labels of the cases to run")
     parser.add_argument(
+        "--hold-force",
+        type=float,
+        default=0.0,
+        metavar="W",
+        help="design with the initial frame force held at this weight (warpmask design --hold-force; 0: off)",
+    )
+    parser.add_argument(
         "--tissue",
         nargs="*",
         default=None,
@@ -500,7 +526,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     cases = list_cases(faces, data, SHIPPED)
     if args.only:
         cases = [c for c in cases if c["label"] in args.only]
-    header = run_header(args.device, steps=args.steps, gradient=args.gradient, load_start=load_average())
+    header = run_header(
+        args.device, steps=args.steps, gradient=args.gradient, hold_force=args.hold_force, load_start=load_average()
+    )
     rows = []
     for case in cases:
         rows.append(run_case(case, args.runs, args))

@@ -201,6 +201,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--start", default=None, help="start from the design in this design.json instead of the scene's cushion"
     )
+    p.add_argument(
+        "--hold-force",
+        type=non_negative_value,
+        default=None,
+        metavar="W",
+        help="weight of the held frame force: keep the initial cushion's push on the frame (sets the scene's [design] "
+        "hold_force_weight; default: the scene's, else 0, off)",
+    )
     _format_arg(p)
     _plots_arg(p, False, "also write PNG plots next to design.json")
     _therapy_args(p)

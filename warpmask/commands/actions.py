@@ -139,11 +139,16 @@ def design_command(args) -> int:
         return 2
     check_records(args)
     scene = with_therapy(load_scene(args.scene), args)
+    try:
+        settings = design_settings(scene.design, steps=args.steps, gradient=args.gradient, hold_force=args.hold_force)
+    except ValueError as exc:
+        where = scene.source or scene.name
+        print(f"warpmask: error: --hold-force {args.hold_force:g} on {where}: {exc}", file=sys.stderr)
+        return 2
     note = stage_notes("design", args.quiet)
     note("placing the cushion on the face")
     setup = setup_scene(scene, device=args.device, design=design_from_file(args.start))
     face_notes(setup, args.quiet)
-    settings = design_settings(scene.design, steps=args.steps, gradient=args.gradient)
     recorders = open_records(args, setup, "design")
     progress = None if args.quiet else DesignProgress(settings.optimiser.max_steps)
 
@@ -164,7 +169,8 @@ def design_command(args) -> int:
     print(
         f"{scene.name}: {summary['steps']} steps ({summary['stop']}) in {t['time_s']:.1f} s; "
         f"E_leak {t['initial_E_leak']:.4g} -> {t['optimised_E_leak']:.4g}, E_comf {t['initial_E_comf']:.4g} -> "
-        f"{t['optimised_E_comf']:.4g} -> {args.out}"
+        f"{t['optimised_E_comf']:.4g}, total force {t['initial_total_force_N']:.3g} -> "
+        f"{t['optimised_total_force_N']:.3g} N -> {args.out}"
     )
     if "therapy" in summary:
         print(therapy_line(summary["therapy"]["initial"]).replace("therapy:", "therapy, initial:"))

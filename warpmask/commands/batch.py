@@ -405,11 +405,13 @@ def _done(out: Path, ready: _Ready, summary: dict, batch_info: dict, settings: B
             "initial_E_comf": m["E_comf"],
             "optimised_E_leak": None,
             "optimised_E_comf": None,
+            "initial_total_force_N": m["total_force_N"],
+            "optimised_total_force_N": None,
         }
         extra = {"valid": True, "steps": 0, "violations": [], "solve": summary["solve"]}
     else:
         t = summary["table1"]
-        measures = {k: t[k] for k in ("initial_E_leak", "initial_E_comf", "optimised_E_leak", "optimised_E_comf")}
+        measures = {k: t[k] for k in MEASURE_COLUMNS}
         extra = {
             "valid": summary["valid"],
             "steps": summary["steps"],
@@ -455,9 +457,14 @@ def _write_result(out: Path, job: FaceJob, record: dict) -> None:
 
 
 # -- summary -------------------------------------------------------------------------------------
+MEASURE_COLUMNS = (
+    "initial_E_leak", "initial_E_comf", "optimised_E_leak", "optimised_E_comf", "initial_total_force_N",
+    "optimised_total_force_N",
+)  # fmt: skip
 SUMMARY_COLUMNS = (
     "face", "status", "valid", "initial_E_leak", "optimised_E_leak", "initial_E_comf", "optimised_E_comf",
-    "steps", "setup_time_s", "time_per_face_s", "stage", "error", "source",
+    "initial_total_force_N", "optimised_total_force_N", "steps", "setup_time_s", "time_per_face_s", "stage", "error",
+    "source",
 )  # fmt: skip
 
 

@@ -278,6 +278,8 @@ def write_design(
         "initial_E_comf": _weighted(initial, "E_comf", weights),
         "optimised_E_leak": _weighted(final, "E_leak", weights),
         "optimised_E_comf": _weighted(final, "E_comf", weights),
+        "initial_total_force_N": _weighted(initial, "total_force_N", weights),
+        "optimised_total_force_N": _weighted(final, "total_force_N", weights),
         "time_s": result.seconds,
     }
     s = result.settings
@@ -299,6 +301,7 @@ def write_design(
                 "normalise": s.weights.normalise,
                 "strap": s.weights.strap,
                 "seal": s.weights.seal,
+                "hold_force": s.weights.hold_force,
             },
             "regularisation_parts": vars(s.weights.regularisation_parts),
             "constraints": vars(s.constraints),

@@ -446,7 +446,7 @@ class DesignMap:
         term_maps, margins = [], []
         for d in range(dc):
             m: Measures = measures[d]
-            row = {"E_leak": m.e_leak, "E_comf": m.e_comf}
+            row = {"E_leak": m.e_leak, "E_comf": m.e_comf, "total_force_N": m.total_force}
             row.update({name: float(term_rows[d, k]) for name, k in self.shape_terms.columns.items()})
             row["E_regu"] = float(term_rows[d, self.regulariser_columns].sum())
             row.update({name: float(value[d]) for name, value in reported.items()})

@@ -57,6 +57,7 @@ def design_settings_from_table(values: dict) -> DesignSettings:
         normalise=values.get("normalise", True),
         strap=values.get("strap_weight", 1.0 if seal else 0.0),
         seal=values.get("seal_weight", SEAL_WEIGHT if seal else 0.0),
+        hold_force=values.get("hold_force_weight", 0.0),
     )
     base = DesignSettings()
     return replace(
@@ -71,8 +72,13 @@ def design_settings_from_table(values: dict) -> DesignSettings:
     )
 
 
-def design_settings(base: DesignSettings, *, steps: int | None = None, gradient: str | None = None) -> DesignSettings:
-    """``base`` (a scene's design settings) with the command line's step count and gradient path."""
+def design_settings(
+    base: DesignSettings, *, steps: int | None = None, gradient: str | None = None, hold_force: float | None = None
+) -> DesignSettings:
+    """``base`` (a scene's design settings) with the command line's step count, gradient path and
+    held-force weight."""
+    if hold_force is not None:
+        base = replace(base, weights=replace(base.weights, hold_force=hold_force))
     if steps is not None:
         base = replace(base, optimiser=replace(base.optimiser, max_steps=steps))
     if gradient is not None:

@@ -32,6 +32,7 @@ from typing import Callable, Iterable, Protocol
 import numpy as np
 import warp as wp
 
+from warpmask.design.held_force import HeldForce
 from warpmask.design.seal_objective import SealObjective
 from warpmask.design.weights import ConstraintSettings, ObjectiveWeights
 from warpmask.geometry.cushion import ProfileParam
@@ -314,6 +315,13 @@ def _seal_objective(model: Model, *, pressure: float, weights: dict) -> SealObje
 SEAL = EquilibriumLaunch(build=_seal_objective)
 
 
+def _held_force(model: Model, *, pressure: float, weights: dict) -> HeldForce:
+    return HeldForce(model, weight=weights["hold_force"])
+
+
+HOLD_FORCE = EquilibriumLaunch(build=_held_force)
+
+
 # -- margins (host) ----------------------------------------------------------------------------
 def convexity_margins(profiles: np.ndarray) -> np.ndarray:
     """(P, 2) sin(turn) of the wall and flap corners of each key profile (> 0: convex, Eq. 15-16)."""
@@ -456,5 +464,8 @@ TERMS: tuple[Term, ...] = (
     # and its seal deficit at the target pressure, reported as strap_N and seal_deficit.
     Term(name="strap", role=TermRole.GOAL, weight=lambda w, c: w.strap, launch=SEAL),
     Term(name="seal", role=TermRole.GOAL, weight=lambda w, c: w.seal, launch=SEAL),
+    # The held frame force (:mod:`warpmask.design.held_force`): the initial design's push on the
+    # frame kept, reported as frame_force_N.
+    Term(name="hold_force", role=TermRole.GOAL, weight=lambda w, c: w.hold_force, launch=HOLD_FORCE),
 )
 check_terms(TERMS)

@@ -54,7 +54,15 @@ class ObjectiveWeights:
     normalise: bool = True
     strap: float = 0.0  # the strap force an equilibrium needs (:mod:`warpmask.design.seal_objective`)
     seal: float = 0.0  # the seal deficit at the seal pressure
+    hold_force: float = 0.0  # the initial frame force held (:mod:`warpmask.design.held_force`)
     regularisation_parts: RegularisationWeights = RegularisationWeights()
+
+    def __post_init__(self):
+        if self.hold_force > 0.0 and not self.normalise:
+            raise ValueError(
+                "the held frame force is relative to the initial design's: it needs the measures normalised "
+                "([design] normalise = true)"
+            )
 
     @classmethod
     def paper(cls) -> "ObjectiveWeights":

@@ -47,6 +47,7 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
     # objective = "paper"          # or "seal": the strap force needed to seal [therapy] seal_target
     # strap_weight = 1.0           # the seal objective's weights (strap force / initial, seal deficit)
     # seal_weight = 10.0
+    # hold_force_weight = 0.0      # > 0: keep the initial design's frame force (warpmask.design.held_force)
 
     # [therapy]                    # see warpmask.therapy.settings.TherapySettings (off when absent)
     # pressure = 12.0              # [cmH2O] CPAP pressure on the cushion's air side
@@ -166,6 +167,7 @@ DESIGN_KEYS = {
     "objective": str,
     "strap_weight": float,
     "seal_weight": float,
+    "hold_force_weight": float,
 }
 
 _TABLES = {
@@ -350,6 +352,11 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
         )
     if design.get("gradient", "adjoint") not in ("adjoint", "tape"):
         raise SceneError(f"{where}: [design] gradient = {design['gradient']!r}; use adjoint or tape")
+    if design.get("hold_force_weight", 0.0) > 0.0 and design.get("normalise") is False:
+        raise SceneError(
+            f"{where}: [design] hold_force_weight holds the initial design's frame force, relative to it: it needs "
+            "normalise = true"
+        )
     name = get.str("scene", "name", source.stem if source else "scene")
     therapy = _therapy(where, get, data.get("therapy"))
     return Scene(

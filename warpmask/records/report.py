@@ -41,6 +41,10 @@ MEASURE_NOTES = [
 ]
 
 
+def _change(before: float, after: float) -> str:
+    return f"{100.0 * (after / before - 1.0):+.0f} %" if before else "–"
+
+
 def design_report(summary: dict) -> str:
     """The markdown of a ``design.json`` summary (a dict from :func:`warpmask.commands.design.write_design`)."""
     t = summary["table1"]
@@ -50,11 +54,17 @@ def design_report(summary: dict) -> str:
         f"Device `{summary['device']}`; faces: {', '.join(summary['faces'])}; units: mm, N, MPa.",
         "",
         "| face #tri | cushion #tri | #tet | initial E_leak | optimised E_leak | initial E_comf [MPa^2] | optimised "
-        "E_comf [MPa^2] | time [s] |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "E_comf [MPa^2] | initial total force [N] | optimised total force [N] | time [s] |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         f"| {t['face_triangles']} | {t['cushion_triangles']} | {t['tets']} | {_fmt(t['initial_E_leak'])} | "
         f"{_fmt(t['optimised_E_leak'])} "
-        f"| {_fmt(t['initial_E_comf'])} | {_fmt(t['optimised_E_comf'])} | {t['time_s']:.1f} |",
+        f"| {_fmt(t['initial_E_comf'])} | {_fmt(t['optimised_E_comf'])} | {_fmt(t['initial_total_force_N'])} | "
+        f"{_fmt(t['optimised_total_force_N'])} | {t['time_s']:.1f} |",
+        "",
+        "At the frame position the scene places the cushion (the paper's protocol), a cushion that presses less "
+        "lowers E_leak and E_comf by pressing less (a force scaled by s scales E_leak by about s^4 and E_comf by s^2): "
+        f"the total contact force changed by {_change(t['initial_total_force_N'], t['optimised_total_force_N'])}. "
+        "`[design] hold_force_weight` holds it; `warpmask compare` compares at equal strap force.",
         "",
         f"Stopped after {summary['steps']} steps ({summary['stop']}), {summary['evaluations']} evaluations; "
         f"set-up {summary['setup_time_s']:.1f} s, optimisation {summary['optimisation_time_s']:.1f} s; gradient: "
