@@ -274,6 +274,7 @@ def test_fair_protocol_holds_the_strap_force_and_finds_the_sealing_one():
             assert equal["strap_force_N"] == 15.0 and equal["air_pressure_cmH2O"] == 0.0
             assert equal["solves"][0]["status"] == "converged"
             assert 0.0 <= equal["seal_pressure_cmH2O"] <= therapy.seal_pressure_max
+            assert equal["leak_L_per_min"] >= 0.0
             offsets[r.candidate.label, face] = equal["frame_offset_mm"][0]
         rigid, soft = r.fair["rigid face"][EQUAL_STRAP], r.fair["soft tissue"][EQUAL_STRAP]
         # No air, and on the rigid face only the contact surface touches: its summed contact force

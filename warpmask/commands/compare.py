@@ -451,6 +451,9 @@ def _fair_columns(points: dict, rows, weights: np.ndarray) -> dict:
             "strap_force_N": float(max(q.strap_force for q in p)),
             "air_pressure_cmH2O": float(p[0].pressure),
             "seal_pressure_cmH2O": float(min(q.seal_pressure for q in p)),
+            "leak_L_per_min": None
+            if any(q.leak_flow is None for q in p)
+            else float(sum(w * q.leak_flow for w, q in zip(weights, p))),
             **(_terms([q.measures for q in p], weights) if all(q.measures is not None for q in p) else {}),
             "frame_offset_mm": [q.fit.get("frame_offset_mm") for q in p],
             "error": errors[0] if errors else None,
@@ -669,17 +672,20 @@ def fair_markdown(summary: dict) -> list:
             "",
             "From rest, the frame force-controlled along the mask axis. "
             f"At equal strap force ({t.get('compare_strap_force_N', 0):.3g} N for every cushion, no air); seal "
-            "pressure: the highest therapy pressure sealed at that strap force:",
+            f"pressure: the highest therapy pressure sealed at that strap force ({t.get('seal_criterion', 'pressure')}"
+            " criterion); leak: the air estimated to escape through the gaps under the cushion at the seal target "
+            "with that strap force:",
             "",
-            "| cushion | strap force [N] | seal pressure [cmH2O] | peak pressure [MPa] | E_comf [MPa²] | E_leak | "
-            "contact area [mm²] | total force [N] | status |",
-            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            f"| cushion | strap force [N] | seal pressure [cmH2O] | leak at {t.get('seal_target_cmH2O', 0):.3g} cmH2O "
+            "[L/min] | peak pressure [MPa] | E_comf [MPa²] | E_leak | contact area [mm²] | total force [N] | status |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
         ]
         for c in summary["cushions"]:
             p = (c.get("fair") or {}).get(face, {}).get(EQUAL_STRAP)
             if p:
                 lines.append(
                     f"| {c['label']} | {p['strap_force_N']:.3g} | {p['seal_pressure_cmH2O']:.3g} | "
+                    f"{_fmt(p.get('leak_L_per_min'), '.3g')} | "
                     f"{_fmt(p.get('max_pressure_MPa'), '.3g')} | {_fmt(p.get('E_comf'), '.4g')} | "
                     f"{_fmt(p.get('E_leak'), '.4g')} | {_fmt(p.get('contact_area_mm2'), '.4g')} | "
                     f"{_fmt(p.get('total_force_N'), '.3g')} | {p['error'] or 'evaluated'} |"

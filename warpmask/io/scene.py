@@ -55,6 +55,8 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
     # load = "follower"            # or "rest" (the pressure on the rest shell)
     # seal_target = 20.0           # [cmH2O] report the least strap force sealing this
     # compare_strap_force = 20.0   # [N] `warpmask compare` sets every cushion side by side at this strap force
+    # seal_criterion = "pressure"  # or "leak": sealed while the estimated leak is at most leak_limit
+    # leak_limit = 24.0            # [L/min]
 
     # [tissue]                     # see warpmask.therapy.tissue (off when absent: a rigid face)
     # young = 0.05                 # [MPa] the layer's modulus (or map = "moduli.npy", one per face vertex)
@@ -82,7 +84,7 @@ from warpmask.geometry.templates import Alignment, TemplateKind
 from warpmask.io.paths import expand
 from warpmask.sim.material import Material, MaterialModel
 from warpmask.sim.solver import SolveMode, SolverSettings
-from warpmask.therapy.settings import PressureLoad, TherapySettings
+from warpmask.therapy.settings import PressureLoad, SealCriterion, TherapySettings
 from warpmask.therapy.tissue import TissueSettings
 
 if sys.version_info >= (3, 11):
@@ -190,6 +192,8 @@ _TABLES = {
         "seal_pressure_max",
         "strap_force_max",
         "compare_strap_force",
+        "seal_criterion",
+        "leak_limit",
     },
 }
 
@@ -414,6 +418,14 @@ def _therapy(where: str, get: "_Getter", table: dict | None) -> TherapySettings 
     except ValueError:
         raise SceneError(f"{where}: [therapy] load = {load!r}; use follower or rest") from None
     d = TherapySettings()
+    criterion = get.str("therapy", "seal_criterion", d.seal_criterion.value)
+    try:
+        criterion = SealCriterion(criterion)
+    except ValueError:
+        raise SceneError(
+            f"{where}: [therapy] seal_criterion = {criterion!r}; use pressure (every profile pressed above the air "
+            "pressure) or leak (the estimated leak at most leak_limit L/min)"
+        ) from None
     return TherapySettings(
         pressure=pressure,
         strap_force=get.positive("therapy", "strap_force", None),
@@ -422,6 +434,8 @@ def _therapy(where: str, get: "_Getter", table: dict | None) -> TherapySettings 
         seal_pressure_max=get.positive("therapy", "seal_pressure_max", d.seal_pressure_max),
         strap_force_max=get.positive("therapy", "strap_force_max", d.strap_force_max),
         compare_strap_force=get.positive("therapy", "compare_strap_force", d.compare_strap_force),
+        seal_criterion=criterion,
+        leak_limit=get.positive("therapy", "leak_limit", d.leak_limit),
     )
 
 

@@ -8,7 +8,8 @@ force-controlled (:attr:`~warpmask.therapy.settings.FrameControl.FORCE`) at two 
 * **equal strap force**: the same strap force for every cushion ([therapy] ``compare_strap_force``,
   20 N unless the scene says otherwise) and no air pressure, so the paper's measures are taken where
   each cushion balances the same force; its seal pressure is the highest therapy pressure it seals
-  under that force (:func:`~warpmask.therapy.seal.highest_sealed_pressure`);
+  under that force (:func:`~warpmask.therapy.seal.highest_sealed_pressure`), and its leak the air
+  that would escape under it at the seal target with that force (:func:`~warpmask.therapy.seal.profile_leaks`);
 * **sealing strap force**: the least strap force that seals the target pressure ([therapy]
   ``seal_target``), with that pressure on the air side; the measures are those of the equilibrium
   at the sealed end of the bisection's bracket (within ``strap_force_max / 2**bisections`` N of
@@ -45,6 +46,7 @@ class StrapPoint:
     fit: dict  # the therapy fit's mapping (frame offset, strap balance), {} without one
     solve: dict  # the solve report's mapping, {} without one
     error: str = ""  # why the point is missing or not balanced ('' where it is fine)
+    leak_flow: float | None = None  # [L/min] the estimated leak at the seal target with this strap force
 
 
 def protocol_points(
@@ -66,15 +68,20 @@ def protocol_points(
         p.seal_pressure = float(value)
         if not p.error and status.startswith("failed"):
             p.error = f"the seal search {status}"
+    target = settings.seal_target * CMH2O_MPA
+    at_target = solve_therapy(solver, rest, equal_settings, pressure=target)
+    for p, report in zip(equal, seal_reports(model, at_target, settings)):
+        p.leak_flow = report.leak_flow
     if least is None:
         least = least_sealing_strap_force(solver, rest, settings)
     found = np.array([s == "found" or s == "above-range" for s in least.status])
     sealing = np.where(found, least.value, settings.strap_force_max)
-    target = settings.seal_target * CMH2O_MPA
     if found.any():
         fit = solve_therapy(solver, rest, settings, pressure=target, strap_force=sealing)
-        reports = seal_reports(model, fit)
+        reports = seal_reports(model, fit, settings)
         points = _points(solver, fit, sealing, seal=settings.seal_target)
+        for p, report in zip(points, reports):
+            p.leak_flow = report.leak_flow
     else:  # nothing to solve: every point is the search's verdict below
         reports, points = [None] * dc, [None] * dc
     for k, p in enumerate(points):

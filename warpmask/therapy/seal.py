@@ -12,8 +12,16 @@ bands of nodes whose contact pressure exceeds the air pressure p, and reports
   profile's, not only the peak's), one per profile, each touching the next (their u ranges
   overlap within one node), back to where it started.
 
-The mask seals at p when every margin is positive and the ring is closed.  The weakest place is
-the profile of the least margin.  The predicted highest sealed pressure for a strap force (and
+The mask seals at p when every margin is positive and the ring is closed (``SealCriterion.PRESSURE``,
+the default).  That fails a whole ring on one profile that only grazes the skin, so each report
+also estimates the leak: the air flowing under each profile through the gap h(s) [mm] between
+the deformed contact surface and the skin (the exact distance to the scan, 0 where touching),
+as Poiseuille flow between plates across the profile, Q_j = p w_j / (12 mu int ds / h^3) with w_j
+the profile's share of the trajectory at its narrowest gap and mu the air's viscosity: a profile
+touching anywhere leaks nothing, a gap of 0.1 mm under one 5 mm-wide, 5 mm-long band leaks about
+0.5 L/min at 20 cmH2O and a gap of 0.4 mm about 35.  ``SealCriterion.LEAK`` calls the mask sealed
+while the total is at most [therapy] ``leak_limit`` (L/min).  The weakest place is the profile
+of the least margin.  The predicted highest sealed pressure for a strap force (and
 the least strap force that seals a target pressure) come from bisections over full therapy fits
 (:func:`highest_sealed_pressure`, :func:`least_sealing_strap_force`): the pressure both pushes
 the flap onto the skin and the mask off the face, so neither is read off a single fit.
@@ -31,7 +39,10 @@ from warpmask.sim.measures import compute_measures
 from warpmask.sim.model import State
 from warpmask.sim.solver import SolverQuasiStatic
 from warpmask.therapy.fit import TherapyFit, solve_therapy
-from warpmask.therapy.settings import CMH2O_MPA, TherapySettings
+from warpmask.therapy.settings import CMH2O_MPA, SealCriterion, TherapySettings
+
+AIR_VISCOSITY = 1.8e-11  # [MPa s]: air's 1.8e-5 Pa s
+L_PER_MIN = 60.0e-6  # litres per minute in one mm^3/s
 
 
 @dataclass(kw_only=True)
@@ -46,10 +57,26 @@ class SealReport:
     weakest: int  # profile of the least margin
     weakest_t: float  # its trajectory parameter
     weakest_point: np.ndarray  # (3,) [mm] the deformed position of its pressure peak
+    leak: np.ndarray | None = None  # (n_t,) [mm^3/s] the air under each profile (None: no gaps given)
+    criterion: SealCriterion = SealCriterion.PRESSURE
+    leak_limit: float = TherapySettings.leak_limit  # [L/min] of the LEAK criterion
+
+    @property
+    def pressure_sealed(self) -> bool:
+        """Every profile pressed above the air pressure and the sealed bands a closed ring."""
+        return bool(np.all(self.margin > 0.0) and self.ring_closed)
+
+    @property
+    def leak_flow(self) -> float | None:
+        """The estimated leak under the whole cushion [L/min] (None without gaps)."""
+        return None if self.leak is None else float(self.leak.sum() * L_PER_MIN)
 
     @property
     def sealed(self) -> bool:
-        return bool(np.all(self.margin > 0.0) and self.ring_closed)
+        """Sealed by the report's criterion."""
+        if self.criterion is SealCriterion.LEAK:
+            return self.leak_flow <= self.leak_limit
+        return self.pressure_sealed
 
     @property
     def min_margin(self) -> float:
@@ -59,6 +86,11 @@ class SealReport:
         return {
             "air_pressure_cmH2O": self.air_pressure / CMH2O_MPA,
             "sealed": self.sealed,
+            "criterion": self.criterion.value,
+            "pressure_sealed": self.pressure_sealed,
+            "leak_flow_L_per_min": self.leak_flow,
+            "leaking_profiles": None if self.leak is None else int(np.sum(self.leak > 0.0)),
+            "leak_along_trajectory_L_per_min": None if self.leak is None else (self.leak * L_PER_MIN).tolist(),
             "ring_closed": self.ring_closed,
             "min_margin_MPa": self.min_margin,
             "min_margin_cmH2O": self.min_margin / CMH2O_MPA,
@@ -73,7 +105,14 @@ class SealReport:
 
 
 def seal_report(
-    surface_grid: np.ndarray, pressure: np.ndarray, positions: np.ndarray, air_pressure: float
+    surface_grid: np.ndarray,
+    pressure: np.ndarray,
+    positions: np.ndarray,
+    air_pressure: float,
+    *,
+    gap: np.ndarray | None = None,
+    criterion: SealCriterion = SealCriterion.PRESSURE,
+    leak_limit: float = TherapySettings.leak_limit,
 ) -> SealReport:
     """The seal of one design.
 
@@ -87,7 +126,14 @@ def seal_report(
         Deformed node positions [mm].
     air_pressure : float
         [MPa].
+    gap : (N,) float, optional
+        Each node's distance to the skin [mm] (<= 0: touching); without it no leak is estimated
+        and ``criterion`` must be ``PRESSURE``.
+    criterion, leak_limit
+        When the report calls the mask sealed (module docstring); ``leak_limit`` [L/min].
     """
+    if gap is None and criterion is SealCriterion.LEAK:
+        raise ValueError("the leak criterion needs each node's gap to the skin (seal_report(..., gap=))")
     grid = np.asarray(surface_grid)[:, 1:]
     n_t = grid.shape[0]
     pc = np.asarray(pressure, dtype=np.float64)[grid]  # (n_t, n_u)
@@ -112,7 +158,33 @@ def seal_report(
         weakest=weakest,
         weakest_t=weakest / n_t,
         weakest_point=x[weakest, peak[weakest]],
+        leak=None if gap is None else profile_leaks(x, np.asarray(gap, dtype=np.float64)[grid], air_pressure),
+        criterion=criterion,
+        leak_limit=float(leak_limit),
     )
+
+
+def profile_leaks(x: np.ndarray, gap: np.ndarray, air_pressure: float) -> np.ndarray:
+    """(n_t,) [mm^3/s] the air under each profile (module docstring): ``x`` (n_t, n_u, 3) [mm]
+    the deformed contact nodes along each profile, ``gap`` (n_t, n_u) [mm] their distance to the
+    skin (<= 0: touching), ``air_pressure`` [MPa].  Along a segment of length s whose gap goes
+    linearly from h_a to h_b, int ds / h^3 = s (h_a + h_b) / (2 h_a^2 h_b^2); a touching node
+    closes the profile."""
+    h = np.maximum(gap, 0.0)
+    length = np.linalg.norm(np.diff(x, axis=1), axis=2)  # (n_t, n_u - 1)
+    ha, hb = h[:, :-1], h[:, 1:]
+    open_ = (ha > 0.0) & (hb > 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        resistance = np.where(open_, length * (ha + hb) / (2.0 * ha**2 * hb**2), np.inf).sum(axis=1)  # [mm^-2]
+    narrowest = np.argmin(h, axis=1)
+    rows = np.arange(len(x))
+    here = x[rows, narrowest]
+    width = 0.5 * (
+        np.linalg.norm(x[np.roll(rows, -1), narrowest] - here, axis=1)
+        + np.linalg.norm(here - x[np.roll(rows, 1), narrowest], axis=1)
+    )
+    with np.errstate(divide="ignore"):
+        return np.where(np.isfinite(resistance), air_pressure * width / (12.0 * AIR_VISCOSITY * resistance), 0.0)
 
 
 def _runs(sealed: np.ndarray) -> list:
@@ -143,12 +215,31 @@ def _ring_closed(sealed: np.ndarray) -> bool:
     return False
 
 
-def seal_reports(model, fit: TherapyFit) -> list:
-    """The seal of every design of a therapy fit at its own pressure."""
+def seal_reports(model, fit: TherapyFit, settings: TherapySettings | None = None) -> list:
+    """The seal of every design of a therapy fit at its own pressure, with its leak through the
+    gaps to the skin (the exact distance to each design's face), by the criterion of ``settings``
+    (default: the contact pressure)."""
+    settings = settings or TherapySettings()
     measures = compute_measures(model, fit.state.positions, fit.forces)
     x = fit.state.positions.numpy()
     grid = model.topology.surface_grid
-    return [seal_report(grid, measures[d].pressure, x[d], float(fit.pressure[d])) for d in range(model.design_count)]
+    nodes = grid[:, 1:].ravel()
+    reports = []
+    for d in range(model.design_count):
+        gap = np.zeros(model.node_count)
+        gap[nodes], _, _ = model.faces[model.design_face[d]].signed_distance(x[d, nodes], max_dist=1.0e3)
+        reports.append(
+            seal_report(
+                grid,
+                measures[d].pressure,
+                x[d],
+                float(fit.pressure[d]),
+                gap=gap,
+                criterion=settings.seal_criterion,
+                leak_limit=settings.leak_limit,
+            )
+        )
+    return reports
 
 
 @dataclass(kw_only=True)
@@ -203,7 +294,7 @@ def _sealed(solver, warm: State, settings: TherapySettings, *, pressure, strap_f
     that cannot hold the frame against the air leaves the mask off the face: not sealed, and not
     a failure of the search."""
     fit = solve_therapy(solver, warm, settings, pressure=pressure, strap_force=strap_force)
-    reports = seal_reports(solver.model, fit)
+    reports = seal_reports(solver.model, fit, settings)
     converged = np.array([s.value == "converged" for s in fit.report.status])
     sealed = np.array([r.sealed for r in reports]) & fit.balanced & converged
     failed = ["" if c else f"the fit did not converge ({s.value})" for c, s in zip(converged, fit.report.status)]
@@ -295,7 +386,7 @@ def therapy_outcome(solver: SolverQuasiStatic, state: State, settings: TherapySe
     check its seal, and search its highest sealed pressure and least sealing strap force (the
     solver keeps the last search trial's pressure load)."""
     fit = solve_therapy(solver, state, settings)
-    seals = seal_reports(solver.model, fit)
+    seals = seal_reports(solver.model, fit, settings)
     highest = highest_sealed_pressure(solver, state, settings)
     least = least_sealing_strap_force(solver, state, settings)
     return TherapyOutcome(fit=fit, seals=seals, highest=highest, least=least)

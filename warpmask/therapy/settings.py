@@ -33,6 +33,11 @@ class FrameControl(Enum):
     FORCE = "force"  # the frame slides along the mask axis until the strap force balances
 
 
+class SealCriterion(Enum):
+    PRESSURE = "pressure"  # every profile's peak contact pressure above the air's, the sealed bands a closed ring
+    LEAK = "leak"  # the air leaking through the gaps under the cushion at most leak_limit
+
+
 class PressureLoad(Enum):
     REST = "rest"  # the pressure on the rest air side (a dead load; the design's gradient covers it)
     FOLLOWER = "follower"  # the pressure on the deformed air side, lagged one solve
@@ -53,6 +58,11 @@ class TherapySettings:
     ``warpmask compare`` sets every cushion side by side (:mod:`warpmask.therapy.protocol`): 20 N,
     the low end of the strap forces with which the cushions of ``docs/results.md`` seal 20 cmH2O
     on a 0.05 MPa, 5 mm soft-tissue layer (19-33 N there), well inside the 60 N searched.
+    ``seal_criterion`` says when a mask seals (:mod:`warpmask.therapy.seal`): by the contact
+    pressure (``PRESSURE``, every profile's peak above the air pressure and the sealed bands a
+    closed ring) or by the estimated leak (``LEAK``: the air through the gaps under the cushion at
+    most ``leak_limit`` [L/min]; 24 L/min is the unintentional leak above which CPAP devices
+    commonly report a large leak).
     """
 
     pressure: float = 0.0
@@ -67,6 +77,8 @@ class TherapySettings:
     bisections: int = 8
     seal_target: float = 20.0
     compare_strap_force: float = 20.0
+    seal_criterion: SealCriterion = SealCriterion.PRESSURE
+    leak_limit: float = 24.0
 
     @property
     def control(self) -> FrameControl:
@@ -80,4 +92,6 @@ class TherapySettings:
             "load": self.load.value,
             "seal_target_cmH2O": self.seal_target,
             "compare_strap_force_N": self.compare_strap_force,
+            "seal_criterion": self.seal_criterion.value,
+            "leak_limit_L_per_min": self.leak_limit,
         }
