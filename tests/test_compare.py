@@ -204,57 +204,30 @@ def test_the_papers_design_is_fitted_closely(maskdesign_dir):
     assert builder.finalize().tet_count > 0
 
 
-def test_compare_reports_each_cushions_seal_and_the_least_strap_winner():
-    """With therapy conditions every cushion gets its seal columns; the seal winner is the one
-    of least finite sealing strap force."""
-    from warpmask.therapy.settings import TherapySettings
-
+def _generic_and_lower():
+    """The coarse set-up and two cushions: its own and one whose ridge sits 0.5 mm deeper."""
     setup = coarse_setup()
     other = setup.design.copy(name="lower ridge")
-    other.key_profiles[:, ProfileParam.B0_Y] -= 0.5  # a shallower ridge: less contact
-    candidates = [
+    other.key_profiles[:, ProfileParam.B0_Y] -= 0.5
+    return setup, [
         Candidate(label="generic", design=setup.design, source="test"),
         Candidate(label="lower", design=other, source="test"),
     ]
-    therapy = TherapySettings(pressure=4.0, seal_target=4.0, bisections=4)
-    results, _ = evaluate_candidates(
-        _placement(setup),
-        candidates,
-        SETTINGS,
-        resolution=setup.scene.resolution,
-        material=setup.scene.material,
-        therapy=therapy,
-    )
-    for r in results:
-        t = r.therapy
-        assert 0.0 <= t["highest_sealed_pressure_cmH2O"] <= therapy.seal_pressure_max
-        assert t["least_sealing_strap_force_N"] > 0.0
-        assert len(t["per_expression"][0]["seal"]["margin_along_trajectory_MPa"]) == setup.scene.resolution.n_t
-    finite = {
-        r.candidate.label: r.therapy["least_sealing_strap_force_N"]
-        for r in results
-        if np.isfinite(r.therapy["least_sealing_strap_force_N"])
-    }
-    assert winners(results)["seal"] == (min(finite, key=finite.get) if finite else None)
 
 
 def test_fair_protocol_holds_the_strap_force_and_finds_the_sealing_one():
     """The fair protocol solves every cushion from rest at the same strap force (its contact
     carries that force; a deeper ridge is held further back) and at the
     least strap force that seals the target (the same force the seal search finds, and a sealed
-    equilibrium there); the soft layer spreads the same force over more area at a lower peak."""
+    equilibrium there); the soft layer spreads the same force over more area at a lower peak.
+    With the therapy conditions every cushion also gets its seal columns; the seal winner is the
+    one of least finite sealing strap force."""
     from warpmask.commands.compare import compare_markdown, fair_winners, protocol_faces
     from warpmask.therapy.protocol import EQUAL_STRAP, SEALING_STRAP
     from warpmask.therapy.settings import TherapySettings
 
-    setup = coarse_setup()
-    other = setup.design.copy(name="lower ridge")
-    other.key_profiles[:, ProfileParam.B0_Y] -= 0.5
-    candidates = [
-        Candidate(label="generic", design=setup.design, source="test"),
-        Candidate(label="lower", design=other, source="test"),
-    ]
-    therapy = TherapySettings(seal_target=4.0, bisections=3, compare_strap_force=15.0)
+    setup, candidates = _generic_and_lower()
+    therapy = TherapySettings(pressure=4.0, seal_target=4.0, bisections=3, compare_strap_force=15.0)
     faces = protocol_faces(None)
     results, _ = evaluate_candidates(
         _placement(setup),
@@ -288,6 +261,17 @@ def test_fair_protocol_holds_the_strap_force_and_finds_the_sealing_one():
             assert sealing["error"] is None and sealing["air_pressure_cmH2O"] == 4.0
         else:
             assert "seals" in sealing["error"]
+    for r in results:
+        t = r.therapy
+        assert 0.0 <= t["highest_sealed_pressure_cmH2O"] <= therapy.seal_pressure_max
+        assert t["least_sealing_strap_force_N"] > 0.0
+        assert len(t["per_expression"][0]["seal"]["margin_along_trajectory_MPa"]) == setup.scene.resolution.n_t
+    finite = {
+        r.candidate.label: r.therapy["least_sealing_strap_force_N"]
+        for r in results
+        if np.isfinite(r.therapy["least_sealing_strap_force_N"])
+    }
+    assert winners(results)["seal"] == (min(finite, key=finite.get) if finite else None)
     for face in faces:
         # The lower ridge sits 0.5 mm deeper in the skin: the strap holds it back, by less than
         # 0.5 mm because the rest of the cushion is unchanged.

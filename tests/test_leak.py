@@ -1,17 +1,17 @@
 """The seal check's leak estimate (warpmask.therapy.seal.profile_leaks, SealCriterion.LEAK):
-Poiseuille flow between plates against its closed form, the linear-gap segment against a fine
-quadrature of the same gap, a touching node closing its profile, and on the FEM a cushion with a
-ridge lifted off the skin leaking there while the one built to seal leaks nothing."""
+Poiseuille flow between plates against its closed form and in SI units, the linear-gap segment
+against a fine quadrature of the same gap, a touching node closing its profile.  On the FEM (a
+ridge lifted off the skin leaks there, the cushion built to seal leaks nothing):
+tests/test_therapy.py::test_seal_check_on_a_cushion_built_to_seal_and_one_built_to_leak."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from design_scenes import coarse_setup
 
 from warpmask.io.scene import SceneError, scene_from_mapping
 from warpmask.therapy.seal import AIR_VISCOSITY, L_PER_MIN, profile_leaks
-from warpmask.therapy.settings import CMH2O_MPA, SealCriterion, TherapySettings
+from warpmask.therapy.settings import CMH2O_MPA, SealCriterion
 
 P20 = 20.0 * CMH2O_MPA  # [MPa]
 
@@ -50,41 +50,6 @@ def test_a_touching_node_closes_its_profile_and_only_its_own():
     gap[5, 4] = -0.01  # grazing: in contact, at any contact pressure
     q = profile_leaks(x, gap, P20)
     assert q[5] == 0.0 and np.all(q[np.arange(len(x)) != 5] > 0.0)
-
-
-def test_a_lifted_ridge_leaks_where_it_is_lifted_and_the_sealing_cushion_not_at_all():
-    """The coarse cushion on a soft-tissue layer touches all around (no leak, sealed by either
-    criterion); with one key profile's ridge lifted 4 mm off the skin, the profiles near it leak
-    far past the limit and nowhere else leaks."""
-    from warpmask.geometry.cushion import ProfileParam
-    from warpmask.sim.model import ModelBuilder
-    from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
-    from warpmask.therapy.fit import solve_therapy
-    from warpmask.therapy.seal import seal_reports
-    from warpmask.therapy.tissue import TissueSettings, apply_tissue
-
-    setup = coarse_setup()
-    lifted = setup.design.copy(name="lifted")
-    key = 3
-    lifted.key_profiles[key, ProfileParam.B0_Y] += 4.0
-    builder = ModelBuilder()
-    face = builder.add_face(setup.face)
-    for d in (setup.design, lifted):
-        builder.add_cushion(d, face)
-    model = builder.finalize(resolution=setup.model.resolution, device="cpu")
-    solver = SolverQuasiStatic(model, SolverSettings(tolerance=1e-9))
-    apply_tissue(solver, TissueSettings(young=0.05, thickness=5.0))
-    settings = TherapySettings(pressure=4.0, seal_criterion=SealCriterion.LEAK)
-    fit = solve_therapy(solver, model.state(), settings)
-    sealing, leaking = seal_reports(model, fit, settings)
-    assert sealing.leak_flow == 0.0 and sealing.sealed and sealing.pressure_sealed
-    assert leaking.leak_flow > settings.leak_limit and not leaking.sealed
-    n_t = model.resolution.n_t
-    t = np.arange(n_t) / n_t
-    far = np.minimum(np.abs(t - lifted.key_t[key]), 1.0 - np.abs(t - lifted.key_t[key])) > 2.5 / n_t
-    assert np.all(leaking.leak[far] == 0.0) and leaking.leak[~far].max() > 0.0
-    mapped = leaking.to_mapping()
-    assert mapped["criterion"] == "leak" and mapped["leak_flow_L_per_min"] == pytest.approx(leaking.leak_flow)
 
 
 def test_seal_criterion_from_the_scene():

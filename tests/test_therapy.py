@@ -10,6 +10,7 @@ table and CLI.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -374,3 +375,16 @@ def test_seal_check_on_a_cushion_built_to_seal_and_one_built_to_leak():
     t_key = lifted.key_t[key]
     distance = min(abs(leaking.weakest_t - t_key), 1.0 - abs(leaking.weakest_t - t_key))
     assert distance <= 1.5 / model.resolution.n_t, (leaking.weakest_t, t_key)
+    # The leak estimate: nothing where the cushion touches all around; through the lifted ridge's
+    # gap far past the 24 L/min limit, and only near it (warpmask.therapy.seal.profile_leaks).
+    from warpmask.therapy.settings import SealCriterion
+
+    assert sealing.leak_flow == 0.0
+    assert leaking.leak_flow > TherapySettings().leak_limit
+    n_t = model.resolution.n_t
+    t = np.arange(n_t) / n_t
+    far = np.minimum(np.abs(t - t_key), 1.0 - np.abs(t - t_key)) > 2.5 / n_t
+    assert np.all(leaking.leak[far] == 0.0) and leaking.leak[~far].max() > 0.0
+    by_leak = replace(leaking, criterion=SealCriterion.LEAK)
+    assert not by_leak.sealed and replace(sealing, criterion=SealCriterion.LEAK).sealed
+    assert by_leak.to_mapping()["leak_flow_L_per_min"] == pytest.approx(leaking.leak_flow)

@@ -199,11 +199,7 @@ def compare_scene(
     settings = design_solver_settings(base, ds)
     therapy = scene.therapy or TherapySettings()
     faces = protocol_faces(scene.tissue)
-    stage(
-        f"fitting the {len(candidates)} cushions from rest: at the scene's placement, with their seal checks, then at "
-        f"a {therapy.compare_strap_force:.3g} N strap and at the least strap force sealing "
-        f"{therapy.seal_target:.3g} cmH2O on the {' and the '.join(faces)}"
-    )
+    stage(f"fitting the {len(candidates)} cushions from rest at the scene's placement, with their seal checks")
     results, topology = evaluate_candidates(
         placement,
         candidates,
@@ -214,6 +210,7 @@ def compare_scene(
         therapy=therapy,
         tissue=scene.tissue,
         protocol_faces=tuple(faces.items()),
+        on_stage=stage,
     )
     return Comparison(
         scene_name=scene.name,
@@ -357,6 +354,7 @@ def evaluate_candidates(
     therapy: TherapySettings | None = None,
     tissue=None,
     protocol_faces: tuple = (),
+    on_stage=None,
 ) -> tuple:
     """Solve every buildable candidate on every face of ``placement``, one batch per key-profile
     layout (cushions with the same knots and key parameters share a batch); returns a
@@ -370,7 +368,8 @@ def evaluate_candidates(
     ``tissue``: the scene's soft-tissue layer (:class:`warpmask.therapy.tissue.TissueSettings`),
     for every fit.  ``protocol_faces``: (label, layer or None for the rigid face) pairs on which
     each candidate is also evaluated by the fair protocol (:mod:`warpmask.therapy.protocol`, needs
-    ``therapy``): at equal strap force and at its least sealing strap force."""
+    ``therapy``): at equal strap force and at its least sealing strap force.  ``on_stage(text)``
+    says which protocol face comes next."""
     usable = [c for c in candidates if c.design is not None and not c.error]
     for c in usable:  # a shell that cannot be meshed fails alone, before the batch
         try:
@@ -400,6 +399,11 @@ def evaluate_candidates(
         outcome = None if therapy is None else therapy_outcome(solver, model.state(), therapy)
         fair = {}
         for label, layer in protocol_faces:
+            if on_stage is not None:
+                on_stage(
+                    f"the fair protocol on the {label}: {len(group)} cushions at a {therapy.compare_strap_force:.3g} N "
+                    f"strap, then at the least strap force sealing {therapy.seal_target:.3g} cmH2O"
+                )
             solver.set_contact_weights(None)
             apply_tissue(solver, layer)
             fair[label] = protocol_points(solver, therapy, least=outcome.least if layer == tissue else None)
@@ -658,11 +662,43 @@ def compare_markdown(summary: dict, *, heading: bool = True) -> str:
     return "\n".join(lines)
 
 
+_MEASURE_COLUMNS = (
+    ("peak pressure [MPa]", "max_pressure_MPa", ".3g"),
+    ("E_comf [MPa²]", "E_comf", ".4g"),
+    ("E_leak", "E_leak", ".4g"),
+    ("contact area [mm²]", "contact_area_mm2", ".4g"),
+    ("total force [N]", "total_force_N", ".3g"),
+)
+
+
+def _fair_table(summary: dict, face: str, point: str, columns: tuple, fine: str) -> list:
+    """One fair-protocol table: a row per cushion with ``columns`` ((heading, key, format); the
+    format ``strap`` for a strap force that may be inf) and its status (``fine`` without error)."""
+    lines = [
+        "| cushion | " + " | ".join(c[0] for c in columns) + " | status |",
+        "| --- | " + "---: | " * len(columns) + "--- |",
+    ]
+    for c in summary["cushions"]:
+        p = (c.get("fair") or {}).get(face, {}).get(point)
+        if p:
+            cells = [_strap(p[key]) if spec == "strap" else _fmt(p.get(key), spec) for _, key, spec in columns]
+            lines.append(f"| {c['label']} | " + " | ".join(cells) + f" | {p['error'] or fine} |")
+    return lines
+
+
 def fair_markdown(summary: dict) -> list:
     """The fair protocol's tables of ``compare.json``'s mapping, one pair per face (no lines
     where the comparison has none)."""
     faces = summary.get("protocols", {}).get("fair_faces") or {}
     t = summary.get("therapy") or {}
+    target = t.get("seal_target_cmH2O", 0)
+    equal = (
+        ("strap force [N]", "strap_force_N", ".3g"),
+        ("seal pressure [cmH2O]", "seal_pressure_cmH2O", ".3g"),
+        (f"leak at {target:.3g} cmH2O [L/min]", "leak_L_per_min", ".3g"),
+        *_MEASURE_COLUMNS,
+    )
+    sealing = (("strap force [N]", "strap_force_N", "strap"), *_MEASURE_COLUMNS)
     lines = []
     for face, layer in faces.items():
         where = face if layer is None else f"{face} ({layer['young_MPa']} MPa, {layer['thickness_mm']} mm)"
@@ -676,41 +712,13 @@ def fair_markdown(summary: dict) -> list:
             " criterion); leak: the air estimated to escape through the gaps under the cushion at the seal target "
             "with that strap force:",
             "",
-            f"| cushion | strap force [N] | seal pressure [cmH2O] | leak at {t.get('seal_target_cmH2O', 0):.3g} cmH2O "
-            "[L/min] | peak pressure [MPa] | E_comf [MPa²] | E_leak | contact area [mm²] | total force [N] | status |",
-            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
-        ]
-        for c in summary["cushions"]:
-            p = (c.get("fair") or {}).get(face, {}).get(EQUAL_STRAP)
-            if p:
-                lines.append(
-                    f"| {c['label']} | {p['strap_force_N']:.3g} | {p['seal_pressure_cmH2O']:.3g} | "
-                    f"{_fmt(p.get('leak_L_per_min'), '.3g')} | "
-                    f"{_fmt(p.get('max_pressure_MPa'), '.3g')} | {_fmt(p.get('E_comf'), '.4g')} | "
-                    f"{_fmt(p.get('E_leak'), '.4g')} | {_fmt(p.get('contact_area_mm2'), '.4g')} | "
-                    f"{_fmt(p.get('total_force_N'), '.3g')} | {p['error'] or 'evaluated'} |"
-                )
-        lines += [
+            *_fair_table(summary, face, EQUAL_STRAP, equal, "evaluated"),
             "",
             f"Least E_leak: **{w[EQUAL_STRAP + ':E_leak']}**; least E_comf: **{w[EQUAL_STRAP + ':E_comf']}**.",
             "",
-            f"At the least strap force sealing {t.get('seal_target_cmH2O', 0):.3g} cmH2O (that pressure on the air "
-            "side):",
+            f"At the least strap force sealing {target:.3g} cmH2O (that pressure on the air side):",
             "",
-            "| cushion | strap force [N] | peak pressure [MPa] | E_comf [MPa²] | E_leak | contact area [mm²] | total "
-            "force [N] | status |",
-            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
-        ]
-        for c in summary["cushions"]:
-            p = (c.get("fair") or {}).get(face, {}).get(SEALING_STRAP)
-            if p:
-                lines.append(
-                    f"| {c['label']} | {_strap(p['strap_force_N'])} | {_fmt(p.get('max_pressure_MPa'), '.3g')} | "
-                    f"{_fmt(p.get('E_comf'), '.4g')} | {_fmt(p.get('E_leak'), '.4g')} | "
-                    f"{_fmt(p.get('contact_area_mm2'), '.4g')} | {_fmt(p.get('total_force_N'), '.3g')} | "
-                    f"{p['error'] or 'sealed'} |"
-                )
-        lines += [
+            *_fair_table(summary, face, SEALING_STRAP, sealing, "sealed"),
             "",
             f"Seals with the least strap force: **{w[SEALING_STRAP + ':strap_force'] or 'none of them'}**; lowest "
             f"peak pressure when sealed: **{w[SEALING_STRAP + ':peak_pressure'] or 'none of them'}**.",

@@ -267,13 +267,8 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
         offset=get.vec3("face", "offset", (0.0, 0.0, 0.0)),
         landmarks={k: get.vec3("landmarks", k, None) for k in data.get("landmarks", {})},
     )
-    template = get.str("cushion", "template", CushionSource.FULL_FACE.value)
-    try:
-        src = CushionSource(template)
-    except ValueError:
-        raise SceneError(
-            f"{where}: [cushion] template = {template!r}; use one of {', '.join(s.value for s in CushionSource)}"
-        ) from None
+    src = get.choice("cushion", "template", CushionSource.FULL_FACE, CushionSource)
+    template = src.value
     paper = get.str("cushion", "paper_data", None)
     if src in (CushionSource.PAPER_GENERIC, CushionSource.PAPER_INITIAL) and paper is None:
         raise SceneError(
@@ -412,20 +407,15 @@ def _therapy(where: str, get: "_Getter", table: dict | None) -> TherapySettings 
             f"{where}: [therapy] pressure = {pressure} must be in [0, 100] cmH2O (CPAP runs at 4-20 cmH2O; 1 cmH2O = "
             "98.07 Pa)"
         )
-    load = get.str("therapy", "load", PressureLoad.FOLLOWER.value)
-    try:
-        load = PressureLoad(load)
-    except ValueError:
-        raise SceneError(f"{where}: [therapy] load = {load!r}; use follower or rest") from None
     d = TherapySettings()
-    criterion = get.str("therapy", "seal_criterion", d.seal_criterion.value)
-    try:
-        criterion = SealCriterion(criterion)
-    except ValueError:
-        raise SceneError(
-            f"{where}: [therapy] seal_criterion = {criterion!r}; use pressure (every profile pressed above the air "
-            "pressure) or leak (the estimated leak at most leak_limit L/min)"
-        ) from None
+    load = get.choice("therapy", "load", d.load, PressureLoad, "follower or rest")
+    criterion = get.choice(
+        "therapy",
+        "seal_criterion",
+        d.seal_criterion,
+        SealCriterion,
+        "pressure (every profile pressed above the air pressure) or leak (the estimated leak at most leak_limit L/min)",
+    )
     return TherapySettings(
         pressure=pressure,
         strap_force=get.positive("therapy", "strap_force", None),
@@ -482,6 +472,17 @@ class _Getter:
         if v is not None and not isinstance(v, str):
             self._fail(table, key, "a string", v)
         return v
+
+    def choice(self, table, key, default, kind, hint: str = ""):
+        """A member of the enum ``kind`` named by its value (``default`` a member); else one line
+        naming the choices (``hint``: what they mean, instead of their bare list)."""
+        v = self.str(table, key, default.value)
+        try:
+            return kind(v)
+        except ValueError:
+            raise SceneError(
+                f"{self.where}: [{table}] {key} = {v!r}; use {hint or 'one of ' + ', '.join(m.value for m in kind)}"
+            ) from None
 
     def number(self, table, key, default):
         v = self._raw(table, key, default)
