@@ -113,12 +113,15 @@ def solve_therapy(
             moved = _next_offset(history, settings.max_offset)
             pinned = (np.abs(moved) >= settings.max_offset) & (np.abs(offset) >= settings.max_offset)
             for k in np.flatnonzero(pinned & ~done):
-                side = "press the mask deeper than" if misfit[k] < 0 else "let the air lift the mask more than"
+                side = (
+                    "press the mask deeper than"
+                    if misfit[k] < 0
+                    else "let the cushion and the air lift the mask more than"
+                )
                 reason[k] = (
                     f"the strap force {strap[k]:.3g} N would {side} {settings.max_offset} mm from the scene's "
-                    "placement "
-                    f"(the air pushes the frame off with p A_conn = {p[k] * area[k]:.3g} N); change [alignment] "
-                    "compression or the strap force"
+                    f"placement (there the cushion pushes the frame off with {reaction[k]:.3g} N and the air with "
+                    f"p A_conn = {p[k] * area[k]:.3g} N); change [alignment] compression or the strap force"
                 )
             moved = np.where(done, offset, moved)
         shift = (moved - offset)[:, None, None] * -axes[:, None, :]
