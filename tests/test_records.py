@@ -171,6 +171,13 @@ def test_plots_and_report_of_a_design(default_design):
     report = (out / "report.md").read_text()
     assert f"{data['table1']['optimised_E_leak']:.4g}" in report
     assert "![pressure](pressure.png)" in report and "**Valid**" in report
+    # Each term's change to one decimal, and the total contact force's change beside the measures.
+    a, b = (data[k]["designs"][0]["terms"] for k in ("initial", "optimised"))
+    (row,) = [line for line in report.splitlines() if line.startswith("| E_leak |")]
+    assert row.endswith(f"| {100.0 * (b['E_leak'] / a['E_leak'] - 1.0):+.1f} % |"), row
+    t = data["table1"]
+    change = 100.0 * (t["optimised_total_force_N"] / t["initial_total_force_N"] - 1.0)
+    assert f"the total contact force changed by {change:+.1f} %" in report
     assert data["files"]["rerun"].endswith("design.rrd") and data["files"]["usd"].endswith("design.usda")
 
 

@@ -41,10 +41,6 @@ MEASURE_NOTES = [
 ]
 
 
-def _change(before: float, after: float) -> str:
-    return f"{100.0 * (after / before - 1.0):+.0f} %" if before else "–"
-
-
 def design_report(summary: dict) -> str:
     """The markdown of a ``design.json`` summary (a dict from :func:`warpmask.commands.design.write_design`)."""
     t = summary["table1"]
