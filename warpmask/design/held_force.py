@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from warpmask.design.seal_objective import frame_force
 from warpmask.kernels import seal_terms as seal_kernels
 from warpmask.therapy.fit import mask_axes
 
@@ -47,14 +48,7 @@ class HeldForce:
         """Add w (R / R0 - 1)^2 to ``objective`` (D,) from the elastic forces ((D, N) vec3d [N]);
         returns R (D,) [N]."""
         m = self.model
-        reaction = wp.zeros(m.design_count, dtype=wp.float64, device=m.device, requires_grad=requires_grad)
-        wp.launch(
-            seal_kernels.frame_force_kernel,
-            dim=(m.design_count, m.node_count),
-            inputs=[m.fixed, self.axis, forces],
-            outputs=[reaction],
-            device=m.device,
-        )
+        reaction = frame_force(m, self.axis, forces, requires_grad=requires_grad)
         wp.launch(
             seal_kernels.held_force_kernel,
             dim=m.design_count,

@@ -91,14 +91,7 @@ class SealObjective:
             outputs=[deficit],
             device=dev,
         )
-        reaction = wp.zeros(d, **kw)
-        wp.launch(
-            seal_kernels.frame_force_kernel,
-            dim=(d, m.node_count),
-            inputs=[m.fixed, self.axis, forces],
-            outputs=[reaction],
-            device=dev,
-        )
+        reaction = frame_force(m, self.axis, forces, requires_grad=requires_grad)
         strap = wp.zeros(d, **kw)
         wp.launch(
             seal_kernels.seal_objective_kernel,
@@ -115,3 +108,17 @@ class SealObjective:
             device=dev,
         )
         return strap, deficit
+
+
+def frame_force(model, axis: wp.array, forces: wp.array, *, requires_grad: bool) -> wp.array:
+    """(D,) [N] the connector nodes' forces ``forces`` ((D, N) vec3d) along each design's mask
+    ``axis`` ((D,) vec3d): the cushion's push on the frame."""
+    reaction = wp.zeros(model.design_count, dtype=wp.float64, device=model.device, requires_grad=requires_grad)
+    wp.launch(
+        seal_kernels.frame_force_kernel,
+        dim=(model.design_count, model.node_count),
+        inputs=[model.fixed, axis, forces],
+        outputs=[reaction],
+        device=model.device,
+    )
+    return reaction

@@ -77,6 +77,11 @@ class Contact:
         self.weights_host = w
         self.weights = wp.array(w, dtype=wp.float64, device=m.device)
 
+    def _field(self) -> list:
+        """The leading model inputs of every contact kernel: the skin grids, each design's face, the
+        fixed nodes and the per-node weights (the current ones: :meth:`set_weights` replaces them)."""
+        return [self.grid_array, self.design_face, self.model.fixed, self.weights]
+
     def evaluate(
         self, x: wp.array, kinds: wp.array, *, gradient: wp.array, block: wp.array, energy: wp.array, phi: wp.array
     ) -> None:
@@ -88,16 +93,7 @@ class Contact:
         wp.launch(
             contact_kernels.contact_kernel,
             dim=gradient.shape,
-            inputs=[
-                self.grid_array,
-                self.design_face,
-                m.fixed,
-                self.weights,
-                wp.float64(s.activation_margin),
-                wp.float64(s.max_distance),
-                kinds,
-                x,
-            ],
+            inputs=[*self._field(), wp.float64(s.activation_margin), wp.float64(s.max_distance), kinds, x],
             outputs=[gradient, block, energy, phi],
             device=m.device,
         )
@@ -121,18 +117,7 @@ class Contact:
         wp.launch(
             line_search_kernels.trial_contact_kernel,
             dim=(m.design_count, steps.shape[0], m.node_count),
-            inputs=[
-                self.grid_array,
-                self.design_face,
-                m.fixed,
-                self.weights,
-                wp.float64(self.settings.max_distance),
-                steps,
-                x,
-                p,
-                force,
-                minus_kp,
-            ],
+            inputs=[*self._field(), wp.float64(self.settings.max_distance), steps, x, p, force, minus_kp],
             outputs=[energy, residual_squared],
             device=m.device,
         )
@@ -156,14 +141,7 @@ class Contact:
         wp.launch(
             contact_kernels.contact_hessian_kernel,
             dim=block.shape,
-            inputs=[
-                self.grid_array,
-                self.design_face,
-                m.fixed,
-                self.weights,
-                wp.float64(self.settings.max_distance),
-                x,
-            ],
+            inputs=[*self._field(), wp.float64(self.settings.max_distance), x],
             outputs=[block],
             device=m.device,
         )
