@@ -32,6 +32,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from tools.common import (
     SHIPPED,
     list_cases,
@@ -84,6 +86,7 @@ def run_case(case: dict, runs: Path, args) -> dict:
             "--gradient",
             args.gradient,
             *(["--hold-force", str(args.hold_force)] if args.hold_force else []),
+            *(["--place"] if args.place else []),
             "--quiet",
             "--device",
             args.device,
@@ -112,10 +115,70 @@ def run_case(case: dict, runs: Path, args) -> dict:
     for key in ("E_leak", "E_comf", "total_force_N"):
         if f"initial_{key}" in t:  # a design.json before the total force was reported has none
             row[f"{key}_reduction_pct"] = 100.0 * (1.0 - t[f"optimised_{key}"] / t[f"initial_{key}"])
+    if "placement" in data:
+        row["placement"] = placement_cells(data["placement"])
+    if args.no_compare:
+        return row
     row["compare"] = run_compare(case, folder, args)
     if args.tissue is not None and (not args.tissue or case["label"] in args.tissue):
         row["compare_tissue"] = run_compare(case, folder, args, tissue=TISSUE)
     return row
+
+
+def placement_cells(placement: dict) -> dict:
+    """The chosen size and placement of a design.json, with the peak pressure and E_leak of the
+    scene's size as placed and of the chosen placement [MPa]."""
+    rows = {r["size"]: r for r in placement["candidates"] if "start" in r}
+    own = placement["candidates"][0]["start"]
+    chosen = rows[placement["size"]]["end"]
+    return {
+        "size": placement["size"],
+        "shift_mm": float(np.linalg.norm(placement["translation_mm"])),
+        "tilt_deg": float(np.degrees(np.abs(placement["tilt_rad"]).max())),
+        "as_placed_peak_MPa": own["peak_pressure_MPa"],
+        "placed_peak_MPa": chosen["peak_pressure_MPa"],
+        "as_placed_E_leak": own["E_leak"],
+        "placed_E_leak": chosen["E_leak"],
+        "as_placed_frame_force_N": own["frame_force_N"],
+        "placed_frame_force_N": chosen["frame_force_N"],
+        "seconds": placement["seconds"],
+    }
+
+
+def placement_table(rows: list) -> list:
+    """The size and placement chosen before each design, and the start it gave."""
+    placed = [r for r in rows if "placement" in r]
+    if not placed:
+        return []
+    lines = [
+        "",
+        "## Size and placement before the shape (`warpmask design --place`)",
+        "",
+        "Each template size (small, medium, large: the sketch scaled by 0.9, 1.0, 1.1) is placed from the landmarks "
+        "and scored as placed; the best one is then moved (3 shifts) and tilted (3 angles) by the adjoint with the "
+        "frame force held (`warpmask.commands.choose_placement`). The initial design of the table above is that "
+        "placed cushion; 'as placed' is the scene's own size (medium) where the landmarks put it.",
+        "",
+        "| case | size | shift [mm] | largest tilt [deg] | peak pressure as placed [MPa] | chosen [MPa] | E_leak as "
+        "placed | chosen | frame force as placed [N] | chosen [N] | search [s] |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in placed:
+        p = r["placement"]
+        lines.append(
+            f"| {r['label']} | {p['size']} | {p['shift_mm']:.2f} | {p['tilt_deg']:.2f} | "
+            f"{p['as_placed_peak_MPa']:.3g} | {p['placed_peak_MPa']:.3g} | "
+            f"{p['as_placed_E_leak']:.4g} | {p['placed_E_leak']:.4g} | "
+            f"{p['as_placed_frame_force_N']:.3g} | {p['placed_frame_force_N']:.3g} | {p['seconds']:.1f} |"
+        )
+    high = [sum(r["placement"][k] > 1.0 for r in placed) for k in ("as_placed_peak_MPa", "placed_peak_MPa")]
+    sizes = {s: sum(r["placement"]["size"] == s for r in placed) for s in ("small", "medium", "large", "as given")}
+    lines += [
+        "",
+        f"Starts with a peak pressure above 1 MPa: {high[0]} of {len(placed)} as placed, {high[1]} after the size and "
+        "placement. Sizes chosen: " + ", ".join(f"{k} {v}" for k, v in sizes.items() if v) + ".",
+    ]
+    return lines
 
 
 def run_compare(case: dict, folder: Path, args, *, tissue: tuple | None = None) -> dict:
@@ -228,7 +291,8 @@ def write_report(rows: list, out: Path, header: dict, finished: bool) -> None:
             f"; designed with the initial frame force held (`--hold-force {header['hold_force']:g}`)"
             if header.get("hold_force")
             else ""
-        ),
+        )
+        + ("; each design starts from the size and placement chosen for it (below)" if header.get("place") else ""),
         "",
         "| case | face #tri | cushion #tri | #tet | initial E_leak | initial E_comf | optimised E_leak | optimised "
         "E_comf | E_leak change | E_comf change | total force change | steps | time [s] | status |",
@@ -273,6 +337,7 @@ def write_report(rows: list, out: Path, header: dict, finished: bool) -> None:
             "absolute values",
             "use scales of its own, so compare the reductions, not the values.",
         ]
+    lines += placement_table(rows)
     lines += compare_tables(rows)
     write_text(out, "\n".join(lines) + "\n")
     write_json(out.with_suffix(".json"), {"header": header, "finished": finished, "cases": rows})
@@ -513,6 +578,10 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         help="design with the initial frame force held at this weight (warpmask design --hold-force; 0: off)",
     )
     parser.add_argument(
+        "--place", action="store_true", help="choose each template's size and placement first (warpmask design --place)"
+    )
+    parser.add_argument("--no-compare", action="store_true", help="design only: no `warpmask compare` of the cases")
+    parser.add_argument(
         "--tissue",
         nargs="*",
         default=None,
@@ -527,7 +596,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if args.only:
         cases = [c for c in cases if c["label"] in args.only]
     header = run_header(
-        args.device, steps=args.steps, gradient=args.gradient, hold_force=args.hold_force, load_start=load_average()
+        args.device,
+        steps=args.steps,
+        gradient=args.gradient,
+        hold_force=args.hold_force,
+        place=args.place,
+        load_start=load_average(),
     )
     rows = []
     for case in cases:

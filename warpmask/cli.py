@@ -209,6 +209,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="weight of the held frame force: keep the initial cushion's push on the frame (sets the scene's [design] "
         "hold_force_weight; default: the scene's, else 0, off)",
     )
+    p.add_argument(
+        "--place",
+        action="store_true",
+        help="before the shape, choose the template's size and move and tilt the cushion on the face (the scene's "
+        "[placement] settings, else their defaults; on where the scene has a [placement] table)",
+    )
     _format_arg(p)
     _plots_arg(p, False, "also write PNG plots next to design.json")
     _therapy_args(p)

@@ -23,6 +23,7 @@ from warpmask.commands.console import (
     design_from_file,
     face_notes,
     open_records,
+    placement_line,
     reported_measures,
     stage_notes,
     therapy_line,
@@ -33,6 +34,7 @@ from warpmask.commands.fit import fit, solver_settings, write_fit
 from warpmask.commands.placement import setup_scene
 from warpmask.commands.ray import run_batch_ray
 from warpmask.design.optimizer import StopReason
+from warpmask.design.rigid_placement import PlacementSettings
 from warpmask.design.settings import design_settings
 from warpmask.geometry.tetmesh import tet_volumes
 from warpmask.io.export import atomic_write, export_cushion, write_tetmesh
@@ -146,6 +148,10 @@ def design_command(args) -> int:
         print(f"warpmask: error: --hold-force {args.hold_force:g} on {where}: {exc}", file=sys.stderr)
         return 2
     note = stage_notes("design", args.quiet)
+    placement = scene.placement or (PlacementSettings() if args.place else None)
+    if placement is not None and args.start:
+        note("placement: off for a --start design (it starts where its file put it)")
+        placement = None
     note("placing the cushion on the face")
     setup = setup_scene(scene, device=args.device, design=design_from_file(args.start))
     face_notes(setup, args.quiet)
@@ -159,7 +165,9 @@ def design_command(args) -> int:
 
     try:
         note("setting up the objective and solving the start")
-        result = run_design(setup, settings, solver_settings(scene.solver), on_step=on_step)
+        result = run_design(
+            setup, settings, solver_settings(scene.solver), on_step=on_step, placement=placement, on_stage=note
+        )
     finally:
         if progress is not None:
             progress.close()
@@ -172,6 +180,8 @@ def design_command(args) -> int:
         f"{t['optimised_E_comf']:.4g}, total force {t['initial_total_force_N']:.3g} -> "
         f"{t['optimised_total_force_N']:.3g} N -> {args.out}"
     )
+    if "placement" in summary:
+        print(placement_line(summary["placement"]))
     if "therapy" in summary:
         print(therapy_line(summary["therapy"]["initial"]).replace("therapy:", "therapy, initial:"))
         print(therapy_line(summary["therapy"]["optimised"]).replace("therapy:", "therapy, optimised:"))

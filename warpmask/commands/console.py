@@ -12,6 +12,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from warpmask.commands.checks import FlagError
 from warpmask.io.design_file import load_design
 from warpmask.records.recorders import check_record_paths, open_recorders
@@ -63,6 +65,19 @@ def therapy_line(t: dict) -> str:
         f"{seal['min_margin_cmH2O']:.3g} cmH2O; "
         f"highest sealed pressure with {strap} {high['value_cmH2O']:.3g} cmH2O ({high['status']}); "
         f"least strap force sealing {least['pressure_cmH2O']:.3g} cmH2O {least['value_N']:.3g} N ({least['status']})"
+    )
+
+
+def placement_line(p: dict) -> str:
+    """One line on the size and placement chosen before the design."""
+    chosen = next(r for r in p["candidates"] if r["size"] == p["size"])
+    start, end = chosen["start"], chosen["end"]
+    shift = ", ".join(f"{x:+.2f}" for x in p["translation_mm"])
+    tilt = ", ".join(f"{np.degrees(x):+.2f}" for x in p["tilt_rad"])
+    return (
+        f"  placement: {p['size']} size, moved ({shift}) mm and tilted ({tilt}) deg about (lateral, up, out); "
+        f"peak pressure {start['peak_pressure_MPa']:.3g} -> {end['peak_pressure_MPa']:.3g} MPa, "
+        f"E_leak {start['E_leak']:.4g} -> {end['E_leak']:.4g} ({p['seconds']:.1f} s)"
     )
 
 

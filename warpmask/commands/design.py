@@ -9,7 +9,9 @@ the optimised design's parameters (``CushionDesign.to_mapping``: reload with
 with ``warpmask design --start``).  Beside it: the optimised cushion's surface and watertight
 shell (STL by default), ``deformed.ply``, the optimised cushion at equilibrium with a
 per-vertex ``pressure`` [MPa], and ``report.md`` (:mod:`warpmask.records.report`); on request the PNG
-plots of :mod:`warpmask.records.plots`.
+plots of :mod:`warpmask.records.plots`.  With a placement search (``--place``, a scene's
+``[placement]``), ``placement`` holds the chosen size, the shift (lateral, up, n) [mm] and tilt
+[rad] and every size's start; the initial design is then the placed one.
 """
 
 from __future__ import annotations
@@ -21,10 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
+from warpmask.commands.choose_placement import PlacementChoice, choose_placement
 from warpmask.commands.placement import SceneSetup, setup_scene
 from warpmask.design.map import Coupling, DesignError, DesignMap, Evaluation, GradientMethod
 from warpmask.design.objective import hard_violations
 from warpmask.design.optimizer import OptimiserResult, StepRecord, minimise, minimise_batch
+from warpmask.design.rigid_placement import PlacementSettings
 from warpmask.design.settings import DesignSettings
 from warpmask.geometry.cushion import CushionDesign
 from warpmask.geometry.sweep import EXPORT_RESOLUTION
@@ -70,6 +74,7 @@ class DesignResult:
     setup_seconds: float  # building the design map (the initial equilibrium included)
     seconds: float  # the whole design: set-up and optimisation
     therapy: dict | None = None  # the scene's [therapy]: frame offset, initial and optimised seal
+    placement: PlacementChoice | None = None  # the size and placement chosen before the shape
     device_work: dict | None = None  # the optimisation's launches and read-backs (sim.counters), in all and per step
 
 
@@ -90,38 +95,54 @@ def _violations(evaluation: Evaluation, settings: DesignSettings) -> list:
 
 
 def run_design(
-    setup: SceneSetup, settings: DesignSettings, solver_settings: SolverSettings, *, on_step=None
+    setup: SceneSetup,
+    settings: DesignSettings,
+    solver_settings: SolverSettings,
+    *,
+    on_step=None,
+    placement: PlacementSettings | None = None,
+    on_stage=None,
 ) -> DesignResult:
     """Optimise the scene's cushion; ``on_step(StepRecord)`` reports progress.
 
-    With the scene's ``[therapy]``, every solve of the design carries the therapy pressure (the
-    seal objective's: its seal target) on each step's rest air side, a dead load, so that the
-    gradient stays exact (a follower load would make the adjoint system non-symmetric; the
-    final fits use the scene's load); with a strap force, the cushion is first
-    moved along the mask axis to the frame position where the strap force balances the initial
-    design (the design then keeps that frame).  The initial and the optimised cushions are
-    then fitted under the full therapy conditions, with their seal and seal searches."""
+    With ``placement``, the size and rigid placement are chosen first
+    (:mod:`warpmask.commands.choose_placement`, ``on_stage(text)`` hears of each size) and the
+    shape is designed from there.  With the scene's ``[therapy]``, every solve of the design
+    carries the therapy pressure (the seal objective's: its seal target) on each step's rest air
+    side, a dead load, so that the gradient stays exact (a follower load would make the adjoint
+    system non-symmetric; the final fits use the scene's load); with a strap force, the cushion
+    is first moved along the mask axis to the frame position where the strap force balances the
+    initial design (the design then keeps that frame).  The initial and the optimised cushions
+    are then fitted under the full therapy conditions, with their seal and seal searches."""
     start = time.perf_counter()
     therapy = setup.scene.therapy
     sealing = settings.weights.strap > 0.0 or settings.weights.seal > 0.0
     if sealing and therapy is None:
         therapy = TherapySettings(pressure=TherapySettings().seal_target)  # report the seal it is designed for
-    offset = None
-    if therapy is not None and therapy.strap_force is not None:
-        setup, offset = _strap_placed(setup, therapy, solver_settings)
     # The seal objective's solves carry the target pressure whose seal it designs for.
     pressure = 0.0 if therapy is None else (therapy.seal_target if sealing else therapy.pressure) * CMH2O_MPA
     tissue = setup.scene.tissue
-    weights = None if tissue is None else tissue_weights(setup.model, tissue, solver_settings.contact_weight)
-    design_map = _design_map(
-        setup.model,
-        settings,
-        solver_settings,
-        expression_weights=setup.expression_weights,
-        pressure=pressure,
-        contact_weights=weights,
-        seal_pressure=pressure if sealing else None,
-    )
+
+    def build_map(s: SceneSetup, design_settings: DesignSettings, **kw) -> DesignMap:
+        weights = None if tissue is None else tissue_weights(s.model, tissue, solver_settings.contact_weight)
+        return _design_map(
+            s.model,
+            design_settings,
+            solver_settings,
+            expression_weights=s.expression_weights,
+            pressure=pressure,
+            contact_weights=weights,
+            seal_pressure=pressure if sealing else None,
+            **kw,
+        )
+
+    choice = None
+    if placement is not None:
+        setup, choice = choose_placement(setup, settings, placement, build_map, on_stage=on_stage)
+    offset = None
+    if therapy is not None and therapy.strap_force is not None:
+        setup, offset = _strap_placed(setup, therapy, solver_settings)
+    design_map = build_map(setup, settings)
     setup_seconds = time.perf_counter() - start
     with count_device_work() as work:
         result = minimise(
@@ -145,6 +166,7 @@ def run_design(
             **_therapy_outcomes(setup, [setup.design, design], therapy, solver_settings, ("initial", "optimised")),
         }
     return DesignResult(
+        placement=choice,
         therapy=outcome,
         setup=setup,
         settings=settings,
@@ -331,6 +353,8 @@ def write_design(
         "design": result.design.to_mapping(),
         "files": dict(records or {}),
     }
+    if result.placement is not None:
+        summary["placement"] = result.placement.to_mapping()
     if result.therapy is not None:
         summary["therapy"] = result.therapy
     if setup.scene.tissue is not None:

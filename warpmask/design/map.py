@@ -178,6 +178,10 @@ class DesignMap:
     terms : tuple of Term
         The objective's terms (default :data:`warpmask.design.terms.TERMS`): every shape term is
         evaluated (a column of the terms, reported by name); an equilibrium term where weighted.
+    reference : list of dict or None
+        The evaluation terms (one row per design: ``E_leak``, ``E_comf``, ``frame_force_N``) that
+        normalise the measures and the held force; None: the initial design's.  Maps of several
+        cushions given one reference have objectives on one scale (e.g. the sizes of a template).
     coupling : Coupling
         SHARED: z has n entries, one cushion for all designs.  INDEPENDENT: z is (D, n), each
         design its own cushion, objective and gradient (rows), each invalid on its own: an
@@ -200,6 +204,7 @@ class DesignMap:
         contact_weights: np.ndarray | None = None,
         seal_pressure: float | None = None,
         terms: tuple[Term, ...] = TERMS,
+        reference: list | None = None,
     ):
         if model.topology is None or not model.designs:
             raise DesignError("design needs a swept cushion model (built by ModelBuilder)")
@@ -278,6 +283,7 @@ class DesignMap:
             terms=terms,
         )
         self.regulariser_columns = [k for k, t in enumerate(self.shape_terms.terms) if t.role is TermRole.REGULARISER]
+        self.reference = None  # the terms rows the measures are normalised by (normalise only)
         self.leak_scale = wp.ones(dc, dtype=wp.float64, device=self.device)
         self.comfort_scale = wp.ones(dc, dtype=wp.float64, device=self.device)
         self.warm = wp.clone(model.rest)
@@ -301,14 +307,14 @@ class DesignMap:
                 invalid=bad,
             )
         if weights.normalise:
-            self.leak_scale = wp.array(
-                [max(t["E_leak"], 1e-300) for t in start.terms], dtype=wp.float64, device=self.device
-            )
+            rows = start.terms if reference is None else reference
+            self.reference = rows  # the rows the objective is normalised by
+            self.leak_scale = wp.array([max(t["E_leak"], 1e-300) for t in rows], dtype=wp.float64, device=self.device)
             self.comfort_scale = wp.array(
-                [max(t["E_comf"], 1e-300) for t in start.terms], dtype=wp.float64, device=self.device
+                [max(t["E_comf"], 1e-300) for t in rows], dtype=wp.float64, device=self.device
             )
             for e in self.equilibrium_terms:
-                e.normalise(start.terms)
+                e.normalise(rows)
         self.accept(start)
 
     # -- variables -----------------------------------------------------------------------------

@@ -127,6 +127,22 @@ TEMPLATES: dict[TemplateKind, TemplateSpec] = {
 }
 
 
+class CushionSize(Enum):
+    """A template's size, as a mask comes in: the sketch scaled about the nose tip in the coronal
+    plane by :attr:`scale` (the landmarks fit the medium one to the face)."""
+
+    SMALL = "small"
+    MEDIUM = "medium"
+    LARGE = "large"
+
+    @property
+    def scale(self) -> float:
+        return SIZE_SCALE[self]
+
+
+SIZE_SCALE = {CushionSize.SMALL: 0.9, CushionSize.MEDIUM: 1.0, CushionSize.LARGE: 1.1}
+
+
 @dataclass(kw_only=True, frozen=True)
 class Alignment:
     """How a template sits on the face.
@@ -141,6 +157,8 @@ class Alignment:
         Coronal normal n, out of the face.
     up : (3,) float
         Head-up direction (made orthogonal to n).
+    size : CushionSize
+        The sketch's size (medium: as the landmarks place it).
     """
 
     compression: float = 2.0
@@ -148,6 +166,7 @@ class Alignment:
     flap_clearance: float = 1.0
     normal: tuple = (0.0, 0.0, 1.0)
     up: tuple = (0.0, 1.0, 0.0)
+    size: CushionSize = CushionSize.MEDIUM
 
 
 MAX_JOINT_ANGLE = 0.2  # [rad] bound of the joint tangent's tilt from the coronal plane
@@ -174,8 +193,8 @@ def face_frame(alignment: Alignment) -> tuple[np.ndarray, np.ndarray, np.ndarray
 def sketch(kind: TemplateKind, landmarks, alignment: Alignment, samples: int = 240) -> np.ndarray:
     """The template's closed trajectory sketch in the coronal plane, (samples, 2) (lateral, up) [mm].
 
-    Coordinates are relative to the nose tip; the curve starts at the top and runs clockwise
-    seen from +n.
+    Coordinates are relative to the nose tip, scaled by the alignment's size; the curve starts
+    at the top and runs clockwise seen from +n.
     """
     lat, up, _ = face_frame(alignment)
     tip = np.asarray(landmarks.nose_tip, dtype=np.float64)
@@ -198,7 +217,7 @@ def sketch(kind: TemplateKind, landmarks, alignment: Alignment, samples: int = 2
             f"{face_h:.1f} mm; check the landmarks (mm, +up, +out of the face)"
         )
     spec = TEMPLATES[kind]
-    side = np.array([[x * half_w, levels[ref] + dy * face_h] for x, ref, dy in spec.anchors])
+    side = alignment.size.scale * np.array([[x * half_w, levels[ref] + dy * face_h] for x, ref, dy in spec.anchors])
     mirrored = side[-2:0:-1] * np.array([-1.0, 1.0])
     loop = np.vstack([side, mirrored])
     # Chord-length parameters of the anchors, then the periodic spline through them.

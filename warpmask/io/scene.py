@@ -23,6 +23,14 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
     [alignment]
     compression = 2.0              # [mm] ridge depth behind the skin at rest
     # standoff = 18.0              # [mm] connector height in front of the skin
+    # size = "medium"              # or small, large: the template's sketch scaled by 0.9, 1.0, 1.1
+
+    # [placement]                  # before a design: choose the size, then move and tilt the cushion
+    # sizes = ["small", "medium", "large"]   # scored as placed, on the scale of [alignment] size
+    # steps = 15                   # optimiser steps of the rigid placement (3 shifts, 3 tilts)
+    # hold_force_weight = 100.0    # the frame force held at the scene's size's (warpmask.design.rigid_placement)
+    # max_shift = 6.0              # [mm] the search's bounds
+    # max_tilt = 0.1               # [rad]
 
     [material]
     young = 1.11                   # [MPa]
@@ -78,9 +86,10 @@ from pathlib import Path
 
 import numpy as np
 
+from warpmask.design.rigid_placement import PlacementSettings
 from warpmask.design.settings import DesignSettings, design_settings_from_table
 from warpmask.geometry.sweep import ShellResolution
-from warpmask.geometry.templates import Alignment, TemplateKind
+from warpmask.geometry.templates import Alignment, CushionSize, TemplateKind
 from warpmask.io.paths import expand
 from warpmask.sim.material import Material, MaterialModel
 from warpmask.sim.solver import SolveMode, SolverSettings
@@ -153,6 +162,7 @@ class Scene:
     face_weight: float = 1.0  # the [face]'s weight among the expressions
     therapy: TherapySettings | None = None  # [therapy]: pressure and strap force (None: the paper's fit)
     tissue: TissueSettings | None = None  # [tissue]: a soft layer over the face (None: rigid, the paper's)
+    placement: PlacementSettings | None = None  # [placement]: size and placement chosen before a design
 
 
 DESIGN_KEYS = {
@@ -177,7 +187,8 @@ _TABLES = {
     "face": {"path", "headform", "scale", "offset"},
     "landmarks": set(LANDMARK_NAMES),
     "cushion": {"template", "paper_data", "thickness", "control_count", "key_count"},
-    "alignment": {"compression", "standoff", "flap_clearance", "normal", "up"},
+    "alignment": {"compression", "standoff", "flap_clearance", "normal", "up", "size"},
+    "placement": {"sizes", "steps", "hold_force_weight", "max_shift", "max_tilt"},
     "material": {"young", "poisson", "model"},
     "discretisation": {"n_u", "n_t", "n_h"},
     "solver": {"contact_weight", "tolerance", "mode", "newton_iterations", "cg_iterations", "grid_spacing"},
@@ -292,6 +303,7 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
         flap_clearance=get.number("alignment", "flap_clearance", 1.0),
         normal=get.vec3("alignment", "normal", (0.0, 0.0, 1.0)),
         up=get.vec3("alignment", "up", (0.0, 1.0, 0.0)),
+        size=get.choice("alignment", "size", CushionSize.MEDIUM, CushionSize),
     )
     young = get.positive("material", "young", 1.11)
     if young > 1.0e3:
@@ -361,6 +373,7 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
     return Scene(
         therapy=therapy,
         tissue=_tissue(where, base, get, data.get("tissue")),
+        placement=_placement(where, get, data.get("placement")),
         name=name,
         source=source,
         face=face,
@@ -395,6 +408,24 @@ def _tissue(where: str, base: Path, get: "_Getter", table: dict | None) -> Tissu
             "vertex"
         )
     return TissueSettings(young=young, thickness=get.positive("tissue", "thickness", 5.0), map=mapped)
+
+
+def _placement(where: str, get: "_Getter", table: dict | None) -> PlacementSettings | None:
+    """The [placement] table: the sizes tried and the rigid placement's search (on when present)."""
+    if table is None:
+        return None
+    d = PlacementSettings()
+    names = table.get("sizes", [s.value for s in d.sizes])
+    known = [s.value for s in CushionSize]
+    if not isinstance(names, list) or not names or not all(n in known for n in names):
+        raise SceneError(f"{where}: [placement] sizes = {names!r} must be a non-empty list of {', '.join(known)}")
+    return PlacementSettings(
+        sizes=tuple(CushionSize(n) for n in names),
+        steps=get.int("placement", "steps", d.steps, minimum=1),
+        hold_force_weight=get.positive("placement", "hold_force_weight", d.hold_force_weight),
+        max_shift=get.positive("placement", "max_shift", d.max_shift),
+        max_tilt=get.positive("placement", "max_tilt", d.max_tilt),
+    )
 
 
 def _therapy(where: str, get: "_Getter", table: dict | None) -> TherapySettings | None:

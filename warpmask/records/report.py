@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from warpmask.io.export import atomic_write
 
 
@@ -98,6 +100,8 @@ def design_report(summary: dict) -> str:
         ):
             if a["solve"] and key in a["solve"]:
                 lines.append(f"| {key} | {_fmt(a['solve'][key])} | {_fmt(b['solve'].get(key))} |")
+    if summary.get("placement"):
+        lines += placement_lines(summary["placement"])
     if summary.get("therapy"):
         lines += therapy_lines(summary["therapy"])
     pictures = [(k, v) for k, v in summary["files"].items() if k.startswith("plot_")]
@@ -105,6 +109,36 @@ def design_report(summary: dict) -> str:
         lines += ["", "## Plots", ""]
         lines += [f"![{k[5:]}]({Path(v).name})" for k, v in pictures]
     return "\n".join(lines) + "\n"
+
+
+def placement_lines(placement: dict) -> list:
+    """The placement section: every size as placed, and the chosen one moved and tilted."""
+    shift = ", ".join(f"{x:+.2f}" for x in placement["translation_mm"])
+    tilt = ", ".join(f"{np.degrees(x):+.2f}" for x in placement["tilt_rad"])
+    lines = [
+        "",
+        "## Size and placement (before the shape)",
+        "",
+        f"Chosen: the **{placement['size']}** size, moved ({shift}) mm and tilted ({tilt}) deg about (lateral, up, "
+        "out of the face); the initial design above is that placed cushion.  Objective: the design's, normalised by "
+        "the scene's size as placed, with its frame force held (lower is better).",
+        "",
+        "| size | objective | E_leak | E_comf [MPa^2] | total force [N] | peak pressure [MPa] |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for row in placement["candidates"]:
+        if "error" in row:
+            lines.append(f"| {row['size']} | {row['error']} | | | | |")
+            continue
+        for when in ("start", "end"):
+            if when in row:
+                m = row[when]
+                label = row["size"] + (" as placed" if when == "start" else " moved")
+                lines.append(
+                    f"| {label} | {_fmt(m['objective'])} | {_fmt(m['E_leak'])} | {_fmt(m['E_comf'])} | "
+                    f"{_fmt(m['total_force_N'])} | {_fmt(m['peak_pressure_MPa'])} |"
+                )
+    return lines
 
 
 def therapy_lines(therapy: dict) -> list:

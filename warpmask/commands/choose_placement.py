@@ -1,0 +1,127 @@
+"""Placement and size before shape: the cushion a design starts from.
+
+For each size of the scene's template (:class:`~warpmask.geometry.templates.CushionSize`; a
+cushion that is not a template keeps its own) the cushion is placed from the landmarks and
+scored as placed; the best size's rigid placement is then optimised
+(:mod:`warpmask.design.rigid_placement`).  Every size is scored on one scale: the measures
+normalised by the scene's own size as placed, and the frame force held at that cushion's, so
+that a size wins by spreading the same force, not by pressing less.  Units: mm, rad, N.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from warpmask.commands.placement import SceneSetup, setup_scene
+from warpmask.design.map import DesignError, GradientMethod
+from warpmask.design.rigid_placement import PlacedCushion, PlacementSettings, RigidPlacement, optimise_placement
+from warpmask.design.settings import DesignSettings
+from warpmask.geometry.templates import face_frame
+
+
+@dataclass(kw_only=True)
+class PlacementChoice:
+    """The chosen size and placement, and the search's row for every size tried."""
+
+    size: str  # the chosen size ("as given" for a cushion that is not a template)
+    translation: np.ndarray  # (3,) (lateral, up, n) [mm]
+    tilt: np.ndarray  # (3,) about (lateral, up, n) [rad]
+    rows: list = field(default_factory=list)  # one per size: its start and end
+    seconds: float = 0.0
+
+    def to_mapping(self) -> dict:
+        return {
+            "size": self.size,
+            "translation_mm": self.translation.tolist(),
+            "tilt_rad": self.tilt.tolist(),
+            "candidates": self.rows,
+            "seconds": self.seconds,
+        }
+
+
+def _summary(evaluation) -> dict:
+    """Objective, measures, frame force and peak pressure of a placement search's evaluation."""
+    t, m = evaluation.terms[0], evaluation.measures[0]
+    return {
+        "objective": float(evaluation.objective),
+        "E_leak": t["E_leak"],
+        "E_comf": t["E_comf"],
+        "total_force_N": t["total_force_N"],
+        "frame_force_N": t.get("frame_force_N"),
+        "peak_pressure_MPa": float(m.pressure.max()),
+    }
+
+
+def search_settings(design: DesignSettings, placement: PlacementSettings) -> DesignSettings:
+    """The design settings of the placement's maps: the design's objective with the frame force
+    held, the trajectory free and its connector-edge term off, on the adjoint path."""
+    return replace(
+        design,
+        gradient=GradientMethod.ADJOINT,
+        free_trajectory=True,
+        weights=replace(design.weights, hold_force=placement.hold_force_weight, normalise=True),
+        constraints=replace(design.constraints, boundary_weight=0.0),
+    )
+
+
+def choose_placement(
+    setup: SceneSetup, design: DesignSettings, placement: PlacementSettings, build_map, *, on_stage=None
+) -> tuple[SceneSetup, PlacementChoice]:
+    """The scene set up with the chosen size and placement, and the choice.
+
+    ``build_map(setup, settings, **kw)`` builds the design's map on a set-up (its pressure, tissue
+    and expression inputs); ``on_stage(text)`` hears of each size.
+    """
+    start = time.perf_counter()
+    scene = setup.scene
+    if setup.model.design_count != 1:
+        raise DesignError(f"{scene.source}: [placement] places one cushion on one face; the scene has expressions")
+    template = scene.cushion.source.template is not None
+    own = scene.alignment.size
+    sizes = [own, *(s for s in placement.sizes if s != own)] if template else [own]
+    settings = search_settings(design, placement)
+    frame = face_frame(scene.alignment)
+    # Every size is scored as placed (one equilibrium each); the rigid placement of the best is then optimised.
+    reference, best, rows = None, None, []
+    for size in sizes:
+        sized = replace(scene, alignment=replace(scene.alignment, size=size))
+        candidate = setup if size == own else setup_scene(sized, device=setup.model.device)
+        label = size.value if template else "as given"
+        if on_stage:
+            on_stage(f"placement: the {label} size as placed")
+        try:
+            design_map = build_map(candidate, settings, reference=reference)
+        except DesignError as error:
+            rows.append({"size": label, "error": str(error)})
+            continue
+        reference = design_map.reference
+        as_placed = design_map.evaluate(design_map.z0)
+        rows.append({"size": label, "start": _summary(as_placed)})
+        if best is None or as_placed.objective < best[3]:
+            best = (sized, candidate, design_map, as_placed.objective, rows[-1])
+    if best is None:
+        raise DesignError(f"{scene.source}: no size of the cushion could be placed: {rows[0]['error']}")
+    sized, candidate, design_map, _, row = best
+    if on_stage:
+        on_stage(f"placement: moving the {row['size']} size")
+    rigid = RigidPlacement(candidate.design.control_points, frame)
+    placed: PlacedCushion = optimise_placement(design_map, rigid, placement)
+    row.update(
+        end=_summary(placed.end),
+        translation_mm=placed.translation.tolist(),
+        tilt_rad=placed.tilt.tolist(),
+        steps=placed.steps,
+        stop=placed.stop,
+    )
+    chosen = setup_scene(sized, device=setup.model.device, design=placed.design)
+    choice = PlacementChoice(
+        size=row["size"],
+        translation=placed.translation,
+        tilt=placed.tilt,
+        rows=rows,
+        seconds=time.perf_counter() - start,
+    )
+    return chosen, choice
