@@ -77,3 +77,26 @@ def test_an_infeasible_start_is_refused():
     evaluate, _, _ = _quadratic(condition=5.0, feasible=lambda z: z[0] > 1.0)
     with pytest.raises(ValueError, match="start point"):
         minimise(evaluate, np.zeros(6))
+
+
+def test_a_step_whose_verified_value_fails_the_line_search_is_refused():
+    """``verify`` stands in for a trial that passed the line search (the design map's from-rest
+    equilibrium): where its value is worse, the step is not taken on the trial's value; the search
+    backtracks, and every accepted step carries a verified value."""
+    evaluate, target, _ = _quadratic(condition=10.0)
+    checked = []
+
+    def verify(trial):
+        checked.append(trial.objective)
+        # The first trial "lands elsewhere": its verified value is above the start's.
+        if len(checked) == 1:
+            return _Eval(trial.objective + 1e3, True, trial.gradient)
+        return trial
+
+    start = evaluate(np.zeros(6), False).objective
+    result = minimise(evaluate, np.zeros(6), OptimiserSettings(max_steps=5), verify=verify)
+    assert len(checked) >= 2
+    assert result.history[1].step_size == pytest.approx(0.5)  # the first trial refused, its half taken
+    assert all(r.objective < start for r in result.history[1:])
+    assert len(checked) == len(result.history) - 1 + 1  # every accepted step verified, plus the refused one
+    assert np.linalg.norm(result.z - target) < np.linalg.norm(target)

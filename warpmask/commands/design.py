@@ -25,7 +25,7 @@ import numpy as np
 
 from warpmask.commands.choose_placement import PlacementChoice, choose_placement
 from warpmask.commands.placement import SceneSetup, setup_scene
-from warpmask.design.map import Coupling, DesignError, DesignMap, Evaluation, GradientMethod
+from warpmask.design.map import FROM_REST_TOLERANCE, Coupling, DesignError, DesignMap, Evaluation, GradientMethod
 from warpmask.design.objective import hard_violations
 from warpmask.design.optimizer import OptimiserResult, StepRecord, minimise, minimise_batch
 from warpmask.design.rigid_placement import PlacementSettings
@@ -75,6 +75,7 @@ class DesignResult:
     seconds: float  # the whole design: set-up and optimisation
     therapy: dict | None = None  # the scene's [therapy]: frame offset, initial and optimised seal
     placement: PlacementChoice | None = None  # the size and placement chosen before the shape
+    from_rest: dict | None = None  # the from-rest checks of the steps: checked, checks, switches, tolerance
     device_work: dict | None = None  # the optimisation's launches and read-backs (sim.counters), in all and per step
 
 
@@ -88,6 +89,11 @@ def _design_map(model, settings: DesignSettings, solver_settings: SolverSettings
         free_trajectory=settings.free_trajectory,
         **kw,
     )
+
+
+def checks_from_rest(settings: DesignSettings) -> bool:
+    """Whether a design's steps are checked from rest (the adjoint path with ``from_rest``)."""
+    return settings.from_rest and settings.gradient is GradientMethod.ADJOINT
 
 
 def _violations(evaluation: Evaluation, settings: DesignSettings) -> list:
@@ -146,7 +152,12 @@ def run_design(
     setup_seconds = time.perf_counter() - start
     with count_device_work() as work:
         result = minimise(
-            design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, on_accept=design_map.accept
+            design_map.evaluate,
+            design_map.z0,
+            settings.optimiser,
+            on_step=on_step,
+            on_accept=design_map.accept,
+            verify=design_map.check_from_rest if checks_from_rest(settings) else None,
         )
     steps = len(result.history) - 1
     device_work = {
@@ -179,6 +190,12 @@ def run_design(
         setup_seconds=setup_seconds,
         seconds=time.perf_counter() - start,
         device_work=device_work,
+        from_rest={
+            "checked": checks_from_rest(settings),
+            "checks": design_map.from_rest_checks,
+            "switches": design_map.from_rest_switches,
+            "tolerance": FROM_REST_TOLERANCE,
+        },
     )
 
 
@@ -273,6 +290,8 @@ def _step_row(record: StepRecord) -> dict:
             }
             for d in range(len(e.terms))
         ],
+        # Where the step's from-rest equilibrium differed from the warm-started one (which had this E).
+        "tracked_objective": e.tracked_objective,
     }
 
 
@@ -329,6 +348,7 @@ def write_design(
             "constraints": vars(s.constraints),
             "optimiser": vars(s.optimiser),
             "free_trajectory": s.free_trajectory,
+            "from_rest": s.from_rest,
             "solver": {
                 "mode": result.solver_settings.mode.value,
                 "tolerance": result.solver_settings.tolerance,
@@ -343,6 +363,7 @@ def write_design(
         "setup_time_s": result.setup_seconds,
         "optimisation_time_s": result.optimiser.seconds,
         "device_work": result.device_work,
+        "from_rest": result.from_rest,
         "valid": not result.violations,
         "violations": result.violations,
         "initial": initial.summary(),

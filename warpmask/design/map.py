@@ -58,6 +58,12 @@ VARIABLE_COLUMNS = (
 VARIABLE_SCALE = np.array([1.0, 1.0, 0.1, 1.0, 1.0, 1.0, 1.0])
 
 
+FROM_REST_TOLERANCE = 1e-3
+"""Relative gap of the objective from rest to the tracked one beyond which they are different
+equilibria (equal equilibria agree to about the solve's tolerance, 1e-8)."""
+CHECK_TOLERANCE = 1e-6  # relative residual of the from-rest check's solve (E then within ~1e-6 of converged)
+
+
 class DesignError(ValueError):
     """A design problem cannot be set up or its result violates a hard constraint.
 
@@ -108,6 +114,7 @@ class Evaluation:
     adjoint_residual: float | None = None
     tape_bytes: int = 0
     seconds: float = 0.0
+    tracked_objective: float | None = None  # where a from-rest check switched branch: the warm-started E
 
     def select(self, design: int, *, arrays: bool = True) -> "Evaluation":
         """The evaluation of one design alone (with copies of its rows of the device arrays;
@@ -284,6 +291,7 @@ class DesignMap:
         )
         self.regulariser_columns = [k for k, t in enumerate(self.shape_terms.terms) if t.role is TermRole.REGULARISER]
         self.reference = None  # the terms rows the measures are normalised by (normalise only)
+        self.from_rest_checks = self.from_rest_switches = 0
         self.leak_scale = wp.ones(dc, dtype=wp.float64, device=self.device)
         self.comfort_scale = wp.ones(dc, dtype=wp.float64, device=self.device)
         self.warm = wp.clone(model.rest)
@@ -387,8 +395,42 @@ class DesignMap:
         self.warm = wp.array(warm, dtype=wp.vec3d, device=self.device)
         self.accepted[mask] = rows[mask]
 
-    def evaluate(self, z: np.ndarray, gradient: bool = False) -> Evaluation:
-        """E(z) (and dE/dz with ``gradient``); an invalid design has E = inf and a reason."""
+    def check_from_rest(self, evaluation: Evaluation) -> Evaluation:
+        """The same variables solved from their own rest shell, as a patient puts the mask on.
+
+        Every solve of a design is warm-started from the last accepted equilibrium; a contact
+        problem can have more than one, and the tracked one need not be where the cushion lands
+        from rest.  Returns ``evaluation`` itself where the from-rest objective agrees with it
+        (to :data:`FROM_REST_TOLERANCE`), else the from-rest evaluation with its gradient, its
+        ``tracked_objective`` the warm-started one's (or an invalid evaluation: the step is then
+        refused).  Counted in ``from_rest_checks`` and ``from_rest_switches``."""
+        self.from_rest_checks += 1
+        settings = self.solver.settings
+        # Telling two equilibria apart needs far less than the adjoint's residual; a switch is re-solved to it below.
+        self.solver.settings = replace(settings, tolerance=max(settings.tolerance, CHECK_TOLERANCE))
+        try:
+            rest = self.evaluate(evaluation.z, from_rest=True)
+        finally:
+            self.solver.settings = settings
+        if rest.valid and abs(rest.objective - evaluation.objective) <= FROM_REST_TOLERANCE * max(
+            abs(evaluation.objective), 1e-300
+        ):
+            return evaluation
+        self.from_rest_switches += 1
+        if not rest.valid:
+            return rest
+        # Its gradient, at that equilibrium (the solve starts there, converged).
+        switched = self.evaluate(evaluation.z, True, initial=rest.positions)
+        switched.tracked_objective = evaluation.objective
+        return switched
+
+    def evaluate(
+        self, z: np.ndarray, gradient: bool = False, *, from_rest: bool = False, initial: wp.array | None = None
+    ) -> Evaluation:
+        """E(z) (and dE/dz with ``gradient``); an invalid design has E = inf and a reason.
+
+        The equilibrium is solved from the last accepted one (warm), from the rest shell of z
+        (``from_rest``) or from ``initial`` ((D, N) vec3d [mm])."""
         start = time.perf_counter()
         solver, model = self.solver, self.model
         dc = model.design_count
@@ -430,7 +472,8 @@ class DesignMap:
                 np.where(bad[:, None, None], cp_fb, cp_host),
             )
         if self.method is GradientMethod.ADJOINT:
-            state, report = solver.solve(State(positions=solver.pin(self.warm)))
+            x0 = out.nodes if from_rest else (self.warm if initial is None else initial)
+            state, report = solver.solve(State(positions=solver.pin(x0)))
             x = state.positions
             objective, forces, arrays, reported = self._objective(x, terms, False)
         else:

@@ -95,10 +95,19 @@ def _bfgs_update(h_inv: np.ndarray, s: np.ndarray, y: np.ndarray, scaled: bool) 
 
 
 def minimise(
-    evaluate, z0: np.ndarray, settings: OptimiserSettings = OptimiserSettings(), *, on_step=None, on_accept=None
+    evaluate,
+    z0: np.ndarray,
+    settings: OptimiserSettings = OptimiserSettings(),
+    *,
+    on_step=None,
+    on_accept=None,
+    verify=None,
 ) -> OptimiserResult:
     """Minimise from z0.  ``on_step(record)`` is called after every accepted step (progress);
-    ``on_accept(evaluation)`` when an evaluation is accepted (e.g. to warm-start the next)."""
+    ``on_accept(evaluation)`` when an evaluation is accepted (e.g. to warm-start the next).
+    ``verify(evaluation)`` checks a trial that passed the line search and returns it, or the
+    evaluation that stands for it (e.g. the design map's equilibrium from rest): the step is then
+    accepted only if that one passes too, so no step is taken on a value that does not hold."""
     start = time.perf_counter()
     z = np.asarray(z0, dtype=np.float64).copy()
     current = evaluate(z, True)
@@ -133,7 +142,10 @@ def minimise(
             for _ in range(settings.backtracking_steps + 1):
                 candidate = evaluate(z + alpha * p, True)
                 count += 1
-                if candidate.valid and candidate.objective <= current.objective + settings.armijo * alpha * slope:
+                bound = current.objective + settings.armijo * alpha * slope
+                if candidate.valid and candidate.objective <= bound and verify is not None:
+                    candidate = verify(candidate)
+                if candidate.valid and candidate.objective <= bound:
                     trial = candidate
                     break
                 alpha *= 0.5

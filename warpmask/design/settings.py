@@ -30,8 +30,12 @@ class DesignSettings:
     """Settings of a design run.
 
     ``tolerance``: the relative residual of every equilibrium on the adjoint path (tighter than a
-    fit's: the adjoint assumes equilibrium).  ``tape_newton_iterations`` x ``tape_cg_iterations``:
-    the fixed-iteration solve the tape path records, warm-started from the last accepted design.
+    fit's: the adjoint assumes equilibrium).  ``from_rest``: every step that passes the line
+    search is solved again from its rest shell, and where it lands on another equilibrium than
+    the warm-started one, that one stands for the step (:meth:`DesignMap.check_from_rest`; the
+    adjoint path only: the tape's fixed-iteration solve does not reach one from rest).
+    ``tape_newton_iterations`` x ``tape_cg_iterations``: the fixed-iteration solve the tape path
+    records, warm-started from the last accepted design.
     """
 
     gradient: GradientMethod = GradientMethod.ADJOINT
@@ -40,6 +44,7 @@ class DesignSettings:
     optimiser: OptimiserSettings = OptimiserSettings()
     free_trajectory: bool = False
     tolerance: float = 1e-8
+    from_rest: bool = True
     tape_newton_iterations: int = 10
     tape_cg_iterations: int = 100
 
@@ -66,6 +71,7 @@ def design_settings_from_table(values: dict) -> DesignSettings:
         weights=weights,
         optimiser=replace(base.optimiser, max_steps=values.get("steps", base.optimiser.max_steps)),
         free_trajectory=values.get("free_trajectory", False),
+        from_rest=values.get("from_rest", base.from_rest),
         tolerance=values.get("tolerance", base.tolerance),
         tape_newton_iterations=values.get("tape_newton_iterations", base.tape_newton_iterations),
         tape_cg_iterations=values.get("tape_cg_iterations", base.tape_cg_iterations),

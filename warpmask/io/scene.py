@@ -52,6 +52,7 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
     # comfort_weight = 1.0
     # regularisation_weight = 1.0
     # free_trajectory = false      # also move the trajectory (the connector edge is then a penalty)
+    # from_rest = true             # each accepted step checked from its rest shell (another equilibrium stands in)
     # objective = "paper"          # or "seal": the strap force needed to seal [therapy] seal_target
     # strap_weight = 1.0           # the seal objective's weights (strap force / initial, seal deficit)
     # seal_weight = 10.0
@@ -173,6 +174,7 @@ DESIGN_KEYS = {
     "regularisation_weight": float,
     "normalise": bool,
     "free_trajectory": bool,
+    "from_rest": bool,
     "tolerance": float,
     "tape_newton_iterations": int,
     "tape_cg_iterations": int,
