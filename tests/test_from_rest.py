@@ -56,7 +56,8 @@ def test_on_a_single_equilibrium_the_check_changes_nothing():
     design_map = DesignMap(setup.model, solver_settings=design_solver_settings(setup.scene.solver, settings))
     z = 0.2 * np.random.default_rng(0).normal(size=design_map.variable_count)
     warm = design_map.evaluate(z, True)
-    assert design_map.check_from_rest(warm) is warm
+    checked, moved = design_map.check_from_rest(warm)
+    assert checked is warm and not moved.any()
     assert (design_map.from_rest_checks, design_map.from_rest_switches) == (1, 0)
     # The check's from-rest solve lands where the warm start did: the same objective to the solve's tolerance.
     rest = design_map.evaluate(z, from_rest=True)
@@ -65,3 +66,32 @@ def test_on_a_single_equilibrium_the_check_changes_nothing():
     on = run_design(setup, design_settings(DesignSettings(), steps=3), setup.scene.solver)
     assert off.from_rest["checks"] == 0 and on.from_rest["checks"] >= 3 and on.from_rest["switches"] == 0
     assert on.final.objective == pytest.approx(off.final.objective, rel=1e-8)
+
+
+def test_a_batch_checks_each_face_from_rest_and_takes_the_steps_it_takes_alone(faces_dir):
+    """ict_id04 (its steps switch to the from-rest equilibrium) beside the headform (none do) in
+    one batch: each face's accepted steps and values are those of its design alone."""
+    from warpmask.commands.design import run_design_batch
+    from warpmask.sim.model import ModelBuilder
+
+    tables = {"cushion": {"template": "full-face"}, "discretisation": COARSE}
+    scenes = [
+        scene_from_mapping({"face": {"path": str(faces_dir / "ict_id04_neutral.ply")}, **tables}),
+        scene_from_mapping({"face": {"headform": "medium"}, **tables}),
+    ]
+    setups = [setup_scene(s) for s in scenes]
+    builder = ModelBuilder()
+    for s in setups:
+        builder.add_cushion(s.design, builder.add_face(s.face))
+    model = builder.finalize(resolution=setups[0].scene.resolution, material=setups[0].scene.material, device="cpu")
+    settings = design_settings(DesignSettings(), steps=3)
+    batch = run_design_batch(model, setups, settings, scenes[0].solver)
+    assert batch[0].from_rest["switches"] > 0 and batch[1].from_rest["switches"] == 0
+    for setup, result in zip(setups, batch):
+        alone = run_design(setup, settings, setup.scene.solver)
+        assert [r.objective for r in result.optimiser.history] == pytest.approx(
+            [r.objective for r in alone.optimiser.history], rel=1e-6
+        )
+        assert [r.evaluation.tracked_objective is None for r in result.optimiser.history] == [
+            r.evaluation.tracked_objective is None for r in alone.optimiser.history
+        ]

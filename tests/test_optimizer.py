@@ -90,8 +90,8 @@ def test_a_step_whose_verified_value_fails_the_line_search_is_refused():
         checked.append(trial.objective)
         # The first trial "lands elsewhere": its verified value is above the start's.
         if len(checked) == 1:
-            return _Eval(trial.objective + 1e3, True, trial.gradient)
-        return trial
+            return _Eval(trial.objective + 1e3, True, trial.gradient), np.ones(1, dtype=bool)
+        return trial, np.zeros(1, dtype=bool)
 
     start = evaluate(np.zeros(6), False).objective
     result = minimise(evaluate, np.zeros(6), OptimiserSettings(max_steps=5), verify=verify)

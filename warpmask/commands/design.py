@@ -246,7 +246,12 @@ def run_design_batch(
     design_map = _design_map(model, settings, solver_settings, coupling=Coupling.INDEPENDENT)
     setup_seconds = time.perf_counter() - start
     results = minimise_batch(
-        design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, on_accept=design_map.accept
+        design_map.evaluate,
+        design_map.z0,
+        settings.optimiser,
+        on_step=on_step,
+        on_accept=design_map.accept,
+        verify=design_map.check_from_rest if checks_from_rest(settings) else None,
     )
     designs = design_map.designs_at(np.stack([r.z for r in results]))
     share = 1.0 / len(setups)
@@ -266,6 +271,12 @@ def run_design_batch(
                 violations=_violations(result.best, settings),
                 setup_seconds=setup_seconds * share,
                 seconds=seconds * share,
+                from_rest={
+                    "checked": checks_from_rest(settings),
+                    "switches": sum(r.evaluation.tracked_objective is not None for r in result.history),
+                    "batch_checks": design_map.from_rest_checks,
+                    "tolerance": FROM_REST_TOLERANCE,
+                },
             )
         )
     return out

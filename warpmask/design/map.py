@@ -115,6 +115,7 @@ class Evaluation:
     tape_bytes: int = 0
     seconds: float = 0.0
     tracked_objective: float | None = None  # where a from-rest check switched branch: the warm-started E
+    design_tracked: np.ndarray | None = None  # (D,) the same per design (nan where it did not switch)
 
     def select(self, design: int, *, arrays: bool = True) -> "Evaluation":
         """The evaluation of one design alone (with copies of its rows of the device arrays;
@@ -140,6 +141,11 @@ class Evaluation:
             gradient=gradient,
             adjoint_residual=self.adjoint_residual,
             seconds=self.seconds,
+            tracked_objective=(
+                None
+                if self.design_tracked is None or not np.isfinite(self.design_tracked[k])
+                else float(self.design_tracked[k])
+            ),
         )
 
     def summary(self) -> dict:
@@ -395,16 +401,23 @@ class DesignMap:
         self.warm = wp.array(warm, dtype=wp.vec3d, device=self.device)
         self.accepted[mask] = rows[mask]
 
-    def check_from_rest(self, evaluation: Evaluation) -> Evaluation:
+    def check_from_rest(self, evaluation: Evaluation, designs=None) -> tuple[Evaluation, np.ndarray]:
         """The same variables solved from their own rest shell, as a patient puts the mask on.
 
         Every solve of a design is warm-started from the last accepted equilibrium; a contact
         problem can have more than one, and the tracked one need not be where the cushion lands
-        from rest.  Returns ``evaluation`` itself where the from-rest objective agrees with it
-        (to :data:`FROM_REST_TOLERANCE`), else the from-rest evaluation with its gradient, its
-        ``tracked_objective`` the warm-started one's (or an invalid evaluation: the step is then
-        refused).  Counted in ``from_rest_checks`` and ``from_rest_switches``."""
-        self.from_rest_checks += 1
+        from rest.  ``designs`` ((D,) bool, None: all) are the designs to check.  Returns the
+        evaluation that stands for them and the (D,) mask of those it changed: ``evaluation``
+        itself and no design where every checked from-rest objective agrees with it (to
+        :data:`FROM_REST_TOLERANCE`), else the from-rest evaluation with its gradient (invalid
+        where the solve from rest fails: that step is then refused), its ``design_tracked`` (and
+        SHARED: ``tracked_objective``) the warm-started objectives.  Counted in
+        ``from_rest_checks`` and ``from_rest_switches`` (per design)."""
+        dc = self.model.design_count
+        mask = np.ones(dc, dtype=bool) if designs is None else np.asarray(designs, dtype=bool)
+        if self.coupling is Coupling.SHARED:
+            mask = np.ones(dc, dtype=bool)  # one cushion: its objective is the designs' sum
+        self.from_rest_checks += int(mask.sum()) if self.coupling is Coupling.INDEPENDENT else 1
         settings = self.solver.settings
         # Telling two equilibria apart needs far less than the adjoint's residual; a switch is re-solved to it below.
         self.solver.settings = replace(settings, tolerance=max(settings.tolerance, CHECK_TOLERANCE))
@@ -412,17 +425,24 @@ class DesignMap:
             rest = self.evaluate(evaluation.z, from_rest=True)
         finally:
             self.solver.settings = settings
-        if rest.valid and abs(rest.objective - evaluation.objective) <= FROM_REST_TOLERANCE * max(
-            abs(evaluation.objective), 1e-300
-        ):
-            return evaluation
-        self.from_rest_switches += 1
-        if not rest.valid:
-            return rest
-        # Its gradient, at that equilibrium (the solve starts there, converged).
-        switched = self.evaluate(evaluation.z, True, initial=rest.positions)
-        switched.tracked_objective = evaluation.objective
-        return switched
+        if self.coupling is Coupling.SHARED:
+            before, after, valid = np.array([evaluation.objective]), np.array([rest.objective]), np.array([rest.valid])
+        else:
+            before, after, valid = evaluation.per_design, rest.per_design, rest.design_valid
+        with np.errstate(invalid="ignore"):
+            agree = valid & (np.abs(after - before) <= FROM_REST_TOLERANCE * np.maximum(np.abs(before), 1e-300))
+        moved = mask & ~np.broadcast_to(agree, mask.shape)
+        if not moved.any():
+            return evaluation, moved
+        self.from_rest_switches += int(moved.sum()) if self.coupling is Coupling.INDEPENDENT else 1
+        # The gradients at those equilibria (each solve starts there, converged).
+        switched = self.evaluate(evaluation.z, True, initial=rest.positions) if rest.positions is not None else rest
+        if self.coupling is Coupling.SHARED:
+            switched.tracked_objective = evaluation.objective
+            switched.design_tracked = np.asarray(evaluation.per_design, dtype=np.float64).copy()
+        else:
+            switched.design_tracked = np.where(moved, evaluation.per_design, np.nan)
+        return switched, moved
 
     def evaluate(
         self, z: np.ndarray, gradient: bool = False, *, from_rest: bool = False, initial: wp.array | None = None

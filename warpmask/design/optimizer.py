@@ -105,9 +105,10 @@ def minimise(
 ) -> OptimiserResult:
     """Minimise from z0.  ``on_step(record)`` is called after every accepted step (progress);
     ``on_accept(evaluation)`` when an evaluation is accepted (e.g. to warm-start the next).
-    ``verify(evaluation)`` checks a trial that passed the line search and returns it, or the
-    evaluation that stands for it (e.g. the design map's equilibrium from rest): the step is then
-    accepted only if that one passes too, so no step is taken on a value that does not hold."""
+    ``verify(evaluation)`` checks a trial that passed the line search and returns the evaluation
+    that stands for it (itself, or e.g. the design map's equilibrium from rest) and a mask of
+    what it changed: the step is accepted only if that one passes too, so no step is taken on a
+    value that does not hold."""
     start = time.perf_counter()
     z = np.asarray(z0, dtype=np.float64).copy()
     current = evaluate(z, True)
@@ -144,7 +145,7 @@ def minimise(
                 count += 1
                 bound = current.objective + settings.armijo * alpha * slope
                 if candidate.valid and candidate.objective <= bound and verify is not None:
-                    candidate = verify(candidate)
+                    candidate, _ = verify(candidate)
                 if candidate.valid and candidate.objective <= bound:
                     trial = candidate
                     break
@@ -190,6 +191,7 @@ def minimise_batch(
     on_step=None,
     on_accept=None,
     select=None,
+    verify=None,
 ) -> list:
     """Minimise B independent problems from z0 (B, n) together.
 
@@ -199,8 +201,11 @@ def minimise_batch(
     last keep no device arrays, ``select(evaluation, b, arrays=False)``).  A problem that has stopped is
     evaluated at its accepted point (which costs no more in a batch) and left there.
     ``on_step(b, record)`` reports problem b's accepted steps; ``on_accept(evaluation, mask)``
-    the problems (B,) bool whose trial was accepted.  Returns one :class:`OptimiserResult` per
-    problem; each counts the batch evaluations up to its stop.
+    the problems (B,) bool whose trial was accepted.  ``verify(evaluation, mask)`` checks the
+    problems (B,) bool whose trial passed the line search and returns an evaluation and the mask
+    of the problems for which that one stands (as :func:`minimise`'s): those are accepted only if
+    it passes too.  Returns one :class:`OptimiserResult` per problem; each counts the batch
+    evaluations up to its stop.
     """
     start = time.perf_counter()
     select = select or (lambda e, b, arrays=True: e.select(b, arrays=arrays))
@@ -256,10 +261,19 @@ def minimise_batch(
         candidate = evaluate(trial, True)
         count += 1
         valid = np.asarray(candidate.design_valid)
-        value = np.asarray(candidate.per_design)
-        accepted = active & valid & (value <= f + settings.armijo * alpha * slope)
-        if on_accept and accepted.any():
-            on_accept(candidate, accepted)
+        value = np.asarray(candidate.per_design, dtype=np.float64)
+        bound = f + settings.armijo * alpha * slope
+        accepted = active & valid & (value <= bound)
+        other, moved = candidate, np.zeros(batch, dtype=bool)
+        if verify is not None and accepted.any():
+            other, moved = verify(candidate, accepted)
+            moved = moved & accepted
+            verified = np.asarray(other.design_valid) & (np.asarray(other.per_design, dtype=np.float64) <= bound)
+            accepted &= ~moved | verified
+        if on_accept and (accepted & ~moved).any():
+            on_accept(candidate, accepted & ~moved)
+        if on_accept and (accepted & moved).any():
+            on_accept(other, accepted & moved)
         for b in np.flatnonzero(active):
             if not accepted[b]:
                 alpha[b] *= 0.5
@@ -267,14 +281,16 @@ def minimise_batch(
                 if tries[b] > settings.backtracking_steps:
                     stop(b, StopReason.LINE_SEARCH)
                 continue
+            source = other if moved[b] else candidate
             s = trial[b] - z[b]
-            gb = np.asarray(candidate.design_gradient[b], dtype=np.float64)
+            gb = np.asarray(source.design_gradient[b], dtype=np.float64)
             h_inv[b], scaled[b] = _bfgs_update(h_inv[b], s, gb - g[b], bool(scaled[b]))
-            decrease = (f[b] - value[b]) / max(abs(f[b]), 1e-300)
-            z[b], f[b], g[b] = trial[b], value[b], gb
+            fb = float(source.per_design[b])
+            decrease = (f[b] - fb) / max(abs(f[b]), 1e-300)
+            z[b], f[b], g[b] = trial[b], fb, gb
             if len(histories[b]) > 1:  # the step before is no longer the best: keep its numbers only
                 histories[b][-1].evaluation = select(candidate_of[b], b, arrays=False)
-            best[b], candidate_of[b] = select(candidate, b), candidate
+            best[b], candidate_of[b] = select(source, b), source
             histories[b].append(
                 StepRecord(
                     step=len(histories[b]),
