@@ -73,3 +73,26 @@ def test_bench_dispatches_every_study():
     shared = {"__init__", "bench", "common", "hertz"}  # the package's modules that are no study
     modules = {path.stem for path in (REPO_ROOT / "tools").glob("*.py")} - shared
     assert modules == {module for module, _ in STUDIES.values()}
+
+
+def test_pareto_dominance_needs_both_measures_lower_and_a_cheaper_lighter_seal():
+    from tools.pareto_front import EQUAL, RIGID, SEALING, SOFT, dominance
+
+    def point(label, leak, comf, strap, peak, error=None):
+        return {
+            "label": label,
+            "fair": {
+                RIGID: {EQUAL: {"E_leak": leak, "E_comf": comf, "error": error}},
+                SOFT: {SEALING: {"strap_force_N": strap, "max_pressure_MPa": peak, "error": None}},
+            },
+        }
+
+    points = [
+        point("paper", 100.0, 1e-4, 30.0, 0.5),
+        point("designed a=0.1", 90.0, 2e-4, 25.0, 0.4),  # lower E_leak only; seals lighter
+        point("designed a=0.5", 80.0, 0.9e-4, 35.0, 0.3),  # both lower; needs more strap
+        point("designed a=0.9", 50.0, 0.5e-4, 20.0, 0.6, error="did not converge"),  # no equal-strap point
+    ]
+    d = dominance(points)["paper"]
+    assert d["lower_E_leak_and_E_comf_at_equal_strap"] == ["designed a=0.5"]
+    assert d["seals_with_less_strap_and_peak"] == ["designed a=0.1"]

@@ -18,8 +18,9 @@ where the ICT-FaceKit model is not found under WARPMASK_DATA. Left out of ``all 
 slow even at its smallest (2-core CPU): ``parts`` (its Neo-Hookean variants run to the 400-iteration
 Newton cap on every mesh tried: about 45 s), ``batch`` (two ``warpmask batch`` processes at the
 default 2,500 tets: about 35 s), ``design-results`` (one design and ``warpmask compare``'s seal
-searches on four cushions: about 2 minutes) and ``hertz`` (ten blocks of up to 117,000 tets: about
-70 s; tests/test_hertz.py checks five of the same cases)."""
+searches on four cushions: about 2 minutes), ``hertz`` (ten blocks of up to 117,000 tets: about
+70 s; tests/test_hertz.py checks five of the same cases) and ``pareto`` (a design per weight and the
+seal searches of every cushion: minutes)."""
 
 from __future__ import annotations
 
@@ -52,6 +53,7 @@ STUDIES = {  # command name: (module of tools, what it measures)
     "batch": ("batch_throughput", "faces designed per hour against the batch size"),
     "design-results": ("design_results", "Table-1-style designs beside the baselines (docs/results.md)"),
     "hertz": ("hertz_study", "Hertz contact: refinement, block size, Poisson's ratio (docs/hertz.md)"),
+    "pareto": ("pareto_front", "E_leak against E_comf over the objective's weights, equal strap (docs/pareto.md)"),
     "ray": ("ray_throughput", "the batch through Ray against the plain batch, per worker count"),
     "mould": ("mould_study", "the casting mould of designed cushions: pieces, checks, time"),
     "device-agreement": ("device_agreement", "the fit and a design on the CPU and a GPU: their differences"),
@@ -133,6 +135,7 @@ def outputs(docs: Path) -> dict[str, list[str]]:
         "batch": ["--out", str(bench / "batch_cpu.json")],
         "design-results": ["--out", str(docs / "results.md"), "--runs", str(docs / "design_results")],
         "hertz": ["--out", str(docs / "hertz.md")],
+        "pareto": ["--out", str(docs / "pareto.md")],
     }
 
 
