@@ -5,7 +5,8 @@ cushion that is not a template keeps its own) the cushion is placed from the lan
 scored as placed; the best size's rigid placement is then optimised
 (:mod:`warpmask.design.rigid_placement`).  Every size is scored on one scale: the measures
 normalised by the scene's own size as placed, and the frame force held at that cushion's, so
-that a size wins by spreading the same force, not by pressing less.  Units: mm, rad, N.
+that a size wins by spreading the same force, not by pressing less (with the seal objective the
+strap force is a term of the objective and is not held).  Units: mm, rad, N.
 """
 
 from __future__ import annotations
@@ -56,13 +57,15 @@ def _summary(evaluation) -> dict:
 
 
 def search_settings(design: DesignSettings, placement: PlacementSettings) -> DesignSettings:
-    """The design settings of the placement's maps: the design's objective with the frame force
-    held, the trajectory free and its connector-edge term off, on the adjoint path."""
+    """The design settings of the placement's maps: the design's objective, the trajectory free
+    and its connector-edge term off, on the adjoint path; the frame force held where the
+    objective does not weigh the strap force itself (the seal objective's is a term of it)."""
+    sealing = design.weights.strap > 0.0 or design.weights.seal > 0.0
     return replace(
         design,
         gradient=GradientMethod.ADJOINT,
         free_trajectory=True,
-        weights=replace(design.weights, hold_force=placement.hold_force_weight, normalise=True),
+        weights=replace(design.weights, hold_force=0.0 if sealing else placement.hold_force_weight, normalise=True),
         constraints=replace(design.constraints, boundary_weight=0.0),
     )
 
