@@ -71,6 +71,8 @@ def mesh_command(args) -> int:
             "name": setup.face.name,
             "scale_to_mm": setup.face.scale,
             "unit_note": setup.face.unit_note,
+            "rotation": None if setup.face.rotation is None else setup.face.rotation.tolist(),
+            "orientation_note": setup.face.orientation_note,
             "vertices": int(setup.face.vertices.shape[0]),
             "triangles": int(setup.face.triangles.shape[0]),
         },

@@ -172,12 +172,14 @@ class BatchProgress(ProgressBar):
 
 
 def face_notes(setup, quiet: bool) -> None:
-    """One line on stderr per face of ``setup`` whose units were found from its size (none when quiet)."""
+    """One line on stderr per face of ``setup`` whose units were found from its size or that was
+    turned into the head frame (none when quiet)."""
     if quiet:
         return
     for face in setup.faces:
-        if face.unit_note:
-            print(f"warpmask: note: {face.unit_note}", file=sys.stderr, flush=True)
+        for note in (face.unit_note, face.orientation_note):
+            if note:
+                print(f"warpmask: note: {note}", file=sys.stderr, flush=True)
 
 
 def stage_notes(command: str, quiet: bool, bar: ProgressBar | None = None):

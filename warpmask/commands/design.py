@@ -342,6 +342,8 @@ def write_design(
         "faces": [f.name for f in setup.faces],
         "face_scale_to_mm": setup.face.scale,  # found from the scan's size unless the scene gave it
         "face_unit_note": setup.face.unit_note,
+        "face_rotation": None if setup.face.rotation is None else setup.face.rotation.tolist(),
+        "face_orientation_note": setup.face.orientation_note,
         "expression_weights": weights,
         "table1": table,
         "settings": {

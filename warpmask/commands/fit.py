@@ -155,6 +155,8 @@ def write_fit(
         "face": setup.face.name,
         "face_scale_to_mm": setup.face.scale,  # found from the scan's size unless the scene gave it
         "face_unit_note": setup.face.unit_note,
+        "face_rotation": None if setup.face.rotation is None else setup.face.rotation.tolist(),
+        "face_orientation_note": setup.face.orientation_note,
         "tets": int(model.tet_count),
         "nodes": int(model.node_count),
         "material": {

@@ -6,7 +6,7 @@ use; the CLI and the tests go through it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -14,6 +14,7 @@ from warpmask.face.distance import FaceQuery
 from warpmask.face.headform import HeadformSize, make_headform
 from warpmask.face.landmarks import Landmarks, detect_landmarks
 from warpmask.face.mesh import FaceMesh, load_face
+from warpmask.face.orientation import orient_face
 from warpmask.geometry.cushion import CushionDesign
 from warpmask.geometry.templates import place_template
 from warpmask.io import maskdesign
@@ -34,13 +35,31 @@ class SceneSetup:
     expression_weights: tuple = (1.0,)  # one per face
 
 
-def scene_face(scene: Scene) -> FaceMesh:
-    """The scene's face mesh [mm], scaled and offset as the scene says."""
+def turns_scan(scene: Scene) -> bool:
+    """Whether the scene's scan is turned into the head frame where it is far off it
+    (:func:`warpmask.face.orientation.orient_face`): a scan file with ``orientation = "auto"``,
+    a template cushion (the paper's cushions are in the paper face's own frame), and neither
+    landmarks nor an [alignment] frame given (those are in the file's frame)."""
+    a = scene.alignment
+    return (
+        scene.face.path is not None
+        and scene.face.orientation == "auto"
+        and scene.cushion.source.template is not None
+        and not scene.face.landmarks
+        and np.allclose(a.normal, (0.0, 0.0, 1.0))
+        and np.allclose(a.up, (0.0, 1.0, 0.0))
+    )
+
+
+def scene_face(scene: Scene, *, device=None) -> FaceMesh:
+    """The scene's face mesh [mm], scaled, turned (:func:`turns_scan`) and offset as the scene says."""
     spec = scene.face
     if spec.headform is not None:
         face = make_headform(HeadformSize[spec.headform.upper()])
     else:
         face = load_face(spec.path, scale=spec.scale)
+    if turns_scan(scene):
+        face = orient_face(face, device=device)
     if any(spec.offset):
         face = face.translated(np.asarray(spec.offset))
     return face
@@ -74,8 +93,10 @@ def place_scene(scene: Scene, *, device=None, design: CushionDesign | None = Non
     ``design`` replaces the scene's initial cushion (e.g. an optimised one, to re-evaluate or to
     go on optimising it).  The same cushion sits on every face of ``[expressions]``.
     """
-    face = scene_face(scene)
+    face = scene_face(scene, device=device)
     extra = [load_face(path, scale=scene.face.scale) for path, _ in scene.expressions]
+    if face.rotation is not None:  # the same person's other scans, in the same file frame
+        extra = [replace(f, vertices=f.vertices @ face.rotation.T, rotation=face.rotation) for f in extra]
     if any(scene.face.offset):
         extra = [f.translated(np.asarray(scene.face.offset)) for f in extra]
     spec = scene.cushion

@@ -72,6 +72,10 @@ class FaceMesh:
     unit_note
         Where the scale was found from the scan's size (no ``scale`` given), the one-line note
         saying so; ``None`` where the file was in millimetres or the scale was given.
+    rotation, orientation_note
+        Where the scan was turned into the head frame (:func:`warpmask.face.orientation.orient_face`):
+        the rotation R (3, 3) applied to the file's coordinates (after the scale) and the note
+        saying so; ``None`` where the file's frame was kept.
 
     Use :func:`load_face` or :func:`face_from_arrays` to get a validated mesh; the constructor
     only converts types.  Derived topology (boundary edges, rim flags, pseudo-normals) is cached:
@@ -84,6 +88,8 @@ class FaceMesh:
     source: Path | None = None
     scale: float = 1.0
     unit_note: str | None = None
+    rotation: np.ndarray | None = None
+    orientation_note: str | None = None
 
     def __post_init__(self) -> None:
         self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float64)

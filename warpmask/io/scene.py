@@ -11,6 +11,7 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
     headform = "medium"            # or: path = "${WARPMASK_DATA}/faces/ict_mean_neutral.ply"
     # scale = 1.0                  # multiply the file's coordinates to get mm (default: from its size)
     # offset = [0.0, 0.0, 0.0]     # [mm] translation applied after scaling
+    # orientation = "auto"         # or "as-is": keep the file's frame (auto turns a scan far off +Z out, +Y up)
 
     # [landmarks]                  # [mm]; detected from the geometry where not given
     # sellion = [0.0, 40.8, -24.5]
@@ -102,6 +103,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
+ORIENTATIONS = ("auto", "as-is")
+
 LANDMARK_NAMES = ("nose_tip", "sellion", "subnasale", "mouth_right", "mouth_left", "pogonion")
 
 
@@ -135,6 +138,7 @@ class FaceSpec:
     scale: float | None = None  # to mm; None: found from the scan's size (mm, cm or m)
     offset: tuple = (0.0, 0.0, 0.0)
     landmarks: dict = field(default_factory=dict)
+    orientation: str = "auto"  # auto: a scan far off the head frame is turned into it (warpmask.face.orientation)
 
 
 @dataclass(kw_only=True, frozen=True)
@@ -186,7 +190,7 @@ DESIGN_KEYS = {
 
 _TABLES = {
     "scene": {"name"},
-    "face": {"path", "headform", "scale", "offset"},
+    "face": {"path", "headform", "scale", "offset", "orientation"},
     "landmarks": set(LANDMARK_NAMES),
     "cushion": {"template", "paper_data", "thickness", "control_count", "key_count"},
     "alignment": {"compression", "standoff", "flap_clearance", "normal", "up", "size"},
@@ -279,7 +283,13 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
         scale=get.positive("face", "scale", None),
         offset=get.vec3("face", "offset", (0.0, 0.0, 0.0)),
         landmarks={k: get.vec3("landmarks", k, None) for k in data.get("landmarks", {})},
+        orientation=get.str("face", "orientation", "auto"),
     )
+    if face.orientation not in ORIENTATIONS:
+        raise SceneError(
+            f"{where}: [face] orientation = {face.orientation!r}; use auto (a scan far off the head frame is turned "
+            "into it) or as-is (the file's frame is the head frame)"
+        )
     src = get.choice("cushion", "template", CushionSource.FULL_FACE, CushionSource)
     template = src.value
     paper = get.str("cushion", "paper_data", None)

@@ -1,0 +1,234 @@
+"""Which way a scan looks: its forward and up directions found from the geometry, so that a scan
+exported in another axis convention (Z up, a face looking along -Y, any rotation) is turned into
+the head frame (+Z out of the face, +Y up) before landmarks are looked for.
+
+1. **Forward** (the direction the face looks): the area-weighted mean of the triangle normals of
+   the open scan (its triangles wound counter-clockwise seen from outside); a surface whose
+   normals cancel (a closed head, a sphere) has none, and the scene must give it.
+2. **Symmetry plane**: of the planes containing that direction, the one across which the mirrored
+   scan lies closest to itself (the mean distance of mirrored samples to the surface, each capped
+   at ``MIRROR_CAP_MM``), over the plane's angle about the forward direction and its offset.  This
+   fixes the lateral axis (PCA of the vertices alone cannot: a face is about as wide as it is high).
+3. **Up**, in the symmetry plane: the nose tip is the most prominent peak of the midline profile
+   over the whole scan (rays along -forward in the plane): the largest least drop to either side
+   within ``PROMINENCE_WINDOW_MM`` (with a forward direction pitched a few degrees, the chin can
+   stand as far forward as the nose, but it falls little toward the lips).  Above the tip the
+   nasal dorsum falls back steadily to the
+   sellion (40-50 mm up); below it the profile falls into the hollow under the nose and rises
+   again at the upper lip, within ``REBOUND_WINDOW_MM``.  Down is the side whose profile rises
+   again (its rebound, after a running median that 0.5 mm noise does not beat); on the 17 shared
+   faces the rebound is 0.4-9.8 mm below the tip and 0 above.
+4. **Snap**: a frame within ``SNAP_DEG`` of an axis-aligned one (a scanner's axis convention) is
+   taken as exactly that one, so a scan turned by quarter turns comes back to its own frame.
+
+:func:`orient_face` rotates the face about the origin into the head frame where the found frame
+is more than ``ROTATE_ABOVE_DEG`` from it, and records the rotation and a one-line note on the
+mesh; a scan already about in the head frame is left as it is.  Units: mm, degrees.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from warpmask.face.distance import FaceQuery
+from warpmask.face.mesh import FaceInputError, FaceMesh
+
+MIRROR_CAP_MM = 10.0  # a mirrored sample farther than this from the surface counts this much
+SAMPLES = 1000  # vertices mirrored to score a symmetry plane
+PROFILE_STEP_MM = 0.5
+PROMINENCE_WINDOW_MM = 30.0  # the nose tip stands this far above the profile to both sides
+REBOUND_WINDOW_MM = 32.0  # from the nose tip: the subnasale hollow and the upper lip lie within it
+MIN_REBOUND_MM = 0.3  # least difference of the two sides' rebounds that tells them apart
+SNAP_DEG = 15.0
+ROTATE_ABOVE_DEG = 30.0
+MIN_MEAN_NORMAL = 0.2  # |mean unit normal| below which the scan has no direction it looks along
+
+
+@dataclass(kw_only=True, frozen=True)
+class FaceOrientation:
+    """The head frame of a scan, in the file's coordinates."""
+
+    forward: np.ndarray  # (3,) unit, out of the face
+    up: np.ndarray  # (3,) unit, head up
+    symmetry_error: float  # [mm] mean distance of the mirrored samples to the surface
+    snapped: bool  # the frame is an axis-aligned one (within SNAP_DEG of the found one)
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """R (3, 3) taking file coordinates to the head frame: rows (left = up x forward, up, forward)."""
+        return np.stack([np.cross(self.up, self.forward), self.up, self.forward])
+
+    @property
+    def angle_deg(self) -> float:
+        """The angle of the rotation from the file's frame to the head frame [deg]."""
+        return _angle_deg(self.rotation)
+
+
+def _angle_deg(r: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def find_orientation(face: FaceMesh, *, device=None) -> FaceOrientation:
+    """The forward and up directions of ``face`` from its geometry (see the module docstring).
+
+    Raises :class:`~warpmask.face.mesh.FaceInputError` where the scan has no direction it looks
+    along (its normals cancel) or no profile to tell up from down."""
+    v, t = face.vertices, face.triangles
+    cross = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    area = np.linalg.norm(cross, axis=1).sum()
+    mean = cross.sum(axis=0) / max(area, 1e-300)
+    if np.linalg.norm(mean) < MIN_MEAN_NORMAL:
+        raise FaceInputError(
+            f"{face.source or face.name}: cannot tell which way the face looks (its normals cancel: a closed head or "
+            "a surface wound both ways); give [alignment] normal and up in the scene (out of the face, head up)"
+        )
+    forward = _unit(mean)
+    query = FaceQuery(face, device)
+    rng = np.random.default_rng(0)
+    samples = v[rng.choice(len(v), size=min(SAMPLES, len(v)), replace=False)]
+    lateral, offset, error = _symmetry_plane(query, samples, forward)
+    forward = _unit(forward - (forward @ lateral) * lateral)
+    up = _up(query, samples, forward, lateral, offset, face)
+    frame = np.stack([np.cross(up, forward), up, forward])
+    snapped = _snap(frame)
+    if snapped is not None:
+        frame = snapped
+    return FaceOrientation(forward=frame[2], up=frame[1], symmetry_error=error, snapped=snapped is not None)
+
+
+def _mirror_error(query: FaceQuery, samples: np.ndarray, normal: np.ndarray, offset: float) -> float:
+    mirrored = samples - 2.0 * (samples @ normal - offset)[:, None] * normal
+    phi, _, rim = query.signed_distance(mirrored, max_dist=MIRROR_CAP_MM)
+    return float(np.where(rim, MIRROR_CAP_MM, np.minimum(np.abs(phi), MIRROR_CAP_MM)).mean())
+
+
+def _symmetry_plane(query: FaceQuery, samples: np.ndarray, forward: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """The plane containing ``forward`` across which the samples mirror best: (normal, offset, error)."""
+    e1 = _unit(np.cross(forward, [1.0, 0.0, 0.0] if abs(forward[0]) < 0.9 else [0.0, 1.0, 0.0]))
+    e2 = np.cross(forward, e1)
+
+    def normal(theta):
+        return np.cos(theta) * e1 + np.sin(theta) * e2
+
+    def best_offset(n, centre, span, step):
+        offsets = centre + np.arange(-span, span + 0.5 * step, step)
+        scores = [_mirror_error(query, samples, n, d) for d in offsets]
+        k = int(np.argmin(scores))
+        return offsets[k], scores[k]
+
+    candidates = []
+    for theta in np.radians(np.arange(0.0, 180.0, 10.0)):
+        n = normal(theta)
+        d, score = best_offset(n, float(np.median(samples @ n)), 15.0, 5.0)
+        candidates.append((score, theta, d))
+    score, theta, d = min(candidates)
+    for span, step in ((np.radians(10.0), np.radians(2.0)), (np.radians(2.0), np.radians(0.5))):
+        local = []
+        for th in theta + np.arange(-span, span + 0.5 * step, step):
+            n = normal(th)
+            dd, s = best_offset(n, d, 5.0, 1.0)
+            local.append((s, th, dd))
+        score, theta, d = min(local)
+    return normal(theta), float(d), float(score)
+
+
+def _up(
+    query: FaceQuery, samples: np.ndarray, forward: np.ndarray, lateral: np.ndarray, offset: float, face: FaceMesh
+) -> np.ndarray:
+    """The head-up direction in the symmetry plane (see the module docstring, step 3)."""
+    centre = samples.mean(axis=0)
+    centre = centre - (centre @ lateral - offset) * lateral  # onto the plane
+    axis = _unit(np.cross(lateral, forward))
+    heights = (samples - centre) @ axis
+    s = np.arange(heights.min(), heights.max() + 0.25, PROFILE_STEP_MM)
+    depth = float(np.ptp((samples - centre) @ forward)) + 10.0
+    origins = centre[None] + s[:, None] * axis + depth * forward
+    hit, points, _ = query.raycast(origins, np.broadcast_to(-forward, origins.shape), 3.0 * depth)
+    z = np.where(hit, (points - centre) @ forward, np.nan)
+    if np.isfinite(z).sum() < 0.3 * z.size:
+        raise FaceInputError(
+            f"{face.source or face.name}: no midline profile found to tell up from down; give [alignment] normal and "
+            "up in the scene"
+        )
+    z = _running_median(z, 5)
+    tip = _most_prominent(z, int(PROMINENCE_WINDOW_MM / PROFILE_STEP_MM))
+    steps = int(REBOUND_WINDOW_MM / PROFILE_STEP_MM)
+    rebound = {}
+    for sign in (1, -1):
+        side = z[tip::sign][: steps + 1]
+        side = side[np.isfinite(side)]
+        rebound[sign] = float(np.max(side - np.minimum.accumulate(side))) if side.size > 1 else 0.0
+    if abs(rebound[1] - rebound[-1]) < MIN_REBOUND_MM:
+        raise FaceInputError(
+            f"{face.source or face.name}: cannot tell up from down (no lip below a nose in the midline profile); give "
+            "[alignment] normal and up in the scene"
+        )
+    # The lips rise again below the hollow under the nose: that side is down.
+    return -axis if rebound[1] > rebound[-1] else axis
+
+
+def _most_prominent(z: np.ndarray, window: int) -> int:
+    """The index of the profile's most prominent peak: the largest least drop to either side within
+    ``window`` samples (the nose tip; a chin falls little toward the lips, a lip little to either side)."""
+    best, at = -np.inf, int(np.nanargmax(z))
+    for i in np.flatnonzero(np.isfinite(z)):
+        left, right = z[max(i - window, 0) : i], z[i + 1 : i + 1 + window]
+        if not (np.isfinite(left).any() and np.isfinite(right).any()):
+            continue
+        drop = min(z[i] - np.nanmin(left), z[i] - np.nanmin(right))
+        if drop > best:
+            best, at = drop, int(i)
+    return at
+
+
+def _running_median(z: np.ndarray, width: int) -> np.ndarray:
+    """The median of each ``width`` neighbours (NaN where all are NaN): 0.5 mm noise does not make a rebound."""
+    pad = width // 2
+    padded = np.pad(z, pad, constant_values=np.nan)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, width)
+    out = np.full(z.shape, np.nan)
+    finite = np.isfinite(windows).any(axis=1)
+    out[finite] = np.nanmedian(windows[finite], axis=1)
+    return out
+
+
+def _snap(frame: np.ndarray) -> np.ndarray | None:
+    """The axis-aligned rotation (a signed permutation, det +1) within SNAP_DEG of ``frame``, or None."""
+    best, angle = None, SNAP_DEG
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            m = np.zeros((3, 3))
+            m[range(3), perm] = signs
+            if np.linalg.det(m) < 0.0:
+                continue
+            a = _angle_deg(m @ frame.T)
+            if a < angle:
+                best, angle = m, a
+    return best
+
+
+def orient_face(face: FaceMesh, *, device=None) -> FaceMesh:
+    """``face`` in the head frame: rotated about the origin where its found frame
+    (:func:`find_orientation`) is more than ``ROTATE_ABOVE_DEG`` from the file's, with the
+    rotation and a note recorded on the mesh; else ``face`` itself."""
+    found = find_orientation(face, device=device)
+    if found.angle_deg <= ROTATE_ABOVE_DEG:
+        return face
+    r = found.rotation
+    note = (
+        f"{face.source or face.name}: the scan looks along {np.round(found.forward, 3).tolist()} with up "
+        f"{np.round(found.up, 3).tolist()} (found from its symmetry plane and nose); turned by "
+        f"{found.angle_deg:.0f} deg into the head frame (+Z out of the face, +Y up)"
+        + (" (an axis-aligned frame)" if found.snapped else "")
+        + '; give [alignment] normal and up, or [face] orientation = "as-is", to keep the file\'s frame'
+    )
+    return replace(
+        face, vertices=face.vertices @ r.T, triangles=face.triangles.copy(), rotation=r, orientation_note=note
+    )
