@@ -281,7 +281,8 @@ def write_report(rows: list, out: Path, header: dict, finished: bool) -> None:
         "key-profile parameters (7 per key profile) with the trajectory and frames fixed, E = E_leak / E_leak0 + "
         "E_comf / E_comf0 + E_regu "
         "with the convexity penalty and the height-field and tet-volume barriers (see `warpmask.design.objective`); "
-        "every equilibrium to a relative residual of 1e-8",
+        "every equilibrium to a relative residual of 1e-8, each accepted step checked from its rest shell "
+        "(`[design] from_rest`)",
         "- cushion #tri: the exported cushion surface (51 x 300 samples); #tet: the simulated shell (n_u x n_t x n_h = "
         "11 x 50 x 2 unless the scene says otherwise)",
         "",
