@@ -282,7 +282,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     fronts = []
     for name in args.scenes:
         fronts.append(scene_front(name, args.weights, args.steps, args.place, args.device))
-        picture(fronts[-1], args.out.parent / "images" / f"pareto_{name}.png")
+        picture(fronts[-1], args.out.parent / "images" / f"pareto_{fronts[-1]['scene']}.png")
         write_text(args.out, markdown(header, fronts, finished=False))
         write_json(args.out.with_suffix(".json"), {"header": header, "finished": False, "scenes": fronts})
     header["load_end"] = load_average()
