@@ -12,7 +12,6 @@ from design_scenes import coarse_setup, scene_file
 from warpmask.cli import main
 from warpmask.commands.compare import Candidate, evaluate_candidates, inverted_face_design, winners
 from warpmask.commands.fit import fit
-from warpmask.commands.placement import ScenePlacement
 from warpmask.face.distance import FaceQuery
 from warpmask.geometry.cushion import ProfileParam, profile_points
 from warpmask.geometry.templates import FLAP_RISE
@@ -22,14 +21,7 @@ SETTINGS = SolverSettings(tolerance=1e-8)
 
 
 def _placement(setup):
-    return ScenePlacement(
-        scene=setup.scene,
-        face=setup.face,
-        landmarks=setup.landmarks,
-        design=setup.design,
-        faces=setup.faces,
-        expression_weights=setup.expression_weights,
-    )
+    return setup.placed()
 
 
 def _flap_depth_spread(design, face):

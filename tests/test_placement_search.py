@@ -9,12 +9,12 @@ import json
 import subprocess
 import sys
 from dataclasses import replace
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from design_scenes import coarse_setup, scene_file
 from test_design_gradients import TIGHT
+from test_templates import SKETCH_LANDMARKS
 
 from warpmask.commands.choose_placement import choose_placement, search_settings
 from warpmask.commands.design import _design_map
@@ -65,14 +65,7 @@ def test_the_rigid_map_moves_the_loop_rigidly_and_its_chain_rule_matches_differe
 
 
 def test_sizes_scale_the_template_sketch_about_the_nose_tip():
-    lm = SimpleNamespace(
-        nose_tip=[0, 0, 0],
-        sellion=[0, 40, -24],
-        subnasale=[0, -13, -15],
-        mouth_right=[-25, -36, -29],
-        mouth_left=[25, -36, -29],
-        pogonion=[0, -69, -21],
-    )
+    lm = SKETCH_LANDMARKS
     medium = sketch(TemplateKind.FULL_FACE, lm, Alignment())
     for size, scale in ((CushionSize.SMALL, 0.9), (CushionSize.LARGE, 1.1)):
         assert np.allclose(sketch(TemplateKind.FULL_FACE, lm, Alignment(size=size)), scale * medium)

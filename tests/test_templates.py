@@ -58,15 +58,19 @@ def test_every_template_on_face1_with_detected_landmarks(maskdesign_dir, kind):
     _check_placement(face, detect_landmarks(face), kind)
 
 
+#: Landmarks of an average face [mm], for the sketch alone (no mesh).
+SKETCH_LANDMARKS = SimpleNamespace(
+    nose_tip=[0, 0, 0],
+    sellion=[0, 40, -24],
+    subnasale=[0, -13, -15],
+    mouth_right=[-25, -36, -29],
+    mouth_left=[25, -36, -29],
+    pogonion=[0, -69, -21],
+)
+
+
 def test_sketch_is_symmetric_clockwise_and_scales_with_the_face():
-    lm = SimpleNamespace(
-        nose_tip=[0, 0, 0],
-        sellion=[0, 40, -24],
-        subnasale=[0, -13, -15],
-        mouth_right=[-25, -36, -29],
-        mouth_left=[25, -36, -29],
-        pogonion=[0, -69, -21],
-    )
+    lm = SKETCH_LANDMARKS
     for kind in TemplateKind:
         s = sketch(kind, lm, Alignment(), samples=240)
         assert np.allclose(s[1:] * [-1, 1], s[1:][::-1], atol=1e-9)  # mirror symmetric about x = 0

@@ -55,7 +55,7 @@ def scene_front(name: str, weights: list, steps: int, place: bool, device: str) 
     )
     from warpmask.commands.design import design_solver_settings
     from warpmask.commands.fit import solver_settings
-    from warpmask.commands.placement import ScenePlacement, scene_face, setup_scene
+    from warpmask.commands.placement import scene_face, setup_scene
     from warpmask.design.rigid_placement import PlacementSettings
     from warpmask.design.settings import DesignSettings
     from warpmask.face.distance import FaceQuery
@@ -102,14 +102,7 @@ def scene_front(name: str, weights: list, steps: int, place: bool, device: str) 
         )
         candidates.append(Candidate(label=f"designed a={a:g}", design=result.design, source="warpmask design"))
         print(f"{name}: a = {a:g} designed in {runs[-1]['seconds']:.0f} s", flush=True)
-    placed = ScenePlacement(
-        scene=scene,
-        face=setup.face,
-        landmarks=setup.landmarks,
-        design=setup.design,
-        faces=setup.faces,
-        expression_weights=setup.expression_weights,
-    )
+    placed = setup.placed()
     start = time.perf_counter()
     results, _ = evaluate_candidates(
         placed,

@@ -137,14 +137,7 @@ def compare_scene(
         )
     stage("placing the cushion on the face")
     setup = setup_scene(scene, device=device)
-    placement = ScenePlacement(
-        scene=scene,
-        face=setup.face,
-        landmarks=setup.landmarks,
-        design=setup.design,
-        faces=setup.faces,
-        expression_weights=setup.expression_weights,
-    )
+    placement = setup.placed()
     ds = design_settings(scene.design, steps=steps)
     base = solver_settings(scene.solver)
     candidates = [

@@ -96,6 +96,15 @@ def checks_from_rest(settings: DesignSettings) -> bool:
     return settings.from_rest and settings.gradient is GradientMethod.ADJOINT
 
 
+def _hooks(design_map: DesignMap, settings: DesignSettings) -> dict:
+    """The optimiser's hooks on a design map: accepted steps warm-start the next solves, and are
+    checked from rest where the settings ask for it."""
+    return {
+        "on_accept": design_map.accept,
+        "verify": design_map.check_from_rest if checks_from_rest(settings) else None,
+    }
+
+
 def _violations(evaluation: Evaluation, settings: DesignSettings) -> list:
     return sorted({v for margins in evaluation.margins for v in hard_violations(margins, settings.constraints)})
 
@@ -152,12 +161,7 @@ def run_design(
     setup_seconds = time.perf_counter() - start
     with count_device_work() as work:
         result = minimise(
-            design_map.evaluate,
-            design_map.z0,
-            settings.optimiser,
-            on_step=on_step,
-            on_accept=design_map.accept,
-            verify=design_map.check_from_rest if checks_from_rest(settings) else None,
+            design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, **_hooks(design_map, settings)
         )
     steps = len(result.history) - 1
     device_work = {
@@ -246,12 +250,7 @@ def run_design_batch(
     design_map = _design_map(model, settings, solver_settings, coupling=Coupling.INDEPENDENT)
     setup_seconds = time.perf_counter() - start
     results = minimise_batch(
-        design_map.evaluate,
-        design_map.z0,
-        settings.optimiser,
-        on_step=on_step,
-        on_accept=design_map.accept,
-        verify=design_map.check_from_rest if checks_from_rest(settings) else None,
+        design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, **_hooks(design_map, settings)
     )
     designs = design_map.designs_at(np.stack([r.z for r in results]))
     share = 1.0 / len(setups)

@@ -34,6 +34,17 @@ class SceneSetup:
     faces: list = field(default_factory=list)  # every face of the model: [face] and the expressions
     expression_weights: tuple = (1.0,)  # one per face
 
+    def placed(self) -> "ScenePlacement":
+        """The faces, landmarks and placed cushion of this set-up, without its model."""
+        return ScenePlacement(
+            scene=self.scene,
+            face=self.face,
+            landmarks=self.landmarks,
+            design=self.design,
+            faces=self.faces,
+            expression_weights=self.expression_weights,
+        )
+
 
 def turns_scan(scene: Scene) -> bool:
     """Whether the scene's scan is turned into the head frame where it is far off it
