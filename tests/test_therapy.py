@@ -388,3 +388,19 @@ def test_seal_check_on_a_cushion_built_to_seal_and_one_built_to_leak():
     by_leak = replace(leaking, criterion=SealCriterion.LEAK)
     assert not by_leak.sealed and replace(sealing, criterion=SealCriterion.LEAK).sealed
     assert by_leak.to_mapping()["leak_flow_L_per_min"] == pytest.approx(leaking.leak_flow)
+
+
+def test_the_frame_moves_no_further_than_the_scene_s_max_offset():
+    """``[therapy] max_offset`` bounds the force-controlled frame: a 20 N strap balances the coarse
+    cushion more than 1 mm from its placement, so with max_offset = 1 mm the fit stops there and says so."""
+    setup = coarse_setup()
+    solver = SolverQuasiStatic(setup.model, TIGHT)
+    free = solve_therapy(solver, setup.model.state(), TherapySettings(strap_force=20.0))
+    assert free.balanced[0] and abs(free.offset[0]) > 1.0
+    held = solve_therapy(solver, setup.model.state(), TherapySettings(strap_force=20.0, max_offset=1.0))
+    assert not held.balanced[0] and abs(held.offset[0]) == pytest.approx(1.0)
+    assert "1.0 mm from the scene's" in held.reason[0]
+    scene = scene_from_mapping({"face": {"headform": "medium"}, "therapy": {"max_offset": 9.0}})
+    assert scene.therapy.max_offset == 9.0
+    with pytest.raises(SceneError, match=r"\[therapy\] max_offset = 12 mm must be at most 10 mm"):
+        scene_from_mapping({"face": {"headform": "medium"}, "therapy": {"max_offset": 12.0}})

@@ -67,6 +67,7 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
     # compare_strap_force = 20.0   # [N] `warpmask compare` sets every cushion side by side at this strap force
     # seal_criterion = "pressure"  # or "leak": sealed while the estimated leak is at most leak_limit
     # leak_limit = 24.0            # [L/min]
+    # max_offset = 6.0             # [mm] how far a force-controlled frame may move from the placement (<= 10)
 
     # [tissue]                     # see warpmask.therapy.tissue (off when absent: a rigid face)
     # young = 0.05                 # [MPa] the layer's modulus (or map = "moduli.npy", one per face vertex)
@@ -211,6 +212,7 @@ _TABLES = {
         "compare_strap_force",
         "seal_criterion",
         "leak_limit",
+        "max_offset",
     },
 }
 
@@ -451,6 +453,13 @@ def _therapy(where: str, get: "_Getter", table: dict | None) -> TherapySettings 
             "98.07 Pa)"
         )
     d = TherapySettings()
+    max_offset = get.positive("therapy", "max_offset", d.max_offset)
+    reach = SolverSettings().grid_margin
+    if max_offset > reach:
+        raise SceneError(
+            f"{where}: [therapy] max_offset = {max_offset:g} mm must be at most {reach:g} mm: the contact field "
+            "reaches that far beyond the cushion as placed"
+        )
     load = get.choice("therapy", "load", d.load, PressureLoad, "follower or rest")
     criterion = get.choice(
         "therapy",
@@ -469,6 +478,7 @@ def _therapy(where: str, get: "_Getter", table: dict | None) -> TherapySettings 
         compare_strap_force=get.positive("therapy", "compare_strap_force", d.compare_strap_force),
         seal_criterion=criterion,
         leak_limit=get.positive("therapy", "leak_limit", d.leak_limit),
+        max_offset=max_offset,
     )
 
 

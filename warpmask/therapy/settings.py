@@ -48,7 +48,8 @@ class TherapySettings:
     """The therapy conditions of a fit (a scene's ``[therapy]`` table).
 
     ``pressure`` [cmH2O] acts on the air side; ``strap_force`` [N] (None: displacement control)
-    holds the frame.  The frame moves at most ``max_offset`` mm from where the scene places it;
+    holds the frame.  The frame moves at most ``max_offset`` mm from where the scene places it
+    (at most the contact field's reach, 10 mm);
     the strap balance is solved to ``strap_tolerance`` of the strap force (relative: the
     contact problem may have more than one equilibrium near a frame position, and the solves
     warm-start from each other, so the reaction is only as smooth as that allows).  The seal check's bisections search
