@@ -224,7 +224,7 @@ def detect_landmarks(face: FaceMesh, *, forward=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0
     tip = face.vertices[_nose_tip_index(face.vertices @ frame.T, label)]
     query = FaceQuery(face)
     heights = np.arange(PROFILE_RANGE_MM[0], PROFILE_RANGE_MM[1] + PROFILE_STEP_MM / 2, PROFILE_STEP_MM)
-    depth = _front_depth(face, query, tip, frame, np.column_stack([np.zeros_like(heights), heights]))
+    depth = front_depth(face, query, tip, frame, np.column_stack([np.zeros_like(heights), heights]))
     profile = _Profile(s=heights, z=depth, label=label)
 
     sellion_s = _sellion(profile)
@@ -235,7 +235,7 @@ def detect_landmarks(face: FaceMesh, *, forward=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0
 
     half_width = MOUTH_HALF_WIDTH_RATIO * (sellion_s - lower.subnasale)
     xy = np.array([[-half_width, lower.mouth], [half_width, lower.mouth]])
-    corner_depth = _front_depth(face, query, tip, frame, xy)
+    corner_depth = front_depth(face, query, tip, frame, xy)
     if np.isnan(corner_depth).any():
         raise LandmarkError(f"{label}: cannot find the mouth corners: no skin seen from the front at {xy.tolist()} mm")
     corners = tip + xy[:, :1] * left + xy[:, 1:] * upv + corner_depth[:, None] * fwd
@@ -267,7 +267,7 @@ def _nose_tip_index(local: np.ndarray, label: str) -> int:
     return int(idx[np.argmax(local[idx, 2])])
 
 
-def _front_depth(face: FaceMesh, query: FaceQuery, tip: np.ndarray, frame: np.ndarray, xy: np.ndarray) -> np.ndarray:
+def front_depth(face: FaceMesh, query: FaceQuery, tip: np.ndarray, frame: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Depth along forward [mm] of the front-most skin at local (left, up) offsets ``xy`` (K, 2) [mm]
     from the tip, shape (K,); NaN where a ray from the front misses or first meets a back face."""
     left, upv, fwd = frame

@@ -10,10 +10,10 @@ the head frame (+Z out of the face, +Y up) before landmarks are looked for.
    at ``MIRROR_CAP_MM``), over the plane's angle about the forward direction and its offset.  This
    fixes the lateral axis (PCA of the vertices alone cannot: a face is about as wide as it is high).
 3. **Up**, in the symmetry plane: the nose tip is the most prominent peak of the midline profile
-   over the whole scan (rays along -forward in the plane): the largest least drop to either side
-   within ``PROMINENCE_WINDOW_MM`` (with a forward direction pitched a few degrees, the chin can
-   stand as far forward as the nose, but it falls little toward the lips).  Above the tip the
-   nasal dorsum falls back steadily to the
+   over the whole scan (the front-most skin along -forward in the plane, read as the landmarks
+   read it): the largest least drop to either side within ``PROMINENCE_WINDOW_MM`` (with a
+   forward direction pitched a few degrees, the chin can stand as far forward as the nose, but
+   it falls little toward the lips).  Above the tip the nasal dorsum falls back steadily to the
    sellion (40-50 mm up); below it the profile falls into the hollow under the nose and rises
    again at the upper lip, within ``REBOUND_WINDOW_MM``.  Down is the side whose profile rises
    again (its rebound, after a running median that 0.5 mm noise does not beat); on the 17 shared
@@ -34,11 +34,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from warpmask.face.distance import FaceQuery
+from warpmask.face.landmarks import PROFILE_STEP_MM, front_depth
 from warpmask.face.mesh import FaceInputError, FaceMesh
 
 MIRROR_CAP_MM = 10.0  # a mirrored sample farther than this from the surface counts this much
 SAMPLES = 1000  # vertices mirrored to score a symmetry plane
-PROFILE_STEP_MM = 0.5
 PROMINENCE_WINDOW_MM = 30.0  # the nose tip stands this far above the profile to both sides
 REBOUND_WINDOW_MM = 32.0  # from the nose tip: the subnasale hollow and the upper lip lie within it
 MIN_REBOUND_MM = 0.3  # least difference of the two sides' rebounds that tells them apart
@@ -148,10 +148,8 @@ def _up(
     axis = _unit(np.cross(lateral, forward))
     heights = (samples - centre) @ axis
     s = np.arange(heights.min(), heights.max() + 0.25, PROFILE_STEP_MM)
-    depth = float(np.ptp((samples - centre) @ forward)) + 10.0
-    origins = centre[None] + s[:, None] * axis + depth * forward
-    hit, points, _ = query.raycast(origins, np.broadcast_to(-forward, origins.shape), 3.0 * depth)
-    z = np.where(hit, (points - centre) @ forward, np.nan)
+    frame = np.stack([lateral, axis, forward])
+    z = front_depth(face, query, centre, frame, np.column_stack([np.zeros_like(s), s]))
     if np.isfinite(z).sum() < 0.3 * z.size:
         raise FaceInputError(
             f"{face.source or face.name}: no midline profile found to tell up from down; give [alignment] normal and "
