@@ -50,9 +50,12 @@ def test_a_ray_batch_gives_the_single_process_results(tmp_path):
     assert summary["totals"] == {"faces": 3, "done": 3, "failed": 0, "pending": 0}
 
 
-def _kill_a_shard_after_a_face(root, out, deadline_s=600):
-    """Wait for the first finished face under ``out``, then kill one running shard's worker
-    (a descendant process of ``root`` titled ray::_shard); returns the faces finished before."""
+def _kill_the_shards_after_a_face(root, out, deadline_s=600):
+    """Wait for the first finished face under ``out``, then kill every running shard's worker
+    (the descendant processes of ``root`` titled ray::_shard); returns the faces finished before.
+
+    Every one, not one: the shard first listed may be the one that just finished its last face,
+    and killing it would leave nothing pending."""
     import psutil
 
     deadline = time.monotonic() + deadline_s
@@ -61,12 +64,13 @@ def _kill_a_shard_after_a_face(root, out, deadline_s=600):
     finished = set(_results(out))
     shards = [p for p in psutil.Process(root).children(recursive=True) if "_shard" in " ".join(_cmdline(p))]
     assert shards and finished, "a shard's worker is running and a face has finished"
-    shards[0].kill()
+    for shard in shards:
+        shard.kill()
     return finished
 
 
 def test_a_killed_ray_worker_is_retried_without_redoing_finished_faces(tmp_path):
-    """``warpmask batch --ray``: a shard whose worker is killed runs again (Ray's retry), skips
+    """``warpmask batch --ray``: the shards whose workers are killed run again (Ray's retry), skip
     the faces already finished, and the run completes."""
     folder, tables = _faces(tmp_path, n_good=3), _coarse_tables(tmp_path)
     out = tmp_path / "out"
@@ -77,7 +81,7 @@ def test_a_killed_ray_worker_is_retried_without_redoing_finished_faces(tmp_path)
         stderr=subprocess.PIPE,
         text=True,
     )
-    finished = _kill_a_shard_after_a_face(driver.pid, out)
+    finished = _kill_the_shards_after_a_face(driver.pid, out)
     stamps = {name: (out / "faces" / name / "result.json").stat().st_mtime_ns for name in finished}
     _, err = driver.communicate(timeout=600)
     assert driver.returncode == 0, err[-2000:]
@@ -88,13 +92,13 @@ def test_a_killed_ray_worker_is_retried_without_redoing_finished_faces(tmp_path)
 
 
 def test_a_lost_ray_shard_leaves_its_faces_pending_and_the_run_resumes(tmp_path):
-    """Without retries the killed shard's unfinished faces stay pending (said on stderr, none
+    """Without retries the killed shards' unfinished faces stay pending (said on stderr, none
     of the finished ones lost), and running the same command again designs exactly those."""
     folder, tables = _faces(tmp_path, n_good=3), _coarse_tables(tmp_path)
     out = tmp_path / "out"
     argv = _cli(folder, out, tables, "--ray", "--workers", "2", "--ray-retries", "0")
     driver = subprocess.Popen(argv, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    finished = _kill_a_shard_after_a_face(driver.pid, out)
+    finished = _kill_the_shards_after_a_face(driver.pid, out)
     _, err = driver.communicate(timeout=600)
     assert driver.returncode == 3  # the run did not finish: some faces are pending
     first = _results(out)
