@@ -25,6 +25,7 @@ QUICK_RESULTS = (  # what each study of all --quick writes (tools/bench.py: outp
     "bench/tissue_cpu.json",
     "contact_weight.json",
     "fit_results.json",
+    "convergence.json",
     "benchmarks.md",
 )
 

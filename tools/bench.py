@@ -53,6 +53,7 @@ STUDIES = {  # command name: (module of tools, what it measures)
     "batch": ("batch_throughput", "faces designed per hour against the batch size"),
     "design-results": ("design_results", "Table-1-style designs beside the baselines (docs/results.md)"),
     "hertz": ("hertz_study", "Hertz contact: refinement, block size, Poisson's ratio (docs/hertz.md)"),
+    "convergence": ("convergence_study", "the fit's measures under refinement of the contact grid and the shell"),
     "pareto": ("pareto_front", "E_leak against E_comf over the objective's weights, equal strap (docs/pareto.md)"),
     "ray": ("ray_throughput", "the batch through Ray against the plain batch, per worker count"),
     "mould": ("mould_study", "the casting mould of designed cushions: pieces, checks, time"),
@@ -136,6 +137,7 @@ def outputs(docs: Path) -> dict[str, list[str]]:
         "design-results": ["--out", str(docs / "results.md"), "--runs", str(docs / "design_results")],
         "hertz": ["--out", str(docs / "hertz.md")],
         "pareto": ["--out", str(docs / "pareto.md")],
+        "convergence": ["--out", str(docs / "convergence.md")],
     }
 
 
@@ -152,6 +154,7 @@ def quick_settings(scene: str) -> dict[str, list[str]]:
         "tissue": ["--scene", scene, "--repeat", "1"],
         "contact-weight": ["--scenes", scene, "--weights", "100", "1000", "--repeat", "1", "--newton-cap", "0"],
         "faces": ["--only", "default"],
+        "convergence": ["--scene", scene, "--base", "5", "20", "2", "--base-spacing", "2", "--spacings", "4", "2", "1"],
     }
 
 

@@ -504,7 +504,7 @@ class DesignMap:
             solver.requires_grad = False
             s = solver.settings
             report = solver.report(x, s.newton_iterations, s.newton_iterations * s.cg_iterations, 0.0)
-        measures = host_measures(model, arrays, forces)
+        measures = host_measures(model, arrays, forces, x)
         per_design = objective.numpy().copy()
         problems = _invalid_equilibria(report, measures, per_design, converged=self.method is GradientMethod.ADJOINT)
         reasons = [r or p for r, p in zip(reasons, problems)]

@@ -1,7 +1,9 @@
 """Leakage and comfort of a fitted cushion (paper Sec. 4.2, Eq. 10-13).
 
-See :mod:`warpmask.kernels.measures` for the definitions.  Areas are taken on the deformed
-contact surface (the paper's code does the same).  Forces are the elastic nodal forces
+See :mod:`warpmask.kernels.measures` for the definitions, and
+:mod:`warpmask.sim.resolved_measures` for the measures reported beside them that converge as the
+shell is refined (the paper's sum squared nodal forces, so they move with the node count).
+Areas are taken on the deformed contact surface (the paper's code does the same).  Forces are the elastic nodal forces
 f = -dU/dx at equilibrium, which balance the contact forces there.
 """
 
@@ -13,6 +15,7 @@ import numpy as np
 import warp as wp
 
 from warpmask.kernels import measures as measure_kernels
+from warpmask.sim.resolved_measures import ResolvedMeasures, resolved_measures
 
 DEFAULT_LEAK_WEIGHT = 111.0  # lambda of Eq. 12
 DEFAULT_SHARPNESS = 100.0  # k of s = tanh(k |f|^2) [1/N^2]
@@ -31,6 +34,7 @@ class Measures:
     area_sum: np.ndarray  # (n_t,) S_j [mm^2]
     pressure: np.ndarray  # (N,) |f| / A [MPa] on the contact surface, 0 elsewhere
     total_force: float  # [N] magnitude of the summed contact-surface forces
+    resolved: ResolvedMeasures  # the refinement-converging measures of the same equilibrium
 
     @property
     def in_contact(self) -> bool:
@@ -47,6 +51,7 @@ class Measures:
             "max_pressure_MPa": float(self.pressure.max()),
             "force_sum_along_trajectory_N2": self.force_sum.tolist(),
             "area_sum_along_trajectory_mm2": self.area_sum.tolist(),
+            "resolved": self.resolved.to_mapping(),
         }
 
 
@@ -119,14 +124,17 @@ def compute_measures(
 ) -> list[Measures]:
     """Measures of every design from deformed positions and elastic forces ((D, N) vec3d)."""
     arrays = measure_arrays(model, positions, forces, leak_weight=leak_weight, sharpness=sharpness)
-    return host_measures(model, arrays, forces)
+    return host_measures(model, arrays, forces, positions)
 
 
-def host_measures(model, arrays: MeasureArrays, forces: wp.array) -> list[Measures]:
-    """Read the measures of every design back to the host."""
+def host_measures(model, arrays: MeasureArrays, forces: wp.array, positions: wp.array) -> list[Measures]:
+    """Read the measures of every design back to the host (``forces`` and ``positions``: the
+    (D, N) vec3d arrays they were computed from)."""
     vf, va, leak, comf = (a.numpy() for a in (arrays.v_force, arrays.v_contact, arrays.leak, arrays.comfort))
     fs, as_, pr, f = arrays.force_sum.numpy(), arrays.area_sum.numpy(), arrays.pressure.numpy(), forces.numpy()
-    surface = model.topology.surface_grid[:, 1:].ravel()
+    x, area = positions.numpy(), arrays.area.numpy()
+    grid = model.topology.surface_grid
+    surface = grid[:, 1:].ravel()
     result = []
     for k in range(model.design_count):
         touching = as_[k].sum() > CONTACT_AREA_FLOOR
@@ -140,6 +148,7 @@ def host_measures(model, arrays: MeasureArrays, forces: wp.array) -> list[Measur
                 area_sum=as_[k],
                 pressure=pr[k],
                 total_force=float(np.linalg.norm(f[k][surface].sum(axis=0))),
+                resolved=resolved_measures(grid, x[k], f[k], area[k]),
             )
         )
     return result
