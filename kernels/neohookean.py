@@ -5,6 +5,15 @@ F = Ds Dm^-1, J = det F.  First Piola stress P = mu (F - F^-T) + lambda ln J F^-
 f_a = -V P g_a with g_a the rest shape gradients (see :mod:`warpmask.kernels.elastic`).  The
 Hessian-vector product uses dP = mu dF + (mu - lambda ln J) F^-T dF^T F^-T + lambda tr(F^-1 dF) F^-T.
 For small strains this is the linear model with the same E and nu.
+
+The projected Hessian H+ (the Newton steps' matrix) keeps each tet's Hessian positive semi-definite
+by clamping the negative eigenvalues of its dP/dF at 0, from the analytic eigensystem of an
+isotropic energy (Smith, de Goes and Kim 2019): with F = U diag(s) V^T (rotations U, V) and
+dF^ = U^T dF V, dP/dF is block diagonal in dF^ -- a 3x3 block on the diagonal entries,
+A_ii = mu + (mu + lambda - lambda ln J) / s_i^2, A_ij = lambda / (s_i s_j), and for each pair i < j
+the symmetric mode (dF^_ij + dF^_ji) / 2 with eigenvalue mu + (mu - lambda ln J) / (s_i s_j) and the
+antisymmetric (twist) mode (dF^_ij - dF^_ji) / 2 with mu - (mu - lambda ln J) / (s_i s_j).  Where
+every eigenvalue is >= 0, H+ is H.
 """
 
 import warp as wp
@@ -73,4 +82,73 @@ def neohookean_hessian_kernel(
     f_inv = wp.inverse(f)
     f_inv_t = wp.transpose(f_inv)
     dp = mu * df + (mu - lam * log_j) * (f_inv_t @ wp.transpose(df) @ f_inv_t) + lam * wp.trace(f_inv @ df) * f_inv_t
+    scatter_stress(out, d, t, volume[d, e], dp, dm_inv)
+
+
+@wp.func
+def _clamped(value: wp.float64):
+    return wp.max(value, wp.float64(0.0))
+
+
+@wp.func
+def projected_stress_differential(f: wp.mat33d, df: wp.mat33d, mu: wp.float64, lam: wp.float64):
+    """dP+ : the Neo-Hookean dP/dF with its negative eigenvalues clamped at 0, applied to dF."""
+    u, s, v = wp.svd3(f)
+    flip = wp.diag(wp.vec3d(wp.float64(1.0), wp.float64(1.0), wp.float64(-1.0)))
+    if wp.determinant(u) < wp.float64(0.0):  # rotations, not reflections: s[2] carries the sign
+        u = u @ flip
+        s = flip @ s
+    if wp.determinant(v) < wp.float64(0.0):
+        v = v @ flip
+        s = flip @ s
+    log_j = wp.log(s[0] * s[1] * s[2])
+    c = mu + lam - lam * log_j
+    a = wp.mat33d(
+        mu + c / (s[0] * s[0]),
+        lam / (s[0] * s[1]),
+        lam / (s[0] * s[2]),
+        lam / (s[0] * s[1]),
+        mu + c / (s[1] * s[1]),
+        lam / (s[1] * s[2]),
+        lam / (s[0] * s[2]),
+        lam / (s[1] * s[2]),
+        mu + c / (s[2] * s[2]),
+    )
+    q, eig = wp.eig3(a)
+    a_plus = q @ wp.diag(wp.vec3d(_clamped(eig[0]), _clamped(eig[1]), _clamped(eig[2]))) @ wp.transpose(q)
+    g = wp.transpose(u) @ df @ v
+    diag = a_plus @ wp.vec3d(g[0, 0], g[1, 1], g[2, 2])
+    out = wp.diag(diag)
+    m = mu - lam * log_j
+    for i in range(3):
+        for j in range(i + 1, 3):
+            sym = HALF * (g[i, j] + g[j, i]) * _clamped(mu + m / (s[i] * s[j]))
+            twist = HALF * (g[i, j] - g[j, i]) * _clamped(mu - m / (s[i] * s[j]))
+            out[i, j] = sym + twist
+            out[j, i] = sym - twist
+    return u @ out @ wp.transpose(v)
+
+
+@wp.kernel
+def neohookean_projected_hessian_kernel(
+    # Model:
+    tets: wp.array2d(dtype=wp.int32),
+    inv_dm: wp.array2d(dtype=wp.mat33d),
+    volume: wp.array2d(dtype=wp.float64),
+    young: wp.float64,
+    poisson: wp.float64,
+    # Inputs:
+    x: wp.array2d(dtype=wp.vec3d),
+    v: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    out: wp.array2d(dtype=wp.vec3d),
+):
+    """Accumulate -H+(x) v [N], H+ the projected Hessian (positive semi-definite per tet)."""
+    d, e = wp.tid()
+    t = tet_nodes(tets, e)
+    dm_inv = inv_dm[d, e]
+    mu, lam = lame(young, poisson)
+    dp = projected_stress_differential(
+        deformation_gradient(x, d, t, dm_inv), deformation_gradient(v, d, t, dm_inv), mu, lam
+    )
     scatter_stress(out, d, t, volume[d, e], dp, dm_inv)

@@ -18,7 +18,7 @@ from warpmask.geometry.sweep import ShellResolution
 from warpmask.io.scene import load_scene
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.sim.band import BandFactor, band_check, random_band, solve_band
-from warpmask.sim.material import MaterialModel
+from warpmask.sim.material import ElasticHessian, MaterialModel
 from warpmask.sim.solver import Preconditioner, SolverQuasiStatic, SolverSettings
 
 RES = ShellResolution(n_u=7, n_t=30, n_h=2)  # 6 x 2 free nodes a slice: 36 unknowns
@@ -135,7 +135,7 @@ def test_the_band_preconditions_the_pcg_of_the_exact_neo_hookean_hessian(shell):
     x = wp.array((0.5 * (rest + fit))[None], dtype=wp.vec3d, device="cpu")
     counts, steps = {}, {}
     for preconditioner in (Preconditioner.BAND, Preconditioner.BLOCK_JACOBI):
-        solver = SolverQuasiStatic(neo, SolverSettings(exact_hessian=True, preconditioner=preconditioner))
+        solver = SolverQuasiStatic(neo, SolverSettings(hessian=ElasticHessian.EXACT, preconditioner=preconditioner))
         r, block = _newton_system(solver, x)
         assert np.abs(block.numpy()).max() > 1.0
         step, counts[preconditioner], _ = solver._cg(x, r, block, 5000, 1e-10, band=True)

@@ -7,7 +7,7 @@ from conftest import devices
 from meshes import box_mesh, plane_face
 
 from warpmask.geometry.tetmesh import tet_volumes
-from warpmask.sim.material import Material
+from warpmask.sim.material import ElasticHessian, Material
 from warpmask.sim.model import tet_mesh_model
 from warpmask.sim.solver import SolverQuasiStatic, SolverSettings, SolveStatus
 
@@ -114,7 +114,7 @@ def _neo_solver(nodes, tets, poisson=0.45):
         plane_face(-500.0),
         material=Material(young=E, poisson=poisson, model=MaterialModel.NEO_HOOKEAN),
     )
-    return SolverQuasiStatic(model, SolverSettings(exact_hessian=True))
+    return SolverQuasiStatic(model, SolverSettings(hessian=ElasticHessian.EXACT))
 
 
 def test_neo_hookean_forces_and_hessian_by_finite_differences():

@@ -6,6 +6,7 @@ import scipy.sparse.linalg as spla
 from conftest import shared_landmarks
 from test_elastic import assemble_stiffness
 
+from tools.common import nrmse
 from warpmask.face.distance import FaceQuery
 from warpmask.face.mesh import load_face
 from warpmask.geometry.sweep import ShellResolution
@@ -13,12 +14,6 @@ from warpmask.geometry.templates import TemplateKind, place_template
 from warpmask.sim.material import Material
 from warpmask.sim.model import ModelBuilder
 from warpmask.sim.solver import SolverQuasiStatic, SolverSettings, SolveStatus
-
-
-def nrmse(value, reference):
-    """The paper's normalised RMSE: map the reference's range onto [0, 1], then RMS difference."""
-    lo, hi = reference.min(), reference.max()
-    return float(np.sqrt(np.mean(((value - lo) / (hi - lo) - (reference - lo) / (hi - lo)) ** 2)))
 
 
 def independent_equilibrium(nodes, tets, fixed, young, poisson, weight, field, iterations=60):

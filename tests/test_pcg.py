@@ -12,7 +12,7 @@ import warp as wp
 from meshes import box_mesh, plane_face
 
 from warpmask.kernels import pcg as pcg_kernels
-from warpmask.sim.material import Material, MaterialModel
+from warpmask.sim.material import ElasticHessian, Material, MaterialModel
 from warpmask.sim.model import tet_mesh_model
 from warpmask.sim.pcg import CHUNK
 from warpmask.sim.solver import SolveMode, SolverQuasiStatic, SolverSettings
@@ -87,7 +87,7 @@ def test_in_place_pcg_solves_the_newton_system_and_follows_a_new_rest_shape():
 
 def test_in_place_pcg_with_the_exact_neo_hookean_hessian():
     model, nodes = _pressed_box(Material(model=MaterialModel.NEO_HOOKEAN))
-    solver = SolverQuasiStatic(model, SolverSettings(exact_hessian=True))
+    solver = SolverQuasiStatic(model, SolverSettings(hessian=ElasticHessian.EXACT))
     x = nodes.copy()
     x[:, 2] = np.minimum(x[:, 2] * 0.97, 4.5)  # a compressed state: H(x) differs from K
     xw = solver.pin(wp.array(x[None], dtype=wp.vec3d, device="cpu"))

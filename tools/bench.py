@@ -54,6 +54,7 @@ STUDIES = {  # command name: (module of tools, what it measures)
     "design-results": ("design_results", "Table-1-style designs beside the baselines (docs/results.md)"),
     "hertz": ("hertz_study", "Hertz contact: refinement, block size, Poisson's ratio (docs/hertz.md)"),
     "convergence": ("convergence_study", "the fit's measures under refinement of the contact grid and the shell"),
+    "material": ("material_model_study", "model error: the linear material against Neo-Hookean, every shipped scene"),
     "pareto": ("pareto_front", "E_leak against E_comf over the objective's weights, equal strap (docs/pareto.md)"),
     "ray": ("ray_throughput", "the batch through Ray against the plain batch, per worker count"),
     "mould": ("mould_study", "the casting mould of designed cushions: pieces, checks, time"),
@@ -138,6 +139,7 @@ def outputs(docs: Path) -> dict[str, list[str]]:
         "hertz": ["--out", str(docs / "hertz.md")],
         "pareto": ["--out", str(docs / "pareto.md")],
         "convergence": ["--out", str(docs / "convergence.md")],
+        "material": ["--out", str(docs / "material_model.md")],
     }
 
 

@@ -200,6 +200,17 @@ def assemble_benchmarks(bench: Path = BENCH) -> Path:
     return out
 
 
+# -- comparisons --------------------------------------------------------------------------------
+def nrmse(value, reference) -> float:
+    """The paper's normalised RMSE (Sec. 4.1, against Abaqus): map the reference's range onto
+    [0, 1], then the RMS difference (unitless)."""
+    import numpy as np
+
+    value, reference = np.asarray(value, dtype=np.float64), np.asarray(reference, dtype=np.float64)
+    lo, hi = reference.min(), reference.max()
+    return float(np.sqrt(np.mean(((value - reference) / (hi - lo)) ** 2)))
+
+
 # -- faces --------------------------------------------------------------------------------------
 def face_mapping(path: Path, data_root: Path | None) -> dict:
     """The scene a user writes for a face file and the full-face template (nothing else)."""

@@ -33,17 +33,22 @@ def fit_variants(scene, device: str, repeat: int) -> list:
     from warpmask.commands.fit import solver_settings
     from warpmask.commands.placement import setup_scene
     from warpmask.sim.counters import count_device_work
-    from warpmask.sim.material import MaterialModel
+    from warpmask.sim.material import ElasticHessian, MaterialModel
     from warpmask.sim.solver import Preconditioner, SolverQuasiStatic
 
     base = solver_settings(scene.solver)
     variants = [
         ("default (linear, band solve by auto, graphs)", scene.material, base),
-        ("Neo-Hookean, rest-stiffness Newton", replace(scene.material, model=MaterialModel.NEO_HOOKEAN), base),
+        ("Neo-Hookean, projected-Hessian Newton", replace(scene.material, model=MaterialModel.NEO_HOOKEAN), base),
+        (
+            "Neo-Hookean, rest-stiffness Newton",
+            replace(scene.material, model=MaterialModel.NEO_HOOKEAN),
+            replace(base, hessian=ElasticHessian.REST_STIFFNESS),
+        ),
         (
             "Neo-Hookean, exact Hessian",
             replace(scene.material, model=MaterialModel.NEO_HOOKEAN),
-            replace(base, exact_hessian=True),
+            replace(base, hessian=ElasticHessian.EXACT),
         ),
         ("block-Jacobi PCG", scene.material, replace(base, preconditioner=Preconditioner.BLOCK_JACOBI)),
         ("no graph replay", scene.material, replace(base, cuda_graphs=False)),

@@ -12,7 +12,8 @@ a launch, not by its arithmetic, and a graph launches the chunk's 80 operations 
 With ``band`` (a swept shell whose slices are small enough, see
 :class:`~warpmask.sim.solver.Preconditioner`), a system whose matrix is K + C is solved exactly
 by the factor of its periodic block band (:mod:`warpmask.sim.band`), with no PCG iteration; one
-with the Neo-Hookean model's exact Hessian H(x) + C runs the PCG preconditioned by that factor.
+with the Neo-Hookean model's Hessian H(x) + C (exact, or projected per tet) runs the PCG
+preconditioned by that factor.
 """
 
 from __future__ import annotations
@@ -24,8 +25,13 @@ from warpmask.kernels import elastic as elastic_kernels
 from warpmask.kernels import neohookean as neohookean_kernels
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.sim.band import BandFactor, BandLayout
+from warpmask.sim.material import ElasticHessian
 
 CHUNK = 10  # iterations per graph replay and per convergence check (even: r.z buffers ping-pong)
+HESSIAN_KERNELS = {  # the Neo-Hookean model's -H v kernels
+    ElasticHessian.EXACT: neohookean_kernels.neohookean_hessian_kernel,
+    ElasticHessian.PROJECTED: neohookean_kernels.neohookean_projected_hessian_kernel,
+}
 
 
 class PcgWorkspace:
@@ -51,18 +57,30 @@ class PcgWorkspace:
         self.php, self.rz0, self.scale = (scalar() for _ in range(3))
         self.rz = (scalar(), scalar())  # r.z of the current and the next iteration (ping-pong)
         self.running_flags = wp.ones(self.dims, dtype=wp.int32, device=m.device)  # designs still iterating
-        self.exact_hessian = solver._neo_hookean and solver.settings.exact_hessian  # H(x), not K
+        self.hessian = ElasticHessian.REST_STIFFNESS  # the elastic matrix of the current solve
         self.graphs = graphs
         self._graph = {}  # per preconditioner (True: the band)
         self._warm = False
         self.band = BandFactor(solver, band) if band is not None else None
         self.band_solves = 0
 
-    def solve(self, x, r0, block, iterations: int, tolerance, scale=None, *, band: bool = False, active=None):
+    def solve(
+        self,
+        x,
+        r0,
+        block,
+        iterations: int,
+        tolerance,
+        scale=None,
+        *,
+        band: bool = False,
+        active=None,
+        hessian: ElasticHessian = ElasticHessian.REST_STIFFNESS,
+    ):
         """As :meth:`SolverQuasiStatic._cg` (with the band if ``band``: exact for K + C, else the
-        PCG's preconditioner); returns a copy of the step, the PCG iterations (0 for an exact
-        band solve) and the scale (this workspace's buffer: pass it back to the next call of the
-        same solve).
+        PCG's preconditioner; ``hessian`` the elastic matrix, K or the Neo-Hookean H(x) or H+(x));
+        returns a copy of the step, the PCG iterations (0 for an exact band solve) and the scale
+        (this workspace's buffer: pass it back to the next call of the same solve).
 
         ``tolerance``: None (a fixed count), or the relative reduction of r.z's square root, one
         for all or one per design (D,).  With a tolerance, a design of a batch stops iterating (its kernels return at
@@ -76,7 +94,8 @@ class PcgWorkspace:
         m = s.model
         dev = self.device
         band = band and self.band is not None
-        if self.exact_hessian:
+        self.hessian = hessian
+        if hessian is not ElasticHessian.REST_STIFFNESS:
             wp.copy(self.x, x)
         wp.copy(self.block, block)
         wp.copy(self.r, r0)
@@ -94,7 +113,7 @@ class PcgWorkspace:
             self.running_flags.assign(running.astype(np.int32))
         if band:
             self.band.factor(self.block, self.running_flags)
-            if not self.exact_hessian:  # the matrix is K + C: its band's factor solves it exactly
+            if hessian is ElasticHessian.REST_STIFFNESS:  # the matrix is K + C: its band's factor solves it exactly
                 self.band.solve(self.r, self.step, self.running_flags)
                 self.band_solves += 1
                 return wp.clone(self.step), 0, self.scale
@@ -135,11 +154,12 @@ class PcgWorkspace:
         while done < iterations:
             chunk = min(CHUNK, iterations - done)
             if chunk == CHUNK and graphs and self._warm:
-                if band not in self._graph:
+                key = (band, hessian)
+                if key not in self._graph:
                     with wp.ScopedCapture(device=dev, force_module_load=False) as capture:
                         self._iterations(CHUNK, band)
-                    self._graph[band] = capture.graph
-                wp.capture_launch(self._graph[band])
+                    self._graph[key] = capture.graph
+                wp.capture_launch(self._graph[key])
             else:
                 # Uncaptured: a remainder, inside a caller's capture, or the first chunk (which
                 # loads the modules).
@@ -168,9 +188,9 @@ class PcgWorkspace:
         for k in range(count):
             rz, rz_next = self.rz[k % 2], self.rz[(k + 1) % 2]
             self.kp.zero_()
-            if self.exact_hessian:
+            if self.hessian is not ElasticHessian.REST_STIFFNESS:
                 wp.launch(
-                    neohookean_kernels.neohookean_hessian_kernel,
+                    HESSIAN_KERNELS[self.hessian],
                     dim=(m.design_count, m.tet_count),
                     inputs=[*s._tet_inputs(), self.x, self.p],
                     outputs=[self.kp],

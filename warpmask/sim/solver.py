@@ -37,9 +37,9 @@ from warpmask.kernels import pcg as pcg_kernels
 from warpmask.kernels import pressure as pressure_kernels
 from warpmask.sim.band import BAND_MAX_UNKNOWNS, BandLayout, band_check, band_fits, slice_unknowns
 from warpmask.sim.contact import Contact, ContactBlock
-from warpmask.sim.material import MaterialModel
+from warpmask.sim.material import ElasticHessian, MaterialModel
 from warpmask.sim.model import Model, State
-from warpmask.sim.pcg import PcgWorkspace
+from warpmask.sim.pcg import HESSIAN_KERNELS, PcgWorkspace
 
 FIXED_LINE_SEARCH_STEPS = 12  # trial steps 1, 1/2, ..., 1/2048 of the fixed-iteration solve
 # [N/mm]: the least weight whose measures are within 5 % of a stiff limit (docs/contact_weight.md).
@@ -74,9 +74,14 @@ class SolverSettings:
     nodes within ``grid_band`` mm of the skin, grown by ``grid_margin`` mm (a node outside the
     box feels no contact).  The Newton step
     treats nodes within ``activation_margin`` mm outside the skin as touching (their Hessian
-    block only; forces act where phi < 0).  For the Neo-Hookean model the Newton steps use the
-    rest stiffness K (symmetric positive definite, so every PCG step is a descent direction)
-    unless ``exact_hessian``, whose Hessian may be indefinite far from the solution.  Once the
+    block only; forces act where phi < 0).  For the Neo-Hookean model the Newton steps' elastic
+    matrix is ``hessian`` (:class:`~warpmask.sim.material.ElasticHessian`): by default the
+    projected Hessian, positive semi-definite per tet (so every PCG step is a descent direction)
+    and the exact one where that is, so Newton converges quadratically at the end; the rest
+    stiffness K, which resists the flap's rotations, stalls far from the equilibrium.  A
+    fixed-iteration solve (the one a tape records) steps with K in place of the projected
+    Hessian, whose SVD has no derivative where singular values repeat (as at rest).  The adjoint
+    solve always uses the exact Hessian.  Once the
     relative residual is below ``curvature_below``, the tolerance solve's contact blocks add the
     skin's curvature (the positive semi-definite part of the exact contact Hessian): the
     Gauss-Newton blocks alone converge only linearly where the cushion sits deep in a curved
@@ -105,7 +110,7 @@ class SolverSettings:
     grid_margin: float = 10.0
     grid_band: float = 25.0
     activation_margin: float = 0.0
-    exact_hessian: bool = False
+    hessian: ElasticHessian = ElasticHessian.PROJECTED
     curvature_below: float = 0.1
     exact_below: float = 1e-2
     cuda_graphs: bool = True
@@ -330,14 +335,25 @@ class SolverQuasiStatic:
         wp.launch(pcg_kernels.difference_kernel, dim=u.shape, inputs=[x, self.rest], outputs=[u], device=m.device)
         return self._minus_k(u)
 
-    def _minus_hessian(self, x: wp.array, v: wp.array) -> wp.array:
-        """-H_elastic(x) v [N]: -K v for the linear model."""
-        if not self._neo_hookean or not self.settings.exact_hessian:
+    def _elastic_hessian(self, *, fixed: bool = False, exact: bool = False) -> ElasticHessian:
+        """The elastic matrix of a Newton step (of a fixed-iteration solve if ``fixed``; the exact
+        Hessian if ``exact``): always K for the linear model (its Hessian)."""
+        if not self._neo_hookean:
+            return ElasticHessian.REST_STIFFNESS
+        if exact:
+            return ElasticHessian.EXACT
+        kind = self.settings.hessian
+        return ElasticHessian.REST_STIFFNESS if fixed and kind is ElasticHessian.PROJECTED else kind
+
+    def _minus_hessian(self, x: wp.array, v: wp.array, hessian: ElasticHessian | None = None) -> wp.array:
+        """-H_elastic(x) v [N] (``hessian``: default the Newton steps'): -K v for the linear model."""
+        hessian = self._elastic_hessian() if hessian is None else hessian
+        if hessian is ElasticHessian.REST_STIFFNESS:
             return self._minus_k(v)[0]
         m = self.model
         out = self._zeros(wp.vec3d)
         wp.launch(
-            neohookean_kernels.neohookean_hessian_kernel,
+            HESSIAN_KERNELS[hessian],
             dim=(m.design_count, m.tet_count),
             inputs=[*self._tet_inputs(), x, v],
             outputs=[out],
@@ -406,16 +422,17 @@ class SolverQuasiStatic:
             )
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_kernel, dim=r.shape, inputs=[minus], outputs=[r], device=m.device)
-            lam, _, _ = self._cg(x, r, block, iterations, tolerance, band=True)
+            exact = self._elastic_hessian(exact=True)
+            lam, _, _ = self._cg(x, r, block, iterations, tolerance, band=True, hessian=exact)
             if self.band is not None and not np.isfinite(lam.numpy()).all():
                 # K plus the exact contact blocks is not positive definite there: no Cholesky
                 # factor; the block-Jacobi PCG (conjugate gradients need no definiteness to start).
-                lam, _, _ = self._cg(x, r, block, iterations, tolerance)
+                lam, _, _ = self._cg(x, r, block, iterations, tolerance, hessian=exact)
             hl = self._zeros(wp.vec3d)
             wp.launch(
                 pcg_kernels.hessian_apply_kernel,
                 dim=r.shape,
-                inputs=[m.fixed, lam, self._minus_hessian(x, lam), block],
+                inputs=[m.fixed, lam, self._minus_hessian(x, lam, exact), block],
                 outputs=[hl],
                 device=m.device,
             )
@@ -436,8 +453,10 @@ class SolverQuasiStatic:
         *,
         band: bool = False,
         active=None,
+        hessian: ElasticHessian | None = None,
     ):
-        """Solve (H(x) + C) p = r0 from p = 0; with a tolerance (one, or one per design), stop
+        """Solve (H(x) + C) p = r0 from p = 0 (H: ``hessian``, default the Newton steps'
+        elastic matrix, see :meth:`_elastic_hessian`); with a tolerance (one, or one per design), stop
         early (reads back).
 
         Without a tolerance, the iteration freezes once r.z falls 1e16-fold from its start or
@@ -452,10 +471,13 @@ class SolverQuasiStatic:
         design of a batch stops iterating once it has converged, and ``active`` (D,) bool
         leaves designs out from the start.
         """
+        hessian = self._elastic_hessian() if hessian is None else hessian
         if not self._grad:
             if self._workspace is None:
                 self._workspace = PcgWorkspace(self, graphs=self.settings.cuda_graphs, band=self.band)
-            return self._workspace.solve(x, r0, block, iterations, tolerance, scale, band=band, active=active)
+            return self._workspace.solve(
+                x, r0, block, iterations, tolerance, scale, band=band, active=active, hessian=hessian
+            )
         m = self.model
         dev = m.device
         shape = r0.shape
@@ -485,7 +507,7 @@ class SolverQuasiStatic:
         rz0 = rz.numpy().copy() if tolerance is not None else None
         done = 0
         for it in range(iterations):
-            minus_kp = self._minus_hessian(x, p)
+            minus_kp = self._minus_hessian(x, p, hessian)
             hp = self._zeros(wp.vec3d)
             wp.launch(
                 pcg_kernels.hessian_apply_kernel,
@@ -656,7 +678,7 @@ class SolverQuasiStatic:
             g, block, energy, _, _ = self.gradient(x)
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=dev)
-            p, _, scale = self._cg(x, r, block, s.cg_iterations, None, scale)
+            p, _, scale = self._cg(x, r, block, s.cg_iterations, None, scale, hessian=self._elastic_hessian(fixed=True))
             # Line search on the device: the least energy among a fixed set of steps.
             table = self._zeros(wp.float64, (m.design_count, len(trial_steps)))
             wp.launch(
