@@ -23,3 +23,8 @@ def test_richardson_makes_no_estimate_where_the_levels_do_not_converge_monotonic
     assert rich["spread"] == pytest.approx((68.18 - 62.68) / 65.98)
     assert richardson([1.0, 1.5, 1.6]) is not None and richardson([1.0, 1.1, 1.3])["converged"] is None
     assert richardson([1.0, None, 2.0]) is None
+
+
+def test_richardson_makes_no_estimate_from_barely_shrinking_differences():
+    rich = richardson([4.288e-4, 2.686e-4, 1.508e-4])  # order 0.44: the extrapolation would go negative
+    assert rich["converged"] is None and rich["spread"] == pytest.approx((4.288e-4 - 1.508e-4) / 1.508e-4)

@@ -22,12 +22,15 @@ point-triangle distance query); and the refinement-converging measures of
 
 Richardson: from the three levels f1, f2, f3 of an axis (spacing ratio 2), the observed order
 p = log2((f1 - f2) / (f2 - f3)) and f_inf = f3 + (f3 - f2) / (2^p - 1), where the two differences
-have the same sign and shrink (monotone convergence); otherwise no estimate is made and the
-table gives the levels' spread (max - min) / |f3| instead.  Each level's error is
+have the same sign and shrink (monotone convergence) with p >= 0.5 (a slower one would extrapolate
+far beyond the levels); otherwise no estimate is made and the table gives the levels' spread
+(max - min) / |f3| instead.  Each level's error is
 |f - f_inf| / |f_inf|; the level at the library's defaults is starred.  An estimate from three levels
 assumes the asymptotic range; the table gives the levels so the reader can judge.
 
-Writes the markdown ``--out`` and a JSON beside it (same stem), rewritten after every case.
+Writes the markdown ``--out`` and a JSON beside it (same stem), rewritten after every case; a
+``STEM_reading.md`` beside ``--out`` (the reading of the tables, written by hand) is included after
+the header.  ``--render JSON`` rewrites the markdown from a stored JSON without fitting.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ MEASURES = (  # key in a level's row, label, number format
     ("rms_pressure_MPa", "RMS pressure [MPa]", ".4g"),
     ("contact_area_mm2", "contact area [mm^2]", ".4g"),
 )
+MIN_ORDER = 0.5  # below it the differences shrink too slowly to extrapolate from three levels
 DEFAULT_FACES = ("ict_id01_neutral", "ict_id03_neutral", "niosh_medium_face")
 
 
@@ -104,7 +108,8 @@ def level_row(case: dict, settings: dict, device: str) -> dict:
 def richardson(values: list) -> dict | None:
     """The observed order and converged estimate of three levels at spacing ratio 2, and each
     level's relative error against the estimate; where the differences do not shrink
-    monotonically, no estimate but the levels' spread (max - min) / |f3|; None where a value is missing."""
+    monotonically or at an order below MIN_ORDER, no estimate but the levels' spread
+    (max - min) / |f3|; None where a value is missing."""
     if len(values) != 3 or any(v is None or not math.isfinite(v) for v in values):
         return None
     f1, f2, f3 = values
@@ -115,6 +120,13 @@ def richardson(values: list) -> dict | None:
         return {"order": None, "converged": None, "errors": [None] * 3, "spread": (max(values) - min(values)) / abs(f3)}
     else:
         order = math.log2(d1 / d2)
+        if order < MIN_ORDER:  # barely shrinking differences: an extrapolation far beyond the levels
+            return {
+                "order": order,
+                "converged": None,
+                "errors": [None] * 3,
+                "spread": (max(values) - min(values)) / abs(f3),
+            }
         limit = f3 - d2 / (2.0**order - 1.0)
     errors = [abs(v - limit) / abs(limit) if limit else None for v in values]
     return {"order": order, "converged": limit, "errors": errors}
@@ -139,12 +151,14 @@ def study_case(case: dict, base: dict, spacings: list, device: str) -> dict:
             print(json.dumps({"case": case["label"], "axis": axis, **row}), flush=True)
             base_row = row if settings == base else base_row
             rows.append(row)
-        ok = all(r.get("status") == "converged" for r in rows)
-        entry["axes"][axis] = {
-            "levels": rows,
-            "richardson": {k: richardson([r.get(k) for r in rows]) if ok else None for k, _, _ in MEASURES},
-        }
+        entry["axes"][axis] = {"levels": rows, "richardson": _estimates(rows)}
     return entry
+
+
+def _estimates(rows: list) -> dict:
+    """Each measure's Richardson estimate over an axis's levels (None unless every level converged)."""
+    ok = all(r.get("status") == "converged" for r in rows)
+    return {k: richardson([r.get(k) for r in rows]) if ok else None for k, _, _ in MEASURES}
 
 
 def _cell(v, spec: str) -> str:
@@ -175,6 +189,9 @@ def write_report(entries: list, out: Path, header: dict, finished: bool) -> None
         " analogues, reported beside them in every fit.",
         "",
     ]
+    reading = out.with_name(f"{out.stem}_reading.md")  # the hand-written reading of the tables, if any
+    if reading.is_file():
+        lines += [reading.read_text().strip(), ""]
     for entry in entries:
         lines += [f"## {entry['case']}", ""]
         if "error" in entry:
@@ -254,8 +271,17 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser.add_argument(
         "--base", nargs=3, type=int, metavar=("N_U", "N_T", "N_H"), help="the base shell (default 11 50 2)"
     )
+    parser.add_argument("--render", type=Path, help="rewrite --out from this study JSON (no fits)")
     parser.add_argument("--base-spacing", type=float, default=BASE["grid_spacing"], help="the shell axes' grid [mm]")
     args = parser.parse_args(argv)
+    if args.render:
+        stored = json.loads(args.render.read_text())
+        for entry in stored["cases"]:
+            for data in entry.get("axes", {}).values():
+                data["richardson"] = _estimates(data["levels"])
+        write_report(stored["cases"], args.out, stored["header"], stored["finished"])
+        print(public_path(str(args.out)))
+        return 0
     data = os.environ.get("WARPMASK_DATA")
     todo = cases(args.faces, Path(data) if data else None, args.scene)
     if args.only:
