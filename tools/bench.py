@@ -55,12 +55,13 @@ STUDIES = {  # command name: (module of tools, what it measures)
     "hertz": ("hertz_study", "Hertz contact: refinement, block size, Poisson's ratio (docs/hertz.md)"),
     "convergence": ("convergence_study", "the fit's measures under refinement of the contact grid and the shell"),
     "material": ("material_model_study", "model error: the linear material against Neo-Hookean, every shipped scene"),
+    "refined": ("refined_designs", "each design's start and result re-fitted from rest on a refined shell"),
     "pareto": ("pareto_front", "E_leak against E_comf over the objective's weights, equal strap (docs/pareto.md)"),
     "ray": ("ray_throughput", "the batch through Ray against the plain batch, per worker count"),
     "mould": ("mould_study", "the casting mould of designed cushions: pieces, checks, time"),
     "device-agreement": ("device_agreement", "the fit and a design on the CPU and a GPU: their differences"),
 }
-CPU_STUDIES = tuple(name for name in STUDIES if name not in ("ray", "mould", "device-agreement"))
+CPU_STUDIES = tuple(name for name in STUDIES if name not in ("ray", "mould", "device-agreement", "refined"))
 RENDERS = [
     ["speed-error"],
     ["gradients", "--render"],
