@@ -92,6 +92,8 @@ def test_batched_evaluation_equals_separate_fits():
         alone = fit(coarse_setup() if r.candidate.label == "generic" else _with_design(baseline), SETTINGS)
         assert r.terms["E_leak"] == pytest.approx(alone.measures.e_leak, rel=1e-6)
         assert r.terms["E_comf"] == pytest.approx(alone.measures.e_comf, rel=1e-6)
+        assert r.terms["seal_variation"] == pytest.approx(alone.measures.resolved.seal_variation, rel=1e-6)
+        assert r.terms["rms_pressure_MPa"] == pytest.approx(alone.measures.resolved.rms_pressure, rel=1e-6)
         assert r.solves[0]["status"] == "converged"
     assert results[0].terms["E_leak"] != pytest.approx(results[1].terms["E_leak"], rel=1e-3)
 

@@ -425,9 +425,13 @@ def evaluate_candidates(
 
 def _terms(measures: list, weights: np.ndarray) -> dict:
     """A candidate's measures over its expressions (``measures``, one per face): the weighted
-    means of E_leak, E_comf, the total force and the contact area, the largest peak pressure."""
+    means of E_leak, E_comf, the total force and the contact area, the largest peak pressure, and
+    the weighted means of the refinement-converging seal variation and RMS pressure."""
     touching = all(m.in_contact for m in measures)
+    resolved = lambda get: float(sum(w * get(m.resolved) for w, m in zip(weights, measures))) if touching else None  # noqa: E731
     return {
+        "seal_variation": resolved(lambda r: r.seal_variation),
+        "rms_pressure_MPa": resolved(lambda r: r.rms_pressure),
         "E_leak": float(sum(w * m.e_leak for w, m in zip(weights, measures))),
         "E_comf": float(sum(w * m.e_comf for w, m in zip(weights, measures))) if touching else None,
         "total_force_N": float(sum(w * m.total_force for w, m in zip(weights, measures))),
@@ -600,9 +604,9 @@ def compare_markdown(summary: dict, *, heading: bool = True) -> str:
         "at, no air. A cushion that presses less wins E_leak and E_comf here by pressing less; the tables above "
         "compare at equal strap force.",
         "",
-        "| cushion | E_leak | E_comf [MPa²] | total force [N] | peak pressure [MPa] | contact area [mm²] | fit "
-        "residual | status |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+        "| cushion | E_leak | E_comf [MPa²] | total force [N] | peak pressure [MPa] | contact area [mm²] | seal "
+        "variation | RMS pressure [MPa] | fit residual | status |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for c in summary["cushions"]:
         residual = max((s["relative_residual"] for s in c["solves"]), default=None)
@@ -622,6 +626,7 @@ def compare_markdown(summary: dict, *, heading: bool = True) -> str:
             f"| {c['label']} | {_fmt(c.get('E_leak'), '.4g')} | {_fmt(c.get('E_comf'), '.4g')} | "
             f"{_fmt(c.get('total_force_N'), '.3g')} | "
             f"{_fmt(c.get('max_pressure_MPa'), '.3g')} | {_fmt(c.get('contact_area_mm2'), '.4g')} | "
+            f"{_fmt(c.get('seal_variation'), '.3g')} | {_fmt(c.get('rms_pressure_MPa'), '.3g')} | "
             f"{_fmt(residual, '.1e')} | {status} |"
         )
     w = summary["winners"]
