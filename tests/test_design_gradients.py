@@ -208,3 +208,14 @@ def test_offset_ratio_is_one_plus_thickness_times_the_profile_curvature():
         kappa = (d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.linalg.norm(d1, axis=1) ** 3
         err = np.abs(ratio.numpy()[0, j, inner] - (1.0 + 3.0 * kappa))
         assert err.max() < 1e-4, (np.argmax(err), err.max())
+
+
+def test_adjoint_gradient_of_a_neo_hookean_cushion_matches_central_differences():
+    # The adjoint solves with the exact Neo-Hookean Hessian (the Newton steps use the projected
+    # one): with the rest stiffness there, as before, this gradient was off.
+    design_map = DesignMap(coarse_setup(material={"model": "neo-hookean"}).model, solver_settings=TIGHT)
+    rng = np.random.default_rng(0)
+    z = 0.3 * rng.normal(size=design_map.variable_count)
+    base, errors = _directional_errors(design_map, z, rng.normal(size=(3, z.size)))
+    assert base.adjoint_residual < 1e-8
+    assert errors.max() < 1e-4, errors
