@@ -91,8 +91,9 @@ def _clamped(value: wp.float64):
 
 
 @wp.func
-def projected_stress_differential(f: wp.mat33d, df: wp.mat33d, mu: wp.float64, lam: wp.float64):
-    """dP+ : the Neo-Hookean dP/dF with its negative eigenvalues clamped at 0, applied to dF."""
+def projection(f: wp.mat33d, mu: wp.float64, lam: wp.float64):
+    """The eigensystem of dP/dF at F, clamped: (U, V, A+, the symmetric and the twist eigenvalues of
+    the pairs (0, 1), (0, 2), (1, 2) clamped at 0); see :func:`apply_projection`."""
     u, s, v = wp.svd3(f)
     flip = wp.diag(wp.vec3d(wp.float64(1.0), wp.float64(1.0), wp.float64(-1.0)))
     if wp.determinant(u) < wp.float64(0.0):  # rotations, not reflections: s[2] carries the sign
@@ -116,16 +117,25 @@ def projected_stress_differential(f: wp.mat33d, df: wp.mat33d, mu: wp.float64, l
     )
     q, eig = wp.eig3(a)
     a_plus = q @ wp.diag(wp.vec3d(_clamped(eig[0]), _clamped(eig[1]), _clamped(eig[2]))) @ wp.transpose(q)
-    g = wp.transpose(u) @ df @ v
-    diag = a_plus @ wp.vec3d(g[0, 0], g[1, 1], g[2, 2])
-    out = wp.diag(diag)
     m = mu - lam * log_j
+    pairs = wp.vec3d(s[0] * s[1], s[0] * s[2], s[1] * s[2])
+    sym = wp.vec3d(_clamped(mu + m / pairs[0]), _clamped(mu + m / pairs[1]), _clamped(mu + m / pairs[2]))
+    twist = wp.vec3d(_clamped(mu - m / pairs[0]), _clamped(mu - m / pairs[1]), _clamped(mu - m / pairs[2]))
+    return u, v, a_plus, sym, twist
+
+
+@wp.func
+def apply_projection(u: wp.mat33d, v: wp.mat33d, a_plus: wp.mat33d, sym: wp.vec3d, twist: wp.vec3d, df: wp.mat33d):
+    """dP+ : dF, the clamped dP/dF of :func:`projection` applied to dF."""
+    g = wp.transpose(u) @ df @ v
+    out = wp.diag(a_plus @ wp.vec3d(g[0, 0], g[1, 1], g[2, 2]))
     for i in range(3):
         for j in range(i + 1, 3):
-            sym = HALF * (g[i, j] + g[j, i]) * _clamped(mu + m / (s[i] * s[j]))
-            twist = HALF * (g[i, j] - g[j, i]) * _clamped(mu - m / (s[i] * s[j]))
-            out[i, j] = sym + twist
-            out[j, i] = sym - twist
+            k = i + j - 1  # the pair's index: (0, 1) 0, (0, 2) 1, (1, 2) 2
+            even = HALF * (g[i, j] + g[j, i]) * sym[k]
+            odd = HALF * (g[i, j] - g[j, i]) * twist[k]
+            out[i, j] = even + odd
+            out[j, i] = even - odd
     return u @ out @ wp.transpose(v)
 
 
@@ -148,7 +158,6 @@ def neohookean_projected_hessian_kernel(
     t = tet_nodes(tets, e)
     dm_inv = inv_dm[d, e]
     mu, lam = lame(young, poisson)
-    dp = projected_stress_differential(
-        deformation_gradient(x, d, t, dm_inv), deformation_gradient(v, d, t, dm_inv), mu, lam
-    )
+    u, w, a_plus, sym, twist = projection(deformation_gradient(x, d, t, dm_inv), mu, lam)
+    dp = apply_projection(u, w, a_plus, sym, twist, deformation_gradient(v, d, t, dm_inv))
     scatter_stress(out, d, t, volume[d, e], dp, dm_inv)

@@ -135,3 +135,35 @@ def test_the_neo_hookean_fit_of_the_default_cushion_converges_on_the_projected_h
     again, check = exact.solve(state)
     assert check.status == [SolveStatus.CONVERGED] and check.newton_iterations <= 6
     assert np.abs(again.positions.numpy() - state.positions.numpy()).max() < 1e-4  # [mm]
+
+
+def test_the_band_of_the_projected_hessian_solves_the_newton_step_exactly():
+    # The swept shell's H+ + C factored as a band (assembled by kernels/band_solve.py) against a
+    # dense solve of the NumPy projection above plus the contact blocks, on the free unknowns.
+    from dataclasses import replace
+
+    from warpmask.commands.placement import setup_scene
+    from warpmask.geometry.sweep import ShellResolution
+    from warpmask.io.scene import load_scene
+    from warpmask.kernels import pcg as pcg_kernels
+
+    scene = replace(load_scene("default"), resolution=ShellResolution(n_u=7, n_t=12, n_h=2))
+    linear = setup_scene(scene).model
+    model = setup_scene(replace(scene, material=replace(scene.material, model=MaterialModel.NEO_HOOKEAN))).model
+    rest, fitted = model.rest_numpy(0), SolverQuasiStatic(linear).solve(linear.state())[0].positions.numpy()[0]
+    x = 0.5 * (rest + fitted)  # compressed, turning and touching: H+ is neither K nor H
+    solver = SolverQuasiStatic(model, SolverSettings())
+    assert solver.band is not None
+    xw = wp.array(x[None], dtype=wp.vec3d, device="cpu")
+    g, block = solver.gradient(xw)[:2]
+    r = wp.zeros_like(g)
+    wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[model.fixed, g], outputs=[r], device="cpu")
+    step, iterations, _ = solver._cg(xw, r, block, 100, 1e-10, band=True)
+    assert iterations == 0  # the band's exact solve, no PCG iteration
+    dense = _reference_hessian(rest, model.topology.tets, x, project=True)
+    for i, c in enumerate(block.numpy()[0]):
+        dense[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] += c
+    free = (3 * np.flatnonzero(~model.topology.fixed)[:, None] + np.arange(3)).ravel()
+    expected = np.linalg.solve(dense[np.ix_(free, free)], r.numpy()[0].ravel()[free])
+    got = step.numpy()[0].ravel()[free]
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-6 * np.abs(expected).max())

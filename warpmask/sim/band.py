@@ -4,8 +4,9 @@ Each t-slice of the shell couples only to its two neighbours, so K + C (C the co
 block cyclic tridiagonal in the slices (``kernels/band_solve.py``).  :class:`BandFactor` assembles
 K's band once per rest shape, factors K + C once per Newton step (a block Cholesky, one thread
 block per design) and solves with the factor: the Newton step of the linear model is then exact,
-with no PCG iteration, and for a Hessian that is not K + C (the Neo-Hookean model's exact
-Hessian) the factor of the band preconditions the PCG.
+with no PCG iteration.  The Neo-Hookean model's projected Hessian H+(x) is assembled into a band
+of its own every Newton step and factored the same way (an exact step again); for its exact
+Hessian the factor of K + C preconditions the PCG.
 
 Shapes: D designs, S slices, P free nodes a slice, B = 3P unknowns a slice; blocks [N/mm].
 """
@@ -158,6 +159,7 @@ class BandFactor:
         self.rhs = wp.zeros((d, s, b, 1), dtype=wp.float64, device=m.device)
         self.forward = wp.zeros((d, s + 1, b, 1), dtype=wp.float64, device=m.device)  # index 0 stays zero
         self.x = wp.zeros((d, s, b, 1), dtype=wp.float64, device=m.device)
+        self._projected = None  # (diagonal, upper, seam) of H+(x), allocated at first use
         self._factor = band_kernels.factor_kernel(b)
         self._solve = band_kernels.solve_kernel(b)
         wp.launch(
@@ -168,21 +170,42 @@ class BandFactor:
             device=m.device,
         )
 
-    def factor(self, contact_block: wp.array, running: wp.array) -> None:
-        """Factor K + C for the designs with ``running[d] != 0`` (C: (D, N) mat33d [N/mm]); a
-        design whose K + C is not positive definite gets a non-finite factor, so a non-finite solve."""
+    def assemble_projected(self, solver, x: wp.array) -> None:
+        """The band of the Neo-Hookean projected Hessian H+(x) (``x`` (D, N) vec3d [mm]) into
+        this factor's second set of blocks, for :meth:`factor` with ``projected``."""
+        if self._projected is None:
+            shape = self.diagonal.shape
+            self._projected = tuple(
+                wp.zeros(s, dtype=wp.float64, device=self.device) for s in (shape, shape, self.seam.shape)
+            )
+        for blocks in self._projected:
+            blocks.zero_()
         layout = self.layout
+        wp.launch(
+            band_kernels.band_projected_hessian_kernel,
+            dim=(x.shape[0], solver.model.tet_count),
+            inputs=[*solver._tet_inputs(), layout.node_slice, layout.node_slot, x],
+            outputs=list(self._projected),
+            device=self.device,
+        )
+
+    def factor(self, contact_block: wp.array, running: wp.array, *, projected: bool = False) -> None:
+        """Factor K + C (H+ + C with ``projected``: the band :meth:`assemble_projected` left) for
+        the designs with ``running[d] != 0`` (C: (D, N) mat33d [N/mm]); a design whose matrix is
+        not positive definite gets a non-finite factor, so a non-finite solve."""
+        layout = self.layout
+        diagonal, upper, seam = self._projected if projected else (self.diagonal, self.upper, self.seam)
         wp.launch(
             band_kernels.band_diagonal_kernel,
             dim=self.shifted.shape[:3],
-            inputs=[self.diagonal, contact_block, layout.slice_nodes],
+            inputs=[diagonal, contact_block, layout.slice_nodes],
             outputs=[self.shifted],
             device=self.device,
         )
         wp.launch_tiled(
             self._factor,
             dim=[self.shifted.shape[0]],
-            inputs=[running, self.shifted, self.upper, self.seam],
+            inputs=[running, self.shifted, upper, seam],
             outputs=[self.lower, self.sub, self.row],
             block_dim=BLOCK_DIM,
             device=self.device,

@@ -11,9 +11,9 @@ a launch, not by its arithmetic, and a graph launches the chunk's 80 operations 
 
 With ``band`` (a swept shell whose slices are small enough, see
 :class:`~warpmask.sim.solver.Preconditioner`), a system whose matrix is K + C is solved exactly
-by the factor of its periodic block band (:mod:`warpmask.sim.band`), with no PCG iteration; one
-with the Neo-Hookean model's Hessian H(x) + C (exact, or projected per tet) runs the PCG
-preconditioned by that factor.
+by the factor of its periodic block band (:mod:`warpmask.sim.band`), with no PCG iteration, and so
+is one whose matrix is the Neo-Hookean model's projected Hessian H+(x) + C (its own band, assembled
+every step); one with the exact Hessian H(x) + C runs the PCG preconditioned by the factor of K + C.
 """
 
 from __future__ import annotations
@@ -111,6 +111,16 @@ class PcgWorkspace:
             self.running_flags.fill_(1)  # a memset: a fixed solve may be inside a caller's capture
         else:
             self.running_flags.assign(running.astype(np.int32))
+        if band and hessian is ElasticHessian.PROJECTED:
+            # H+ + C is a band too: assembled and factored, it solves the step exactly.  Where
+            # the clamping left a zero mode (no Cholesky factor), the PCG below takes the step.
+            self.band.assemble_projected(s, x)
+            self.band.factor(self.block, self.running_flags, projected=True)
+            self.band.solve(self.r, self.step, self.running_flags)
+            if np.isfinite(self.step.numpy()).all():
+                self.band_solves += 1
+                return wp.clone(self.step), 0, self.scale
+            self.step.zero_()
         if band:
             self.band.factor(self.block, self.running_flags)
             if hessian is ElasticHessian.REST_STIFFNESS:  # the matrix is K + C: its band's factor solves it exactly
