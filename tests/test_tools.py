@@ -26,6 +26,7 @@ QUICK_RESULTS = (  # what each study of all --quick writes (tools/bench.py: outp
     "contact_weight.json",
     "fit_results.json",
     "convergence.json",
+    "material_model.json",
     "benchmarks.md",
 )
 

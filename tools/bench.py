@@ -13,7 +13,8 @@ a 400-tet cushion (5 x 20 x 2) on a 2 mm contact grid, one repeat, one design st
 for ``faces`` the default scene alone (tests/test_tools.py; 70-90 s on 2 busy CPU cores).
 
 Left out of ``all``: ``device-agreement`` (needs a GPU), ``ray`` (needs the Ray extra and starts a
-cluster) and ``mould`` (needs the manifold3d extra and cushions designed beforehand); ``batch``
+cluster), ``mould`` (needs the manifold3d extra and cushions designed beforehand) and ``refined``
+(needs the designs of a ``design-results`` run: ``--runs``); ``batch``
 where the ICT-FaceKit model is not found under WARPMASK_DATA. Left out of ``all --quick``, each too
 slow even at its smallest (2-core CPU): ``parts`` (its Neo-Hookean variants run to the 400-iteration
 Newton cap on every mesh tried: about 45 s), ``batch`` (two ``warpmask batch`` processes at the
@@ -157,6 +158,7 @@ def quick_settings(scene: str) -> dict[str, list[str]]:
         "tissue": ["--scene", scene, "--repeat", "1"],
         "contact-weight": ["--scenes", scene, "--weights", "100", "1000", "--repeat", "1", "--newton-cap", "0"],
         "faces": ["--only", "default"],
+        "material": ["--scenes", scene],
         "convergence": ["--scene", scene, "--base", "5", "20", "2", "--base-spacing", "2", "--spacings", "4", "2", "1"],
     }
 
