@@ -44,6 +44,8 @@ from warpmask.sim.pcg import HESSIAN_KERNELS, PcgWorkspace
 FIXED_LINE_SEARCH_STEPS = 12  # trial steps 1, 1/2, ..., 1/2048 of the fixed-iteration solve
 # [N/mm]: the least weight whose measures are within 5 % of a stiff limit (docs/contact_weight.md).
 DEFAULT_CONTACT_WEIGHT = 300.0
+# The factors of a stalled design's contact weights in its continuation (SolverQuasiStatic.solve).
+CONTACT_CONTINUATION = (1.0 / 30.0, 1.0 / 10.0, 1.0 / 3.0, 1.0)
 
 
 class SolveMode(Enum):
@@ -131,6 +133,7 @@ class SolveReport:
     time_s: float
     energy: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [N mm]
     band_solves: int = 0  # exact band solves (Newton steps that needed no PCG iteration)
+    continued: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # solved by the weight continuation
 
     @property
     def converged(self) -> bool:
@@ -147,6 +150,7 @@ class SolveReport:
             contact_force_norm=self.contact_force_norm[k],
             max_penetration=self.max_penetration[k],
             energy=self.energy[k] if self.energy.size else self.energy,
+            continued=self.continued[k] if self.continued.size else self.continued,
         )
 
     def to_mapping(self, design: int = 0) -> dict:
@@ -160,6 +164,7 @@ class SolveReport:
             "newton_iterations": self.newton_iterations,
             "cg_iterations": self.cg_iterations,
             "band_solves": self.band_solves,
+            "weight_continuation": bool(self.continued[design]) if self.continued.size else False,
             "time_s": self.time_s,
         }
 
@@ -586,9 +591,38 @@ class SolverQuasiStatic:
                 device=self.model.device,
             )
             x, more_newton, more_cg = self._newton(restart, band=False)
+            newton, cg_total = newton + more_newton, cg_total + more_cg
+            report = self.report(x, newton, cg_total, time.perf_counter() - start)
+        stalled = np.array([st in (SolveStatus.NOT_CONVERGED, SolveStatus.NON_FINITE) for st in report.status])
+        if stalled.any():
+            x, more_newton, more_cg = self._continuation(state.positions, x, stalled, band=band)
             report = self.report(x, newton + more_newton, cg_total + more_cg, time.perf_counter() - start)
+            report.continued = stalled
         report.band_solves = self._band_solves() - solves
         return State(positions=x), report
+
+    def _continuation(self, start: wp.array, x: wp.array, stalled: np.ndarray, *, band: bool):
+        """The ``stalled`` designs solved again from ``start`` with their contact weights raised
+        along :data:`CONTACT_CONTINUATION`, each level from the last one's equilibrium (the others
+        stay at ``x``, converged); returns the positions and the Newton and PCG iterations.
+
+        A stiff penalty where the flap's edge meets a concave crease of the skin (the nose-cheek
+        fold) makes a contact energy whose Newton steps from rest find no descent; a soft one
+        lets the edge slide out of the fold first, and each raise is a small correction."""
+        m = self.model
+        restart = self._zeros(wp.vec3d)
+        flags = wp.array(stalled.astype(np.int32), dtype=wp.int32, device=m.device)
+        wp.launch(pcg_kernels.select_kernel, dim=x.shape, inputs=[flags, start, x], outputs=[restart], device=m.device)
+        weights = self.contact.weights_host.copy()
+        newton = cg = 0
+        try:
+            for factor in CONTACT_CONTINUATION:
+                self.contact.set_weights(np.where(stalled[:, None], factor * weights, weights))
+                restart, more_newton, more_cg = self._newton(restart, band=band)
+                newton, cg = newton + more_newton, cg + more_cg
+        finally:
+            self.contact.set_weights(weights)
+        return restart, newton, cg
 
     def _band_solves(self) -> int:
         """Exact band solves made so far by this solver's workspace (0 before it has one)."""
