@@ -14,14 +14,15 @@ for ``faces`` the default scene alone (tests/test_tools.py; 70-90 s on 2 busy CP
 
 Left out of ``all``: ``device-agreement`` (needs a GPU), ``ray`` (needs the Ray extra and starts a
 cluster), ``mould`` (needs the manifold3d extra and cushions designed beforehand) and ``refined``
-(needs the designs of a ``design-results`` run: ``--runs``); ``batch``
-where the ICT-FaceKit model is not found under WARPMASK_DATA. Left out of ``all --quick``, each too
-slow even at its smallest (2-core CPU): ``parts`` (its Neo-Hookean variants run to the 400-iteration
-Newton cap on every mesh tried: about 45 s), ``batch`` (two ``warpmask batch`` processes at the
-default 2,500 tets: about 35 s), ``design-results`` (one design and ``warpmask compare``'s seal
-searches on four cushions: about 2 minutes), ``hertz`` (ten blocks of up to 117,000 tets: about
-70 s; tests/test_hertz.py checks five of the same cases) and ``pareto`` (a design per weight and the
-seal searches of every cushion: minutes)."""
+(needs the designs of a ``design-results`` run: ``--runs``); ``batch`` and ``robustness`` where
+the ICT-FaceKit model is not found under WARPMASK_DATA. Left out of ``all --quick``, each too slow
+even at its smallest (2-core CPU): ``parts`` (its rest-stiffness Neo-Hookean variant runs to the
+Newton cap: about 45 s), ``batch`` (two ``warpmask batch`` processes at the default 2,500 tets:
+about 35 s), ``design-results`` (one design and ``warpmask compare``'s seal searches on four
+cushions: about 2 minutes), ``hertz`` (ten blocks of up to 117,000 tets: about 70 s;
+tests/test_hertz.py checks five of the same cases), ``pareto`` (a design per weight and the seal
+searches of every cushion: minutes) and ``robustness`` (a design per perturbed face: about 15 s
+each)."""
 
 from __future__ import annotations
 
@@ -57,6 +58,7 @@ STUDIES = {  # command name: (module of tools, what it measures)
     "convergence": ("convergence_study", "the fit's measures under refinement of the contact grid and the shell"),
     "material": ("material_model_study", "model error: the linear material against Neo-Hookean, every shipped scene"),
     "refined": ("refined_designs", "each design's start and result re-fitted from rest on a refined shell"),
+    "robustness": ("robustness_study", "scans as they come: perturbed shared faces and sampled faces with expressions"),
     "pareto": ("pareto_front", "E_leak against E_comf over the objective's weights, equal strap (docs/pareto.md)"),
     "ray": ("ray_throughput", "the batch through Ray against the plain batch, per worker count"),
     "mould": ("mould_study", "the casting mould of designed cushions: pieces, checks, time"),
@@ -141,6 +143,7 @@ def outputs(docs: Path) -> dict[str, list[str]]:
         "hertz": ["--out", str(docs / "hertz.md")],
         "pareto": ["--out", str(docs / "pareto.md")],
         "convergence": ["--out", str(docs / "convergence.md")],
+        "robustness": ["--out", str(docs / "robustness.md")],
         "material": ["--out", str(docs / "material_model.md")],
     }
 
@@ -177,8 +180,8 @@ def cpu_runs(out: Path | None, quick: bool) -> list[tuple[str, list[str]]]:
     where = outputs(out) if out else {"fit": ["--out", "docs/bench/fit_cpu.json"], "hertz": ["--out", "docs/hertz.md"]}
     runs = [(study, where.get(study, [])) for study in CPU_STUDIES]
     if not face_model(None).is_file():
-        print(f"all: batch skipped: no face model at {face_model(None)} (set WARPMASK_DATA)", flush=True)
-        runs = [run for run in runs if run[0] != "batch"]
+        print(f"all: batch and robustness skipped: no face model at {face_model(None)} (set WARPMASK_DATA)", flush=True)
+        runs = [run for run in runs if run[0] not in ("batch", "robustness")]
     return runs
 
 
