@@ -86,6 +86,21 @@ def test_a_closed_surface_has_no_direction_it_looks_along():
         find_orientation(face)
 
 
+def test_a_scan_with_a_closed_back_of_the_head_is_read_from_its_open_face_piece(headform):
+    # The face and, as a separate piece, a closed sphere behind it (the back of a head): all the
+    # normals together nearly cancel, the face's own do not; turned a quarter, it comes back.
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=100.0)  # all normals together: 0.14 of one
+    back = sphere.vertices + np.array([0.0, 20.0, -170.0])
+    vertices = np.concatenate([headform.vertices, back])
+    triangles = np.concatenate([headform.triangles, sphere.faces + len(headform.vertices)])
+    whole = face_from_arrays(vertices, triangles, name="face and back of head")
+    found = find_orientation(whole)
+    assert found.angle_deg == pytest.approx(0.0, abs=1e-9)
+    r = _rotation([1, 0, 0], 90.0)
+    turned = orient_face(_turned(whole, r))
+    assert turned.rotation is not None and np.allclose(turned.rotation @ r, np.eye(3), atol=1e-12)
+
+
 def test_a_turned_scan_file_is_set_up_as_the_unturned_one_and_the_result_says_so(tmp_path, headform):
     r = _rotation([1, 0, 0], -90.0)  # a Z-up export: the face looks along -Y
     path = tmp_path / "z_up.ply"

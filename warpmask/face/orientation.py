@@ -3,8 +3,9 @@ exported in another axis convention (Z up, a face looking along -Y, any rotation
 the head frame (+Z out of the face, +Y up) before landmarks are looked for.
 
 1. **Forward** (the direction the face looks): the area-weighted mean of the triangle normals of
-   the open scan (its triangles wound counter-clockwise seen from outside); a surface whose
-   normals cancel (a closed head, a sphere) has none, and the scene must give it.
+   the open scan (its triangles wound counter-clockwise seen from outside); of a scan in several
+   pieces, of its largest open piece (a separate neck or back of the head is closed, or smaller);
+   a surface whose normals cancel (a closed head, a sphere) has none, and the scene must give it.
 2. **Symmetry plane**: of the planes containing that direction, the one across which the mirrored
    scan lies closest to itself (the mean distance of mirrored samples to the surface, each capped
    at ``MIRROR_CAP_MM``), over the plane's angle about the forward direction and its offset.  This
@@ -82,8 +83,9 @@ def find_orientation(face: FaceMesh, *, device=None) -> FaceOrientation:
     along (its normals cancel) or no profile to tell up from down."""
     v, t = face.vertices, face.triangles
     cross = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    area = np.linalg.norm(cross, axis=1).sum()
-    mean = cross.sum(axis=0) / max(area, 1e-300)
+    piece = _face_piece(t, np.linalg.norm(cross, axis=1))
+    area = np.linalg.norm(cross[piece], axis=1).sum()
+    mean = cross[piece].sum(axis=0) / max(area, 1e-300)
     if np.linalg.norm(mean) < MIN_MEAN_NORMAL:
         raise FaceInputError(
             f"{face.source or face.name}: cannot tell which way the face looks (its normals cancel: a closed head or "
@@ -92,7 +94,8 @@ def find_orientation(face: FaceMesh, *, device=None) -> FaceOrientation:
     forward = _unit(mean)
     query = FaceQuery(face, device)
     rng = np.random.default_rng(0)
-    samples = v[rng.choice(len(v), size=min(SAMPLES, len(v)), replace=False)]
+    own = np.unique(t[piece])
+    samples = v[rng.choice(own, size=min(SAMPLES, len(own)), replace=False)]
     lateral, offset, error = _symmetry_plane(query, samples, forward)
     forward = _unit(forward - (forward @ lateral) * lateral)
     up = _up(query, samples, forward, lateral, offset, face)
@@ -101,6 +104,28 @@ def find_orientation(face: FaceMesh, *, device=None) -> FaceOrientation:
     if snapped is not None:
         frame = snapped
     return FaceOrientation(forward=frame[2], up=frame[1], symmetry_error=error, snapped=snapped is not None)
+
+
+def _face_piece(triangles: np.ndarray, areas: np.ndarray) -> np.ndarray:
+    """The triangles (bool mask) the directions are read from: all of them for a scan in one piece;
+    for one in several (a face with a separate neck or back of the head), its largest open piece
+    by area (a closed piece has no direction it looks along, and the face is the open one)."""
+    import trimesh
+
+    labels = trimesh.graph.connected_component_labels(trimesh.graph.face_adjacency(triangles), len(triangles))
+    if labels.max() == 0:
+        return np.ones(len(triangles), dtype=bool)
+    best, best_area = None, -1.0
+    for label in range(labels.max() + 1):
+        mask = labels == label
+        edges = np.sort(
+            np.concatenate([triangles[mask][:, [0, 1]], triangles[mask][:, [1, 2]], triangles[mask][:, [2, 0]]]), axis=1
+        )
+        _, counts = np.unique(edges, axis=0, return_counts=True)
+        open_piece = (counts == 1).any()  # a boundary edge: the piece is not closed
+        if open_piece and areas[mask].sum() > best_area:
+            best, best_area = mask, areas[mask].sum()
+    return best if best is not None else np.ones(len(triangles), dtype=bool)
 
 
 def _mirror_error(query: FaceQuery, samples: np.ndarray, normal: np.ndarray, offset: float) -> float:
