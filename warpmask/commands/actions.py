@@ -73,6 +73,7 @@ def mesh_command(args) -> int:
             "unit_note": setup.face.unit_note,
             "rotation": None if setup.face.rotation is None else setup.face.rotation.tolist(),
             "orientation_note": setup.face.orientation_note,
+            "landmark_note": setup.face.landmark_note,
             "vertices": int(setup.face.vertices.shape[0]),
             "triangles": int(setup.face.triangles.shape[0]),
         },

@@ -157,6 +157,7 @@ def write_fit(
         "face_unit_note": setup.face.unit_note,
         "face_rotation": None if setup.face.rotation is None else setup.face.rotation.tolist(),
         "face_orientation_note": setup.face.orientation_note,
+        "face_landmark_note": setup.face.landmark_note,
         "tets": int(model.tet_count),
         "nodes": int(model.node_count),
         "material": {

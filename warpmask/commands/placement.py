@@ -12,11 +12,12 @@ import numpy as np
 
 from warpmask.face.distance import FaceQuery
 from warpmask.face.headform import HeadformSize, make_headform
-from warpmask.face.landmarks import Landmarks, detect_landmarks
+from warpmask.face.landmarks import LandmarkError, Landmarks, detect_landmarks
 from warpmask.face.mesh import FaceMesh, load_face
 from warpmask.face.orientation import orient_face
 from warpmask.geometry.cushion import CushionDesign
-from warpmask.geometry.templates import place_template
+from warpmask.geometry.templates import TemplatePlacementError, place_template
+from warpmask.geometry.tetmesh import ShellGeometryError
 from warpmask.io import maskdesign
 from warpmask.io.scene import LANDMARK_NAMES, CushionSource, Scene, SceneError
 from warpmask.sim.model import Model, ModelBuilder
@@ -86,6 +87,52 @@ def scene_landmarks(scene: Scene, face: FaceMesh) -> Landmarks:
     return Landmarks.from_mapping(detected)
 
 
+SMOOTHING_ITERATIONS = 10  # Taubin steps of the copy a noisy scan's landmarks are read from
+
+
+def smoothed(face: FaceMesh) -> FaceMesh:
+    """A copy of ``face`` smoothed by :data:`SMOOTHING_ITERATIONS` Taubin steps (volume-preserving,
+    so the copy does not shrink as a Laplacian one would)."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(face.vertices, face.triangles, process=False)
+    trimesh.smoothing.filter_taubin(mesh, iterations=SMOOTHING_ITERATIONS)
+    return replace(face, vertices=np.asarray(mesh.vertices, dtype=np.float64), triangles=face.triangles.copy())
+
+
+class _SmoothFirst(Exception):
+    """Read the landmarks from the smoothed copy from the start (its message: why)."""
+
+
+def reads_landmarks(scene: Scene) -> bool:
+    """Whether the scene's cushion is a template placed through landmarks read from the scan (some
+    not given by the scene)."""
+    return scene.cushion.source.template is not None and set(scene.face.landmarks) != set(LANDMARK_NAMES)
+
+
+def _model(placed: "ScenePlacement", device) -> Model:
+    builder = ModelBuilder()
+    for f in placed.faces:
+        builder.add_cushion(placed.design, builder.add_face(f))
+    return builder.finalize(resolution=placed.scene.resolution, material=placed.scene.material, device=device)
+
+
+def _placed_template(scene: Scene, face: FaceMesh, device) -> tuple:
+    """The landmarks of ``face`` and the scene's template placed on it."""
+    spec = scene.cushion
+    landmarks = scene_landmarks(scene, face)
+    design = place_template(
+        spec.source.template,
+        FaceQuery(face, device),
+        landmarks,
+        alignment=scene.alignment,
+        control_count=spec.control_count,
+        key_count=spec.key_count,
+        thickness=spec.thickness,
+    )
+    return landmarks, design
+
+
 @dataclass(kw_only=True)
 class ScenePlacement:
     """A scene's faces, landmarks and placed cushion, before any model is built."""
@@ -98,11 +145,16 @@ class ScenePlacement:
     expression_weights: tuple
 
 
-def place_scene(scene: Scene, *, device=None, design: CushionDesign | None = None) -> ScenePlacement:
+def place_scene(
+    scene: Scene, *, device=None, design: CushionDesign | None = None, smooth_reason: str | None = None
+) -> ScenePlacement:
     """Load the scene's faces, find the landmarks and place the cushion (no model yet).
 
     ``design`` replaces the scene's initial cushion (e.g. an optimised one, to re-evaluate or to
-    go on optimising it).  The same cushion sits on every face of ``[expressions]``.
+    go on optimising it).  The same cushion sits on every face of ``[expressions]``.  A template's
+    landmarks that cannot be read from the scan, or through which the template cannot be placed,
+    are read from a smoothed copy of it (:func:`smoothed`), with a ``landmark_note`` on the face;
+    ``smooth_reason`` (why) reads them from the copy from the start.
     """
     face = scene_face(scene, device=device)
     extra = [load_face(path, scale=scene.face.scale) for path, _ in scene.expressions]
@@ -114,16 +166,29 @@ def place_scene(scene: Scene, *, device=None, design: CushionDesign | None = Non
     landmarks = None
     given = design
     if spec.source.template is not None:
-        landmarks = scene_landmarks(scene, face)
-        design = place_template(
-            spec.source.template,
-            FaceQuery(face, device),
-            landmarks,
-            alignment=scene.alignment,
-            control_count=spec.control_count,
-            key_count=spec.key_count,
-            thickness=spec.thickness,
-        )
+        try:
+            if smooth_reason is not None:
+                raise _SmoothFirst(smooth_reason)
+            landmarks, design = _placed_template(scene, face, device)
+        except (LandmarkError, TemplatePlacementError, ShellGeometryError, _SmoothFirst) as exc:
+            if not reads_landmarks(scene):
+                raise  # the scene gave every landmark: nothing to read again
+            # A noisy scan (0.5-1 mm, as a phone's) breaks the midline profile the landmarks
+            # are read from, or makes the trajectory through them too wiggly to sweep: they are
+            # read again from a smoothed copy (the contact keeps the scan as it is).
+            try:
+                landmarks, design = _placed_template(scene, smoothed(face), device)
+            except (LandmarkError, TemplatePlacementError, ShellGeometryError):
+                if isinstance(exc, _SmoothFirst):
+                    raise
+                raise exc from None
+            face = replace(
+                face,
+                landmark_note=(
+                    f"{face.source or face.name}: {exc}; the landmarks and the template's trajectory were read from "
+                    f"a smoothed copy of the scan ({SMOOTHING_ITERATIONS} Taubin iterations) instead"
+                ),
+            )
     else:
         data = maskdesign.MaskdesignData.from_root(spec.paper_data)
         query = FaceQuery(face, device)
@@ -150,10 +215,15 @@ def place_scene(scene: Scene, *, device=None, design: CushionDesign | None = Non
 def setup_scene(scene: Scene, *, device=None, design: CushionDesign | None = None) -> SceneSetup:
     """Resolve a scene into its faces, landmarks, cushion design and model (see :func:`place_scene`)."""
     placed = place_scene(scene, device=device, design=design)
-    builder = ModelBuilder()
-    for f in placed.faces:
-        builder.add_cushion(placed.design, builder.add_face(f))
-    model = builder.finalize(resolution=scene.resolution, material=scene.material, device=device)
+    try:
+        model = _model(placed, device)
+    except ShellGeometryError as exc:
+        # The template placed through the scan's own landmarks cannot be swept into a shell (a
+        # noisy scan's trajectory, too wiggly): placed again through the smoothed copy's.
+        if design is not None or not reads_landmarks(scene) or placed.face.landmark_note:
+            raise
+        placed = place_scene(scene, device=device, smooth_reason=str(exc))
+        model = _model(placed, device)
     return SceneSetup(
         scene=scene,
         face=placed.face,

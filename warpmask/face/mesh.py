@@ -76,6 +76,9 @@ class FaceMesh:
         Where the scan was turned into the head frame (:func:`warpmask.face.orientation.orient_face`):
         the rotation R (3, 3) applied to the file's coordinates (after the scale) and the note
         saying so; ``None`` where the file's frame was kept.
+    landmark_note
+        Where the landmarks were read from a smoothed copy of the scan (the scan itself too noisy
+        for them, :func:`warpmask.commands.placement.place_scene`), the note saying so.
 
     Use :func:`load_face` or :func:`face_from_arrays` to get a validated mesh; the constructor
     only converts types.  Derived topology (boundary edges, rim flags, pseudo-normals) is cached:
@@ -90,6 +93,7 @@ class FaceMesh:
     unit_note: str | None = None
     rotation: np.ndarray | None = None
     orientation_note: str | None = None
+    landmark_note: str | None = None
 
     def __post_init__(self) -> None:
         self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float64)
