@@ -144,3 +144,21 @@ def test_fails_clearly_without_a_chin(faces_dir):
     cut = FaceMesh(vertices=face.vertices, triangles=face.triangles[keep], name="no_chin")
     with pytest.raises(LandmarkError, match=r"^no_chin: cannot find the pogonion: the midline profile ends"):
         detect_landmarks(cut)
+
+
+@pytest.mark.parametrize("name", ["ict_id01_neutral", "niosh_medium_face"])
+def test_a_hole_in_the_forehead_leaves_the_sellion_where_it_was(faces_dir, name):
+    # A 10 mm hole 70 mm above the nose tip, above every place the sellion can be: the profile's
+    # chord ends below it; a hole on the nasal bridge itself still stops with a clear error.
+    face = load_face(faces_dir / f"{name}.ply")
+    clean = detect_landmarks(face)
+
+    def holed(height: float) -> FaceMesh:
+        centre = face.vertices[np.argmin(np.linalg.norm(face.vertices - [0.0, height, -20.0], axis=1))]
+        keep = np.linalg.norm(face.vertices[face.triangles].mean(axis=1) - centre, axis=1) > 10.0
+        return FaceMesh(vertices=face.vertices, triangles=face.triangles[keep], name=f"{name}_holed")
+
+    found = detect_landmarks(holed(70.0))
+    assert np.linalg.norm(found.sellion - clean.sellion) < 1.0
+    with pytest.raises(LandmarkError, match=r"cannot find the sellion: the nasal bridge has holes"):
+        detect_landmarks(holed(30.0))

@@ -285,8 +285,13 @@ def _sellion(p: _Profile) -> float:
     z = p.z
     tip = p.index(0.0)
     top = p.index(SELLION_CHORD_MM)
-    if np.isnan(z[tip : top + 1]).any():
-        raise p.fail("sellion", "the nasal bridge or forehead has holes in the midline profile")
+    holes = np.flatnonzero(np.isnan(z[tip : top + 1]))
+    if holes.size and tip + holes[0] > hi:
+        # A hole in the forehead above the sellion's window (a scan's gap, a strap): the chord
+        # ends below it, still above every place the sellion can be.
+        top = tip + int(holes[0]) - 1
+    elif holes.size:
+        raise p.fail("sellion", "the nasal bridge has holes in the midline profile")
     hollows = [i for kind, i, _ in p.turns(tip, 1, top, seek_min=True, delta=GLABELLA_RISE_MM) if kind == "min"]
     hollows = [i for i in hollows if lo <= i <= hi]
     if hollows:
