@@ -148,17 +148,18 @@ def test_fails_clearly_without_a_chin(faces_dir):
 
 @pytest.mark.parametrize("name", ["ict_id01_neutral", "niosh_medium_face"])
 def test_a_hole_in_the_forehead_leaves_the_sellion_where_it_was(faces_dir, name):
-    # A 10 mm hole 70 mm above the nose tip, above every place the sellion can be: the profile's
-    # chord ends below it; a hole on the nasal bridge itself still stops with a clear error.
+    # A hole of 10 or 20 mm 70 mm above the nose tip, above the sellion: the profile's chord and
+    # the sellion's window end below it; a hole on the nasal bridge still stops with a clear error.
     face = load_face(faces_dir / f"{name}.ply")
     clean = detect_landmarks(face)
 
-    def holed(height: float) -> FaceMesh:
+    def holed(height: float, radius: float = 10.0) -> FaceMesh:
         centre = face.vertices[np.argmin(np.linalg.norm(face.vertices - [0.0, height, -20.0], axis=1))]
-        keep = np.linalg.norm(face.vertices[face.triangles].mean(axis=1) - centre, axis=1) > 10.0
+        keep = np.linalg.norm(face.vertices[face.triangles].mean(axis=1) - centre, axis=1) > radius
         return FaceMesh(vertices=face.vertices, triangles=face.triangles[keep], name=f"{name}_holed")
 
-    found = detect_landmarks(holed(70.0))
-    assert np.linalg.norm(found.sellion - clean.sellion) < 1.0
+    for radius in (10.0, 20.0):  # the larger reaches 50 mm, into the sellion's window
+        found = detect_landmarks(holed(70.0, radius))
+        assert np.linalg.norm(found.sellion - clean.sellion) < 1.0, radius
     with pytest.raises(LandmarkError, match=r"cannot find the sellion: the nasal bridge has holes"):
         detect_landmarks(holed(30.0))

@@ -131,7 +131,8 @@ def design_case(path: Path, steps: int, device: str) -> dict:
             source=path,
         )
         setup = setup_scene(scene, device=device)
-        row["face_note"] = "; ".join(filter(None, [setup.face.unit_note, setup.face.orientation_note])) or None
+        notes = [setup.face.unit_note, setup.face.orientation_note, setup.face.landmark_note]
+        row["face_note"] = "; ".join(filter(None, notes)) or None
         result = run_design(setup, design_settings(scene.design, steps=steps), solver_settings(scene.solver))
         first, last = result.initial.terms[0], result.final.terms[0]
         row.update(

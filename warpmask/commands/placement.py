@@ -87,16 +87,16 @@ def scene_landmarks(scene: Scene, face: FaceMesh) -> Landmarks:
     return Landmarks.from_mapping(detected)
 
 
-SMOOTHING_ITERATIONS = 10  # Taubin steps of the copy a noisy scan's landmarks are read from
+SMOOTHING_ITERATIONS = (10, 40)  # Taubin steps of the copies a noisy scan's landmarks are read from, in turn
 
 
-def smoothed(face: FaceMesh) -> FaceMesh:
-    """A copy of ``face`` smoothed by :data:`SMOOTHING_ITERATIONS` Taubin steps (volume-preserving,
-    so the copy does not shrink as a Laplacian one would)."""
+def smoothed(face: FaceMesh, iterations: int) -> FaceMesh:
+    """A copy of ``face`` smoothed by ``iterations`` Taubin steps (volume-preserving, so the copy
+    does not shrink as a Laplacian one would)."""
     import trimesh
 
     mesh = trimesh.Trimesh(face.vertices, face.triangles, process=False)
-    trimesh.smoothing.filter_taubin(mesh, iterations=SMOOTHING_ITERATIONS)
+    trimesh.smoothing.filter_taubin(mesh, iterations=iterations)
     return replace(face, vertices=np.asarray(mesh.vertices, dtype=np.float64), triangles=face.triangles.copy())
 
 
@@ -176,17 +176,21 @@ def place_scene(
             # A noisy scan (0.5-1 mm, as a phone's) breaks the midline profile the landmarks
             # are read from, or makes the trajectory through them too wiggly to sweep: they are
             # read again from a smoothed copy (the contact keeps the scan as it is).
-            try:
-                landmarks, design = _placed_template(scene, smoothed(face), device)
-            except (LandmarkError, TemplatePlacementError, ShellGeometryError):
-                if isinstance(exc, _SmoothFirst):
-                    raise
-                raise exc from None
+            for iterations in SMOOTHING_ITERATIONS:
+                try:
+                    landmarks, design = _placed_template(scene, smoothed(face, iterations), device)
+                    break
+                except (LandmarkError, TemplatePlacementError, ShellGeometryError):
+                    if iterations != SMOOTHING_ITERATIONS[-1]:
+                        continue
+                    if isinstance(exc, _SmoothFirst):
+                        raise
+                    raise exc from None
             face = replace(
                 face,
                 landmark_note=(
                     f"{face.source or face.name}: {exc}; the landmarks and the template's trajectory were read from "
-                    f"a smoothed copy of the scan ({SMOOTHING_ITERATIONS} Taubin iterations) instead"
+                    f"a smoothed copy of the scan ({iterations} Taubin iterations) instead"
                 ),
             )
     else:

@@ -63,6 +63,7 @@ SELLION_WINDOW_MM = (15.0, 55.0)
 """Heights above the nose tip searched for the sellion [mm]."""
 
 SELLION_CHORD_MM = 70.0
+SELLION_CLEAR_MM = 15.0  # [mm] of profile above the window's start a forehead hole must leave
 """Height of the forehead end of the chord used on faces without a glabella [mm]."""
 
 GLABELLA_RISE_MM = 0.5
@@ -286,10 +287,10 @@ def _sellion(p: _Profile) -> float:
     tip = p.index(0.0)
     top = p.index(SELLION_CHORD_MM)
     holes = np.flatnonzero(np.isnan(z[tip : top + 1]))
-    if holes.size and tip + holes[0] > hi:
-        # A hole in the forehead above the sellion's window (a scan's gap, a strap): the chord
-        # ends below it, still above every place the sellion can be.
+    if holes.size and tip + holes[0] > p.index(SELLION_WINDOW_MM[0] + SELLION_CLEAR_MM):
+        # A hole in the forehead (a scan's gap, a strap): the chord and the window end below it.
         top = tip + int(holes[0]) - 1
+        hi = min(hi, top)
     elif holes.size:
         raise p.fail("sellion", "the nasal bridge has holes in the midline profile")
     hollows = [i for kind, i, _ in p.turns(tip, 1, top, seek_min=True, delta=GLABELLA_RISE_MM) if kind == "min"]
