@@ -200,6 +200,22 @@ def assemble_benchmarks(bench: Path = BENCH) -> Path:
     return out
 
 
+# -- reports ------------------------------------------------------------------------------------
+def run_lines(header: dict, finished: bool) -> list:
+    """The markdown lines of a study report naming its run: command, commit and date, device, and
+    whether it has finished (a report is rewritten after every case)."""
+    return [
+        f"- command: `{header['command']}`",
+        f"- commit: {header['commit']} ({header['provenance']}); date: {header['date']}",
+        f"- device: {header['device']} ({header['device_name']}); " + ("finished" if finished else "**in progress**"),
+    ]
+
+
+def cell(value, spec: str) -> str:
+    """A table cell: ``value`` formatted by ``spec``, '–' where there is none."""
+    return "–" if value is None else format(value, spec)
+
+
 # -- comparisons --------------------------------------------------------------------------------
 def nrmse(value, reference) -> float:
     """The paper's normalised RMSE (Sec. 4.1, against Abaqus): map the reference's range onto
