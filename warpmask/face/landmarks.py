@@ -63,8 +63,10 @@ SELLION_WINDOW_MM = (15.0, 55.0)
 """Heights above the nose tip searched for the sellion [mm]."""
 
 SELLION_CHORD_MM = 70.0
-SELLION_CLEAR_MM = 15.0  # [mm] of profile above the window's start a forehead hole must leave
 """Height of the forehead end of the chord used on faces without a glabella [mm]."""
+
+SELLION_CLEAR_MM = 15.0
+"""Profile above the start of the sellion's window that a hole in the forehead must leave [mm]."""
 
 GLABELLA_RISE_MM = 0.5
 """Least rise of the profile above the deepest bridge point that makes it a sellion [mm]."""
