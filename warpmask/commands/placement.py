@@ -100,10 +100,6 @@ def smoothed(face: FaceMesh, iterations: int) -> FaceMesh:
     return replace(face, vertices=np.asarray(mesh.vertices, dtype=np.float64), triangles=face.triangles.copy())
 
 
-class _SmoothFirst(Exception):
-    """Read the landmarks from the smoothed copy from the start (its message: why)."""
-
-
 def reads_landmarks(scene: Scene) -> bool:
     """Whether the scene's cushion is a template placed through landmarks read from the scan (some
     not given by the scene)."""
@@ -115,6 +111,21 @@ def _model(placed: "ScenePlacement", device) -> Model:
     for f in placed.faces:
         builder.add_cushion(placed.design, builder.add_face(f))
     return builder.finalize(resolution=placed.scene.resolution, material=placed.scene.material, device=device)
+
+
+PLACEMENT_ERRORS = (LandmarkError, TemplatePlacementError, ShellGeometryError)  # what a smoothed copy may mend
+
+
+def _placed_smoothed(scene: Scene, face: FaceMesh, device) -> tuple:
+    """The landmarks, the placed template and the Taubin iterations of the first smoothed copy
+    of ``face`` (:data:`SMOOTHING_ITERATIONS`) through which the template can be placed; raises
+    the last copy's error where none can."""
+    for iterations in SMOOTHING_ITERATIONS:
+        try:
+            return (*_placed_template(scene, smoothed(face, iterations), device), iterations)
+        except PLACEMENT_ERRORS as exc:
+            error = exc
+    raise error
 
 
 def _placed_template(scene: Scene, face: FaceMesh, device) -> tuple:
@@ -166,31 +177,29 @@ def place_scene(
     landmarks = None
     given = design
     if spec.source.template is not None:
-        try:
-            if smooth_reason is not None:
-                raise _SmoothFirst(smooth_reason)
-            landmarks, design = _placed_template(scene, face, device)
-        except (LandmarkError, TemplatePlacementError, ShellGeometryError, _SmoothFirst) as exc:
-            if not reads_landmarks(scene):
-                raise  # the scene gave every landmark: nothing to read again
+        reason = smooth_reason
+        if reason is None:
+            try:
+                landmarks, design = _placed_template(scene, face, device)
+            except PLACEMENT_ERRORS as exc:
+                if not reads_landmarks(scene):
+                    raise  # the scene gave every landmark: nothing to read again
+                reason = exc
+        if reason is not None:
             # A noisy scan (0.5-1 mm, as a phone's) breaks the midline profile the landmarks
             # are read from, or makes the trajectory through them too wiggly to sweep: they are
             # read again from a smoothed copy (the contact keeps the scan as it is).
-            for iterations in SMOOTHING_ITERATIONS:
-                try:
-                    landmarks, design = _placed_template(scene, smoothed(face, iterations), device)
-                    break
-                except (LandmarkError, TemplatePlacementError, ShellGeometryError):
-                    if iterations != SMOOTHING_ITERATIONS[-1]:
-                        continue
-                    if isinstance(exc, _SmoothFirst):
-                        raise
-                    raise exc from None
+            try:
+                landmarks, design, iterations = _placed_smoothed(scene, face, device)
+            except PLACEMENT_ERRORS:
+                if smooth_reason is None:
+                    raise reason from None  # the scan's own error says what is wrong with it
+                raise
             face = replace(
                 face,
                 landmark_note=(
-                    f"{face.source or face.name}: {exc}; the landmarks and the template's trajectory were read from "
-                    f"a smoothed copy of the scan ({iterations} Taubin iterations) instead"
+                    f"{face.source or face.name}: {reason}; the landmarks and the template's trajectory were read "
+                    f"from a smoothed copy of the scan ({iterations} Taubin iterations) instead"
                 ),
             )
     else:
