@@ -578,19 +578,7 @@ class SolverQuasiStatic:
             # Exact Newton steps can walk into a trap of a contact field with a cliff (beside the
             # rim of a hole in the scan, where the contact stops); the designs that stalled start
             # again with the block-Jacobi PCG, whose inexact steps (Eisenstat-Walker) do not.
-            restart = self._zeros(wp.vec3d)
-            wp.launch(
-                pcg_kernels.select_kernel,
-                dim=x.shape,
-                inputs=[
-                    wp.array(stalled.astype(np.int32), dtype=wp.int32, device=self.model.device),
-                    state.positions,
-                    x,
-                ],
-                outputs=[restart],
-                device=self.model.device,
-            )
-            x, more_newton, more_cg = self._newton(restart, band=False)
+            x, more_newton, more_cg = self._newton(self._select(stalled, state.positions, x), band=False)
             newton, cg_total = newton + more_newton, cg_total + more_cg
             report = self.report(x, newton, cg_total, time.perf_counter() - start)
         stalled = np.array([st in (SolveStatus.NOT_CONVERGED, SolveStatus.NON_FINITE) for st in report.status])
@@ -609,10 +597,7 @@ class SolverQuasiStatic:
         A stiff penalty where the flap's edge meets a concave crease of the skin (the nose-cheek
         fold) makes a contact energy whose Newton steps from rest find no descent; a soft one
         lets the edge slide out of the fold first, and each raise is a small correction."""
-        m = self.model
-        restart = self._zeros(wp.vec3d)
-        flags = wp.array(stalled.astype(np.int32), dtype=wp.int32, device=m.device)
-        wp.launch(pcg_kernels.select_kernel, dim=x.shape, inputs=[flags, start, x], outputs=[restart], device=m.device)
+        restart = self._select(stalled, start, x)
         weights = self.contact.weights_host.copy()
         newton = cg = 0
         try:
@@ -623,6 +608,19 @@ class SolverQuasiStatic:
         finally:
             self.contact.set_weights(weights)
         return restart, newton, cg
+
+    def _select(self, mask: np.ndarray, chosen: wp.array, other: wp.array) -> wp.array:
+        """Per design, ``chosen`` where ``mask`` (D,) is true and ``other`` elsewhere ((D, N) vec3d)."""
+        out = self._zeros(wp.vec3d)
+        flags = wp.array(np.asarray(mask).astype(np.int32), dtype=wp.int32, device=self.model.device)
+        wp.launch(
+            pcg_kernels.select_kernel,
+            dim=out.shape,
+            inputs=[flags, chosen, other],
+            outputs=[out],
+            device=self.model.device,
+        )
+        return out
 
     def _band_solves(self) -> int:
         """Exact band solves made so far by this solver's workspace (0 before it has one)."""
@@ -672,15 +670,7 @@ class SolverQuasiStatic:
                 block = self.gradient(x, blocks=kinds)[1]
                 again, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, band=band, active=failed)
                 cg_total += its
-                merged = self._zeros(wp.vec3d)
-                wp.launch(
-                    pcg_kernels.select_kernel,
-                    dim=p.shape,
-                    inputs=[wp.array(failed.astype(np.int32), dtype=wp.int32, device=m.device), again, p],
-                    outputs=[merged],
-                    device=m.device,
-                )
-                p = merged
+                p = self._select(failed, again, p)
                 slope = np.where(failed, _slopes(g, p), slope)
             if self._neo_hookean:
                 step = self._line_search(x, p, energy.numpy(), res, np.minimum(slope, 0.0), active=running)
