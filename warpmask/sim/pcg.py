@@ -57,9 +57,8 @@ class PcgWorkspace:
         self.php, self.rz0, self.scale = (scalar() for _ in range(3))
         self.rz = (scalar(), scalar())  # r.z of the current and the next iteration (ping-pong)
         self.running_flags = wp.ones(self.dims, dtype=wp.int32, device=m.device)  # designs still iterating
-        self.hessian = ElasticHessian.REST_STIFFNESS  # the elastic matrix of the current solve
         self.graphs = graphs
-        self._graph = {}  # per preconditioner (True: the band)
+        self._graph = {}  # per (preconditioner, elastic matrix): (True, REST_STIFFNESS) is the band and K
         self._warm = False
         self.band = BandFactor(solver, band) if band is not None else None
         self.band_solves = 0
@@ -94,7 +93,6 @@ class PcgWorkspace:
         m = s.model
         dev = self.device
         band = band and self.band is not None
-        self.hessian = hessian
         if hessian is not ElasticHessian.REST_STIFFNESS:
             wp.copy(self.x, x)
         wp.copy(self.block, block)
@@ -167,13 +165,13 @@ class PcgWorkspace:
                 key = (band, hessian)
                 if key not in self._graph:
                     with wp.ScopedCapture(device=dev, force_module_load=False) as capture:
-                        self._iterations(CHUNK, band)
+                        self._iterations(CHUNK, band, hessian)
                     self._graph[key] = capture.graph
                 wp.capture_launch(self._graph[key])
             else:
                 # Uncaptured: a remainder, inside a caller's capture, or the first chunk (which
                 # loads the modules).
-                self._iterations(chunk, band)
+                self._iterations(chunk, band, hessian)
                 self._warm = True
             done += chunk
             if tolerance is not None and done % CHUNK == 0:
@@ -190,7 +188,7 @@ class PcgWorkspace:
         self.band.solve(self.r, self.z, self.running_flags)
         wp.launch(pcg_kernels.dot_kernel, dim=self.shape, inputs=[self.r, self.z], outputs=[rz_out], device=self.device)
 
-    def _iterations(self, count: int, band: bool) -> None:
+    def _iterations(self, count: int, band: bool, hessian: ElasticHessian) -> None:
         """``count`` PCG iterations in place (an odd count leaves r.z in the other buffer)."""
         s = self.solver
         m = s.model
@@ -198,9 +196,9 @@ class PcgWorkspace:
         for k in range(count):
             rz, rz_next = self.rz[k % 2], self.rz[(k + 1) % 2]
             self.kp.zero_()
-            if self.hessian is not ElasticHessian.REST_STIFFNESS:
+            if hessian is not ElasticHessian.REST_STIFFNESS:
                 wp.launch(
-                    HESSIAN_KERNELS[self.hessian],
+                    HESSIAN_KERNELS[hessian],
                     dim=(m.design_count, m.tet_count),
                     inputs=[*s._tet_inputs(), self.x, self.p],
                     outputs=[self.kp],
