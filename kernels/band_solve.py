@@ -44,6 +44,29 @@ def _gradient(g0: wp.vec3d, g1: wp.vec3d, g2: wp.vec3d, g3: wp.vec3d, a: int):
     return g3
 
 
+@wp.func
+def _add_to_band(
+    diagonal_out: wp.array4d(dtype=wp.float64),
+    upper_out: wp.array4d(dtype=wp.float64),
+    seam_out: wp.array3d(dtype=wp.float64),
+    d: int,
+    ja: int,
+    jb: int,
+    row: int,
+    col: int,
+    value: wp.float64,
+):
+    """Add entry (row, col) of the block coupling a node of slice ``ja`` (row) to one of slice
+    ``jb`` (col) into the band: A_j where both lie in slice j, U_j = K[j, j+1] (stored as the
+    transpose of K[j+1, j]) where ja is the slice after jb's, the seam K[0, S-1] where ja is 0."""
+    if ja == jb:
+        wp.atomic_add(diagonal_out, d, ja, row, col, value)
+    elif ja == 0:
+        wp.atomic_add(seam_out, d, row, col, value)
+    else:
+        wp.atomic_add(upper_out, d, jb, col, row, value)
+
+
 @wp.kernel
 def band_stiffness_kernel(
     # Model:
@@ -86,12 +109,7 @@ def band_stiffness_kernel(
                     )
                     for r in range(3):
                         for c in range(3):
-                            if ja == jb:
-                                wp.atomic_add(diagonal_out, d, ja, 3 * sa + r, 3 * sb + c, k[r, c])
-                            elif ja == 0:
-                                wp.atomic_add(seam_out, d, 3 * sa + r, 3 * sb + c, k[r, c])
-                            else:
-                                wp.atomic_add(upper_out, d, jb, 3 * sb + c, 3 * sa + r, k[r, c])
+                            _add_to_band(diagonal_out, upper_out, seam_out, d, ja, jb, 3 * sa + r, 3 * sb + c, k[r, c])
 
 
 @wp.kernel
@@ -136,12 +154,9 @@ def band_projected_hessian_kernel(
                     if sa >= 0 and (ja == jb or ja == (jb + 1) % slices):
                         column = dp @ _gradient(g0, g1, g2, g3, a)
                         for r in range(3):
-                            if ja == jb:
-                                wp.atomic_add(diagonal_out, d, ja, 3 * sa + r, 3 * sb + c, column[r])
-                            elif ja == 0:
-                                wp.atomic_add(seam_out, d, 3 * sa + r, 3 * sb + c, column[r])
-                            else:
-                                wp.atomic_add(upper_out, d, jb, 3 * sb + c, 3 * sa + r, column[r])
+                            _add_to_band(
+                                diagonal_out, upper_out, seam_out, d, ja, jb, 3 * sa + r, 3 * sb + c, column[r]
+                            )
 
 
 @wp.kernel
