@@ -49,52 +49,37 @@ def case_scene(case: dict):
 
 def measure_pair(scene, placement, designs: list, resolution, device: str) -> list:
     """The measures of ``designs`` (start, result) fitted together from rest at ``resolution``,
-    each weighted over the scene's expressions."""
-    import numpy as np
-
+    each weighted over the scene's expressions (:func:`warpmask.commands.compare.evaluate_candidates`)."""
+    from warpmask.commands.compare import Candidate, evaluate_candidates
     from warpmask.commands.fit import solver_settings
-    from warpmask.sim.measures import compute_measures
-    from warpmask.sim.model import ModelBuilder
-    from warpmask.sim.solver import SolverQuasiStatic
-    from warpmask.therapy.tissue import apply_tissue
 
-    builder = ModelBuilder()
-    faces = [builder.add_face(f) for f in placement.faces]
-    for design in designs:
-        for f in faces:
-            builder.add_cushion(design, f)
-    model = builder.finalize(resolution=resolution, material=scene.material, device=device)
-    solver = SolverQuasiStatic(model, solver_settings(scene.solver))
-    apply_tissue(solver, scene.tissue)
-    state, report = solver.solve(model.state())
-    forces, _ = solver.elastic_forces(state.positions)
-    measures = compute_measures(model, state.positions, forces)
-    weights = np.asarray(placement.expression_weights, dtype=float)
-    weights = weights / weights.sum()
+    candidates = [Candidate(label=k, design=d, source="design.json") for k, d in zip(("start", "designed"), designs)]
+    results, topology = evaluate_candidates(
+        placement,
+        candidates,
+        solver_settings(scene.solver),
+        resolution=resolution,
+        material=scene.material,
+        device=device,
+        tissue=scene.tissue,
+    )
     rows = []
-    for k in range(len(designs)):
-        block = range(k * len(faces), (k + 1) * len(faces))
-        ms = [measures[d] for d in block]
-        solves = [report.select(d).to_mapping() for d in block]
-        value = lambda get: float(sum(w * get(m) for w, m in zip(weights, ms)))  # noqa: E731
-        touching = all(m.in_contact for m in ms)
+    for r in results:
+        if not r.terms:
+            raise ValueError(f"the {r.candidate.label} cushion: {r.candidate.error}")
         rows.append(
             {
-                "tets": int(model.tet_count // (len(designs) * len(faces))),
-                "status": ", ".join(sorted({s["status"] for s in solves})),
-                "relative_residual": max(s["relative_residual"] for s in solves),
-                "E_leak": value(lambda m: m.e_leak),
-                "E_comf": value(lambda m: m.e_comf) if touching else None,
-                "seal_variation": value(lambda m: m.resolved.seal_variation) if touching else None,
-                "rms_pressure_MPa": value(lambda m: m.resolved.rms_pressure) if touching else None,
-                "total_force_N": value(lambda m: m.total_force),
+                "tets": int(topology.tet_count),
+                "status": ", ".join(sorted({s["status"] for s in r.solves})),
+                "relative_residual": max(s["relative_residual"] for s in r.solves),
+                **{k: r.terms[k] for k in ("E_leak", "E_comf", "seal_variation", "rms_pressure_MPa", "total_force_N")},
             }
         )
     return rows
 
 
 def run_case(case: dict, runs: Path, resolution, device: str) -> dict:
-    from warpmask.commands.placement import setup_scene
+    from warpmask.commands.placement import place_scene
     from warpmask.geometry.cushion import CushionDesign
 
     row = {"label": case["label"]}
@@ -105,7 +90,7 @@ def run_case(case: dict, runs: Path, resolution, device: str) -> dict:
         data = json.loads(path.read_text())
         designs = [CushionDesign.from_mapping(data[key]) for key in ("initial_design", "design")]
         scene = case_scene(case)
-        placement = setup_scene(scene, device=device).placed()
+        placement = place_scene(scene, device=device)
         row["placement"] = (data.get("placement") or {}).get("size")
         row["levels"] = {}
         for name, res in (("default", scene.resolution), ("refined", resolution)):
