@@ -17,14 +17,18 @@ Perturbations of each ``--faces`` face (units: mm):
 * ``hole``: the triangles within 1, 5 and 20 mm of a point removed, on the forehead (off the
   cushion's path) and on the cheek beside the nose (on it);
 * ``refined``: every triangle split in 4, once and twice (about 74,000 and 295,000 triangles on the
-  ICT faces; decimation needs a simplification package outside the dependencies, so it is left out);
+  ICT faces), and thrice then simplified to 500,000;
+* ``decimated``: simplified by quadric edge collapse to 8,000 and 2,000 triangles (trimesh's
+  ``simplify_quadric_decimation``, which needs ``fast-simplification``: ``pip install ".[bench]"``);
 * ``extra``: a sphere behind the face (the back of a head) and a cylinder below the chin (a neck),
   as separate pieces of the same mesh.
 
 Open mouths: the shared jaw-open faces, as they are.  Sampled: ``--samples`` faces of the ICT-FaceKit
-model (seed 1) with expression weights drawn uniformly in [0, ``--expression-scale``] for every
-expression of the shared expression model (jaw open, smiles and the rest), landmarks from the
-geometry as for a scan.
+model (seed 1) with expressions drawn by ``--expression-sampler`` at intensities up to
+``--expression-scale`` (:mod:`warpmask.face.expressions`: ``groups``, the default, shows up to three
+of the groups a face makes together, jaw open, smiles, pucker and the rest, covering every shape of
+the shared expression model; ``every`` sets all 53 at once), landmarks from the geometry as for a
+scan.
 
 Every case records ``designed`` (with its validity and its initial fit's status), or ``error``: a
 clear error is one of the library's own (its message names the file and what is missing), any
@@ -94,6 +98,11 @@ def perturbations(mesh, rng) -> list:
     for level in (1, 2):
         finer = finer.subdivide()
         meshes.append(("refined", f"{len(finer.faces)} triangles", finer))
+    for target in (8000, 2000):  # quadric edge collapse, as a scanner's export simplifies
+        coarser = mesh.simplify_quadric_decimation(face_count=target)
+        meshes.append(("decimated", f"{len(coarser.faces)} triangles", coarser))
+    finest = finer.subdivide().simplify_quadric_decimation(face_count=500_000)
+    meshes.append(("refined", f"{len(finest.faces)} triangles (split thrice, then simplified)", finest))
     back = trimesh.creation.icosphere(subdivisions=3, radius=80.0)
     back.apply_translation([0.0, 20.0, -150.0])
     neck = trimesh.creation.cylinder(radius=50.0, height=120.0)
@@ -195,6 +204,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser.add_argument("--faces", nargs="*", default=list(DEFAULT_FACES))
     parser.add_argument("--samples", type=int, default=64, help="faces drawn from the model with expressions")
     parser.add_argument("--expression-scale", type=float, default=1.0)
+    parser.add_argument("--expression-sampler", choices=["groups", "every"], default="groups")
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--kinds", nargs="*", default=None, help="only these kinds (rotation, units, ..., sampled)")
@@ -203,7 +213,17 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if not data:
         parser.error("the stress benchmark needs the shared faces: set WARPMASK_DATA")
     faces = Path(data) / "faces"
-    header = run_header(args.device, steps=args.steps, samples=args.samples, expression_scale=args.expression_scale)
+    try:
+        import fast_simplification  # noqa: F401 - trimesh's quadric decimation, for the decimated scans
+    except ImportError:
+        parser.error('the decimated scans need fast-simplification: pip install ".[bench]"')
+    header = run_header(
+        args.device,
+        steps=args.steps,
+        samples=args.samples,
+        expression_scale=args.expression_scale,
+        expression_sampler=args.expression_sampler,
+    )
     rows = []
     rng = np.random.default_rng(7)
     with tempfile.TemporaryDirectory() as work:
@@ -217,6 +237,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             cases.append((name, "open mouth", "as shared", None, faces / f"{name}.ply"))
         if args.samples:
             from warpmask.commands.batch import sampled_faces
+            from warpmask.face.expressions import ExpressionSampler
 
             jobs = sampled_faces(
                 faces / "ict_facekit_face_model.npz",
@@ -225,8 +246,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                 out=work / "sampled",
                 expressions=faces / "ict_facekit_face_expressions.npz",
                 expression_scale=args.expression_scale,
+                expression_sampler=ExpressionSampler(args.expression_sampler),
             )
-            cases += [(job.name, "sampled", "with expressions", None, job.path) for job in jobs]
+            cases += [(job.name, "sampled", job.source.partition("(")[2].rstrip(")"), None, job.path) for job in jobs]
         for name, kind, label, perturbed, path in cases:
             if args.kinds and kind not in args.kinds:
                 continue

@@ -44,7 +44,9 @@ from warpmask.commands.checks import (
 )
 from warpmask.design.map import DesignError, GradientMethod
 from warpmask.design.optimizer import OptimiserSettings
+from warpmask.face.expressions import ExpressionSampler
 from warpmask.face.mesh import FaceInputError
+from warpmask.face.model_fit import FaceModelError
 from warpmask.geometry.templates import TemplateKind, TemplatePlacementError
 from warpmask.geometry.tetmesh import ShellGeometryError
 from warpmask.io.design_file import DesignFileError
@@ -360,12 +362,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--sigma", type=positive_value, default=1.0, help="standard deviation of the identity weights (default: 1)"
     )
-    p.add_argument("--expressions", default=None, help="an .npz with expression_basis, for --expression-scale")
+    p.add_argument(
+        "--expressions", default=None, help="an .npz with expression_basis and expression_names, for --expression-scale"
+    )
     p.add_argument(
         "--expression-scale",
         type=non_negative_value,
         default=0.0,
-        help="expression weights U(0, this) (default: 0, neutral)",
+        help="expression intensities U(0, this) (default: 0, neutral)",
+    )
+    p.add_argument(
+        "--expression-sampler",
+        choices=[s.value for s in ExpressionSampler],
+        default=ExpressionSampler.GROUPS.value,
+        help="groups: up to 3 groups of shapes a face makes together (smile, jaw open, pucker, ...); every: every "
+        "shape at once, a stress case (default: groups)",
     )
     p.add_argument(
         "--ray",
@@ -463,6 +474,7 @@ def main(argv: list[str] | None = None) -> int:
         DesignFileError,
         RecordError,
         BatchError,
+        FaceModelError,
         FlagError,
         FileNotFoundError,
     ) as exc:

@@ -36,6 +36,7 @@ from warpmask.commands.ray import run_batch_ray
 from warpmask.design.optimizer import StopReason
 from warpmask.design.rigid_placement import PlacementSettings
 from warpmask.design.settings import design_settings
+from warpmask.face.expressions import ExpressionSampler
 from warpmask.geometry.tetmesh import tet_volumes
 from warpmask.io.export import atomic_write, export_cushion, write_tetmesh
 from warpmask.io.scene import load_scene, load_scene_tables, resolve_scene_path, scene_from_mapping
@@ -319,6 +320,7 @@ def batch_command(args) -> int:
             sigma=args.sigma,
             expressions=args.expressions,
             expression_scale=args.expression_scale,
+            expression_sampler=ExpressionSampler(args.expression_sampler),
         )
     if not jobs:
         print("warpmask: error: give face files or folders, or --sample N --model FILE.npz", file=sys.stderr)

@@ -40,8 +40,9 @@ from warpmask.commands.fit import FitResult, solver_settings, write_fit
 from warpmask.commands.placement import SceneSetup, place_scene
 from warpmask.design.map import DesignError
 from warpmask.design.settings import design_settings
-from warpmask.face.landmarks import detect_landmarks
-from warpmask.face.mesh import SUPPORTED_SUFFIXES, face_from_arrays
+from warpmask.face.expressions import ExpressionSampler, expression_weights
+from warpmask.face.mesh import SUPPORTED_SUFFIXES
+from warpmask.face.model_fit import load_face_model
 from warpmask.geometry.tetmesh import ShellGeometryError
 from warpmask.io.export import atomic_write
 from warpmask.io.scene import scene_from_mapping
@@ -50,10 +51,6 @@ from warpmask.sim.model import ModelBuilder
 from warpmask.sim.solver import SolverQuasiStatic, SolveStatus
 
 RESULT_FILE = "result.json"
-#: Landmarks of :func:`sampled_faces` given by vertex index in the model file (the rest detected).
-MODEL_LANDMARKS = {"nose_tip": "nose_tip_vertex", "sellion": "sellion_vertex"}
-#: 68-point (Multi-PIE) indices: subnasale (33), the subject's right (48) and left (54) mouth corners.
-LANDMARK68 = {"subnasale": 33, "mouth_right": 48, "mouth_left": 54}
 
 
 class BatchError(ValueError):
@@ -123,52 +120,36 @@ def sampled_faces(
     sigma: float = 1.0,
     expressions: Path | None = None,
     expression_scale: float = 0.0,
+    expression_sampler: ExpressionSampler = ExpressionSampler.GROUPS,
 ) -> list:
     """Draw ``count`` faces from a linear face model and write each as ``OUT/faces/NAME/face.ply``.
 
-    The model file (``.npz``, mm) holds ``mean`` (V, 3), ``identity_basis`` (K, V, 3) (the change
-    per unit weight, weights ~ N(0, 1)), ``triangles`` (T, 3), ``nose_tip_vertex``,
-    ``sellion_vertex`` and ``landmark68_vertices`` (68,): the layout of the ICT-FaceKit model.
+    The model file (``.npz``, mm) is laid out as :mod:`warpmask.face.model_fit` says (that of the
+    ICT-FaceKit model).
     Identity weights are N(0, ``sigma``^2); with ``expressions`` (a file holding
-    ``expression_basis`` (E, V, 3)) and ``expression_scale`` > 0, expression weights are
-    U(0, ``expression_scale``).  Each face is moved so that its nose tip is at the origin.  The
+    ``expression_basis`` (E, V, 3) and ``expression_names`` (E,)) and ``expression_scale`` > 0,
+    expression weights are drawn by ``expression_sampler`` with intensities up to
+    ``expression_scale`` (:func:`warpmask.face.expressions.expression_weights`; the groups a face
+    shows are in its job's ``source``).  Each face is moved so that its nose tip is at the origin.  The
     same ``seed`` gives the same faces (face k uses ``default_rng([seed, k])``, so a larger
-    ``count`` keeps the first faces).  The landmarks of :data:`MODEL_LANDMARKS` and
-    :data:`LANDMARK68` come from the file's vertex indices; the pogonion, which has none, is
-    detected once on the mean face and carried to every sample by its nearest vertex (the
-    samples share the mean's topology), so that no sample depends on detecting it again."""
+    ``count`` keeps the first faces).  The landmarks come from the model's vertices
+    (:func:`warpmask.face.model_fit.load_face_model`), so that no sample depends on detecting them."""
     model_file = Path(model_file)
-    try:
-        data = np.load(model_file)
-        mean = data["mean"].astype(np.float64)
-        basis = data["identity_basis"].astype(np.float64)  # once, not per sample (the file stores float16)
-        triangles = data["triangles"].astype(np.int32)
-        index = {k: int(data[v]) for k, v in MODEL_LANDMARKS.items()}
-        l68 = data["landmark68_vertices"]
-        index.update({k: int(l68[i]) for k, i in LANDMARK68.items()})
-    except (OSError, KeyError, ValueError) as exc:
-        raise BatchError(
-            f"{model_file}: not a face model with mean, identity_basis, triangles, nose_tip_vertex, sellion_vertex "
-            f"and landmark68_vertices ({exc})"
-        ) from None
-    if basis.ndim != 3 or basis.shape[1:] != mean.shape or triangles.max() >= len(mean):
-        raise BatchError(f"{model_file}: identity_basis {basis.shape} and triangles do not match mean {mean.shape}")
-    if "pogonion" not in index:
-        chin = detect_landmarks(face_from_arrays(mean, triangles, name=f"{model_file.stem} mean")).pogonion
-        index["pogonion"] = int(np.argmin(np.linalg.norm(mean - chin, axis=1)))
-    ebasis = None
-    if expressions is not None and expression_scale > 0.0:
-        try:
-            ebasis = np.load(expressions)["expression_basis"].astype(np.float64)
-        except (OSError, KeyError, ValueError) as exc:
-            raise BatchError(f"{expressions}: no expression_basis ({exc})") from None
+    use_expressions = expressions is not None and expression_scale > 0.0
+    model = load_face_model(model_file, expressions if use_expressions else None)
+    index = model.landmark_vertices
     jobs = []
     for k in range(count):
         rng = np.random.default_rng([seed, k])
-        w = sigma * rng.standard_normal(basis.shape[0])
-        vertices = mean + np.tensordot(w, basis, axes=1)
-        if ebasis is not None:
-            vertices += np.tensordot(rng.uniform(0.0, expression_scale, ebasis.shape[0]), ebasis, axes=1)
+        weights = np.zeros(len(model.basis))
+        weights[: model.identity_count] = sigma * rng.standard_normal(model.identity_count)
+        source = f"{model_file.name} seed {seed} sample {k}"
+        if use_expressions:
+            ew, shown = expression_weights(model.expression_names, expression_sampler, expression_scale, rng)
+            weights[model.identity_count :] = ew
+            shows = "every shape" if expression_sampler is ExpressionSampler.EVERY else ", ".join(shown) or "neutral"
+            source += f" (expressions: {shows})"
+        vertices = model.vertices(weights)
         vertices -= vertices[index["nose_tip"]]
         vertices = vertices.astype(np.float32).astype(
             np.float64
@@ -177,14 +158,14 @@ def sampled_faces(
         path = Path(out) / "faces" / name / "face.ply"
         if not path.exists():
             atomic_write(
-                path, lambda tmp: trimesh.Trimesh(vertices, triangles, process=False).export(tmp, file_type="ply")
+                path, lambda tmp: trimesh.Trimesh(vertices, model.triangles, process=False).export(tmp, file_type="ply")
             )
         jobs.append(
             FaceJob(
                 name=name,
                 path=path,
                 landmarks={k2: vertices[i].tolist() for k2, i in index.items()},
-                source=f"{model_file.name} seed {seed} sample {k}",
+                source=source,
             )
         )
     return jobs

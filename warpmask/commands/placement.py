@@ -14,6 +14,7 @@ from warpmask.face.distance import FaceQuery
 from warpmask.face.headform import HeadformSize, make_headform
 from warpmask.face.landmarks import LandmarkError, Landmarks, detect_landmarks
 from warpmask.face.mesh import FaceMesh, load_face
+from warpmask.face.model_fit import fit_face_model, load_face_model
 from warpmask.face.orientation import orient_face
 from warpmask.geometry.cushion import CushionDesign
 from warpmask.geometry.templates import TemplatePlacementError, place_template
@@ -128,10 +129,10 @@ def _placed_smoothed(scene: Scene, face: FaceMesh, device) -> tuple:
     raise error
 
 
-def _placed_template(scene: Scene, face: FaceMesh, device) -> tuple:
-    """The landmarks of ``face`` and the scene's template placed on it."""
+def _placed_template(scene: Scene, face: FaceMesh, device, landmarks: Landmarks | None = None) -> tuple:
+    """The landmarks of ``face`` (read from it unless given) and the scene's template placed on it."""
     spec = scene.cushion
-    landmarks = scene_landmarks(scene, face)
+    landmarks = scene_landmarks(scene, face) if landmarks is None else landmarks
     design = place_template(
         spec.source.template,
         FaceQuery(face, device),
@@ -142,6 +143,19 @@ def _placed_template(scene: Scene, face: FaceMesh, device) -> tuple:
         thickness=spec.thickness,
     )
     return landmarks, design
+
+
+def _placed_by_model(scene: Scene, face: FaceMesh, device) -> tuple:
+    """The landmarks read from the scene's face model fitted to ``face`` (those the scene gives
+    kept), the template placed through them, and the fit's note."""
+    model = load_face_model(scene.face.landmark_model, scene.face.landmark_expressions)
+    fit = fit_face_model(model, face, forward=scene.alignment.normal, up=scene.alignment.up, device=device)
+    read = fit.landmarks.to_mapping()
+    read.update({k: np.asarray(v, dtype=np.float64) for k, v in scene.face.landmarks.items()})
+    return (
+        *_placed_template(scene, face, device, Landmarks.from_mapping(read)),
+        f"the landmarks were read from {fit.note(model)}",
+    )
 
 
 @dataclass(kw_only=True)
@@ -188,19 +202,26 @@ def place_scene(
         if reason is not None:
             # A noisy scan (0.5-1 mm, as a phone's) breaks the midline profile the landmarks
             # are read from, or makes the trajectory through them too wiggly to sweep: they are
-            # read again from a smoothed copy (the contact keeps the scan as it is).
+            # read again from a smoothed copy (the contact keeps the scan as it is); an open or
+            # pursed mouth breaks it too, and then a face model fitted to the scan reads them.
             try:
                 landmarks, design, iterations = _placed_smoothed(scene, face, device)
-            except PLACEMENT_ERRORS:
-                if smooth_reason is None:
-                    raise reason from None  # the scan's own error says what is wrong with it
-                raise
+                how = (
+                    "the landmarks and the template's trajectory were read from a smoothed copy of the scan "
+                    f"({iterations} Taubin iterations)"
+                )
+            except PLACEMENT_ERRORS as exc:
+                if scene.face.landmark_model is None:
+                    if smooth_reason is None:
+                        raise reason from None  # the scan's own error says what is wrong with it
+                    raise
+                try:
+                    landmarks, design, how = _placed_by_model(scene, face, device)
+                except PLACEMENT_ERRORS as model_exc:
+                    raise type(model_exc)(f"{reason if smooth_reason is None else exc}; and {model_exc}") from None
             face = replace(
                 face,
-                landmark_note=(
-                    f"{face.source or face.name}: {reason}; the landmarks and the template's trajectory were read "
-                    f"from a smoothed copy of the scan ({iterations} Taubin iterations) instead"
-                ),
+                landmark_note=(f"{face.source or face.name}: {reason}; {how} instead"),
             )
     else:
         data = maskdesign.MaskdesignData.from_root(spec.paper_data)

@@ -224,7 +224,7 @@ def detect_landmarks(face: FaceMesh, *, forward=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0
     left = np.cross(upv, fwd)
     frame = np.stack([left, upv, fwd])  # rows: local x (left), y (up), z (forward)
 
-    tip = face.vertices[_nose_tip_index(face.vertices @ frame.T, label)]
+    tip = face.vertices[nose_tip_index(face.vertices @ frame.T, label)]
     query = FaceQuery(face)
     heights = np.arange(PROFILE_RANGE_MM[0], PROFILE_RANGE_MM[1] + PROFILE_STEP_MM / 2, PROFILE_STEP_MM)
     depth = front_depth(face, query, tip, frame, np.column_stack([np.zeros_like(heights), heights]))
@@ -259,7 +259,7 @@ def _unit(v: np.ndarray, what: str) -> np.ndarray:
     return v / n
 
 
-def _nose_tip_index(local: np.ndarray, label: str) -> int:
+def nose_tip_index(local: np.ndarray, label: str) -> int:
     """Most forward vertex (largest local z) in the middle half of the width, middle 60 % of the height."""
     lo, hi = local.min(axis=0), local.max(axis=0)
     centre, size = (lo + hi) / 2, hi - lo

@@ -15,6 +15,8 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
 
     # [landmarks]                  # [mm]; detected from the geometry where not given
     # sellion = [0.0, 40.8, -24.5]
+    # model = "${WARPMASK_DATA}/faces/ict_facekit_face_model.npz"   # where the scan's profile cannot be
+    # expressions = "${WARPMASK_DATA}/faces/ict_facekit_face_expressions.npz"  # read: fit it (warpmask.face.model_fit)
 
     [cushion]
     template = "full-face"         # nasal | full-face | total-face | paper-generic | paper-initial
@@ -139,6 +141,8 @@ class FaceSpec:
     scale: float | None = None  # to mm; None: found from the scan's size (mm, cm or m)
     offset: tuple = (0.0, 0.0, 0.0)
     landmarks: dict = field(default_factory=dict)
+    landmark_model: Path | None = None  # a morphable face model fitted where the landmarks cannot be read
+    landmark_expressions: Path | None = None  # its expression shapes
     orientation: str = "auto"  # auto: a scan far off the head frame is turned into it (warpmask.face.orientation)
 
 
@@ -192,7 +196,7 @@ DESIGN_KEYS = {
 _TABLES = {
     "scene": {"name"},
     "face": {"path", "headform", "scale", "offset", "orientation"},
-    "landmarks": set(LANDMARK_NAMES),
+    "landmarks": {*LANDMARK_NAMES, "model", "expressions"},
     "cushion": {"template", "paper_data", "thickness", "control_count", "key_count"},
     "alignment": {"compression", "standoff", "flap_clearance", "normal", "up", "size"},
     "placement": {"sizes", "steps", "hold_force_weight", "max_shift", "max_tilt"},
@@ -279,12 +283,25 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
             face_path = expand(path, base)
         except FileNotFoundError as exc:
             raise SceneError(f"{where}: [face] path: {exc}") from None
+    model_paths = {}
+    for key in ("model", "expressions"):
+        if key in data.get("landmarks", {}):
+            try:
+                model_paths[key] = expand(get.str("landmarks", key, None), base)
+            except FileNotFoundError as exc:
+                raise SceneError(f"{where}: [landmarks] {key}: {exc}") from None
+            if not model_paths[key].is_file():
+                raise SceneError(f"{where}: [landmarks] {key}: no file {model_paths[key]}")
+    if "expressions" in model_paths and "model" not in model_paths:
+        raise SceneError(f"{where}: [landmarks] expressions needs [landmarks] model (the face model they belong to)")
     face = FaceSpec(
         path=face_path,
         headform=headform,
         scale=get.positive("face", "scale", None),
         offset=get.vec3("face", "offset", (0.0, 0.0, 0.0)),
-        landmarks={k: get.vec3("landmarks", k, None) for k in data.get("landmarks", {})},
+        landmarks={k: get.vec3("landmarks", k, None) for k in data.get("landmarks", {}) if k in LANDMARK_NAMES},
+        landmark_model=model_paths.get("model"),
+        landmark_expressions=model_paths.get("expressions"),
         orientation=get.str("face", "orientation", "auto"),
     )
     if face.orientation not in ORIENTATIONS:
