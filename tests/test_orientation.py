@@ -79,6 +79,30 @@ def test_every_shared_face_is_found_in_its_frame_and_comes_back_from_a_quarter_t
         assert back.rotation is not None and np.allclose(back.rotation @ r, np.eye(3), atol=1e-12), face.name
 
 
+@pytest.mark.parametrize(
+    ("seed", "sample", "shows"),
+    [
+        (1, 6, "funnel, cheek puff"),  # funnelled lips stand as far forward as the nose
+        (1, 37, "upper lip up, pucker, funnel"),  # and pursed ones
+        (2, 38, "squint"),  # a flat upper lip: no rebound below the nose, the columella tells
+    ],
+)
+def test_a_face_with_lips_as_far_forward_as_its_nose_is_found_upright(faces_dir, tmp_path, seed, sample, shows):
+    from warpmask.commands.batch import sampled_faces
+
+    job = sampled_faces(
+        faces_dir / "ict_facekit_face_model.npz",
+        sample + 1,
+        seed=seed,
+        out=tmp_path,
+        expressions=faces_dir / "ict_facekit_face_expressions.npz",
+        expression_scale=1.0,
+    )[sample]
+    assert job.source.endswith(f"(expressions: {shows})")
+    found = find_orientation(load_face(job.path))
+    assert found.angle_deg < ROTATE_ABOVE_DEG  # the file is in the head frame: kept, not turned upside down
+
+
 def test_a_closed_surface_has_no_direction_it_looks_along():
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=80.0)
     face = face_from_arrays(sphere.vertices, sphere.faces, name="sphere")

@@ -10,15 +10,18 @@ the head frame (+Z out of the face, +Y up) before landmarks are looked for.
    scan lies closest to itself (the mean distance of mirrored samples to the surface, each capped
    at ``MIRROR_CAP_MM``), over the plane's angle about the forward direction and its offset.  This
    fixes the lateral axis (PCA of the vertices alone cannot: a face is about as wide as it is high).
-3. **Up**, in the symmetry plane: the nose tip is the most prominent peak of the midline profile
-   over the whole scan (the front-most skin along -forward in the plane, read as the landmarks
-   read it): the largest least drop to either side within ``PROMINENCE_WINDOW_MM`` (with a
-   forward direction pitched a few degrees, the chin can stand as far forward as the nose, but
-   it falls little toward the lips).  Above the tip the nasal dorsum falls back steadily to the
-   sellion (40-50 mm up); below it the profile falls into the hollow under the nose and rises
-   again at the upper lip, within ``REBOUND_WINDOW_MM``.  Down is the side whose profile rises
-   again (its rebound, after a running median that 0.5 mm noise does not beat); on the 17 shared
-   faces the rebound is 0.4-9.8 mm below the tip and 0 above.
+3. **Up**, in the symmetry plane: the nose tip is, of the peaks of the midline profile over the
+   whole scan (the front-most skin along -forward in the plane, read as the landmarks read it),
+   the one that stands farthest in front of the skin ``NOSE_HALF_WIDTH_MM`` to either side of it:
+   with a forward direction pitched a few degrees, the chin or a pursed lip can stand as far
+   forward as the nose along the midline, but they are wide and the nose is narrow.  Above the
+   tip the nasal dorsum falls back steadily to the sellion (40-50 mm up); below it the profile
+   falls into the hollow under the nose and rises again at the upper lip, within
+   ``REBOUND_WINDOW_MM``.  Down is the side whose profile rises again (its rebound, after a
+   running median that 0.5 mm noise does not beat); on the 17 shared faces the rebound is
+   0.4-9.8 mm below the tip and 0 above.  Where the two rebounds do not differ (a flat upper
+   lip), down is the side where the profile falls more steeply within ``COLUMELLA_MM`` of the tip
+   (the columella, against the gentler nasal dorsum).
 4. **Snap**: a frame within ``SNAP_DEG`` of an axis-aligned one (a scanner's axis convention) is
    taken as exactly that one, so a scan turned by quarter turns comes back to its own frame.
 
@@ -40,9 +43,13 @@ from warpmask.face.mesh import FaceInputError, FaceMesh
 
 MIRROR_CAP_MM = 10.0  # a mirrored sample farther than this from the surface counts this much
 SAMPLES = 1000  # vertices mirrored to score a symmetry plane
-PROMINENCE_WINDOW_MM = 30.0  # the nose tip stands this far above the profile to both sides
+PROMINENCE_WINDOW_MM = 30.0  # a peak of the profile stands above it to both sides within this ...
+MIN_PEAK_DROP_MM = 1.0  # ... by at least this
+NOSE_HALF_WIDTH_MM = 25.0  # the skin this far to either side of the nose tip (past its alae) lies well behind it
 REBOUND_WINDOW_MM = 32.0  # from the nose tip: the subnasale hollow and the upper lip lie within it
 MIN_REBOUND_MM = 0.3  # least difference of the two sides' rebounds that tells them apart
+COLUMELLA_MM = 15.0  # where the rebounds do not: the profile's fall within this of the tip on each side ...
+MIN_COLUMELLA_DIFFERENCE_MM = 4.0  # ... differs by at least this, the steeper side down
 SNAP_DEG = 15.0
 ROTATE_ABOVE_DEG = 30.0
 MIN_MEAN_NORMAL = 0.2  # |mean unit normal| below which the scan has no direction it looks along
@@ -181,34 +188,55 @@ def _up(
             "up in the scene"
         )
     z = _running_median(z, 5)
-    tip = _most_prominent(z, int(PROMINENCE_WINDOW_MM / PROFILE_STEP_MM))
+    tip = _nose_tip(z, s, lambda xy: front_depth(face, query, centre, frame, xy))
     steps = int(REBOUND_WINDOW_MM / PROFILE_STEP_MM)
-    rebound = {}
+    near = int(COLUMELLA_MM / PROFILE_STEP_MM)
+    rebound, drop = {}, {}
     for sign in (1, -1):
         side = z[tip::sign][: steps + 1]
         side = side[np.isfinite(side)]
         rebound[sign] = float(np.max(side - np.minimum.accumulate(side))) if side.size > 1 else 0.0
-    if abs(rebound[1] - rebound[-1]) < MIN_REBOUND_MM:
-        raise FaceInputError(
-            f"{face.source or face.name}: cannot tell up from down (no lip below a nose in the midline profile); give "
-            "[alignment] normal and up in the scene"
-        )
-    # The lips rise again below the hollow under the nose: that side is down.
-    return -axis if rebound[1] > rebound[-1] else axis
+        drop[sign] = float(z[tip] - np.min(side[: near + 1])) if side.size > 1 else 0.0
+    if abs(rebound[1] - rebound[-1]) >= MIN_REBOUND_MM:
+        # The lips rise again below the hollow under the nose: that side is down.
+        return -axis if rebound[1] > rebound[-1] else axis
+    if abs(drop[1] - drop[-1]) >= MIN_COLUMELLA_DIFFERENCE_MM:
+        # A flat upper lip that does not rise again: below the tip the profile falls steeply
+        # (the columella), above it the nasal dorsum falls gently.
+        return -axis if drop[1] > drop[-1] else axis
+    raise FaceInputError(
+        f"{face.source or face.name}: cannot tell up from down (no lip below a nose in the midline profile); give "
+        "[alignment] normal and up in the scene"
+    )
 
 
-def _most_prominent(z: np.ndarray, window: int) -> int:
-    """The index of the profile's most prominent peak: the largest least drop to either side within
-    ``window`` samples (the nose tip; a chin falls little toward the lips, a lip little to either side)."""
-    best, at = -np.inf, int(np.nanargmax(z))
+def _nose_tip(z: np.ndarray, s: np.ndarray, depth) -> int:
+    """The index of the nose tip in the midline profile ``z`` at heights ``s`` [mm]: of the peaks
+    that stand at least ``MIN_PEAK_DROP_MM`` above the profile to both sides within
+    ``PROMINENCE_WINDOW_MM``, the one that stands farthest in front of the skin
+    ``NOSE_HALF_WIDTH_MM`` to either side of it (``depth``: the front depth at (lateral, height)
+    offsets (K, 2) [mm]).  A forward direction pitched a few degrees can lift a chin, or a pursed,
+    shrugged or funnelled lip, as far forward as the nose along the midline; but lips and chin are
+    wide and the nose is narrow, and the pitch does not tilt a line across the face."""
+    window = int(PROMINENCE_WINDOW_MM / PROFILE_STEP_MM)
+    peaks = []
     for i in np.flatnonzero(np.isfinite(z)):
         left, right = z[max(i - window, 0) : i], z[i + 1 : i + 1 + window]
         if not (np.isfinite(left).any() and np.isfinite(right).any()):
             continue
-        drop = min(z[i] - np.nanmin(left), z[i] - np.nanmin(right))
-        if drop > best:
-            best, at = drop, int(i)
-    return at
+        if z[i] >= np.nanmax(z[max(i - 2, 0) : i + 3]) and min(z[i] - np.nanmin(left), z[i] - np.nanmin(right)) >= (
+            MIN_PEAK_DROP_MM
+        ):
+            peaks.append(int(i))
+    if not peaks:
+        return int(np.nanargmax(z))
+    peaks = np.array(peaks)
+    xy = np.concatenate(
+        [np.column_stack([np.full(len(peaks), d), s[peaks]]) for d in (-NOSE_HALF_WIDTH_MM, NOSE_HALF_WIDTH_MM)]
+    )
+    sides = depth(xy).reshape(2, -1)
+    stand = z[peaks] - np.nanmax(np.where(np.isfinite(sides), sides, -np.inf), axis=0)  # a side unseen: behind
+    return int(peaks[int(np.argmax(stand))])
 
 
 def _running_median(z: np.ndarray, width: int) -> np.ndarray:
