@@ -110,6 +110,35 @@ def test_a_closed_surface_has_no_direction_it_looks_along():
         find_orientation(face)
 
 
+def test_a_closed_whole_head_is_cropped_to_its_face_and_set_up_as_the_open_scan(faces_dir, tmp_path):
+    from tools.robustness_study import closed_head
+
+    mesh = trimesh.load(faces_dir / "ict_id01_neutral.ply", process=False)
+    v, t = closed_head(mesh.vertices, mesh.faces)
+    assert trimesh.Trimesh(v, t, process=False).is_watertight  # its normals cancel: no direction of its own
+    tables = {"cushion": {"template": "full-face"}, "discretisation": COARSE}
+    open_scan = setup_scene(scene_from_mapping({"face": {"path": str(faces_dir / "ict_id01_neutral.ply")}, **tables}))
+    r = _rotation([1, 0, 0], 90.0)  # and exported Z-up
+    for name, rotation in (("head.ply", np.eye(3)), ("head_z_up.ply", r)):
+        path = tmp_path / name
+        trimesh.Trimesh(v @ rotation.T, t, process=False).export(path)
+        head = setup_scene(scene_from_mapping({"face": {"path": str(path)}, **tables}))
+        assert "a closed surface (a whole head or a bust), cropped to its face" in head.face.orientation_note
+        assert (head.face.rotation is None) == (name == "head.ply")
+        if head.face.rotation is not None:
+            assert np.allclose(head.face.rotation @ r, np.eye(3), atol=1e-12)
+        # The crop keeps the front as scanned, so the landmarks are the open scan's.
+        for key, value in open_scan.landmarks.to_mapping().items():
+            assert np.allclose(head.landmarks.to_mapping()[key], value, atol=1e-6), key
+
+
+def test_a_closed_surface_without_a_nose_is_an_error_naming_the_fix():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=80.0)
+    face = face_from_arrays(sphere.vertices, sphere.faces, name="sphere")
+    with pytest.raises(FaceInputError, match=r"a closed surface, and no side of it shows a nose.*\[alignment\] normal"):
+        orient_face(face)
+
+
 def test_a_scan_with_a_closed_back_of_the_head_is_read_from_its_open_face_piece(headform):
     # The face and, as a separate piece, a closed sphere behind it (the back of a head): all the
     # normals together nearly cancel, the face's own do not; turned a quarter, it comes back.

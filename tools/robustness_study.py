@@ -21,7 +21,8 @@ Perturbations of each ``--faces`` face (units: mm):
 * ``decimated``: simplified by quadric edge collapse to 8,000 and 2,000 triangles (trimesh's
   ``simplify_quadric_decimation``, which needs ``fast-simplification``: ``pip install ".[bench]"``);
 * ``extra``: a sphere behind the face (the back of a head) and a cylinder below the chin (a neck),
-  as separate pieces of the same mesh.
+  as separate pieces of the same mesh, and the face closed into one watertight surface (a whole
+  head, :func:`closed_head`).
 
 Open mouths: the shared jaw-open faces, as they are.  Sampled: ``--samples`` faces of the ICT-FaceKit
 model (seed 1) with expressions drawn by ``--expression-sampler`` at intensities up to
@@ -78,6 +79,25 @@ def _without_ball(mesh, centre, radius):
     return kept
 
 
+def closed_head(vertices, triangles, depth: float = 150.0):
+    """An open face scan closed into one watertight surface (a whole head, as a scanner that
+    goes around it gives): its rim extruded ``depth`` [mm] back along -z and capped by a fan, wound
+    as the face is.  Returns vertices (N, 3) [mm] and triangles (M, 3)."""
+    vertices, triangles = np.asarray(vertices, dtype=np.float64), np.asarray(triangles)
+    edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    present = set(map(tuple, edges.tolist()))
+    rim = np.array([e for e in edges.tolist() if (e[1], e[0]) not in present])  # directed as in its triangle
+    ids = np.unique(rim)
+    back = dict(zip(ids.tolist(), range(len(vertices), len(vertices) + len(ids)), strict=True))
+    behind = vertices[ids] - [0.0, 0.0, depth]
+    apex = len(vertices) + len(ids)
+    walls = [[b, a, back[a]] for a, b in rim] + [[b, back[a], back[b]] for a, b in rim]
+    cap = [[back[b], back[a], apex] for a, b in rim]
+    return np.concatenate([vertices, behind, behind.mean(axis=0, keepdims=True)]), np.concatenate(
+        [triangles, walls, cap]
+    )
+
+
 def _on_surface(mesh, point):
     return mesh.vertices[np.argmin(np.linalg.norm(mesh.vertices - point, axis=1))]
 
@@ -120,6 +140,7 @@ def perturbations(mesh, rng) -> list:
     neck.apply_translation([0.0, -170.0, -90.0])
     meshes.append(("extra", "back of the head (a sphere)", trimesh.util.concatenate([mesh, back])))
     meshes.append(("extra", "a neck (a cylinder)", trimesh.util.concatenate([mesh, neck])))
+    meshes.append(("extra", "closed into a whole head", trimesh.Trimesh(*closed_head(v, f), process=False)))
     return meshes
 
 

@@ -2,10 +2,18 @@
 exported in another axis convention (Z up, a face looking along -Y, any rotation) is turned into
 the head frame (+Z out of the face, +Y up) before landmarks are looked for.
 
+0. **Crop** (a closed scan, a whole head or a bust, whose normals cancel): its sagittal plane is
+   the plane it mirrors best across of those containing one of its principal axes (a head is not
+   symmetric front to back nor top to bottom); seen from every ``CLOSED_VIEW_STEP_DEG`` in that
+   plane, its midline profile shows a nose from the front only (the nose tip of step 3, standing
+   ``MIN_NOSE_STAND_MM`` to ``MAX_NOSE_STAND_MM`` in front of the skin beside it, with a side found
+   down); the scan is cropped to the skin within ``FACE_DEPTH_MM`` behind and ``FACE_RADIUS_MM``
+   of that tip (its largest connected piece), an open face, and cropped again from the direction
+   that crop looks along (step 1), as an open scan of the face would be cut; it goes on as one.
+   A closed surface with no nose (a sphere) is an error.
 1. **Forward** (the direction the face looks): the area-weighted mean of the triangle normals of
    the open scan (its triangles wound counter-clockwise seen from outside); of a scan in several
-   pieces, of its largest open piece (a separate neck or back of the head is closed, or smaller);
-   a surface whose normals cancel (a closed head, a sphere) has none, and the scene must give it.
+   pieces, of its largest open piece (a separate neck or back of the head is closed, or smaller).
 2. **Symmetry plane**: of the planes containing that direction, the one across which the mirrored
    scan lies closest to itself (the mean distance of mirrored samples to the surface, each capped
    at ``MIRROR_CAP_MM``), over the plane's angle about the forward direction and its offset.  This
@@ -25,9 +33,9 @@ the head frame (+Z out of the face, +Y up) before landmarks are looked for.
 4. **Snap**: a frame within ``SNAP_DEG`` of an axis-aligned one (a scanner's axis convention) is
    taken as exactly that one, so a scan turned by quarter turns comes back to its own frame.
 
-:func:`orient_face` rotates the face about the origin into the head frame where the found frame
-is more than ``ROTATE_ABOVE_DEG`` from it, and records the rotation and a one-line note on the
-mesh; a scan already about in the head frame is left as it is.  Units: mm, degrees.
+:func:`orient_face` crops a closed scan (step 0) and rotates the face about the origin into the
+head frame where the found frame is more than ``ROTATE_ABOVE_DEG`` from it, and records the
+rotation and a one-line note on the mesh; a scan already about in the head frame is not turned.  Units: mm, degrees.
 """
 
 from __future__ import annotations
@@ -53,6 +61,11 @@ MIN_COLUMELLA_DIFFERENCE_MM = 4.0  # ... differs by at least this, the steeper s
 SNAP_DEG = 15.0
 ROTATE_ABOVE_DEG = 30.0
 MIN_MEAN_NORMAL = 0.2  # |mean unit normal| below which the scan has no direction it looks along
+CLOSED_VIEW_STEP_DEG = 15.0  # a closed scan is looked at from every this many degrees in its sagittal plane
+MIN_NOSE_STAND_MM = 8.0  # a nose stands at least this far in front of the skin beside it ...
+MAX_NOSE_STAND_MM = 45.0  # ... and at most this far
+FACE_DEPTH_MM = 100.0  # a closed scan is cropped to the skin within this depth behind its nose tip ...
+FACE_RADIUS_MM = 160.0  # ... and within this distance of it
 
 
 @dataclass(kw_only=True, frozen=True)
@@ -89,10 +102,7 @@ def find_orientation(face: FaceMesh, *, device=None) -> FaceOrientation:
     Raises :class:`~warpmask.face.mesh.FaceInputError` where the scan has no direction it looks
     along (its normals cancel) or no profile to tell up from down."""
     v, t = face.vertices, face.triangles
-    cross = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    piece = _face_piece(t, np.linalg.norm(cross, axis=1))
-    area = np.linalg.norm(cross[piece], axis=1).sum()
-    mean = cross[piece].sum(axis=0) / max(area, 1e-300)
+    piece, mean = _mean_normal(face)
     if np.linalg.norm(mean) < MIN_MEAN_NORMAL:
         raise FaceInputError(
             f"{face.source or face.name}: cannot tell which way the face looks (its normals cancel: a closed head or "
@@ -111,6 +121,16 @@ def find_orientation(face: FaceMesh, *, device=None) -> FaceOrientation:
     if snapped is not None:
         frame = snapped
     return FaceOrientation(forward=frame[2], up=frame[1], symmetry_error=error, snapped=snapped is not None)
+
+
+def _mean_normal(face: FaceMesh) -> tuple[np.ndarray, np.ndarray]:
+    """The triangles the directions are read from (:func:`_face_piece`) and their area-weighted
+    mean unit normal (its length: 1 for a flat piece, 0 where the normals cancel)."""
+    v, t = face.vertices, face.triangles
+    cross = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    piece = _face_piece(t, np.linalg.norm(cross, axis=1))
+    area = np.linalg.norm(cross[piece], axis=1).sum()
+    return piece, cross[piece].sum(axis=0) / max(area, 1e-300)
 
 
 def _face_piece(triangles: np.ndarray, areas: np.ndarray) -> np.ndarray:
@@ -188,7 +208,20 @@ def _up(
             "up in the scene"
         )
     z = _running_median(z, 5)
-    tip = _nose_tip(z, s, lambda xy: front_depth(face, query, centre, frame, xy))
+    tip, _ = _nose_tip(z, s, lambda xy: front_depth(face, query, centre, frame, xy))
+    down = _down_side(z, tip)
+    if down == 0:
+        raise FaceInputError(
+            f"{face.source or face.name}: cannot tell up from down (no lip below a nose in the midline profile); give "
+            "[alignment] normal and up in the scene"
+        )
+    return -down * axis
+
+
+def _down_side(z: np.ndarray, tip: int) -> int:
+    """Which side of the nose tip ``tip`` of the profile ``z`` (samples ``PROFILE_STEP_MM`` apart) is
+    down: +1 the side of rising index, -1 the other, 0 where neither cue tells (see the module
+    docstring, step 3)."""
     steps = int(REBOUND_WINDOW_MM / PROFILE_STEP_MM)
     near = int(COLUMELLA_MM / PROFILE_STEP_MM)
     rebound, drop = {}, {}
@@ -199,25 +232,23 @@ def _up(
         drop[sign] = float(z[tip] - np.min(side[: near + 1])) if side.size > 1 else 0.0
     if abs(rebound[1] - rebound[-1]) >= MIN_REBOUND_MM:
         # The lips rise again below the hollow under the nose: that side is down.
-        return -axis if rebound[1] > rebound[-1] else axis
+        return 1 if rebound[1] > rebound[-1] else -1
     if abs(drop[1] - drop[-1]) >= MIN_COLUMELLA_DIFFERENCE_MM:
         # A flat upper lip that does not rise again: below the tip the profile falls steeply
         # (the columella), above it the nasal dorsum falls gently.
-        return -axis if drop[1] > drop[-1] else axis
-    raise FaceInputError(
-        f"{face.source or face.name}: cannot tell up from down (no lip below a nose in the midline profile); give "
-        "[alignment] normal and up in the scene"
-    )
+        return 1 if drop[1] > drop[-1] else -1
+    return 0
 
 
-def _nose_tip(z: np.ndarray, s: np.ndarray, depth) -> int:
+def _nose_tip(z: np.ndarray, s: np.ndarray, depth) -> tuple[int, float]:
     """The index of the nose tip in the midline profile ``z`` at heights ``s`` [mm]: of the peaks
     that stand at least ``MIN_PEAK_DROP_MM`` above the profile to both sides within
     ``PROMINENCE_WINDOW_MM``, the one that stands farthest in front of the skin
     ``NOSE_HALF_WIDTH_MM`` to either side of it (``depth``: the front depth at (lateral, height)
     offsets (K, 2) [mm]).  A forward direction pitched a few degrees can lift a chin, or a pursed,
     shrugged or funnelled lip, as far forward as the nose along the midline; but lips and chin are
-    wide and the nose is narrow, and the pitch does not tilt a line across the face."""
+    wide and the nose is narrow, and the pitch does not tilt a line across the face.  Returns the
+    index and how far the tip stands in front of the skin beside it [mm] (0 with no peak)."""
     window = int(PROMINENCE_WINDOW_MM / PROFILE_STEP_MM)
     peaks = []
     for i in np.flatnonzero(np.isfinite(z)):
@@ -229,14 +260,15 @@ def _nose_tip(z: np.ndarray, s: np.ndarray, depth) -> int:
         ):
             peaks.append(int(i))
     if not peaks:
-        return int(np.nanargmax(z))
+        return int(np.nanargmax(z)), 0.0
     peaks = np.array(peaks)
     xy = np.concatenate(
         [np.column_stack([np.full(len(peaks), d), s[peaks]]) for d in (-NOSE_HALF_WIDTH_MM, NOSE_HALF_WIDTH_MM)]
     )
     sides = depth(xy).reshape(2, -1)
     stand = z[peaks] - np.nanmax(np.where(np.isfinite(sides), sides, -np.inf), axis=0)  # a side unseen: behind
-    return int(peaks[int(np.argmax(stand))])
+    best = int(np.argmax(stand))
+    return int(peaks[best]), float(stand[best])
 
 
 def _running_median(z: np.ndarray, width: int) -> np.ndarray:
@@ -265,16 +297,91 @@ def _snap(frame: np.ndarray) -> np.ndarray | None:
     return best
 
 
+def closed_scan_view(face: FaceMesh, *, device=None) -> tuple[np.ndarray, np.ndarray]:
+    """The direction a closed scan (a whole head, a bust), whose normals cancel, is seen from the
+    front, to within ``CLOSED_VIEW_STEP_DEG``, and its nose tip [mm] (see the module docstring,
+    step 0).
+
+    Raises :class:`~warpmask.face.mesh.FaceInputError` where no side of it shows a nose."""
+    label = face.source or face.name
+    v = face.vertices
+    query = FaceQuery(face, device)
+    rng = np.random.default_rng(0)
+    samples = v[rng.choice(len(v), size=min(SAMPLES, len(v)), replace=False)]
+    # The sagittal plane contains two of the head's principal axes (up, and front to back): of
+    # the planes containing each axis, the one the scan mirrors best across.
+    axes = np.linalg.svd(samples - samples.mean(axis=0), full_matrices=False)[2]
+    lateral, offset, _ = min((_symmetry_plane(query, samples, a) for a in axes), key=lambda plane: plane[2])
+    e1 = _unit(np.cross(lateral, axes[0] if abs(axes[0] @ lateral) < 0.9 else axes[1]))
+    e2 = np.cross(lateral, e1)
+    centre = samples.mean(axis=0)
+    centre = centre - (centre @ lateral - offset) * lateral
+    best = (0.0, None, None)
+    for phi in np.radians(np.arange(0.0, 360.0, CLOSED_VIEW_STEP_DEG)):
+        view = np.cos(phi) * e1 + np.sin(phi) * e2
+        axis = np.cross(lateral, view)
+        frame = np.stack([lateral, axis, view])
+        heights = (samples - centre) @ axis
+        heights = np.arange(heights.min(), heights.max() + 0.25, PROFILE_STEP_MM)
+        z = front_depth(face, query, centre, frame, np.column_stack([np.zeros_like(heights), heights]))
+        if np.isfinite(z).sum() < 0.3 * z.size:
+            continue
+        z = _running_median(z, 5)
+        i, stand = _nose_tip(z, heights, lambda xy, f=frame: front_depth(face, query, centre, f, xy))
+        # A nose has a lip or a columella below it, and stands no more than a nose can (an edge of
+        # the scan seen end-on can stand farther).
+        if best[0] < stand <= MAX_NOSE_STAND_MM and _down_side(z, i) != 0:
+            best = (stand, view, centre + heights[i] * axis + z[i] * view)
+    stand, view, tip = best
+    if stand < MIN_NOSE_STAND_MM:
+        raise FaceInputError(
+            f"{label}: cannot tell which way the face looks (a closed surface, and no side of it shows a nose); give "
+            "[alignment] normal and up in the scene (out of the face, head up)"
+        )
+    return view, tip
+
+
+def _cropped(face: FaceMesh, view: np.ndarray, tip: np.ndarray) -> tuple[FaceMesh, str]:
+    """``face`` cropped to its largest connected piece of skin within ``FACE_DEPTH_MM`` behind the
+    nose tip ``tip`` [mm] along ``view`` and within ``FACE_RADIUS_MM`` of it, and a note."""
+    import trimesh
+
+    v, t = face.vertices, face.triangles
+    centres = v[t].mean(axis=1)
+    near = ((centres - tip) @ view >= -FACE_DEPTH_MM) & (np.linalg.norm(centres - tip, axis=1) <= FACE_RADIUS_MM)
+    kept = np.flatnonzero(near)
+    labels = trimesh.graph.connected_component_labels(trimesh.graph.face_adjacency(t[kept]), len(kept))
+    kept = kept[labels == np.argmax(np.bincount(labels))]  # the skin around the nose, not a bit of an ear
+    used, triangles = np.unique(t[kept], return_inverse=True)
+    cropped = replace(face, vertices=v[used], triangles=triangles.reshape(-1, 3).astype(t.dtype))
+    note = (
+        f"{face.source or face.name}: a closed surface (a whole head or a bust), cropped to its face: the "
+        f"{len(kept)} of {len(t)} triangles within {FACE_DEPTH_MM:.0f} mm behind and {FACE_RADIUS_MM:.0f} mm of the "
+        f"nose tip seen from {np.round(view, 2).tolist()}"
+    )
+    return cropped, note
+
+
 def orient_face(face: FaceMesh, *, device=None) -> FaceMesh:
-    """``face`` in the head frame: rotated about the origin where its found frame
-    (:func:`find_orientation`) is more than ``ROTATE_ABOVE_DEG`` from the file's, with the
-    rotation and a note recorded on the mesh; else ``face`` itself."""
+    """``face`` in the head frame: a closed scan cropped to its face (:func:`closed_scan_view`),
+    then rotated about the origin where its found frame (:func:`find_orientation`) is more than
+    ``ROTATE_ABOVE_DEG`` from the file's, with the rotation and a note recorded on the mesh; else
+    ``face`` itself."""
+    crop_note = None
+    if np.linalg.norm(_mean_normal(face)[1]) < MIN_MEAN_NORMAL:
+        closed = face
+        view, tip = closed_scan_view(closed, device=device)
+        face, _ = _cropped(closed, view, tip)
+        # The first crop is seen from a view a step apart from the face's: cropped again from the
+        # direction that crop looks along, the face is cut as an open scan of it would be.
+        face, crop_note = _cropped(closed, find_orientation(face, device=device).forward, tip)
     found = find_orientation(face, device=device)
     if found.angle_deg <= ROTATE_ABOVE_DEG:
-        return face
+        return face if crop_note is None else replace(face, orientation_note=crop_note)
     r = found.rotation
     note = (
-        f"{face.source or face.name}: the scan looks along {np.round(found.forward, 3).tolist()} with up "
+        (f"{crop_note}; " if crop_note else "")
+        + f"{face.source or face.name}: the scan looks along {np.round(found.forward, 3).tolist()} with up "
         f"{np.round(found.up, 3).tolist()} (found from its symmetry plane and nose); turned by "
         f"{found.angle_deg:.0f} deg into the head frame (+Z out of the face, +Y up)"
         + (" (an axis-aligned frame)" if found.snapped else "")
