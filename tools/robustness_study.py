@@ -16,8 +16,8 @@ Perturbations of each ``--faces`` face (units: mm):
 * ``noise``: Gaussian noise of 0.1, 0.5 and 1 mm on every vertex;
 * ``hole``: the triangles within 1, 5 and 20 mm of a point removed, on the forehead (off the
   cushion's path) and on the cheek beside the nose (on it);
-* ``refined``: every triangle split in 4, once and twice (about 74,000 and 295,000 triangles on the
-  ICT faces), and thrice then simplified to 500,000;
+* ``refined``: every triangle split in 4, once, twice and thrice (about 74,000, 295,000 and
+  1.2 million triangles on the ICT faces);
 * ``decimated``: simplified by quadric edge collapse to 8,000 and 2,000 triangles (trimesh's
   ``simplify_quadric_decimation``, which needs ``fast-simplification``: ``pip install ".[bench]"``);
 * ``extra``: a sphere behind the face (the back of a head) and a cylinder below the chin (a neck),
@@ -131,8 +131,8 @@ def perturbations(mesh, rng) -> list:
     for target in (8000, 2000):  # quadric edge collapse, as a scanner's export simplifies
         coarser = mesh.simplify_quadric_decimation(face_count=target)
         meshes.append(("decimated", f"{len(coarser.faces)} triangles", coarser))
-    finest = finer.subdivide().simplify_quadric_decimation(face_count=500_000)
-    meshes.append(("refined", f"{len(finest.faces)} triangles (split thrice, then simplified)", finest))
+    finest = finer.subdivide()  # not simplified down to 500,000: that leaves over 1 % slivers, a broken scan
+    meshes.append(("refined", f"{len(finest.faces)} triangles", finest))
     back = trimesh.creation.icosphere(subdivisions=3, radius=80.0)
     back.apply_translation([0.0, 20.0, -150.0])
     neck = trimesh.creation.cylinder(radius=50.0, height=120.0)
