@@ -75,6 +75,7 @@ def mesh_command(args) -> int:
             "rotation": None if setup.face.rotation is None else setup.face.rotation.tolist(),
             "orientation_note": setup.face.orientation_note,
             "landmark_note": setup.face.landmark_note,
+            "surface_note": setup.face.surface_note,
             "vertices": int(setup.face.vertices.shape[0]),
             "triangles": int(setup.face.triangles.shape[0]),
         },

@@ -177,7 +177,7 @@ def face_notes(setup, quiet: bool) -> None:
     if quiet:
         return
     for face in setup.faces:
-        for note in (face.unit_note, face.orientation_note, face.landmark_note):
+        for note in (face.unit_note, face.orientation_note, face.landmark_note, face.surface_note):
             if note:
                 print(f"warpmask: note: {note}", file=sys.stderr, flush=True)
 

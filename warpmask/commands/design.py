@@ -344,6 +344,7 @@ def write_design(
         "face_rotation": None if setup.face.rotation is None else setup.face.rotation.tolist(),
         "face_orientation_note": setup.face.orientation_note,
         "face_landmark_note": setup.face.landmark_note,
+        "face_surface_note": setup.face.surface_note,
         "expression_weights": weights,
         "table1": table,
         "settings": {

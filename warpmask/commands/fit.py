@@ -158,6 +158,7 @@ def write_fit(
         "face_rotation": None if setup.face.rotation is None else setup.face.rotation.tolist(),
         "face_orientation_note": setup.face.orientation_note,
         "face_landmark_note": setup.face.landmark_note,
+        "face_surface_note": setup.face.surface_note,
         "tets": int(model.tet_count),
         "nodes": int(model.node_count),
         "material": {

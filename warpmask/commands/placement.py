@@ -89,6 +89,31 @@ def scene_landmarks(scene: Scene, face: FaceMesh) -> Landmarks:
 
 
 SMOOTHING_ITERATIONS = (10, 40)  # Taubin steps of the copies a noisy scan's landmarks are read from, in turn
+#: A scan whose roughness (:attr:`FaceMesh.roughness`) is at least ROUGH_MM and ROUGH_PER_EDGE of its
+#: median edge is noisy (about 1 mm, as a phone's depth scan): a cushion pressed on it meets
+#: bumps that are not skin, and its fit may not converge, so the contact surface is its first
+#: smoothed copy.  0.5 mm of noise on the shared faces stays below (0.5 mm, 0.11-0.18 of an edge),
+#: and so does MediaPipe's coarse clean mesh (0.77 mm, 0.10 of an edge).
+ROUGH_MM = 0.75
+ROUGH_PER_EDGE = 0.15
+
+
+def denoised(face: FaceMesh) -> FaceMesh:
+    """``face``, or where it is rough (:data:`ROUGH_MM`) its copy smoothed by the first of
+    :data:`SMOOTHING_ITERATIONS` with a ``surface_note`` saying so and how far the copy moved."""
+    rough, edge = face.roughness, float(np.median(face.edge_lengths))
+    if rough < ROUGH_MM or rough < ROUGH_PER_EDGE * edge:
+        return face
+    iterations = SMOOTHING_ITERATIONS[0]
+    copy = smoothed(face, iterations)
+    moved = np.linalg.norm(copy.vertices - face.vertices, axis=1)
+    note = (
+        f"{face.source or face.name}: the scan is rough (its vertices lie {rough:.2f} mm off their neighbours' mean, "
+        f"{rough / edge:.2f} of its median edge: measurement noise); the cushion is pressed on a copy smoothed by "
+        f"{iterations} Taubin iterations (its vertices moved {np.median(moved):.2f} mm median, {moved.max():.2f} mm "
+        "at most)"
+    )
+    return replace(copy, surface_note=note)
 
 
 def smoothed(face: FaceMesh, iterations: int) -> FaceMesh:
@@ -181,8 +206,8 @@ def place_scene(
     are read from a smoothed copy of it (:func:`smoothed`), with a ``landmark_note`` on the face;
     ``smooth_reason`` (why) reads them from the copy from the start.
     """
-    face = scene_face(scene, device=device)
-    extra = [load_face(path, scale=scene.face.scale) for path, _ in scene.expressions]
+    face = denoised(scene_face(scene, device=device))
+    extra = [denoised(load_face(path, scale=scene.face.scale)) for path, _ in scene.expressions]
     if face.rotation is not None:  # the same person's other scans, in the same file frame
         extra = [replace(f, vertices=f.vertices @ face.rotation.T, rotation=face.rotation) for f in extra]
     if any(scene.face.offset):

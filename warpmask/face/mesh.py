@@ -79,6 +79,9 @@ class FaceMesh:
     landmark_note
         Where the landmarks were read from a smoothed copy of the scan (the scan itself too noisy
         for them, :func:`warpmask.commands.placement.place_scene`), the note saying so.
+    surface_note
+        Where the scan was too rough to press a cushion on (its :attr:`roughness`: measurement
+        noise) and a smoothed copy of it is the contact surface, the note saying so.
 
     Use :func:`load_face` or :func:`face_from_arrays` to get a validated mesh; the constructor
     only converts types.  Derived topology (boundary edges, rim flags, pseudo-normals) is cached:
@@ -94,6 +97,7 @@ class FaceMesh:
     rotation: np.ndarray | None = None
     orientation_note: str | None = None
     landmark_note: str | None = None
+    surface_note: str | None = None
 
     def __post_init__(self) -> None:
         self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float64)
@@ -121,6 +125,25 @@ class FaceMesh:
         """Length of edge e of each triangle [mm], shape (T, 3) (edge order as in the rim flags)."""
         v = self.vertices[self.triangles]
         return np.linalg.norm(v[:, [1, 2, 0]] - v, axis=2)
+
+    @cached_property
+    def roughness(self) -> float:
+        """The median distance [mm] of an interior vertex from the mean of its neighbours, along its
+        normal: about the measurement noise of a scan (a clean ICT-FaceKit or NIOSH face 0.11,
+        with 0.5 mm of Gaussian noise 0.5, with 1 mm 1.1), plus a curvature term that grows with
+        the square of the edge length (0.77 on MediaPipe's 7.7 mm edges)."""
+        t = self.triangles
+        edges = np.unique(np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1), axis=0)
+        total = np.zeros_like(self.vertices)
+        count = np.zeros(len(self.vertices))
+        for a, b in ((0, 1), (1, 0)):
+            np.add.at(total, edges[:, a], self.vertices[edges[:, b]])
+            np.add.at(count, edges[:, a], 1.0)
+        interior = ~self.boundary_vertices & (count > 0)
+        if not interior.any():
+            return 0.0
+        offset = total[interior] / count[interior, None] - self.vertices[interior]
+        return float(np.median(np.abs(np.einsum("ij,ij->i", offset, self.vertex_pseudo_normals[interior]))))
 
     # -- topology ---------------------------------------------------------------------------
     @cached_property
