@@ -142,13 +142,25 @@ def _model(placed: "ScenePlacement", device) -> Model:
 PLACEMENT_ERRORS = (LandmarkError, TemplatePlacementError, ShellGeometryError)  # what a smoothed copy may mend
 
 
-def _placed_smoothed(scene: Scene, face: FaceMesh, device) -> tuple:
-    """The landmarks, the placed template and the Taubin iterations of the first smoothed copy
-    of ``face`` (:data:`SMOOTHING_ITERATIONS`) through which the template can be placed; raises
-    the last copy's error where none can."""
-    for iterations in SMOOTHING_ITERATIONS:
+def _placed_again(scene: Scene, face: FaceMesh, device) -> tuple:
+    """The landmarks, the placed template and how they were read, from the first of these through
+    which the template can be placed: the lightly smoothed copy of ``face``, the scene's face
+    model fitted to it (where given), the heavily smoothed copy (:data:`SMOOTHING_ITERATIONS`);
+    raises the last one's error where none can."""
+    light, heavy = SMOOTHING_ITERATIONS
+
+    def from_copy(iterations):
+        landmarks, design = _placed_template(scene, smoothed(face, iterations), device)
+        how = f"the landmarks and the template's trajectory were read from a smoothed copy of the scan ({iterations}"
+        return landmarks, design, how + " Taubin iterations)"
+
+    readers = [lambda: from_copy(light)]
+    if scene.face.landmark_model is not None:  # before the heavy copy, which flattens a pursed mouth
+        readers.append(lambda: _placed_by_model(scene, face, device))
+    readers.append(lambda: from_copy(heavy))
+    for read in readers:
         try:
-            return (*_placed_template(scene, smoothed(face, iterations), device), iterations)
+            return read()
         except PLACEMENT_ERRORS as exc:
             error = exc
     raise error
@@ -203,8 +215,8 @@ def place_scene(
     ``design`` replaces the scene's initial cushion (e.g. an optimised one, to re-evaluate or to
     go on optimising it).  The same cushion sits on every face of ``[expressions]``.  A template's
     landmarks that cannot be read from the scan, or through which the template cannot be placed,
-    are read from a smoothed copy of it (:func:`smoothed`), with a ``landmark_note`` on the face;
-    ``smooth_reason`` (why) reads them from the copy from the start.
+    are read again from a smoothed copy of it or the scene's face model (:func:`_placed_again`),
+    with a ``landmark_note`` on the face; ``smooth_reason`` (why) reads them again from the start.
     """
     face = denoised(scene_face(scene, device=device))
     extra = [denoised(load_face(path, scale=scene.face.scale)) for path, _ in scene.expressions]
@@ -230,20 +242,11 @@ def place_scene(
             # read again from a smoothed copy (the contact keeps the scan as it is); an open or
             # pursed mouth breaks it too, and then a face model fitted to the scan reads them.
             try:
-                landmarks, design, iterations = _placed_smoothed(scene, face, device)
-                how = (
-                    "the landmarks and the template's trajectory were read from a smoothed copy of the scan "
-                    f"({iterations} Taubin iterations)"
-                )
-            except PLACEMENT_ERRORS as exc:
-                if scene.face.landmark_model is None:
-                    if smooth_reason is None:
-                        raise reason from None  # the scan's own error says what is wrong with it
-                    raise
-                try:
-                    landmarks, design, how = _placed_by_model(scene, face, device)
-                except PLACEMENT_ERRORS as model_exc:
-                    raise type(model_exc)(f"{reason if smooth_reason is None else exc}; and {model_exc}") from None
+                landmarks, design, how = _placed_again(scene, face, device)
+            except PLACEMENT_ERRORS:
+                if smooth_reason is None:
+                    raise reason from None  # the scan's own error says what is wrong with it
+                raise
             face = replace(
                 face,
                 landmark_note=(f"{face.source or face.name}: {reason}; {how} instead"),
