@@ -139,7 +139,7 @@ def _model(placed: "ScenePlacement", device) -> Model:
     return builder.finalize(resolution=placed.scene.resolution, material=placed.scene.material, device=device)
 
 
-PLACEMENT_ERRORS = (LandmarkError, TemplatePlacementError, ShellGeometryError)  # what a smoothed copy may mend
+PLACEMENT_ERRORS = (LandmarkError, TemplatePlacementError, ShellGeometryError)  # what reading them again may mend
 
 
 def _placed_again(scene: Scene, face: FaceMesh, device) -> tuple:
@@ -151,8 +151,14 @@ def _placed_again(scene: Scene, face: FaceMesh, device) -> tuple:
 
     def from_copy(iterations):
         landmarks, design = _placed_template(scene, smoothed(face, iterations), device)
-        how = f"the landmarks and the template's trajectory were read from a smoothed copy of the scan ({iterations}"
-        return landmarks, design, how + " Taubin iterations)"
+        return (
+            landmarks,
+            design,
+            (
+                f"the landmarks and the template's trajectory were read from a smoothed copy of the scan ({iterations} "
+                "Taubin iterations)"
+            ),
+        )
 
     readers = [lambda: from_copy(light)]
     if scene.face.landmark_model is not None:  # before the heavy copy, which flattens a pursed mouth
