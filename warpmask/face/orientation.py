@@ -195,27 +195,55 @@ def _up(
     query: FaceQuery, samples: np.ndarray, forward: np.ndarray, lateral: np.ndarray, offset: float, face: FaceMesh
 ) -> np.ndarray:
     """The head-up direction in the symmetry plane (see the module docstring, step 3)."""
-    centre = samples.mean(axis=0)
-    centre = centre - (centre @ lateral - offset) * lateral  # onto the plane
-    axis = _unit(np.cross(lateral, forward))
-    heights = (samples - centre) @ axis
-    s = np.arange(heights.min(), heights.max() + 0.25, PROFILE_STEP_MM)
-    frame = np.stack([lateral, axis, forward])
-    z = front_depth(face, query, centre, frame, np.column_stack([np.zeros_like(s), s]))
-    if np.isfinite(z).sum() < 0.3 * z.size:
+    profile = _midline(face, query, samples, lateral, offset, forward)
+    if profile is None:
         raise FaceInputError(
             f"{face.source or face.name}: no midline profile found to tell up from down; give [alignment] normal and "
             "up in the scene"
         )
-    z = _running_median(z, 5)
-    tip, _ = _nose_tip(z, s, lambda xy: front_depth(face, query, centre, frame, xy))
-    down = _down_side(z, tip)
+    down = _down_side(profile.z, profile.tip)
     if down == 0:
         raise FaceInputError(
             f"{face.source or face.name}: cannot tell up from down (no lip below a nose in the midline profile); give "
             "[alignment] normal and up in the scene"
         )
-    return -down * axis
+    return -down * profile.axis
+
+
+@dataclass(frozen=True)
+class _Midline:
+    """A midline profile: front depths ``z`` [mm] (running median) at heights ``s`` [mm] along
+    ``axis`` from ``centre`` [mm], its nose tip's index and how far it stands [mm] (:func:`_nose_tip`)."""
+
+    s: np.ndarray
+    z: np.ndarray
+    axis: np.ndarray
+    centre: np.ndarray
+    tip: int
+    stand: float
+
+    def tip_point(self, view: np.ndarray) -> np.ndarray:
+        return self.centre + self.s[self.tip] * self.axis + self.z[self.tip] * view
+
+
+def _midline(
+    face: FaceMesh, query: FaceQuery, samples: np.ndarray, lateral: np.ndarray, offset: float, view: np.ndarray
+) -> _Midline | None:
+    """The midline profile of ``face`` in its symmetry plane (normal ``lateral``, ``offset`` [mm])
+    seen along ``-view`` (in the plane), over the heights the ``samples`` span; None where fewer
+    than 30 % of its rays see skin."""
+    centre = samples.mean(axis=0)
+    centre = centre - (centre @ lateral - offset) * lateral  # onto the plane
+    axis = _unit(np.cross(lateral, view))
+    heights = (samples - centre) @ axis
+    s = np.arange(heights.min(), heights.max() + 0.25, PROFILE_STEP_MM)
+    frame = np.stack([lateral, axis, view])
+    z = front_depth(face, query, centre, frame, np.column_stack([np.zeros_like(s), s]))
+    if np.isfinite(z).sum() < 0.3 * z.size:
+        return None
+    z = _running_median(z, 5)
+    tip, stand = _nose_tip(z, s, lambda xy: front_depth(face, query, centre, frame, xy))
+    return _Midline(s=s, z=z, axis=axis, centre=centre, tip=tip, stand=stand)
 
 
 def _down_side(z: np.ndarray, tip: int) -> int:
@@ -314,24 +342,18 @@ def closed_scan_view(face: FaceMesh, *, device=None) -> tuple[np.ndarray, np.nda
     lateral, offset, _ = min((_symmetry_plane(query, samples, a) for a in axes), key=lambda plane: plane[2])
     e1 = _unit(np.cross(lateral, axes[0] if abs(axes[0] @ lateral) < 0.9 else axes[1]))
     e2 = np.cross(lateral, e1)
-    centre = samples.mean(axis=0)
-    centre = centre - (centre @ lateral - offset) * lateral
     best = (0.0, None, None)
     for phi in np.radians(np.arange(0.0, 360.0, CLOSED_VIEW_STEP_DEG)):
         view = np.cos(phi) * e1 + np.sin(phi) * e2
-        axis = np.cross(lateral, view)
-        frame = np.stack([lateral, axis, view])
-        heights = (samples - centre) @ axis
-        heights = np.arange(heights.min(), heights.max() + 0.25, PROFILE_STEP_MM)
-        z = front_depth(face, query, centre, frame, np.column_stack([np.zeros_like(heights), heights]))
-        if np.isfinite(z).sum() < 0.3 * z.size:
-            continue
-        z = _running_median(z, 5)
-        i, stand = _nose_tip(z, heights, lambda xy, f=frame: front_depth(face, query, centre, f, xy))
+        profile = _midline(face, query, samples, lateral, offset, view)
         # A nose has a lip or a columella below it, and stands no more than a nose can (an edge of
         # the scan seen end-on can stand farther).
-        if best[0] < stand <= MAX_NOSE_STAND_MM and _down_side(z, i) != 0:
-            best = (stand, view, centre + heights[i] * axis + z[i] * view)
+        if (
+            profile is not None
+            and best[0] < profile.stand <= MAX_NOSE_STAND_MM
+            and _down_side(profile.z, profile.tip) != 0
+        ):
+            best = (profile.stand, view, profile.tip_point(view))
     stand, view, tip = best
     if stand < MIN_NOSE_STAND_MM:
         raise FaceInputError(
