@@ -218,11 +218,8 @@ def detect_landmarks(face: FaceMesh, *, forward=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0
         When a landmark cannot be found (the message names it and the face).
     """
     label = str(face.source) if face.source is not None else face.name
-    fwd = _unit(np.asarray(forward, dtype=np.float64), "forward")
-    upv = np.asarray(up, dtype=np.float64)
-    upv = _unit(upv - (upv @ fwd) * fwd, "up (orthogonal to forward)")
-    left = np.cross(upv, fwd)
-    frame = np.stack([left, upv, fwd])  # rows: local x (left), y (up), z (forward)
+    frame = face_frame(forward, up)
+    left, upv, fwd = frame
 
     tip = face.vertices[nose_tip_index(face.vertices @ frame.T, label)]
     query = FaceQuery(face)
@@ -250,6 +247,15 @@ def detect_landmarks(face: FaceMesh, *, forward=(0.0, 0.0, 1.0), up=(0.0, 1.0, 0
         mouth_left=corners[1],
         pogonion=on_profile(lower.pogonion),
     )
+
+
+def face_frame(forward, up) -> np.ndarray:
+    """The face's frame (3, 3), rows: left (``up x forward``), up (made orthogonal to
+    ``forward``) and forward, each a unit vector."""
+    fwd = _unit(np.asarray(forward, dtype=np.float64), "forward")
+    upv = np.asarray(up, dtype=np.float64)
+    upv = _unit(upv - (upv @ fwd) * fwd, "up (orthogonal to forward)")
+    return np.stack([np.cross(upv, fwd), upv, fwd])
 
 
 def _unit(v: np.ndarray, what: str) -> np.ndarray:

@@ -26,13 +26,14 @@ a fallback that places the template, not a measurement.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from warpmask.face.distance import FaceQuery
-from warpmask.face.landmarks import LandmarkError, Landmarks, detect_landmarks, nose_tip_index
+from warpmask.face.landmarks import LandmarkError, Landmarks, detect_landmarks, face_frame, nose_tip_index
 from warpmask.face.mesh import FaceMesh, face_from_arrays
 
 #: Landmarks given by vertex index in the model file.
@@ -93,8 +94,11 @@ class FaceModel:
         return self.mean + np.tensordot(weights, self.basis, axes=1)
 
 
+@functools.lru_cache(maxsize=2)
 def load_face_model(path, expressions=None) -> FaceModel:
     """The model file ``path`` and, where given, the expression file ``expressions`` (see the module).
+    Kept for the next call with the same paths (a batch places every face through one model; its
+    arrays are not to be written to).
 
     The pogonion has no vertex in the file: it is detected once on the mean face and carried to
     every fit by its nearest vertex (the fits share the mean's topology)."""
@@ -170,10 +174,8 @@ def fit_face_model(
 
     Raises :class:`LandmarkError` where the model does not fit the scan."""
     label = str(face.source) if face.source is not None else face.name
-    fwd = np.asarray(forward, dtype=np.float64) / np.linalg.norm(forward)
-    upv = np.asarray(up, dtype=np.float64)
-    upv = (upv - (upv @ fwd) * fwd) / np.linalg.norm(upv - (upv @ fwd) * fwd)
-    frame = np.stack([np.cross(upv, fwd), upv, fwd])  # rows: the model's x (left), y (up), z (out) in the scan
+    frame = face_frame(forward, up)  # rows: the model's x (left), y (up), z (out) in the scan
+    upv = frame[1]
     query = FaceQuery(face, device)
     tip = face.vertices[nose_tip_index(face.vertices @ frame.T, label)]
     front = np.flatnonzero(model.front)
