@@ -83,14 +83,15 @@ def closed_head(vertices, triangles, depth: float = 150.0):
     """An open face scan closed into one watertight surface (a whole head, as a scanner that
     goes around it gives): its rim extruded ``depth`` [mm] back along -z and capped by a fan, wound
     as the face is.  Returns vertices (N, 3) [mm] and triangles (M, 3)."""
+    from warpmask.face.mesh import FaceMesh
+
     vertices, triangles = np.asarray(vertices, dtype=np.float64), np.asarray(triangles)
-    edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
-    present = set(map(tuple, edges.tolist()))
-    rim = np.array([e for e in edges.tolist() if (e[1], e[0]) not in present])  # directed as in its triangle
+    rim = FaceMesh(vertices=vertices, triangles=triangles, name="face").boundary_edges  # directed as in its triangle
     ids = np.unique(rim)
     back = dict(zip(ids.tolist(), range(len(vertices), len(vertices) + len(ids)), strict=True))
     behind = vertices[ids] - [0.0, 0.0, depth]
     apex = len(vertices) + len(ids)
+    rim = rim.tolist()
     walls = [[b, a, back[a]] for a, b in rim] + [[b, back[a], back[b]] for a, b in rim]
     cap = [[back[b], back[a], apex] for a, b in rim]
     return np.concatenate([vertices, behind, behind.mean(axis=0, keepdims=True)]), np.concatenate(
