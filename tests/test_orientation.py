@@ -85,6 +85,9 @@ def test_every_shared_face_is_found_in_its_frame_and_comes_back_from_a_quarter_t
         (1, 6, "funnel, cheek puff"),  # funnelled lips stand as far forward as the nose
         (1, 37, "upper lip up, pucker, funnel"),  # and pursed ones
         (2, 38, "squint"),  # a flat upper lip: no rebound below the nose, the columella tells
+        # Lips rolled in: no rebound and a columella less than 4 mm steeper; the dorsum tells.
+        (1, 129, "stretch, mouth sideways, eyes wide"),
+        (1, 295, "dimple, lips roll in"),
     ],
 )
 def test_a_face_with_lips_as_far_forward_as_its_nose_is_found_upright(faces_dir, tmp_path, seed, sample, shows):
@@ -99,8 +102,13 @@ def test_a_face_with_lips_as_far_forward_as_its_nose_is_found_upright(faces_dir,
         expression_scale=1.0,
     )[sample]
     assert job.source.endswith(f"(expressions: {shows})")
-    found = find_orientation(load_face(job.path))
+    face = load_face(job.path)
+    found = find_orientation(face)
     assert found.angle_deg < ROTATE_ABOVE_DEG  # the file is in the head frame: kept, not turned upside down
+    r = _rotation([0.3, 0.2, 1.0], 170.0)  # nearly upside down, off every axis
+    turned = find_orientation(_turned(face, r))
+    # Up, not down (180 degrees off), to within the mean normal's pitch (as above, under 12 degrees).
+    assert np.degrees(np.arccos(np.clip(turned.up @ (r @ [0.0, 1.0, 0.0]), -1, 1))) < 12.0
 
 
 def test_a_closed_surface_has_no_direction_it_looks_along():

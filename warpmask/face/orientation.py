@@ -29,7 +29,10 @@ the head frame (+Z out of the face, +Y up) before landmarks are looked for.
    running median that 0.5 mm noise does not beat); on the 17 shared faces the rebound is
    0.4-9.8 mm below the tip and 0 above.  Where the two rebounds do not differ (a flat upper
    lip), down is the side where the profile falls more steeply within ``COLUMELLA_MM`` of the tip
-   (the columella, against the gentler nasal dorsum).
+   (the columella, against the gentler nasal dorsum); where neither tells (lips rolled in), up is
+   the side whose profile falls more between ``DORSUM_MM`` from the tip (the dorsum still falls
+   there, the lip below the nose has levelled out: on 529 sampled and shared faces the difference
+   is at least 8 mm, past the 3.7 mm the columella test missed by).
 4. **Snap**: a frame within ``SNAP_DEG`` of an axis-aligned one (a scanner's axis convention) is
    taken as exactly that one, so a scan turned by quarter turns comes back to its own frame.
 
@@ -58,6 +61,8 @@ REBOUND_WINDOW_MM = 32.0  # from the nose tip: the subnasale hollow and the uppe
 MIN_REBOUND_MM = 0.3  # least difference of the two sides' rebounds that tells them apart
 COLUMELLA_MM = 15.0  # where the rebounds do not: the profile's fall within this of the tip on each side ...
 MIN_COLUMELLA_DIFFERENCE_MM = 4.0  # ... differs by at least this, the steeper side down
+DORSUM_MM = (20.0, 32.5)  # where neither does: the profile's fall between these distances from the tip ...
+MIN_DORSUM_DIFFERENCE_MM = 4.0  # ... differs by at least this, the side falling more up
 SNAP_DEG = 15.0
 ROTATE_ABOVE_DEG = 30.0
 MIN_MEAN_NORMAL = 0.2  # |mean unit normal| below which the scan has no direction it looks along
@@ -265,6 +270,13 @@ def _down_side(z: np.ndarray, tip: int) -> int:
         # A flat upper lip that does not rise again: below the tip the profile falls steeply
         # (the columella), above it the nasal dorsum falls gently.
         return 1 if drop[1] > drop[-1] else -1
+    near, far = (int(round(d / PROFILE_STEP_MM)) for d in DORSUM_MM)
+    fall = {sign: z[tip + sign * near] - z[tip + sign * far] for sign in (1, -1) if 0 <= tip + sign * far < z.size}
+    if len(fall) == 2 and np.isfinite([*fall.values()]).all() and abs(fall[1] - fall[-1]) >= MIN_DORSUM_DIFFERENCE_MM:
+        # A lip rolled in, neither rising again nor leaving the columella steeper than a long
+        # nose's dorsum: past the columella's reach, the dorsum still falls toward the sellion
+        # where below the nose the profile has levelled out over the lip.
+        return -1 if fall[1] > fall[-1] else 1
     return 0
 
 
