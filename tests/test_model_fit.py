@@ -97,3 +97,61 @@ def test_bad_model_files_and_tables_are_clear_errors(tmp_path, faces_dir):
     tables["landmarks"] = {"model": str(tmp_path / "missing.npz")}
     with pytest.raises(SceneError, match=r"\[landmarks\] model"):
         scene_from_mapping(tables)
+
+
+def test_a_face_whose_first_fit_stalls_is_placed_again_through_the_model(faces_dir, tmp_path):
+    # Sample 287 (seed 1): jaw open with funnelled lips rolled in.  The landmarks read from its
+    # profile set the flap's edge in the crease beside the nose and the initial fit stalls; the
+    # face model's landmarks place it where the fit converges, in `design` and in `batch` alike.
+    from warpmask.commands.batch import BatchSettings, FaceJob, run_batch
+    from warpmask.commands.design import run_design
+    from warpmask.commands.fit import solver_settings
+    from warpmask.commands.placement import LandmarkSource
+    from warpmask.design.map import DesignError
+    from warpmask.design.settings import design_settings
+
+    job = sampled_faces(
+        faces_dir / "ict_facekit_face_model.npz",
+        288,
+        seed=1,
+        out=tmp_path / "sampled",
+        expressions=faces_dir / "ict_facekit_face_expressions.npz",
+        expression_scale=1.0,
+    )[287]
+    assert job.source.endswith("(expressions: jaw open, funnel, lips roll in)")
+    tables = {"scene": {"name": "stall"}, "face": {"path": str(job.path)}, "cushion": {"template": "full-face"}}
+    scene = scene_from_mapping(tables)
+    setup = setup_scene(scene, device="cpu")
+    assert setup.landmark_source is LandmarkSource.SCAN
+    with pytest.raises(DesignError, match="did not converge"):  # without a model: the stall, as a clear error
+        run_design(setup, design_settings(scene.design, steps=1), solver_settings(scene.solver))
+
+    model_files = {
+        "model": str(faces_dir / "ict_facekit_face_model.npz"),
+        "expressions": str(faces_dir / "ict_facekit_face_expressions.npz"),
+    }
+    scene = scene_from_mapping({**tables, "landmarks": model_files})
+    heard = []
+    result = run_design(
+        setup_scene(scene, device="cpu"),
+        design_settings(scene.design, steps=1),
+        solver_settings(scene.solver),
+        on_stage=heard.append,
+    )
+    assert result.setup.landmark_source is LandmarkSource.FACE_MODEL
+    assert result.initial.report.converged and not result.violations
+    note = result.setup.face.landmark_note
+    assert "cannot start the design" in note and "did not converge" in note and "face model" in note
+    assert any("placed again through the face model" in h for h in heard)
+
+    out = tmp_path / "batch"
+    run_batch(
+        [FaceJob(name="stall", path=job.path)],
+        out,
+        BatchSettings(tables={"landmarks": model_files}, steps=1, formats=()),
+        device="cpu",
+        summary=False,
+    )
+    record = json.loads((out / "faces" / "stall" / "result.json").read_text())
+    assert record["status"] == "done", record
+    assert any("cannot start the design" in n and "face model" in n for n in record["face_notes"]), record

@@ -178,9 +178,9 @@ def design_case(path: Path, steps: int, device: str, landmark_model: dict | None
             source=path,
         )
         setup = setup_scene(scene, device=device)
-        notes = [setup.face.unit_note, setup.face.orientation_note, setup.face.landmark_note]
-        row["face_note"] = "; ".join(filter(None, notes)) or None
         result = run_design(setup, design_settings(scene.design, steps=steps), solver_settings(scene.solver))
+        face = result.setup.face  # placed again through the face model where the first placement could not start
+        row["face_note"] = "; ".join(filter(None, [face.unit_note, face.orientation_note, face.landmark_note])) or None
         first, last = result.initial.terms[0], result.final.terms[0]
         row.update(
             outcome="designed",

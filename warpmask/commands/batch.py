@@ -4,15 +4,18 @@ Faces come from mesh files or folders, or are drawn from a linear morphable face
 (:func:`sampled_faces`).  Each face gets a folder ``OUT/faces/NAME/`` with the outputs of
 ``warpmask design`` (or, with ``evaluate_only``, of ``warpmask fit``) and, written last and
 atomically, ``result.json``: the face's status (``done`` or ``failed``, with the error and the
-stage it failed at), its initial and optimised measures and its time.  A face with a
+stage it failed at), its initial and optimised measures, its time and ``face_notes`` (how the
+scan was read where not as given: scaled, turned, smoothed, landmarks read again).  A face with a
 ``result.json`` is finished: running the same batch again skips it (``retry_failed`` runs the
 failed ones again), so an interrupted batch resumes and never loses a finished face.
 
 Failures stay with their face: a mesh that cannot be read, landmarks or a template that cannot
 be placed, a cushion that cannot be meshed (its shell folds), or an initial design that cannot
 be evaluated (no contact, no convergence) is recorded with the stage it failed at and the batch
-goes on without it; an error inside a batch's optimisation reruns that
-batch's faces one at a time, so only the face that causes it fails.
+goes on without it (an initial design placed through landmarks read from the scan is first
+placed again through the scene's ``[landmarks] model`` where it names one); an error inside a
+batch's optimisation reruns that batch's faces one at a time, so only the face that causes it
+fails.
 
 ``OUT/summary.{csv,json,md}``: one row per face of the run (units: mm, N, MPa), rewritten
 after every batch.  Times per face are the batch's wall time divided by its size (amortised);
@@ -28,7 +31,7 @@ import re
 import sys
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +40,7 @@ import warp as wp
 
 from warpmask.commands.design import run_design_batch, write_design
 from warpmask.commands.fit import FitResult, solver_settings, write_fit
-from warpmask.commands.placement import SceneSetup, place_scene
+from warpmask.commands.placement import SceneSetup, place_scene, placed_through_model
 from warpmask.design.map import DesignError
 from warpmask.design.settings import design_settings
 from warpmask.face.expressions import ExpressionSampler, expression_weights
@@ -243,7 +246,13 @@ def _prepare(out: Path, job: FaceJob, settings: BatchSettings, device, progress)
         _fail(out, job, "setup", exc, progress)
         return None
     setup = SceneSetup(
-        scene=scene, face=placed.face, landmarks=placed.landmarks, design=placed.design, model=None, faces=[placed.face]
+        scene=scene,
+        face=placed.face,
+        landmarks=placed.landmarks,
+        design=placed.design,
+        model=None,
+        faces=[placed.face],
+        landmark_source=placed.landmark_source,
     )
     return _Ready(job=job, setup=setup, setup_seconds=time.perf_counter() - start)
 
@@ -262,9 +271,16 @@ def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progr
         except DesignError as exc:
             if not exc.invalid:
                 raise
+            again = {}
             for k, reason in exc.invalid.items():
-                _fail(out, ready[k].job, "initial evaluation", DesignError(reason), progress)
-            ready = [r for k, r in enumerate(ready) if k not in exc.invalid]
+                # Placed through the scene's face model where it names one (run_design does the same).
+                why = f"the cushion placed through the landmarks read from the scan cannot start the design ({reason})"
+                setup = placed_through_model(ready[k].setup, why, device=device)
+                if setup is None:
+                    _fail(out, ready[k].job, "initial evaluation", DesignError(reason), progress)
+                else:
+                    again[k] = replace(ready[k], setup=setup)
+            ready = [again.get(k, r) for k, r in enumerate(ready) if k not in exc.invalid or k in again]
         except Exception as exc:  # noqa: BLE001
             if len(ready) == 1:
                 _fail(out, ready[0].job, "design" if not settings.evaluate_only else "evaluation", exc, progress)
@@ -379,6 +395,7 @@ def _evaluation_problem(result) -> str:
 
 def _done(out: Path, ready: _Ready, summary: dict, batch_info: dict, settings: BatchSettings, progress) -> None:
     per_face = batch_info["wall_s"] / batch_info["size"]
+    f = ready.setup.face
     if settings.evaluate_only:
         m = summary["measures"]
         measures = {
@@ -408,6 +425,9 @@ def _done(out: Path, ready: _Ready, summary: dict, batch_info: dict, settings: B
         "stage": None,
         **measures,
         **extra,
+        # How the scan was read where it was not as given (scaled, turned, smoothed, its
+        # landmarks read again): a lab sees which faces to check.
+        "face_notes": [n for n in (f.unit_note, f.orientation_note, f.landmark_note, f.surface_note) if n],
         "setup_time_s": ready.setup_seconds,
         "time_per_face_s": per_face,
         "batch": batch_info,

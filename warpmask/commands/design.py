@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from warpmask.commands.choose_placement import PlacementChoice, choose_placement
-from warpmask.commands.placement import SceneSetup, setup_scene
+from warpmask.commands.placement import SceneSetup, placed_through_model, setup_scene
 from warpmask.design.map import FROM_REST_TOLERANCE, Coupling, DesignError, DesignMap, Evaluation, GradientMethod
 from warpmask.design.objective import hard_violations
 from warpmask.design.optimizer import OptimiserResult, StepRecord, minimise, minimise_batch
@@ -157,7 +157,7 @@ def run_design(
     offset = None
     if therapy is not None and therapy.strap_force is not None:
         setup, offset = _strap_placed(setup, therapy, solver_settings)
-    design_map = build_map(setup, settings)
+    design_map, setup = _started(setup, lambda s: build_map(s, settings), on_stage)
     setup_seconds = time.perf_counter() - start
     with count_device_work() as work:
         result = minimise(
@@ -234,6 +234,26 @@ def _therapy_outcomes(
     apply_tissue(solver, setup.scene.tissue)
     outcome = therapy_outcome(solver, model.state(), therapy)
     return {label: outcome.to_mapping(therapy, k) for k, label in enumerate(labels)}
+
+
+def _started(setup: SceneSetup, build, on_stage=None) -> tuple:
+    """The design map ``build(setup)`` and its set-up; where its initial design cannot be
+    evaluated (a fit that does not converge: the flap's edge caught in a crease the scan's
+    landmarks misplaced), built again on the scene placed through its face model where it names
+    one (:func:`~warpmask.commands.placement.placed_through_model`; ``on_stage(text)`` hears of it)."""
+    try:
+        return build(setup), setup
+    except DesignError as exc:
+        reason = f"the cushion placed through the landmarks read from the scan cannot start the design ({exc})"
+        again = placed_through_model(setup, reason, device=setup.model.device)
+        if again is None:
+            raise
+        if on_stage is not None:
+            on_stage(f"{reason}: placed again through the face model")
+        try:
+            return build(again), again
+        except DesignError as second:
+            raise DesignError(f"{exc}; placed again through the face model: {second}", invalid=second.invalid) from None
 
 
 def run_design_batch(

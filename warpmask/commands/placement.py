@@ -7,6 +7,7 @@ use; the CLI and the tests go through it.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from enum import Enum
 
 import numpy as np
 
@@ -24,6 +25,15 @@ from warpmask.io.scene import LANDMARK_NAMES, CushionSource, Scene, SceneError
 from warpmask.sim.model import Model, ModelBuilder
 
 
+class LandmarkSource(Enum):
+    """Where the landmarks the template was placed through came from."""
+
+    NONE = "none"  # the scene gives every landmark, or its cushion is given or not a template
+    SCAN = "scan"
+    SMOOTHED = "smoothed copy"
+    FACE_MODEL = "face model"
+
+
 @dataclass(kw_only=True)
 class SceneSetup:
     """Everything a scene resolves to."""
@@ -35,6 +45,7 @@ class SceneSetup:
     model: Model
     faces: list = field(default_factory=list)  # every face of the model: [face] and the expressions
     expression_weights: tuple = (1.0,)  # one per face
+    landmark_source: LandmarkSource = LandmarkSource.NONE
 
     def placed(self) -> "ScenePlacement":
         """The faces, landmarks and placed cushion of this set-up, without its model."""
@@ -45,6 +56,7 @@ class SceneSetup:
             design=self.design,
             faces=self.faces,
             expression_weights=self.expression_weights,
+            landmark_source=self.landmark_source,
         )
 
 
@@ -143,10 +155,10 @@ PLACEMENT_ERRORS = (LandmarkError, TemplatePlacementError, ShellGeometryError)  
 
 
 def _placed_again(scene: Scene, face: FaceMesh, device) -> tuple:
-    """The landmarks, the placed template and how they were read, from the first of these through
-    which the template can be placed: the lightly smoothed copy of ``face``, the scene's face
-    model fitted to it (where given), the heavily smoothed copy (:data:`SMOOTHING_ITERATIONS`);
-    raises the last one's error where none can."""
+    """The landmarks, the placed template, how they were read and their :class:`LandmarkSource`,
+    from the first of these through which the template can be placed: the lightly smoothed copy of
+    ``face``, the scene's face model fitted to it (where given), the heavily smoothed copy
+    (:data:`SMOOTHING_ITERATIONS`); raises the last one's error where none can."""
     light, heavy = SMOOTHING_ITERATIONS
 
     def from_copy(iterations):
@@ -158,6 +170,7 @@ def _placed_again(scene: Scene, face: FaceMesh, device) -> tuple:
                 f"the landmarks and the template's trajectory were read from a smoothed copy of the scan ({iterations} "
                 "Taubin iterations)"
             ),
+            LandmarkSource.SMOOTHED,
         )
 
     readers = [lambda: from_copy(light)]
@@ -190,7 +203,7 @@ def _placed_template(scene: Scene, face: FaceMesh, device, landmarks: Landmarks 
 
 def _placed_by_model(scene: Scene, face: FaceMesh, device) -> tuple:
     """The landmarks read from the scene's face model fitted to ``face`` (those the scene gives
-    kept), the template placed through them, and the fit's note."""
+    kept), the template placed through them, the fit's note and :attr:`LandmarkSource.FACE_MODEL`."""
     model = load_face_model(scene.face.landmark_model, scene.face.landmark_expressions)
     fit = fit_face_model(model, face, forward=scene.alignment.normal, up=scene.alignment.up, device=device)
     read = fit.landmarks.to_mapping()
@@ -198,6 +211,7 @@ def _placed_by_model(scene: Scene, face: FaceMesh, device) -> tuple:
     return (
         *_placed_template(scene, face, device, Landmarks.from_mapping(read)),
         f"the landmarks were read from {fit.note(model)}",
+        LandmarkSource.FACE_MODEL,
     )
 
 
@@ -211,10 +225,16 @@ class ScenePlacement:
     design: CushionDesign
     faces: list  # [face] and the expressions
     expression_weights: tuple
+    landmark_source: LandmarkSource = LandmarkSource.NONE
 
 
 def place_scene(
-    scene: Scene, *, device=None, design: CushionDesign | None = None, smooth_reason: str | None = None
+    scene: Scene,
+    *,
+    device=None,
+    design: CushionDesign | None = None,
+    smooth_reason: str | None = None,
+    model_reason: str | None = None,
 ) -> ScenePlacement:
     """Load the scene's faces, find the landmarks and place the cushion (no model yet).
 
@@ -222,7 +242,8 @@ def place_scene(
     go on optimising it).  The same cushion sits on every face of ``[expressions]``.  A template's
     landmarks that cannot be read from the scan, or through which the template cannot be placed,
     are read again from a smoothed copy of it or the scene's face model (:func:`_placed_again`),
-    with a ``landmark_note`` on the face; ``smooth_reason`` (why) reads them again from the start.
+    with a ``landmark_note`` on the face; ``smooth_reason`` (why) reads them again from the start,
+    ``model_reason`` (why) through the scene's face model alone.
     """
     face = denoised(scene_face(scene, device=device))
     extra = [denoised(load_face(path, scale=scene.face.scale)) for path, _ in scene.expressions]
@@ -233,11 +254,16 @@ def place_scene(
     spec = scene.cushion
     landmarks = None
     given = design
-    if spec.source.template is not None:
+    source = LandmarkSource.NONE
+    if spec.source.template is not None and model_reason is not None:
+        landmarks, design, how, source = _placed_by_model(scene, face, device)
+        face = replace(face, landmark_note=f"{face.source or face.name}: {model_reason}; {how} instead")
+    elif spec.source.template is not None:
         reason = smooth_reason
         if reason is None:
             try:
                 landmarks, design = _placed_template(scene, face, device)
+                source = LandmarkSource.SCAN if reads_landmarks(scene) else LandmarkSource.NONE
             except PLACEMENT_ERRORS as exc:
                 if not reads_landmarks(scene):
                     raise  # the scene gave every landmark: nothing to read again
@@ -248,7 +274,7 @@ def place_scene(
             # read again from a smoothed copy (the contact keeps the scan as it is); an open or
             # pursed mouth breaks it too, and then a face model fitted to the scan reads them.
             try:
-                landmarks, design, how = _placed_again(scene, face, device)
+                landmarks, design, how, source = _placed_again(scene, face, device)
             except PLACEMENT_ERRORS:
                 if smooth_reason is None:
                     raise reason from None  # the scan's own error says what is wrong with it
@@ -271,12 +297,18 @@ def place_scene(
         face = face.translated(np.array([0.0, 0.0, push]))
         extra = [f.translated(np.array([0.0, 0.0, push])) for f in extra]
     if given is not None:
-        design = given
+        design, source = given, LandmarkSource.NONE
     if not np.allclose(design.normal, np.asarray(scene.alignment.normal) / np.linalg.norm(scene.alignment.normal)):
         raise SceneError(f"{scene.source}: the cushion's coronal normal differs from [alignment] normal")
     weights = (scene.face_weight, *(w for _, w in scene.expressions))
     return ScenePlacement(
-        scene=scene, face=face, landmarks=landmarks, design=design, faces=[face, *extra], expression_weights=weights
+        scene=scene,
+        face=face,
+        landmarks=landmarks,
+        design=design,
+        faces=[face, *extra],
+        expression_weights=weights,
+        landmark_source=source,
     )
 
 
@@ -292,12 +324,37 @@ def setup_scene(scene: Scene, *, device=None, design: CushionDesign | None = Non
             raise
         placed = place_scene(scene, device=device, smooth_reason=str(exc))
         model = _model(placed, device)
+    return _setup_of(placed, model)
+
+
+def placed_through_model(setup: SceneSetup, reason: str, *, device=None) -> SceneSetup | None:
+    """``setup`` placed again through the landmarks of the scene's face model fitted to the scan,
+    where its template was placed through landmarks read from the scan and the scene names a face
+    model; None where not, or where the model's landmarks cannot place it either.  ``reason`` (why:
+    e.g. the fit from the scan's landmarks did not converge, a flap's edge caught in a crease the
+    profile misplaced) goes into the face's ``landmark_note``.  Without a ``setup.model`` (a batch
+    builds one model for all its faces) none is built."""
+    if setup.scene.face.landmark_model is None or setup.landmark_source not in (
+        LandmarkSource.SCAN,
+        LandmarkSource.SMOOTHED,
+    ):
+        return None
+    try:
+        placed = place_scene(setup.scene, device=device, model_reason=reason)
+        model = None if setup.model is None else _model(placed, device)
+    except PLACEMENT_ERRORS:
+        return None
+    return _setup_of(placed, model)
+
+
+def _setup_of(placed: ScenePlacement, model: Model | None) -> SceneSetup:
     return SceneSetup(
-        scene=scene,
+        scene=placed.scene,
         face=placed.face,
         landmarks=placed.landmarks,
         design=placed.design,
         model=model,
         faces=placed.faces,
         expression_weights=placed.expression_weights,
+        landmark_source=placed.landmark_source,
     )
