@@ -460,3 +460,38 @@ def test_rim_flags_and_boundary_of_a_patch():
             assert bool(b >> e & 1) == on_border
     moved = face.translated([1.0, 2.0, 3.0]).scaled(2.0)
     np.testing.assert_allclose(moved.bounds, (face.bounds + [1.0, 2.0, 3.0]) * 2.0)
+
+
+def test_a_scan_s_rims_are_its_edge_and_its_holes_and_a_hole_under_the_cushion_is_named():
+    from warpmask.commands.placement import UNDER_CUSHION_MM, missing_skin_note
+
+    v, t = _grid(100.0, n=41)  # 2.5 mm spacing
+    centre = np.array([20.0, -10.0])
+    inside = np.linalg.norm(v[:, :2] - centre, axis=1) < 6.0  # a hole of about 12 mm across
+    keep = ~inside[t].any(axis=1)
+    face = face_from_arrays(v, t[keep], name="holed")
+    rims = face.rims
+    assert len(rims) == 2
+    i = np.arange(41 * 41).reshape(41, 41)
+    border = np.concatenate([i[0, :], i[1:, -1], i[-1, -2::-1], i[-2:0:-1, 0], i[:1, 0]])
+    outer = np.linalg.norm(np.diff(v[border], axis=0), axis=1).sum()  # the square's edge, over the bowl
+    assert rims[0].length == pytest.approx(outer, rel=1e-12)  # the outer edge, first
+    # Every triangle touching a vertex within 6 mm is gone: the rim lies 6 mm to a cell's diagonal out.
+    reach = 6.0 + 2.5 * np.sqrt(2.0)
+    hole = v[rims[1].vertices]
+    assert np.all(np.linalg.norm(hole[:, :2] - centre, axis=1) <= reach + 1e-9)
+    assert 12.0 <= rims[1].extent <= 2 * reach
+
+    # A cushion's rest shell: a ring of nodes (15 mm radius) just above the skin.
+    ring = np.linspace(0.0, 2 * np.pi, 200)
+
+    def shell(x0):
+        xy = np.column_stack([x0 + 15.0 * np.cos(ring), -10.0 + 15.0 * np.sin(ring)])
+        z = -(xy**2).sum(axis=1) / 400.0 + 0.5 * UNDER_CUSHION_MM
+        return np.column_stack([xy, z])
+
+    assert missing_skin_note(face, shell(-20.0)) is None  # 15 mm off the hole and off the edge
+    note = missing_skin_note(face, shell(5.0))  # the ring runs over the hole's middle
+    assert note.startswith("holed: the scan ends under the cushion: a hole about 1") and "fill the hole" in note
+    assert "its edge" not in note
+    assert "its edge" in missing_skin_note(face, shell(-40.0))  # past the scan's side

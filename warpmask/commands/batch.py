@@ -40,7 +40,7 @@ import warp as wp
 
 from warpmask.commands.design import run_design_batch, write_design
 from warpmask.commands.fit import FitResult, solver_settings, write_fit
-from warpmask.commands.placement import SceneSetup, place_scene, placed_through_model
+from warpmask.commands.placement import SceneSetup, missing_skin_note, place_scene, placed_through_model
 from warpmask.design.map import DesignError
 from warpmask.design.settings import design_settings
 from warpmask.face.expressions import ExpressionSampler, expression_weights
@@ -277,7 +277,10 @@ def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progr
                 why = f"the cushion placed through the landmarks read from the scan cannot start the design ({reason})"
                 setup = placed_through_model(ready[k].setup, why, device=device)
                 if setup is None:
-                    _fail(out, ready[k].job, "initial evaluation", DesignError(reason), progress)
+                    model = ready[k].setup.model  # the batch's: design k is this face's
+                    note = None if model is None else missing_skin_note(ready[k].setup.face, model.rest_numpy(k))
+                    error = DesignError(reason if note is None else f"{reason}; {note}")
+                    _fail(out, ready[k].job, "initial evaluation", error, progress)
                 else:
                     again[k] = replace(ready[k], setup=setup)
             ready = [again.get(k, r) for k, r in enumerate(ready) if k not in exc.invalid or k in again]

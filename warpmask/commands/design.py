@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from warpmask.commands.choose_placement import PlacementChoice, choose_placement
-from warpmask.commands.placement import SceneSetup, placed_through_model, setup_scene
+from warpmask.commands.placement import SceneSetup, missing_skin_note, placed_through_model, setup_scene
 from warpmask.design.map import FROM_REST_TOLERANCE, Coupling, DesignError, DesignMap, Evaluation, GradientMethod
 from warpmask.design.objective import hard_violations
 from warpmask.design.optimizer import OptimiserResult, StepRecord, minimise, minimise_batch
@@ -247,13 +247,20 @@ def _started(setup: SceneSetup, build, on_stage=None) -> tuple:
         reason = f"the cushion placed through the landmarks read from the scan cannot start the design ({exc})"
         again = placed_through_model(setup, reason, device=setup.model.device)
         if again is None:
-            raise
+            raise _with_missing_skin(exc, setup) from None
         if on_stage is not None:
             on_stage(f"{reason}: placed again through the face model")
         try:
             return build(again), again
         except DesignError as second:
-            raise DesignError(f"{exc}; placed again through the face model: {second}", invalid=second.invalid) from None
+            both = DesignError(f"{exc}; placed again through the face model: {second}", invalid=second.invalid)
+            raise _with_missing_skin(both, again) from None
+
+
+def _with_missing_skin(exc: DesignError, setup: SceneSetup) -> DesignError:
+    """``exc`` with, where the scan ends under the cushion, the note saying so (the likely cause)."""
+    note = missing_skin_note(setup.face, setup.model.rest_numpy(0))
+    return exc if note is None else DesignError(f"{exc}; {note}", invalid=exc.invalid)
 
 
 def run_design_batch(

@@ -358,3 +358,31 @@ def _setup_of(placed: ScenePlacement, model: Model | None) -> SceneSetup:
         expression_weights=placed.expression_weights,
         landmark_source=placed.landmark_source,
     )
+
+
+UNDER_CUSHION_MM = 3.0  # a scan's rim this close to the cushion's rest shell lies under it
+
+
+def missing_skin_note(face: FaceMesh, nodes: np.ndarray) -> str | None:
+    """Where the scan ``face`` ends under the cushion (a rim of it within :data:`UNDER_CUSHION_MM`
+    of the rest ``nodes`` (N, 3) [mm]: a hole the scanner left, or its edge), one line saying so
+    and the fix; None where the skin under the cushion is whole.  Said where a fit fails: a
+    cushion pressed over missing skin has nothing to rest on there, and its edge catches on the
+    hole's rim."""
+    found = []
+    for k, rim in enumerate(face.rims):
+        p = face.vertices[rim.vertices]
+        gap = np.full(len(p), np.inf)
+        for chunk in np.array_split(np.arange(len(nodes)), max(1, len(nodes) // 2048)):
+            gap = np.minimum(gap, np.linalg.norm(p[:, None, :] - nodes[None, chunk, :], axis=2).min(axis=1))
+        if gap.min() < UNDER_CUSHION_MM:
+            what = "its edge" if k == 0 else f"a hole about {rim.extent:.0f} mm across"
+            at = ", ".join(f"{c:.0f}" for c in p[np.argmin(gap)])
+            found.append(f"{what} (at {at} mm)")
+    if not found:
+        return None
+    return (
+        f"{face.source or face.name}: the scan ends under the cushion: {'; '.join(found)} lies within "
+        f"{UNDER_CUSHION_MM:g} mm of its rest shell, and a cushion cannot press on skin the scan lacks; fill the hole "
+        "or scan that region again"
+    )

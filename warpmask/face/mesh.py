@@ -53,6 +53,17 @@ class FaceInputWarning(UserWarning):
     """Face input was repaired (degenerate triangles dropped); the message names the file."""
 
 
+@dataclass(frozen=True, eq=False)
+class Rim:
+    """One boundary loop of a scan (:attr:`FaceMesh.rims`): its ``vertices`` (indices), its
+    ``length`` [mm] and ``extent`` [mm] (twice the largest distance of its vertices from their
+    mean: a hole's diameter)."""
+
+    vertices: np.ndarray
+    length: float
+    extent: float
+
+
 @dataclass(kw_only=True, eq=False)
 class FaceMesh:
     """Triangle surface of a face, in millimetres.
@@ -163,6 +174,33 @@ class FaceMesh:
         2 = (v2, v0)) is a boundary edge.
         """
         return self._rim[1]
+
+    @cached_property
+    def rims(self) -> list:
+        """The scan's boundary loops (:class:`Rim`), longest first: the first is its outer edge
+        (of its largest piece), the others are holes (an eye or mouth left open, a patch the
+        scanner missed) or the edges of other pieces."""
+        edges = self.boundary_edges
+        if not len(edges):
+            return []
+        label = np.arange(len(self.vertices))
+        while True:  # connected pieces of the boundary: propagate the least label along its edges
+            low = np.minimum(label[edges[:, 0]], label[edges[:, 1]])
+            changed = (label[edges[:, 0]] != low) | (label[edges[:, 1]] != low)
+            if not changed.any():
+                break
+            np.minimum.at(label, edges[:, 0], low)
+            np.minimum.at(label, edges[:, 1], low)
+            label = label[label]
+        lengths = np.linalg.norm(self.vertices[edges[:, 0]] - self.vertices[edges[:, 1]], axis=1)
+        rims = []
+        for root in np.unique(label[edges[:, 0]]):
+            on = label[edges[:, 0]] == root
+            index = np.unique(edges[on])
+            p = self.vertices[index]
+            extent = float(np.max(np.linalg.norm(p - p.mean(axis=0), axis=1))) * 2.0
+            rims.append(Rim(vertices=index, length=float(lengths[on].sum()), extent=extent))
+        return sorted(rims, key=lambda r: -r.length)
 
     @cached_property
     def boundary_vertices(self) -> np.ndarray:
