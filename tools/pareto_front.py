@@ -44,8 +44,11 @@ def design_at_weight(setup, scene, a: float, steps: int, placement):
     return run_design(setup, settings, solver_settings(scene.solver), placement=placement)
 
 
-def scene_front(name: str, weights: list, steps: int, place: bool, device: str) -> dict:
-    """Every weight's design and the baselines of scene ``name``, by the fair protocol."""
+def scene_front(
+    name: str, weights: list, steps: int, place: bool, device: str, max_offset: float | None = None
+) -> dict:
+    """Every weight's design and the baselines of scene ``name``, by the fair protocol (the frame
+    moved at most ``max_offset`` mm from the scene's placement: the scene's [therapy] value where None)."""
     from warpmask.commands.compare import (
         Candidate,
         evaluate_candidates,
@@ -103,6 +106,9 @@ def scene_front(name: str, weights: list, steps: int, place: bool, device: str) 
         candidates.append(Candidate(label=f"designed a={a:g}", design=result.design, source="warpmask design"))
         print(f"{name}: a = {a:g} designed in {runs[-1]['seconds']:.0f} s", flush=True)
     placed = setup.placed()
+    therapy = scene.therapy or TherapySettings()
+    if max_offset is not None:
+        therapy = replace(therapy, max_offset=max_offset)
     start = time.perf_counter()
     results, _ = evaluate_candidates(
         placed,
@@ -111,7 +117,7 @@ def scene_front(name: str, weights: list, steps: int, place: bool, device: str) 
         resolution=scene.resolution,
         material=scene.material,
         device=device,
-        therapy=scene.therapy or TherapySettings(),
+        therapy=therapy,
         tissue=scene.tissue,
         protocol_faces=tuple(protocol_faces(scene.tissue).items()),
     )
@@ -121,6 +127,7 @@ def scene_front(name: str, weights: list, steps: int, place: bool, device: str) 
         points.append({"label": c.label, "error": c.error or None, "fair": _cells(r.fair)})
     return {
         "scene": scene.name,
+        "max_offset_mm": therapy.max_offset,
         "designs": runs,
         "points": points,
         "evaluation_s": time.perf_counter() - start,
@@ -188,6 +195,9 @@ def markdown(header: dict, fronts: list, finished: bool) -> str:
     for front in fronts:
         lines += [
             f"## {front['scene']}",
+            "",
+            f"The force-controlled frame moves at most {front.get('max_offset_mm', 6.0):g} mm from the scene's "
+            "placement.",
             "",
             f"![pareto](images/pareto_{front['scene']}.png)",
             "",
@@ -267,14 +277,24 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--place", action="store_true", help="designs from the size and placement chosen first")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--max-offset",
+        type=float,
+        default=None,
+        metavar="MM",
+        help="how far the force-controlled frame may move from the scene's placement [mm] (default: the scene's "
+        "[therapy] max_offset, else 6)",
+    )
     args = parser.parse_args(argv)
     bad = [a for a in args.weights if not 0.0 < a < 1.0]
     if bad:
         parser.error(f"--weights must lie strictly between 0 and 1, got {bad}")
-    header = run_header(args.device, steps=args.steps, place=args.place, load_start=load_average())
+    header = run_header(
+        args.device, steps=args.steps, place=args.place, max_offset=args.max_offset, load_start=load_average()
+    )
     fronts = []
     for name in args.scenes:
-        fronts.append(scene_front(name, args.weights, args.steps, args.place, args.device))
+        fronts.append(scene_front(name, args.weights, args.steps, args.place, args.device, args.max_offset))
         picture(fronts[-1], args.out.parent / "images" / f"pareto_{fronts[-1]['scene']}.png")
         write_text(args.out, markdown(header, fronts, finished=False))
         write_json(args.out.with_suffix(".json"), {"header": header, "finished": False, "scenes": fronts})
