@@ -244,6 +244,8 @@ def _started(setup: SceneSetup, build, on_stage=None) -> tuple:
     try:
         return build(setup), setup
     except DesignError as exc:
+        if not exc.invalid:
+            raise  # not the start's equilibrium: the settings' error, as it is
         reason = f"the cushion placed through the landmarks read from the scan cannot start the design ({exc})"
         again = placed_through_model(setup, reason, device=setup.model.device)
         if again is None:
