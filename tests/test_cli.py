@@ -146,3 +146,27 @@ def test_a_scan_in_metres_is_scaled_with_a_note_and_the_scale_recorded(tmp_path,
     assert fit["solve"]["status"] == "converged"
     assert main(["fit", str(scene), "--out", str(tmp_path / "quiet"), "--device", "cpu", "--quiet"]) == 0
     assert "note" not in capsys.readouterr().err
+
+
+def test_a_fit_that_stops_short_over_a_hole_in_the_scan_says_where_the_skin_is_missing(tmp_path, capsys):
+    from warpmask.face.headform import HeadformSize, make_headform
+
+    face = make_headform(HeadformSize.MEDIUM)
+    v, t = face.vertices, face.triangles
+    cheek = v[np.argmin(np.linalg.norm(v - [-30.0, -15.0, -20.0], axis=1))]  # on the cushion's path
+    keep = ~(np.linalg.norm(v - cheek, axis=1) < 10.0)[t].any(axis=1)
+    for name, tris in (("holed", t[keep]), ("whole", t)):
+        trimesh.Trimesh(v, tris, process=False).export(tmp_path / f"{name}.ply")
+        scene = tmp_path / f"{name}.toml"
+        # One Newton step: the fit stops short, as where a cushion's edge catches on a hole's rim.
+        scene.write_text(
+            f'[face]\npath = "{name}.ply"\n[discretisation]\nn_u = 5\nn_t = 16\nn_h = 2\n'
+            "[solver]\nnewton_iterations = 1\n"
+        )
+        assert main(["fit", str(scene), "--out", str(tmp_path / name), "--device", "cpu", "--quiet"]) == 0
+        assert json.loads((tmp_path / name / "fit.json").read_text())["solve"]["status"] == "not-converged"
+        err = capsys.readouterr().err
+        if name == "holed":
+            assert "holed.ply: the scan ends under the cushion: a hole about 2" in err and "fill the hole" in err
+        else:
+            assert "the scan ends" not in err

@@ -31,7 +31,7 @@ from warpmask.commands.console import (
 )
 from warpmask.commands.design import run_design, write_design
 from warpmask.commands.fit import fit, solver_settings, write_fit
-from warpmask.commands.placement import setup_scene
+from warpmask.commands.placement import missing_skin_note, setup_scene
 from warpmask.commands.ray import run_batch_ray
 from warpmask.design.optimizer import StopReason
 from warpmask.design.rigid_placement import PlacementSettings
@@ -130,6 +130,10 @@ def fit_command(args) -> int:
     )
     if "therapy" in summary:
         print(therapy_line(summary["therapy"]))
+    if not result.report.converged:
+        note = missing_skin_note(setup.face, setup.model.rest_numpy(0))  # the likely cause, where so
+        if note is not None:
+            print(f"warpmask: {note}", file=sys.stderr)
     if result.report.status[0].value == "non-finite":
         print("warpmask: error: the solve produced non-finite values", file=sys.stderr)
         return 3
