@@ -286,6 +286,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "[therapy] max_offset, else 6)",
     )
     args = parser.parse_args(argv)
+    from warpmask.sim.solver import SolverSettings
+
+    reach = SolverSettings().grid_margin
+    if args.max_offset is not None and not 0.0 < args.max_offset <= reach:
+        parser.error(
+            f"--max-offset must lie in (0, {reach:g}] mm: the contact field reaches that far, got {args.max_offset}"
+        )
     bad = [a for a in args.weights if not 0.0 < a < 1.0]
     if bad:
         parser.error(f"--weights must lie strictly between 0 and 1, got {bad}")
