@@ -21,8 +21,8 @@ Newton cap: about 45 s), ``batch`` (two ``warpmask batch`` processes at the defa
 about 35 s), ``design-results`` (one design and ``warpmask compare``'s seal searches on four
 cushions: about 2 minutes), ``hertz`` (ten blocks of up to 117,000 tets: about 70 s;
 tests/test_hertz.py checks five of the same cases), ``pareto`` (a design per weight and the seal
-searches of every cushion: minutes) and ``robustness`` (a design per perturbed face: about 15 s
-each)."""
+searches of every cushion: minutes), ``clinical`` (a design and the seal searches of three cushions:
+about 8 minutes a face) and ``robustness`` (a design per perturbed face: about 15 s each)."""
 
 from __future__ import annotations
 
@@ -60,6 +60,7 @@ STUDIES = {  # command name: (module of tools, what it measures)
     "refined": ("refined_designs", "each design's start and result re-fitted from rest on a refined shell"),
     "robustness": ("robustness_study", "scans as they come: perturbed shared faces and sampled faces with expressions"),
     "pareto": ("pareto_front", "E_leak against E_comf over the objective's weights, equal strap (docs/pareto.md)"),
+    "clinical": ("clinical_study", "the clinical scene: the seal and comfort at a 20 N strap (docs/clinical.md)"),
     "ray": ("ray_throughput", "the batch through Ray against the plain batch, per worker count"),
     "mould": ("mould_study", "the casting mould of designed cushions: pieces, checks, time"),
     "device-agreement": ("device_agreement", "the fit and a design on the CPU and a GPU: their differences"),
@@ -142,6 +143,7 @@ def outputs(docs: Path) -> dict[str, list[str]]:
         "design-results": ["--out", str(docs / "results.md"), "--runs", str(docs / "design_results")],
         "hertz": ["--out", str(docs / "hertz.md")],
         "pareto": ["--out", str(docs / "pareto.md")],
+        "clinical": ["--out", str(docs / "clinical.md")],
         "convergence": ["--out", str(docs / "convergence.md")],
         "robustness": ["--out", str(docs / "robustness.md")],
         "material": ["--out", str(docs / "material_model.md")],
