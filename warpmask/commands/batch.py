@@ -274,8 +274,7 @@ def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progr
             again = {}
             for k, reason in exc.invalid.items():
                 # Placed through the scene's face model where it names one (run_design does the same).
-                why = f"the cushion placed through the landmarks read from the scan cannot start the design ({reason})"
-                setup = placed_through_model(ready[k].setup, why, device=device)
+                setup = placed_through_model(ready[k].setup, reason, device=device)
                 if setup is None:
                     model = ready[k].setup.model  # the batch's: design k is this face's
                     note = None if model is None else missing_skin_note(ready[k].setup.face, model.rest_numpy(k))
@@ -398,7 +397,6 @@ def _evaluation_problem(result) -> str:
 
 def _done(out: Path, ready: _Ready, summary: dict, batch_info: dict, settings: BatchSettings, progress) -> None:
     per_face = batch_info["wall_s"] / batch_info["size"]
-    f = ready.setup.face
     if settings.evaluate_only:
         m = summary["measures"]
         measures = {
@@ -430,7 +428,7 @@ def _done(out: Path, ready: _Ready, summary: dict, batch_info: dict, settings: B
         **extra,
         # How the scan was read where it was not as given (scaled, turned, smoothed, its
         # landmarks read again): a lab sees which faces to check.
-        "face_notes": [n for n in (f.unit_note, f.orientation_note, f.landmark_note, f.surface_note) if n],
+        "face_notes": ready.setup.face.notes,
         "setup_time_s": ready.setup_seconds,
         "time_per_face_s": per_face,
         "batch": batch_info,

@@ -177,9 +177,8 @@ def face_notes(setup, quiet: bool) -> None:
     if quiet:
         return
     for face in setup.faces:
-        for note in (face.unit_note, face.orientation_note, face.landmark_note, face.surface_note):
-            if note:
-                print(f"warpmask: note: {note}", file=sys.stderr, flush=True)
+        for note in face.notes:
+            print(f"warpmask: note: {note}", file=sys.stderr, flush=True)
 
 
 def stage_notes(command: str, quiet: bool, bar: ProgressBar | None = None):

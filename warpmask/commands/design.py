@@ -246,12 +246,14 @@ def _started(setup: SceneSetup, build, on_stage=None) -> tuple:
     except DesignError as exc:
         if not exc.invalid:
             raise  # not the start's equilibrium: the settings' error, as it is
-        reason = f"the cushion placed through the landmarks read from the scan cannot start the design ({exc})"
-        again = placed_through_model(setup, reason, device=setup.model.device)
+        again = placed_through_model(setup, str(exc), device=setup.model.device)
         if again is None:
             raise _with_missing_skin(exc, setup) from None
         if on_stage is not None:
-            on_stage(f"{reason}: placed again through the face model")
+            on_stage(
+                f"the cushion placed through the scan's landmarks cannot start the design ({exc}): placed again "
+                "through the face model"
+            )
         try:
             return build(again), again
         except DesignError as second:

@@ -327,19 +327,20 @@ def setup_scene(scene: Scene, *, device=None, design: CushionDesign | None = Non
     return _setup_of(placed, model)
 
 
-def placed_through_model(setup: SceneSetup, reason: str, *, device=None) -> SceneSetup | None:
+def placed_through_model(setup: SceneSetup, start_error: str, *, device=None) -> SceneSetup | None:
     """``setup`` placed again through the landmarks of the scene's face model fitted to the scan,
     where its template was placed through landmarks read from the scan and the scene names a face
-    model; None where not, or where the model's landmarks cannot place it either.  ``reason`` (why:
-    e.g. the fit from the scan's landmarks did not converge, a flap's edge caught in a crease the
-    profile misplaced) goes into the face's ``landmark_note``.  Without a ``setup.model`` (a batch
-    builds one model for all its faces) none is built."""
+    model; None where not, or where the model's landmarks cannot place it either.  ``start_error``
+    (why its initial design cannot be evaluated: e.g. a fit that did not converge, a flap's edge
+    caught in a crease the profile misplaced) goes into the face's ``landmark_note``.  Without a
+    ``setup.model`` (a batch builds one model for all its faces) none is built."""
     if setup.scene.face.landmark_model is None or setup.landmark_source not in (
         LandmarkSource.SCAN,
         LandmarkSource.SMOOTHED,
     ):
         return None
     try:
+        reason = f"the cushion placed through the landmarks read from the scan cannot start the design ({start_error})"
         placed = place_scene(setup.scene, device=device, model_reason=reason)
         model = None if setup.model is None else _model(placed, device)
     except PLACEMENT_ERRORS:

@@ -175,6 +175,12 @@ class FaceMesh:
         """
         return self._rim[1]
 
+    @property
+    def notes(self) -> list:
+        """The one-line notes on how the scan was read where not as given: its units, its
+        orientation, its landmarks and its surface, in that order (those it has)."""
+        return [n for n in (self.unit_note, self.orientation_note, self.landmark_note, self.surface_note) if n]
+
     @cached_property
     def rims(self) -> list:
         """The scan's boundary loops (:class:`Rim`), longest first: the first is its outer edge
