@@ -24,12 +24,16 @@ def coarse_setup(device: str = "cpu", **tables):
     return setup_scene(scene_from_mapping(data), device=device)
 
 
-def scene_file(tmp_path, **tables):
-    """The coarse scene as a TOML file in ``tmp_path``, with extra tables."""
+def scene_file(tmp_path, *, place: bool = False, **tables):
+    """The coarse scene as a TOML file in ``tmp_path``, with extra tables.  Its placement search is
+    off unless ``place`` or a ``placement`` table is given: on by default in the library, it would
+    add about 20 s to every design of a test that is not about it."""
     lines = [
         '[scene]\nname = "coarse"\n[face]\nheadform = "medium"\n[cushion]\ntemplate = "full-face"\n[discretisation]'
     ]
     lines += [f"{k} = {v}" for k, v in COARSE.items()]
+    if not place and "placement" not in tables:
+        lines.append("[placement]\nenabled = false")
     for table, values in tables.items():
         lines.append(f"[{table}]")
         lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]

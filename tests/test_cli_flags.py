@@ -154,7 +154,7 @@ def test_design_summary_says_interrupted(tmp_path, monkeypatch, capsys):
     out = tmp_path / "d"
     scene = tmp_path / "coarse.toml"
     scene.write_text('[face]\nheadform = "medium"\n[discretisation]\nn_u = 5\nn_t = 24\n')
-    assert main(["design", str(scene), "--out", str(out), "--quiet", "--steps", "5"]) == 130
+    assert main(["design", str(scene), "--out", str(out), "--quiet", "--steps", "5", "--no-place"]) == 130
     assert "interrupted" in capsys.readouterr().err
     summary = json.loads((out / "design.json").read_text())
     assert summary["stop"] == StopReason.INTERRUPTED.value and summary["steps"] >= 1

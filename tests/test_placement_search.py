@@ -18,7 +18,7 @@ from test_templates import SKETCH_LANDMARKS
 
 from warpmask.commands.choose_placement import choose_placement, search_settings
 from warpmask.commands.design import _design_map
-from warpmask.commands.placement import setup_scene
+from warpmask.commands.placement import LandmarkSource, resized, setup_scene, with_design
 from warpmask.design.rigid_placement import PlacementObjective, PlacementSettings, RigidPlacement
 from warpmask.design.settings import DesignSettings
 from warpmask.geometry.templates import Alignment, CushionSize, TemplateKind, face_frame, sketch
@@ -77,6 +77,41 @@ def coarse():
     return coarse_setup()
 
 
+def test_another_size_is_placed_through_the_landmarks_already_read(coarse, monkeypatch):
+    """A size's cushion is placed through the set-up's landmarks on its face: reading them again
+    would drop those read through a smoothed copy or the face model, and their notes."""
+    import warpmask.commands.placement as placement
+
+    def read_again(*args, **kwargs):
+        raise AssertionError("the landmarks were read again")
+
+    monkeypatch.setattr(placement, "scene_landmarks", read_again)
+    spans = {}
+    for size in (CushionSize.SMALL, CushionSize.LARGE):
+        other = resized(coarse, size)
+        assert other.scene.alignment.size is size
+        assert other.face is coarse.face and other.landmarks is coarse.landmarks
+        assert other.landmark_source is coarse.landmark_source
+        spans[size] = np.ptp(other.design.control_points[:, :2], axis=0) / np.ptp(
+            coarse.design.control_points[:, :2], axis=0
+        )
+        assert other.model.rest_numpy(0).shape == coarse.model.rest_numpy(0).shape
+    # The sketch is scaled about the nose tip, then projected onto the face: the loop's width and
+    # height scale with it.
+    assert np.allclose(spans[CushionSize.SMALL], 0.9, atol=0.01)
+    assert np.allclose(spans[CushionSize.LARGE], 1.1, atol=0.01)
+
+
+def test_a_placed_cushion_keeps_its_face_and_is_never_placed_again(coarse):
+    moved = coarse.design.copy(control_points=coarse.design.control_points + np.array([0.0, 1.0, 0.0]))
+    placed = with_design(coarse, moved)
+    assert placed.design is moved and placed.face is coarse.face and placed.landmarks is coarse.landmarks
+    # A given cushion: a failed start is not placed again through the face model over it.
+    assert placed.landmark_source is LandmarkSource.NONE
+    shift = placed.model.rest_numpy(0) - coarse.model.rest_numpy(0)
+    assert np.allclose(shift, [0.0, 1.0, 0.0], atol=1e-9)
+
+
 def test_the_placement_gradient_matches_central_differences(coarse):
     """dE/dv through the adjoint (with the frame force held and the rigid chain rule) against
     central differences of the objective, away from v = 0 so every term moves."""
@@ -115,11 +150,11 @@ def test_on_a_face_that_starts_badly_the_chosen_size_and_placement_lower_the_pea
     setup = setup_scene(scene, device="cpu")
     stages = []
 
-    def build_map(s, settings, **kw):
-        return _design_map(s.model, settings, scene.solver, **kw)
+    def start(s, settings, **kw):
+        return _design_map(s.model, settings, scene.solver, **kw), s
 
     placement = PlacementSettings(steps=3)
-    chosen, choice = choose_placement(setup, scene.design, placement, build_map, on_stage=stages.append)
+    chosen, choice = choose_placement(setup, scene.design, placement, start, on_stage=stages.append)
     rows = {r["size"]: r for r in choice.rows}
     assert set(rows) == {"small", "medium", "large"}
     start = rows["medium"]["start"]
@@ -131,11 +166,15 @@ def test_on_a_face_that_starts_badly_the_chosen_size_and_placement_lower_the_pea
     # The same force pressed, spread: the frame force within 5 % of the medium cushion's.
     assert best["frame_force_N"] == pytest.approx(start["frame_force_N"], rel=0.05)
     assert chosen.scene.alignment.size.value == choice.size
+    # Every size was placed through the landmarks read once, on the same face.
+    assert chosen.face is setup.face and chosen.landmarks is setup.landmarks
     assert stages[-1].startswith(f"placement: moving the {choice.size}")
 
 
-def test_design_cli_places_before_the_shape_and_reports_it(tmp_path):
-    scene = scene_file(tmp_path, placement={"sizes": ["medium", "large"], "steps": 2})
+def test_design_cli_places_before_the_shape_by_default_and_reports_it(tmp_path):
+    """A scene without a [placement] table: every size tried, the best moved, then the shape."""
+    scene = scene_file(tmp_path, place=True)
+    assert "[placement]" not in scene.read_text()
     out = tmp_path / "out"
     run = subprocess.run(
         [sys.executable, "-m", "warpmask.cli", "design", str(scene), "--out", str(out), "--steps", "1", "--quiet"],
@@ -145,7 +184,7 @@ def test_design_cli_places_before_the_shape_and_reports_it(tmp_path):
     assert run.returncode == 0, run.stderr
     summary = json.loads((out / "design.json").read_text())
     p = summary["placement"]
-    assert [r["size"] for r in p["candidates"]] == ["medium", "large"]
+    assert [r["size"] for r in p["candidates"]] == ["medium", "small", "large"]
     chosen = next(r for r in p["candidates"] if r["size"] == p["size"])
     assert chosen["end"]["objective"] <= chosen["start"]["objective"]
     assert len(p["translation_mm"]) == 3 and len(p["tilt_rad"]) == 3
@@ -153,6 +192,16 @@ def test_design_cli_places_before_the_shape_and_reports_it(tmp_path):
     assert summary["table1"]["initial_E_leak"] == pytest.approx(chosen["end"]["E_leak"], rel=1e-4)
     assert "placement: " + p["size"] + " size" in run.stdout
     assert "## Size and placement" in (out / "report.md").read_text()
+    # --no-place designs the shape from the scene's size as placed: the search's medium start.
+    from warpmask.cli import main
+
+    assert (
+        main(["design", str(scene), "--out", str(tmp_path / "as_placed"), "--steps", "1", "--quiet", "--no-place"]) == 0
+    )
+    as_placed = json.loads((tmp_path / "as_placed" / "design.json").read_text())
+    assert "placement" not in as_placed
+    medium = p["candidates"][0]["start"]
+    assert as_placed["table1"]["initial_E_leak"] == pytest.approx(medium["E_leak"], rel=1e-4)
 
 
 def test_placement_settings_are_checked_in_the_scene():
@@ -165,6 +214,11 @@ def test_placement_settings_are_checked_in_the_scene():
         scene_from_mapping({**base, "alignment": {"size": "xl"}})
     scene = scene_from_mapping({**base, "placement": {"sizes": ["large"], "max_shift": 3.0}})
     assert scene.placement == replace(PlacementSettings(), sizes=(CushionSize.LARGE,), max_shift=3.0)
-    assert scene_from_mapping(base).placement is None
+    assert scene_from_mapping(base).placement == PlacementSettings()  # on by default
+    assert scene_from_mapping({**base, "placement": {"enabled": False}}).placement is None
+    with pytest.raises(SceneError, match=r"enabled = false turns the search off, so steps would have no effect"):
+        scene_from_mapping({**base, "placement": {"enabled": False, "steps": 3}})
+    with pytest.raises(SceneError, match=r"\[placement\] enabled = 'no' must be true or false"):
+        scene_from_mapping({**base, "placement": {"enabled": "no"}})
     with pytest.raises(ValueError, match="hold_force_weight must be > 0"):
         PlacementSettings(hold_force_weight=0.0)

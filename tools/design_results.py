@@ -24,6 +24,7 @@ equilibrium and the optimisation), as the paper's "Optim." column.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shlex
@@ -86,7 +87,7 @@ def run_case(case: dict, runs: Path, args) -> dict:
             "--gradient",
             args.gradient,
             *(["--hold-force", str(args.hold_force)] if args.hold_force else []),
-            *(["--place"] if args.place else []),
+            "--place" if args.place else "--no-place",
             "--quiet",
             "--device",
             args.device,
@@ -579,7 +580,11 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         help="design with the initial frame force held at this weight (warpmask design --hold-force; 0: off)",
     )
     parser.add_argument(
-        "--place", action="store_true", help="choose each template's size and placement first (warpmask design --place)"
+        "--place",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="choose each cushion's size and placement before its shape (warpmask design's default; --no-place: "
+        "design the shape from the cushion as placed, as before the placement search)",
     )
     parser.add_argument("--no-compare", action="store_true", help="design only: no `warpmask compare` of the cases")
     parser.add_argument(

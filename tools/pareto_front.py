@@ -4,7 +4,7 @@
 
 For each scene (default: the shipped ``default`` and ``face1_paper_initial``) the cushion is designed
 once per weight a of ``--weights`` with E = 2a E_leak / E_leak0 + 2(1 - a) E_comf / E_comf0 +
-E_regu (a = 0.5 is the library's default objective; with ``--place``, from the size and placement
+E_regu (a = 0.5 is the library's default objective; unless ``--no-place``, from the size and placement
 chosen first), each design checked from rest (the library default).  Every design and the
 baselines (the scene's cushion as placed, the inverted-face cushion, and for face1 the paper's
 shipped design fitted by our swept surface) are then evaluated together by ``warpmask compare``'s
@@ -21,6 +21,7 @@ coarsest shell.  Units: N, MPa, mm, cmH2O.
 
 from __future__ import annotations
 
+import argparse
 import os
 import time
 from dataclasses import replace
@@ -88,7 +89,7 @@ def scene_front(
         )
         candidates[-1].label = "paper"
     runs = []
-    placement = PlacementSettings() if place and scene.cushion.source.template is not None else None
+    placement = (scene.placement or PlacementSettings()) if place else None
     for a in weights:
         start = time.perf_counter()
         result = design_at_weight(setup, scene, a, steps, placement)
@@ -275,7 +276,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser.add_argument("--scenes", nargs="*", default=["default", "face1_paper_initial"])
     parser.add_argument("--weights", nargs="*", type=float, default=[0.1, 0.3, 0.5, 0.7, 0.9])
     parser.add_argument("--steps", type=int, default=30)
-    parser.add_argument("--place", action="store_true", help="designs from the size and placement chosen first")
+    parser.add_argument(
+        "--place",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="designs from the size and placement chosen first (warpmask design's default; --no-place: from the "
+        "cushion as placed)",
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument(
         "--max-offset",

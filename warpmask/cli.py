@@ -213,9 +213,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--place",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="before the shape, choose the template's size and move and tilt the cushion on the face (the scene's "
-        "[placement] settings, else their defaults; on where the scene has a [placement] table)",
+        "[placement] settings; default: on unless the scene sets [placement] enabled = false); --no-place designs "
+        "the shape from the cushion as placed",
     )
     _format_arg(p)
     _plots_arg(p, False, "also write PNG plots next to design.json")

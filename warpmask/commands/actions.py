@@ -157,7 +157,9 @@ def design_command(args) -> int:
         print(f"warpmask: error: --hold-force {args.hold_force:g} on {where}: {exc}", file=sys.stderr)
         return 2
     note = stage_notes("design", args.quiet)
-    placement = scene.placement or (PlacementSettings() if args.place else None)
+    placement = scene.placement  # on unless the scene turns it off, and --place / --no-place override it
+    if args.place is not None:
+        placement = (scene.placement or PlacementSettings()) if args.place else None
     if placement is not None and args.start:
         note("placement: off for a --start design (it starts where its file put it)")
         placement = None

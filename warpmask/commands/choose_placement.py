@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from warpmask.commands.placement import SceneSetup, setup_scene
+from warpmask.commands.placement import PLACEMENT_ERRORS, SceneSetup, resized, with_design
 from warpmask.design.map import DesignError, GradientMethod
 from warpmask.design.rigid_placement import PlacedCushion, PlacementSettings, RigidPlacement, optimise_placement
 from warpmask.design.settings import DesignSettings
@@ -71,14 +71,18 @@ def search_settings(design: DesignSettings, placement: PlacementSettings) -> Des
 
 
 def choose_placement(
-    setup: SceneSetup, design: DesignSettings, placement: PlacementSettings, build_map, *, on_stage=None
+    setup: SceneSetup, design: DesignSettings, placement: PlacementSettings, start, *, on_stage=None
 ) -> tuple[SceneSetup, PlacementChoice]:
     """The scene set up with the chosen size and placement, and the choice.
 
-    ``build_map(setup, settings, **kw)`` builds the design's map on a set-up (its pressure, tissue
-    and expression inputs); ``on_stage(text)`` hears of each size.
+    ``start(setup, settings, **kw)`` builds the design's map on a set-up (its pressure, tissue and
+    expression inputs) and returns it with the set-up it started on: the scene's own size first,
+    whose start may be placed again through the face model (a failed start,
+    :func:`warpmask.commands.design.run_design`); the other sizes are placed through the landmarks
+    that start used (:func:`~warpmask.commands.placement.resized`), not read again.
+    ``on_stage(text)`` hears of each size.
     """
-    start = time.perf_counter()
+    began = time.perf_counter()
     scene = setup.scene
     if setup.model.design_count != 1:
         raise DesignError(f"{scene.source}: [placement] places one cushion on one face; the scene has expressions")
@@ -88,26 +92,27 @@ def choose_placement(
     settings = search_settings(design, placement)
     frame = face_frame(scene.alignment)
     # Every size is scored as placed (one equilibrium each); the rigid placement of the best is then optimised.
-    reference, best, rows = None, None, []
+    reference, best, rows, placed_on = None, None, [], setup
     for size in sizes:
-        sized = replace(scene, alignment=replace(scene.alignment, size=size))
-        candidate = setup if size == own else setup_scene(sized, device=setup.model.device)
         label = size.value if template else "as given"
         if on_stage:
             on_stage(f"placement: the {label} size as placed")
         try:
-            design_map = build_map(candidate, settings, reference=reference)
-        except DesignError as error:
+            candidate = placed_on if size == own else resized(placed_on, size)
+            design_map, candidate = start(candidate, settings, reference=reference)
+        except (DesignError, *PLACEMENT_ERRORS) as error:
             rows.append({"size": label, "error": str(error)})
             continue
+        if size == own:
+            placed_on = candidate  # where the landmarks that start came through are kept
         reference = design_map.reference
         as_placed = design_map.evaluate(design_map.z0)
         rows.append({"size": label, "start": _summary(as_placed)})
-        if best is None or as_placed.objective < best[3]:
-            best = (sized, candidate, design_map, as_placed.objective, rows[-1])
+        if best is None or as_placed.objective < best[2]:
+            best = (candidate, design_map, as_placed.objective, rows[-1])
     if best is None:
         raise DesignError(f"{scene.source}: no size of the cushion could be placed: {rows[0]['error']}")
-    sized, candidate, design_map, _, row = best
+    candidate, design_map, _, row = best
     if on_stage:
         on_stage(f"placement: moving the {row['size']} size")
     rigid = RigidPlacement(candidate.design.control_points, frame)
@@ -119,12 +124,11 @@ def choose_placement(
         steps=placed.steps,
         stop=placed.stop,
     )
-    chosen = setup_scene(sized, device=setup.model.device, design=placed.design)
     choice = PlacementChoice(
         size=row["size"],
         translation=placed.translation,
         tilt=placed.tilt,
         rows=rows,
-        seconds=time.perf_counter() - start,
+        seconds=time.perf_counter() - began,
     )
-    return chosen, choice
+    return with_design(candidate, placed.design), choice

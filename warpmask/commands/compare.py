@@ -10,7 +10,8 @@ all evaluated in one FEM with one set of measures.
   fitted to the skin's section under it, pressed into the skin by as much as the generic
   cushion's ridge is, and the joint's tangent follows the skin's slope: a U whose bottom is the
   face, concave wherever the skin is (our convexity constraint does not apply to a baseline);
-* **designed**: the cushion optimised by :func:`warpmask.commands.design.run_design` (or one given);
+* **designed**: the cushion optimised by :func:`warpmask.commands.design.run_design`, from the size
+  and placement the scene's ``[placement]`` search chooses (on by default), or one given;
 * **reference** (``--reference-surface``): a cushion surface mesh, e.g. the paper's shipped
   ``output/custom_cushion_surface.obj``; our swept surface is fitted to it (the rail of the
   paper's initialisation, key profiles cut from the mesh, :func:`maskdesign.fit_initial_custom`)
@@ -166,13 +167,15 @@ def compare_scene(
     if designed is None:
         stage(f"designing the cushion ({ds.optimiser.max_steps} steps at most)")
         start = time.perf_counter()
-        result = run_design(setup, ds, base, on_step=on_step)
+        result = run_design(setup, ds, base, on_step=on_step, placement=scene.placement, on_stage=on_stage)
         seconds = time.perf_counter() - start
         designed = result.design
         reported = {"E_leak": result.final.terms[0]["E_leak"], "E_comf": result.final.terms[0]["E_comf"]}
         source = (
             f"optimised by warpmask design ({len(result.optimiser.history) - 1} steps, {result.optimiser.stop.value})"
         )
+        if result.placement is not None:
+            source += f", from the {result.placement.size} size as placed by the placement search"
         if result.violations:
             source += "; violates " + "; ".join(result.violations)
     else:

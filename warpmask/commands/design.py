@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from warpmask.commands.choose_placement import PlacementChoice, choose_placement
-from warpmask.commands.placement import SceneSetup, missing_skin_note, placed_through_model, setup_scene
+from warpmask.commands.placement import SceneSetup, missing_skin_note, placed_through_model, with_design
 from warpmask.design.map import FROM_REST_TOLERANCE, Coupling, DesignError, DesignMap, Evaluation, GradientMethod
 from warpmask.design.objective import hard_violations
 from warpmask.design.optimizer import OptimiserResult, StepRecord, minimise, minimise_batch
@@ -122,14 +122,15 @@ def run_design(
 
     With ``placement``, the size and rigid placement are chosen first
     (:mod:`warpmask.commands.choose_placement`, ``on_stage(text)`` hears of each size) and the
-    shape is designed from there.  With the scene's ``[therapy]``, every solve of the design
-    carries the therapy pressure (the seal objective's: its seal target) on each step's rest air
-    side, a dead load, so that the gradient stays exact (a follower load would make the adjoint
-    system non-symmetric; the final fits use the scene's load); with a strap force, the cushion
+    shape is designed from there; a scene with expressions is designed as placed, with a note.
+    With the scene's ``[therapy]``, every solve of the design carries the therapy pressure (the
+    seal objective's: its seal target) on each step's rest air side, a dead load, so that the
+    gradient stays exact (a follower load would make the adjoint system non-symmetric; the final
+    fits use the scene's load); with a strap force, the cushion
     is first moved along the mask axis to the frame position where the strap force balances the
     initial design (the design then keeps that frame).  The initial and the optimised cushions
     are then fitted under the full therapy conditions, with their seal and seal searches."""
-    start = time.perf_counter()
+    began = time.perf_counter()
     therapy = setup.scene.therapy
     sealing = settings.weights.strap > 0.0 or settings.weights.seal > 0.0
     if sealing and therapy is None:
@@ -151,14 +152,21 @@ def run_design(
             **kw,
         )
 
+    def start(s: SceneSetup, design_settings: DesignSettings, **kw) -> tuple:
+        return _started(s, lambda x: build_map(x, design_settings, **kw), on_stage)
+
     choice = None
+    if placement is not None and setup.model.design_count != 1:
+        if on_stage is not None:
+            on_stage("placement: off for a scene with expressions (one cushion on several faces is designed as placed)")
+        placement = None
     if placement is not None:
-        setup, choice = choose_placement(setup, settings, placement, build_map, on_stage=on_stage)
+        setup, choice = choose_placement(setup, settings, placement, start, on_stage=on_stage)
     offset = None
     if therapy is not None and therapy.strap_force is not None:
         setup, offset = _strap_placed(setup, therapy, solver_settings)
-    design_map, setup = _started(setup, lambda s: build_map(s, settings), on_stage)
-    setup_seconds = time.perf_counter() - start
+    design_map, setup = start(setup, settings)
+    setup_seconds = time.perf_counter() - began
     with count_device_work() as work:
         result = minimise(
             design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, **_hooks(design_map, settings)
@@ -192,7 +200,7 @@ def run_design(
         design=design,
         violations=violations,
         setup_seconds=setup_seconds,
-        seconds=time.perf_counter() - start,
+        seconds=time.perf_counter() - began,
         device_work=device_work,
         from_rest={
             "checked": checks_from_rest(settings),
@@ -215,7 +223,7 @@ def _strap_placed(setup: SceneSetup, therapy: TherapySettings, solver_settings: 
         )
     offset = float(fit.offset[0])
     moved = setup.design.copy(control_points=setup.design.control_points - offset * setup.design.normal)
-    return setup_scene(setup.scene, device=setup.model.device, design=moved), offset
+    return with_design(setup, moved), offset
 
 
 def _therapy_outcomes(

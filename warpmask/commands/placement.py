@@ -18,7 +18,7 @@ from warpmask.face.mesh import FaceMesh, load_face
 from warpmask.face.model_fit import fit_face_model, load_face_model
 from warpmask.face.orientation import orient_face
 from warpmask.geometry.cushion import CushionDesign
-from warpmask.geometry.templates import TemplatePlacementError, place_template
+from warpmask.geometry.templates import CushionSize, TemplatePlacementError, place_template
 from warpmask.geometry.tetmesh import ShellGeometryError
 from warpmask.io import maskdesign
 from warpmask.io.scene import LANDMARK_NAMES, CushionSource, Scene, SceneError
@@ -325,6 +325,27 @@ def setup_scene(scene: Scene, *, device=None, design: CushionDesign | None = Non
         placed = place_scene(scene, device=device, smooth_reason=str(exc))
         model = _model(placed, device)
     return _setup_of(placed, model)
+
+
+def with_design(setup: SceneSetup, design: CushionDesign) -> SceneSetup:
+    """``setup`` with ``design`` as its cushion, on the same faces, and its model built again.  The
+    landmarks and their notes stay; the cushion is now a given one (:attr:`LandmarkSource.NONE`),
+    so a failed start is never placed again over it (that would drop a chosen placement or a
+    strap's frame offset)."""
+    placed = replace(setup.placed(), design=design, landmark_source=LandmarkSource.NONE)
+    return _setup_of(placed, _model(placed, setup.model.device))
+
+
+def resized(setup: SceneSetup, size: CushionSize) -> SceneSetup:
+    """``setup``'s template in another size (``[alignment] size``), placed through the same
+    landmarks on the same faces: they are not read again, so landmarks read through a smoothed
+    copy or the face model (and their notes) carry over."""
+    scene = replace(setup.scene, alignment=replace(setup.scene.alignment, size=size))
+    if scene.cushion.source.template is None or setup.landmarks is None:
+        raise SceneError(f"{scene.source}: only a template placed through landmarks comes in sizes")
+    _, design = _placed_template(scene, setup.face, setup.model.device, setup.landmarks)
+    placed = replace(setup.placed(), scene=scene, design=design)
+    return _setup_of(placed, _model(placed, setup.model.device))
 
 
 def placed_through_model(setup: SceneSetup, start_error: str, *, device=None) -> SceneSetup | None:

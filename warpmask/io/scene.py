@@ -29,6 +29,7 @@ are in millimetres, moduli in MPa (N/mm^2).  Paths are relative to the scene fil
     # size = "medium"              # or small, large: the template's sketch scaled by 0.9, 1.0, 1.1
 
     # [placement]                  # before a design: choose the size, then move and tilt the cushion
+    # enabled = true               # on by default; false: design the shape from the cushion as placed
     # sizes = ["small", "medium", "large"]   # scored as placed, on the scale of [alignment] size
     # steps = 15                   # optimiser steps of the rigid placement (3 shifts, 3 tilts)
     # hold_force_weight = 100.0    # the frame force held at the scene's size's (warpmask.design.rigid_placement)
@@ -172,7 +173,8 @@ class Scene:
     face_weight: float = 1.0  # the [face]'s weight among the expressions
     therapy: TherapySettings | None = None  # [therapy]: pressure and strap force (None: the paper's fit)
     tissue: TissueSettings | None = None  # [tissue]: a soft layer over the face (None: rigid, the paper's)
-    placement: PlacementSettings | None = None  # [placement]: size and placement chosen before a design
+    # [placement]: size and placement chosen before a design (None: off, ``enabled = false``)
+    placement: PlacementSettings | None = PlacementSettings()
 
 
 DESIGN_KEYS = {
@@ -199,7 +201,7 @@ _TABLES = {
     "landmarks": {*LANDMARK_NAMES, "model", "expressions"},
     "cushion": {"template", "paper_data", "thickness", "control_count", "key_count"},
     "alignment": {"compression", "standoff", "flap_clearance", "normal", "up", "size"},
-    "placement": {"sizes", "steps", "hold_force_weight", "max_shift", "max_tilt"},
+    "placement": {"enabled", "sizes", "steps", "hold_force_weight", "max_shift", "max_tilt"},
     "material": {"young", "poisson", "model"},
     "discretisation": {"n_u", "n_t", "n_h"},
     "solver": {"contact_weight", "tolerance", "mode", "newton_iterations", "cg_iterations", "grid_spacing"},
@@ -442,8 +444,16 @@ def _tissue(where: str, base: Path, get: "_Getter", table: dict | None) -> Tissu
 
 
 def _placement(where: str, get: "_Getter", table: dict | None) -> PlacementSettings | None:
-    """The [placement] table: the sizes tried and the rigid placement's search (on when present)."""
-    if table is None:
+    """The [placement] table: the sizes tried and the rigid placement's search; on unless
+    ``enabled = false`` (None)."""
+    table = table or {}
+    if not get.bool("placement", "enabled", True):
+        others = sorted(set(table) - {"enabled"})
+        if others:
+            raise SceneError(
+                f"{where}: [placement] enabled = false turns the search off, so {', '.join(others)} would have no "
+                "effect; remove them or set enabled = true"
+            )
         return None
     d = PlacementSettings()
     names = table.get("sizes", [s.value for s in d.sizes])
@@ -541,6 +551,12 @@ class _Getter:
         v = self._raw(table, key, default)
         if v is not None and not isinstance(v, str):
             self._fail(table, key, "a string", v)
+        return v
+
+    def bool(self, table, key, default):
+        v = self._raw(table, key, default)
+        if not isinstance(v, bool):
+            self._fail(table, key, "true or false", v)
         return v
 
     def choice(self, table, key, default, kind, hint: str = ""):
