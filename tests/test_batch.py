@@ -98,9 +98,12 @@ def _faces(tmp_path, n_good=2):
     return folder
 
 
-def _coarse_tables(tmp_path):
+def _coarse_tables(tmp_path, placement: str = "enabled = false"):
+    """Tables of a coarse batch; its placement search off unless ``placement`` (the table's
+    lines) says otherwise: on by default, it would add about 20 s a face to tests not about it."""
     path = tmp_path / "coarse.toml"
-    path.write_text("[discretisation]\n" + "".join(f"{k} = {v}\n" for k, v in COARSE.items()))
+    lines = "[discretisation]\n" + "".join(f"{k} = {v}\n" for k, v in COARSE.items())
+    path.write_text(lines + f"[placement]\n{placement}\n")
     return path
 
 
@@ -149,6 +152,25 @@ def test_batch_cli_isolates_a_corrupt_face_and_writes_the_summary(tmp_path, caps
     csv_rows = (out / "summary.csv").read_text().strip().splitlines()
     assert len(csv_rows) == 5 and csv_rows[0].startswith("face,status,valid")
     assert "| small | done |" in (out / "summary.md").read_text()
+
+
+def test_batch_places_each_face_before_designing_the_shapes_together(tmp_path):
+    """Each face's size and placement is chosen on its own, then the shapes are designed in one
+    batch from there: a face's initial E_leak is its placement's end, and result.json says which
+    size was chosen."""
+    folder = _faces(tmp_path)
+    out = tmp_path / "out"
+    tables = _coarse_tables(tmp_path, placement='sizes = ["medium", "large"]\nsteps = 2')
+    argv = ["batch", str(folder), "--out", str(out), "--scene", str(tables), "--steps", "1", "--batch-size", "2"]
+    assert main([*argv, "--format", "none", "--quiet"]) == 0
+    for name, r in _results(out).items():
+        assert r["status"] == "done" and r["batch"]["size"] == 2, r
+        p = r["placement"]
+        assert [c["size"] for c in p["candidates"]] == ["medium", "large"]
+        chosen = next(c for c in p["candidates"] if c["size"] == p["size"])
+        assert chosen["end"]["objective"] <= chosen["start"]["objective"]
+        assert r["initial_E_leak"] == pytest.approx(chosen["end"]["E_leak"], rel=1e-4), name
+        assert json.loads((out / "faces" / name / "design.json").read_text())["placement"]["size"] == p["size"]
 
 
 def test_an_interrupted_batch_resumes_without_redoing_finished_faces(tmp_path):

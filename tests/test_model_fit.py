@@ -148,7 +148,7 @@ def test_a_face_whose_first_fit_stalls_is_placed_again_through_the_model(faces_d
     run_batch(
         [FaceJob(name="stall", path=job.path)],
         out,
-        BatchSettings(tables={"landmarks": model_files}, steps=1, formats=()),
+        BatchSettings(tables={"landmarks": model_files}, steps=1, place=False, formats=()),
         device="cpu",
         summary=False,
     )

@@ -7,7 +7,9 @@
 For every batch size B the command ``warpmask batch --sample B --batch-size B`` runs in a fresh
 process and folder: B faces drawn from the ICT-FaceKit model (``--seed``; the first B of one
 draw, so the same faces for every B), the default discretisation (2,500 tets), the library's
-default design settings (``--steps`` at most, 30 by default), no STL meshes.  The time is the
+default design settings (``--steps`` at most, 30 by default) without the per-face size and
+placement search (``--no-place``: this measures the batched shape design; the search runs per
+face before it, about 20 s a face on a 2-core CPU), no STL meshes.  The time is the
 command's wall clock (start-up, set-up of each face, the batched design, writing every result),
 after a one-face warm-up run that compiles the kernels into Warp's cache.  Faces per hour = faces
 done / time x 3600.  On CUDA the peak of Warp's memory pool (from the faces' ``result.json``) is
@@ -110,6 +112,7 @@ def batch_command(
         str(out),
         "--format",
         "none",
+        "--no-place",
         "--quiet",
         "--device",
         device,

@@ -153,7 +153,7 @@ def placement_table(rows: list) -> list:
         return []
     lines = [
         "",
-        "## Size and placement before the shape (`warpmask design --place`)",
+        "## Size and placement before the shape (`warpmask design`, on by default)",
         "",
         "Each template size (small, medium, large: the sketch scaled by 0.9, 1.0, 1.1) is placed from the landmarks "
         "and scored as placed; the best one is then moved (3 shifts) and tilted (3 angles) by the adjoint with the "

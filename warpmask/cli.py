@@ -351,6 +351,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="run the faces that failed before again (finished ones are always skipped)",
     )
     p.add_argument(
+        "--place",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="choose each face's template size and move and tilt it before the shapes are designed (default: on "
+        "unless --scene sets [placement] enabled = false); --no-place designs every face's shape from the template "
+        "as placed (not with --evaluate, which evaluates it as placed)",
+    )
+    p.add_argument(
         "--sample",
         type=non_negative_int_value,
         default=0,

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from warpmask.commands.batch import BatchSettings, face_jobs, run_batch, sampled_faces
+from warpmask.commands.choose_placement import placement_for
 from warpmask.commands.compare import CompareError, compare_scene, write_compare
 from warpmask.commands.console import (
     BatchProgress,
@@ -34,7 +35,6 @@ from warpmask.commands.fit import fit, solver_settings, write_fit
 from warpmask.commands.placement import missing_skin_note, setup_scene
 from warpmask.commands.ray import run_batch_ray
 from warpmask.design.optimizer import StopReason
-from warpmask.design.rigid_placement import PlacementSettings
 from warpmask.design.settings import design_settings
 from warpmask.face.expressions import ExpressionSampler
 from warpmask.geometry.tetmesh import tet_volumes
@@ -157,9 +157,7 @@ def design_command(args) -> int:
         print(f"warpmask: error: --hold-force {args.hold_force:g} on {where}: {exc}", file=sys.stderr)
         return 2
     note = stage_notes("design", args.quiet)
-    placement = scene.placement  # on unless the scene turns it off, and --place / --no-place override it
-    if args.place is not None:
-        placement = (scene.placement or PlacementSettings()) if args.place else None
+    placement = placement_for(scene, args.place)
     if placement is not None and args.start:
         note("placement: off for a --start design (it starts where its file put it)")
         placement = None
@@ -342,6 +340,7 @@ def batch_command(args) -> int:
         retry_failed=args.retry_failed,
         tables=batch_tables(args.scene),
         steps=args.steps,
+        place=args.place,
         formats=formats,
     )
     progress = None if args.quiet else BatchProgress()

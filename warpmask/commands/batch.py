@@ -9,17 +9,23 @@ scan was read where not as given: scaled, turned, smoothed, landmarks read again
 ``result.json`` is finished: running the same batch again skips it (``retry_failed`` runs the
 failed ones again), so an interrupted batch resumes and never loses a finished face.
 
+Before the shapes are designed together, each face's template size and rigid placement are
+chosen on its own (:func:`~warpmask.commands.design.place_for_batch`, the scene tables'
+``[placement]``, on by default; ``place`` / ``--no-place`` turn it off), and ``result.json``
+records the choice (``placement``).
+
 Failures stay with their face: a mesh that cannot be read, landmarks or a template that cannot
-be placed, a cushion that cannot be meshed (its shell folds), or an initial design that cannot
-be evaluated (no contact, no convergence) is recorded with the stage it failed at and the batch
-goes on without it (an initial design placed through landmarks read from the scan is first
-placed again through the scene's ``[landmarks] model`` where it names one); an error inside a
-batch's optimisation reruns that batch's faces one at a time, so only the face that causes it
-fails.
+be placed, a placement search that cannot start, a cushion that cannot be meshed (its shell
+folds), or an initial design that cannot be evaluated (no contact, no convergence) is recorded
+with the stage it failed at and the batch goes on without it (an initial design placed through
+landmarks read from the scan is first placed again through the scene's ``[landmarks] model``
+where it names one); an error inside a batch's optimisation reruns that batch's faces one at a
+time, so only the face that causes it fails.
 
 ``OUT/summary.{csv,json,md}``: one row per face of the run (units: mm, N, MPa), rewritten
 after every batch.  Times per face are the batch's wall time divided by its size (amortised);
-the set-up of each face (loading, landmarks, template placement) is timed on its own.
+the set-up of each face (loading, landmarks, template placement, the size and placement search)
+is timed on its own.
 """
 
 from __future__ import annotations
@@ -38,9 +44,10 @@ import numpy as np
 import trimesh
 import warp as wp
 
-from warpmask.commands.design import run_design_batch, write_design
+from warpmask.commands.choose_placement import PlacementChoice, placement_for
+from warpmask.commands.design import place_for_batch, run_design_batch, write_design
 from warpmask.commands.fit import FitResult, solver_settings, write_fit
-from warpmask.commands.placement import SceneSetup, missing_skin_note, place_scene, placed_through_model
+from warpmask.commands.placement import SceneSetup, missing_skin_note, place_scene, placed_through_model, with_model
 from warpmask.design.map import DesignError
 from warpmask.design.settings import design_settings
 from warpmask.face.expressions import ExpressionSampler, expression_weights
@@ -81,6 +88,7 @@ class BatchSettings:
     retry_failed: bool = False
     tables: dict = field(default_factory=dict)
     steps: int | None = None
+    place: bool | None = None  # the size and placement search before a design: None, the tables' [placement] (on)
     formats: tuple = (
         "stl",
     )  # of each optimised cushion's surface and shell; () writes none (the shell is still checked)
@@ -179,7 +187,8 @@ def sampled_faces(
 class _Ready:
     job: FaceJob
     setup: SceneSetup  # model filled in per batch
-    setup_seconds: float
+    setup_seconds: float  # loading, landmarks, placement and the size and placement search [s]
+    placement: PlacementChoice | None = None  # the size and placement chosen before the design
 
 
 def run_batch(
@@ -254,7 +263,19 @@ def _prepare(out: Path, job: FaceJob, settings: BatchSettings, device, progress)
         faces=[placed.face],
         landmark_source=placed.landmark_source,
     )
-    return _Ready(job=job, setup=setup, setup_seconds=time.perf_counter() - start)
+    placement = None if settings.evaluate_only else placement_for(scene, settings.place)
+    choice = None
+    if placement is not None:
+        # Each face's size and placement on its own model, before the batch designs the shapes.
+        try:
+            chosen, choice = place_for_batch(
+                with_model(setup, device), design_settings(scene.design), solver_settings(scene.solver), placement
+            )
+        except Exception as exc:  # noqa: BLE001 - every failure of one face is that face's record
+            _fail(out, job, "placement", exc, progress)
+            return None
+        setup = replace(chosen, model=None)
+    return _Ready(job=job, setup=setup, setup_seconds=time.perf_counter() - start, placement=choice)
 
 
 def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progress) -> None:
@@ -358,6 +379,7 @@ def _run(out: Path, ready: list, settings: BatchSettings, device, progress) -> N
             if settings.evaluate_only:
                 summary = write_fit(result, folder)
             else:
+                result.placement = r.placement
                 summary = write_design(result, folder, formats=settings.formats)
         except Exception as exc:  # noqa: BLE001
             _fail(out, r.job, "writing", exc, progress)
@@ -416,6 +438,7 @@ def _done(out: Path, ready: _Ready, summary: dict, batch_info: dict, settings: B
             "steps": summary["steps"],
             "stop": summary["stop"],
             "violations": summary["violations"],
+            "placement": summary.get("placement"),  # the size and placement chosen first (None: as placed)
         }
     record = {
         "face": ready.job.name,

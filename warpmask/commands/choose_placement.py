@@ -56,6 +56,14 @@ def _summary(evaluation) -> dict:
     }
 
 
+def placement_for(scene, place: bool | None) -> PlacementSettings | None:
+    """The placement search a design of ``scene`` runs: the scene's ``[placement]`` (on by
+    default) unless ``place`` (a ``--place`` / ``--no-place`` flag) says otherwise; None: off."""
+    if place is None:
+        return scene.placement
+    return (scene.placement or PlacementSettings()) if place else None
+
+
 def search_settings(design: DesignSettings, placement: PlacementSettings) -> DesignSettings:
     """The design settings of the placement's maps: the design's objective, the trajectory free
     and its connector-edge term off, on the adjoint path; the frame force held where the

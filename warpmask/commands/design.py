@@ -275,6 +275,20 @@ def _with_missing_skin(exc: DesignError, setup: SceneSetup) -> DesignError:
     return exc if note is None else DesignError(f"{exc}; {note}", invalid=exc.invalid)
 
 
+def place_for_batch(
+    setup: SceneSetup, settings: DesignSettings, solver_settings: SolverSettings, placement: PlacementSettings
+) -> tuple:
+    """One face of a batch placed before its shape: (the set-up with the chosen size and
+    placement, its :class:`PlacementChoice`), by :func:`choose_placement` on the face's own model
+    with the batch's objective (no therapy or tissue terms, as :func:`run_design_batch`); a start
+    that cannot be evaluated is placed again through the face model as in :func:`run_design`."""
+
+    def start(s: SceneSetup, design_settings: DesignSettings, **kw) -> tuple:
+        return _started(s, lambda x: _design_map(x.model, design_settings, solver_settings, **kw))
+
+    return choose_placement(setup, settings, placement, start)
+
+
 def run_design_batch(
     model, setups: list, settings: DesignSettings, solver_settings: SolverSettings, *, on_step=None
 ) -> list:

@@ -327,6 +327,11 @@ def setup_scene(scene: Scene, *, device=None, design: CushionDesign | None = Non
     return _setup_of(placed, model)
 
 
+def with_model(setup: SceneSetup, device=None) -> SceneSetup:
+    """``setup`` (one a batch made without a model) with its own model built on ``device``."""
+    return _setup_of(setup.placed(), _model(setup.placed(), device))
+
+
 def with_design(setup: SceneSetup, design: CushionDesign) -> SceneSetup:
     """``setup`` with ``design`` as its cushion, on the same faces, and its model built again.  The
     landmarks and their notes stay; the cushion is now a given one (:attr:`LandmarkSource.NONE`),
