@@ -136,6 +136,33 @@ def test_strap_force_balances_the_frame_at_the_solved_position(setup, load):
     assert harder.offset[0] > fit.offset[0]
 
 
+def test_a_reaction_that_jumps_across_the_strap_force_balances_the_frame_at_the_jump(setup, monkeypatch):
+    """A contact switching on as the frame moves makes the reaction jump (on a shared face, 0.12 N
+    within 1e-6 mm of frame travel at a 15 N strap): no frame position balances the strap force
+    to its tolerance, and the frame sits at the jump.  A reaction made a step at a known offset
+    (10 N shallower, 30 N deeper than 1.3 mm, against a 20 N strap) is balanced there, to the
+    offset tolerance, with the jump's residual reported; without the jump rule it would not be."""
+    import warpmask.therapy.fit as therapy_fit
+
+    model = setup.model
+    axis = mask_axes(model)[0]
+    placed = model.rest_numpy(0)
+    solver = SolverQuasiStatic(model, SolverSettings())
+
+    def stepped(solver_, forces, axes):
+        offset = float(((placed - solver_.rest.numpy()[0]) @ axis).mean())  # toward the face [mm]
+        return np.array([30.0 if offset > 1.3 else 10.0])
+
+    monkeypatch.setattr(therapy_fit, "frame_reactions", stepped)
+    settings = TherapySettings(strap_force=20.0)
+    fit = solve_therapy(solver, model.state(), settings)
+    assert fit.balanced[0], fit.reason
+    assert fit.offset[0] == pytest.approx(1.3, abs=2 * settings.offset_tolerance)
+    assert fit.balance_residual[0] == pytest.approx(10.0)
+    strict = solve_therapy(solver, model.state(), replace(settings, offset_tolerance=0.0))
+    assert not strict.balanced[0] and "not balanced after" in strict.reason[0]
+
+
 def test_a_strap_too_weak_for_the_air_is_reported_not_raised(setup):
     model = setup.model
     settings = TherapySettings(pressure=20.0, strap_force=1.0)  # p A_conn alone is about 12 N

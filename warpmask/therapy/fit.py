@@ -104,12 +104,14 @@ def solve_therapy(
     for _ in range(settings.iterations):
         reaction = frame_reactions(solver, forces, axes)
         misfit = np.zeros(dc) if target is None else reaction - target
-        done = (np.abs(misfit) <= tolerance) & (load_change <= settings.load_tolerance)
+        if target is not None:
+            history.append((offset.copy(), misfit.copy()))
+        at_jump = _bracket_width(history, dc) <= settings.offset_tolerance
+        done = ((np.abs(misfit) <= tolerance) | at_jump) & (load_change <= settings.load_tolerance)
         if done.all():
             break
         moved = offset.copy()
         if target is not None:
-            history.append((offset.copy(), misfit.copy()))
             moved = _next_offset(history, settings.max_offset)
             pinned = (np.abs(moved) >= settings.max_offset) & (np.abs(offset) >= settings.max_offset)
             for k in np.flatnonzero(pinned & ~done):
@@ -148,7 +150,10 @@ def solve_therapy(
     if target is not None:
         solver.set_rest(wp.array(placed, dtype=wp.vec3d, device=model.device))
     residual = np.zeros(dc) if target is None else np.abs(reaction - target)
-    balanced = (residual <= tolerance) & (load_change <= settings.load_tolerance)
+    if target is not None:
+        history.append((offset.copy(), reaction - target))
+    at_jump = _bracket_width(history, dc) <= settings.offset_tolerance
+    balanced = ((residual <= tolerance) | at_jump) & (load_change <= settings.load_tolerance)
     for k in np.flatnonzero(~balanced):
         reason[k] = (
             reason[k]
@@ -171,6 +176,20 @@ def solve_therapy(
         reason=[r if not b else "" for r, b in zip(reason, balanced)],
         load=None if solver.load is None else solver.load.numpy().copy(),
     )
+
+
+def _bracket_width(history: list, count: int) -> np.ndarray:
+    """(D,) [mm] how far apart the frame offsets tried so far lie on the two sides of the balance
+    (the deepest that pressed too little, the shallowest that pressed too much); inf where the
+    misfit (reaction - target [N]) has not changed sign.  Where it shrinks to nothing while the
+    misfit does not, the reaction jumps across the strap force there."""
+    if not history:
+        return np.full(count, np.inf)
+    offsets = np.array([h[0] for h in history])  # (I, D)
+    misfits = np.array([h[1] for h in history])
+    below = np.where(misfits < 0.0, offsets, -np.inf).max(axis=0)
+    above = np.where(misfits > 0.0, offsets, np.inf).min(axis=0)
+    return np.where(np.isfinite(below) & np.isfinite(above), np.abs(above - below), np.inf)
 
 
 def _next_offset(history: list, limit: float) -> np.ndarray:

@@ -52,7 +52,10 @@ class TherapySettings:
     (at most the contact field's reach, 10 mm);
     the strap balance is solved to ``strap_tolerance`` of the strap force (relative: the
     contact problem may have more than one equilibrium near a frame position, and the solves
-    warm-start from each other, so the reaction is only as smooth as that allows).  The seal check's bisections search
+    warm-start from each other, so the reaction is only as smooth as that allows), or, where
+    the reaction jumps across the strap force (a contact switching on or off as the frame moves),
+    until the frame positions on the two sides of the jump are ``offset_tolerance`` mm apart:
+    the frame sits at the jump, and the residual reported is the jump's.  The seal check's bisections search
     the pressure up to ``seal_pressure_max`` cmH2O and the strap force up to ``strap_force_max``
     N, each in ``bisections`` halvings; ``seal_target`` [cmH2O] is the pressure at which the least
     sealing strap force is reported.  ``compare_strap_force`` [N] is the strap force at which
@@ -70,6 +73,7 @@ class TherapySettings:
     strap_force: float | None = None
     load: PressureLoad = PressureLoad.FOLLOWER
     strap_tolerance: float = 1e-3
+    offset_tolerance: float = 1e-3
     load_tolerance: float = 1e-3
     max_offset: float = 6.0
     iterations: int = 40
