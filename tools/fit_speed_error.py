@@ -298,12 +298,19 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "every number is read from those files.",
         "",
         f"- command: `{command_line()}`",
-        f"- code: {provenance()} (of this checkout when the summary was written; each file was measured by whatever "
-        "code ran `bench_fit.py`)",
+        f"- code: {provenance()} (of this checkout when the summary was written; each input below names the code it "
+        "was measured with)",
         "- error: max node distance [mm] of the solve's equilibrium to a tightly converged reference "
         "(relative residual 1e-10) computed on the same device; times are wall-clock medians; "
         "relative residual = ||f_free|| / ||f_contact||.",
-        "- inputs: " + (", ".join(f"`{d['_file']}` ({d.get('device')})" for d in files) or "none"),
+        "- inputs: "
+        + (
+            ", ".join(
+                f"`{d['_file']}` ({d.get('device')}; {d.get('header', {}).get('provenance', 'code not recorded')})"
+                for d in files
+            )
+            or "none"
+        ),
     ]
     for m in missing:
         lines.append(f"- not present: `{m}`")
