@@ -112,6 +112,21 @@ def test_a_placed_cushion_keeps_its_face_and_is_never_placed_again(coarse):
     assert np.allclose(shift, [0.0, 1.0, 0.0], atol=1e-9)
 
 
+def test_the_search_holds_the_frame_force_unless_the_objective_weighs_the_strap_force():
+    """Sizes are compared at one frame force, so that a size wins by spreading it, not by
+    pressing harder or less; only an objective with the strap force as a term lets it move."""
+    placement = PlacementSettings()
+    paper = search_settings(DesignSettings(), placement)
+    clinical = search_settings(scene_from_mapping(_scene("seal", strap_weight=0.0)).design, placement)
+    strap = search_settings(scene_from_mapping(_scene("seal", strap_weight=1.0)).design, placement)
+    assert paper.weights.hold_force == clinical.weights.hold_force == placement.hold_force_weight
+    assert clinical.weights.seal > 0.0 and strap.weights.hold_force == 0.0
+
+
+def _scene(objective: str, **design) -> dict:
+    return {"face": {"headform": "medium"}, "design": {"objective": objective, **design}}
+
+
 def test_the_placement_gradient_matches_central_differences(coarse):
     """dE/dv through the adjoint (with the frame force held and the rigid chain rule) against
     central differences of the objective, away from v = 0 so every term moves."""

@@ -240,9 +240,34 @@ def test_bisections_find_the_threshold_and_say_when_it_is_out_of_range(setup):
         hi = 40.0 if not increasing else 60.0
         search = _bisect(sealed_at, None, 0.0, hi, 10, increasing=increasing, solver=solver)
         assert search.status[0] == expected
+        assert np.isnan(search.changes_back_at[0])
         if expected == "found":
             assert abs(search.value[0] - threshold) <= hi / 2**10
             assert (search.value[0] <= threshold) != increasing or search.value[0] == threshold
+
+
+def test_a_seal_that_opens_again_under_a_harder_strap_is_found_at_its_least_force(setup):
+    """Sealed only between 17 and 50 N (a strap force that folds the flap open again): a
+    bisection between the range's ends would call it never sealed; the scan finds the least force
+    and says where the seal is lost again.  A pressure search whose seal comes back higher up is
+    reported the same way."""
+    solver = SolverQuasiStatic(setup.model, SolverSettings())
+
+    def sealed_at(values, _state):
+        return (values >= 17.0) & (values <= 50.0), [""]
+
+    search = _bisect(sealed_at, None, 0.0, 60.0, 10, increasing=True, solver=solver)
+    assert search.status[0] == "found"
+    assert abs(search.value[0] - 17.0) <= 60.0 / 2**10 and search.value[0] >= 17.0
+    assert search.changes_back_at[0] == pytest.approx(60.0)  # the first scanned force past 50 N
+    assert search.to_mapping(unit="N")["changes_back_at_N"] == pytest.approx(60.0)
+
+    def held_at(values, _state):
+        return (values <= 12.0) | (values >= 35.0), [""]
+
+    search = _bisect(held_at, None, 0.0, 40.0, 10, increasing=False, solver=solver)
+    assert search.status[0] == "found" and abs(search.value[0] - 12.0) <= 40.0 / 2**10
+    assert search.changes_back_at[0] == pytest.approx(40.0)
 
 
 def test_design_gradient_under_pressure_matches_central_differences(setup):

@@ -81,6 +81,9 @@ def cushion_cells(cushion: dict) -> dict:
         "sealing_strap_N": get(SOFT, SEALING, "strap_force_N"),
         "sealing_peak_MPa": get(SOFT, SEALING, "max_pressure_MPa"),
         "sealing_error": (fair.get(SOFT) or {}).get(SEALING, {}).get("error"),
+        "seal_notes": [
+            note for point in (SEALING, EQUAL) if (note := (fair.get(SOFT) or {}).get(point, {}).get("note"))
+        ],
         "soft_seal_cmH2O": get(SOFT, EQUAL, "seal_pressure_cmH2O"),
         "soft_peak_MPa": get(SOFT, EQUAL, "max_pressure_MPa"),
         "soft_E_comf": get(SOFT, EQUAL, "E_comf"),
@@ -130,7 +133,7 @@ def markdown(header: dict, rows: list, finished: bool) -> str:
     ]
     for r in rows:
         for c in r["cushions"]:
-            notes = "; ".join(filter(None, [c["error"], c["sealing_error"]]))
+            notes = "; ".join(filter(None, [c["error"], c["sealing_error"], *c.get("seal_notes", [])]))
             if c["label"] == "designed":
                 notes = "; ".join(filter(None, ["**wins**" if r["wins"] else "does not win", notes]))
             lines.append(

@@ -5,8 +5,9 @@ cushion that is not a template keeps its own) the cushion is placed from the lan
 scored as placed; the best size's rigid placement is then optimised
 (:mod:`warpmask.design.rigid_placement`).  Every size is scored on one scale: the measures
 normalised by the scene's own size as placed, and the frame force held at that cushion's, so
-that a size wins by spreading the same force, not by pressing less (with the seal objective the
-strap force is a term of the objective and is not held).  Units: mm, rad, N.
+that a size wins by spreading the same force, not by pressing less (where the seal objective
+weighs the strap force a seal needs, that force is a term of the objective and is not held).
+Units: mm, rad, N.
 """
 
 from __future__ import annotations
@@ -67,13 +68,18 @@ def placement_for(scene, place: bool | None) -> PlacementSettings | None:
 def search_settings(design: DesignSettings, placement: PlacementSettings) -> DesignSettings:
     """The design settings of the placement's maps: the design's objective, the trajectory free
     and its connector-edge term off, on the adjoint path; the frame force held where the
-    objective does not weigh the strap force itself (the seal objective's is a term of it)."""
-    sealing = design.weights.strap > 0.0 or design.weights.seal > 0.0
+    objective does not weigh the strap force itself (the seal objective's ``strap_weight``).  A
+    seal objective without that term (the clinical scene's: seal and comfort at the patient's
+    strap force) holds it too, or a size would seal by pressing harder at the placed frame and
+    then need more strap force than the others."""
+    weighs_strap = design.weights.strap > 0.0
     return replace(
         design,
         gradient=GradientMethod.ADJOINT,
         free_trajectory=True,
-        weights=replace(design.weights, hold_force=0.0 if sealing else placement.hold_force_weight, normalise=True),
+        weights=replace(
+            design.weights, hold_force=0.0 if weighs_strap else placement.hold_force_weight, normalise=True
+        ),
         constraints=replace(design.constraints, boundary_weight=0.0),
     )
 

@@ -451,6 +451,7 @@ def _fair_columns(points: dict, rows, weights: np.ndarray) -> dict:
     for key, per_design in points.items():
         p = [per_design[d] for d in rows]
         errors = [q.error for q in p if q.error]
+        notes = [q.note for q in p if q.note]
         out[key] = {
             "strap_force_N": float(max(q.strap_force for q in p)),
             "air_pressure_cmH2O": float(p[0].pressure),
@@ -461,6 +462,7 @@ def _fair_columns(points: dict, rows, weights: np.ndarray) -> dict:
             **(_terms([q.measures for q in p], weights) if all(q.measures is not None for q in p) else {}),
             "frame_offset_mm": [q.fit.get("frame_offset_mm") for q in p],
             "error": errors[0] if errors else None,
+            "note": notes[0] if notes else None,
             "solves": [q.solve for q in p],
         }
     return out

@@ -46,6 +46,7 @@ class StrapPoint:
     fit: dict  # the therapy fit's mapping (frame offset, strap balance), {} without one
     solve: dict  # the solve report's mapping, {} without one
     error: str = ""  # why the point is missing or not balanced ('' where it is fine)
+    note: str = ""  # a seal that changes back further up the search's range ('' where it does not)
     leak_flow: float | None = None  # [L/min] the estimated leak at the seal target with this strap force
 
 
@@ -64,10 +65,12 @@ def protocol_points(
     fit = solve_therapy(solver, rest, equal_settings)
     equal = _points(solver, fit, np.full(dc, force))  # before the next solve reuses the fit's arrays
     highest = highest_sealed_pressure(solver, rest, equal_settings)
-    for p, value, status in zip(equal, highest.value, highest.status):
+    for p, value, status, back in zip(equal, highest.value, highest.status, highest.changes_back_at):
         p.seal_pressure = float(value)
         if not p.error and status.startswith("failed"):
             p.error = f"the seal search {status}"
+        if np.isfinite(back):
+            p.note = f"sealed again at {back:.3g} cmH2O, above the highest sealed pressure"
     target = settings.seal_target * CMH2O_MPA
     at_target = solve_therapy(solver, rest, equal_settings, pressure=target)
     for p, report in zip(equal, seal_reports(model, at_target, settings)):
@@ -102,6 +105,8 @@ def protocol_points(
             )
         elif not reports[k].sealed and not p.error:
             p.error = "the re-solved equilibrium at the least sealing strap force does not seal (another equilibrium)"
+        if found[k] and np.isfinite(least.changes_back_at[k]):
+            points[k].note = f"the seal opens again at {least.changes_back_at[k]:.3g} N, a harder strap"
     return {EQUAL_STRAP: equal, SEALING_STRAP: points}
 
 

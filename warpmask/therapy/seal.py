@@ -250,12 +250,17 @@ class SealSearch:
     bracket: np.ndarray  # (D, 2) the last sealed and unsealed values of the search
     status: list  # (D,) "found", "below-range" (never seals), "above-range" (seals everywhere searched), "failed: ..."
     fits: int  # therapy fits taken
+    # (D,) the first scanned value past the answer where the seal changes back (a strap force
+    # that opens the seal again, a higher pressure sealed again); nan where it does not
+    changes_back_at: np.ndarray | None = None
 
     def to_mapping(self, design: int = 0, *, unit: str) -> dict:
+        back = None if self.changes_back_at is None else float(self.changes_back_at[design])
         return {
             f"value_{unit}": float(self.value[design]),
             f"bracket_{unit}": self.bracket[design].tolist(),
             "status": self.status[design],
+            f"changes_back_at_{unit}": None if back is None or np.isnan(back) else back,
         }
 
 
@@ -301,33 +306,51 @@ def _sealed(solver, warm: State, settings: TherapySettings, *, pressure, strap_f
     return sealed, failed
 
 
+SCAN_STEPS = 4  # evenly spaced steps scanned across a search's range before it bisects (a power of 2)
+
+
 def _bisect(sealed_at, state: State, lo: float, hi: float, halvings: int, *, increasing: bool, solver) -> SealSearch:
-    """Bisection of a per-design seal test over [lo, hi], every fit from ``state`` (the same
-    start for all: the contact problem may have more than one equilibrium).  ``increasing``:
-    sealing needs a value above the answer (a strap force); else below it (a pressure).  Every
-    design keeps its own bracket; the trial values of a batch are tried together."""
+    """A per-design seal test searched over [lo, hi], every fit from ``state`` (the same start for
+    all: the contact problem may have more than one equilibrium).  ``increasing``: sealing needs a
+    value above the answer (a strap force); else below it (a pressure).
+
+    The seal need not be monotone in the value (a strap force can fold the flap open again), so
+    the range is scanned first at ``SCAN_STEPS`` even steps from ``lo``: the answer lies in the
+    first step where the seal changes (starts, for a strap force; fails, for a pressure), which is
+    then bisected to the resolution of ``halvings`` halvings of the whole range.  A seal that
+    changes back further up is reported (:attr:`SealSearch.changes_back_at`).  Every design keeps
+    its own bracket; the trial values of a batch are tried together."""
     dc = solver.model.design_count
     fits = 0
     status = [""] * dc
-    ends = {}
-    for value in (lo, hi):
-        sealed, failed = sealed_at(np.full(dc, value), state)
+    grid = np.linspace(lo, hi, SCAN_STEPS + 1)
+    seals = np.zeros((grid.size, dc), dtype=bool)
+    for i, value in enumerate(grid):
+        seals[i], failed = sealed_at(np.full(dc, value), state)
         fits += 1
-        ends[value] = sealed
         for k, f in enumerate(failed):
             status[k] = status[k] or (f"failed: {f}" if f else "")
-    good_end, bad_end = (hi, lo) if increasing else (lo, hi)
+    good = seals if increasing else ~seals  # past the answer, going up from lo
+    ok, fail = np.full(dc, np.nan), np.full(dc, np.nan)
+    changes_back = np.full(dc, np.nan)
     for k in range(dc):
         if status[k]:
             continue
-        if not ends[good_end][k]:
-            status[k] = "below-range"  # does not seal anywhere in the range
-        elif ends[bad_end][k]:
-            status[k] = "above-range"  # seals at every value of the range
+        if good[0, k]:
+            status[k] = "above-range" if increasing else "below-range"  # sealed at no force, or not at 0 cmH2O
+            continue
+        first = np.flatnonzero(good[:, k])
+        if first.size == 0:
+            status[k] = "below-range" if increasing else "above-range"  # never seals, or seals everywhere
+            continue
+        i = first[0]
+        back = np.flatnonzero(~good[i:, k])
+        if back.size:
+            changes_back[k] = grid[i + back[0]]
+        ok[k], fail[k] = (grid[i], grid[i - 1]) if increasing else (grid[i - 1], grid[i])
     searching = np.array([not s for s in status])
-    ok = np.where(searching, good_end, np.nan)
-    fail = np.where(searching, bad_end, np.nan)
-    for _ in range(halvings):
+    remaining = max(halvings - int(np.log2(SCAN_STEPS)), 0)  # the scan's steps are its first halvings
+    for _ in range(remaining):
         if not searching.any():
             break
         mid = np.where(searching, 0.5 * (ok + fail), lo)
@@ -352,7 +375,7 @@ def _bisect(sealed_at, state: State, lo: float, hi: float, halvings: int, *, inc
             status[k] = "found"
             value[k] = ok[k]
     bracket = np.stack([ok, fail], axis=1)
-    return SealSearch(value=value, bracket=bracket, status=status, fits=fits)
+    return SealSearch(value=value, bracket=bracket, status=status, fits=fits, changes_back_at=changes_back)
 
 
 @dataclass(kw_only=True)
