@@ -11,7 +11,9 @@ import pytest
 from warpmask.commands.design import run_design
 from warpmask.commands.fit import solver_settings
 from warpmask.commands.placement import setup_scene
+from warpmask.design.rigid_placement import PlacementSettings
 from warpmask.design.settings import DesignObjective, design_settings
+from warpmask.geometry.templates import CushionSize
 from warpmask.io.scene import load_scene, load_scene_tables, scene_from_mapping
 from warpmask.therapy.settings import FrameControl
 
@@ -39,3 +41,35 @@ def test_a_clinical_design_keeps_the_strap_force_it_starts_at():
     # designs for: the cushion's push is the strap's 20 N less the air's on the connector.
     assert 0.0 < first["frame_force_N"] < 20.0
     assert last["frame_force_N"] == pytest.approx(first["frame_force_N"], rel=0.05)  # held, not pressed less
+
+
+def test_under_a_strap_every_size_is_placed_where_the_strap_balances_it(monkeypatch):
+    """The placement search of a force-controlled scene scores each size at the patient's strap
+    force: each is balanced by the strap before it is scored (a larger cushion's connector takes
+    more of the strap for the air, so one frame force for all would favour it), and the design
+    then starts at the strap force from the chosen one."""
+    import warpmask.commands.design as design_module
+
+    balanced = []
+    real = design_module._strap_placed
+
+    def spy(setup, therapy, solver_settings):
+        balanced.append(setup.scene.alignment.size)
+        return real(setup, therapy, solver_settings)
+
+    monkeypatch.setattr(design_module, "_strap_placed", spy)
+    tables = load_scene_tables("clinical")
+    tables["discretisation"] = {"n_u": 5, "n_t": 16, "n_h": 2}
+    scene = scene_from_mapping(tables)
+    placement = PlacementSettings(sizes=(CushionSize.MEDIUM, CushionSize.LARGE), steps=1)
+    result = run_design(
+        setup_scene(scene, device="cpu"),
+        design_settings(scene.design, steps=1),
+        solver_settings(scene.solver),
+        placement=placement,
+    )
+    chosen = CushionSize(result.placement.size)
+    assert balanced == [CushionSize.MEDIUM, CushionSize.LARGE, chosen]
+    assert all("start" in row for row in result.placement.rows), result.placement.rows
+    assert 0.0 < result.initial.terms[0]["frame_force_N"] < 20.0  # the strap's 20 N less the air's share
+    assert result.therapy["initial"]["fit"]["balanced"], result.therapy["initial"]

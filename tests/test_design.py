@@ -142,14 +142,18 @@ def test_cli_design_on_the_tape_path(tmp_path):
     assert data["table1"]["optimised_E_leak"] < data["table1"]["initial_E_leak"]
 
 
-def test_multi_expression_design_from_the_scene(tmp_path):
+def test_multi_expression_design_from_the_scene(tmp_path, capsys):
     # A second "expression": the same head 0.8 mm closer to the connector.
     face = make_headform(HeadformSize.MEDIUM)
     trimesh.Trimesh(face.vertices + [0.0, 0.0, 0.8], face.triangles, process=False).export(tmp_path / "closer.ply")
-    scene = scene_file(tmp_path, expressions={"paths": [str(tmp_path / "closer.ply")], "weights": [1.0, 3.0]})
+    expressions = {"paths": [str(tmp_path / "closer.ply")], "weights": [1.0, 3.0]}
+    scene = scene_file(tmp_path, place=True, expressions=expressions)  # the placement search on, by default
     out = tmp_path / "multi"
-    assert main(["design", str(scene), "--out", str(out), "--steps", "3", "--quiet"]) == 0
+    assert main(["design", str(scene), "--out", str(out), "--steps", "3"]) == 0
+    # One cushion on several faces is designed as placed, and the console says so.
+    assert "placement: off for a scene with expressions" in capsys.readouterr().err
     data = json.loads((out / "design.json").read_text())
+    assert "placement" not in data
     assert data["expression_weights"] == [0.25, 0.75]
     assert len(data["optimised"]["designs"]) == 2
     initial = [d["terms"]["E_leak"] for d in data["initial"]["designs"]]

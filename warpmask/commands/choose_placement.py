@@ -85,7 +85,13 @@ def search_settings(design: DesignSettings, placement: PlacementSettings) -> Des
 
 
 def choose_placement(
-    setup: SceneSetup, design: DesignSettings, placement: PlacementSettings, start, *, on_stage=None
+    setup: SceneSetup,
+    design: DesignSettings,
+    placement: PlacementSettings,
+    start,
+    *,
+    at_strap=None,
+    on_stage=None,
 ) -> tuple[SceneSetup, PlacementChoice]:
     """The scene set up with the chosen size and placement, and the choice.
 
@@ -94,7 +100,12 @@ def choose_placement(
     whose start may be placed again through the face model (a failed start,
     :func:`warpmask.commands.design.run_design`); the other sizes are placed through the landmarks
     that start used (:func:`~warpmask.commands.placement.resized`), not read again.
-    ``on_stage(text)`` hears of each size.
+
+    ``at_strap(setup)`` (a force-controlled scene's): the set-up with its frame where the strap
+    force balances its cushion.  Each size is then scored there, all at the patient's strap force
+    (a larger cushion's larger connector takes more of it for the air, so one frame force for
+    all would favour it), with no held force; the best one's rigid placement then holds its own
+    frame force.  ``on_stage(text)`` hears of each size.
     """
     began = time.perf_counter()
     scene = setup.scene
@@ -104,6 +115,8 @@ def choose_placement(
     own = scene.alignment.size
     sizes = [own, *(s for s in placement.sizes if s != own)] if template else [own]
     settings = search_settings(design, placement)
+    # At one strap force the sizes need no held frame force to be compared fairly.
+    scoring = settings if at_strap is None else replace(settings, weights=replace(settings.weights, hold_force=0.0))
     frame = face_frame(scene.alignment)
     # Every size is scored as placed (one equilibrium each); the rigid placement of the best is then optimised.
     reference, best, rows, placed_on = None, None, [], setup
@@ -113,7 +126,9 @@ def choose_placement(
             on_stage(f"placement: the {label} size as placed")
         try:
             candidate = placed_on if size == own else resized(placed_on, size)
-            design_map, candidate = start(candidate, settings, reference=reference)
+            if at_strap is not None:
+                candidate = at_strap(candidate)
+            design_map, candidate = start(candidate, scoring, reference=reference)
         except (DesignError, *PLACEMENT_ERRORS) as error:
             rows.append({"size": label, "error": str(error)})
             continue
@@ -127,6 +142,10 @@ def choose_placement(
     if best is None:
         raise DesignError(f"{scene.source}: no size of the cushion could be placed: {rows[0]['error']}")
     candidate, design_map, _, row = best
+    if scoring is not settings and settings.weights.hold_force > 0.0:
+        # The rigid placement holds the chosen size's own frame force at the strap (normalised
+        # by its own start, as its shape's design will be).
+        design_map, candidate = start(candidate, settings)
     if on_stage:
         on_stage(f"placement: moving the {row['size']} size")
     rigid = RigidPlacement(candidate.design.control_points, frame)

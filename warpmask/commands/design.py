@@ -155,15 +155,21 @@ def run_design(
     def start(s: SceneSetup, design_settings: DesignSettings, **kw) -> tuple:
         return _started(s, lambda x: build_map(x, design_settings, **kw), on_stage)
 
+    def at_strap(s: SceneSetup) -> SceneSetup:
+        return _strap_placed(s, therapy, solver_settings)[0]
+
+    forced = therapy is not None and therapy.strap_force is not None
     choice = None
     if placement is not None and setup.model.design_count != 1:
         if on_stage is not None:
             on_stage("placement: off for a scene with expressions (one cushion on several faces is designed as placed)")
         placement = None
     if placement is not None:
-        setup, choice = choose_placement(setup, settings, placement, start, on_stage=on_stage)
+        setup, choice = choose_placement(
+            setup, settings, placement, start, at_strap=at_strap if forced else None, on_stage=on_stage
+        )
     offset = None
-    if therapy is not None and therapy.strap_force is not None:
+    if forced:  # with a placement search, from where it left the cushion (each size was balanced there first)
         setup, offset = _strap_placed(setup, therapy, solver_settings)
     design_map, setup = start(setup, settings)
     setup_seconds = time.perf_counter() - began
