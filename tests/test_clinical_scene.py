@@ -15,7 +15,7 @@ from warpmask.design.rigid_placement import PlacementSettings
 from warpmask.design.settings import DesignObjective, design_settings
 from warpmask.geometry.templates import CushionSize
 from warpmask.io.scene import load_scene, load_scene_tables, scene_from_mapping
-from warpmask.therapy.settings import FrameControl
+from warpmask.therapy.settings import CMH2O_MPA, FrameControl
 
 
 def test_the_clinical_scene_is_force_controlled_on_soft_tissue_and_designs_for_the_seal_with_comfort():
@@ -43,33 +43,33 @@ def test_a_clinical_design_keeps_the_strap_force_it_starts_at():
     assert last["frame_force_N"] == pytest.approx(first["frame_force_N"], rel=0.05)  # held, not pressed less
 
 
-def test_under_a_strap_every_size_is_placed_where_the_strap_balances_it(monkeypatch):
+def test_under_a_strap_every_size_is_placed_where_the_strap_balances_it():
     """The placement search of a force-controlled scene scores each size at the patient's strap
     force: each is balanced by the strap before it is scored (a larger cushion's connector takes
-    more of the strap for the air, so one frame force for all would favour it), and the design
-    then starts at the strap force from the chosen one."""
-    import warpmask.commands.design as design_module
+    more of the strap for the air, so one frame force for all would favour it), with no held
+    force; the chosen one's rigid placement then holds its own force."""
+    from warpmask.commands.choose_placement import choose_placement
+    from warpmask.commands.design import _design_map, _strap_placed
 
-    balanced = []
-    real = design_module._strap_placed
-
-    def spy(setup, therapy, solver_settings):
-        balanced.append(setup.scene.alignment.size)
-        return real(setup, therapy, solver_settings)
-
-    monkeypatch.setattr(design_module, "_strap_placed", spy)
     tables = load_scene_tables("clinical")
     tables["discretisation"] = {"n_u": 5, "n_t": 16, "n_h": 2}
     scene = scene_from_mapping(tables)
+    solver = solver_settings(scene.solver)
+    balanced, held = [], []
+
+    def at_strap(setup):
+        balanced.append(setup.scene.alignment.size)
+        return _strap_placed(setup, scene.therapy, solver)[0]
+
+    target = scene.therapy.seal_target * CMH2O_MPA  # the pressure the seal objective designs for
+
+    def start(setup, settings, **kw):
+        held.append(settings.weights.hold_force)
+        return _design_map(setup.model, settings, solver, pressure=target, seal_pressure=target, **kw), setup
+
     placement = PlacementSettings(sizes=(CushionSize.MEDIUM, CushionSize.LARGE), steps=1)
-    result = run_design(
-        setup_scene(scene, device="cpu"),
-        design_settings(scene.design, steps=1),
-        solver_settings(scene.solver),
-        placement=placement,
-    )
-    chosen = CushionSize(result.placement.size)
-    assert balanced == [CushionSize.MEDIUM, CushionSize.LARGE, chosen]
-    assert all("start" in row for row in result.placement.rows), result.placement.rows
-    assert 0.0 < result.initial.terms[0]["frame_force_N"] < 20.0  # the strap's 20 N less the air's share
-    assert result.therapy["initial"]["fit"]["balanced"], result.therapy["initial"]
+    _, choice = choose_placement(setup_scene(scene, device="cpu"), scene.design, placement, start, at_strap=at_strap)
+    assert balanced == [CushionSize.MEDIUM, CushionSize.LARGE]
+    assert all("start" in row for row in choice.rows), choice.rows
+    # Scored at one strap force without a held force; the rigid placement then holds it.
+    assert held == [0.0, 0.0, placement.hold_force_weight]

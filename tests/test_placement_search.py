@@ -16,7 +16,7 @@ from design_scenes import coarse_setup, scene_file
 from test_design_gradients import TIGHT
 from test_templates import SKETCH_LANDMARKS
 
-from warpmask.commands.choose_placement import choose_placement, search_settings
+from warpmask.commands.choose_placement import choose_placement, placement_for, search_settings
 from warpmask.commands.design import _design_map
 from warpmask.commands.placement import LandmarkSource, resized, setup_scene, with_design
 from warpmask.design.rigid_placement import PlacementObjective, PlacementSettings, RigidPlacement
@@ -186,10 +186,17 @@ def test_on_a_face_that_starts_badly_the_chosen_size_and_placement_lower_the_pea
     assert stages[-1].startswith(f"placement: moving the {choice.size}")
 
 
-def test_design_cli_places_before_the_shape_by_default_and_reports_it(tmp_path):
-    """A scene without a [placement] table: every size tried, the best moved, then the shape."""
-    scene = scene_file(tmp_path, place=True)
-    assert "[placement]" not in scene.read_text()
+def test_the_placement_search_is_on_unless_the_scene_or_the_flag_turns_it_off():
+    on = scene_from_mapping({"face": {"headform": "medium"}})
+    off = scene_from_mapping({"face": {"headform": "medium"}, "placement": {"enabled": False}})
+    assert placement_for(on, None) == PlacementSettings()  # the default: on, as `warpmask design` runs it
+    assert placement_for(on, False) is None and placement_for(off, None) is None
+    assert placement_for(off, True) == PlacementSettings()  # --place over a scene that turns it off
+
+
+def test_design_cli_places_before_the_shape_and_reports_it(tmp_path):
+    """Every size tried, the best moved, then the shape (a short search: 2 sizes, 2 steps)."""
+    scene = scene_file(tmp_path, placement={"sizes": ["medium", "large"], "steps": 2})
     out = tmp_path / "out"
     run = subprocess.run(
         [sys.executable, "-m", "warpmask.cli", "design", str(scene), "--out", str(out), "--steps", "1", "--quiet"],
@@ -199,7 +206,7 @@ def test_design_cli_places_before_the_shape_by_default_and_reports_it(tmp_path):
     assert run.returncode == 0, run.stderr
     summary = json.loads((out / "design.json").read_text())
     p = summary["placement"]
-    assert [r["size"] for r in p["candidates"]] == ["medium", "small", "large"]
+    assert [r["size"] for r in p["candidates"]] == ["medium", "large"]
     chosen = next(r for r in p["candidates"] if r["size"] == p["size"])
     assert chosen["end"]["objective"] <= chosen["start"]["objective"]
     assert len(p["translation_mm"]) == 3 and len(p["tilt_rad"]) == 3
