@@ -142,7 +142,7 @@ def choose_placement(
     if best is None:
         raise DesignError(f"{scene.source}: no size of the cushion could be placed: {rows[0]['error']}")
     candidate, design_map, _, row = best
-    if scoring is not settings and settings.weights.hold_force > 0.0:
+    if at_strap is not None and settings.weights.hold_force > 0.0:
         # The rigid placement holds the chosen size's own frame force at the strap (normalised
         # by its own start, as its shape's design will be).
         design_map, candidate = start(candidate, settings)

@@ -329,7 +329,7 @@ def setup_scene(scene: Scene, *, device=None, design: CushionDesign | None = Non
 
 def with_model(setup: SceneSetup, device=None) -> SceneSetup:
     """``setup`` (one a batch made without a model) with its own model built on ``device``."""
-    return _setup_of(setup.placed(), _model(setup.placed(), device))
+    return _built(setup.placed(), device)
 
 
 def with_design(setup: SceneSetup, design: CushionDesign) -> SceneSetup:
@@ -337,8 +337,7 @@ def with_design(setup: SceneSetup, design: CushionDesign) -> SceneSetup:
     landmarks and their notes stay; the cushion is now a given one (:attr:`LandmarkSource.NONE`),
     so a failed start is never placed again over it (that would drop a chosen placement or a
     strap's frame offset)."""
-    placed = replace(setup.placed(), design=design, landmark_source=LandmarkSource.NONE)
-    return _setup_of(placed, _model(placed, setup.model.device))
+    return _built(replace(setup.placed(), design=design, landmark_source=LandmarkSource.NONE), setup.model.device)
 
 
 def resized(setup: SceneSetup, size: CushionSize) -> SceneSetup:
@@ -349,8 +348,7 @@ def resized(setup: SceneSetup, size: CushionSize) -> SceneSetup:
     if scene.cushion.source.template is None or setup.landmarks is None:
         raise SceneError(f"{scene.source}: only a template placed through landmarks comes in sizes")
     _, design = _placed_template(scene, setup.face, setup.model.device, setup.landmarks)
-    placed = replace(setup.placed(), scene=scene, design=design)
-    return _setup_of(placed, _model(placed, setup.model.device))
+    return _built(replace(setup.placed(), scene=scene, design=design), setup.model.device)
 
 
 def placed_through_model(setup: SceneSetup, start_error: str, *, device=None) -> SceneSetup | None:
@@ -372,6 +370,11 @@ def placed_through_model(setup: SceneSetup, start_error: str, *, device=None) ->
     except PLACEMENT_ERRORS:
         return None
     return _setup_of(placed, model)
+
+
+def _built(placed: ScenePlacement, device) -> SceneSetup:
+    """The set-up of ``placed`` with its model built on ``device``."""
+    return _setup_of(placed, _model(placed, device))
 
 
 def _setup_of(placed: ScenePlacement, model: Model | None) -> SceneSetup:

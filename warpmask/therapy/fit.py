@@ -178,17 +178,24 @@ def solve_therapy(
     )
 
 
-def _bracket_width(history: list, count: int) -> np.ndarray:
-    """(D,) [mm] how far apart the frame offsets tried so far lie on the two sides of the balance
-    (the deepest that pressed too little, the shallowest that pressed too much); inf where the
-    misfit (reaction - target [N]) has not changed sign.  Where it shrinks to nothing while the
-    misfit does not, the reaction jumps across the strap force there."""
-    if not history:
-        return np.full(count, np.inf)
+def _bracket(history: list) -> tuple:
+    """(below, above), each (D,) [mm]: the deepest frame offset tried so far that pressed too
+    little (misfit = reaction - target < 0) and the shallowest that pressed too much; -inf and
+    inf where there is none."""
     offsets = np.array([h[0] for h in history])  # (I, D)
     misfits = np.array([h[1] for h in history])
     below = np.where(misfits < 0.0, offsets, -np.inf).max(axis=0)
     above = np.where(misfits > 0.0, offsets, np.inf).min(axis=0)
+    return below, above
+
+
+def _bracket_width(history: list, count: int) -> np.ndarray:
+    """(D,) [mm] how far apart the two sides of the balance's bracket lie (:func:`_bracket`); inf
+    where the misfit has not changed sign.  Where it shrinks to nothing while the misfit does
+    not, the reaction jumps across the strap force there."""
+    if not history:
+        return np.full(count, np.inf)
+    below, above = _bracket(history)
     return np.where(np.isfinite(below) & np.isfinite(above), np.abs(above - below), np.inf)
 
 
@@ -206,14 +213,12 @@ def _next_offset(history: list, limit: float) -> np.ndarray:
         secant = np.where(slope > 1e-9, -r / np.where(slope > 1e-9, slope, 1.0), 2.0 * np.sign(-r))
         step = np.clip(secant, -2.0, 2.0)
     new = o + step
-    # Bracket: the deepest offset pressed too little and the shallowest pressed too much.  Inside
-    # it, the secant step where it falls strictly inside, and every other step the midpoint: the
-    # bracket at least halves every two steps even where contact makes the reaction kinked.
-    for k in range(o.size):
-        below = [offsets[i, k] for i in range(len(history)) if misfits[i, k] < 0.0]
-        above = [offsets[i, k] for i in range(len(history)) if misfits[i, k] > 0.0]
-        if below and above:
-            ob, oa = max(below), min(above)
-            if len(history) % 2 == 0 or not (min(ob, oa) < new[k] < max(ob, oa)):
-                new[k] = 0.5 * (ob + oa)
+    # Inside the bracket (:func:`_bracket`), the secant step where it falls strictly inside, and
+    # every other step the midpoint: the bracket at least halves every two steps even where
+    # contact makes the reaction kinked.
+    below, above = _bracket(history)
+    bracketed = np.isfinite(below) & np.isfinite(above)
+    inside = (np.minimum(below, above) < new) & (new < np.maximum(below, above))
+    mid = 0.5 * (np.where(bracketed, below, new) + np.where(bracketed, above, new))  # new where unbracketed
+    new = np.where(bracketed & ((len(history) % 2 == 0) | ~inside), mid, new)
     return np.clip(new, -limit, limit)
