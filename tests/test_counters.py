@@ -40,9 +40,13 @@ def test_a_fit_reports_its_device_work(tmp_path):
     assert main(["fit", str(scene_file(tmp_path)), "--out", str(out), "--quiet", "--device", "cpu"]) == 0
     fit = json.loads((out / "fit.json").read_text())
     work, solve = fit["device_work"], fit["solve"]
-    # Every Newton step evaluates the energy (several launches) and reads its residual back.
+    # The Newton loop decides on the device: one graph holds its steps after the first (whose
+    # launches load the kernels), and the counts and the report come back in two reads, however
+    # many steps it took (the host loop reads several times a step: tests/test_device_newton.py).
+    assert solve["newton_control"] == "device-graph"
+    assert work["graph_launches"] == 1
+    assert work["read_backs"] == 2 < solve["newton_iterations"]
     assert work["kernel_launches"] > 5 * solve["newton_iterations"] > 0
-    assert work["read_backs"] >= solve["newton_iterations"]
     assert np.isfinite(list(work.values())).all()
 
 

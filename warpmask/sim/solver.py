@@ -33,10 +33,12 @@ import warp as wp
 from warpmask.kernels import elastic as elastic_kernels
 from warpmask.kernels import line_search as line_search_kernels
 from warpmask.kernels import neohookean as neohookean_kernels
+from warpmask.kernels import newton_control as control_kernels
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.kernels import pressure as pressure_kernels
 from warpmask.sim.band import BAND_MAX_UNKNOWNS, BandLayout, band_check, band_fits, slice_unknowns
 from warpmask.sim.contact import Contact, ContactBlock
+from warpmask.sim.device_newton import DeviceNewton, NewtonControl
 from warpmask.sim.material import ElasticHessian, MaterialModel
 from warpmask.sim.model import Model, State
 from warpmask.sim.pcg import HESSIAN_KERNELS, PcgWorkspace
@@ -98,6 +100,10 @@ class SolverSettings:
     graphs).  The tolerance and adjoint solves of a swept shell use the ``preconditioner``; a
     fixed-iteration solve always uses the block-Jacobi PCG (so the solve a tape records and the
     same solve unrecorded are one function), as does a plain tet mesh.
+    With ``device_control``, a tolerance solve whose every Newton step is an exact band solve
+    (the linear material with the band) decides on the device (:mod:`warpmask.sim.device_newton`:
+    the same steps, no read-back per step, one graph where graphs are on); off, or elsewhere, the
+    host loop decides (the report's ``control`` says which ran).
     """
 
     mode: SolveMode = SolveMode.TOLERANCE
@@ -117,6 +123,7 @@ class SolverSettings:
     exact_below: float = 1e-2
     cuda_graphs: bool = True
     preconditioner: Preconditioner = Preconditioner.AUTO
+    device_control: bool = True
 
 
 @dataclass(kw_only=True)
@@ -134,6 +141,7 @@ class SolveReport:
     energy: np.ndarray = field(default_factory=lambda: np.zeros(0))  # [N mm]
     band_solves: int = 0  # exact band solves (Newton steps that needed no PCG iteration)
     continued: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # solved by the weight continuation
+    control: str = NewtonControl.HOST.value  # where the Newton loop decided (NewtonControl values, '+' joined)
 
     @property
     def converged(self) -> bool:
@@ -164,6 +172,7 @@ class SolveReport:
             "newton_iterations": self.newton_iterations,
             "cg_iterations": self.cg_iterations,
             "band_solves": self.band_solves,
+            "newton_control": self.control,
             "weight_continuation": bool(self.continued[design]) if self.continued.size else False,
             "time_s": self.time_s,
         }
@@ -176,6 +185,7 @@ class SolverQuasiStatic:
         self.model = model
         self.settings = settings
         self._grad = False  # allocate gradient buffers (set by solve / iterate_fixed)
+        self._controls = []  # where the current solve's Newton loops decided (NewtonControl values)
         self._neo_hookean = model.material.model is MaterialModel.NEO_HOOKEAN
         self.allocated_bytes = 0  # bytes of the arrays the solver allocated (a tape keeps them all)
         self._gauss_newton = None  # (D,) int32 zeros: Gauss-Newton contact blocks everywhere
@@ -221,6 +231,7 @@ class SolverQuasiStatic:
         self._grad = requires_grad
         self.rest = rest
         self._workspace = None  # the in-place PCG's buffers belong to one rest shape
+        self._device_newton = None  # so do the device Newton loop's
         shape = (m.design_count, m.tet_count)
         self.inv_dm = self._zeros(wp.mat33d, shape)
         self.volume = self._zeros(wp.float64, shape)
@@ -568,9 +579,11 @@ class SolverQuasiStatic:
             report = self.report(
                 x, s.newton_iterations, s.newton_iterations * s.cg_iterations, time.perf_counter() - start
             )
+            report.control = NewtonControl.FIXED.value
             return State(positions=x), report
         band = self.band is not None
         solves = self._band_solves()
+        self._controls = []
         x, newton, cg_total = self._newton(state.positions, band=band)
         report = self.report(x, newton, cg_total, time.perf_counter() - start)
         stalled = report.relative_residual > s.tolerance
@@ -587,6 +600,7 @@ class SolverQuasiStatic:
             report = self.report(x, newton + more_newton, cg_total + more_cg, time.perf_counter() - start)
             report.continued = stalled
         report.band_solves = self._band_solves() - solves
+        report.control = "+".join(dict.fromkeys(self._controls))
         return State(positions=x), report
 
     def _continuation(self, start: wp.array, x: wp.array, stalled: np.ndarray, *, band: bool):
@@ -630,6 +644,9 @@ class SolverQuasiStatic:
         """Newton to tolerance from ``x``; returns the positions and the Newton and PCG iterations."""
         s = self.settings
         m = self.model
+        if band and s.device_control and not self._neo_hookean and not self._grad:
+            return self._newton_on_device(x)
+        self._controls.append(NewtonControl.HOST.value)
         # Every choice below is made per design, so a design of a batch takes the Newton steps
         # it takes alone (a batch-wide choice would make its equilibrium depend on the others
         # wherever the contact problem has more than one).
@@ -682,6 +699,17 @@ class SolverQuasiStatic:
             wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[x_new], device=m.device)
             x = x_new
         return x, newton, cg_total
+
+    def _newton_on_device(self, x: wp.array):
+        """:meth:`_newton` with the band, its control on the device (:class:`DeviceNewton`)."""
+        if self._workspace is None:
+            self._workspace = PcgWorkspace(self, graphs=self.settings.cuda_graphs, band=self.band)
+        if self._device_newton is None:
+            self._device_newton = DeviceNewton(self, self._workspace.band)
+        x, newton, band_solves, control = self._device_newton.solve(x)
+        self._workspace.band_solves += band_solves
+        self._controls.append(control.value)
+        return x, newton, 0
 
     def iterate_fixed(self, x: wp.array, *, requires_grad: bool = False) -> wp.array:
         """Exactly ``newton_iterations`` full Newton steps of ``cg_iterations`` PCG iterations
@@ -810,14 +838,31 @@ class SolverQuasiStatic:
         return rel, res, contact
 
     def report(self, x: wp.array, newton: int, cg: int, seconds: float) -> SolveReport:
-        """The residual, penetration and status of positions ``x``."""
+        """The residual, penetration and status of positions ``x`` (one read-back)."""
+        m = self.model
         g, _, energy, phi, f = self.gradient(x)
-        rel, res, contact = self._residual(g, phi, f)
-        ph = phi.numpy()[:, ~self.fixed_mask]
-        xn = x.numpy()
+        summary = wp.zeros((m.design_count, 6), dtype=wp.float64, device=m.device)
+        wp.launch(
+            control_kernels.solve_summary_kernel,
+            dim=g.shape,
+            inputs=[m.fixed, self.contact.weights, x, g, phi, f],
+            outputs=[summary],
+            device=m.device,
+        )
+        wp.launch(
+            control_kernels.copy_column_kernel,
+            dim=m.design_count,
+            inputs=[energy, 5],
+            outputs=[summary],
+            device=m.device,
+        )
+        table = summary.numpy()
+        res, contact = np.sqrt(table[:, 0]), np.sqrt(table[:, 1])
+        scale = np.where(contact > 0.0, contact, np.sqrt(table[:, 2]))
+        rel = np.where(scale > 0.0, res / np.where(scale > 0.0, scale, 1.0), res)
         status = []
-        for d in range(self.model.design_count):
-            if not (np.isfinite(xn[d]).all() and np.isfinite(res[d])):
+        for d in range(m.design_count):
+            if table[d, 4] > 0.0 or not np.isfinite(res[d]):
                 status.append(SolveStatus.NON_FINITE)
             elif rel[d] > self.settings.tolerance:
                 status.append(SolveStatus.NOT_CONVERGED)
@@ -830,11 +875,11 @@ class SolverQuasiStatic:
             relative_residual=rel,
             residual_norm=res,
             contact_force_norm=contact,
-            max_penetration=np.maximum(0.0, -np.nan_to_num(ph, nan=0.0).min(axis=1)),
+            max_penetration=np.maximum(0.0, -table[:, 3]),
             newton_iterations=newton,
             cg_iterations=cg,
             time_s=seconds,
-            energy=energy.numpy().astype(np.float64),
+            energy=table[:, 5].copy(),
         )
 
 

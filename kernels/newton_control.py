@@ -1,0 +1,201 @@
+"""Warp kernels of the Newton loop's control on the device (:mod:`warpmask.sim.device_newton`).
+
+The host loop of :meth:`warpmask.sim.solver.SolverQuasiStatic._newton` reads the residual back
+every step to decide, per design, whether it still iterates, which contact blocks its step uses
+and whether an exact step failed.  These kernels make the same decisions from device arrays, so a
+whole tolerance solve runs as launches (or one graph with a device-side loop) and reads back once.
+
+Per-design arrays are (D,); ``parts`` (D, 3) are the squared residual parts of
+``kernels/pcg.py``'s ``residual_parts_kernel``; ``loop`` (3,) int32 holds the loop's condition
+(1 while a design iterates and the step limit is not reached), the Newton steps taken and the
+exact band solves made.
+"""
+
+import warp as wp
+
+from warpmask.kernels.contact import BLOCK_EXACT, BLOCK_GAUSS_NEWTON, BLOCK_PROJECTED
+
+ZERO = wp.constant(wp.float64(0.0))
+
+
+@wp.kernel
+def newton_reset_kernel(
+    # Outputs:
+    curved_out: wp.array(dtype=wp.int32),
+    exact_ok_out: wp.array(dtype=wp.int32),
+    stalled_out: wp.array(dtype=wp.int32),
+    kinds_out: wp.array(dtype=wp.int32),
+    loop_out: wp.array(dtype=wp.int32),
+):
+    """The state of a solve's start: Gauss-Newton blocks, no exact step failed, none stalled."""
+    d = wp.tid()
+    curved_out[d] = 0
+    exact_ok_out[d] = 1
+    stalled_out[d] = 0
+    kinds_out[d] = BLOCK_GAUSS_NEWTON
+    if d == 0:
+        loop_out[0] = 1
+        loop_out[1] = 0
+        loop_out[2] = 0
+
+
+@wp.kernel
+def newton_control_kernel(
+    # Settings:
+    tolerance: wp.float64,
+    curvature_below: wp.float64,
+    exact_below: wp.float64,
+    # Inputs:
+    parts: wp.array2d(dtype=wp.float64),
+    stalled: wp.array(dtype=wp.int32),
+    exact_ok: wp.array(dtype=wp.int32),
+    # Outputs:
+    relative_out: wp.array(dtype=wp.float64),
+    residual_out: wp.array(dtype=wp.float64),
+    curved_out: wp.array(dtype=wp.int32),
+    running_out: wp.array(dtype=wp.int32),
+    kinds_out: wp.array(dtype=wp.int32),
+):
+    """Per design: the relative residual ||f_free|| / ||f_contact|| (the reactions where nothing
+    touches), whether it still iterates (above ``tolerance`` and not stalled; a NaN residual does
+    not iterate, as on the host) and the contact blocks of its next step: Gauss-Newton until the
+    residual has once been below ``curvature_below``, then projected, exact below ``exact_below``
+    unless an exact step of this design has failed."""
+    d = wp.tid()
+    res = wp.sqrt(parts[d, 0])
+    contact = wp.sqrt(parts[d, 1])
+    scale = wp.where(contact > ZERO, contact, wp.sqrt(parts[d, 2]))
+    rel = wp.where(scale > ZERO, res / wp.where(scale > ZERO, scale, wp.float64(1.0)), res)
+    relative_out[d] = rel
+    residual_out[d] = res
+    if rel <= curvature_below:
+        curved_out[d] = 1
+    running_out[d] = wp.where(rel > tolerance and stalled[d] == 0, 1, 0)
+    kind = BLOCK_GAUSS_NEWTON
+    if curved_out[d] != 0:
+        kind = wp.where(rel <= exact_below and exact_ok[d] != 0, BLOCK_EXACT, BLOCK_PROJECTED)
+    kinds_out[d] = kind
+
+
+@wp.kernel
+def exact_check_kernel(
+    # Inputs:
+    running: wp.array(dtype=wp.int32),
+    slope: wp.array(dtype=wp.float64),
+    # Outputs:
+    kinds_out: wp.array(dtype=wp.int32),
+    exact_ok_out: wp.array(dtype=wp.int32),
+    failed_out: wp.array(dtype=wp.int32),
+):
+    """A running design whose exact step is not a descent direction (g . p not finite or >= 0:
+    K plus the exact contact blocks is not positive definite there yet) goes back to the
+    projected blocks for the rest of its solve and takes its step again (``failed_out``)."""
+    d = wp.tid()
+    failed = 0
+    if kinds_out[d] == BLOCK_EXACT and running[d] != 0:
+        if not (wp.isfinite(slope[d]) and slope[d] < ZERO):
+            failed = 1
+            exact_ok_out[d] = 0
+            kinds_out[d] = BLOCK_PROJECTED
+    failed_out[d] = failed
+
+
+@wp.kernel
+def descent_slope_kernel(
+    # Inputs:
+    slope: wp.array(dtype=wp.float64),
+    # Outputs:
+    descent_out: wp.array(dtype=wp.float64),
+):
+    """min(g . p, 0) per design [N mm] (NaN stays NaN, as NumPy's minimum): the line search's slope."""
+    d = wp.tid()
+    s = slope[d]
+    descent_out[d] = wp.where(s > ZERO, ZERO, s)
+
+
+@wp.kernel
+def newton_advance_kernel(
+    # Inputs:
+    running: wp.array(dtype=wp.int32),
+    step: wp.array(dtype=wp.float64),
+    failed: wp.array(dtype=wp.int32),
+    # Outputs:
+    stalled_out: wp.array(dtype=wp.int32),
+    loop_out: wp.array(dtype=wp.int32),
+):
+    """After a step (one thread): a running design whose line search found no step that lowers
+    the energy or the residual has stagnated and stops (the host loop stops when all have);
+    counts the Newton step and its band solves (one, and one more where an exact step failed),
+    unless no design was running (a step that changed nothing)."""
+    again = int(0)
+    any_running = int(0)
+    for d in range(running.shape[0]):
+        if running[d] != 0:
+            any_running = 1
+            if step[d] == ZERO:
+                stalled_out[d] = 1
+        if failed[d] != 0:
+            again = 1
+    if any_running != 0:
+        loop_out[1] = loop_out[1] + 1
+        loop_out[2] = loop_out[2] + 1 + again
+
+
+@wp.kernel
+def newton_condition_kernel(
+    # Settings:
+    newton_iterations: wp.int32,
+    # Inputs:
+    running: wp.array(dtype=wp.int32),
+    # Outputs:
+    loop_out: wp.array(dtype=wp.int32),
+):
+    """The loop's condition (one thread): 1 while a design iterates and the step limit is not reached."""
+    any_running = int(0)
+    for d in range(running.shape[0]):
+        if running[d] != 0:
+            any_running = 1
+    loop_out[0] = wp.where(any_running != 0 and loop_out[1] < newton_iterations, 1, 0)
+
+
+@wp.kernel
+def solve_summary_kernel(
+    # Model:
+    fixed: wp.array(dtype=wp.int32),
+    weights: wp.array2d(dtype=wp.float64),
+    # Inputs:
+    x: wp.array2d(dtype=wp.vec3d),
+    g: wp.array2d(dtype=wp.vec3d),
+    phi: wp.array2d(dtype=wp.float64),
+    force: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    summary_out: wp.array2d(dtype=wp.float64),
+):
+    """A solve report's numbers per design, added into a zeroed (D, 6) table read back at once:
+    the three squared residual parts of ``residual_parts_kernel`` [N^2], the least of 0 and phi
+    over the free nodes [mm] (NaN left out) and the count of non-finite positions (column 5 is
+    the caller's: the energy, ``copy_column_kernel``)."""
+    d, i = wp.tid()
+    if not (wp.isfinite(x[d, i][0]) and wp.isfinite(x[d, i][1]) and wp.isfinite(x[d, i][2])):
+        wp.atomic_add(summary_out, d, 4, wp.float64(1.0))
+    if fixed[i] != 0:
+        wp.atomic_add(summary_out, d, 2, wp.dot(force[d, i], force[d, i]))
+        return
+    wp.atomic_add(summary_out, d, 0, wp.dot(g[d, i], g[d, i]))
+    c = wp.float64(2.0) * weights[d, i] * wp.min(phi[d, i], ZERO)
+    wp.atomic_add(summary_out, d, 1, c * c)
+    if wp.isfinite(phi[d, i]):
+        wp.atomic_min(summary_out, d, 3, phi[d, i])
+
+
+@wp.kernel
+def copy_column_kernel(
+    # Inputs:
+    values: wp.array(dtype=wp.float64),
+    column: wp.int32,
+    # Outputs:
+    table_out: wp.array2d(dtype=wp.float64),
+):
+    """table_out[d, column] = values[d]."""
+    d = wp.tid()
+    table_out[d, column] = values[d]

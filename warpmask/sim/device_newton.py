@@ -1,0 +1,339 @@
+"""The tolerance solve's Newton loop with its control on the device: no read-back per step.
+
+:meth:`~warpmask.sim.solver.SolverQuasiStatic._newton` (the host loop) reads the residual, the
+slopes and the step back every Newton step and decides in Python.  Where every linear system
+of the loop is solved exactly by the shell's band (the linear material with a band, see
+:class:`~warpmask.sim.solver.Preconditioner`), :class:`DeviceNewton` runs the same loop with
+the same arithmetic and the same per-design decisions (``kernels/newton_control.py``) from
+preallocated buffers, so it can run
+
+* as a graph with a loop node on the device's flag (``wp.capture_while``; a CUDA graph with a
+  conditional node from CUDA 12.4, Warp's CPU graph on the CPU), replayed: no read-back until
+  the counts at the end (:attr:`NewtonControl.GRAPH`; a workspace's first solve takes its first
+  step as launches, which load the kernels a capture cannot);
+* as one graph of a Newton step, launched while the flag read back between steps says so, where
+  the CUDA driver has no conditional nodes (:attr:`NewtonControl.STEP_GRAPHS`);
+* as plain launches, the flag read back between steps, where graphs are off
+  (:attr:`NewtonControl.LAUNCHES`).
+
+Every step of a design of a batch is its own: a design stops iterating once its residual is
+below the tolerance or its line search finds no step (stagnation), each with its own contact
+blocks, exactly as in the host loop; so a design's equilibrium does not depend on the others.
+
+Shapes: D designs, N nodes; positions [mm], forces [N], energies [N mm], blocks [N/mm].
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+import numpy as np
+import warp as wp
+
+from warpmask.kernels import elastic as elastic_kernels
+from warpmask.kernels import line_search as line_search_kernels
+from warpmask.kernels import newton_control as control_kernels
+from warpmask.kernels import pcg as pcg_kernels
+from warpmask.kernels import pressure as pressure_kernels
+
+
+class NewtonControl(Enum):
+    """Where a tolerance solve's Newton loop decides, and how it ran (``SolveReport.control``)."""
+
+    HOST = "host"  # SolverQuasiStatic._newton: reads back every step
+    GRAPH = "device-graph"  # one graph with a loop node on the device's flag
+    STEP_GRAPHS = "device-step-graphs"  # a graph per Newton step, the flag read between steps
+    LAUNCHES = "device-launches"  # plain launches, the flag read between steps
+    FIXED = "fixed"  # SolveMode.FIXED: a fixed count of steps, nothing decided
+
+
+class DeviceNewton:
+    """Buffers and graphs of one solver's device-controlled Newton loop for one rest shape.
+
+    ``solver`` is the :class:`~warpmask.sim.solver.SolverQuasiStatic` (linear material, with a
+    band); its PCG workspace's :class:`~warpmask.sim.band.BandFactor` factors and solves.
+    """
+
+    def __init__(self, solver, band_factor):
+        m = solver.model
+        dev = m.device
+        self.solver = solver
+        self.band = band_factor
+        self.device = dev
+        d, n = m.design_count, m.node_count
+        vec = lambda: wp.zeros((d, n), dtype=wp.vec3d, device=dev)  # noqa: E731
+        real = lambda shape=(d,): wp.zeros(shape, dtype=wp.float64, device=dev)  # noqa: E731
+        flags = lambda: wp.zeros(d, dtype=wp.int32, device=dev)  # noqa: E731
+        # positions [mm], forces [N] and steps [mm]
+        self.x, self.x_next, self.u, self.p, self.retry = vec(), vec(), vec(), vec(), vec()
+        self.elastic, self.force, self.contact, self.g, self.r, self.kp = (vec() for _ in range(6))
+        self.scratch = vec()  # the contact gradient of a blocks-only evaluation (unused)
+        self.block = wp.zeros((d, n), dtype=wp.mat33d, device=dev)  # contact blocks [N/mm]
+        self.phi, self.phi_scratch = real((d, n)), real((d, n))  # [mm]
+        self.energy, self.energy_scratch, self.half_pkp, self.force_dot_p = real(), real(), real(), real()
+        self.parts = real((d, 3))
+        self.relative, self.residual, self.slope, self.descent, self.step = (real() for _ in range(5))
+        self.curved, self.exact_ok, self.stalled, self.kinds, self.running, self.failed = (flags() for _ in range(6))
+        self.loop = wp.zeros(3, dtype=wp.int32, device=dev)  # condition, Newton steps, band solves
+        steps = np.concatenate([[0.0], 0.5 ** np.arange(solver.settings.line_search_steps)])
+        self.trial_steps = wp.array(steps, dtype=wp.float64, device=dev)
+        self.trial_energy = real((d, steps.size))
+        self.trial_residual = real((d, steps.size))
+        self._graphs = {}  # (what, the solver inputs it reads) -> its captured graph
+        self._warm = False  # the kernels of a step have loaded (a capture cannot load them)
+
+    # -- the solve --------------------------------------------------------------------------------
+    def solve(self, x: wp.array) -> tuple[wp.array, int, int, NewtonControl]:
+        """Newton to the solver's tolerance from ``x`` ((D, N) vec3d [mm], fixed nodes pinned);
+        returns the positions (a new array), the Newton steps, the band solves and how it ran."""
+        dev = wp.get_device(self.device)
+        wp.copy(self.x, x)
+        if dev.is_capturing:  # inside a caller's graph: a loop node of that graph
+            self._start()
+            wp.capture_while(self.loop, self._step)
+            control = NewtonControl.GRAPH
+        elif not self.solver.settings.cuda_graphs:
+            self._start()
+            while self.loop.numpy()[0]:
+                self._step()
+            control = NewtonControl.LAUNCHES
+        else:
+            if self._warm:
+                self._start()
+            else:
+                # The first solve's start and first step run as launches: they load every kernel
+                # of a step, which a capture cannot (a step with no running design changes nothing).
+                self._start()
+                self._step()
+                self._warm = True
+            if dev.is_cpu or wp.is_conditional_graph_supported():
+                wp.capture_launch(self._captured("loop", lambda: wp.capture_while(self.loop, self._step)))
+                control = NewtonControl.GRAPH
+            else:
+                step = self._captured("step", self._step)
+                while self.loop.numpy()[0]:
+                    wp.capture_launch(step)
+                control = NewtonControl.STEP_GRAPHS
+        newton, band_solves = (int(v) for v in self.loop.numpy()[1:])
+        return wp.clone(self.x), newton, band_solves, control
+
+    def _captured(self, name: str, body) -> wp.Graph:
+        """The graph of ``body`` (captured at first use, again where the solver's inputs moved)."""
+        key = (name, *self._inputs())
+        if key not in self._graphs:
+            with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
+                body()
+            self._graphs[key] = capture.graph
+        return self._graphs[key]
+
+    def _inputs(self) -> tuple:
+        """What a captured graph reads that the solver may replace between solves: the contact
+        weights (``set_contact_weights``) and the therapy load (``set_pressure``)."""
+        solver = self.solver
+        return (solver.contact.weights.ptr, None if solver.load is None else solver.load.ptr, solver.rest.ptr)
+
+    def _start(self) -> None:
+        """Reset the per-design state and evaluate the start: the loop's first condition."""
+        d = self.solver.model.design_count
+        wp.launch(
+            control_kernels.newton_reset_kernel,
+            dim=d,
+            outputs=[self.curved, self.exact_ok, self.stalled, self.kinds, self.loop],
+            device=self.device,
+        )
+        self._evaluate()
+
+    def _step(self) -> None:
+        """One Newton step of every running design, then the next evaluation and condition."""
+        solver = self.solver
+        m = solver.model
+        dev = self.device
+        d = m.design_count
+        self._blocks()
+        wp.launch(
+            pcg_kernels.negate_masked_kernel, dim=self.r.shape, inputs=[m.fixed, self.g], outputs=[self.r], device=dev
+        )
+        self._band_step(self.p, self.running)
+        self._slope(self.p)
+        wp.launch(
+            control_kernels.exact_check_kernel,
+            dim=d,
+            inputs=[self.running, self.slope],
+            outputs=[self.kinds, self.exact_ok, self.failed],
+            device=dev,
+        )
+        # The designs whose exact step failed take it again with the projected blocks (for the
+        # others the factor and solve below return at once; their blocks are unchanged).
+        self._blocks()
+        self._band_step(self.retry, self.failed)
+        wp.launch(
+            pcg_kernels.select_kernel,
+            dim=self.p.shape,
+            inputs=[self.failed, self.retry, self.p],
+            outputs=[self.u],
+            device=dev,
+        )
+        wp.copy(self.p, self.u)
+        self._slope(self.p)
+        wp.launch(control_kernels.descent_slope_kernel, dim=d, inputs=[self.slope], outputs=[self.descent], device=dev)
+        self._line_search()
+        wp.launch(
+            control_kernels.newton_advance_kernel,
+            dim=1,
+            inputs=[self.running, self.step, self.failed],
+            outputs=[self.stalled, self.loop],
+            device=dev,
+        )
+        wp.launch(
+            pcg_kernels.axpy_kernel,
+            dim=self.x.shape,
+            inputs=[self.x, self.p, self.step],
+            outputs=[self.x_next],
+            device=dev,
+        )
+        wp.copy(self.x, self.x_next)
+        self._evaluate()
+
+    # -- its parts (launches into the buffers) ---------------------------------------------------
+    def _evaluate(self) -> None:
+        """Gradient, energy, phi and residual at ``x``; which designs run and their next blocks;
+        the loop's condition."""
+        solver = self.solver
+        s = solver.settings
+        m = solver.model
+        dev = self.device
+        wp.launch(
+            pcg_kernels.difference_kernel, dim=self.u.shape, inputs=[self.x, solver.rest], outputs=[self.u], device=dev
+        )
+        self.elastic.zero_()
+        self.energy.zero_()
+        wp.launch(
+            elastic_kernels.elastic_forces_kernel,
+            dim=(m.design_count, m.tet_count),
+            inputs=[*solver._tet_inputs(), self.u],
+            outputs=[self.elastic, self.energy],
+            device=dev,
+        )
+        if solver.load is None:
+            wp.copy(self.force, self.elastic)
+        else:
+            wp.launch(
+                pressure_kernels.external_load_kernel,
+                dim=self.force.shape,
+                inputs=[solver.load, solver.rest, self.x, self.elastic],
+                outputs=[self.force, self.energy],
+                device=dev,
+            )
+        solver.contact.evaluate(
+            self.x, self.kinds, gradient=self.contact, block=self.block, energy=self.energy, phi=self.phi
+        )
+        wp.launch(
+            pcg_kernels.balance_kernel,
+            dim=self.g.shape,
+            inputs=[self.force, self.contact],
+            outputs=[self.g],
+            device=dev,
+        )
+        self.parts.zero_()
+        wp.launch(
+            pcg_kernels.residual_parts_kernel,
+            dim=self.g.shape,
+            inputs=[m.fixed, solver.contact.weights, self.g, self.phi, self.force],
+            outputs=[self.parts],
+            device=dev,
+        )
+        wp.launch(
+            control_kernels.newton_control_kernel,
+            dim=m.design_count,
+            inputs=[
+                wp.float64(s.tolerance),
+                wp.float64(s.curvature_below),
+                wp.float64(s.exact_below),
+                self.parts,
+                self.stalled,
+                self.exact_ok,
+            ],
+            outputs=[self.relative, self.residual, self.curved, self.running, self.kinds],
+            device=dev,
+        )
+        wp.launch(
+            control_kernels.newton_condition_kernel,
+            dim=1,
+            inputs=[wp.int32(s.newton_iterations), self.running],
+            outputs=[self.loop],
+            device=dev,
+        )
+
+    def _blocks(self) -> None:
+        """The contact blocks of each design's kind at ``x`` (the gradient and phi unchanged)."""
+        self.energy_scratch.zero_()
+        self.solver.contact.evaluate(
+            self.x,
+            self.kinds,
+            gradient=self.scratch,
+            block=self.block,
+            energy=self.energy_scratch,
+            phi=self.phi_scratch,
+        )
+
+    def _band_step(self, out: wp.array, running: wp.array) -> None:
+        """``out`` = (K + C)^-1 (-g) for the ``running`` designs, zero for the others."""
+        out.zero_()
+        self.band.factor(self.block, running)
+        self.band.solve(self.r, out, running)
+
+    def _slope(self, p: wp.array) -> None:
+        self.slope.zero_()
+        wp.launch(pcg_kernels.dot_kernel, dim=p.shape, inputs=[self.g, p], outputs=[self.slope], device=self.device)
+
+    def _line_search(self) -> None:
+        """The step per design (:meth:`SolverQuasiStatic._line_search_on_device`'s trials and
+        choice, every input on the device)."""
+        solver = self.solver
+        m = solver.model
+        dev = self.device
+        self.kp.zero_()
+        self.half_pkp.zero_()
+        wp.launch(
+            elastic_kernels.elastic_forces_kernel,
+            dim=(m.design_count, m.tet_count),
+            inputs=[*solver._tet_inputs(), self.p],
+            outputs=[self.kp, self.half_pkp],
+            device=dev,
+        )
+        self.force_dot_p.zero_()
+        wp.launch(
+            pcg_kernels.dot_kernel,
+            dim=self.p.shape,
+            inputs=[self.force, self.p],
+            outputs=[self.force_dot_p],
+            device=dev,
+        )
+        self.trial_energy.zero_()
+        self.trial_residual.zero_()
+        solver.contact.trials(
+            self.x,
+            self.p,
+            self.trial_steps,
+            self.force,
+            self.kp,
+            energy=self.trial_energy,
+            residual_squared=self.trial_residual,
+        )
+        wp.launch(
+            line_search_kernels.select_trial_kernel,
+            dim=m.design_count,
+            inputs=[
+                self.trial_steps,
+                self.energy,
+                self.force_dot_p,
+                self.half_pkp,
+                self.trial_energy,
+                self.trial_residual,
+                self.residual,
+                self.descent,
+                self.running,
+            ],
+            outputs=[self.step],
+            device=dev,
+        )
