@@ -51,7 +51,9 @@ def fit_variants(scene, device: str, repeat: int) -> list:
             replace(base, hessian=ElasticHessian.EXACT),
         ),
         ("block-Jacobi PCG", scene.material, replace(base, preconditioner=Preconditioner.BLOCK_JACOBI)),
+        ("Newton control on the host", scene.material, replace(base, device_control=False)),
         ("no graph replay", scene.material, replace(base, cuda_graphs=False)),
+        ("host control, no graph replay", scene.material, replace(base, device_control=False, cuda_graphs=False)),
         (
             "block-Jacobi, no graph replay",
             scene.material,
@@ -84,6 +86,7 @@ def fit_variants(scene, device: str, repeat: int) -> list:
                 "newton_iterations": report.newton_iterations,
                 "cg_iterations": report.cg_iterations,
                 "band_solves": report.band_solves,
+                "newton_control": report.control,
                 "device_work": work.to_mapping(),
             }
         )
@@ -150,9 +153,9 @@ def render(bench: Path = BENCH) -> None:
         ]
         base = data["fit"][0]["time_s"]
         lines += [
-            "| fit variant | time [s] | x default | Newton / PCG / band solves | launches / graphs / read-backs "
-            "| status |",
-            "| :--- | ---: | ---: | ---: | ---: | :--- |",
+            "| fit variant | time [s] | x default | Newton / PCG / band solves | Newton control "
+            "| launches / graphs / read-backs | status |",
+            "| :--- | ---: | ---: | ---: | :--- | ---: | :--- |",
         ]
         for r in data["fit"]:
             work = r.get("device_work")
@@ -161,7 +164,8 @@ def render(bench: Path = BENCH) -> None:
             )
             lines.append(
                 f"| {r['part']} | {r['time_s']:.3f} | {r['time_s'] / base:.2f} | {r['newton_iterations']} / "
-                f"{r['cg_iterations']} / {r.get('band_solves', 0)} | {counts} | {r['status']} |"
+                f"{r['cg_iterations']} / {r.get('band_solves', 0)} | {r.get('newton_control', 'host')} | {counts} "
+                f"| {r['status']} |"
             )
         base = data["design"][0]["time_s"]
         lines += [
