@@ -6,9 +6,10 @@ and whether an exact step failed.  These kernels make the same decisions from de
 whole tolerance solve runs as launches (or one graph with a device-side loop) and reads back once.
 
 Per-design arrays are (D,); ``parts`` (D, 3) are the squared residual parts of
-``kernels/pcg.py``'s ``residual_parts_kernel``; ``loop`` (3,) int32 holds the loop's condition
-(1 while a design iterates and the step limit is not reached), the Newton steps taken and the
-exact band solves made.
+``kernels/pcg.py``'s ``residual_parts_kernel``; ``loop`` (4,) int32 holds the loop's condition
+(1 while a design iterates and the step limit is not reached), the Newton steps taken, the
+exact band solves made and the PCG iterations run; ``pcg`` (2,) int32 the inner PCG's condition
+and its iterations.
 """
 
 import warp as wp
@@ -37,6 +38,7 @@ def newton_reset_kernel(
         loop_out[0] = 1
         loop_out[1] = 0
         loop_out[2] = 0
+        loop_out[3] = 0
 
 
 @wp.kernel
@@ -115,6 +117,8 @@ def descent_slope_kernel(
 
 @wp.kernel
 def newton_advance_kernel(
+    # Settings:
+    band: wp.int32,
     # Inputs:
     running: wp.array(dtype=wp.int32),
     step: wp.array(dtype=wp.float64),
@@ -125,8 +129,8 @@ def newton_advance_kernel(
 ):
     """After a step (one thread): a running design whose line search found no step that lowers
     the energy or the residual has stagnated and stops (the host loop stops when all have);
-    counts the Newton step and its band solves (one, and one more where an exact step failed),
-    unless no design was running (a step that changed nothing)."""
+    counts the Newton step and, with the ``band``, its band solves (one, and one more where an
+    exact step failed), unless no design was running (a step that changed nothing)."""
     again = int(0)
     any_running = int(0)
     for d in range(running.shape[0]):
@@ -138,7 +142,7 @@ def newton_advance_kernel(
             again = 1
     if any_running != 0:
         loop_out[1] = loop_out[1] + 1
-        loop_out[2] = loop_out[2] + 1 + again
+        loop_out[2] = loop_out[2] + band * (1 + again)
 
 
 @wp.kernel
@@ -199,3 +203,65 @@ def copy_column_kernel(
     """table_out[d, column] = values[d]."""
     d = wp.tid()
     table_out[d, column] = values[d]
+
+
+@wp.kernel
+def inexact_tolerance_kernel(
+    # Settings:
+    lowest: wp.float64,
+    highest: wp.float64,
+    # Inputs:
+    relative: wp.array(dtype=wp.float64),
+    # Outputs:
+    tolerance_out: wp.array(dtype=wp.float64),
+):
+    """The inner PCG's relative tolerance per design, Eisenstat-Walker: 0.1 x the Newton
+    residual, clipped to [lowest, highest] (loose far from the solution)."""
+    d = wp.tid()
+    tolerance_out[d] = wp.clamp(wp.float64(0.1) * relative[d], lowest, highest)
+
+
+@wp.kernel
+def pcg_check_kernel(
+    # Settings:
+    chunk: wp.int32,
+    iterations: wp.int32,
+    # Inputs:
+    rz: wp.array(dtype=wp.float64),
+    rz_start: wp.array(dtype=wp.float64),
+    tolerance: wp.array(dtype=wp.float64),
+    # Outputs:
+    running_out: wp.array(dtype=wp.int32),
+    pcg_out: wp.array(dtype=wp.int32),
+    loop_out: wp.array(dtype=wp.int32),
+):
+    """After a chunk of PCG iterations (one thread), as the host's check between chunks: a design
+    whose r.z has fallen by ``tolerance``^2 from its start stops iterating; the PCG's loop goes
+    on (``pcg_out[0]``) while one has not and fewer than ``iterations`` are done (``pcg_out[1]``);
+    the chunk is added to the solve's PCG iterations (``loop_out[3]``)."""
+    open_designs = int(0)
+    for d in range(rz.shape[0]):
+        if rz[d] <= tolerance[d] * tolerance[d] * wp.max(rz_start[d], wp.float64(1e-300)):
+            running_out[d] = 0
+        else:
+            open_designs = 1
+    pcg_out[1] = pcg_out[1] + chunk
+    loop_out[3] = loop_out[3] + chunk
+    pcg_out[0] = wp.where(open_designs != 0 and pcg_out[1] < iterations, 1, 0)
+
+
+@wp.kernel
+def pcg_reset_kernel(
+    # Inputs:
+    running: wp.array(dtype=wp.int32),
+    # Outputs:
+    pcg_out: wp.array(dtype=wp.int32),
+):
+    """A PCG solve's start (one thread): none done yet; its loop runs a first chunk where a
+    design is to be solved (as the host's, which is not called for none)."""
+    any_running = int(0)
+    for d in range(running.shape[0]):
+        if running[d] != 0:
+            any_running = 1
+    pcg_out[0] = any_running
+    pcg_out[1] = 0

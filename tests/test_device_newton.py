@@ -18,7 +18,7 @@ from warpmask.geometry.sweep import ShellResolution
 from warpmask.io.scene import load_scene
 from warpmask.sim.counters import count_device_work
 from warpmask.sim.model import ModelBuilder
-from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
+from warpmask.sim.solver import Preconditioner, SolverQuasiStatic, SolverSettings
 
 RES = ShellResolution(n_u=7, n_t=30, n_h=2)  # 36 unknowns a slice: the band solves every step
 ROUND_OFF = 1e-12  # [mm]
@@ -41,17 +41,21 @@ def _assert_same_solve(device, host):
     np.testing.assert_allclose(x_device, x_host, rtol=0, atol=ROUND_OFF)
     assert r_device.newton_iterations == r_host.newton_iterations > 0
     assert r_device.band_solves == r_host.band_solves
+    assert r_device.cg_iterations == r_host.cg_iterations
     np.testing.assert_allclose(r_device.relative_residual, r_host.relative_residual, rtol=1e-9, atol=1e-15)
     assert r_device.status == r_host.status
 
 
-def test_the_device_loop_takes_the_host_loops_steps_and_reads_back_twice(setup):
+@pytest.mark.parametrize("preconditioner", [Preconditioner.AUTO, Preconditioner.BLOCK_JACOBI])
+def test_the_device_loop_takes_the_host_loops_steps_and_reads_back_twice(setup, preconditioner):
+    # AUTO: every step an exact band solve; BLOCK_JACOBI: an inexact PCG whose checks between
+    # its chunks are made on the device too.
     model = setup.model
-    host = _solved(model, device_control=False)
-    device = _solved(model)
+    host = _solved(model, device_control=False, preconditioner=preconditioner)
+    device = _solved(model, preconditioner=preconditioner)
     _assert_same_solve(device, host)
     assert host[2].control == "host" and device[2].control == "device-graph"
-    assert host[2].cg_iterations == device[2].cg_iterations == 0  # every step an exact band solve
+    assert (device[2].cg_iterations == 0) == (preconditioner is Preconditioner.AUTO)
     solver = device[0]
     with count_device_work() as graph:  # the second solve replays the captured loop
         x, report = solver.solve(model.state())
@@ -101,6 +105,8 @@ def test_an_exact_step_that_is_not_a_descent_is_taken_again_with_projected_block
     _assert_same_solve(device, host)
     assert device[2].band_solves > device[2].newton_iterations  # a step was solved again
     assert device[2].converged
+    pcg = {"preconditioner": Preconditioner.BLOCK_JACOBI, **early}
+    _assert_same_solve(_solved(setup.model, **pcg), _solved(setup.model, device_control=False, **pcg))
 
 
 def test_replaced_weights_and_a_therapy_load_are_solved_with_not_a_stale_graph(setup):

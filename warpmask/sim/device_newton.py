@@ -1,10 +1,11 @@
 """The tolerance solve's Newton loop with its control on the device: no read-back per step.
 
 :meth:`~warpmask.sim.solver.SolverQuasiStatic._newton` (the host loop) reads the residual, the
-slopes and the step back every Newton step and decides in Python.  Where every linear system
-of the loop is solved exactly by the shell's band (the linear material with a band, see
-:class:`~warpmask.sim.solver.Preconditioner`), :class:`DeviceNewton` runs the same loop with
-the same arithmetic and the same per-design decisions (``kernels/newton_control.py``) from
+slopes and the step back every Newton step and decides in Python.  For the linear material,
+whose Newton systems K + C are solved exactly by the shell's band or by the block-Jacobi PCG to
+an inexact (Eisenstat-Walker) tolerance (see :class:`~warpmask.sim.solver.Preconditioner`),
+:class:`DeviceNewton` runs the same loop with the same arithmetic and the same per-design
+decisions (``kernels/newton_control.py``; the PCG's checks between its chunks too) from
 preallocated buffers, so it can run
 
 * as a graph with a loop node on the device's flag (``wp.capture_while``; a CUDA graph with a
@@ -12,7 +13,8 @@ preallocated buffers, so it can run
   the counts at the end (:attr:`NewtonControl.GRAPH`; a workspace's first solve takes its first
   step as launches, which load the kernels a capture cannot);
 * as one graph of a Newton step, launched while the flag read back between steps says so, where
-  the CUDA driver has no conditional nodes (:attr:`NewtonControl.STEP_GRAPHS`);
+  the CUDA driver has no conditional nodes (:attr:`NewtonControl.STEP_GRAPHS`; band steps only:
+  the PCG's own loop needs one, so there the PCG path runs as launches);
 * as plain launches, the flag read back between steps, where graphs are off
   (:attr:`NewtonControl.LAUNCHES`).
 
@@ -50,15 +52,16 @@ class NewtonControl(Enum):
 class DeviceNewton:
     """Buffers and graphs of one solver's device-controlled Newton loop for one rest shape.
 
-    ``solver`` is the :class:`~warpmask.sim.solver.SolverQuasiStatic` (linear material, with a
-    band); its PCG workspace's :class:`~warpmask.sim.band.BandFactor` factors and solves.
+    ``solver`` is the :class:`~warpmask.sim.solver.SolverQuasiStatic` (linear material) and
+    ``workspace`` its :class:`~warpmask.sim.pcg.PcgWorkspace`, whose band factor (where it has
+    one) or PCG solves the Newton systems.
     """
 
-    def __init__(self, solver, band_factor):
+    def __init__(self, solver, workspace):
         m = solver.model
         dev = m.device
         self.solver = solver
-        self.band = band_factor
+        self.workspace = workspace
         self.device = dev
         d, n = m.design_count, m.node_count
         vec = lambda: wp.zeros((d, n), dtype=wp.vec3d, device=dev)  # noqa: E731
@@ -72,41 +75,44 @@ class DeviceNewton:
         self.phi, self.phi_scratch = real((d, n)), real((d, n))  # [mm]
         self.energy, self.energy_scratch, self.half_pkp, self.force_dot_p = real(), real(), real(), real()
         self.parts = real((d, 3))
-        self.relative, self.residual, self.slope, self.descent, self.step = (real() for _ in range(5))
+        self.relative, self.residual, self.slope, self.descent, self.step, self.cg_tolerance = (
+            real() for _ in range(6)
+        )
         self.curved, self.exact_ok, self.stalled, self.kinds, self.running, self.failed = (flags() for _ in range(6))
-        self.loop = wp.zeros(3, dtype=wp.int32, device=dev)  # condition, Newton steps, band solves
+        self.loop = wp.zeros(4, dtype=wp.int32, device=dev)  # condition, Newton steps, band solves, PCG iterations
         steps = np.concatenate([[0.0], 0.5 ** np.arange(solver.settings.line_search_steps)])
         self.trial_steps = wp.array(steps, dtype=wp.float64, device=dev)
         self.trial_energy = real((d, steps.size))
         self.trial_residual = real((d, steps.size))
-        self._graphs = {}  # (what, the solver inputs it reads) -> its captured graph
-        self._warm = False  # the kernels of a step have loaded (a capture cannot load them)
+        self._graphs = {}  # (what, band, the solver inputs it reads) -> its captured graph
+        self._warm = set()  # the band modes whose step kernels have loaded (a capture cannot load them)
+        self._band = True  # the current solve's linear solver: the band, else the PCG
 
     # -- the solve --------------------------------------------------------------------------------
-    def solve(self, x: wp.array) -> tuple[wp.array, int, int, NewtonControl]:
-        """Newton to the solver's tolerance from ``x`` ((D, N) vec3d [mm], fixed nodes pinned);
-        returns the positions (a new array), the Newton steps, the band solves and how it ran."""
+    def solve(self, x: wp.array, *, band: bool) -> tuple[wp.array, int, int, int, NewtonControl]:
+        """Newton to the solver's tolerance from ``x`` ((D, N) vec3d [mm], fixed nodes pinned),
+        each step solved by the ``band`` or else by the PCG; returns the positions (a new array),
+        the Newton steps, the band solves, the PCG iterations and how it ran."""
         dev = wp.get_device(self.device)
+        self._band = band
         wp.copy(self.x, x)
+        conditional = dev.is_cpu or wp.is_conditional_graph_supported()
         if dev.is_capturing:  # inside a caller's graph: a loop node of that graph
             self._start()
             wp.capture_while(self.loop, self._step)
             control = NewtonControl.GRAPH
-        elif not self.solver.settings.cuda_graphs:
+        elif not self.solver.settings.cuda_graphs or not (band or conditional):
             self._start()
-            while self.loop.numpy()[0]:
-                self._step()
+            self._repeat_while(self.loop, self._step)
             control = NewtonControl.LAUNCHES
         else:
-            if self._warm:
-                self._start()
-            else:
-                # The first solve's start and first step run as launches: they load every kernel
-                # of a step, which a capture cannot (a step with no running design changes nothing).
-                self._start()
+            self._start()
+            if band not in self._warm:
+                # The first solve's first step runs as launches: it loads every kernel of a step,
+                # which a capture cannot (a step with no running design changes nothing).
                 self._step()
-                self._warm = True
-            if dev.is_cpu or wp.is_conditional_graph_supported():
+                self._warm.add(band)
+            if conditional:
                 wp.capture_launch(self._captured("loop", lambda: wp.capture_while(self.loop, self._step)))
                 control = NewtonControl.GRAPH
             else:
@@ -114,12 +120,21 @@ class DeviceNewton:
                 while self.loop.numpy()[0]:
                     wp.capture_launch(step)
                 control = NewtonControl.STEP_GRAPHS
-        newton, band_solves = (int(v) for v in self.loop.numpy()[1:])
-        return wp.clone(self.x), newton, band_solves, control
+        newton, band_solves, cg = (int(v) for v in self.loop.numpy()[1:])
+        return wp.clone(self.x), newton, band_solves, cg, control
+
+    def _repeat_while(self, flag: wp.array, body) -> None:
+        """``body()`` while ``flag[0]`` (which it updates) is nonzero: a loop node inside a
+        capture, else the flag read back before every pass."""
+        if wp.get_device(self.device).is_capturing:
+            wp.capture_while(flag, body)
+            return
+        while flag.numpy()[0]:
+            body()
 
     def _captured(self, name: str, body) -> wp.Graph:
         """The graph of ``body`` (captured at first use, again where the solver's inputs moved)."""
-        key = (name, *self._inputs())
+        key = (name, self._band, *self._inputs())
         if key not in self._graphs:
             with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
                 body()
@@ -153,7 +168,7 @@ class DeviceNewton:
         wp.launch(
             pcg_kernels.negate_masked_kernel, dim=self.r.shape, inputs=[m.fixed, self.g], outputs=[self.r], device=dev
         )
-        self._band_step(self.p, self.running)
+        self._linear_step(self.p, self.running)
         self._slope(self.p)
         wp.launch(
             control_kernels.exact_check_kernel,
@@ -165,7 +180,7 @@ class DeviceNewton:
         # The designs whose exact step failed take it again with the projected blocks (for the
         # others the factor and solve below return at once; their blocks are unchanged).
         self._blocks()
-        self._band_step(self.retry, self.failed)
+        self._linear_step(self.retry, self.failed)
         wp.launch(
             pcg_kernels.select_kernel,
             dim=self.p.shape,
@@ -180,7 +195,7 @@ class DeviceNewton:
         wp.launch(
             control_kernels.newton_advance_kernel,
             dim=1,
-            inputs=[self.running, self.step, self.failed],
+            inputs=[wp.int32(self._band), self.running, self.step, self.failed],
             outputs=[self.stalled, self.loop],
             device=dev,
         )
@@ -276,11 +291,28 @@ class DeviceNewton:
             phi=self.phi_scratch,
         )
 
-    def _band_step(self, out: wp.array, running: wp.array) -> None:
-        """``out`` = (K + C)^-1 (-g) for the ``running`` designs, zero for the others."""
-        out.zero_()
-        self.band.factor(self.block, running)
-        self.band.solve(self.r, out, running)
+    def _linear_step(self, out: wp.array, running: wp.array) -> None:
+        """``out`` = (K + C)^-1 (-g) for the ``running`` designs, zero for the others: exact by the
+        band, or by the PCG to 0.1 x each design's relative residual (within the settings'
+        ``cg_tolerance`` and 1e-2), as the host loop."""
+        ws = self.workspace
+        if self._band:
+            out.zero_()
+            ws.band.factor(self.block, running)
+            ws.band.solve(self.r, out, running)
+            return
+        s = self.solver.settings
+        wp.launch(
+            control_kernels.inexact_tolerance_kernel,
+            dim=self.relative.shape[0],
+            inputs=[wp.float64(s.cg_tolerance), wp.float64(1e-2), self.relative],
+            outputs=[self.cg_tolerance],
+            device=self.device,
+        )
+        step = ws.solve_on_device(
+            self.r, self.block, s.cg_iterations, self.cg_tolerance, running, self.loop, self._repeat_while
+        )
+        wp.copy(out, step)
 
     def _slope(self, p: wp.array) -> None:
         self.slope.zero_()

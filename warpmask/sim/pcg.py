@@ -23,6 +23,7 @@ import warp as wp
 
 from warpmask.kernels import elastic as elastic_kernels
 from warpmask.kernels import neohookean as neohookean_kernels
+from warpmask.kernels import newton_control as control_kernels
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.sim.band import BandFactor, BandLayout
 from warpmask.sim.material import ElasticHessian
@@ -57,6 +58,8 @@ class PcgWorkspace:
         self.php, self.rz0, self.scale = (scalar() for _ in range(3))
         self.rz = (scalar(), scalar())  # r.z of the current and the next iteration (ping-pong)
         self.running_flags = wp.ones(self.dims, dtype=wp.int32, device=m.device)  # designs still iterating
+        self.rz_start = scalar()  # r.z at the start of a device-controlled solve
+        self.pcg_loop = wp.zeros(2, dtype=wp.int32, device=m.device)  # its loop's condition and iterations
         self.graphs = graphs
         self._graph = {}  # per (preconditioner, elastic matrix): (True, REST_STIFFNESS) is the band and K
         self._warm = False
@@ -182,6 +185,55 @@ class PcgWorkspace:
                     running &= ~converged
                     self.running_flags.assign(running.astype(np.int32))
         return wp.clone(self.step), done, self.scale
+
+    def solve_on_device(self, r0, block, iterations: int, tolerance, running, counts, repeat_while) -> wp.array:
+        """:meth:`solve` of the block-Jacobi PCG for K + C with every input on the device and no
+        read-back: ``tolerance`` (D,) per design, ``running`` (D,) int32 the designs to solve (the
+        others get a zero step), the iterations added into ``counts[3]``
+        (``kernels/newton_control.py``'s loop array); the chunks run under ``repeat_while(flag,
+        body)``, a loop on a device flag (a graph's loop node inside a capture).  The same
+        arithmetic and checks as :meth:`solve` (``iterations`` a multiple of :data:`CHUNK`).
+        Returns this workspace's step buffer (copy it before the next solve)."""
+        m = self.solver.model
+        dev = self.device
+        wp.copy(self.block, block)
+        wp.copy(self.r, r0)
+        self.step.zero_()
+        rz = self.rz[0]
+        rz.zero_()
+        wp.copy(self.running_flags, running)
+        wp.launch(
+            pcg_kernels.invert_blocks_kernel,
+            dim=self.shape,
+            inputs=[m.fixed, self.solver.elastic_block, self.block],
+            outputs=[self.inverse],
+            device=dev,
+        )
+        wp.launch(
+            pcg_kernels.precondition_kernel, dim=self.shape, inputs=[self.inverse, self.r], outputs=[self.z], device=dev
+        )
+        wp.launch(pcg_kernels.dot_kernel, dim=self.shape, inputs=[self.r, self.z], outputs=[rz], device=dev)
+        wp.launch(
+            pcg_kernels.mask_kernel, dim=self.shape, inputs=[self.running_flags], outputs=[self.z, rz], device=dev
+        )
+        wp.copy(self.p, self.z)
+        self.rz0.zero_()  # zeros: no freeze, the tolerance stops it
+        self.scale.zero_()
+        wp.copy(self.rz_start, rz)
+        wp.launch(control_kernels.pcg_reset_kernel, dim=1, inputs=[running], outputs=[self.pcg_loop], device=dev)
+
+        def chunk():
+            self._iterations(CHUNK, False, ElasticHessian.REST_STIFFNESS)
+            wp.launch(
+                control_kernels.pcg_check_kernel,
+                dim=1,
+                inputs=[wp.int32(CHUNK), wp.int32(iterations), self.rz[0], self.rz_start, tolerance],
+                outputs=[self.running_flags, self.pcg_loop, counts],
+                device=dev,
+            )
+
+        repeat_while(self.pcg_loop, chunk)
+        return self.step
 
     def _band_precondition(self, rz_out) -> None:
         """z = M^-1 r with the band's factor and rz_out += r . z (``rz_out`` zeroed)."""

@@ -12,6 +12,8 @@ Two modes (:class:`SolveMode`):
 
 * ``TOLERANCE``: Newton until the relative residual ||f_free|| / ||f_contact|| is below
   ``tolerance``, inner PCG to a relative reduction ``cg_tolerance``, backtracking on the energy;
+  for the linear material the loop's decisions are made on the device, so the whole solve is
+  one graph and reads back twice (:mod:`warpmask.sim.device_newton`);
 * ``FIXED``: exactly ``newton_iterations`` x ``cg_iterations``, each Newton step taking the
   least-energy step of {1, 1/2, ..., 1/2048, 0} chosen on the device, with no read-back, so the
   whole solve can be recorded on a ``wp.Tape`` or captured in a CUDA graph.
@@ -41,7 +43,7 @@ from warpmask.sim.contact import Contact, ContactBlock
 from warpmask.sim.device_newton import DeviceNewton, NewtonControl
 from warpmask.sim.material import ElasticHessian, MaterialModel
 from warpmask.sim.model import Model, State
-from warpmask.sim.pcg import HESSIAN_KERNELS, PcgWorkspace
+from warpmask.sim.pcg import CHUNK, HESSIAN_KERNELS, PcgWorkspace
 
 FIXED_LINE_SEARCH_STEPS = 12  # trial steps 1, 1/2, ..., 1/2048 of the fixed-iteration solve
 # [N/mm]: the least weight whose measures are within 5 % of a stiff limit (docs/contact_weight.md).
@@ -100,10 +102,10 @@ class SolverSettings:
     graphs).  The tolerance and adjoint solves of a swept shell use the ``preconditioner``; a
     fixed-iteration solve always uses the block-Jacobi PCG (so the solve a tape records and the
     same solve unrecorded are one function), as does a plain tet mesh.
-    With ``device_control``, a tolerance solve whose every Newton step is an exact band solve
-    (the linear material with the band) decides on the device (:mod:`warpmask.sim.device_newton`:
-    the same steps, no read-back per step, one graph where graphs are on); off, or elsewhere, the
-    host loop decides (the report's ``control`` says which ran).
+    With ``device_control``, a tolerance solve of the linear material decides on the device
+    (:mod:`warpmask.sim.device_newton`: the same steps, band or PCG, with no read-back per step,
+    one graph where graphs are on); off, or for the Neo-Hookean model or on a tape, the host loop
+    decides (the report's ``control`` says which ran).
     """
 
     mode: SolveMode = SolveMode.TOLERANCE
@@ -644,8 +646,8 @@ class SolverQuasiStatic:
         """Newton to tolerance from ``x``; returns the positions and the Newton and PCG iterations."""
         s = self.settings
         m = self.model
-        if band and s.device_control and not self._neo_hookean and not self._grad:
-            return self._newton_on_device(x)
+        if s.device_control and not self._neo_hookean and not self._grad and s.cg_iterations % CHUNK == 0:
+            return self._newton_on_device(x, band=band)
         self._controls.append(NewtonControl.HOST.value)
         # Every choice below is made per design, so a design of a batch takes the Newton steps
         # it takes alone (a batch-wide choice would make its equilibrium depend on the others
@@ -700,16 +702,16 @@ class SolverQuasiStatic:
             x = x_new
         return x, newton, cg_total
 
-    def _newton_on_device(self, x: wp.array):
-        """:meth:`_newton` with the band, its control on the device (:class:`DeviceNewton`)."""
+    def _newton_on_device(self, x: wp.array, *, band: bool):
+        """:meth:`_newton` of the linear model, its control on the device (:class:`DeviceNewton`)."""
         if self._workspace is None:
             self._workspace = PcgWorkspace(self, graphs=self.settings.cuda_graphs, band=self.band)
         if self._device_newton is None:
-            self._device_newton = DeviceNewton(self, self._workspace.band)
-        x, newton, band_solves, control = self._device_newton.solve(x)
+            self._device_newton = DeviceNewton(self, self._workspace)
+        x, newton, band_solves, cg, control = self._device_newton.solve(x, band=band and self.band is not None)
         self._workspace.band_solves += band_solves
         self._controls.append(control.value)
-        return x, newton, 0
+        return x, newton, cg
 
     def iterate_fixed(self, x: wp.array, *, requires_grad: bool = False) -> wp.array:
         """Exactly ``newton_iterations`` full Newton steps of ``cg_iterations`` PCG iterations
