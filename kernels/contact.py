@@ -112,14 +112,15 @@ def grid_distance(grid: SkinGrid, x: wp.vec3d, max_dist: wp.float64):
 def sample_grid_kernel(
     # Model:
     field: FaceField,
-    origin: wp.vec3d,
+    first: wp.vec3i,
     h: wp.float64,
     # Outputs:
     values_out: wp.array3d(dtype=wp.float64),
 ):
-    """Exact signed distance [mm] at every grid sample; RIM_VALUE on the open rim."""
+    """Exact signed distance [mm] at every grid sample, the lattice point h (first + (i, j, k))
+    (an integer times h: the same point whichever box it is sampled in); RIM_VALUE on the open rim."""
     i, j, k = wp.tid()
-    x = origin + h * wp.vec3d(wp.float64(i), wp.float64(j), wp.float64(k))
+    x = h * wp.vec3d(wp.float64(first[0] + i), wp.float64(first[1] + j), wp.float64(first[2] + k))
     phi, n = face_signed_distance64(field, x, RIM_VALUE)
     values_out[i, j, k] = phi
 
@@ -279,3 +280,16 @@ def grid_distance_kernel(
     phi, g = grid_distance(grid, x[i], max_dist)
     phi_out[i] = phi
     gradient_out[i] = g
+
+
+@wp.kernel
+def copy_block_kernel(
+    # Inputs:
+    source: wp.array3d(dtype=wp.float64),
+    offset: wp.vec3i,
+    # Outputs:
+    block_out: wp.array3d(dtype=wp.float64),
+):
+    """block_out[i, j, k] = source[offset + (i, j, k)]: a box of samples cut from a larger grid."""
+    i, j, k = wp.tid()
+    block_out[i, j, k] = source[offset[0] + i, offset[1] + j, offset[2] + k]

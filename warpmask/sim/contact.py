@@ -20,6 +20,7 @@ import warp as wp
 
 from warpmask.kernels import contact as contact_kernels
 from warpmask.kernels import line_search as line_search_kernels
+from warpmask.sim.skin_samples import lattice_box, skin_samples
 
 
 class ContactBlock(IntEnum):
@@ -59,7 +60,7 @@ class Contact:
                 lo, hi = nodes.min(axis=0) - settings.grid_margin, nodes.max(axis=0) + settings.grid_margin
             else:
                 lo = hi = np.zeros(3)
-            self.grids.append(_skin_grid(query.field, lo, hi, settings.grid_spacing, dev))
+            self.grids.append(_skin_grid(query, lo, hi, settings.grid_spacing))
         self.grid_array = wp.array([g for g, _ in self.grids], dtype=contact_kernels.SkinGrid, device=dev)
         self.design_face = wp.array(model.design_face.astype(np.int32), dtype=wp.int32, device=dev)
         self.set_weights(None)
@@ -162,24 +163,18 @@ class Contact:
         return phi.numpy(), grad.numpy()
 
 
-def _skin_grid(field, lo: np.ndarray, hi: np.ndarray, spacing: float, device):
-    """Sample the exact signed distance on a grid covering [lo, hi] (plus the stencil's pad).
+def _skin_grid(query, lo: np.ndarray, hi: np.ndarray, spacing: float):
+    """The exact signed distance to ``query``'s face on a grid covering [lo, hi] (plus the
+    stencil's pad).
 
     The samples sit on the face's lattice h Z^3, wherever the box lies: every solver on one face
-    (a fit, a design step, a re-evaluation) then interpolates the same samples.
+    (a fit, a design step, a re-evaluation) then interpolates the same samples, taken once
+    (:mod:`warpmask.sim.skin_samples`).
     """
-    origin = np.floor(np.asarray(lo, dtype=np.float64) / spacing - 2.0) * spacing
-    shape = tuple(int(np.ceil((hi[c] - origin[c]) / spacing)) + 3 for c in range(3))
-    values = wp.empty(shape, dtype=wp.float64, device=device)
-    wp.launch(
-        contact_kernels.sample_grid_kernel,
-        dim=shape,
-        inputs=[field, wp.vec3d(*origin), wp.float64(spacing)],
-        outputs=[values],
-        device=device,
-    )
+    first, count = lattice_box(lo, hi, spacing)
+    values = skin_samples(query, first, count, spacing)
     grid = contact_kernels.SkinGrid()
     grid.values = values
-    grid.origin = wp.vec3d(*origin)
+    grid.origin = wp.vec3d(*(first * spacing).astype(np.float64))
     grid.inv_h = wp.float64(1.0 / spacing)
     return grid, values
