@@ -61,3 +61,8 @@ def test_a_design_reports_its_device_work_per_step(tmp_path):
     assert work["total"]["kernel_launches"] == pytest.approx(work["per_step"]["kernel_launches"] * design["steps"])
     assert work["per_evaluation"]["read_backs"] * design["evaluations"] == pytest.approx(work["total"]["read_backs"])
     assert work["per_step"]["read_backs"] >= 1.0  # the optimiser reads each step's objective back
+    # Its part profile (sim.profile): the parts and the rest add up to the whole design's time.
+    profile = design["profile_s"]
+    assert profile["optimisation/forward solve"] > 0 and profile["optimisation/gradient"] > 0
+    assert sum(v for k, v in profile.items() if k != "total") == pytest.approx(profile["total"])
+    assert profile["total"] == pytest.approx(design["table1"]["time_s"], rel=0.05)

@@ -44,6 +44,7 @@ from warpmask.mould.model import MouldSettings
 from warpmask.mould.report import mould_design_dir
 from warpmask.mould.solids import MouldError
 from warpmask.records.frame import frame_from_fit
+from warpmask.sim.profile import profile_parts
 
 
 def mesh_command(args) -> int:
@@ -174,9 +175,11 @@ def design_command(args) -> int:
 
     try:
         note("setting up the objective and solving the start")
-        result = run_design(
-            setup, settings, solver_settings(scene.solver), on_step=on_step, placement=placement, on_stage=note
-        )
+        with profile_parts(setup.model.device) as times:
+            result = run_design(
+                setup, settings, solver_settings(scene.solver), on_step=on_step, placement=placement, on_stage=note
+            )
+        result.profile = times.to_mapping()
     finally:
         if progress is not None:
             progress.close()

@@ -37,6 +37,7 @@ from warpmask.io.export import atomic_write, export_cushion, write_deformed
 from warpmask.records.report import write_report
 from warpmask.sim.counters import count_device_work
 from warpmask.sim.model import ModelBuilder
+from warpmask.sim.profile import part
 from warpmask.sim.solver import SolveMode, SolverQuasiStatic, SolverSettings
 from warpmask.therapy.fit import solve_therapy
 from warpmask.therapy.seal import therapy_outcome
@@ -77,6 +78,7 @@ class DesignResult:
     placement: PlacementChoice | None = None  # the size and placement chosen before the shape
     from_rest: dict | None = None  # the from-rest checks of the steps: checked, checks, switches, tolerance
     device_work: dict | None = None  # the optimisation's launches and read-backs (sim.counters), in all and per step
+    profile: dict | None = None  # [s] per part of the run, where profiled (sim.profile; `warpmask design` does)
 
 
 def _design_map(model, settings: DesignSettings, solver_settings: SolverSettings, **kw) -> DesignMap:
@@ -165,15 +167,18 @@ def run_design(
             on_stage("placement: off for a scene with expressions (one cushion on several faces is designed as placed)")
         placement = None
     if placement is not None:
-        setup, choice = choose_placement(
-            setup, settings, placement, start, at_strap=at_strap if forced else None, on_stage=on_stage
-        )
+        with part("placement search"):
+            setup, choice = choose_placement(
+                setup, settings, placement, start, at_strap=at_strap if forced else None, on_stage=on_stage
+            )
     offset = None
     if forced:  # with a placement search, from where it left the cushion (each size was balanced there first)
-        setup, offset = _strap_placed(setup, therapy, solver_settings)
-    design_map, setup = start(setup, settings)
+        with part("strap balance"):
+            setup, offset = _strap_placed(setup, therapy, solver_settings)
+    with part("set-up"):
+        design_map, setup = start(setup, settings)
     setup_seconds = time.perf_counter() - began
-    with count_device_work() as work:
+    with count_device_work() as work, part("optimisation"):
         result = minimise(
             design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, **_hooks(design_map, settings)
         )
@@ -189,11 +194,12 @@ def run_design(
     design.name = f"{setup.design.name} (optimised)"
     outcome = None
     if therapy is not None:
-        outcome = {
-            "frame_offset_mm": offset,
-            "design_pressure_cmH2O": pressure / CMH2O_MPA,
-            **_therapy_outcomes(setup, [setup.design, design], therapy, solver_settings, ("initial", "optimised")),
-        }
+        with part("therapy outcomes"):
+            outcome = {
+                "frame_offset_mm": offset,
+                "design_pressure_cmH2O": pressure / CMH2O_MPA,
+                **_therapy_outcomes(setup, [setup.design, design], therapy, solver_settings, ("initial", "optimised")),
+            }
     return DesignResult(
         placement=choice,
         therapy=outcome,
@@ -375,6 +381,7 @@ def write_design(
     into ``out``; with ``plots`` also the PNGs of :mod:`warpmask.records.plots` (needs matplotlib).
     ``records``: {kind: path} of the Rerun and USD records written during the run."""
     out = Path(out)
+    began = time.perf_counter()
     setup = result.setup
     model = setup.model
     weights = list(np.asarray(setup.expression_weights, dtype=float) / np.sum(setup.expression_weights))
@@ -436,6 +443,7 @@ def write_design(
         "setup_time_s": result.setup_seconds,
         "optimisation_time_s": result.optimiser.seconds,
         "device_work": result.device_work,
+        "profile_s": result.profile,
         "from_rest": result.from_rest,
         "valid": not result.violations,
         "violations": result.violations,
@@ -477,5 +485,6 @@ def write_design(
         summary["files"].update(write_plots(result, out))
     summary["files"]["report"] = str(out / "report.md")
     write_report(summary, out)
+    summary["writing_time_s"] = time.perf_counter() - began  # the exports, plots and report (before this file)
     write_summary()
     return summary

@@ -42,6 +42,7 @@ from warpmask.kernels import elastic as elastic_kernels
 from warpmask.kernels import shape_terms as terms_kernels
 from warpmask.sim.measures import Measures, host_measures, measure_arrays
 from warpmask.sim.model import Model, State
+from warpmask.sim.profile import part
 from warpmask.sim.solver import SolveMode, SolveReport, SolverQuasiStatic, SolverSettings, SolveStatus
 
 #: The key-profile columns that are design variables (the wall end stays on the connector).
@@ -413,6 +414,10 @@ class DesignMap:
         where the solve from rest fails: that step is then refused), its ``design_tracked`` (and
         SHARED: ``tracked_objective``) the warm-started objectives.  Counted in
         ``from_rest_checks`` and ``from_rest_switches`` (per design)."""
+        with part("from-rest check"):
+            return self._check_from_rest(evaluation, designs)
+
+    def _check_from_rest(self, evaluation: Evaluation, designs) -> tuple[Evaluation, np.ndarray]:
         dc = self.model.design_count
         mask = np.ones(dc, dtype=bool) if designs is None else np.asarray(designs, dtype=bool)
         if self.coupling is Coupling.SHARED:
@@ -462,13 +467,13 @@ class DesignMap:
             kp, cp = self._design_arrays(kp_host, cp_host, record)
             tape = wp.Tape() if record else None
             bytes0 = solver.allocated_bytes
-            with _recording(tape):
+            with part("shell"), _recording(tape):
                 out, fine_volume, (terms, offset, distance) = self._shell(cp, kp, record)
-            samples = out.sample_profiles.numpy()
-            ratio = solver.volume.numpy() / self.initial_volume.numpy()
-            ratio = np.minimum(ratio.min(axis=1), self.fine.ratio(fine_volume))[:, None]
-            offset_host = offset.numpy()
-            invalid = _invalid_shells(kp_host, samples, ratio, offset_host, out, self)
+                samples = out.sample_profiles.numpy()
+                ratio = solver.volume.numpy() / self.initial_volume.numpy()
+                ratio = np.minimum(ratio.min(axis=1), self.fine.ratio(fine_volume))[:, None]
+                offset_host = offset.numpy()
+                invalid = _invalid_shells(kp_host, samples, ratio, offset_host, out, self)
             if not any(invalid):
                 break
             if self.coupling is Coupling.SHARED or attempt == 1 or all(invalid):
@@ -493,18 +498,23 @@ class DesignMap:
             )
         if self.method is GradientMethod.ADJOINT:
             x0 = out.nodes if from_rest else (self.warm if initial is None else initial)
-            state, report = solver.solve(State(positions=solver.pin(x0)))
+            with part("forward solve"):
+                state, report = solver.solve(State(positions=solver.pin(x0)))
             x = state.positions
-            objective, forces, arrays, reported = self._objective(x, terms, False)
+            with part("objective and measures"):
+                objective, forces, arrays, reported = self._objective(x, terms, False)
         else:
             with _recording(tape):
                 x0 = solver.pin(self.warm)
-                x = solver.iterate_fixed(x0, requires_grad=record)
-                objective, forces, arrays, reported = self._objective(x, terms, record)
+                with part("forward solve"):
+                    x = solver.iterate_fixed(x0, requires_grad=record)
+                with part("objective and measures"):
+                    objective, forces, arrays, reported = self._objective(x, terms, record)
             solver.requires_grad = False
             s = solver.settings
             report = solver.report(x, s.newton_iterations, s.newton_iterations * s.cg_iterations, 0.0)
-        measures = host_measures(model, arrays, forces, x)
+        with part("objective and measures"):
+            measures = host_measures(model, arrays, forces, x)
         per_design = objective.numpy().copy()
         problems = _invalid_equilibria(report, measures, per_design, converged=self.method is GradientMethod.ADJOINT)
         reasons = [r or p for r, p in zip(reasons, problems)]
@@ -548,12 +558,13 @@ class DesignMap:
         )
         # One cushion: an invalid face makes the whole design invalid, with no gradient.
         if gradient and (all_valid or self.coupling is Coupling.INDEPENDENT):
-            if self.method is GradientMethod.ADJOINT:
-                self._adjoint_gradient(result, x, terms, kp_host, cp_host)
-            else:
-                tape.backward(grads={objective: self._seed()})
-                self._finish_gradient(result, kp, cp)
-                tape.reset()
+            with part("gradient"):
+                if self.method is GradientMethod.ADJOINT:
+                    self._adjoint_gradient(result, x, terms, kp_host, cp_host)
+                else:
+                    tape.backward(grads={objective: self._seed()})
+                    self._finish_gradient(result, kp, cp)
+                    tape.reset()
         result.seconds = time.perf_counter() - start
         return result
 
