@@ -118,6 +118,8 @@ def run_case(case: dict, runs: Path, args) -> dict:
             row[f"{key}_reduction_pct"] = 100.0 * (1.0 - t[f"optimised_{key}"] / t[f"initial_{key}"])
     if "placement" in data:
         row["placement"] = placement_cells(data["placement"])
+    if data.get("profile_s"):
+        row["profile_s"] = data["profile_s"]
     if args.no_compare:
         return row
     row["compare"] = run_compare(case, folder, args)
@@ -340,9 +342,42 @@ def write_report(rows: list, out: Path, header: dict, finished: bool) -> None:
             "use scales of its own, so compare the reductions, not the values.",
         ]
     lines += placement_table(rows)
+    lines += profile_table(rows)
     lines += compare_tables(rows)
     write_text(out, "\n".join(lines) + "\n")
     write_json(out.with_suffix(".json"), {"header": header, "finished": finished, "cases": rows})
+
+
+def profile_table(rows: list) -> list:
+    """Where each design's time went (``design.json``'s ``profile_s``, :mod:`warpmask.sim.profile`):
+    the top-level parts with the solves and gradients inside them summed."""
+    profiled = [r for r in rows if r.get("profile_s")]
+    if not profiled:
+        return []
+    columns = ("placement search", "strap balance", "set-up", "optimisation", "therapy outcomes")
+    inner = ("forward solve", "gradient")
+    lines = [
+        "",
+        "## Where each design's time goes (`design.json` profile, `warpmask.sim.profile`)",
+        "",
+        "Seconds per part, the device synchronised at each part's boundaries; in brackets the forward solves and "
+        "gradients inside the part (from-rest checks included).",
+        "",
+        "| case | " + " | ".join(columns) + " | other | total [s] |",
+        "|---|" + "---:|" * (len(columns) + 2),
+    ]
+    for r in profiled:
+        p = r["profile_s"]
+        cells = []
+        for c in columns:
+            within = {k: v for k, v in p.items() if k == c or k.startswith(c + "/")}
+            if not within:
+                cells.append("-")
+                continue
+            parts = [sum(v for k, v in within.items() if k.endswith("/" + name)) for name in inner]
+            cells.append(f"{sum(within.values()):.1f} ({parts[0]:.1f} solve, {parts[1]:.1f} gradient)")
+        lines.append(f"| {r['label']} | " + " | ".join(cells) + f" | {p['other']:.2f} | {p['total']:.1f} |")
+    return lines
 
 
 def compare_tables(rows: list) -> list:
