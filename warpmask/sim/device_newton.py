@@ -70,7 +70,7 @@ class DeviceNewton:
         # positions [mm], forces [N] and steps [mm]
         self.x, self.x_next, self.u, self.p, self.retry = vec(), vec(), vec(), vec(), vec()
         self.elastic, self.force, self.contact, self.g, self.r, self.kp = (vec() for _ in range(6))
-        self.scratch = vec()  # the contact gradient of a blocks-only evaluation (unused)
+        self.scratch = vec()  # where a blocks-only evaluation writes the contact gradient (not read)
         self.block = wp.zeros((d, n), dtype=wp.mat33d, device=dev)  # contact blocks [N/mm]
         self.phi, self.phi_scratch = real((d, n)), real((d, n))  # [mm]
         self.energy, self.energy_scratch, self.half_pkp, self.force_dot_p = real(), real(), real(), real()
@@ -84,7 +84,7 @@ class DeviceNewton:
         self.trial_steps = wp.array(steps, dtype=wp.float64, device=dev)
         self.trial_energy = real((d, steps.size))
         self.trial_residual = real((d, steps.size))
-        self._graphs = {}  # (what, band, the solver inputs it reads) -> its captured graph
+        self._graphs = {}  # (what, band mode) -> (the solver inputs it was captured on, its graph)
         self._warm = set()  # the band modes whose step kernels have loaded (a capture cannot load them)
         self._band = True  # the current solve's linear solver: the band, else the PCG
 
@@ -133,17 +133,18 @@ class DeviceNewton:
             body()
 
     def _captured(self, name: str, body) -> wp.Graph:
-        """The graph of ``body`` (captured at first use, again where the solver's inputs moved)."""
-        key = (name, self._band, *self._inputs())
-        if key not in self._graphs:
+        """The graph of ``body`` for the current band mode (captured at first use, again where the
+        solver's inputs moved; only the latest is kept)."""
+        slot, key = (name, self._band), self._inputs()
+        if slot not in self._graphs or self._graphs[slot][0] != key:
             with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
                 body()
-            self._graphs[key] = capture.graph
-        return self._graphs[key]
+            self._graphs[slot] = (key, capture.graph)
+        return self._graphs[slot][1]
 
     def _inputs(self) -> tuple:
-        """What a captured graph reads that the solver may replace between solves: the contact
-        weights (``set_contact_weights``) and the therapy load (``set_pressure``)."""
+        """Where a captured graph reads what the solver may replace between solves: the contact
+        weights (``set_contact_weights``), the therapy load (``set_pressure``) and the rest shape."""
         solver = self.solver
         return (solver.contact.weights.ptr, None if solver.load is None else solver.load.ptr, solver.rest.ptr)
 
