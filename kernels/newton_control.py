@@ -57,12 +57,14 @@ def newton_control_kernel(
     curved_out: wp.array(dtype=wp.int32),
     running_out: wp.array(dtype=wp.int32),
     kinds_out: wp.array(dtype=wp.int32),
+    changed_out: wp.array(dtype=wp.int32),
 ):
     """Per design: the relative residual ||f_free|| / ||f_contact|| (the reactions where nothing
     touches), whether it still iterates (above ``tolerance`` and not stalled; a NaN residual does
     not iterate, as on the host) and the contact blocks of its next step: Gauss-Newton until the
     residual has once been below ``curvature_below``, then projected, exact below ``exact_below``
-    unless an exact step of this design has failed."""
+    unless an exact step of this design has failed; ``changed_out[0]`` (zeroed) is set where a
+    design's blocks change (they were evaluated with the kinds before)."""
     d = wp.tid()
     res = wp.sqrt(parts[d, 0])
     contact = wp.sqrt(parts[d, 1])
@@ -76,6 +78,8 @@ def newton_control_kernel(
     kind = BLOCK_GAUSS_NEWTON
     if curved_out[d] != 0:
         kind = wp.where(rel <= exact_below and exact_ok[d] != 0, BLOCK_EXACT, BLOCK_PROJECTED)
+    if kinds_out[d] != kind:
+        changed_out[0] = 1
     kinds_out[d] = kind
 
 
@@ -88,10 +92,12 @@ def exact_check_kernel(
     kinds_out: wp.array(dtype=wp.int32),
     exact_ok_out: wp.array(dtype=wp.int32),
     failed_out: wp.array(dtype=wp.int32),
+    any_failed_out: wp.array(dtype=wp.int32),
 ):
     """A running design whose exact step is not a descent direction (g . p not finite or >= 0:
     K plus the exact contact blocks is not positive definite there yet) goes back to the
-    projected blocks for the rest of its solve and takes its step again (``failed_out``)."""
+    projected blocks for the rest of its solve and takes its step again (``failed_out``;
+    ``any_failed_out[0]``, zeroed, set where one did)."""
     d = wp.tid()
     failed = 0
     if kinds_out[d] == BLOCK_EXACT and running[d] != 0:
@@ -99,6 +105,7 @@ def exact_check_kernel(
             failed = 1
             exact_ok_out[d] = 0
             kinds_out[d] = BLOCK_PROJECTED
+            any_failed_out[0] = 1
     failed_out[d] = failed
 
 

@@ -80,6 +80,8 @@ class DeviceNewton:
         )
         self.curved, self.exact_ok, self.stalled, self.kinds, self.running, self.failed = (flags() for _ in range(6))
         self.loop = wp.zeros(4, dtype=wp.int32, device=dev)  # condition, Newton steps, band solves, PCG iterations
+        self.changed = wp.zeros(1, dtype=wp.int32, device=dev)  # a design's contact blocks changed kind
+        self.any_failed = wp.zeros(1, dtype=wp.int32, device=dev)  # a design's exact step is taken again
         steps = np.concatenate([[0.0], 0.5 ** np.arange(solver.settings.line_search_steps)])
         self.trial_steps = wp.array(steps, dtype=wp.float64, device=dev)
         self.trial_energy = real((d, steps.size))
@@ -165,32 +167,21 @@ class DeviceNewton:
         m = solver.model
         dev = self.device
         d = m.design_count
-        self._blocks()
+        self._run_if(self.changed, self._blocks)  # the blocks of the kinds the evaluation chose
         wp.launch(
             pcg_kernels.negate_masked_kernel, dim=self.r.shape, inputs=[m.fixed, self.g], outputs=[self.r], device=dev
         )
         self._linear_step(self.p, self.running)
         self._slope(self.p)
+        self.any_failed.zero_()
         wp.launch(
             control_kernels.exact_check_kernel,
             dim=d,
             inputs=[self.running, self.slope],
-            outputs=[self.kinds, self.exact_ok, self.failed],
+            outputs=[self.kinds, self.exact_ok, self.failed, self.any_failed],
             device=dev,
         )
-        # The designs whose exact step failed take it again with the projected blocks (for the
-        # others the factor and solve below return at once; their blocks are unchanged).
-        self._blocks()
-        self._linear_step(self.retry, self.failed)
-        wp.launch(
-            pcg_kernels.select_kernel,
-            dim=self.p.shape,
-            inputs=[self.failed, self.retry, self.p],
-            outputs=[self.u],
-            device=dev,
-        )
-        wp.copy(self.p, self.u)
-        self._slope(self.p)
+        self._run_if(self.any_failed, self._retry)
         wp.launch(control_kernels.descent_slope_kernel, dim=d, inputs=[self.slope], outputs=[self.descent], device=dev)
         self._line_search()
         wp.launch(
@@ -209,6 +200,30 @@ class DeviceNewton:
         )
         wp.copy(self.x, self.x_next)
         self._evaluate()
+
+    def _retry(self) -> None:
+        """The designs whose exact step failed take it again with the projected blocks (the
+        others keep their step: for them the factor and solve return at once)."""
+        dev = self.device
+        self._blocks()
+        self._linear_step(self.retry, self.failed)
+        wp.launch(
+            pcg_kernels.select_kernel,
+            dim=self.p.shape,
+            inputs=[self.failed, self.retry, self.p],
+            outputs=[self.u],
+            device=dev,
+        )
+        wp.copy(self.p, self.u)
+        self._slope(self.p)
+
+    def _run_if(self, flag: wp.array, body) -> None:
+        """``body()`` where ``flag[0]`` is nonzero: a conditional node inside a capture, else the
+        flag read back."""
+        if wp.get_device(self.device).is_capturing:
+            wp.capture_if(flag, body)
+        elif flag.numpy()[0]:
+            body()
 
     # -- its parts (launches into the buffers) ---------------------------------------------------
     def _evaluate(self) -> None:
@@ -251,6 +266,7 @@ class DeviceNewton:
             device=dev,
         )
         self.parts.zero_()
+        self.changed.zero_()
         wp.launch(
             pcg_kernels.residual_parts_kernel,
             dim=self.g.shape,
@@ -269,7 +285,7 @@ class DeviceNewton:
                 self.stalled,
                 self.exact_ok,
             ],
-            outputs=[self.relative, self.residual, self.curved, self.running, self.kinds],
+            outputs=[self.relative, self.residual, self.curved, self.running, self.kinds, self.changed],
             device=dev,
         )
         wp.launch(
