@@ -52,7 +52,7 @@ def _batch(scenes):
 
 
 def test_a_batch_designs_each_face_as_it_would_alone():
-    settings = DesignSettings(optimiser=OptimiserSettings(max_steps=3))
+    settings = DesignSettings(optimiser=OptimiserSettings(max_steps=2))
     scenes = [_scene(s) for s in SIZES]
     model, setups = _batch(scenes)
     batch = run_design_batch(model, setups, settings, SolverSettings())

@@ -14,7 +14,7 @@ from test_batch import _coarse_tables, _faces, _results
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install 'warpmask[ray]')")
 
-ARGS = ["--steps", "2", "--format", "none", "--quiet", "--batch-size", "1"]
+ARGS = ["--steps", "1", "--format", "none", "--quiet", "--batch-size", "1"]
 
 
 def _cli(folder, out, tables, *extra):

@@ -89,6 +89,7 @@ class DeviceNewton:
         self._graphs = {}  # (what, band mode) -> (the solver inputs it was captured on, its graph)
         self._warm = set()  # the band modes whose step kernels have loaded (a capture cannot load them)
         self._band = True  # the current solve's linear solver: the band, else the PCG
+        self._loading = False  # a step run to load the kernels: its conditional parts run unread
 
     # -- the solve --------------------------------------------------------------------------------
     def solve(self, x: wp.array, *, band: bool) -> tuple[wp.array, int, int, int, NewtonControl]:
@@ -111,8 +112,13 @@ class DeviceNewton:
             self._start()
             if band not in self._warm:
                 # The first solve's first step runs as launches: it loads every kernel of a step,
-                # which a capture cannot (a step with no running design changes nothing).
-                self._step()
+                # which a capture cannot (a step with no running design changes nothing), its
+                # conditional parts too (run whatever their flags say: they change nothing then).
+                self._loading = True
+                try:
+                    self._step()
+                finally:
+                    self._loading = False
                 self._warm.add(band)
             if conditional:
                 wp.capture_launch(self._captured("loop", lambda: wp.capture_while(self.loop, self._step)))
@@ -219,10 +225,11 @@ class DeviceNewton:
 
     def _run_if(self, flag: wp.array, body) -> None:
         """``body()`` where ``flag[0]`` is nonzero: a conditional node inside a capture, else the
-        flag read back."""
+        flag read back (both bodies change nothing where their flag is zero, so the step that
+        loads the kernels runs them unread)."""
         if wp.get_device(self.device).is_capturing:
             wp.capture_if(flag, body)
-        elif flag.numpy()[0]:
+        elif self._loading or flag.numpy()[0]:
             body()
 
     # -- its parts (launches into the buffers) ---------------------------------------------------
