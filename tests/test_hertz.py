@@ -7,10 +7,8 @@ from tools.hertz import hertz_case
 
 @pytest.fixture(scope="module")
 def cases():
-    return {
-        "mesh": [hertz_case(c, size=20.0) for c in (8, 16, 24)],
-        "size": [hertz_case(24, size=20.0), hertz_case(36, size=30.0)],
-    }
+    mesh = [hertz_case(c, size=20.0) for c in (8, 16, 24)]
+    return {"mesh": mesh, "size": [mesh[2], hertz_case(36, size=30.0)]}  # the same cell size, a bigger block
 
 
 def test_every_case_converges(cases):

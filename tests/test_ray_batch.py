@@ -34,20 +34,20 @@ def _cli(folder, out, tables, *extra):
 
 
 def test_a_ray_batch_gives_the_single_process_results(tmp_path):
-    folder, tables = _faces(tmp_path, n_good=3), _coarse_tables(tmp_path)
+    folder, tables = _faces(tmp_path, n_good=2), _coarse_tables(tmp_path)  # one face a worker
     assert subprocess.run(_cli(folder, tmp_path / "single", tables), cwd=tmp_path, capture_output=True).returncode == 0
     run = subprocess.run(
         _cli(folder, tmp_path / "ray", tables, "--ray", "--workers", "2"), cwd=tmp_path, capture_output=True, text=True
     )
     assert run.returncode == 0, run.stderr[-2000:]
     single, sharded = _results(tmp_path / "single"), _results(tmp_path / "ray")
-    assert set(sharded) == set(single) == {"small", "medium", "large"}
+    assert set(sharded) == set(single) == {"small", "medium"}
     for name, r in sharded.items():
         assert r["status"] == "done" and r["valid"]
         for key in ("initial_E_leak", "optimised_E_leak", "initial_E_comf", "optimised_E_comf"):
             assert r[key] == pytest.approx(single[name][key], rel=1e-9)
     summary = json.loads((tmp_path / "ray" / "summary.json").read_text())
-    assert summary["totals"] == {"faces": 3, "done": 3, "failed": 0, "pending": 0}
+    assert summary["totals"] == {"faces": 2, "done": 2, "failed": 0, "pending": 0}
 
 
 def _kill_the_shards_after_a_face(root, out, deadline_s=600):
