@@ -15,6 +15,7 @@ and its iterations.
 import warp as wp
 
 from warpmask.kernels.contact import BLOCK_EXACT, BLOCK_GAUSS_NEWTON, BLOCK_PROJECTED
+from warpmask.kernels.pcg import add_residual_parts
 
 ZERO = wp.constant(wp.float64(0.0))
 
@@ -183,19 +184,14 @@ def solve_summary_kernel(
     summary_out: wp.array2d(dtype=wp.float64),
 ):
     """A solve report's numbers per design, added into a zeroed (D, 6) table read back at once:
-    the three squared residual parts of ``residual_parts_kernel`` [N^2], the least of 0 and phi
+    the three squared residual parts of ``add_residual_parts`` [N^2], the least of 0 and phi
     over the free nodes [mm] (NaN left out) and the count of non-finite positions (column 5 is
     the caller's: the energy, ``copy_column_kernel``)."""
     d, i = wp.tid()
     if not (wp.isfinite(x[d, i][0]) and wp.isfinite(x[d, i][1]) and wp.isfinite(x[d, i][2])):
         wp.atomic_add(summary_out, d, 4, wp.float64(1.0))
-    if fixed[i] != 0:
-        wp.atomic_add(summary_out, d, 2, wp.dot(force[d, i], force[d, i]))
-        return
-    wp.atomic_add(summary_out, d, 0, wp.dot(g[d, i], g[d, i]))
-    c = wp.float64(2.0) * weights[d, i] * wp.min(phi[d, i], ZERO)
-    wp.atomic_add(summary_out, d, 1, c * c)
-    if wp.isfinite(phi[d, i]):
+    add_residual_parts(fixed, weights, g, phi, force, d, i, summary_out)
+    if fixed[i] == 0 and wp.isfinite(phi[d, i]):
         wp.atomic_min(summary_out, d, 3, phi[d, i])
 
 

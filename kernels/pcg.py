@@ -364,6 +364,28 @@ def select_kernel(
         out[d, i] = b[d, i]
 
 
+@wp.func
+def add_residual_parts(
+    fixed: wp.array(dtype=wp.int32),
+    weights: wp.array2d(dtype=wp.float64),
+    g: wp.array2d(dtype=wp.vec3d),
+    phi: wp.array2d(dtype=wp.float64),
+    force: wp.array2d(dtype=wp.vec3d),
+    d: int,
+    i: int,
+    parts_out: wp.array2d(dtype=wp.float64),
+):
+    """Node i's share of design d's squared residual parts, added into columns 0-2 of
+    ``parts_out``: |g|^2 over the free nodes [N^2], |2 w min(phi, 0)|^2 (the contact forces) over
+    the free nodes, |f|^2 over the fixed nodes (their reactions)."""
+    if fixed[i] != 0:
+        wp.atomic_add(parts_out, d, 2, wp.dot(force[d, i], force[d, i]))
+    else:
+        wp.atomic_add(parts_out, d, 0, wp.dot(g[d, i], g[d, i]))
+        c = wp.float64(2.0) * weights[d, i] * wp.min(phi[d, i], wp.float64(0.0))
+        wp.atomic_add(parts_out, d, 1, c * c)
+
+
 @wp.kernel
 def residual_parts_kernel(
     # Model:
@@ -377,12 +399,6 @@ def residual_parts_kernel(
     parts_out: wp.array2d(dtype=wp.float64),
 ):
     """Add per design the squares of the relative residual's parts into ``parts_out`` (D, 3)
-    (zeroed): |g|^2 over the free nodes [N^2], |2 w min(phi, 0)|^2 (the contact forces) over the
-    free nodes, |f|^2 over the fixed nodes (their reactions)."""
+    (zeroed): :func:`add_residual_parts`."""
     d, i = wp.tid()
-    if fixed[i] != 0:
-        wp.atomic_add(parts_out, d, 2, wp.dot(force[d, i], force[d, i]))
-        return
-    wp.atomic_add(parts_out, d, 0, wp.dot(g[d, i], g[d, i]))
-    c = wp.float64(2.0) * weights[d, i] * wp.min(phi[d, i], wp.float64(0.0))
-    wp.atomic_add(parts_out, d, 1, c * c)
+    add_residual_parts(fixed, weights, g, phi, force, d, i, parts_out)

@@ -93,16 +93,11 @@ class PcgWorkspace:
         step is zero).
         """
         s = self.solver
-        m = s.model
         dev = self.device
         band = band and self.band is not None
         if hessian is not ElasticHessian.REST_STIFFNESS:
             wp.copy(self.x, x)
-        wp.copy(self.block, block)
-        wp.copy(self.r, r0)
-        self.step.zero_()
-        rz = self.rz[0]
-        rz.zero_()
+        rz = self._begin(r0, block)
         running = (
             np.ones(self.dims, dtype=bool)
             if active is None or tolerance is None
@@ -130,21 +125,7 @@ class PcgWorkspace:
                 return wp.clone(self.step), 0, self.scale
             self._band_precondition(rz)
         else:
-            wp.launch(
-                pcg_kernels.invert_blocks_kernel,
-                dim=self.shape,
-                inputs=[m.fixed, s.elastic_block, self.block],
-                outputs=[self.inverse],
-                device=dev,
-            )
-            wp.launch(
-                pcg_kernels.precondition_kernel,
-                dim=self.shape,
-                inputs=[self.inverse, self.r],
-                outputs=[self.z],
-                device=dev,
-            )
-            wp.launch(pcg_kernels.dot_kernel, dim=self.shape, inputs=[self.r, self.z], outputs=[rz], device=dev)
+            self._block_jacobi_precondition(rz)
         if not running.all():  # a design left out keeps a zero step and a zero r.z
             wp.launch(
                 pcg_kernels.mask_kernel, dim=self.shape, inputs=[self.running_flags], outputs=[self.z, rz], device=dev
@@ -194,25 +175,10 @@ class PcgWorkspace:
         body)``, a loop on a device flag (a graph's loop node inside a capture).  The same
         arithmetic and checks as :meth:`solve` (``iterations`` a multiple of :data:`CHUNK`).
         Returns this workspace's step buffer (copy it before the next solve)."""
-        m = self.solver.model
         dev = self.device
-        wp.copy(self.block, block)
-        wp.copy(self.r, r0)
-        self.step.zero_()
-        rz = self.rz[0]
-        rz.zero_()
+        rz = self._begin(r0, block)
         wp.copy(self.running_flags, running)
-        wp.launch(
-            pcg_kernels.invert_blocks_kernel,
-            dim=self.shape,
-            inputs=[m.fixed, self.solver.elastic_block, self.block],
-            outputs=[self.inverse],
-            device=dev,
-        )
-        wp.launch(
-            pcg_kernels.precondition_kernel, dim=self.shape, inputs=[self.inverse, self.r], outputs=[self.z], device=dev
-        )
-        wp.launch(pcg_kernels.dot_kernel, dim=self.shape, inputs=[self.r, self.z], outputs=[rz], device=dev)
+        self._block_jacobi_precondition(rz)
         wp.launch(
             pcg_kernels.mask_kernel, dim=self.shape, inputs=[self.running_flags], outputs=[self.z, rz], device=dev
         )
@@ -234,6 +200,33 @@ class PcgWorkspace:
 
         repeat_while(self.pcg_loop, chunk)
         return self.step
+
+    def _begin(self, r0, block) -> wp.array:
+        """A solve's start: its right-hand side and contact blocks in the buffers, a zero step;
+        returns the r.z buffer of its first iteration, zeroed."""
+        wp.copy(self.block, block)
+        wp.copy(self.r, r0)
+        self.step.zero_()
+        rz = self.rz[0]
+        rz.zero_()
+        return rz
+
+    def _block_jacobi_precondition(self, rz_out) -> None:
+        """The block-Jacobi preconditioner of K + C inverted, z = M^-1 r and rz_out += r . z
+        (``rz_out`` zeroed)."""
+        m = self.solver.model
+        dev = self.device
+        wp.launch(
+            pcg_kernels.invert_blocks_kernel,
+            dim=self.shape,
+            inputs=[m.fixed, self.solver.elastic_block, self.block],
+            outputs=[self.inverse],
+            device=dev,
+        )
+        wp.launch(
+            pcg_kernels.precondition_kernel, dim=self.shape, inputs=[self.inverse, self.r], outputs=[self.z], device=dev
+        )
+        wp.launch(pcg_kernels.dot_kernel, dim=self.shape, inputs=[self.r, self.z], outputs=[rz_out], device=dev)
 
     def _band_precondition(self, rz_out) -> None:
         """z = M^-1 r with the band's factor and rz_out += r . z (``rz_out`` zeroed)."""

@@ -834,10 +834,7 @@ class SolverQuasiStatic:
             outputs=[parts],
             device=m.device,
         )
-        res, contact, reaction = np.sqrt(parts.numpy()).T
-        scale = np.where(contact > 0.0, contact, reaction)
-        rel = np.where(scale > 0.0, res / np.where(scale > 0.0, scale, 1.0), res)
-        return rel, res, contact
+        return _relative_residual(parts.numpy())
 
     def report(self, x: wp.array, newton: int, cg: int, seconds: float) -> SolveReport:
         """The residual, penetration and status of positions ``x`` (one read-back)."""
@@ -859,9 +856,7 @@ class SolverQuasiStatic:
             device=m.device,
         )
         table = summary.numpy()
-        res, contact = np.sqrt(table[:, 0]), np.sqrt(table[:, 1])
-        scale = np.where(contact > 0.0, contact, np.sqrt(table[:, 2]))
-        rel = np.where(scale > 0.0, res / np.where(scale > 0.0, scale, 1.0), res)
+        rel, res, contact = _relative_residual(table[:, :3])
         status = []
         for d in range(m.design_count):
             if table[d, 4] > 0.0 or not np.isfinite(res[d]):
@@ -883,6 +878,17 @@ class SolverQuasiStatic:
             time_s=seconds,
             energy=table[:, 5].copy(),
         )
+
+
+def _relative_residual(squared_parts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The relative residual, the residual norm [N] and the contact force norm [N] per design from
+    the squared parts (D, 3) of ``add_residual_parts`` (``kernels/pcg.py``): ||f_free|| over the
+    contact forces, or over the reactions where nothing touches (the device loop's
+    ``newton_control_kernel`` computes the same on the device)."""
+    res, contact, reaction = np.sqrt(squared_parts).T
+    scale = np.where(contact > 0.0, contact, reaction)
+    rel = np.where(scale > 0.0, res / np.where(scale > 0.0, scale, 1.0), res)
+    return rel, res, contact
 
 
 def _slopes(g: wp.array, p: wp.array) -> np.ndarray:
