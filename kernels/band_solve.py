@@ -336,3 +336,33 @@ def solve_kernel(unknowns: int):
             wp.tile_store(x_out[d, j], x)
 
     return band_solve_kernel
+
+
+@wp.kernel
+def band_matrix_grad_kernel(
+    # Inputs:
+    rhs_grad: wp.array4d(dtype=wp.float64),
+    x: wp.array4d(dtype=wp.float64),
+    # Outputs:
+    rhs_grad_out: wp.array4d(dtype=wp.float64),
+    diagonal_grad: wp.array4d(dtype=wp.float64),
+    upper_grad: wp.array4d(dtype=wp.float64),
+    seam_grad: wp.array3d(dtype=wp.float64),
+):
+    """The adjoint of x = M^-1 b, given b_bar = M^-1 x_bar (``rhs_grad``, (D, S, B, 1)) and x
+    (D, S, B, 1): b_bar added into ``rhs_grad_out`` and dL/dM = -b_bar x^T into the blocks M is
+    stored in.  A_j gets
+    -b_bar_j x_j^T; U_j = M[j, j+1] stands for M[j+1, j] = U_j^T too, so it gets
+    -(b_bar_j x_{j+1}^T + x_j b_bar_{j+1}^T) (j < S-1); the seam M[0, S-1] likewise with slices
+    0 and S-1.  One thread a row of a slice, added into the gradients."""
+    d, s, row = wp.tid()
+    slices = x.shape[1]
+    b_row = rhs_grad[d, s, row, 0]
+    x_row = x[d, s, row, 0]
+    rhs_grad_out[d, s, row, 0] += b_row
+    for c in range(x.shape[2]):
+        diagonal_grad[d, s, row, c] -= b_row * x[d, s, c, 0]
+        if s < slices - 1:
+            upper_grad[d, s, row, c] -= b_row * x[d, s + 1, c, 0] + x_row * rhs_grad[d, s + 1, c, 0]
+        if s == 0:
+            seam_grad[d, row, c] -= b_row * x[d, slices - 1, c, 0] + x_row * rhs_grad[d, slices - 1, c, 0]

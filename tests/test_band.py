@@ -6,6 +6,7 @@ fit; Newton with the band against Newton with the block-Jacobi PCG (another line
 same equilibrium); a block that is not positive definite caught, not solved.
 """
 
+import contextlib
 from dataclasses import replace
 
 import numpy as np
@@ -18,6 +19,7 @@ from warpmask.geometry.sweep import ShellResolution
 from warpmask.io.scene import load_scene
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.sim.band import BandFactor, band_check, random_band, solve_band
+from warpmask.sim.band_tape import TapedBand
 from warpmask.sim.material import ElasticHessian, MaterialModel
 from warpmask.sim.solver import Preconditioner, SolverQuasiStatic, SolverSettings
 
@@ -190,3 +192,57 @@ def test_the_band_check_passes_on_the_cpu_and_a_failing_check_falls_back_to_the_
         assert SolverQuasiStatic(shell).band is None
     with pytest.raises(ValueError, match="preconditioner 'band': the band kernels failed on cpu: test"):
         SolverQuasiStatic(shell, SolverSettings(preconditioner=Preconditioner.BAND))
+
+
+def test_the_taped_band_solve_differentiates_x_equal_m_inverse_b_exactly(shell):
+    """TapedBand's recorded backward pass against the dense derivative of x = M^-1 b: d/db of
+    c.x is M^-1 c, and d/dC_n (the contact block of node n, added to K's diagonal) is
+    -(M^-1 c)_n x_n^T; K's share reaches the rest positions (checked by central differences)."""
+    rng = np.random.default_rng(7)
+    solver = SolverQuasiStatic(shell)
+    n = shell.node_count
+    free = np.flatnonzero(~shell.topology.fixed)
+    blocks = np.zeros((1, n, 3, 3))
+    a = rng.normal(size=(free.size, 3, 3))
+    blocks[0, free] = 50.0 * (a @ a.transpose(0, 2, 1) + np.eye(3))  # symmetric, positive definite
+    r_host = rng.normal(size=(1, n, 3))
+    r_host[0, shell.topology.fixed] = 0.0
+    c_host = rng.normal(size=(1, n, 3))
+
+    def loss(rest_host, grad=False):
+        rest = wp.array(rest_host, dtype=wp.vec3d, requires_grad=grad)
+        block = wp.array(blocks, dtype=wp.mat33d, requires_grad=grad)
+        r = wp.array(r_host, dtype=wp.vec3d, requires_grad=grad)
+        c = wp.array(c_host, dtype=wp.vec3d)
+        out = wp.zeros(1, dtype=wp.float64, requires_grad=grad)
+        tape = wp.Tape() if grad else None
+        with tape if grad else contextlib.nullcontext():
+            solver.set_rest(rest, requires_grad=grad)
+            p = TapedBand(solver, solver.band).solve(block, r, tape)
+            wp.launch(pcg_kernels.dot_kernel, dim=p.shape, inputs=[c, p], outputs=[out])
+        if grad:
+            tape.backward(loss=out)
+        return out.numpy()[0], p.numpy()[0], (rest, block, r)
+
+    rest0 = shell.rest_numpy(0)[None]
+    value, x, (rest, block, r) = loss(rest0, grad=True)
+    # Dense M = K + C on the free nodes, assembled independently.
+    k = assemble_stiffness(rest0[0], shell.topology.tets, shell.material.young, shell.material.poisson)
+    dofs = _dofs(free)
+    dense = k[np.ix_(dofs, dofs)].copy()
+    for i, node in enumerate(free):
+        dense[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] += blocks[0, node]
+    np.testing.assert_allclose(x[free].ravel(), np.linalg.solve(dense, r_host[0, free].ravel()), rtol=1e-10)
+    adjoint = np.linalg.solve(dense, c_host[0, free].ravel()).reshape(-1, 3)
+    np.testing.assert_allclose(r.grad.numpy()[0, free], adjoint, rtol=1e-9, atol=1e-12 * np.abs(adjoint).max())
+    expected_block = -adjoint[:, :, None] * x[free][:, None, :]
+    got_block = block.grad.numpy()[0, free]
+    np.testing.assert_allclose(got_block, expected_block, rtol=1e-9, atol=1e-12 * np.abs(expected_block).max())
+    # Through K: central differences of c.x along a random move of the rest positions.
+    move = rng.normal(size=rest0.shape)
+    move[0, shell.topology.fixed] = 0.0
+    h = 1e-4
+    fd = (loss(rest0 + h * move)[0] - loss(rest0 - h * move)[0]) / (2 * h)
+    taped = float(np.sum(rest.grad.numpy() * move))
+    assert abs(fd) > 1e-6 * abs(value)  # the rest shape matters
+    assert taped == pytest.approx(fd, rel=1e-6)

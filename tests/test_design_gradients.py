@@ -15,7 +15,7 @@ from warpmask.design.map import DesignMap, GradientMethod
 from warpmask.design.objective import ShapeTerms
 from warpmask.design.weights import ConstraintSettings, ObjectiveWeights
 from warpmask.sim.model import ModelBuilder
-from warpmask.sim.solver import SolveMode, SolverSettings
+from warpmask.sim.solver import Preconditioner, SolveMode, SolverSettings
 
 TIGHT = SolverSettings(tolerance=1e-10, newton_iterations=200)
 
@@ -103,9 +103,12 @@ def test_multi_expression_objective_is_the_weighted_sum_and_its_gradient_matches
     assert errors.max() < 1e-3, errors
 
 
-def test_tape_gradient_is_the_derivative_of_the_truncated_solve(setup):
-    solver = SolverSettings(mode=SolveMode.FIXED, newton_iterations=3, cg_iterations=20)
+@pytest.mark.parametrize("preconditioner", [Preconditioner.AUTO, Preconditioner.BLOCK_JACOBI])
+def test_tape_gradient_is_the_derivative_of_the_truncated_solve(setup, preconditioner):
+    # AUTO: the exact band steps; BLOCK_JACOBI: truncated PCG steps (20 iterations a step).
+    solver = SolverSettings(mode=SolveMode.FIXED, newton_iterations=3, cg_iterations=20, preconditioner=preconditioner)
     design_map = DesignMap(setup.model, solver_settings=solver, method=GradientMethod.TAPE)
+    assert (design_map.solver.band is not None) == (preconditioner is Preconditioner.AUTO)
     rng = np.random.default_rng(3)
     z = 0.03 * rng.normal(size=design_map.variable_count)
     base, errors = _directional_errors(design_map, z, rng.normal(size=(2, z.size)), h=1e-5)
@@ -113,23 +116,27 @@ def test_tape_gradient_is_the_derivative_of_the_truncated_solve(setup):
     assert errors.max() < 1e-4, errors
 
 
-def test_tape_gradient_tends_to_the_adjoint_as_the_solve_converges(setup, adjoint_map):
+def test_tape_gradient_of_exact_steps_tends_to_the_adjoint_as_the_solve_converges(setup, adjoint_map):
+    """With the band's exact steps the fixed-iteration solve is a smooth map: its tape gradient
+    approaches the equilibrium's step by step (no erratic PCG truncation), to round-off."""
     adjoint = adjoint_map
     rng = np.random.default_rng(4)
     z = 0.2 * rng.normal(size=adjoint.variable_count)
     reference = adjoint.evaluate(z, True).gradient
     errors, memory = [], []
-    for newton, cg in ((1, 10), (8, 150)):
+    for newton in (1, 3, 6, 12):
         tape = DesignMap(
             setup.model,
-            solver_settings=SolverSettings(mode=SolveMode.FIXED, newton_iterations=newton, cg_iterations=cg),
+            solver_settings=SolverSettings(mode=SolveMode.FIXED, newton_iterations=newton),
             method=GradientMethod.TAPE,
         )
         result = tape.evaluate(z, True)
         errors.append(np.linalg.norm(result.gradient - reference) / np.linalg.norm(reference))
         memory.append(result.tape_bytes)
-    assert errors[0] > 0.1 and errors[1] < 1e-4, errors  # the truncated map's derivative is not the equilibrium's
-    assert memory[1] > memory[0]
+    assert errors[0] > 1e-2, errors  # one step's map is not the equilibrium's
+    assert all(b < a for a, b in zip(errors, errors[1:])), errors  # monotone: a smooth map
+    assert errors[-1] < 1e-8, errors
+    assert memory == sorted(memory) and memory[0] < memory[-1]
 
 
 def test_constraint_terms_match_central_differences_where_active():

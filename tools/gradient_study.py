@@ -9,8 +9,9 @@ away from the start (z = 0.2 N(0, 1), fixed seed, so every objective term is act
 * adjoint: dE/dz at an equilibrium solved to a relative residual of 1e-10, checked against
   central differences of the objective along random directions (each difference re-solves the
   equilibrium); its time and the adjoint solve's residual;
-* tape: the gradient of the fixed-iteration solve (Newton x PCG iterations, warm-started from
-  the initial design's equilibrium), for a range of iteration counts (``--tape-iterations``): its
+* tape: the gradient of the fixed-iteration solve (warm-started from the initial design's
+  equilibrium), for a range of iteration counts (``--tape-iterations``: ``N`` for N Newton steps
+  solved exactly by the band's factor, ``NxC`` for N steps of C block-Jacobi PCG iterations): its
   error against the adjoint gradient (what a truncated unrolled solve costs in accuracy), its
   consistency with central differences of the same truncated map, the truncated solve's residual,
   the time of one recorded evaluation with its backward pass, and the memory the tape holds (the
@@ -37,16 +38,26 @@ import numpy as np
 
 from tools.common import BENCH, REPO_ROOT, assemble_benchmarks, run_header, study_parser, write_json, write_text
 
-TAPE_ITERATIONS = ("1x10", "2x30", "4x60", "8x100", "8x200", "16x200", "32x400")  # Newton x PCG per Newton step
+# Newton steps solved exactly by the band ("N"), then Newton x PCG iterations a step ("NxC") to compare.
+TAPE_ITERATIONS = ("1", "2", "4", "8", "12", "16", "24", "32", "8x100", "16x200")
 
 
-def iteration_pair(text: str) -> tuple[int, int]:
-    """``NEWTONxPCG`` (e.g. ``8x100``) as the pair of iteration counts."""
+def iteration_pair(text: str) -> tuple[int, int | None]:
+    """``N`` (band steps: no PCG count) or ``NEWTONxPCG`` (e.g. ``8x100``) as the pair of iteration counts."""
     try:
-        newton, cg = (int(part) for part in text.lower().split("x"))
+        parts = [int(part) for part in text.lower().split("x")]
     except ValueError:
-        raise ValueError(f"{text!r}: give Newton x PCG iterations as NxC, e.g. 8x100") from None
-    return newton, cg
+        parts = []
+    if len(parts) not in (1, 2):
+        raise ValueError(f"{text!r}: give band Newton steps as N or Newton x PCG iterations as NxC, e.g. 8x100")
+    return parts[0], parts[1] if len(parts) == 2 else None
+
+
+def _label(row: dict) -> str:
+    """A tape row's solve: ``N band`` or ``N x C PCG`` (rows before the band path: PCG)."""
+    if row.get("linear_solve", "pcg") == "band":
+        return f"{row['newton_iterations']} (band)"
+    return f"{row['newton_iterations']} x {row['cg_iterations']} (PCG)"
 
 
 def directional_fd(design_map, z, directions, h):
@@ -68,7 +79,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         nargs="+",
         default=[iteration_pair(t) for t in TAPE_ITERATIONS],
         metavar="NxC",
-        help=f"the tape's fixed-iteration solves, Newton x PCG (default: {' '.join(TAPE_ITERATIONS)})",
+        help=f"the tape's fixed-iteration solves, N band steps or NxC PCG (default: {' '.join(TAPE_ITERATIONS)})",
     )
     parser.add_argument(
         "--render", action="store_true", help="write docs/bench/section_gradients.md from the stored runs"
@@ -84,7 +95,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     from warpmask.commands.placement import setup_scene
     from warpmask.design.map import DesignMap, GradientMethod
     from warpmask.io.scene import load_scene
-    from warpmask.sim.solver import SolveMode
+    from warpmask.sim.solver import Preconditioner, SolveMode
 
     scene = load_scene(args.scene)
     setup = setup_scene(scene, device=args.device)
@@ -111,8 +122,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     print("adjoint", {k: v for k, v in adjoint_row.items() if k != "gradient"}, flush=True)
     tape_rows = []
     for newton, cg in args.tape_iterations:
-        settings = replace(base, mode=SolveMode.FIXED, newton_iterations=newton, cg_iterations=cg)
+        linear = replace(base, cg_iterations=cg, preconditioner=Preconditioner.BLOCK_JACOBI) if cg else base
+        settings = replace(linear, mode=SolveMode.FIXED, newton_iterations=newton)
         tape = DesignMap(setup.model, solver_settings=settings, method=GradientMethod.TAPE)
+        solve = "band" if tape.solver.band is not None else "pcg"
+        if cg is None and solve != "band":
+            raise SystemExit(f"{args.scene}: the band does not fit this shell; give the tape rows as NxC (PCG)")
         tape.evaluate(z, True)
         start = time.perf_counter()
         result = tape.evaluate(z, True)
@@ -120,7 +135,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         own_fd = directional_fd(tape, z, directions[:1], 1e-5)
         row = {
             "newton_iterations": newton,
-            "cg_iterations": cg,
+            "linear_solve": solve,
+            "cg_iterations": cg or 0,
             "seconds": seconds,
             "tape_MB": result.tape_bytes / 1e6,
             "relative_residual": float(result.report.relative_residual.max()),
@@ -156,13 +172,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "",
         "Warm-started from the initial design's equilibrium; the point z is 0.2 σ away from it.",
         "",
-        "| Newton x PCG | relative residual | objective error | gradient error vs adjoint | vs central differences of "
-        "the same map | time [s] | tape memory [MB] |",
+        "| Newton steps (linear solve) | relative residual | objective error | gradient error vs adjoint "
+        "| vs central differences of the same map | time [s] | tape memory [MB] |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in tape_rows:
         lines.append(
-            f"| {r['newton_iterations']} x {r['cg_iterations']} | {r['relative_residual']:.1e} | "
+            f"| {_label(r)} | {r['relative_residual']:.1e} | "
             f"{r['objective_error_vs_equilibrium']:.1e} | "
             f"{r['error_vs_adjoint']:.1e} | {r['fd_relative_error_same_map']:.1e} | {r['seconds']:.2f} | "
             f"{r['tape_MB']:.0f} |"
@@ -170,16 +186,20 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     lines += [
         "",
         "Reading: the tape differentiates the truncated map (the column against central differences of that same map "
-        "says where that",
-        "map is smooth: the line search's choice among trial steps and the contact set can switch between z - h and z "
-        "+ h). Against the",
-        "equilibrium's gradient its error falls as the solve converges, and may grow again with many more iterations: "
-        "a tape then",
-        "differentiates the PCG's Krylov recursion at round-off (the solver freezes each PCG solve once its residual "
-        "fell 1e8-fold, which",
-        "delays this but does not remove it). Its memory grows linearly with the iterations. The adjoint needs one "
-        "equilibrium and one",
-        "linear solve whatever the convergence history, and is the default gradient of `warpmask design`.",
+        "says where",
+        "that map is smooth: the contact set, and the line search's choice among its fixed trial steps, can switch "
+        "between z - h and",
+        "z + h). With the band's exact steps (`N (band)`) the map is that of Newton's method with exact linear solves: "
+        "its derivative",
+        "converges to the equilibrium's with the solve, step by step and to round-off. With truncated PCG steps "
+        "(`N x C (PCG)`) the",
+        "tape also differentiates the Krylov recursion: its error falls as the solve converges, then may grow again "
+        "with many more",
+        "iterations, at round-off. Memory grows linearly with the steps (each band step keeps its factor, about "
+        "6 MB here, and the",
+        "line search's trial evaluations). The adjoint needs one equilibrium and one linear solve whatever the "
+        "convergence history,",
+        "and is the default gradient of `warpmask design`.",
     ]
     write_text(args.out, "\n".join(lines) + "\n")
     write_json(args.out.with_suffix(".json"), {"header": header, "adjoint": adjoint_row, "tape": tape_rows})
@@ -195,7 +215,7 @@ def render() -> None:
         "",
         "The design objective's gradient on the default scene (105 variables) at a point 0.2 σ from the start: the "
         "adjoint at an",
-        "equilibrium solved to 1e-10, and the tape through the fixed-iteration solve (Newton x PCG), each against "
+        "equilibrium solved to 1e-10, and the tape through the fixed-iteration solve (band or PCG steps), each against "
         "central",
         "differences (the adjoint) or against the adjoint (the tape). The full tables and their reading: "
         "`docs/gradients.md`.",
@@ -211,11 +231,10 @@ def render() -> None:
             f"- adjoint: {a['seconds']:.2f} s a gradient (the solve {a['solve_seconds']:.2f} s), error against central "
             f"differences {a['fd_relative_error']:.1e}",
             "",
-            "| tape: Newton x PCG | time [s] | tape memory [MB] | error vs adjoint |",
+            "| tape: Newton steps (linear solve) | time [s] | tape memory [MB] | error vs adjoint |",
             "|---|---:|---:|---:|",
             *(
-                f"| {r['newton_iterations']} x {r['cg_iterations']} | {r['seconds']:.2f} | {r['tape_MB']:.0f} | "
-                f"{r['error_vs_adjoint']:.1e} |"
+                f"| {_label(r)} | {r['seconds']:.2f} | {r['tape_MB']:.0f} | {r['error_vs_adjoint']:.1e} |"
                 for r in data["tape"]
             ),
             "",

@@ -507,7 +507,7 @@ class DesignMap:
             with _recording(tape):
                 x0 = solver.pin(self.warm)
                 with part("forward solve"):
-                    x = solver.iterate_fixed(x0, requires_grad=record)
+                    x = solver.iterate_fixed(x0, requires_grad=record, tape=tape)
                 with part("objective and measures"):
                     objective, forces, arrays, reported = self._objective(x, terms, record)
             solver.requires_grad = False

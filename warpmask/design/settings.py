@@ -34,8 +34,11 @@ class DesignSettings:
     search is solved again from its rest shell, and where it lands on another equilibrium than
     the warm-started one, that one stands for the step (:meth:`DesignMap.check_from_rest`; the
     adjoint path only: the tape's fixed-iteration solve does not reach one from rest).
-    ``tape_newton_iterations`` x ``tape_cg_iterations``: the fixed-iteration solve the tape path
-    records, warm-started from the last accepted design.
+    ``tape_newton_iterations``: the Newton steps of the fixed-iteration solve the tape path
+    records, warm-started from the last accepted design (a swept shell: exact band steps, whose
+    tape gradient agrees with the adjoint to about 2e-7 at 16 on the default scene,
+    docs/gradients.md); ``tape_cg_iterations``: the PCG iterations of each step where the band
+    does not fit.
     """
 
     gradient: GradientMethod = GradientMethod.ADJOINT

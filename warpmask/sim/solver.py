@@ -39,6 +39,7 @@ from warpmask.kernels import newton_control as control_kernels
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.kernels import pressure as pressure_kernels
 from warpmask.sim.band import BAND_MAX_UNKNOWNS, BandLayout, band_check, band_fits, slice_unknowns
+from warpmask.sim.band_tape import TapedBand
 from warpmask.sim.contact import Contact, ContactBlock
 from warpmask.sim.device_newton import DeviceNewton, NewtonControl
 from warpmask.sim.material import ElasticHessian, MaterialModel
@@ -392,15 +393,17 @@ class SolverQuasiStatic:
         )
         return f, energy
 
-    def gradient(self, x: wp.array, *, blocks: np.ndarray | None = None):
+    def gradient(self, x: wp.array, *, blocks: np.ndarray | wp.array | None = None):
         """Energy gradient g [N] (elastic + contact), contact blocks [N/mm] (per design the
-        :class:`ContactBlock` of ``blocks`` (D,), default Gauss-Newton's), energy [N mm] and
+        :class:`ContactBlock` of ``blocks`` (D,) int32, default Gauss-Newton's), energy [N mm] and
         phi [mm]."""
         m = self.model
         if blocks is None:
             if self._gauss_newton is None:
                 self._gauss_newton = wp.zeros(m.design_count, dtype=wp.int32, device=m.device)
             kinds = self._gauss_newton
+        elif isinstance(blocks, wp.array):
+            kinds = blocks
         else:
             kinds = wp.array(np.asarray(blocks, dtype=np.int32), dtype=wp.int32, device=m.device)
         f, energy = self.elastic_forces(x)
@@ -570,17 +573,20 @@ class SolverQuasiStatic:
         return self.contact.distance(points, face)
 
     # -- the solve -----------------------------------------------------------------------------
-    def solve(self, state: State, *, requires_grad: bool = False) -> tuple[State, SolveReport]:
+    def solve(
+        self, state: State, *, requires_grad: bool = False, tape: wp.Tape | None = None
+    ) -> tuple[State, SolveReport]:
         """Equilibrium from ``state`` (warm start; the fixed nodes stay where the state has them,
-        see :meth:`pin`); returns the new state and its report."""
+        see :meth:`pin`); returns the new state and its report.  A fixed-iteration solve with
+        ``requires_grad`` takes the ``tape`` that records it (:meth:`iterate_fixed`)."""
         self._grad = requires_grad
         s = self.settings
         start = time.perf_counter()
         if s.mode is SolveMode.FIXED:
-            x = self.iterate_fixed(state.positions, requires_grad=requires_grad)
-            report = self.report(
-                x, s.newton_iterations, s.newton_iterations * s.cg_iterations, time.perf_counter() - start
-            )
+            x = self.iterate_fixed(state.positions, requires_grad=requires_grad, tape=tape)
+            cg = 0 if self.band is not None else s.newton_iterations * s.cg_iterations
+            report = self.report(x, s.newton_iterations, cg, time.perf_counter() - start)
+            report.band_solves = s.newton_iterations if self.band is not None else 0
             report.control = NewtonControl.FIXED.value
             return State(positions=x), report
         band = self.band is not None
@@ -713,26 +719,46 @@ class SolverQuasiStatic:
         self._controls.append(control.value)
         return x, newton, cg
 
-    def iterate_fixed(self, x: wp.array, *, requires_grad: bool = False) -> wp.array:
-        """Exactly ``newton_iterations`` full Newton steps of ``cg_iterations`` PCG iterations
-        from ``x`` (the fixed nodes stay where ``x`` has them; see :meth:`pin`).
+    def iterate_fixed(self, x: wp.array, *, requires_grad: bool = False, tape: wp.Tape | None = None) -> wp.array:
+        """Exactly ``newton_iterations`` Newton steps from ``x`` (the fixed nodes stay where ``x``
+        has them; see :meth:`pin`), each followed by the least energy among a fixed set of step
+        lengths (1, 1/2, ..., the largest of those tied to round-off).  Nothing is read back to the
+        host, so the whole solve can be recorded on a ``wp.Tape`` or captured in a CUDA graph
+        (``wp.ScopedCapture``).  Returns the final positions.
 
-        Nothing is read back to the host, so the whole solve can be recorded on a ``wp.Tape`` or
-        captured in a CUDA graph (``wp.ScopedCapture``).  Returns the final positions.
+        A swept shell whose band fits solves each step exactly with the band's factor
+        (:class:`~warpmask.sim.band_tape.TapedBand`), its contact blocks the projected ones: the
+        map is then smooth wherever the contact set and the chosen step lengths hold (full steps
+        at the end), and its tape gradient tends to the equilibrium's as the steps converge.
+        ``tape`` is the tape recording the solve (needed there with ``requires_grad``: the band
+        solve records its own backward pass on it).  Otherwise each step is ``cg_iterations``
+        iterations of the block-Jacobi PCG with Gauss-Newton contact blocks.  Full steps alone
+        are no safe schedule: the penalty's Hessian jumps where a node touches the skin, and from
+        a start 1 % of the shell's size away Newton's full steps cycle between two contact sets.
         """
         self._grad = requires_grad
         s = self.settings
         m = self.model
         dev = m.device
+        band, kinds = None, None
+        if self.band is not None:
+            if requires_grad and tape is None:
+                raise ValueError("a fixed-iteration band solve with requires_grad records on a tape: pass tape=")
+            band = TapedBand(self, self.band)
+            kinds = wp.full(m.design_count, int(ContactBlock.PROJECTED), dtype=wp.int32, device=dev)
         trial_steps = [0.0] + [0.5**k for k in range(FIXED_LINE_SEARCH_STEPS)]
         steps = wp.array(trial_steps, dtype=wp.float64, device=dev)
         constant = [wp.full(m.design_count, a, dtype=wp.float64, device=dev) for a in trial_steps]
         scale = None
         for _ in range(s.newton_iterations):
-            g, block, energy, _, _ = self.gradient(x)
+            g, block, energy, _, _ = self.gradient(x, blocks=kinds)
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=dev)
-            p, _, scale = self._cg(x, r, block, s.cg_iterations, None, scale, hessian=self._elastic_hessian(fixed=True))
+            if band is not None:
+                p = band.solve(block, r, tape)
+            else:
+                fixed_k = self._elastic_hessian(fixed=True)
+                p, _, scale = self._cg(x, r, block, s.cg_iterations, None, scale, hessian=fixed_k)
             # Line search on the device: the least energy among a fixed set of steps.
             table = self._zeros(wp.float64, (m.design_count, len(trial_steps)))
             wp.launch(

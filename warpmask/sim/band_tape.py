@@ -1,0 +1,123 @@
+"""The exact band solve of a swept shell as a step of a fixed-iteration solve, on a ``wp.Tape``.
+
+A fixed number of full Newton steps x <- x + (K + C(x))^-1 r(x), each solved exactly with the
+band's factor (:mod:`warpmask.sim.band`), is a smooth function of the design wherever the contact
+set holds: no line search, no PCG truncation, no branch on data.  Its tape gradient therefore
+tends to the equilibrium's (the adjoint's) as the steps converge.
+
+The factor's tile kernels factor in place, so Warp cannot differentiate them; the solve
+x = M^-1 b is recorded as one function of the tape instead.  Its backward pass solves with the
+same factor, b_bar = M^-1 x_bar (M is symmetric), and gives the band's blocks -b_bar x^T
+(``kernels/band_solve.py``'s ``band_matrix_grad_kernel``).  The gather of b into the band's
+order, the contact blocks added to K's diagonal blocks and the scatter back onto the nodes are
+plain launches that Warp differentiates, and K's band is assembled on the same tape from the
+rest shape: the gradient reaches the positions through C(x) and the design through K.
+
+Shapes: D designs, S slices, B unknowns a slice; blocks (D, S, B, B) [N/mm], vectors (D, S, B, 1).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from warpmask.kernels import band_solve as band_kernels
+from warpmask.sim.band import BLOCK_DIM, BandLayout
+
+
+class TapedBand:
+    """K's band of the solver's current rest shape and exact band solves that a tape can replay.
+
+    Every :meth:`solve` allocates its own buffers (a tape keeps each step's factor for its
+    backward pass), through the solver's allocator, so they count in its ``allocated_bytes``.
+    """
+
+    def __init__(self, solver, layout: BandLayout):
+        m = solver.model
+        self.solver, self.layout, self.device = solver, layout, m.device
+        d, s, b = m.design_count, layout.slices, layout.unknowns
+        self.shape = (d, s, b, b)
+        self.diagonal = solver._zeros(wp.float64, self.shape)
+        self.upper = solver._zeros(wp.float64, self.shape)
+        self.seam = solver._zeros(wp.float64, (d, b, b))
+        self.running = wp.ones(d, dtype=wp.int32, device=m.device)
+        self._factor = band_kernels.factor_kernel(b)
+        self._solve = band_kernels.solve_kernel(b)
+        wp.launch(
+            band_kernels.band_stiffness_kernel,
+            dim=(d, m.tet_count),
+            inputs=[*solver._tet_inputs(), layout.node_slice, layout.node_slot],
+            outputs=[self.diagonal, self.upper, self.seam],
+            device=m.device,
+        )
+
+    def solve(self, contact_block: wp.array, r: wp.array, tape: wp.Tape | None) -> wp.array:
+        """(K + C)^-1 ``r`` on the free nodes (zero on the fixed ones): C ``contact_block``
+        ((D, N) mat33d [N/mm]), ``r`` (D, N) vec3d [N]; returns (D, N) vec3d [mm].  With ``tape``
+        (the one recording), the solve is recorded on it with its exact backward pass."""
+        layout, dev, zeros = self.layout, self.device, self.solver._zeros
+        d, s, b, _ = self.shape
+        dims = (d, s, layout.nodes_per_slice)
+        rhs, x = zeros(wp.float64, (d, s, b, 1)), zeros(wp.float64, (d, s, b, 1))
+        shifted = zeros(wp.float64, self.shape)
+        # The factor's and the forward substitution's buffers: no gradient (not differentiated).
+        lower, sub, row = (wp.zeros(self.shape, dtype=wp.float64, device=dev) for _ in range(3))
+        forward = wp.zeros((d, s + 1, b, 1), dtype=wp.float64, device=dev)
+        self.solver.allocated_bytes += 3 * lower.capacity + forward.capacity
+        wp.launch(band_kernels.gather_kernel, dim=dims, inputs=[layout.slice_nodes, r], outputs=[rhs], device=dev)
+        wp.launch(
+            band_kernels.band_diagonal_kernel,
+            dim=shifted.shape[:3],
+            inputs=[self.diagonal, contact_block, layout.slice_nodes],
+            outputs=[shifted],
+            device=dev,
+        )
+        wp.launch_tiled(
+            self._factor,
+            dim=[d],
+            inputs=[self.running, shifted, self.upper, self.seam],
+            outputs=[lower, sub, row],
+            block_dim=BLOCK_DIM,
+            device=dev,
+            record_tape=False,
+        )
+        wp.launch_tiled(
+            self._solve,
+            dim=[d],
+            inputs=[self.running, lower, sub, row, rhs],
+            outputs=[forward, x],
+            block_dim=BLOCK_DIM,
+            device=dev,
+            record_tape=False,
+        )
+        if tape is not None:
+
+            def backward():
+                rhs_bar = wp.zeros_like(rhs, requires_grad=False)
+                wp.launch_tiled(
+                    self._solve,
+                    dim=[d],
+                    inputs=[self.running, lower, sub, row, x.grad],
+                    outputs=[wp.zeros_like(forward), rhs_bar],
+                    block_dim=BLOCK_DIM,
+                    device=dev,
+                    record_tape=False,
+                )
+                wp.launch(
+                    band_kernels.band_matrix_grad_kernel,
+                    dim=(d, s, b),
+                    inputs=[rhs_bar, x],
+                    outputs=[rhs.grad, shifted.grad, self.upper.grad, self.seam.grad],
+                    device=dev,
+                    record_tape=False,
+                )
+
+            tape.record_func(backward, [rhs, x, shifted, self.upper, self.seam])
+        p = zeros(wp.vec3d)
+        wp.launch(
+            band_kernels.scatter_kernel,
+            dim=dims,
+            inputs=[self.running, layout.slice_nodes, x],
+            outputs=[p],
+            device=dev,
+        )
+        return p
