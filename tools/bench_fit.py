@@ -26,7 +26,7 @@ from tools.common import device_name, median_time, run_header, study_parser, wri
 from warpmask.commands.fit import solver_settings
 from warpmask.commands.placement import setup_scene
 from warpmask.io.scene import load_scene
-from warpmask.sim.solver import SolveMode, SolverQuasiStatic
+from warpmask.sim.solver import Preconditioner, SolveMode, SolverQuasiStatic
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
@@ -70,9 +70,12 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if args.save:
         np.savez(args.save, deformed=state.positions.numpy()[0], reference=reference, rest=model.rest_numpy(0))
     rows = []
+    # Per Newton count: the band's exact steps (PCG 0) where the band fits, then each PCG count.
+    linear = [(0, base)] if solver.band is not None else []
+    linear += [(c, replace(base, cg_iterations=c, preconditioner=Preconditioner.BLOCK_JACOBI)) for c in args.cg]
     for n in args.newton:
-        for c in args.cg:
-            fixed = SolverQuasiStatic(model, replace(base, mode=SolveMode.FIXED, newton_iterations=n, cg_iterations=c))
+        for c, settings in linear:
+            fixed = SolverQuasiStatic(model, replace(settings, mode=SolveMode.FIXED, newton_iterations=n))
             x0 = model.state().positions
             t = median_time(lambda: fixed.iterate_fixed(x0), args.repeat)
             out = fixed.iterate_fixed(x0)
@@ -80,6 +83,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             row = {
                 "newton": n,
                 "cg": c,
+                "linear_solve": "band" if c == 0 else "pcg",
                 "time_s": t,
                 "error_mm": float(np.nan_to_num(np.abs(out.numpy()[0] - reference).max(), nan=np.inf)),
                 "relative_residual": float(rep.relative_residual[0]),

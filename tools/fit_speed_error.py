@@ -83,7 +83,8 @@ def file_section(d: dict) -> list[str]:
         f"{_f(tol.get('time_s'), '.3f')} | {_f(tol.get('error_mm'), '.2e')} | "
         f"{_f(tol.get('max_penetration_mm'), '.4f')} |",
         "",
-        "Fixed-iteration solve (`mode = fixed`, Newton x PCG iterations, on-device line search):",
+        "Fixed-iteration solve (`mode = fixed`, Newton x PCG iterations, on-device line search; PCG 0: each "
+        "Newton step solved exactly by the band's factor):",
         "",
         "| Newton | PCG per Newton | PCG total | time [s] |"
         + (" CUDA graph [s] |" if graph else "")
@@ -231,7 +232,8 @@ def plot(files: list[dict], png: Path) -> str:
         for cg, marker in zip(sorted({r["cg"] for r in rows}), "osd^v<>"):
             pts = sorted((r for r in rows if r["cg"] == cg), key=lambda r: r["newton"])
             err = [max(r["error_mm"], 1e-12) for r in pts]
-            ax.plot([r["time_s"] for r in pts], err, marker=marker, color=c, label=f"{label}: fixed, {cg} PCG/Newton")
+            solve = f"{cg} PCG/Newton" if cg else "exact band steps"
+            ax.plot([r["time_s"] for r in pts], err, marker=marker, color=c, label=f"{label}: fixed, {solve}")
             if all("graph_time_s" in r for r in pts):
                 ax.plot(
                     [r["graph_time_s"] for r in pts],
@@ -239,7 +241,7 @@ def plot(files: list[dict], png: Path) -> str:
                     marker=marker,
                     color=c,
                     linestyle=":",
-                    label=f"{label}: fixed, {cg} PCG/Newton, CUDA graph",
+                    label=f"{label}: fixed, {solve}, CUDA graph",
                 )
             for r in pts:
                 ax.annotate(

@@ -14,8 +14,9 @@ of :mod:`warpmask.design.objective` and, on request, its gradient dE/dz by one o
   for the total with lam seeded on f.
 * ``TAPE``: record the whole fixed-iteration solve (:meth:`SolverQuasiStatic.iterate_fixed`, warm
   started from the last accepted equilibrium) on a ``wp.Tape`` and run it backward.  This is the
-  exact derivative of the truncated map, which tends to the equilibrium's as the iterations grow;
-  its memory grows with them (:attr:`Evaluation.tape_bytes`).
+  exact derivative of the truncated map, which tends to the equilibrium's as the iterations grow
+  (smoothly with the band's exact steps, :mod:`warpmask.sim.band_tape`); its memory grows with
+  them (:attr:`Evaluation.tape_bytes`).
 
 Variables z are the key-profile parameters other than the wall end b2 (on the connector: Eq. 17
 holds exactly), 7 per key profile as in the paper's code, scaled to about a millimetre each

@@ -3,8 +3,8 @@
 The equilibrium minimises E(x) = 1/2 (x - X)^T K (x - X) + w_c sum_free min(phi(x_i), 0)^2 [N mm]
 over the free nodes (connector nodes fixed).  Each Newton step solves (K + C) p = -g with the
 contact blocks C.  On a swept shell K + C is a periodic block band over the t-slices, factored
-exactly every Newton step (:mod:`warpmask.sim.band`); elsewhere (a plain tet mesh, slices too
-large for the band, a fixed-iteration solve) a matrix-free PCG applies K tet by tet.  Nearly
+exactly every Newton step (:mod:`warpmask.sim.band`; on a tape :mod:`warpmask.sim.band_tape`);
+elsewhere (a plain tet mesh, slices too large for the band) a matrix-free PCG applies K tet by tet.  Nearly
 incompressible silicone (nu = 0.49) makes K badly conditioned for gradient methods; a Newton
 step with an exact or inner PCG solve is insensitive to that.
 
@@ -14,9 +14,10 @@ Two modes (:class:`SolveMode`):
   ``tolerance``, inner PCG to a relative reduction ``cg_tolerance``, backtracking on the energy;
   for the linear material the loop's decisions are made on the device, so the whole solve is
   one graph and reads back twice (:mod:`warpmask.sim.device_newton`);
-* ``FIXED``: exactly ``newton_iterations`` x ``cg_iterations``, each Newton step taking the
-  least-energy step of {1, 1/2, ..., 1/2048, 0} chosen on the device, with no read-back, so the
-  whole solve can be recorded on a ``wp.Tape`` or captured in a CUDA graph.
+* ``FIXED``: exactly ``newton_iterations`` Newton steps (exact band solves, else ``cg_iterations``
+  PCG iterations each), each taking the least-energy step of {1, 1/2, ..., 1/2048, 0} chosen on
+  the device, with no read-back, so the whole solve can be recorded on a ``wp.Tape`` or captured
+  in a CUDA graph.
 
 Every solve returns a :class:`SolveReport` with the residual, the deepest penetration, the
 iterations and the time; a solve that did not reach its tolerance says so, and NaNs are caught.
@@ -100,9 +101,10 @@ class SolverSettings:
     back to the projected blocks for the rest of its solve.
     A PCG that is not on a tape runs in place (:mod:`warpmask.sim.pcg`), replayed as graphs unless
     ``cuda_graphs`` is off (same results; off only to measure the gain; on the CPU, Warp's CPU
-    graphs).  The tolerance and adjoint solves of a swept shell use the ``preconditioner``; a
-    fixed-iteration solve always uses the block-Jacobi PCG (so the solve a tape records and the
-    same solve unrecorded are one function), as does a plain tet mesh.
+    graphs).  The tolerance and adjoint solves of a swept shell use the ``preconditioner``, and so
+    does a fixed-iteration solve: the band's exact steps (recorded on a tape with their own
+    backward pass, :mod:`warpmask.sim.band_tape`) unless it is ``BLOCK_JACOBI`` or the band does
+    not fit; a plain tet mesh always uses the block-Jacobi PCG.
     With ``device_control``, a tolerance solve of the linear material decides on the device
     (:mod:`warpmask.sim.device_newton`: the same steps, band or PCG, with no read-back per step,
     one graph where graphs are on); off, or for the Neo-Hookean model or on a tape, the host loop
@@ -727,9 +729,12 @@ class SolverQuasiStatic:
         (``wp.ScopedCapture``).  Returns the final positions.
 
         A swept shell whose band fits solves each step exactly with the band's factor
-        (:class:`~warpmask.sim.band_tape.TapedBand`), its contact blocks the projected ones: the
-        map is then smooth wherever the contact set and the chosen step lengths hold (full steps
-        at the end), and its tape gradient tends to the equilibrium's as the steps converge.
+        (:class:`~warpmask.sim.band_tape.TapedBand`), its contact blocks on a fixed schedule:
+        Gauss-Newton's for the first half of the steps (the skin's curvature far from the
+        equilibrium can steer Newton into a worse local minimum), then the projected ones (with
+        the curvature, fast near it).  The map is then smooth wherever the contact set and the
+        chosen step lengths hold (full steps at the end), and its tape gradient tends to the
+        equilibrium's as the steps converge.
         ``tape`` is the tape recording the solve (needed there with ``requires_grad``: the band
         solve records its own backward pass on it).  Otherwise each step is ``cg_iterations``
         iterations of the block-Jacobi PCG with Gauss-Newton contact blocks.  Full steps alone
@@ -745,13 +750,17 @@ class SolverQuasiStatic:
             if requires_grad and tape is None:
                 raise ValueError("a fixed-iteration band solve with requires_grad records on a tape: pass tape=")
             band = TapedBand(self, self.band)
-            kinds = wp.full(m.design_count, int(ContactBlock.PROJECTED), dtype=wp.int32, device=dev)
+            kinds = [
+                wp.full(m.design_count, int(kind), dtype=wp.int32, device=dev)
+                for kind in (ContactBlock.GAUSS_NEWTON, ContactBlock.PROJECTED)
+            ]
         trial_steps = [0.0] + [0.5**k for k in range(FIXED_LINE_SEARCH_STEPS)]
         steps = wp.array(trial_steps, dtype=wp.float64, device=dev)
         constant = [wp.full(m.design_count, a, dtype=wp.float64, device=dev) for a in trial_steps]
         scale = None
-        for _ in range(s.newton_iterations):
-            g, block, energy, _, _ = self.gradient(x, blocks=kinds)
+        for k in range(s.newton_iterations):
+            blocks = None if kinds is None else kinds[int(2 * k >= s.newton_iterations)]
+            g, block, energy, _, _ = self.gradient(x, blocks=blocks)
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=dev)
             if band is not None:
