@@ -41,9 +41,10 @@ from warpmask.geometry.sweep import EXPORT_RESOLUTION, SweptSurface, footprint_c
 from warpmask.geometry.tetmesh import build_topology
 from warpmask.kernels import elastic as elastic_kernels
 from warpmask.kernels import shape_terms as terms_kernels
-from warpmask.sim.measures import Measures, host_measures, measure_arrays
+from warpmask.sim.measures import Measures, measure_arrays, measure_inputs, measures_from_host
 from warpmask.sim.model import Model, State
 from warpmask.sim.profile import part
+from warpmask.sim.read_back import read_back
 from warpmask.sim.solver import SolveMode, SolveReport, SolverQuasiStatic, SolverSettings, SolveStatus
 
 #: The key-profile columns that are design variables (the wall end stays on the connector).
@@ -275,6 +276,7 @@ class DesignMap:
         self.key_profiles0 = np.stack([d.key_profiles for d in model.designs]).astype(np.float64)  # (D, P, 9)
         self.control_points0 = np.stack([d.control_points for d in model.designs]).astype(np.float64)  # (D, K, 3)
         self.initial_volume = wp.clone(self.solver.volume)
+        self.initial_volume_host = self.initial_volume.numpy()
         topo = model.topology
         edge = np.flatnonzero(topo.fixed & (topo.node_ijk[:, 2] == 0))
         curve = None
@@ -470,10 +472,10 @@ class DesignMap:
             bytes0 = solver.allocated_bytes
             with part("shell"), _recording(tape):
                 out, fine_volume, (terms, offset, distance) = self._shell(cp, kp, record)
-                samples = out.sample_profiles.numpy()
-                ratio = solver.volume.numpy() / self.initial_volume.numpy()
-                ratio = np.minimum(ratio.min(axis=1), self.fine.ratio(fine_volume))[:, None]
-                offset_host = offset.numpy()
+                # What the host checks of the shell, in one read-back.
+                shell = read_back(out.sample_profiles, solver.volume, fine_volume, offset)
+                samples, volume, fine_host, offset_host = shell
+                ratio = np.minimum((volume / self.initial_volume_host).min(axis=1), self.fine.ratio(fine_host))[:, None]
                 invalid = _invalid_shells(kp_host, samples, ratio, offset_host, out, self)
             if not any(invalid):
                 break
@@ -513,16 +515,18 @@ class DesignMap:
                     objective, forces, arrays, reported = self._objective(x, terms, record)
             solver.requires_grad = False
             s = solver.settings
-            report = solver.report(x, s.newton_iterations, s.newton_iterations * s.cg_iterations, 0.0)
+            cg = 0 if solver.band is not None else s.newton_iterations * s.cg_iterations
+            report = solver.report(x, s.newton_iterations, cg, 0.0)
         with part("objective and measures"):
-            measures = host_measures(model, arrays, forces, x)
-        per_design = objective.numpy().copy()
+            # Everything the host needs of the equilibrium, in one read-back.
+            inputs = measure_inputs(arrays, forces, x)
+            host = read_back(*inputs, objective, terms, distance, *reported.values())
+            measures = measures_from_host(model, host[: len(inputs)])
+            per_design, term_rows, dist, *reported_rows = host[len(inputs) :]
+            reported = dict(zip(reported, reported_rows))
         problems = _invalid_equilibria(report, measures, per_design, converged=self.method is GradientMethod.ADJOINT)
         reasons = [r or p for r, p in zip(reasons, problems)]
         design_valid = np.array([not r for r in reasons])
-        term_rows = terms.numpy()
-        reported = {name: value.numpy() for name, value in reported.items()}
-        dist = None if distance is None else distance.numpy()
         term_maps, margins = [], []
         for d in range(dc):
             m: Measures = measures[d]
@@ -659,7 +663,7 @@ class DesignMap:
         tape.reset()
 
     def _finish_gradient(self, result: Evaluation, kp: wp.array, cp: wp.array) -> None:
-        rows = self._pack_gradient(kp.grad.numpy(), cp.grad.numpy())
+        rows = self._pack_gradient(*read_back(kp.grad, cp.grad))
         self.solver.requires_grad = False
         finite = np.all(np.isfinite(rows), axis=1)
         for k in np.flatnonzero(~finite & result.design_valid):
@@ -702,7 +706,8 @@ class _FineShell:
         self.active = volume.min(axis=1) > 0.0
         # Ratios to a tenth of the mean at least: a tet that starts nearly flat is not held to its own sliver.
         floor = 0.1 * np.abs(volume).mean(axis=1, keepdims=True)
-        self.initial = wp.array(np.maximum(volume, floor), dtype=wp.float64, device=device)
+        self.initial_host = np.maximum(volume, floor)
+        self.initial = wp.array(self.initial_host, dtype=wp.float64, device=device)
 
     def volumes(self, cp: wp.array, kp: wp.array, *, requires_grad: bool = False) -> wp.array:
         """Signed rest volumes (D, M) [mm^3] of the fine shell's tets."""
@@ -719,9 +724,9 @@ class _FineShell:
         )
         return volume
 
-    def ratio(self, volume: wp.array) -> np.ndarray:
-        """Least V / V0 per design (inf where the fine check is off)."""
-        return np.where(self.active, (self.sign * volume.numpy() / self.initial.numpy()).min(axis=1), np.inf)
+    def ratio(self, volume: np.ndarray) -> np.ndarray:
+        """Least V / V0 per design (inf where the fine check is off), ``volume`` (D, M) [mm^3] on the host."""
+        return np.where(self.active, (self.sign * volume / self.initial_host).min(axis=1), np.inf)
 
 
 def _row(array: wp.array | None, k: int, keep: bool) -> wp.array | None:

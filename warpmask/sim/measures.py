@@ -15,6 +15,7 @@ import numpy as np
 import warp as wp
 
 from warpmask.kernels import measures as measure_kernels
+from warpmask.sim.read_back import read_back
 from warpmask.sim.resolved_measures import ResolvedMeasures, resolved_measures
 
 DEFAULT_LEAK_WEIGHT = 111.0  # lambda of Eq. 12
@@ -129,10 +130,19 @@ def compute_measures(
 
 def host_measures(model, arrays: MeasureArrays, forces: wp.array, positions: wp.array) -> list[Measures]:
     """Read the measures of every design back to the host (``forces`` and ``positions``: the
-    (D, N) vec3d arrays they were computed from)."""
-    vf, va, leak, comf = (a.numpy() for a in (arrays.v_force, arrays.v_contact, arrays.leak, arrays.comfort))
-    fs, as_, pr, f = arrays.force_sum.numpy(), arrays.area_sum.numpy(), arrays.pressure.numpy(), forces.numpy()
-    x, area = positions.numpy(), arrays.area.numpy()
+    (D, N) vec3d arrays they were computed from), with one read-back."""
+    return measures_from_host(model, read_back(*measure_inputs(arrays, forces, positions)))
+
+
+def measure_inputs(arrays: MeasureArrays, forces: wp.array, positions: wp.array) -> list[wp.array]:
+    """The device arrays :func:`measures_from_host` needs, in its order (to read with others)."""
+    a = arrays
+    return [a.v_force, a.v_contact, a.leak, a.comfort, a.force_sum, a.area_sum, a.pressure, forces, positions, a.area]
+
+
+def measures_from_host(model, host: list[np.ndarray]) -> list[Measures]:
+    """The measures of every design from the host copies of :func:`measure_inputs`' arrays."""
+    vf, va, leak, comf, fs, as_, pr, f, x, area = host
     grid = model.topology.surface_grid
     surface = grid[:, 1:].ravel()
     result = []

@@ -46,6 +46,7 @@ from warpmask.sim.device_newton import DeviceNewton, NewtonControl
 from warpmask.sim.material import ElasticHessian, MaterialModel
 from warpmask.sim.model import Model, State
 from warpmask.sim.pcg import CHUNK, HESSIAN_KERNELS, PcgWorkspace
+from warpmask.sim.read_back import read_back
 
 FIXED_LINE_SEARCH_STEPS = 12  # trial steps 1, 1/2, ..., 1/2048 of the fixed-iteration solve
 # [N/mm]: the least weight whose measures are within 5 % of a stiff limit (docs/contact_weight.md).
@@ -446,22 +447,27 @@ class SolverQuasiStatic:
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_kernel, dim=r.shape, inputs=[minus], outputs=[r], device=m.device)
             exact = self._elastic_hessian(exact=True)
+
+            def applied(lam):  # H lam [N], read back with rhs in one read-back
+                hl = self._zeros(wp.vec3d)
+                wp.launch(
+                    pcg_kernels.hessian_apply_kernel,
+                    dim=r.shape,
+                    inputs=[m.fixed, lam, self._minus_hessian(x, lam, exact), block],
+                    outputs=[hl],
+                    device=m.device,
+                )
+                return read_back(r, hl)
+
             lam, _, _ = self._cg(x, r, block, iterations, tolerance, band=True, hessian=exact)
-            if self.band is not None and not np.isfinite(lam.numpy()).all():
+            rn, hn = applied(lam)
+            if self.band is not None and not np.isfinite(hn).all():
                 # K plus the exact contact blocks is not positive definite there: no Cholesky
                 # factor; the block-Jacobi PCG (conjugate gradients need no definiteness to start).
                 lam, _, _ = self._cg(x, r, block, iterations, tolerance, hessian=exact)
-            hl = self._zeros(wp.vec3d)
-            wp.launch(
-                pcg_kernels.hessian_apply_kernel,
-                dim=r.shape,
-                inputs=[m.fixed, lam, self._minus_hessian(x, lam, exact), block],
-                outputs=[hl],
-                device=m.device,
-            )
+                rn, hn = applied(lam)
         finally:
             self._grad = grad
-        rn, hn = r.numpy(), hl.numpy()
         scale = np.linalg.norm(rn)
         return lam, float(np.linalg.norm(rn - hn) / scale) if scale > 0 else 0.0
 
