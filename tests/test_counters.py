@@ -41,11 +41,11 @@ def test_a_fit_reports_its_device_work(tmp_path):
     fit = json.loads((out / "fit.json").read_text())
     work, solve = fit["device_work"], fit["solve"]
     # The Newton loop decides on the device: one graph holds its steps after the first (whose
-    # launches load the kernels), and the counts and the report come back in two reads, however
+    # launches load the kernels), and the counts and the report come back in one read, however
     # many steps it took (the host loop reads several times a step: tests/test_device_newton.py).
     assert solve["newton_control"] == "device-graph"
     assert work["graph_launches"] == 1
-    assert work["read_backs"] == 2 < solve["newton_iterations"]
+    assert work["read_backs"] == 1 < solve["newton_iterations"]
     assert work["kernel_launches"] > 5 * solve["newton_iterations"] > 0
     assert np.isfinite(list(work.values())).all()
 

@@ -63,9 +63,9 @@ def test_the_device_loop_takes_the_host_loops_steps_and_reads_back_twice(setup, 
     with count_device_work() as stepwise:
         host[0].solve(model.state())
     # The host loop reads the residual, the slopes and the step back every Newton step; the device
-    # loop reads its counts and the report's table once each.
+    # loop reads its counts and the report's table back together, once.
     assert stepwise.read_backs >= 3 * report.newton_iterations
-    assert graph.read_backs == 2 and graph.graph_launches == 1
+    assert graph.read_backs == 1 and graph.graph_launches == 1
     assert graph.kernel_launches < stepwise.kernel_launches / 10
 
 

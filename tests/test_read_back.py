@@ -37,8 +37,8 @@ def test_read_back_returns_what_numpy_does_with_one_read():
     assert read_back(None, None) == [None, None]
 
 
-def test_a_design_evaluation_reads_back_six_times_with_its_gradient_and_four_without():
-    # Two for the solve (its counts and its report), one for the shell's checks, one for the
+def test_a_design_evaluation_reads_back_five_times_with_its_gradient_and_three_without():
+    # One for the solve (its counts with its report), one for the shell's checks, one for the
     # measures, objective and terms at the equilibrium; with the adjoint gradient one for the
     # adjoint solve's residual and one for the gradient.
     design_map = DesignMap(coarse_setup().model, solver_settings=SolverSettings(tolerance=1e-8))
@@ -49,4 +49,4 @@ def test_a_design_evaluation_reads_back_six_times_with_its_gradient_and_four_wit
     with count_device_work() as without:
         plain = design_map.evaluate(z + 0.001)
     assert result.valid and plain.objective == pytest.approx(result.objective, rel=1e-9)
-    assert (with_gradient.read_backs, without.read_backs) == (6, 4)
+    assert (with_gradient.read_backs, without.read_backs) == (5, 3)

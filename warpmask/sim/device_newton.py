@@ -10,7 +10,7 @@ preallocated buffers, so it can run
 
 * as a graph with a loop node on the device's flag (``wp.capture_while``; a CUDA graph with a
   conditional node from CUDA 12.4, Warp's CPU graph on the CPU), replayed: no read-back until
-  the counts at the end (:attr:`NewtonControl.GRAPH`; a workspace's first solve takes its first
+  the counts at the end, read with the solve report's table (:attr:`NewtonControl.GRAPH`; a workspace's first solve takes its first
   step as launches, which load the kernels a capture cannot);
 * as one graph of a Newton step, launched while the flag read back between steps says so, where
   the CUDA driver has no conditional nodes (:attr:`NewtonControl.STEP_GRAPHS`; band steps only:
@@ -37,6 +37,7 @@ from warpmask.kernels import line_search as line_search_kernels
 from warpmask.kernels import newton_control as control_kernels
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.kernels import pressure as pressure_kernels
+from warpmask.sim.read_back import read_back
 
 
 class NewtonControl(Enum):
@@ -92,10 +93,11 @@ class DeviceNewton:
         self._loading = False  # a step run to load the kernels: its conditional parts run unread
 
     # -- the solve --------------------------------------------------------------------------------
-    def solve(self, x: wp.array, *, band: bool) -> tuple[wp.array, int, int, int, NewtonControl]:
+    def solve(self, x: wp.array, *, band: bool, summary=None) -> tuple:
         """Newton to the solver's tolerance from ``x`` ((D, N) vec3d [mm], fixed nodes pinned),
         each step solved by the ``band`` or else by the PCG; returns the positions (a new array),
-        the Newton steps, the band solves, the PCG iterations and how it ran."""
+        the Newton steps, the band solves, the PCG iterations, how it ran and the host copy of
+        ``summary(positions)`` (a device array, read back with the loop's counts; None without)."""
         dev = wp.get_device(self.device)
         self._band = band
         wp.copy(self.x, x)
@@ -128,8 +130,9 @@ class DeviceNewton:
                 while self.loop.numpy()[0]:
                     wp.capture_launch(step)
                 control = NewtonControl.STEP_GRAPHS
-        newton, band_solves, cg = (int(v) for v in self.loop.numpy()[1:])
-        return wp.clone(self.x), newton, band_solves, cg, control
+        counts, table = read_back(self.loop, None if summary is None else summary(self.x))
+        newton, band_solves, cg = (int(v) for v in counts[1:])
+        return wp.clone(self.x), newton, band_solves, cg, control, table
 
     def _repeat_while(self, flag: wp.array, body) -> None:
         """``body()`` while ``flag[0]`` (which it updates) is nonzero: a loop node inside a

@@ -13,7 +13,7 @@ Two modes (:class:`SolveMode`):
 * ``TOLERANCE``: Newton until the relative residual ||f_free|| / ||f_contact|| is below
   ``tolerance``, inner PCG to a relative reduction ``cg_tolerance``, backtracking on the energy;
   for the linear material the loop's decisions are made on the device, so the whole solve is
-  one graph and reads back twice (:mod:`warpmask.sim.device_newton`);
+  one graph and reads back once (:mod:`warpmask.sim.device_newton`);
 * ``FIXED``: exactly ``newton_iterations`` Newton steps (exact band solves, else ``cg_iterations``
   PCG iterations each), each taking the least-energy step of {1, 1/2, ..., 1/2048, 0} chosen on
   the device, with no read-back, so the whole solve can be recorded on a ``wp.Tape`` or captured
@@ -600,14 +600,17 @@ class SolverQuasiStatic:
         band = self.band is not None
         solves = self._band_solves()
         self._controls = []
-        x, newton, cg_total = self._newton(state.positions, band=band)
-        report = self.report(x, newton, cg_total, time.perf_counter() - start)
+        x, newton, cg_total, table = self._newton(state.positions, band=band, summary=True)
+        if table is None:
+            report = self.report(x, newton, cg_total, time.perf_counter() - start)
+        else:  # read back with the device loop's counts
+            report = self._report_from(table, newton, cg_total, time.perf_counter() - start)
         stalled = report.relative_residual > s.tolerance
         if band and stalled.any():
             # Exact Newton steps can walk into a trap of a contact field with a cliff (beside the
             # rim of a hole in the scan, where the contact stops); the designs that stalled start
             # again with the block-Jacobi PCG, whose inexact steps (Eisenstat-Walker) do not.
-            x, more_newton, more_cg = self._newton(self._select(stalled, state.positions, x), band=False)
+            x, more_newton, more_cg, _ = self._newton(self._select(stalled, state.positions, x), band=False)
             newton, cg_total = newton + more_newton, cg_total + more_cg
             report = self.report(x, newton, cg_total, time.perf_counter() - start)
         stalled = np.array([st in (SolveStatus.NOT_CONVERGED, SolveStatus.NON_FINITE) for st in report.status])
@@ -633,7 +636,7 @@ class SolverQuasiStatic:
         try:
             for factor in CONTACT_CONTINUATION:
                 self.contact.set_weights(np.where(stalled[:, None], factor * weights, weights))
-                restart, more_newton, more_cg = self._newton(restart, band=band)
+                restart, more_newton, more_cg, _ = self._newton(restart, band=band)
                 newton, cg = newton + more_newton, cg + more_cg
         finally:
             self.contact.set_weights(weights)
@@ -656,12 +659,14 @@ class SolverQuasiStatic:
         """Exact band solves made so far by this solver's workspace (0 before it has one)."""
         return self._workspace.band_solves if self._workspace is not None else 0
 
-    def _newton(self, x: wp.array, *, band: bool):
-        """Newton to tolerance from ``x``; returns the positions and the Newton and PCG iterations."""
+    def _newton(self, x: wp.array, *, band: bool, summary: bool = False):
+        """Newton to tolerance from ``x``; returns the positions, the Newton and PCG iterations and,
+        with ``summary`` where the loop ran on the device, the report's table of the positions
+        (:meth:`_summary_table`, read back with the loop's counts; else None)."""
         s = self.settings
         m = self.model
         if s.device_control and not self._neo_hookean and not self._grad and s.cg_iterations % CHUNK == 0:
-            return self._newton_on_device(x, band=band)
+            return self._newton_on_device(x, band=band, summary=summary)
         self._controls.append(NewtonControl.HOST.value)
         # Every choice below is made per design, so a design of a batch takes the Newton steps
         # it takes alone (a batch-wide choice would make its equilibrium depend on the others
@@ -714,18 +719,20 @@ class SolverQuasiStatic:
             x_new = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[x_new], device=m.device)
             x = x_new
-        return x, newton, cg_total
+        return x, newton, cg_total, None
 
-    def _newton_on_device(self, x: wp.array, *, band: bool):
+    def _newton_on_device(self, x: wp.array, *, band: bool, summary: bool):
         """:meth:`_newton` of the linear model, its control on the device (:class:`DeviceNewton`)."""
         if self._workspace is None:
             self._workspace = PcgWorkspace(self, graphs=self.settings.cuda_graphs, band=self.band)
         if self._device_newton is None:
             self._device_newton = DeviceNewton(self, self._workspace)
-        x, newton, band_solves, cg, control = self._device_newton.solve(x, band=band and self.band is not None)
+        x, newton, band_solves, cg, control, table = self._device_newton.solve(
+            x, band=band and self.band is not None, summary=self._summary_table if summary else None
+        )
         self._workspace.band_solves += band_solves
         self._controls.append(control.value)
-        return x, newton, cg
+        return x, newton, cg, table
 
     def iterate_fixed(self, x: wp.array, *, requires_grad: bool = False, tape: wp.Tape | None = None) -> wp.array:
         """Exactly ``newton_iterations`` Newton steps from ``x`` (the fixed nodes stay where ``x``
@@ -879,6 +886,11 @@ class SolverQuasiStatic:
 
     def report(self, x: wp.array, newton: int, cg: int, seconds: float) -> SolveReport:
         """The residual, penetration and status of positions ``x`` (one read-back)."""
+        return self._report_from(self._summary_table(x).numpy(), newton, cg, seconds)
+
+    def _summary_table(self, x: wp.array) -> wp.array:
+        """(D, 6) on the device: the residual's squared parts, the deepest phi [mm], a non-finite
+        flag and the energy [N mm] at ``x`` (``kernels/newton_control.py``'s solve summary)."""
         m = self.model
         g, _, energy, phi, f = self.gradient(x)
         summary = wp.zeros((m.design_count, 6), dtype=wp.float64, device=m.device)
@@ -896,7 +908,11 @@ class SolverQuasiStatic:
             outputs=[summary],
             device=m.device,
         )
-        table = summary.numpy()
+        return summary
+
+    def _report_from(self, table: np.ndarray, newton: int, cg: int, seconds: float) -> SolveReport:
+        """The :class:`SolveReport` of a :meth:`_summary_table` read back to the host."""
+        m = self.model
         rel, res, contact = _relative_residual(table[:, :3])
         status = []
         for d in range(m.design_count):
