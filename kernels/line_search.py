@@ -87,3 +87,26 @@ def select_trial_kernel(
                 lower = a
         chosen = wp.where(armijo > ZERO, armijo, lower)
     step_out[d] = chosen
+
+
+@wp.kernel
+def trial_energy_kernel(
+    # Inputs:
+    steps: wp.array(dtype=wp.float64),
+    energy: wp.array(dtype=wp.float64),
+    force_dot_p: wp.array(dtype=wp.float64),
+    half_pkp: wp.array(dtype=wp.float64),
+    contact_energy: wp.array2d(dtype=wp.float64),
+    # Outputs:
+    table_out: wp.array2d(dtype=wp.float64),
+):
+    """E(x + a_k p) [N mm] of every trial k (slot 0: E(x) itself), in closed form for the
+    non-contact part and from ``contact_energy`` (D, T) for the contact (the fixed-iteration
+    solve's table of trial energies)."""
+    d, k = wp.tid()
+    if k == 0:
+        table_out[d, k] = energy[d]
+    else:
+        a = steps[k]
+        base = energy[d] - contact_energy[d, 0]  # U(x)
+        table_out[d, k] = base - a * force_dot_p[d] + a * a * half_pkp[d] + contact_energy[d, k]

@@ -56,3 +56,21 @@ def test_a_fit_reads_back_three_times_a_newton_step_or_less():
     assert report.converged and report.newton_iterations > 2
     # The residual, the slope and the step taken a Newton step, the report's state at the end.
     assert work.read_backs <= 3 * (report.newton_iterations + 1) + 6, (work, report.newton_iterations)
+
+
+def test_the_fixed_solve_s_closed_form_trial_energies_match_evaluated_ones(solver):
+    """The fixed-iteration solve's table of trial energies (closed form but for the contact)
+    against the energy evaluated at every trial point, from rest, where the steps cross the skin."""
+    model = solver.model
+    x = model.state().positions
+    g, block, energy, phi, f = solver.gradient(x)
+    r = wp.zeros_like(g)
+    wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[model.fixed, g], outputs=[r], device="cpu")
+    p, _, _ = solver._cg(x, r, block, 400, 1e-8, band=True)
+    trials = [0.0] + [0.5**k for k in range(12)]
+    steps = wp.array(trials, dtype=wp.float64)
+    constant = [wp.full(model.design_count, a, dtype=wp.float64) for a in trials]
+    closed = solver._trial_table(x, p, f, energy, steps).numpy()
+    evaluated = solver._trial_table_evaluated(x, p, energy, constant).numpy()
+    assert np.ptp(evaluated) > 1e-3 * np.abs(evaluated).max()  # the trials differ
+    np.testing.assert_allclose(closed, evaluated, rtol=1e-10, atol=1e-10 * np.abs(evaluated).max())

@@ -120,6 +120,8 @@ def run_case(case: dict, runs: Path, args) -> dict:
         row["placement"] = placement_cells(data["placement"])
     if data.get("profile_s"):
         row["profile_s"] = data["profile_s"]
+    if data.get("device_work"):
+        row["device_work_per_step"] = data["device_work"]["per_step"]
     if args.no_compare:
         return row
     row["compare"] = run_compare(case, folder, args)
@@ -361,10 +363,11 @@ def profile_table(rows: list) -> list:
         "## Where each design's time goes (`design.json` profile, `warpmask.sim.profile`)",
         "",
         "Seconds per part, the device synchronised at each part's boundaries; in brackets the forward solves and "
-        "gradients inside the part (from-rest checks included).",
+        "gradients inside the part (from-rest checks included). A step's device work: kernel launches, graph "
+        "launches and host read-backs per optimisation step (`design.json`'s `device_work`, the GPU's latency floor).",
         "",
-        "| case | " + " | ".join(columns) + " | other | total [s] |",
-        "|---|" + "---:|" * (len(columns) + 2),
+        "| case | " + " | ".join(columns) + " | other | total [s] | launches / graphs / read-backs a step |",
+        "|---|" + "---:|" * (len(columns) + 3),
     ]
     for r in profiled:
         p = r["profile_s"]
@@ -376,7 +379,9 @@ def profile_table(rows: list) -> list:
                 continue
             parts = [sum(v for k, v in within.items() if k.endswith("/" + name)) for name in inner]
             cells.append(f"{sum(within.values()):.1f} ({parts[0]:.1f} solve, {parts[1]:.1f} gradient)")
-        lines.append(f"| {r['label']} | " + " | ".join(cells) + f" | {p['other']:.2f} | {p['total']:.1f} |")
+        w = r.get("device_work_per_step")
+        work = f"{w['kernel_launches']:.0f} / {w['graph_launches']:.0f} / {w['read_backs']:.0f}" if w else "-"
+        lines.append(f"| {r['label']} | " + " | ".join(cells) + f" | {p['other']:.2f} | {p['total']:.1f} | {work} |")
     return lines
 
 

@@ -36,7 +36,7 @@ class DesignSettings:
     adjoint path only: the tape's fixed-iteration solve does not reach one from rest).
     ``tape_newton_iterations``: the Newton steps of the fixed-iteration solve the tape path
     records, warm-started from the last accepted design (a swept shell: exact band steps, whose
-    tape gradient agrees with the adjoint to about 2e-7 at 16 on the default scene,
+    tape gradient agrees with the adjoint to 6e-7 at 16 on the default scene,
     docs/gradients.md); ``tape_cg_iterations``: the PCG iterations of each step where the band
     does not fit.
     """

@@ -109,11 +109,13 @@ class Contact:
         *,
         energy: wp.array,
         residual_squared: wp.array,
+        record_tape: bool = True,
     ) -> None:
         """At x + a_k p for every trial step a_k of ``steps`` (T,): add the contact energy [N mm]
         into ``energy`` (D, T) and the squared out-of-balance force [N^2] into
         ``residual_squared`` (D, T), the non-contact forces along the step being ``force`` +
-        a_k ``minus_kp`` (``kernels/line_search.py``)."""
+        a_k ``minus_kp`` (``kernels/line_search.py``).  ``record_tape`` off: not on a tape
+        recording (a choice of step, which has no derivative)."""
         m = self.model
         wp.launch(
             line_search_kernels.trial_contact_kernel,
@@ -121,6 +123,7 @@ class Contact:
             inputs=[*self._field(), wp.float64(self.settings.max_distance), steps, x, p, force, minus_kp],
             outputs=[energy, residual_squared],
             device=m.device,
+            record_tape=record_tape,
         )
 
     def as_solved(self, design: int = 0) -> dict:

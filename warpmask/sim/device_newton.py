@@ -10,8 +10,9 @@ preallocated buffers, so it can run
 
 * as a graph with a loop node on the device's flag (``wp.capture_while``; a CUDA graph with a
   conditional node from CUDA 12.4, Warp's CPU graph on the CPU), replayed: no read-back until
-  the counts at the end, read with the solve report's table (:attr:`NewtonControl.GRAPH`; a workspace's first solve takes its first
-  step as launches, which load the kernels a capture cannot);
+  the counts at the end, read with the solve report's table (:attr:`NewtonControl.GRAPH`; a
+  workspace's first solve takes its first step as launches, which load the kernels a capture
+  cannot);
 * as one graph of a Newton step, launched while the flag read back between steps says so, where
   the CUDA driver has no conditional nodes (:attr:`NewtonControl.STEP_GRAPHS`; band steps only:
   the PCG's own loop needs one, so there the PCG path runs as launches);

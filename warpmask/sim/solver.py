@@ -773,7 +773,7 @@ class SolverQuasiStatic:
         scale = None
         for k in range(s.newton_iterations):
             blocks = None if kinds is None else kinds[int(2 * k >= s.newton_iterations)]
-            g, block, energy, _, _ = self.gradient(x, blocks=blocks)
+            g, block, energy, _, f = self.gradient(x, blocks=blocks)
             r = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.negate_masked_kernel, dim=r.shape, inputs=[m.fixed, g], outputs=[r], device=dev)
             if band is not None:
@@ -782,28 +782,75 @@ class SolverQuasiStatic:
                 fixed_k = self._elastic_hessian(fixed=True)
                 p, _, scale = self._cg(x, r, block, s.cg_iterations, None, scale, hessian=fixed_k)
             # Line search on the device: the least energy among a fixed set of steps.
-            table = self._zeros(wp.float64, (m.design_count, len(trial_steps)))
-            wp.launch(
-                pcg_kernels.store_energy_kernel, dim=m.design_count, inputs=[energy, 0], outputs=[table], device=dev
-            )
-            for k in range(1, len(trial_steps)):
-                trial = self._zeros(wp.vec3d)
-                wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, constant[k]], outputs=[trial], device=dev)
-                wp.launch(
-                    pcg_kernels.store_energy_kernel,
-                    dim=m.design_count,
-                    inputs=[self.gradient(trial)[2], k],
-                    outputs=[table],
-                    device=dev,
-                )
+            if self._neo_hookean:
+                table = self._trial_table_evaluated(x, p, energy, constant)
+            else:
+                table = self._trial_table(x, p, f, energy, steps)
             step = self._zeros(wp.float64, (m.design_count,))
             wp.launch(
-                pcg_kernels.select_step_kernel, dim=m.design_count, inputs=[table, steps], outputs=[step], device=dev
+                pcg_kernels.select_step_kernel,
+                dim=m.design_count,
+                inputs=[table, steps],
+                outputs=[step],
+                device=dev,
+                record_tape=False,  # a choice among fixed steps: no derivative
             )
             x_new = self._zeros(wp.vec3d)
             wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, step], outputs=[x_new], device=dev)
             x = x_new
         return x
+
+    def _trial_table(self, x: wp.array, p: wp.array, f: wp.array, energy: wp.array, steps: wp.array) -> wp.array:
+        """(D, T) E(x + a_k p) [N mm] of the linear model at every step a_k of ``steps`` (slot 0:
+        E(x)), in closed form but for the contact (``kernels/line_search.py``), ``f`` the
+        non-contact forces [N] and ``energy`` E [N mm] at ``x``.  Off the tape and without
+        gradient buffers: the energies only choose a step."""
+        m = self.model
+        dev = m.device
+        d, t = m.design_count, steps.shape[0]
+        minus_kp = wp.zeros((d, m.node_count), dtype=wp.vec3d, device=dev)
+        half_pkp, force_dot_p = (wp.zeros(d, dtype=wp.float64, device=dev) for _ in range(2))
+        contact, residual, table = (wp.zeros((d, t), dtype=wp.float64, device=dev) for _ in range(3))
+        wp.launch(
+            elastic_kernels.elastic_forces_kernel,
+            dim=(d, m.tet_count),
+            inputs=[*self._tet_inputs(), p],
+            outputs=[minus_kp, half_pkp],
+            device=dev,
+            record_tape=False,
+        )
+        wp.launch(
+            pcg_kernels.dot_kernel, dim=x.shape, inputs=[f, p], outputs=[force_dot_p], device=dev, record_tape=False
+        )
+        self.contact.trials(x, p, steps, f, minus_kp, energy=contact, residual_squared=residual, record_tape=False)
+        wp.launch(
+            line_search_kernels.trial_energy_kernel,
+            dim=(d, t),
+            inputs=[steps, energy, force_dot_p, half_pkp, contact],
+            outputs=[table],
+            device=dev,
+            record_tape=False,
+        )
+        return table
+
+    def _trial_table_evaluated(self, x: wp.array, p: wp.array, energy: wp.array, constant: list) -> wp.array:
+        """:meth:`_trial_table` by evaluating the energy at every trial (the Neo-Hookean model's
+        energy has no closed form along the step); ``constant`` the (D,) step arrays."""
+        m = self.model
+        dev = m.device
+        table = self._zeros(wp.float64, (m.design_count, len(constant)))
+        wp.launch(pcg_kernels.store_energy_kernel, dim=m.design_count, inputs=[energy, 0], outputs=[table], device=dev)
+        for k in range(1, len(constant)):
+            trial = self._zeros(wp.vec3d)
+            wp.launch(pcg_kernels.axpy_kernel, dim=x.shape, inputs=[x, p, constant[k]], outputs=[trial], device=dev)
+            wp.launch(
+                pcg_kernels.store_energy_kernel,
+                dim=m.design_count,
+                inputs=[self.gradient(trial)[2], k],
+                outputs=[table],
+                device=dev,
+            )
+        return table
 
     def _line_search_on_device(self, x, p, f, energy, r0: np.ndarray, slope: np.ndarray, *, active: np.ndarray):
         """:meth:`_line_search` for the linear model, every trial at once on the device
