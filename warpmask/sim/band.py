@@ -139,6 +139,19 @@ def _slice_nodes(topology, j: int) -> np.ndarray:
     return np.flatnonzero(~topology.fixed & (topology.node_ijk[:, 1] == j))
 
 
+def assemble_stiffness(solver, layout: BandLayout, diagonal: wp.array, upper: wp.array, seam: wp.array) -> None:
+    """K's band of the solver's rest shape into ``diagonal``, ``upper`` (D, S, B, B) and ``seam``
+    (D, B, B) [N/mm] (zeroed; on a tape the launch is recorded, so gradients reach the rest shape)."""
+    m = solver.model
+    wp.launch(
+        band_kernels.band_stiffness_kernel,
+        dim=(m.design_count, m.tet_count),
+        inputs=[*solver._tet_inputs(), layout.node_slice, layout.node_slot],
+        outputs=[diagonal, upper, seam],
+        device=m.device,
+    )
+
+
 class BandFactor:
     """K's band for one rest shape of a solver, and the factor of K + C (preallocated buffers).
 
@@ -162,13 +175,7 @@ class BandFactor:
         self._projected = None  # (diagonal, upper, seam) of H+(x), allocated at first use
         self._factor = band_kernels.factor_kernel(b)
         self._solve = band_kernels.solve_kernel(b)
-        wp.launch(
-            band_kernels.band_stiffness_kernel,
-            dim=(d, m.tet_count),
-            inputs=[*solver._tet_inputs(), layout.node_slice, layout.node_slot],
-            outputs=[self.diagonal, self.upper, self.seam],
-            device=m.device,
-        )
+        assemble_stiffness(solver, layout, self.diagonal, self.upper, self.seam)
 
     def assemble_projected(self, solver, x: wp.array) -> None:
         """The band of the Neo-Hookean projected Hessian H+(x) (``x`` (D, N) vec3d [mm]) into

@@ -21,7 +21,7 @@ from __future__ import annotations
 import warp as wp
 
 from warpmask.kernels import band_solve as band_kernels
-from warpmask.sim.band import BLOCK_DIM, BandLayout
+from warpmask.sim.band import BLOCK_DIM, BandLayout, assemble_stiffness
 
 
 class TapedBand:
@@ -42,13 +42,7 @@ class TapedBand:
         self.running = wp.ones(d, dtype=wp.int32, device=m.device)
         self._factor = band_kernels.factor_kernel(b)
         self._solve = band_kernels.solve_kernel(b)
-        wp.launch(
-            band_kernels.band_stiffness_kernel,
-            dim=(d, m.tet_count),
-            inputs=[*solver._tet_inputs(), layout.node_slice, layout.node_slot],
-            outputs=[self.diagonal, self.upper, self.seam],
-            device=m.device,
-        )
+        assemble_stiffness(solver, layout, self.diagonal, self.upper, self.seam)
 
     def solve(self, contact_block: wp.array, r: wp.array, tape: wp.Tape | None) -> wp.array:
         """(K + C)^-1 ``r`` on the free nodes (zero on the fixed ones): C ``contact_block``
