@@ -21,7 +21,7 @@ from warpmask.kernels import pcg as pcg_kernels
 from warpmask.sim.band import BandFactor, band_check, random_band, solve_band
 from warpmask.sim.band_tape import TapedBand
 from warpmask.sim.material import ElasticHessian, MaterialModel
-from warpmask.sim.solver import Preconditioner, SolverQuasiStatic, SolverSettings
+from warpmask.sim.solver import Preconditioner, SolveMode, SolverQuasiStatic, SolverSettings
 
 RES = ShellResolution(n_u=7, n_t=30, n_h=2)  # 6 x 2 free nodes a slice: 36 unknowns
 
@@ -246,3 +246,16 @@ def test_the_taped_band_solve_differentiates_x_equal_m_inverse_b_exactly(shell):
     taped = float(np.sum(rest.grad.numpy() * move))
     assert abs(fd) > 1e-6 * abs(value)  # the rest shape matters
     assert taped == pytest.approx(fd, rel=1e-6)
+
+
+def test_a_fixed_solve_of_band_steps_reaches_the_tolerance_solve_s_equilibrium_from_rest(shell):
+    """Fixed-iteration band steps (Gauss-Newton blocks, then the projected ones) from rest, where
+    the cushion starts deep in the skin, land on the tolerance solve's equilibrium."""
+    reference, report = SolverQuasiStatic(shell, SolverSettings(tolerance=1e-10)).solve(shell.state())
+    assert report.converged
+    fixed = SolverQuasiStatic(shell, SolverSettings(mode=SolveMode.FIXED, newton_iterations=30))
+    state, fixed_report = fixed.solve(shell.state())
+    assert fixed_report.band_solves == 30 and fixed_report.cg_iterations == 0
+    assert fixed_report.relative_residual[0] < 1e-6, fixed_report.relative_residual
+    distance = np.abs(state.positions.numpy() - reference.positions.numpy()).max()
+    assert distance < 1e-4, distance
