@@ -89,6 +89,32 @@ def test_an_invalid_design_in_a_batch_leaves_the_others_alone():
     )
 
 
+def test_a_from_rest_check_of_some_designs_of_a_batch_solves_only_those_from_rest():
+    """The checked design lands where a check of the whole batch puts it; the other one starts at
+    its own equilibrium and stays there (no Newton step from rest for a design not checked)."""
+    model, _ = _batch([_scene(s) for s in SIZES])
+    design_map = DesignMap(model, solver_settings=SolverSettings(tolerance=1e-8), coupling=Coupling.INDEPENDENT)
+    z = 0.2 * np.random.default_rng(1).normal(size=(2, design_map.variable_count))
+    warm = design_map.evaluate(z, True)
+    evaluate = design_map.evaluate
+
+    def from_rest(mask):  # the check's own solve: the first evaluation it makes
+        seen = []
+        design_map.evaluate = lambda *a, **k: seen.append(evaluate(*a, **k)) or seen[-1]
+        try:
+            design_map.check_from_rest(warm, mask)
+        finally:
+            del design_map.evaluate
+        return seen[0]
+
+    some, every = from_rest(np.array([True, False])), from_rest(None)
+    assert some.per_design[0] == pytest.approx(every.per_design[0], rel=1e-9)  # design 0 from rest, both times
+    np.testing.assert_allclose(some.positions.numpy()[0], every.positions.numpy()[0], rtol=0, atol=1e-9)
+    # Design 1 started at its equilibrium and stayed there.
+    np.testing.assert_allclose(some.positions.numpy()[1], warm.positions.numpy()[1], rtol=0, atol=1e-9)
+    assert some.per_design[1] == pytest.approx(warm.per_design[1], rel=1e-12)
+
+
 def _faces(tmp_path, n_good=2):
     folder = tmp_path / "faces"
     folder.mkdir()

@@ -430,7 +430,13 @@ class DesignMap:
         # Telling two equilibria apart needs far less than the adjoint's residual; a switch is re-solved to it below.
         self.solver.settings = replace(settings, tolerance=max(settings.tolerance, CHECK_TOLERANCE))
         try:
-            rest = self.evaluate(evaluation.z, from_rest=True)
+            if self.coupling is Coupling.INDEPENDENT and not mask.all() and evaluation.positions is not None:
+                # Only the checked designs start from rest; the others start at their equilibrium,
+                # converged at once (each design's solve is its own), so they cost no Newton steps.
+                start = self.solver.select_positions(mask, evaluation.rest, evaluation.positions)
+                rest = self.evaluate(evaluation.z, initial=start)
+            else:
+                rest = self.evaluate(evaluation.z, from_rest=True)
         finally:
             self.solver.settings = settings
         if self.coupling is Coupling.SHARED:

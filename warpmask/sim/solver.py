@@ -610,7 +610,7 @@ class SolverQuasiStatic:
             # Exact Newton steps can walk into a trap of a contact field with a cliff (beside the
             # rim of a hole in the scan, where the contact stops); the designs that stalled start
             # again with the block-Jacobi PCG, whose inexact steps (Eisenstat-Walker) do not.
-            x, more_newton, more_cg, _ = self._newton(self._select(stalled, state.positions, x), band=False)
+            x, more_newton, more_cg, _ = self._newton(self.select_positions(stalled, state.positions, x), band=False)
             newton, cg_total = newton + more_newton, cg_total + more_cg
             report = self.report(x, newton, cg_total, time.perf_counter() - start)
         stalled = np.array([st in (SolveStatus.NOT_CONVERGED, SolveStatus.NON_FINITE) for st in report.status])
@@ -630,7 +630,7 @@ class SolverQuasiStatic:
         A stiff penalty where the flap's edge meets a concave crease of the skin (the nose-cheek
         fold) makes a contact energy whose Newton steps from rest find no descent; a soft one
         lets the edge slide out of the fold first, and each raise is a small correction."""
-        restart = self._select(stalled, start, x)
+        restart = self.select_positions(stalled, start, x)
         weights = self.contact.weights_host.copy()
         newton = cg = 0
         try:
@@ -642,7 +642,7 @@ class SolverQuasiStatic:
             self.contact.set_weights(weights)
         return restart, newton, cg
 
-    def _select(self, mask: np.ndarray, chosen: wp.array, other: wp.array) -> wp.array:
+    def select_positions(self, mask: np.ndarray, chosen: wp.array, other: wp.array) -> wp.array:
         """Per design, ``chosen`` where ``mask`` (D,) is true and ``other`` elsewhere ((D, N) vec3d)."""
         out = self._zeros(wp.vec3d)
         flags = wp.array(np.asarray(mask).astype(np.int32), dtype=wp.int32, device=self.model.device)
@@ -708,7 +708,7 @@ class SolverQuasiStatic:
                 block = self.gradient(x, blocks=kinds)[1]
                 again, its, _ = self._cg(x, r, block, s.cg_iterations, cg_tol, band=band, active=failed)
                 cg_total += its
-                p = self._select(failed, again, p)
+                p = self.select_positions(failed, again, p)
                 slope = np.where(failed, _slopes(g, p), slope)
             if self._neo_hookean:
                 step = self._line_search(x, p, energy.numpy(), res, np.minimum(slope, 0.0), active=running)
