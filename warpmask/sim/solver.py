@@ -751,8 +751,8 @@ class SolverQuasiStatic:
         ``tape`` is the tape recording the solve (needed there with ``requires_grad``: the band
         solve records its own backward pass on it).  Otherwise each step is ``cg_iterations``
         iterations of the block-Jacobi PCG with Gauss-Newton contact blocks.  Full steps alone
-        are no safe schedule: the penalty's Hessian jumps where a node touches the skin, and from
-        a start 1 % of the shell's size away Newton's full steps cycle between two contact sets.
+        are no safe schedule: the penalty's Hessian jumps where a node touches the skin, and
+        Newton's full steps can then cycle between two contact sets.
         """
         self._grad = requires_grad
         s = self.settings
