@@ -520,9 +520,7 @@ class DesignMap:
                 with part("objective and measures"):
                     objective, forces, arrays, reported = self._objective(x, terms, record)
             solver.requires_grad = False
-            s = solver.settings
-            cg = 0 if solver.band is not None else s.newton_iterations * s.cg_iterations
-            report = solver.report(x, s.newton_iterations, cg, 0.0)
+            report = solver.fixed_report(x, 0.0)
         with part("objective and measures"):
             # Everything the host needs of the equilibrium, in one read-back.
             inputs = measure_inputs(arrays, forces, x)

@@ -383,16 +383,22 @@ class SolverQuasiStatic:
         )
         return out
 
-    def _minus_k(self, v: wp.array) -> tuple[wp.array, wp.array]:
+    def _minus_k(self, v: wp.array, *, record_tape: bool = True) -> tuple[wp.array, wp.array]:
+        """-K v [N] and 1/2 v^T K v [N mm] per design; ``record_tape`` off: not on a recording tape,
+        and in arrays with no gradient buffer that ``allocated_bytes`` does not count."""
         m = self.model
-        f = self._zeros(wp.vec3d)
-        energy = self._zeros(wp.float64, (m.design_count,))
+        if record_tape:
+            f, energy = self._zeros(wp.vec3d), self._zeros(wp.float64, (m.design_count,))
+        else:
+            f = wp.zeros((m.design_count, m.node_count), dtype=wp.vec3d, device=m.device)
+            energy = wp.zeros(m.design_count, dtype=wp.float64, device=m.device)
         wp.launch(
             elastic_kernels.elastic_forces_kernel,
             dim=(m.design_count, m.tet_count),
             inputs=[*self._tet_inputs(), v],
             outputs=[f, energy],
             device=m.device,
+            record_tape=record_tape,
         )
         return f, energy
 
@@ -592,11 +598,7 @@ class SolverQuasiStatic:
         start = time.perf_counter()
         if s.mode is SolveMode.FIXED:
             x = self.iterate_fixed(state.positions, requires_grad=requires_grad, tape=tape)
-            cg = 0 if self.band is not None else s.newton_iterations * s.cg_iterations
-            report = self.report(x, s.newton_iterations, cg, time.perf_counter() - start)
-            report.band_solves = s.newton_iterations if self.band is not None else 0
-            report.control = NewtonControl.FIXED.value
-            return State(positions=x), report
+            return State(positions=x), self.fixed_report(x, time.perf_counter() - start)
         band = self.band is not None
         solves = self._band_solves()
         self._controls = []
@@ -803,29 +805,15 @@ class SolverQuasiStatic:
     def _trial_table(self, x: wp.array, p: wp.array, f: wp.array, energy: wp.array, steps: wp.array) -> wp.array:
         """(D, T) E(x + a_k p) [N mm] of the linear model at every step a_k of ``steps`` (slot 0:
         E(x)), in closed form but for the contact (``kernels/line_search.py``), ``f`` the
-        non-contact forces [N] and ``energy`` E [N mm] at ``x``.  Off the tape and without
-        gradient buffers: the energies only choose a step."""
+        non-contact forces [N] and ``energy`` E [N mm] at ``x``.  Off the tape: the energies only
+        choose a step."""
         m = self.model
         dev = m.device
-        d, t = m.design_count, steps.shape[0]
-        minus_kp = wp.zeros((d, m.node_count), dtype=wp.vec3d, device=dev)
-        half_pkp, force_dot_p = (wp.zeros(d, dtype=wp.float64, device=dev) for _ in range(2))
-        contact, residual, table = (wp.zeros((d, t), dtype=wp.float64, device=dev) for _ in range(3))
-        wp.launch(
-            elastic_kernels.elastic_forces_kernel,
-            dim=(d, m.tet_count),
-            inputs=[*self._tet_inputs(), p],
-            outputs=[minus_kp, half_pkp],
-            device=dev,
-            record_tape=False,
-        )
-        wp.launch(
-            pcg_kernels.dot_kernel, dim=x.shape, inputs=[f, p], outputs=[force_dot_p], device=dev, record_tape=False
-        )
-        self.contact.trials(x, p, steps, f, minus_kp, energy=contact, residual_squared=residual, record_tape=False)
+        force_dot_p, half_pkp, contact, _ = self._trial_parts(x, p, f, steps)
+        table = wp.zeros(contact.shape, dtype=wp.float64, device=dev)
         wp.launch(
             line_search_kernels.trial_energy_kernel,
-            dim=(d, t),
+            dim=contact.shape,
             inputs=[steps, energy, force_dot_p, half_pkp, contact],
             outputs=[table],
             device=dev,
@@ -852,6 +840,25 @@ class SolverQuasiStatic:
             )
         return table
 
+    def _trial_parts(self, x: wp.array, p: wp.array, f: wp.array, steps: wp.array) -> tuple:
+        """Along the step ``p`` from ``x`` (``f`` the non-contact forces [N] at ``x``), for the
+        linear model's closed form: f . p [N mm], 1/2 p^T K p [N mm] (each (D,)), and at every
+        step of ``steps`` (T,) the contact energy [N mm] and squared out-of-balance force [N^2]
+        ((D, T)).  Launched off any recording tape: these only choose a step."""
+        m = self.model
+        dev = m.device
+        minus_kp, half_pkp = self._minus_k(p, record_tape=False)
+        force_dot_p = wp.zeros(m.design_count, dtype=wp.float64, device=dev)
+        wp.launch(
+            pcg_kernels.dot_kernel, dim=x.shape, inputs=[f, p], outputs=[force_dot_p], device=dev, record_tape=False
+        )
+        contact_energy = wp.zeros((m.design_count, steps.shape[0]), dtype=wp.float64, device=dev)
+        residual_squared = wp.zeros_like(contact_energy)
+        self.contact.trials(
+            x, p, steps, f, minus_kp, energy=contact_energy, residual_squared=residual_squared, record_tape=False
+        )
+        return force_dot_p, half_pkp, contact_energy, residual_squared
+
     def _line_search_on_device(self, x, p, f, energy, r0: np.ndarray, slope: np.ndarray, *, active: np.ndarray):
         """:meth:`_line_search` for the linear model, every trial at once on the device
         (``kernels/line_search.py``): ``f`` the non-contact forces [N] and ``energy`` E [N mm] at
@@ -862,12 +869,7 @@ class SolverQuasiStatic:
             trials = np.concatenate([[0.0], 0.5 ** np.arange(self.settings.line_search_steps)])
             self._trial_steps = wp.array(trials, dtype=wp.float64, device=dev)
         steps = self._trial_steps
-        minus_kp, half_pkp = self._minus_k(p)  # -K p [N] and 1/2 p^T K p [N mm]
-        force_dot_p = wp.zeros(m.design_count, dtype=wp.float64, device=dev)
-        wp.launch(pcg_kernels.dot_kernel, dim=x.shape, inputs=[f, p], outputs=[force_dot_p], device=dev)
-        contact_energy = wp.zeros((m.design_count, steps.shape[0]), dtype=wp.float64, device=dev)
-        residual_squared = wp.zeros_like(contact_energy)
-        self.contact.trials(x, p, steps, f, minus_kp, energy=contact_energy, residual_squared=residual_squared)
+        force_dot_p, half_pkp, contact_energy, residual_squared = self._trial_parts(x, p, f, steps)
         step = wp.zeros(m.design_count, dtype=wp.float64, device=dev)
         host = lambda a, dtype=wp.float64: wp.array(np.asarray(a), dtype=dtype, device=dev)  # noqa: E731
         wp.launch(
@@ -930,6 +932,16 @@ class SolverQuasiStatic:
             device=m.device,
         )
         return _relative_residual(parts.numpy())
+
+    def fixed_report(self, x: wp.array, seconds: float) -> SolveReport:
+        """The report of a fixed-iteration solve that ended at ``x``: its Newton steps, each a band
+        solve or ``cg_iterations`` PCG iterations (:meth:`iterate_fixed`)."""
+        s = self.settings
+        band = self.band is not None
+        report = self.report(x, s.newton_iterations, 0 if band else s.newton_iterations * s.cg_iterations, seconds)
+        report.band_solves = s.newton_iterations if band else 0
+        report.control = NewtonControl.FIXED.value
+        return report
 
     def report(self, x: wp.array, newton: int, cg: int, seconds: float) -> SolveReport:
         """The residual, penetration and status of positions ``x`` (one read-back)."""
