@@ -771,7 +771,12 @@ class SolverQuasiStatic:
             ]
         trial_steps = [0.0] + [0.5**k for k in range(FIXED_LINE_SEARCH_STEPS)]
         steps = wp.array(trial_steps, dtype=wp.float64, device=dev)
-        constant = [wp.full(m.design_count, a, dtype=wp.float64, device=dev) for a in trial_steps]
+        # The trial positions' step arrays: only the Neo-Hookean model evaluates its trials one by one.
+        constant = (
+            [wp.full(m.design_count, a, dtype=wp.float64, device=dev) for a in trial_steps]
+            if self._neo_hookean
+            else None
+        )
         scale = None
         for k in range(s.newton_iterations):
             blocks = None if kinds is None else kinds[int(2 * k >= s.newton_iterations)]
