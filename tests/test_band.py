@@ -259,3 +259,20 @@ def test_a_fixed_solve_of_band_steps_reaches_the_tolerance_solve_s_equilibrium_f
     assert fixed_report.relative_residual[0] < 1e-6, fixed_report.relative_residual
     distance = np.abs(state.positions.numpy() - reference.positions.numpy()).max()
     assert distance < 1e-4, distance
+
+
+def test_a_fixed_neo_hookean_step_never_raises_the_energy_it_evaluates_at_every_trial():
+    """The Neo-Hookean fixed-iteration solve picks its step from the energy evaluated at every
+    trial point (no closed form along the step): taken one at a time from rest, its band steps
+    (on K plus the contact blocks) lower the Neo-Hookean energy, and never raise it."""
+    scene = replace(load_scene("default"), resolution=RES)
+    scene = replace(scene, material=replace(scene.material, model=MaterialModel.NEO_HOOKEAN))
+    neo = setup_scene(scene, device="cpu").model
+    solver = SolverQuasiStatic(neo, SolverSettings(mode=SolveMode.FIXED, newton_iterations=1))
+    x = neo.state().positions
+    energies = [solver.report(x, 0, 0, 0.0).energy[0]]
+    for _ in range(6):
+        x = solver.iterate_fixed(x)
+        energies.append(solver.report(x, 0, 0, 0.0).energy[0])
+    assert all(b <= a for a, b in zip(energies, energies[1:])), energies
+    assert energies[-1] < 0.5 * energies[0], energies
