@@ -16,6 +16,7 @@ from design_scenes import COARSE
 
 from warpmask.cli import main
 from warpmask.commands.design import run_design, run_design_batch
+from warpmask.commands.design_slots import DesignSlots
 from warpmask.commands.placement import SceneSetup, place_scene, setup_scene
 from warpmask.design.map import Coupling, DesignMap
 from warpmask.design.optimizer import OptimiserSettings
@@ -49,23 +50,6 @@ def _batch(scenes):
         SceneSetup(scene=p.scene, face=p.face, landmarks=p.landmarks, design=p.design, model=model, faces=[p.face])
         for p in placed
     ]
-
-
-def test_a_batch_designs_each_face_as_it_would_alone():
-    settings = DesignSettings(optimiser=OptimiserSettings(max_steps=2))
-    scenes = [_scene(s) for s in SIZES]
-    model, setups = _batch(scenes)
-    batch = run_design_batch(model, setups, settings, SolverSettings())
-    for scene, together in zip(scenes, batch):
-        alone = run_design(setup_scene(scene), settings, SolverSettings())
-        assert len(together.optimiser.history) == len(alone.optimiser.history)
-        # The equilibria agree to the solve's tolerance (1e-8), so every step and measure does.
-        for a, b in zip(alone.optimiser.history, together.optimiser.history):
-            assert b.objective == pytest.approx(a.objective, rel=1e-6)
-            assert b.step_size == a.step_size
-        assert np.abs(together.optimiser.z - alone.optimiser.z).max() < 1e-5
-        for key in ("E_leak", "E_comf"):
-            assert together.final.terms[0][key] == pytest.approx(alone.final.terms[0][key], rel=1e-6)
 
 
 def test_an_invalid_design_in_a_batch_leaves_the_others_alone():
@@ -168,7 +152,8 @@ def test_batch_cli_isolates_a_corrupt_face_and_writes_the_summary(tmp_path, caps
     assert results["nan"]["status"] == "failed" and "NaN" in results["nan"]["error"]
     for name in ("small", "medium"):
         r = results[name]
-        assert r["status"] == "done" and r["valid"] and r["steps"] == 2 and r["batch"]["size"] == 2
+        assert r["status"] == "done" and r["valid"] and r["steps"] == 2 and r["batch"]["size"] == 4
+        assert r["batch"]["maps"] == 1  # designed together, in one map of the two faces that could be set up
         assert r["optimised_E_leak"] < r["initial_E_leak"]
         assert (out / "faces" / name / "design.json").exists() and not (
             out / "faces" / name / "cushion_shell.stl"
@@ -386,3 +371,82 @@ def test_a_cushion_that_cannot_be_meshed_fails_alone(tmp_path, monkeypatch):
     )
     assert by_face["medium"]["status"] == "done"
     assert json.loads((tmp_path / "out" / "faces" / "medium" / "result.json").read_text())["batch"]["size"] == 1
+
+
+def test_a_batch_and_slots_that_faces_join_and_leave_design_each_face_as_it_would_alone():
+    """A batch of the small and large faces (one map); and two slots for three faces: the large
+    face starts alone, the medium one joins it two batch evaluations later, and when the large
+    one stops the small one takes its slot (each join builds a new map that carries the designs
+    going on).  Every design equals its run alone."""
+    settings = DesignSettings(optimiser=OptimiserSettings(max_steps=2))
+    scenes = {s: _scene(s) for s in ("large", "medium", "small")}
+    placed = {s: place_scene(scene) for s, scene in scenes.items()}
+
+    def setup(size):
+        p = placed[size]
+        return SceneSetup(
+            scene=p.scene, face=p.face, landmarks=p.landmarks, design=p.design, model=None, faces=[p.face]
+        )
+
+    def model_of(setups):
+        builder = ModelBuilder()
+        for s in setups:
+            builder.add_cushion(s.design, builder.add_face(s.face))
+        return builder.finalize(resolution=setups[0].scene.resolution, material=setups[0].scene.material)
+
+    batch = [setup("small"), setup("large")]
+    designed = {
+        "batch " + s: r
+        for s, r in zip(("small", "large"), run_design_batch(model_of(batch), batch, settings, SolverSettings()))
+    }
+
+    slots = DesignSlots(2, settings, SolverSettings())
+
+    def join(size):
+        new = setup(size)
+        slots.admit(model_of(slots.setups + [new]), [new], [size])
+
+    join("large")
+    assert slots.run(rounds=2) == [] and slots.free == 1
+    join("medium")
+    finished = slots.run(refill=1)
+    assert [tag for tag, _ in finished] == ["large"] and slots.free == 1  # it started first
+    join("small")
+    finished += slots.run()
+    assert slots.maps == 3 and slots.carried == 2 and slots.free == 2
+    assert [tag for tag, _ in finished] == ["large", "medium", "small"]
+    designed.update(finished)
+    alone = {s: run_design(setup_scene(scene), settings, SolverSettings()) for s, scene in scenes.items()}
+    for name, together in designed.items():
+        a_run = alone[name.split()[-1]]
+        assert len(together.optimiser.history) == len(a_run.optimiser.history)
+        # The equilibria agree to the solve's tolerance (1e-8), so every step and measure does.
+        for a, b in zip(a_run.optimiser.history, together.optimiser.history):
+            assert b.objective == pytest.approx(a.objective, rel=1e-6)
+            assert b.step_size == a.step_size
+        assert np.abs(together.optimiser.z - a_run.optimiser.z).max() < 1e-5
+        for key in ("E_leak", "E_comf"):
+            assert together.final.terms[0][key] == pytest.approx(a_run.final.terms[0][key], rel=1e-6)
+
+
+def test_a_design_carried_into_a_map_of_other_faces_goes_on_from_its_own_equilibrium():
+    """The state a slot's design carries into the next map: its normalisation, its last accepted
+    variables and equilibrium.  Evaluated there at its accepted point (the new face at its
+    start), the batch solve is converged from the first iterate: no Newton step for anyone."""
+    model, _ = _batch([_scene("large")])
+    first = DesignMap(model, solver_settings=SolverSettings(tolerance=1e-8), coupling=Coupling.INDEPENDENT)
+    z = 0.2 * np.random.default_rng(2).normal(size=(1, first.variable_count))
+    step = first.evaluate(z, True)
+    first.accept(step)
+    both, _ = _batch([_scene("large"), _scene("medium")])
+    second = DesignMap(
+        both, solver_settings=SolverSettings(tolerance=1e-8), coupling=Coupling.INDEPENDENT, carried={0: first.carry(0)}
+    )
+    assert second.reference[0] == first.reference[0]
+    np.testing.assert_array_equal(second.accepted[0], z[0])
+    again = second.evaluate(np.stack([z[0], second.z0[1]]), True)
+    assert again.report.newton_iterations == 0
+    assert again.per_design[0] == pytest.approx(step.per_design[0], rel=1e-9)
+    np.testing.assert_allclose(
+        again.design_gradient[0], step.design_gradient[0], rtol=0, atol=1e-7 * np.abs(step.design_gradient[0]).max()
+    )

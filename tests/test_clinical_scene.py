@@ -49,7 +49,7 @@ def test_under_a_strap_every_size_is_placed_where_the_strap_balances_it():
     more of the strap for the air, so one frame force for all would favour it), with no held
     force; the chosen one's rigid placement then holds its own force."""
     from warpmask.commands.choose_placement import choose_placement
-    from warpmask.commands.design import _design_map, _strap_placed
+    from warpmask.commands.design import _strap_placed, design_map_for
 
     tables = load_scene_tables("clinical")
     tables["discretisation"] = {"n_u": 5, "n_t": 16, "n_h": 2}
@@ -65,7 +65,7 @@ def test_under_a_strap_every_size_is_placed_where_the_strap_balances_it():
 
     def start(setup, settings, **kw):
         held.append(settings.weights.hold_force)
-        return _design_map(setup.model, settings, solver, pressure=target, seal_pressure=target, **kw), setup
+        return design_map_for(setup.model, settings, solver, pressure=target, seal_pressure=target, **kw), setup
 
     placement = PlacementSettings(sizes=(CushionSize.MEDIUM, CushionSize.LARGE), steps=1)
     _, choice = choose_placement(setup_scene(scene, device="cpu"), scene.design, placement, start, at_strap=at_strap)

@@ -7,7 +7,14 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from warpmask.design.optimizer import OptimiserSettings, StopReason, minimise
+from warpmask.design.optimizer import (
+    BatchProblem,
+    OptimiserSettings,
+    StopReason,
+    iterate_batch,
+    minimise,
+    minimise_batch,
+)
 
 
 @dataclass
@@ -100,3 +107,68 @@ def test_a_step_whose_verified_value_fails_the_line_search_is_refused():
     assert all(r.objective < start for r in result.history[1:])
     assert len(checked) == len(result.history) - 1 + 1  # every accepted step verified, plus the refused one
     assert np.linalg.norm(result.z - target) < np.linalg.norm(target)
+
+
+@dataclass
+class _BatchEval:
+    """A batch evaluation of independent quadratics, shaped as the design map's."""
+
+    per_design: np.ndarray
+    design_valid: np.ndarray
+    design_gradient: np.ndarray
+    design_reason: list
+
+    def select(self, b, arrays=True):
+        return _Eval(float(self.per_design[b]), bool(self.design_valid[b]), self.design_gradient[b])
+
+
+def _problems(conditions):
+    """One quadratic per condition number: their own evaluators and a batch evaluator of a list of them."""
+    singles = [_quadratic(c)[0] for c in conditions]
+
+    def batch_of(indices):
+        def evaluate(z, gradient):
+            rows = [singles[i](z[k], True) for k, i in enumerate(indices)]
+            return _BatchEval(
+                np.array([r.objective for r in rows]),
+                np.array([r.valid for r in rows]),
+                np.stack([r.gradient for r in rows]),
+                ["" for _ in rows],
+            )
+
+        return evaluate
+
+    return singles, batch_of
+
+
+def test_a_batch_takes_each_problem_s_steps_exactly_as_alone():
+    settings = OptimiserSettings(max_steps=40, relative_decrease=1e-10)
+    conditions = (3.0, 1e2, 1e4)
+    singles, batch_of = _problems(conditions)
+    together = minimise_batch(batch_of([0, 1, 2]), np.zeros((3, 6)), settings)
+    for single, result in zip(singles, together):
+        alone = minimise(single, np.zeros(6), settings)
+        # The same steps; the last bits differ where the batch forms a step as trial - z.
+        assert len(result.history) == len(alone.history) and result.stop is alone.stop
+        assert [r.step_size for r in result.history] == [r.step_size for r in alone.history]
+        np.testing.assert_allclose(
+            [r.objective for r in result.history], [r.objective for r in alone.history], rtol=1e-9, atol=1e-12
+        )
+
+
+def test_a_problem_that_joins_a_batch_late_and_one_that_goes_on_both_take_their_own_steps():
+    """The slots' pattern: iterate until one problem stops, let it leave, let a new one join
+    the one still going; each takes exactly the steps it takes alone (the BFGS state, line
+    search and history travel with the problem, not the batch)."""
+    settings = OptimiserSettings(max_steps=40, relative_decrease=1e-10)
+    singles, batch_of = _problems((3.0, 1e4, 1e2))
+    first = [BatchProblem(z=np.zeros(6)), BatchProblem(z=np.zeros(6))]
+    iterate_batch(first, batch_of([0, 1]), settings, until=lambda ps: any(not p.active for p in ps))
+    assert [p.active for p in first] == [False, True]  # the easy one stops first; the hard one goes on
+    going, late = first[1], BatchProblem(z=np.zeros(6))
+    iterate_batch([going, late], batch_of([1, 2]), settings)
+    for k, problem in zip((0, 1, 2), (first[0], going, late)):
+        alone = minimise_batch(batch_of([k]), np.zeros((1, 6)), settings)[0]
+        result = problem.result()
+        assert [r.objective for r in result.history] == [r.objective for r in alone.history]
+        assert np.array_equal(result.z, alone.z) and result.stop is alone.stop

@@ -17,7 +17,7 @@ from test_design_gradients import TIGHT
 from test_templates import SKETCH_LANDMARKS
 
 from warpmask.commands.choose_placement import choose_placement, placement_for, search_settings
-from warpmask.commands.design import _design_map
+from warpmask.commands.design import design_map_for
 from warpmask.commands.placement import LandmarkSource, resized, setup_scene, with_design
 from warpmask.design.rigid_placement import PlacementObjective, PlacementSettings, RigidPlacement
 from warpmask.design.settings import DesignSettings
@@ -131,7 +131,7 @@ def test_the_placement_gradient_matches_central_differences(coarse):
     """dE/dv through the adjoint (with the frame force held and the rigid chain rule) against
     central differences of the objective, away from v = 0 so every term moves."""
     settings = search_settings(DesignSettings(), PlacementSettings())
-    design_map = _design_map(coarse.model, settings, TIGHT)
+    design_map = design_map_for(coarse.model, settings, TIGHT)
     rigid = RigidPlacement(coarse.design.control_points, face_frame(coarse.scene.alignment))
     objective = PlacementObjective(design_map, rigid, PlacementSettings())
     v = np.array([0.4, -0.3, 0.2, 0.5, -0.4, 0.3])
@@ -166,7 +166,7 @@ def test_on_a_face_that_starts_badly_the_chosen_size_and_placement_lower_the_pea
     stages = []
 
     def start(s, settings, **kw):
-        return _design_map(s.model, settings, scene.solver, **kw), s
+        return design_map_for(s.model, settings, scene.solver, **kw), s
 
     placement = PlacementSettings(steps=3)
     chosen, choice = choose_placement(setup, scene.design, placement, start, on_stage=stages.append)

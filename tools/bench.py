@@ -14,15 +14,16 @@ for ``faces`` the default scene alone (tests/test_tools.py; 70-90 s on 2 busy CP
 
 Left out of ``all``: ``device-agreement`` (needs a GPU), ``ray`` (needs the Ray extra and starts a
 cluster), ``mould`` (needs the manifold3d extra and cushions designed beforehand) and ``refined``
-(needs the designs of a ``design-results`` run: ``--runs``); ``batch`` and ``robustness`` where
-the ICT-FaceKit model is not found under WARPMASK_DATA. Left out of ``all --quick``, each too slow
-even at its smallest (2-core CPU): ``parts`` (its rest-stiffness Neo-Hookean variant runs to the
-Newton cap: about 45 s), ``batch`` (two ``warpmask batch`` processes at the default 2,500 tets:
-about 35 s), ``design-results`` (one design and ``warpmask compare``'s seal searches on four
-cushions: about 2 minutes), ``hertz`` (ten blocks of up to 117,000 tets: about 70 s;
-tests/test_hertz.py checks five of the same cases), ``pareto`` (a design per weight and the seal
-searches of every cushion: minutes), ``clinical`` (a design and the seal searches of three cushions:
-about 8 minutes a face) and ``robustness`` (a design per perturbed face: about 15 s each)."""
+(needs the designs of a ``design-results`` run: ``--runs``); ``batch``, ``slots`` and ``robustness``
+where the ICT-FaceKit model is not found under WARPMASK_DATA. Left out of ``all --quick``, each too
+slow even at its smallest (2-core CPU): ``parts`` (its rest-stiffness Neo-Hookean variant runs to
+the Newton cap: about 45 s), ``batch`` (two ``warpmask batch`` processes at the default 2,500 tets:
+about 35 s), ``slots`` (two batches of 8 faces, 30 steps each: minutes), ``design-results`` (one
+design and ``warpmask compare``'s seal searches on four cushions: about 2 minutes), ``hertz`` (ten
+blocks of up to 117,000 tets: about 70 s; tests/test_hertz.py checks five of the same cases),
+``pareto`` (a design per weight and the seal searches of every cushion: minutes), ``clinical`` (a
+design and the seal searches of three cushions: about 8 minutes a face) and ``robustness`` (a design
+per perturbed face: about 15 s each)."""
 
 from __future__ import annotations
 
@@ -53,6 +54,7 @@ STUDIES = {  # command name: (module of tools, what it measures)
     "contact-weight": ("contact_weight_study", "the penalty weight: penetration against cost, and the measures"),
     "faces": ("fit_faces", "the fit on the shipped scenes and every shared face (docs/fit_results.md)"),
     "batch": ("batch_throughput", "faces designed per hour against the batch size"),
+    "slots": ("batch_slots", "a design batch whose faces leave their slots as they stop, against whole batches"),
     "design-results": ("design_results", "Table-1-style designs beside the baselines (docs/results.md)"),
     "hertz": ("hertz_study", "Hertz contact: refinement, block size, Poisson's ratio (docs/hertz.md)"),
     "convergence": ("convergence_study", "the fit's measures under refinement of the contact grid and the shell"),
@@ -140,6 +142,7 @@ def outputs(docs: Path) -> dict[str, list[str]]:
         "contact-weight": ["--out", str(docs / "contact_weight.md")],
         "faces": ["--out", str(docs / "fit_results.md")],
         "batch": ["--out", str(bench / "batch_cpu.json")],
+        "slots": ["--out", str(bench / "batch_slots_cpu.json")],
         "design-results": ["--out", str(docs / "results.md"), "--runs", str(docs / "design_results")],
         "hertz": ["--out", str(docs / "hertz.md")],
         "pareto": ["--out", str(docs / "pareto.md")],
@@ -182,8 +185,11 @@ def cpu_runs(out: Path | None, quick: bool) -> list[tuple[str, list[str]]]:
     where = outputs(out) if out else {"fit": ["--out", "docs/bench/fit_cpu.json"], "hertz": ["--out", "docs/hertz.md"]}
     runs = [(study, where.get(study, [])) for study in CPU_STUDIES]
     if not face_model(None).is_file():
-        print(f"all: batch and robustness skipped: no face model at {face_model(None)} (set WARPMASK_DATA)", flush=True)
-        runs = [run for run in runs if run[0] not in ("batch", "robustness")]
+        print(
+            f"all: batch, slots and robustness skipped: no face model at {face_model(None)} (set WARPMASK_DATA)",
+            flush=True,
+        )
+        runs = [run for run in runs if run[0] not in ("batch", "slots", "robustness")]
     return runs
 
 

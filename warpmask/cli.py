@@ -326,7 +326,15 @@ def build_parser() -> argparse.ArgumentParser:
         type=positive_int_value,
         default=None,
         help="faces solved together in one batch (default: 1 on the CPU, where a batch gains little and a killed run "
-        "loses one face at most; 64 on a GPU)",
+        "loses one face at most; 64 on a GPU): the slots of a design batch, each face leaving its slot when its "
+        "design stops",
+    )
+    p.add_argument(
+        "--refill",
+        type=positive_int_value,
+        default=None,
+        help="free slots that let the next faces into a design batch (default: a quarter of --batch-size, at least "
+        "1; --batch-size: the next faces wait for the whole batch)",
     )
     p.add_argument(
         "--steps",

@@ -339,6 +339,7 @@ def batch_command(args) -> int:
     settings = BatchSettings(
         template=args.template,
         batch_size=args.batch_size,
+        refill=args.refill,
         evaluate_only=args.evaluate,
         retry_failed=args.retry_failed,
         tables=batch_tables(args.scene),

@@ -1,4 +1,9 @@
-"""Many-face batch design (``warpmask batch``): one template, many faces, one batch per launch.
+"""Many-face batch design (``warpmask batch``): one template, many faces, designed together.
+
+A design batch has ``batch_size`` slots (:mod:`warpmask.commands.design_slots`): a face whose
+design stops leaves its slot and is written at once; once ``refill`` slots are free the next
+faces are set up and join the designs still going, so no face waits for the slowest.  An
+evaluation batch (``evaluate_only``) solves ``batch_size`` faces at a time.
 
 Faces come from mesh files or folders, or are drawn from a linear morphable face model
 (:func:`sampled_faces`).  Each face gets a folder ``OUT/faces/NAME/`` with the outputs of
@@ -23,9 +28,11 @@ where it names one); an error inside a batch's optimisation reruns that batch's 
 time, so only the face that causes it fails.
 
 ``OUT/summary.{csv,json,md}``: one row per face of the run (units: mm, N, MPa), rewritten
-after every batch.  Times per face are the batch's wall time divided by its size (amortised);
-the set-up of each face (loading, landmarks, template placement, the size and placement search)
-is timed on its own.
+after every refill (evaluation: every batch).  A design's time per face is its share of the
+rounds it took part in (each round's wall time over the designs going in it) and of the set-up
+of every batch map it was in; an evaluation's is the batch's wall time over its size.  The
+set-up of each face (loading, landmarks, template placement, the size and placement search) is
+timed on its own.
 """
 
 from __future__ import annotations
@@ -46,6 +53,7 @@ import warp as wp
 
 from warpmask.commands.choose_placement import PlacementChoice, placement_for
 from warpmask.commands.design import place_for_batch, run_design_batch, write_design
+from warpmask.commands.design_slots import DesignSlots
 from warpmask.commands.fit import FitResult, solver_settings, write_fit
 from warpmask.commands.placement import SceneSetup, missing_skin_note, place_scene, placed_through_model, with_model
 from warpmask.design.map import DesignError
@@ -89,6 +97,7 @@ class BatchSettings:
     tables: dict = field(default_factory=dict)
     steps: int | None = None
     place: bool | None = None  # the size and placement search before a design: None, the tables' [placement] (on)
+    refill: int | None = None  # free slots that let the next faces in (None: a quarter of batch_size, at least 1)
     formats: tuple = (
         "stl",
     )  # of each optimised cushion's surface and shell; () writes none (the shell is still checked)
@@ -202,12 +211,15 @@ def run_batch(
     todo = [j for j in jobs if not _finished(out, j, settings.retry_failed)]
     if progress:
         progress.start(len(jobs), len(jobs) - len(todo))
-    for start in range(0, len(todo), settings.batch_size):
-        chunk = todo[start : start + settings.batch_size]
-        ready = [r for r in (_prepare(out, j, settings, device, progress) for j in chunk) if r is not None]
-        _run_isolated(out, ready, settings, device, progress)
-        if summary:
-            write_summary(out, jobs)
+    after = (lambda: write_summary(out, jobs)) if summary else (lambda: None)
+    if settings.evaluate_only:
+        for start in range(0, len(todo), settings.batch_size):
+            chunk = todo[start : start + settings.batch_size]
+            ready = [r for r in (_prepare(out, j, settings, device, progress) for j in chunk) if r is not None]
+            _run_isolated(out, ready, settings, device, progress)
+            after()
+    else:
+        _design_in_slots(out, todo, settings, device, progress, after)
     rows = write_summary(out, jobs) if summary else []
     if progress:
         progress.close()
@@ -278,6 +290,92 @@ def _prepare(out: Path, job: FaceJob, settings: BatchSettings, device, progress)
     return _Ready(job=job, setup=setup, setup_seconds=time.perf_counter() - start, placement=choice)
 
 
+def _design_in_slots(out: Path, todo: list, settings: BatchSettings, device, progress, after) -> None:
+    """Design the faces of ``todo`` in ``batch_size`` slots (:mod:`warpmask.commands.design_slots`):
+    each face is set up as a slot is about to take it, and written as soon as its design stops;
+    ``after()`` runs after every refill's results are written (the summary)."""
+    queue, slots, began = list(todo), None, time.perf_counter()
+    while True:
+        new = []
+        while queue and (slots is None or len(new) < slots.free):
+            ready = _prepare(out, queue.pop(0), settings, device, progress)
+            if ready is not None:
+                new.append(ready)
+            if slots is None and ready is not None:
+                slots = _slots_for(ready, settings, progress)
+        if slots is None:
+            return  # no face could be set up
+        if new:
+            _admit(out, slots, new, device, progress)
+        if not slots.slots:
+            if queue:
+                continue
+            return
+        refill = max(1, settings.refill or settings.batch_size // 4) if queue else None
+        going = slots.tags
+        try:
+            finished = slots.run(refill=refill)
+        except Exception as exc:  # noqa: BLE001 - the faces of a failing batch run one at a time
+            print(
+                f"warpmask: a batch of {len(going)} faces failed ({type(exc).__name__}: {exc}); running them one at a "
+                "time",
+                file=sys.stderr,
+            )
+            for ready in going:
+                _run_isolated(out, [ready], settings, device, progress)
+            slots.rows = []
+            after()
+            continue
+        # size: the slots; wall_s: since the first face's set-up; maps: built so far (one per refill);
+        # carried: designs carried from a map into the next.
+        info = {
+            "size": slots.size,
+            "wall_s": time.perf_counter() - began,
+            "maps": slots.maps,
+            "carried": slots.carried,
+            "device": str(slots.map.model.device),
+        }
+        if slots.map.model.device.is_cuda:
+            info["mempool_peak_GiB"] = wp.get_mempool_used_mem_high(slots.map.model.device) / 2**30
+        for ready, result in finished:
+            _write(out, ready, result, info, settings, progress, per_face=result.seconds)
+        after()
+
+
+def _slots_for(ready: _Ready, settings: BatchSettings, progress):
+    """The batch's slots, with the settings of the first face's scene (the tables every face shares)."""
+    scene = ready.setup.scene
+    design = design_settings(scene.design)
+    on_step = (lambda setup, record: progress.step(record.step, design.optimiser.max_steps)) if progress else None
+    return DesignSlots(settings.batch_size, design, solver_settings(scene.solver), on_step=on_step)
+
+
+def _admit(out: Path, slots: DesignSlots, new: list, device, progress) -> None:
+    """Let the faces of ``new`` (_Ready) join the slots; a face whose cushion cannot be meshed or
+    whose design cannot start is placed again through the scene's face model where it names one,
+    else recorded as failed (the faces in the slots go on)."""
+    going = slots.tags
+    while new:
+        try:
+            model = _model(going + new, device)
+            slots.admit(model, [r.setup for r in new], new)
+            return
+        except _MeshError as exc:
+            if any(k < len(going) for k in exc.failed):
+                raise
+            for k, error in exc.failed.items():
+                _fail(out, (going + new)[k].job, "mesh", error, progress)
+            new = [r for k, r in enumerate(new) if len(going) + k not in exc.failed]
+        except DesignError as exc:
+            if not exc.invalid or any(k < len(going) for k in exc.invalid):
+                raise
+            invalid = {k - len(going): reason for k, reason in exc.invalid.items()}
+            again = {
+                k: _placed_again(out, new[k], len(going) + k, reason, device, progress) for k, reason in invalid.items()
+            }
+            new = [again.get(k, r) for k, r in enumerate(new) if again.get(k, r) is not None]
+
+
 def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progress) -> None:
     """Run a batch; faces whose shell cannot be meshed or whose design cannot start are recorded
     and the rest rerun; any other error reruns the faces one at a time."""
@@ -292,18 +390,8 @@ def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progr
         except DesignError as exc:
             if not exc.invalid:
                 raise
-            again = {}
-            for k, reason in exc.invalid.items():
-                # Placed through the scene's face model where it names one (run_design does the same).
-                setup = placed_through_model(ready[k].setup, reason, device=device)
-                if setup is None:
-                    model = ready[k].setup.model  # the batch's: design k is this face's
-                    note = None if model is None else missing_skin_note(ready[k].setup.face, model.rest_numpy(k))
-                    error = DesignError(reason if note is None else f"{reason}; {note}")
-                    _fail(out, ready[k].job, "initial evaluation", error, progress)
-                else:
-                    again[k] = replace(ready[k], setup=setup)
-            ready = [again.get(k, r) for k, r in enumerate(ready) if k not in exc.invalid or k in again]
+            again = {k: _placed_again(out, ready[k], k, reason, device, progress) for k, reason in exc.invalid.items()}
+            ready = [again.get(k, r) for k, r in enumerate(ready) if again.get(k, r) is not None]
         except Exception as exc:  # noqa: BLE001
             if len(ready) == 1:
                 _fail(out, ready[0].job, "design" if not settings.evaluate_only else "evaluation", exc, progress)
@@ -316,6 +404,19 @@ def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progr
             for r in ready:
                 _run_isolated(out, [r], settings, device, progress)
             return
+
+
+def _placed_again(out: Path, ready: _Ready, design: int, reason: str, device, progress) -> _Ready | None:
+    """A face whose initial design cannot start (``reason``), placed through the scene's face
+    model where it names one (as run_design does); else recorded as failed (None).  ``design``:
+    its index in the batch model."""
+    setup = placed_through_model(ready.setup, reason, device=device)
+    if setup is not None:
+        return replace(ready, setup=setup)
+    model = ready.setup.model  # the batch's
+    note = None if model is None else missing_skin_note(ready.setup.face, model.rest_numpy(design))
+    _fail(out, ready.job, "initial evaluation", DesignError(reason if note is None else f"{reason}; {note}"), progress)
+    return None
 
 
 class _MeshError(Exception):
@@ -370,21 +471,26 @@ def _run(out: Path, ready: list, settings: BatchSettings, device, progress) -> N
     if model.device.is_cuda:
         batch_info["mempool_peak_GiB"] = wp.get_mempool_used_mem_high(model.device) / 2**30  # since the process started
     for r, result in zip(ready, results):
-        folder = out / "faces" / r.job.name
-        problem = _evaluation_problem(result) if settings.evaluate_only else ""
-        if problem:
-            _fail(out, r.job, "evaluation", ValueError(problem), progress)
-            continue
-        try:
-            if settings.evaluate_only:
-                summary = write_fit(result, folder)
-            else:
-                result.placement = r.placement
-                summary = write_design(result, folder, formats=settings.formats)
-        except Exception as exc:  # noqa: BLE001
-            _fail(out, r.job, "writing", exc, progress)
-            continue
-        _done(out, r, summary, batch_info, settings, progress)
+        _write(out, r, result, batch_info, settings, progress, per_face=batch_info["wall_s"] / batch_info["size"])
+
+
+def _write(out: Path, ready: _Ready, result, batch_info: dict, settings: BatchSettings, progress, *, per_face) -> None:
+    """Write one face's outputs and then its ``result.json`` (``per_face``: its time [s])."""
+    folder = out / "faces" / ready.job.name
+    problem = _evaluation_problem(result) if settings.evaluate_only else ""
+    if problem:
+        _fail(out, ready.job, "evaluation", ValueError(problem), progress)
+        return
+    try:
+        if settings.evaluate_only:
+            summary = write_fit(result, folder)
+        else:
+            result.placement = ready.placement
+            summary = write_design(result, folder, formats=settings.formats)
+    except Exception as exc:  # noqa: BLE001
+        _fail(out, ready.job, "writing", exc, progress)
+        return
+    _done(out, ready, summary, batch_info, settings, progress, per_face)
 
 
 def _evaluate(model, ready: list, solver_settings) -> list:
@@ -417,8 +523,9 @@ def _evaluation_problem(result) -> str:
     return ""
 
 
-def _done(out: Path, ready: _Ready, summary: dict, batch_info: dict, settings: BatchSettings, progress) -> None:
-    per_face = batch_info["wall_s"] / batch_info["size"]
+def _done(
+    out: Path, ready: _Ready, summary: dict, batch_info: dict, settings: BatchSettings, progress, per_face: float
+) -> None:
     if settings.evaluate_only:
         m = summary["measures"]
         measures = {

@@ -81,7 +81,7 @@ class DesignResult:
     profile: dict | None = None  # [s] per part of the run, where profiled (sim.profile; `warpmask design` does)
 
 
-def _design_map(model, settings: DesignSettings, solver_settings: SolverSettings, **kw) -> DesignMap:
+def design_map_for(model, settings: DesignSettings, solver_settings: SolverSettings, **kw) -> DesignMap:
     return DesignMap(
         model,
         solver_settings=design_solver_settings(solver_settings, settings),
@@ -98,7 +98,7 @@ def checks_from_rest(settings: DesignSettings) -> bool:
     return settings.from_rest and settings.gradient is GradientMethod.ADJOINT
 
 
-def _hooks(design_map: DesignMap, settings: DesignSettings) -> dict:
+def optimiser_hooks(design_map: DesignMap, settings: DesignSettings) -> dict:
     """The optimiser's hooks on a design map: accepted steps warm-start the next solves, and are
     checked from rest where the settings ask for it."""
     return {
@@ -143,7 +143,7 @@ def run_design(
 
     def build_map(s: SceneSetup, design_settings: DesignSettings, **kw) -> DesignMap:
         weights = None if tissue is None else tissue_weights(s.model, tissue, solver_settings.contact_weight)
-        return _design_map(
+        return design_map_for(
             s.model,
             design_settings,
             solver_settings,
@@ -180,7 +180,11 @@ def run_design(
     setup_seconds = time.perf_counter() - began
     with count_device_work() as work, part("optimisation"):
         result = minimise(
-            design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, **_hooks(design_map, settings)
+            design_map.evaluate,
+            design_map.z0,
+            settings.optimiser,
+            on_step=on_step,
+            **optimiser_hooks(design_map, settings),
         )
     steps = len(result.history) - 1
     device_work = {
@@ -296,7 +300,7 @@ def place_for_batch(
     that cannot be evaluated is placed again through the face model as in :func:`run_design`."""
 
     def start(s: SceneSetup, design_settings: DesignSettings, **kw) -> tuple:
-        return _started(s, lambda x: _design_map(x.model, design_settings, solver_settings, **kw))
+        return _started(s, lambda x: design_map_for(x.model, design_settings, solver_settings, **kw))
 
     return choose_placement(setup, settings, placement, start)
 
@@ -312,38 +316,62 @@ def run_design_batch(
 
     Raises :class:`DesignError` whose ``invalid`` names the faces that cannot start."""
     start = time.perf_counter()
-    design_map = _design_map(model, settings, solver_settings, coupling=Coupling.INDEPENDENT)
+    design_map = design_map_for(model, settings, solver_settings, coupling=Coupling.INDEPENDENT)
     setup_seconds = time.perf_counter() - start
     results = minimise_batch(
-        design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, **_hooks(design_map, settings)
+        design_map.evaluate, design_map.z0, settings.optimiser, on_step=on_step, **optimiser_hooks(design_map, settings)
     )
     designs = design_map.designs_at(np.stack([r.z for r in results]))
     share = 1.0 / len(setups)
     seconds = time.perf_counter() - start
-    out = []
-    for setup, result, design in zip(setups, results, designs):
-        design.name = f"{setup.design.name} (optimised)"
-        out.append(
-            DesignResult(
-                setup=setup,
-                settings=settings,
-                solver_settings=design_map.solver.settings,
-                initial=result.history[0].evaluation,
-                final=result.best,
-                optimiser=result,
-                design=design,
-                violations=_violations(result.best, settings),
-                setup_seconds=setup_seconds * share,
-                seconds=seconds * share,
-                from_rest={
-                    "checked": checks_from_rest(settings),
-                    "switches": sum(r.evaluation.tracked_objective is not None for r in result.history),
-                    "batch_checks": design_map.from_rest_checks,
-                    "tolerance": FROM_REST_TOLERANCE,
-                },
-            )
+    return [
+        batch_result(
+            setup,
+            result,
+            design,
+            settings,
+            design_map.solver.settings,
+            setup_seconds=setup_seconds * share,
+            seconds=seconds * share,
+            batch_checks=design_map.from_rest_checks,
         )
-    return out
+        for setup, result, design in zip(setups, results, designs)
+    ]
+
+
+def batch_result(
+    setup: SceneSetup,
+    result: OptimiserResult,
+    design: CushionDesign,
+    settings: DesignSettings,
+    solver_settings: SolverSettings,
+    *,
+    setup_seconds: float,
+    seconds: float,
+    batch_checks: int,
+) -> DesignResult:
+    """The :class:`DesignResult` of one design of a batch: its optimiser's result and its design at
+    the result's variables; ``setup_seconds`` and ``seconds`` are its share of the batch's [s];
+    ``batch_checks`` the from-rest checks of the batch it was designed in."""
+    design.name = f"{setup.design.name} (optimised)"
+    return DesignResult(
+        setup=setup,
+        settings=settings,
+        solver_settings=solver_settings,
+        initial=result.history[0].evaluation,
+        final=result.best,
+        optimiser=result,
+        design=design,
+        violations=_violations(result.best, settings),
+        setup_seconds=setup_seconds,
+        seconds=seconds,
+        from_rest={
+            "checked": checks_from_rest(settings),
+            "switches": sum(r.evaluation.tracked_objective is not None for r in result.history),
+            "batch_checks": batch_checks,
+            "tolerance": FROM_REST_TOLERANCE,
+        },
+    )
 
 
 def _step_row(record: StepRecord) -> dict:

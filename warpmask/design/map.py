@@ -165,6 +165,20 @@ class Evaluation:
         }
 
 
+@dataclass(kw_only=True, frozen=True)
+class CarriedDesign:
+    """What a design of an INDEPENDENT map needs to go on in a map of other designs (a batch
+    whose slots refill, :mod:`warpmask.commands.design_slots`): the terms row its objective is
+    normalised by, its equilibrium at its start (the new map's start solve begins there, so it
+    costs the design no Newton steps), and its last accepted equilibrium and variables.
+    Positions (N, 3) [mm]; variables (n,)."""
+
+    reference: dict
+    start: np.ndarray
+    warm: np.ndarray
+    accepted: np.ndarray
+
+
 class DesignMap:
     """z -> E(z) and dE/dz for the designs of ``model`` (all sharing z).
 
@@ -198,6 +212,10 @@ class DesignMap:
         The evaluation terms (one row per design: ``E_leak``, ``E_comf``, ``frame_force_N``) that
         normalise the measures and the held force; None: the initial design's.  Maps of several
         cushions given one reference have objectives on one scale (e.g. the sizes of a template).
+    carried : dict or None
+        {design index: :class:`CarriedDesign`} (INDEPENDENT only): designs that go on from an
+        earlier map, each with its own normalisation, warm start and accepted variables, so that
+        its steps are those it would take there.
     coupling : Coupling
         SHARED: z has n entries, one cushion for all designs.  INDEPENDENT: z is (D, n), each
         design its own cushion, objective and gradient (rows), each invalid on its own: an
@@ -221,7 +239,11 @@ class DesignMap:
         seal_pressure: float | None = None,
         terms: tuple[Term, ...] = TERMS,
         reference: list | None = None,
+        carried: dict | None = None,
     ):
+        carried = dict(carried or {})
+        if carried and coupling is not Coupling.INDEPENDENT:
+            raise DesignError("only the designs of an INDEPENDENT map can be carried into another map")
         if model.topology is None or not model.designs:
             raise DesignError("design needs a swept cushion model (built by ModelBuilder)")
         first = model.designs[0]
@@ -314,7 +336,13 @@ class DesignMap:
             self.solver.settings = solver_settings
         self.z0 = np.zeros(self.variable_count if coupling is Coupling.SHARED else (dc, self.variable_count))
         self.accepted = np.zeros((dc, self.variable_count))  # the last accepted variables of every design
-        start = self.evaluate(self.z0)
+        initial = None
+        if carried:
+            positions = self.warm.numpy()  # where a start solve begins: rest, or (TAPE) the equilibrium
+            for k, c in carried.items():
+                positions[k] = c.start
+            initial = wp.array(positions, dtype=wp.vec3d, device=self.device)
+        start = self.evaluate(self.z0, initial=initial)
         if not start.valid:
             bad = {k: r for k, r in enumerate(start.design_reason) if r}
             raise DesignError(
@@ -324,8 +352,10 @@ class DesignMap:
                 or start.reason,
                 invalid=bad,
             )
+        self.start_terms, self.start_positions = start.terms, wp.clone(start.positions)
         if weights.normalise:
             rows = start.terms if reference is None else reference
+            rows = [carried[k].reference if k in carried else r for k, r in enumerate(rows)]
             self.reference = rows  # the rows the objective is normalised by
             self.leak_scale = wp.array([max(t["E_leak"], 1e-300) for t in rows], dtype=wp.float64, device=self.device)
             self.comfort_scale = wp.array(
@@ -334,6 +364,21 @@ class DesignMap:
             for e in self.equilibrium_terms:
                 e.normalise(rows)
         self.accept(start)
+        if carried:
+            warm = self.warm.numpy()
+            for k, c in carried.items():
+                warm[k], self.accepted[k] = c.warm, c.accepted
+            self.warm = wp.array(warm, dtype=wp.vec3d, device=self.device)
+
+    def carry(self, design: int) -> CarriedDesign:
+        """Design ``design``'s state, for a map of other designs to go on from (``carried``)."""
+        k = int(design)
+        return CarriedDesign(
+            reference=(self.reference or self.start_terms)[k],
+            start=self.start_positions.numpy()[k],
+            warm=self.warm.numpy()[k],
+            accepted=self.accepted[k].copy(),
+        )
 
     # -- variables -----------------------------------------------------------------------------
     @property

@@ -10,6 +10,8 @@ step and the change of gradient where the curvature s.y is positive.
 :func:`minimise_batch` runs independent problems side by side on a leading axis (a batch of
 faces, one cushion each): one call of ``evaluate`` per round serves every problem's trial, each
 with its own direction, step, BFGS matrix and stop, exactly as :func:`minimise` would take them.
+Each problem's state is a :class:`BatchProblem`, so :func:`iterate_batch` can stop between
+rounds, and a driver can let stopped problems leave and new ones join (the batch's slots).
 """
 
 from __future__ import annotations
@@ -183,6 +185,49 @@ def minimise(
     )
 
 
+@dataclass(kw_only=True)
+class BatchProblem:
+    """One problem of a batch between two batch evaluations: its point, BFGS matrix, line search,
+    history and stop.  Each problem starts (its first evaluation is at ``z``) and stops on its
+    own, so a driver may let a stopped problem leave a batch and a new one join it
+    (:func:`iterate_batch`; the design batch's slots)."""
+
+    z: np.ndarray  # (n,) its point: the start until its first evaluation, then the last accepted
+    f: float = np.inf
+    g: np.ndarray | None = None  # (n,) the gradient at z; None: not started
+    h_inv: np.ndarray | None = None
+    scaled: bool = False
+    p: np.ndarray | None = None  # (n,) the search direction
+    slope: float = 0.0
+    alpha: float = 1.0
+    tries: int = 0
+    history: list = field(default_factory=list)
+    best: object = None  # the last accepted evaluation (its arrays kept)
+    source: tuple = ()  # (batch evaluation, row) that ``best`` came from
+    stop: StopReason | None = None  # None: still iterating
+    evaluations: int = 0  # batch evaluations it took part in, up to its stop
+    began: float = field(default_factory=time.perf_counter)
+    seconds: float = 0.0  # from its start to its stop
+
+    @property
+    def started(self) -> bool:
+        return self.g is not None
+
+    @property
+    def active(self) -> bool:
+        return self.stop is None
+
+    def result(self) -> OptimiserResult:
+        return OptimiserResult(
+            z=self.z.copy(),
+            best=self.best,
+            history=self.history,
+            stop=self.stop or StopReason.STEPS,
+            evaluations=self.evaluations,
+            seconds=self.seconds,
+        )
+
+
 def minimise_batch(
     evaluate,
     z0: np.ndarray,
@@ -193,77 +238,93 @@ def minimise_batch(
     select=None,
     verify=None,
 ) -> list:
-    """Minimise B independent problems from z0 (B, n) together.
+    """Minimise B independent problems from z0 (B, n) together (:func:`iterate_batch`).
+    Returns one :class:`OptimiserResult` per problem; each counts the batch evaluations up to
+    its stop."""
+    problems = [BatchProblem(z=row) for row in np.array(z0, dtype=np.float64)]
+    iterate_batch(problems, evaluate, settings, on_step=on_step, on_accept=on_accept, select=select, verify=verify)
+    return [q.result() for q in problems]
+
+
+def iterate_batch(
+    problems: list,
+    evaluate,
+    settings: OptimiserSettings = OptimiserSettings(),
+    *,
+    on_step=None,
+    on_accept=None,
+    select=None,
+    verify=None,
+    until=None,
+) -> None:
+    """Iterate the :class:`BatchProblem` s (B of them, a row each) until every one has stopped,
+    or until ``until(problems)`` is true after a batch evaluation.
 
     ``evaluate(z, gradient)`` takes all B points and returns an object with ``per_design`` (B,),
     ``design_valid`` (B,) and ``design_gradient`` (B, n); ``select(evaluation, b)`` gives the
     record of problem b (default: ``evaluation.select(b)``; the steps between the first and the
-    last keep no device arrays, ``select(evaluation, b, arrays=False)``).  A problem that has stopped is
-    evaluated at its accepted point (which costs no more in a batch) and left there.
-    ``on_step(b, record)`` reports problem b's accepted steps; ``on_accept(evaluation, mask)``
-    the problems (B,) bool whose trial was accepted.  ``verify(evaluation, mask)`` checks the
-    problems (B,) bool whose trial passed the line search and returns an evaluation and the mask
-    of the problems for which that one stands (as :func:`minimise`'s): those are accepted only if
-    it passes too.  Returns one :class:`OptimiserResult` per problem; each counts the batch
-    evaluations up to its stop.
-    """
-    start = time.perf_counter()
+    last keep no device arrays, ``select(evaluation, b, arrays=False)``).  A problem not started
+    is evaluated at its start; a problem that has stopped is evaluated at its accepted point
+    (which costs no more in a batch) and left there.  ``on_step(b, record)`` reports problem b's
+    accepted steps (step 0: its start); ``on_accept(evaluation, mask)`` the problems (B,) bool
+    whose trial was accepted.  ``verify(evaluation, mask)`` checks the problems (B,) bool whose
+    trial passed the line search and returns an evaluation and the mask of the problems for
+    which that one stands (as :func:`minimise`'s): those are accepted only if it passes too.
+    Each problem takes its steps exactly as :func:`minimise` would.  Raises ValueError where a
+    start cannot be evaluated."""
     select = select or (lambda e, b, arrays=True: e.select(b, arrays=arrays))
-    z = np.array(z0, dtype=np.float64)
-    batch, n = z.shape
-    current = evaluate(z, True)
-    if not np.all(current.design_valid):
-        bad = np.flatnonzero(~np.asarray(current.design_valid))
-        raise ValueError(
-            f"start points {bad.tolist()} cannot be evaluated: " + "; ".join(current.design_reason[b] for b in bad)
-        )
-    count = 1
-    f, g = np.array(current.per_design, dtype=np.float64), np.array(current.design_gradient, dtype=np.float64)
-    h_inv, scaled = np.repeat(np.eye(n)[None], batch, axis=0), np.zeros(batch, dtype=bool)
-    best = [select(current, b) for b in range(batch)]
-    candidate_of = [current] * batch  # the batch evaluation each problem's best came from
-    histories = [
-        [
-            StepRecord(
-                step=0,
-                objective=f[b],
-                step_size=0.0,
-                gradient_norm=float(np.abs(g[b]).max()),
-                evaluations=count,
-                seconds=time.perf_counter() - start,
-                evaluation=best[b],
-            )
-        ]
-        for b in range(batch)
-    ]
-    stops, ended = [StopReason.STEPS] * batch, [0] * batch
-    active = np.ones(batch, dtype=bool)
-    p, slope, alpha, tries = np.zeros((batch, n)), np.zeros(batch), np.ones(batch), np.zeros(batch, dtype=int)
+    batch = len(problems)
 
-    def stop(b, reason):
-        active[b], stops[b], ended[b] = False, reason, count
+    def stop(q, reason):
+        q.stop, q.seconds = reason, time.perf_counter() - q.began
 
-    def next_direction(b):
-        if len(histories[b]) > settings.max_steps:
-            stop(b, StopReason.STEPS)
-        elif np.abs(g[b]).max() < settings.gradient_tolerance:
-            stop(b, StopReason.GRADIENT)
+    def next_direction(q):
+        if len(q.history) > settings.max_steps:
+            stop(q, StopReason.STEPS)
+        elif np.abs(q.g).max() < settings.gradient_tolerance:
+            stop(q, StopReason.GRADIENT)
         else:
-            p[b], h_inv[b] = _direction(h_inv[b], g[b], bool(scaled[b]), settings)
-            slope[b], alpha[b], tries[b] = g[b] @ p[b], 1.0, 0
+            q.p, q.h_inv = _direction(q.h_inv, q.g, q.scaled, settings)
+            q.slope, q.alpha, q.tries = float(q.g @ q.p), 1.0, 0
 
-    for b in range(batch):
-        if on_step:
-            on_step(b, histories[b][0])
-        next_direction(b)
-    while active.any():
-        trial = z + np.where(active[:, None], alpha[:, None] * p, 0.0)
+    def record(q, evaluation, step_size):
+        return StepRecord(
+            step=len(q.history),
+            objective=q.f,
+            step_size=step_size,
+            gradient_norm=float(np.abs(q.g).max()),
+            evaluations=q.evaluations,
+            seconds=time.perf_counter() - q.began,
+            evaluation=evaluation,
+        )
+
+    while any(q.active for q in problems):
+        moving = np.array([q.active and q.started for q in problems])
+        trial = np.stack([q.z + q.alpha * q.p if moving[b] else q.z for b, q in enumerate(problems)])
         candidate = evaluate(trial, True)
-        count += 1
+        for q in problems:
+            q.evaluations += q.active
         valid = np.asarray(candidate.design_valid)
         value = np.asarray(candidate.per_design, dtype=np.float64)
+        starting = [b for b, q in enumerate(problems) if q.active and not q.started]
+        bad = [b for b in starting if not valid[b]]
+        if bad:
+            raise ValueError(
+                f"start points {bad} cannot be evaluated: " + "; ".join(candidate.design_reason[b] for b in bad)
+            )
+        for b in starting:
+            q = problems[b]
+            q.f, q.g = float(value[b]), np.array(candidate.design_gradient[b], dtype=np.float64)
+            q.h_inv, q.scaled = np.eye(q.z.size), False
+            q.best, q.source = select(candidate, b), (candidate, b)
+            q.history.append(record(q, q.best, 0.0))
+            if on_step:
+                on_step(b, q.history[-1])
+            next_direction(q)
+        f = np.array([q.f for q in problems])
+        alpha, slope = np.array([q.alpha for q in problems]), np.array([q.slope for q in problems])
         bound = f + settings.armijo * alpha * slope
-        accepted = active & valid & (value <= bound)
+        accepted = moving & valid & (value <= bound)
         other, moved = candidate, np.zeros(batch, dtype=bool)
         if verify is not None and accepted.any():
             other, moved = verify(candidate, accepted)
@@ -274,49 +335,30 @@ def minimise_batch(
             on_accept(candidate, accepted & ~moved)
         if on_accept and (accepted & moved).any():
             on_accept(other, accepted & moved)
-        for b in np.flatnonzero(active):
+        for b in np.flatnonzero(moving):
+            q = problems[b]
             if not accepted[b]:
-                alpha[b] *= 0.5
-                tries[b] += 1
-                if tries[b] > settings.backtracking_steps:
-                    stop(b, StopReason.LINE_SEARCH)
+                q.alpha *= 0.5
+                q.tries += 1
+                if q.tries > settings.backtracking_steps:
+                    stop(q, StopReason.LINE_SEARCH)
                 continue
             source = other if moved[b] else candidate
-            s = trial[b] - z[b]
+            s = trial[b] - q.z
             gb = np.asarray(source.design_gradient[b], dtype=np.float64)
-            h_inv[b], scaled[b] = _bfgs_update(h_inv[b], s, gb - g[b], bool(scaled[b]))
+            q.h_inv, q.scaled = _bfgs_update(q.h_inv, s, gb - q.g, q.scaled)
             fb = float(source.per_design[b])
-            decrease = (f[b] - fb) / max(abs(f[b]), 1e-300)
-            z[b], f[b], g[b] = trial[b], fb, gb
-            if len(histories[b]) > 1:  # the step before is no longer the best: keep its numbers only
-                histories[b][-1].evaluation = select(candidate_of[b], b, arrays=False)
-            best[b], candidate_of[b] = select(source, b), source
-            histories[b].append(
-                StepRecord(
-                    step=len(histories[b]),
-                    objective=f[b],
-                    step_size=float(alpha[b]),
-                    gradient_norm=float(np.abs(gb).max()),
-                    evaluations=count,
-                    seconds=time.perf_counter() - start,
-                    evaluation=best[b],
-                )
-            )
+            decrease = (q.f - fb) / max(abs(q.f), 1e-300)
+            q.z, q.f, q.g = trial[b], fb, gb
+            if len(q.history) > 1:  # the step before is no longer the best: keep its numbers only
+                q.history[-1].evaluation = select(*q.source, arrays=False)
+            q.best, q.source = select(source, b), (source, b)
+            q.history.append(record(q, q.best, float(q.alpha)))
             if on_step:
-                on_step(b, histories[b][-1])
+                on_step(b, q.history[-1])
             if decrease < settings.relative_decrease:
-                stop(b, StopReason.RELATIVE_DECREASE)
+                stop(q, StopReason.RELATIVE_DECREASE)
             else:
-                next_direction(b)
-    seconds = time.perf_counter() - start
-    return [
-        OptimiserResult(
-            z=z[b].copy(),
-            best=best[b],
-            history=histories[b],
-            stop=stops[b],
-            evaluations=ended[b] or count,
-            seconds=seconds,
-        )
-        for b in range(batch)
-    ]
+                next_direction(q)
+        if until is not None and until(problems):
+            return
