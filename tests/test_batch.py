@@ -450,3 +450,22 @@ def test_a_design_carried_into_a_map_of_other_faces_goes_on_from_its_own_equilib
     np.testing.assert_allclose(
         again.design_gradient[0], step.design_gradient[0], rtol=0, atol=1e-7 * np.abs(step.design_gradient[0]).max()
     )
+
+
+def test_faces_set_up_in_a_process_ahead_of_the_slots_design_as_those_set_up_in_turn(tmp_path):
+    """The set-up process (the default) hands over the same faces as a set-up in turn (0): the
+    designs are bit for bit the same, and a face that fails there is recorded with its stage."""
+    folder = _faces(tmp_path)
+    (folder / "corrupt.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\n")
+    runs = {}
+    for workers in ("0", "1"):
+        out = tmp_path / f"out{workers}"
+        argv = ["batch", str(folder), "--out", str(out), "--scene", str(_coarse_tables(tmp_path)), "--steps", "1"]
+        assert main([*argv, "--batch-size", "2", "--setup-workers", workers, "--format", "none", "--quiet"]) == 3
+        runs[workers] = _results(out)
+    for name in ("small", "medium"):
+        a, b = runs["0"][name], runs["1"][name]
+        assert a["status"] == b["status"] == "done"
+        assert (a["optimised_E_leak"], a["optimised_E_comf"]) == (b["optimised_E_leak"], b["optimised_E_comf"])
+    assert runs["1"]["corrupt"]["status"] == "failed" and runs["1"]["corrupt"]["stage"] == "setup"
+    assert runs["1"]["corrupt"]["error"] == runs["0"]["corrupt"]["error"]

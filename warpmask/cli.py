@@ -15,9 +15,7 @@ they fill (:class:`~warpmask.sim.solver.SolverSettings`, :class:`~warpmask.mould
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import warp as wp
@@ -42,6 +40,7 @@ from warpmask.commands.checks import (
     positive_int_value,
     positive_value,
 )
+from warpmask.commands.console import init_warp
 from warpmask.design.map import DesignError, GradientMethod
 from warpmask.design.optimizer import OptimiserSettings
 from warpmask.face.expressions import ExpressionSampler
@@ -337,6 +336,13 @@ def build_parser() -> argparse.ArgumentParser:
         "1; --batch-size: the next faces wait for the whole batch)",
     )
     p.add_argument(
+        "--setup-workers",
+        type=non_negative_int_value,
+        default=1,
+        help="processes that set the next faces up (load, landmarks, size and placement search) while the slots "
+        "design (default: 1; 0: each face set up in turn)",
+    )
+    p.add_argument(
         "--steps",
         type=positive_int_value,
         default=None,
@@ -424,31 +430,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-#: Warp's start-up line on a machine without an NVIDIA driver: noise where the CPU is the device.
-_NO_DRIVER = "Could not find or load the NVIDIA CUDA driver"
-
-
-def _init_warp(verbose: bool) -> None:
-    """Start Warp; its native start-up messages pass through but the missing-driver warning,
-    unless ``verbose``."""
-    if verbose:
-        wp.init()
-        return
-    sys.stderr.flush()
-    with tempfile.TemporaryFile(mode="w+") as caught:
-        saved = os.dup(2)
-        os.dup2(caught.fileno(), 2)
-        try:
-            wp.init()
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-        caught.seek(0)
-        for line in caught:
-            if _NO_DRIVER not in line:
-                sys.stderr.write(line)
-
-
 def _first_compile() -> bool:
     """Whether Warp's kernel cache holds none of warpmask's kernels yet (they compile on first use)."""
     cache = Path(wp.config.kernel_cache_dir or "")
@@ -466,9 +447,7 @@ def _check_run(args) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    wp.config.log_level = wp.LOG_WARNING  # Warp's start-up banner and module loads are not our output
-    wp.config.quiet = not getattr(args, "verbose", False)
-    _init_warp(getattr(args, "verbose", False))
+    init_warp(getattr(args, "verbose", False))
     try:
         _check_run(args)
     except FlagError as exc:

@@ -340,6 +340,7 @@ def batch_command(args) -> int:
         template=args.template,
         batch_size=args.batch_size,
         refill=args.refill,
+        setup_workers=args.setup_workers,
         evaluate_only=args.evaluate,
         retry_failed=args.retry_failed,
         tables=batch_tables(args.scene),

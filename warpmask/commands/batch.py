@@ -2,8 +2,12 @@
 
 A design batch has ``batch_size`` slots (:mod:`warpmask.commands.design_slots`): a face whose
 design stops leaves its slot and is written at once; once ``refill`` slots are free the next
-faces are set up and join the designs still going, so no face waits for the slowest.  An
-evaluation batch (``evaluate_only``) solves ``batch_size`` faces at a time.
+faces are set up and join the designs still going, so no face waits for the slowest.  The next
+faces are set up ahead, in ``setup_workers`` processes of their own (:class:`_SetUpAhead`), while
+the slots design.  Results are written on the main thread: writing runs Warp kernels (the export's
+shell), and Warp's tape and graph capture are process-wide, so a writer thread could land its
+launches on a design step's tape.  An evaluation batch (``evaluate_only``) solves ``batch_size``
+faces at a time, each set up in turn.
 
 Faces come from mesh files or folders, or are drawn from a linear morphable face model
 (:func:`sampled_faces`).  Each face gets a folder ``OUT/faces/NAME/`` with the outputs of
@@ -52,6 +56,7 @@ import trimesh
 import warp as wp
 
 from warpmask.commands.choose_placement import PlacementChoice, placement_for
+from warpmask.commands.console import init_warp
 from warpmask.commands.design import place_for_batch, run_design_batch, write_design
 from warpmask.commands.design_slots import DesignSlots
 from warpmask.commands.fit import FitResult, solver_settings, write_fit
@@ -98,6 +103,7 @@ class BatchSettings:
     steps: int | None = None
     place: bool | None = None  # the size and placement search before a design: None, the tables' [placement] (on)
     refill: int | None = None  # free slots that let the next faces in (None: a quarter of batch_size, at least 1)
+    setup_workers: int = 1  # processes that set the next faces up while the slots design (0: none, in turn)
     formats: tuple = (
         "stl",
     )  # of each optimised cushion's surface and shell; () writes none (the shell is still checked)
@@ -258,14 +264,33 @@ def _scene_of(job: FaceJob, settings: BatchSettings):
     return scene_from_mapping(data)
 
 
-def _prepare(out: Path, job: FaceJob, settings: BatchSettings, device, progress):
+@dataclass(kw_only=True, frozen=True)
+class _Failure:
+    """Why a face could not be set up (picklable: it may come from a set-up process)."""
+
+    stage: str
+    error: str
+    traceback: str
+
+    @classmethod
+    def of(cls, stage: str, exc: BaseException) -> "_Failure":
+        message = str(exc) or type(exc).__name__
+        return cls(
+            stage=stage,
+            error=f"{type(exc).__name__}: {message}",
+            traceback="".join(traceback.format_exception_only(type(exc), exc)).strip(),
+        )
+
+
+def _set_up(job: FaceJob, settings: BatchSettings, device) -> _Ready | _Failure:
+    """A face's set-up: its scene, placed cushion and (design batches) size and placement; it
+    writes nothing, so a set-up process can run it (:class:`_SetUpAhead`)."""
     start = time.perf_counter()
     try:
         scene = _scene_of(job, settings)
         placed = place_scene(scene, device=device)
     except Exception as exc:  # noqa: BLE001 - every failure of one face is that face's record
-        _fail(out, job, "setup", exc, progress)
-        return None
+        return _Failure.of("setup", exc)
     setup = SceneSetup(
         scene=scene,
         face=placed.face,
@@ -284,21 +309,82 @@ def _prepare(out: Path, job: FaceJob, settings: BatchSettings, device, progress)
                 with_model(setup, device), design_settings(scene.design), solver_settings(scene.solver), placement
             )
         except Exception as exc:  # noqa: BLE001 - every failure of one face is that face's record
-            _fail(out, job, "placement", exc, progress)
-            return None
+            return _Failure.of("placement", exc)
         setup = replace(chosen, model=None)
     return _Ready(job=job, setup=setup, setup_seconds=time.perf_counter() - start, placement=choice)
+
+
+def _prepare(out: Path, job: FaceJob, settings: BatchSettings, device, progress) -> _Ready | None:
+    """:func:`_set_up` in this process; a face that fails is recorded (None)."""
+    return _recorded(out, job, _set_up(job, settings, device), progress)
+
+
+def _recorded(out: Path, job: FaceJob, outcome, progress) -> _Ready | None:
+    if isinstance(outcome, _Failure):
+        _write_failure(out, job, outcome, progress)
+        return None
+    return outcome
+
+
+class _SetUpAhead:
+    """The faces of ``jobs`` set up in order, ``workers`` processes running ahead of the slots
+    (``workers`` 0: each in this process when it is taken).  A set-up process uses a core (or
+    the device) the batch's design loop leaves idle; the set-up holds no device arrays, so its
+    result crosses processes as it is."""
+
+    def __init__(self, out: Path, jobs: list, settings: BatchSettings, device, progress, workers: int):
+        self.out, self.jobs, self.settings, self.device, self.progress = out, list(jobs), settings, device, progress
+        self.pool = None
+        self.pending = []  # (job, future), in the order of jobs
+        if workers > 0 and len(self.jobs) > 1:
+            import concurrent.futures
+            import multiprocessing
+
+            self.pool = concurrent.futures.ProcessPoolExecutor(
+                workers, mp_context=multiprocessing.get_context("spawn"), initializer=init_warp
+            )
+            self.ahead = workers + settings.batch_size
+
+    @property
+    def remaining(self) -> int:
+        return len(self.jobs) + len(self.pending)
+
+    def take(self) -> _Ready | None:
+        """The next face's set-up (None: it failed, and is recorded)."""
+        if self.pool is None:
+            return _prepare(self.out, self.jobs.pop(0), self.settings, self.device, self.progress)
+        while self.jobs and len(self.pending) < self.ahead:
+            job = self.jobs.pop(0)
+            self.pending.append((job, self.pool.submit(_set_up, job, self.settings, self.device)))
+        job, future = self.pending.pop(0)
+        try:
+            outcome = future.result()
+        except Exception as exc:  # noqa: BLE001 - a set-up process that died fails its face alone
+            outcome = _Failure.of("setup", exc)
+        return _recorded(self.out, job, outcome, self.progress)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _design_in_slots(out: Path, todo: list, settings: BatchSettings, device, progress, after) -> None:
     """Design the faces of ``todo`` in ``batch_size`` slots (:mod:`warpmask.commands.design_slots`):
     each face is set up as a slot is about to take it, and written as soon as its design stops;
     ``after()`` runs after every refill's results are written (the summary)."""
-    queue, slots, began = list(todo), None, time.perf_counter()
+    queue = _SetUpAhead(out, todo, settings, device, progress, settings.setup_workers)
+    try:
+        _fill_slots(out, queue, settings, device, progress, after)
+    finally:
+        queue.close()
+
+
+def _fill_slots(out: Path, queue: _SetUpAhead, settings: BatchSettings, device, progress, after) -> None:
+    slots, began = None, time.perf_counter()
     while True:
         new = []
-        while queue and (slots is None or len(new) < slots.free):
-            ready = _prepare(out, queue.pop(0), settings, device, progress)
+        while queue.remaining and (slots is None or len(new) < slots.free):
+            ready = queue.take()
             if ready is not None:
                 new.append(ready)
             if slots is None and ready is not None:
@@ -308,10 +394,10 @@ def _design_in_slots(out: Path, todo: list, settings: BatchSettings, device, pro
         if new:
             _admit(out, slots, new, device, progress)
         if not slots.slots:
-            if queue:
+            if queue.remaining:
                 continue
             return
-        refill = max(1, settings.refill or settings.batch_size // 4) if queue else None
+        refill = max(1, settings.refill or settings.batch_size // 4) if queue.remaining else None
         going = slots.tags
         try:
             finished = slots.run(refill=refill)
@@ -570,14 +656,17 @@ def _done(
 
 
 def _fail(out: Path, job: FaceJob, stage: str, exc: BaseException, progress) -> None:
-    message = str(exc) or type(exc).__name__
+    _write_failure(out, job, _Failure.of(stage, exc), progress)
+
+
+def _write_failure(out: Path, job: FaceJob, failure: _Failure, progress) -> None:
     record = {
         "face": job.name,
         "source": job.source,
         "status": "failed",
-        "stage": stage,
-        "error": f"{type(exc).__name__}: {message}",
-        "traceback": "".join(traceback.format_exception_only(type(exc), exc)).strip(),
+        "stage": failure.stage,
+        "error": failure.error,
+        "traceback": failure.traceback,
     }
     _write_result(out, job, record)
     if progress:

@@ -8,11 +8,14 @@ Every function here takes the parsed command line (an ``argparse.Namespace`` fro
 from __future__ import annotations
 
 import json
+import os
 import sys
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import warp as wp
 
 from warpmask.commands.checks import FlagError
 from warpmask.io.design_file import load_design
@@ -193,3 +196,30 @@ def stage_notes(command: str, quiet: bool, bar: ProgressBar | None = None):
         print(f"{command}: {text}", file=sys.stderr, flush=True)
 
     return note
+
+
+#: Warp's start-up line on a machine without an NVIDIA driver: noise where the CPU is the device.
+_NO_DRIVER = "Could not find or load the NVIDIA CUDA driver"
+
+
+def init_warp(verbose: bool = False) -> None:
+    """Start Warp quietly (its banner and module loads are not our output); its native start-up
+    messages pass through but the missing-driver warning, unless ``verbose``."""
+    wp.config.log_level = wp.LOG_WARNING
+    wp.config.quiet = not verbose
+    if verbose:
+        wp.init()
+        return
+    sys.stderr.flush()
+    with tempfile.TemporaryFile(mode="w+") as caught:
+        saved = os.dup(2)
+        os.dup2(caught.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        caught.seek(0)
+        for line in caught:
+            if _NO_DRIVER not in line:
+                sys.stderr.write(line)
