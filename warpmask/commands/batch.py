@@ -402,13 +402,7 @@ def _fill_slots(out: Path, queue: _SetUpAhead, settings: BatchSettings, device, 
         try:
             finished = slots.run(refill=refill)
         except Exception as exc:  # noqa: BLE001 - the faces of a failing batch run one at a time
-            print(
-                f"warpmask: a batch of {len(going)} faces failed ({type(exc).__name__}: {exc}); running them one at a "
-                "time",
-                file=sys.stderr,
-            )
-            for ready in going:
-                _run_isolated(out, [ready], settings, device, progress)
+            _one_at_a_time(out, going, exc, settings, device, progress)
             slots.rows = []
             after()
             continue
@@ -482,14 +476,19 @@ def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progr
             if len(ready) == 1:
                 _fail(out, ready[0].job, "design" if not settings.evaluate_only else "evaluation", exc, progress)
                 return
-            print(
-                f"warpmask: a batch of {len(ready)} faces failed ({type(exc).__name__}: {exc}); running them one at a "
-                "time",
-                file=sys.stderr,
-            )
-            for r in ready:
-                _run_isolated(out, [r], settings, device, progress)
+            _one_at_a_time(out, ready, exc, settings, device, progress)
             return
+
+
+def _one_at_a_time(out: Path, ready: list, exc: BaseException, settings: BatchSettings, device, progress) -> None:
+    """The faces of a batch that failed with ``exc``, each run again alone (only the face that
+    causes it fails)."""
+    print(
+        f"warpmask: a batch of {len(ready)} faces failed ({type(exc).__name__}: {exc}); running them one at a time",
+        file=sys.stderr,
+    )
+    for r in ready:
+        _run_isolated(out, [r], settings, device, progress)
 
 
 def _placed_again(out: Path, ready: _Ready, design: int, reason: str, device, progress) -> _Ready | None:
