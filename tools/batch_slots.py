@@ -1,7 +1,9 @@
-"""A design batch whose faces leave their slots as they stop, against one whose faces wait for the whole batch.
+"""A design batch whose faces leave their slots as they stop, against one whose faces wait for the whole batch;
+and faces set up ahead in a process of their own, against faces set up in turn.
 
     WARPMASK_DATA=/path/to/data python tools/bench.py slots --device cpu --batch-size 4 --faces 8
     WARPMASK_DATA=/path/to/data python tools/bench.py slots --device cuda:0 --batch-size 64 --faces 256
+    WARPMASK_DATA=/path/to/data python tools/bench.py slots --compare setup --device cpu --batch-size 1 --faces 4
 
 The same ``--faces`` faces (drawn from the ICT-FaceKit model, ``--seed``) are designed twice by
 ``warpmask batch --batch-size B`` in fresh processes, as ``tools/batch_throughput.py`` runs it
@@ -13,10 +15,16 @@ no meshes), after a one-face warm-up that compiles the kernels:
 - **slots** (the default ``--refill``, a quarter of B): once that many designs have stopped, the
   next faces join the designs still going.
 
-Each run is timed by its wall clock; the ratio is whole batch / slots from the same invocation.
-Each face's designs from the two runs are compared (optimised E_leak and E_comf, steps): the
-slots change when a face runs, not what it computes, so they agree to the solve's tolerance.
-Writes ``--out`` (default ``docs/bench/batch_slots_<device>.json``).
+With ``--compare setup`` the two runs are instead ``--setup-workers 0`` (each face set up in
+turn) and the default 1 (the next faces set up in a process of their own while the slots
+design), both with the per-face size and placement search on (the set-up that costs most: about
+20 s a face on a 2-core CPU) and the default refill.
+
+Each run is timed by its wall clock; the ratio is the first run's time over the second's, from
+the same invocation.  Each face's designs from the two runs are compared (optimised E_leak and
+E_comf, steps): neither change computes anything else, so they agree to the solve's tolerance.
+Writes ``--out`` (default ``docs/bench/batch_slots_<device>.json``, with ``--compare setup``
+``docs/bench/batch_setup_ahead_<device>.json``).
 """
 
 from __future__ import annotations
@@ -44,12 +52,13 @@ def _run(model: Path, seed: int, faces: int, batch: int, steps: int, refill: int
     return seconds, results
 
 
-def _row(label: str, refill: int, seconds: float, results: dict) -> dict:
+def _row(label: str, extra: tuple, seconds: float, results: dict) -> dict:
     done = [r for r in results.values() if r["status"] == "done"]
     steps = sorted(r["steps"] for r in done)
     return {
         "run": label,
-        "refill": refill,
+        "flags": " ".join(extra),
+        "setup_seconds_per_face": sum(r["setup_time_s"] for r in done) / max(len(done), 1),
         "seconds": seconds,
         "done": len(done),
         "failed": len(results) - len(done),
@@ -73,6 +82,7 @@ def _agreement(a: dict, b: dict) -> dict:
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser = study_parser(__doc__, prog)
+    parser.add_argument("--compare", choices=("refill", "setup"), default="refill")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--faces", type=int, default=8)
@@ -85,23 +95,36 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if not model.exists():
         print(f"slots: no face model at {model} (set WARPMASK_DATA)", flush=True)
         return 2
-    out = Path(args.out or BENCH / f"batch_slots_{args.device.replace(':', '')}.json")
+    stem = "batch_slots" if args.compare == "refill" else "batch_setup_ahead"
+    out = Path(args.out or BENCH / f"{stem}_{args.device.replace(':', '')}.json")
     b = args.batch_size
+    runs = {
+        "refill": [("whole batch", ("--refill", str(b))), ("slots", ())],
+        "setup": [("set up in turn", ("--place", "--setup-workers", "0")), ("set up ahead", ("--place",))],
+    }[args.compare]
     work = Path(tempfile.mkdtemp(prefix="batch_slots_"))
     try:
-        _run(model, args.seed, 1, 1, 1, None, work / "warm_up", args.device)
-        whole_s, whole = _run(model, args.seed, args.faces, b, args.steps, b, work / "whole", args.device)
-        slots_s, slots = _run(model, args.seed, args.faces, b, args.steps, None, work / "slots", args.device)
+        _run(model, args.seed, 1, 1, 1, (), work / "warm_up", args.device)
+        timed = [
+            _run(model, args.seed, args.faces, b, args.steps, extra, work / f"run{k}", args.device)
+            for k, (_, extra) in enumerate(runs)
+        ]
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    refill = max(1, b // 4)
+    (first_s, first), (second_s, second) = timed
     data = {
         "header": run_header(
-            args.device, batch_size=b, faces=args.faces, steps=args.steps, seed=args.seed, units={"time": "s"}
+            args.device,
+            compare=args.compare,
+            batch_size=b,
+            faces=args.faces,
+            steps=args.steps,
+            seed=args.seed,
+            units={"time": "s"},
         ),
-        "rows": [_row("whole batch", b, whole_s, whole), _row("slots", refill, slots_s, slots)],
-        "ratio_whole_over_slots": whole_s / slots_s,
-        "agreement": _agreement(whole, slots),
+        "rows": [_row(label, extra, s, r) for (label, extra), (s, r) in zip(runs, timed)],
+        "ratio_first_over_second": first_s / second_s,
+        "agreement": _agreement(first, second),
     }
     write_json(out, data)
     print(json.dumps({k: v for k, v in data.items() if k != "header"}, indent=1), flush=True)
