@@ -40,14 +40,17 @@ from tools.batch_throughput import batch_command, face_model
 from tools.common import BENCH, run_header, study_parser, write_json
 
 
-def _run(model: Path, seed: int, faces: int, batch: int, steps: int, refill: int | None, out: Path, device: str):
-    extra = () if refill is None else ("--refill", str(refill))
+def _run(model: Path, seed: int, faces: int, batch: int, steps: int, extra: tuple, out: Path, device: str):
     command = batch_command(
         model, seed, faces=faces, batch_size=batch, steps=steps, out=out, device=device, extra=extra
     )
+    if "--place" in extra:
+        command.remove("--no-place")
     start = time.perf_counter()
-    subprocess.run(command, check=False, stdout=subprocess.DEVNULL)
+    done = subprocess.run(command, check=False, stdout=subprocess.DEVNULL)
     seconds = time.perf_counter() - start
+    if done.returncode not in (0, 3):  # 3: some faces failed, each recorded
+        raise SystemExit(f"slots: {' '.join(map(str, command))} exited with {done.returncode}")
     results = {p.parent.name: json.loads(p.read_text()) for p in sorted((out / "faces").glob("*/result.json"))}
     return seconds, results
 
