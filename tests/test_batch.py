@@ -7,7 +7,9 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -469,3 +471,30 @@ def test_faces_set_up_in_a_process_ahead_of_the_slots_design_as_those_set_up_in_
         assert (a["optimised_E_leak"], a["optimised_E_comf"]) == (b["optimised_E_leak"], b["optimised_E_comf"])
     assert runs["1"]["corrupt"]["status"] == "failed" and runs["1"]["corrupt"]["stage"] == "setup"
     assert runs["1"]["corrupt"]["error"] == runs["0"]["corrupt"]["error"]
+
+
+def test_a_writer_thread_writes_each_face_and_a_failed_write_stays_with_its_face(tmp_path, monkeypatch):
+    """The files of a finished design are written off the design loop, by the writer thread, and
+    each ``result.json`` is there when the batch returns; a face whose writing fails is recorded
+    at the writing stage and the others are done."""
+    from warpmask.commands import design
+
+    written, write = {}, design.DesignOutputs.write
+
+    def spy(self, out, **kw):
+        written[Path(out).name] = threading.current_thread().name
+        if Path(out).name == "small":
+            raise OSError("disk full")
+        return write(self, out, **kw)
+
+    monkeypatch.setattr(design.DesignOutputs, "write", spy)
+    folder, out = _faces(tmp_path), tmp_path / "out"
+    argv = ["batch", str(folder), "--out", str(out), "--scene", str(_coarse_tables(tmp_path)), "--steps", "1"]
+    assert main([*argv, "--batch-size", "2", "--setup-workers", "0", "--format", "none", "--quiet"]) == 3
+    assert set(written) == {"small", "medium"} and all(n.startswith("warpmask-writer") for n in written.values())
+    results = _results(out)
+    assert results["small"]["status"] == "failed" and results["small"]["stage"] == "writing"
+    assert "disk full" in results["small"]["error"]
+    assert results["medium"]["status"] == "done" and (out / "faces" / "medium" / "report.md").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["totals"] == {"faces": 2, "done": 1, "failed": 1, "pending": 0}

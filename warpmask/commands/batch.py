@@ -57,7 +57,7 @@ import warp as wp
 
 from warpmask.commands.choose_placement import PlacementChoice, placement_for
 from warpmask.commands.console import init_warp
-from warpmask.commands.design import place_for_batch, run_design_batch, write_design
+from warpmask.commands.design import design_outputs, place_for_batch, run_design_batch, write_design
 from warpmask.commands.design_slots import DesignSlots
 from warpmask.commands.fit import FitResult, solver_settings, write_fit
 from warpmask.commands.placement import SceneSetup, missing_skin_note, place_scene, placed_through_model, with_model
@@ -371,15 +371,40 @@ class _SetUpAhead:
 def _design_in_slots(out: Path, todo: list, settings: BatchSettings, device, progress, after) -> None:
     """Design the faces of ``todo`` in ``batch_size`` slots (:mod:`warpmask.commands.design_slots`):
     each face is set up as a slot is about to take it, and written as soon as its design stops;
-    ``after()`` runs after every refill's results are written (the summary)."""
+    ``after()`` runs after every refill's results are written (the summary).  Each face's files
+    are written by a writer thread (:class:`_Writer`) while the next designs go on."""
     queue = _SetUpAhead(out, todo, settings, device, progress, settings.setup_workers)
+    writer = _Writer()
     try:
-        _fill_slots(out, queue, settings, device, progress, after)
+        _fill_slots(out, queue, writer, settings, device, progress, after)
     finally:
+        writer.close()
         queue.close()
 
 
-def _fill_slots(out: Path, queue: _SetUpAhead, settings: BatchSettings, device, progress, after) -> None:
+class _Writer:
+    """One thread that writes each finished face's files, its ``result.json`` last, and the
+    summary, in the order given, while the slots design on: the files are host work only
+    (:class:`~warpmask.commands.design.DesignOutputs`).  :meth:`close` waits for all of it (a
+    stopped batch loses no finished face) and raises the first error that escaped a task."""
+
+    def __init__(self):
+        import concurrent.futures
+
+        self.pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="warpmask-writer")
+        self.futures = []
+
+    def submit(self, task) -> None:
+        self.futures = [f for f in self.futures if not f.done() or f.exception() is not None]
+        self.futures.append(self.pool.submit(task))
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True)
+        for f in self.futures:
+            f.result()
+
+
+def _fill_slots(out: Path, queue: _SetUpAhead, writer: _Writer, settings: BatchSettings, device, progress, after):
     slots, began = None, time.perf_counter()
     while True:
         new = []
@@ -404,7 +429,7 @@ def _fill_slots(out: Path, queue: _SetUpAhead, settings: BatchSettings, device, 
         except Exception as exc:  # noqa: BLE001 - the faces of a failing batch run one at a time
             _one_at_a_time(out, going, exc, settings, device, progress)
             slots.rows = []
-            after()
+            writer.submit(after)
             continue
         # size: the slots; wall_s: since the first face's set-up; maps: built so far (one per refill);
         # carried: designs carried from a map into the next.
@@ -418,8 +443,8 @@ def _fill_slots(out: Path, queue: _SetUpAhead, settings: BatchSettings, device, 
         if slots.map.model.device.is_cuda:
             info["mempool_peak_GiB"] = wp.get_mempool_used_mem_high(slots.map.model.device) / 2**30
         for ready, result in finished:
-            _write(out, ready, result, info, settings, progress, per_face=result.seconds)
-        after()
+            _write(out, ready, result, info, settings, progress, per_face=result.seconds, writer=writer)
+        writer.submit(after)
 
 
 def _slots_for(ready: _Ready, settings: BatchSettings, progress):
@@ -559,8 +584,12 @@ def _run(out: Path, ready: list, settings: BatchSettings, device, progress) -> N
         _write(out, r, result, batch_info, settings, progress, per_face=batch_info["wall_s"] / batch_info["size"])
 
 
-def _write(out: Path, ready: _Ready, result, batch_info: dict, settings: BatchSettings, progress, *, per_face) -> None:
-    """Write one face's outputs and then its ``result.json`` (``per_face``: its time [s])."""
+def _write(
+    out: Path, ready: _Ready, result, batch_info: dict, settings: BatchSettings, progress, *, per_face, writer=None
+) -> None:
+    """Write one face's outputs and then its ``result.json`` (``per_face``: its time [s]); with a
+    ``writer`` (a design), what is read from the device is read here and the files are written
+    by the writer's thread."""
     folder = out / "faces" / ready.job.name
     problem = _evaluation_problem(result) if settings.evaluate_only else ""
     if problem:
@@ -569,13 +598,28 @@ def _write(out: Path, ready: _Ready, result, batch_info: dict, settings: BatchSe
     try:
         if settings.evaluate_only:
             summary = write_fit(result, folder)
-        else:
+        elif writer is None:
             result.placement = ready.placement
             summary = write_design(result, folder, formats=settings.formats)
+        else:
+            result.placement = ready.placement
+            outputs = design_outputs(result, formats=settings.formats)
     except Exception as exc:  # noqa: BLE001
         _fail(out, ready.job, "writing", exc, progress)
         return
-    _done(out, ready, summary, batch_info, settings, progress, per_face)
+    if writer is None:
+        _done(out, ready, summary, batch_info, settings, progress, per_face)
+        return
+
+    def write():
+        try:
+            summary = outputs.write(folder)
+        except Exception as exc:  # noqa: BLE001
+            _fail(out, ready.job, "writing", exc, progress)
+            return
+        _done(out, ready, summary, batch_info, settings, progress, per_face)
+
+    writer.submit(write)
 
 
 def _evaluate(model, ready: list, solver_settings) -> list:

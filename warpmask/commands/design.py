@@ -33,7 +33,7 @@ from warpmask.design.settings import DesignSettings
 from warpmask.geometry.cushion import CushionDesign
 from warpmask.geometry.sweep import EXPORT_RESOLUTION
 from warpmask.geometry.tetmesh import ShellGeometryError
-from warpmask.io.export import atomic_write, export_cushion, write_deformed
+from warpmask.io.export import atomic_write, shell_nodes, write_deformed, write_shell_meshes
 from warpmask.records.report import write_report
 from warpmask.sim.counters import count_device_work
 from warpmask.sim.model import ModelBuilder
@@ -408,7 +408,17 @@ def write_design(
     """Write ``design.json``, the optimised cushion's meshes, ``deformed.ply`` and ``report.md``
     into ``out``; with ``plots`` also the PNGs of :mod:`warpmask.records.plots` (needs matplotlib).
     ``records``: {kind: path} of the Rerun and USD records written during the run."""
-    out = Path(out)
+    outputs = design_outputs(result, formats=formats, records=records)
+    if not plots:
+        return outputs.write(out)
+    from warpmask.records.plots import write_plots
+
+    return outputs.write(out, plots=lambda folder: write_plots(result, folder))
+
+
+def design_outputs(result: DesignResult, *, formats=("stl",), records: dict | None = None) -> "DesignOutputs":
+    """What :func:`write_design` writes but the plots, read from the device (the exported shell
+    sampled and checked); :meth:`DesignOutputs.write` writes it."""
     began = time.perf_counter()
     setup = result.setup
     model = setup.model
@@ -490,29 +500,69 @@ def write_design(
     if setup.scene.tissue is not None:
         summary["tissue"] = setup.scene.tissue.to_mapping()
 
-    def write_summary():
-        atomic_write(out / "design.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))
-
-    write_summary()  # first: the run is never lost to a failing export
-    deformed = result.final.positions.numpy()[0]
-    summary["files"]["deformed"] = str(
-        write_deformed(out / "deformed.ply", deformed, model.topology.boundary_faces, result.final.measures[0].pressure)
-    )
-    try:
-        summary["files"].update(
-            {k: str(v) for k, v in export_cushion(result.design, out, formats=formats, device=model.device).items()}
-        )
+    shell, failed = None, None
+    try:  # checked with no mesh format too
+        shell = shell_nodes(result.design, EXPORT_RESOLUTION, model.device)
     except ShellGeometryError as exc:
         result.violations.append(
             f"the exported shell ({EXPORT_RESOLUTION.n_u} x {EXPORT_RESOLUTION.n_t}) is invalid: {exc}"
         )
         summary["valid"], summary["violations"] = False, result.violations
-    if plots:
-        from warpmask.records.plots import write_plots
+    except Exception as exc:  # noqa: BLE001 - raised after design.json is written: the run is never lost
+        failed = exc
+    return DesignOutputs(
+        summary=summary,
+        deformed=result.final.positions.numpy()[0],
+        boundary_faces=model.topology.boundary_faces,
+        pressure=np.asarray(result.final.measures[0].pressure),
+        shell=shell,
+        formats=tuple(formats),
+        began=began,
+        failed=failed,
+    )
 
-        summary["files"].update(write_plots(result, out))
-    summary["files"]["report"] = str(out / "report.md")
-    write_report(summary, out)
-    summary["writing_time_s"] = time.perf_counter() - began  # the exports, plots and report (before this file)
-    write_summary()
-    return summary
+
+@dataclass(kw_only=True)
+class DesignOutputs:
+    """What :func:`write_design` writes, read from the device: ``design.json``'s summary, the
+    equilibrium (N, 3) [mm] with its boundary triangles and nodal pressure [MPa], and the
+    exported shell (:func:`~warpmask.io.export.shell_nodes`; None: no mesh formats, or invalid).
+    :meth:`write` is host work only, so a batch's writer thread can run it beside the next
+    design step (Warp's tape and graph capture are process-wide: a thread must not launch)."""
+
+    summary: dict
+    deformed: np.ndarray
+    boundary_faces: np.ndarray
+    pressure: np.ndarray
+    shell: tuple | None
+    formats: tuple
+    began: float  # when the writing began (perf_counter) [s]
+    failed: BaseException | None = None  # sampling the exported shell failed so: raised once design.json is written
+
+    def write(self, out: Path, *, plots=None) -> dict:
+        """Write ``design.json`` first (the run is never lost to a failing export), the meshes,
+        the plots (``plots(out)``: their files) and ``report.md``, then ``design.json`` again with
+        the files and the writing time."""
+        out, summary = Path(out), self.summary
+
+        def write_summary():
+            atomic_write(out / "design.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))
+
+        write_summary()
+        if self.failed is not None:
+            raise self.failed
+        summary["files"]["deformed"] = str(
+            write_deformed(out / "deformed.ply", self.deformed, self.boundary_faces, self.pressure)
+        )
+        if self.shell is not None:
+            nodes, _, topology = self.shell
+            summary["files"].update(
+                {k: str(v) for k, v in write_shell_meshes(nodes, topology, out, formats=self.formats).items()}
+            )
+        if plots is not None:
+            summary["files"].update(plots(out))
+        summary["files"]["report"] = str(out / "report.md")
+        write_report(summary, out)
+        summary["writing_time_s"] = time.perf_counter() - self.began  # the exports, plots and report (before this file)
+        write_summary()
+        return summary

@@ -129,6 +129,12 @@ def export_cushion(
     Returns a mapping ``{"surface.<fmt>": path, "shell.<fmt>": path}``.
     """
     nodes, _, topology = shell_nodes(design, resolution, device)
+    return write_shell_meshes(nodes, topology, out_dir, formats=formats, stem=stem)
+
+
+def write_shell_meshes(nodes: np.ndarray, topology, out_dir: Path, *, formats=("stl",), stem: str = "cushion") -> dict:
+    """:func:`export_cushion`'s files from a shell already sampled (:func:`shell_nodes`: nodes
+    (N, 3) [mm] and the topology); host work only, so a writer thread can run it."""
     out = {}
     for fmt in formats:
         out[f"surface.{fmt}"] = write_mesh(Path(out_dir) / f"{stem}_surface.{fmt}", nodes, topology.contact_faces)
