@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -145,7 +146,8 @@ def render(bench: Path = BENCH) -> None:
         "",
     ]
     runs = {}
-    for path in sorted(bench.glob("batch_*.json")):
+    # batch_<device>.json: this study's files (the other batch_*_<device>.json are other studies').
+    for path in sorted(p for p in bench.glob("batch_*.json") if re.fullmatch(r"batch_[a-z0-9]+\.json", p.name)):
         data = json.loads(path.read_text())
         runs.setdefault(data["header"]["device_name"], []).append((path, data))
     for device_name, group in runs.items():
@@ -173,8 +175,33 @@ def render(bench: Path = BENCH) -> None:
                 f"{'-' if pool is None else f'{pool:.2f}'} |"
             )
         lines.append("")
+    lines += _paired_runs(bench)
     (bench / "section_batch.md").write_text("\n".join(lines))
     assemble_benchmarks(bench)
+
+
+def _paired_runs(bench: Path) -> list:
+    """The table of ``tools/batch_slots.py``'s paired runs (whole batches against slots, set-up in
+    turn against ahead): each pair from one invocation, its ratio and the largest difference of
+    the designs."""
+    lines = [
+        "### Slots and set-up ahead (`tools/batch_slots.py`)",
+        "",
+        "Each pair ran in one invocation, on the same faces; ratio = the first run's wall time / the second's.",
+        "",
+        "| file | device | B / faces | first run | s | second run | s | ratio | designs: largest rel. difference |",
+        "| --- | --- | ---: | --- | ---: | --- | ---: | ---: | ---: |",
+    ]
+    for path in sorted([*bench.glob("batch_slots_*.json"), *bench.glob("batch_setup_ahead_*.json")]):
+        data = json.loads(path.read_text())
+        h, (a, b), agree = data["header"], data["rows"], data["agreement"]
+        ratio = data.get("ratio_first_over_second", data.get("ratio_whole_over_slots"))
+        worst = max(v for k, v in agree.items() if k.startswith("max_rel_diff") and v is not None)
+        lines.append(
+            f"| `{path.name}` | {h['device_name']} | {h['batch_size']} / {h['faces']} | {a['run']} | "
+            f"{a['seconds']:.0f} | {b['run']} | {b['seconds']:.0f} | {ratio:.2f} | {worst:.1e} |"
+        )
+    return lines + [""]
 
 
 def _pct(x) -> str:
