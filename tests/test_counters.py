@@ -26,11 +26,33 @@ def test_counts_are_exact_on_a_known_sequence_and_nothing_is_left_patched():
         with pytest.raises(RuntimeError, match="cannot nest"):
             with count_device_work():
                 pass
-    assert work.to_mapping() == {"kernel_launches": 3, "graph_launches": 0, "copies_and_fills": 2, "read_backs": 2}
+    assert work.to_mapping() == {
+        "kernel_launches": 3,
+        "graph_launches": 0,
+        "copies_and_fills": 2,
+        "read_backs": 2,
+        "allocations": 0,
+    }
     assert work.per(2)["kernel_launches"] == 1.5
     assert wp.launch is launch  # restored
     out.numpy()
     assert work.read_backs == 2  # counting stopped with the block
+
+
+def test_allocations_are_counted_once_each_and_views_are_not():
+    a = wp.zeros((2, 3), dtype=wp.float64, device="cpu")
+    init = wp.array.__init__
+    with count_device_work() as work:
+        wp.zeros(3, dtype=wp.float64, device="cpu")
+        wp.empty(2, dtype=wp.float64, device="cpu")
+        wp.clone(a)
+        wp.zeros_like(a)
+        wp.full(3, 1.5, dtype=wp.float64, device="cpu")
+        wp.array(np.ones(3), dtype=wp.float64, device="cpu")
+        view = a[1]  # a view of a's memory: no allocation
+        assert view.shape == (3,)
+    assert work.allocations == 6  # (zeros, clone and full also fill or copy: counted there too)
+    assert wp.array.__init__ is init  # restored
 
 
 def test_a_fit_reports_its_device_work(tmp_path):
