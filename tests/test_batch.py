@@ -498,3 +498,24 @@ def test_a_writer_thread_writes_each_face_and_a_failed_write_stays_with_its_face
     assert results["medium"]["status"] == "done" and (out / "faces" / "medium" / "report.md").exists()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["totals"] == {"faces": 2, "done": 1, "failed": 1, "pending": 0}
+
+
+def test_faces_whose_batch_map_cannot_be_built_are_designed_one_at_a_time(tmp_path, monkeypatch, capsys):
+    """A failure building the new batch map that names no face (here injected) does not stop the
+    batch: its new faces are designed alone, each with its own result."""
+    admit = DesignSlots.admit
+
+    def failing(self, model, setups, tags=None):
+        if len(setups) > 1:
+            raise RuntimeError("out of device memory")
+        return admit(self, model, setups, tags)
+
+    monkeypatch.setattr(DesignSlots, "admit", failing)
+    folder, out = _faces(tmp_path), tmp_path / "out"
+    argv = ["batch", str(folder), "--out", str(out), "--scene", str(_coarse_tables(tmp_path)), "--steps", "1"]
+    assert main([*argv, "--batch-size", "2", "--setup-workers", "0", "--format", "none", "--quiet"]) == 0
+    assert "a batch of 2 faces failed (RuntimeError: out of device memory); running them one at a time" in (
+        capsys.readouterr().err
+    )
+    results = _results(out)
+    assert {r["status"] for r in results.values()} == {"done"} and {r["batch"]["size"] for r in results.values()} == {1}

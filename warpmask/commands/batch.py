@@ -417,7 +417,7 @@ def _fill_slots(out: Path, queue: _SetUpAhead, writer: _Writer, settings: BatchS
         if slots is None:
             return  # no face could be set up
         if new:
-            _admit(out, slots, new, device, progress)
+            _admit(out, slots, new, settings, device, progress)
         if not slots.slots:
             if queue.remaining:
                 continue
@@ -455,10 +455,11 @@ def _slots_for(ready: _Ready, settings: BatchSettings, progress):
     return DesignSlots(settings.batch_size, design, solver_settings(scene.solver), on_step=on_step)
 
 
-def _admit(out: Path, slots: DesignSlots, new: list, device, progress) -> None:
+def _admit(out: Path, slots: DesignSlots, new: list, settings: BatchSettings, device, progress) -> None:
     """Let the faces of ``new`` (_Ready) join the slots; a face whose cushion cannot be meshed or
     whose design cannot start is placed again through the scene's face model where it names one,
-    else recorded as failed (the faces in the slots go on)."""
+    else recorded as failed; where the new batch map cannot be built for another reason, the new
+    faces are designed one at a time instead (the faces in the slots go on in every case)."""
     going = slots.tags
     while new:
         try:
@@ -466,19 +467,29 @@ def _admit(out: Path, slots: DesignSlots, new: list, device, progress) -> None:
             slots.admit(model, [r.setup for r in new], new)
             return
         except _MeshError as exc:
-            if any(k < len(going) for k in exc.failed):
-                raise
-            for k, error in exc.failed.items():
-                _fail(out, (going + new)[k].job, "mesh", error, progress)
-            new = [r for k, r in enumerate(new) if len(going) + k not in exc.failed]
+            if all(k >= len(going) for k in exc.failed):
+                for k, error in exc.failed.items():
+                    _fail(out, (going + new)[k].job, "mesh", error, progress)
+                new = [r for k, r in enumerate(new) if len(going) + k not in exc.failed]
+                continue
+            error = exc
         except DesignError as exc:
-            if not exc.invalid or any(k < len(going) for k in exc.invalid):
-                raise
-            invalid = {k - len(going): reason for k, reason in exc.invalid.items()}
-            again = {
-                k: _placed_again(out, new[k], len(going) + k, reason, device, progress) for k, reason in invalid.items()
-            }
-            new = [again.get(k, r) for k, r in enumerate(new) if again.get(k, r) is not None]
+            if exc.invalid and all(k >= len(going) for k in exc.invalid):
+                invalid = {k - len(going): reason for k, reason in exc.invalid.items()}
+                again = {
+                    k: _placed_again(out, new[k], len(going) + k, reason, device, progress)
+                    for k, reason in invalid.items()
+                }
+                new = [again.get(k, r) for k, r in enumerate(new) if again.get(k, r) is not None]
+                continue
+            error = exc
+        except Exception as exc:  # noqa: BLE001 - the new faces are designed alone; the slots go on
+            error = exc
+        if going or len(new) > 1:
+            _one_at_a_time(out, new, error, settings, device, progress)
+        else:
+            _fail(out, new[0].job, "design", error, progress)
+        return
 
 
 def _run_isolated(out: Path, ready: list, settings: BatchSettings, device, progress) -> None:
