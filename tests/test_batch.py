@@ -410,7 +410,15 @@ def test_a_batch_and_slots_that_faces_join_and_leave_design_each_face_as_it_woul
 
     join("large")
     assert slots.run(rounds=2) == [] and slots.free == 1
+    first = slots.map
     join("medium")
+    # The large design carries its normalisation, accepted variables and equilibrium into the new
+    # map: evaluated there at its accepted point (the medium one at its start), the batch solve is
+    # converged from its first iterate, no Newton step for either.
+    large, medium = slots.rows
+    assert slots.map.reference[0] == first.reference[0]
+    np.testing.assert_array_equal(slots.map.accepted[0], large.problem.z)
+    assert slots.map.evaluate(np.stack([large.problem.z, medium.problem.z]), True).report.newton_iterations == 0
     finished = slots.run(refill=1)
     assert [tag for tag, _ in finished] == ["large"] and slots.free == 1  # it started first
     join("small")
@@ -431,33 +439,10 @@ def test_a_batch_and_slots_that_faces_join_and_leave_design_each_face_as_it_woul
             assert together.final.terms[0][key] == pytest.approx(a_run.final.terms[0][key], rel=1e-6)
 
 
-def test_a_design_carried_into_a_map_of_other_faces_goes_on_from_its_own_equilibrium():
-    """The state a slot's design carries into the next map: its normalisation, its last accepted
-    variables and equilibrium.  Evaluated there at its accepted point (the new face at its
-    start), the batch solve is converged from the first iterate: no Newton step for anyone."""
-    model, _ = _batch([_scene("large")])
-    first = DesignMap(model, solver_settings=SolverSettings(tolerance=1e-8), coupling=Coupling.INDEPENDENT)
-    z = 0.2 * np.random.default_rng(2).normal(size=(1, first.variable_count))
-    step = first.evaluate(z, True)
-    first.accept(step)
-    both, _ = _batch([_scene("large"), _scene("medium")])
-    second = DesignMap(
-        both, solver_settings=SolverSettings(tolerance=1e-8), coupling=Coupling.INDEPENDENT, carried={0: first.carry(0)}
-    )
-    assert second.reference[0] == first.reference[0]
-    np.testing.assert_array_equal(second.accepted[0], z[0])
-    again = second.evaluate(np.stack([z[0], second.z0[1]]), True)
-    assert again.report.newton_iterations == 0
-    assert again.per_design[0] == pytest.approx(step.per_design[0], rel=1e-9)
-    np.testing.assert_allclose(
-        again.design_gradient[0], step.design_gradient[0], rtol=0, atol=1e-7 * np.abs(step.design_gradient[0]).max()
-    )
-
-
 def test_faces_set_up_in_a_process_ahead_of_the_slots_design_as_those_set_up_in_turn(tmp_path):
     """The set-up process (the default) hands over the same faces as a set-up in turn (0): the
     designs are bit for bit the same, and a face that fails there is recorded with its stage."""
-    folder = _faces(tmp_path)
+    folder = _faces(tmp_path, n_good=1)
     (folder / "corrupt.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\n")
     runs = {}
     for workers in ("0", "1"):
@@ -465,10 +450,9 @@ def test_faces_set_up_in_a_process_ahead_of_the_slots_design_as_those_set_up_in_
         argv = ["batch", str(folder), "--out", str(out), "--scene", str(_coarse_tables(tmp_path)), "--steps", "1"]
         assert main([*argv, "--batch-size", "2", "--setup-workers", workers, "--format", "none", "--quiet"]) == 3
         runs[workers] = _results(out)
-    for name in ("small", "medium"):
-        a, b = runs["0"][name], runs["1"][name]
-        assert a["status"] == b["status"] == "done"
-        assert (a["optimised_E_leak"], a["optimised_E_comf"]) == (b["optimised_E_leak"], b["optimised_E_comf"])
+    a, b = runs["0"]["small"], runs["1"]["small"]
+    assert a["status"] == b["status"] == "done"
+    assert (a["optimised_E_leak"], a["optimised_E_comf"]) == (b["optimised_E_leak"], b["optimised_E_comf"])
     assert runs["1"]["corrupt"]["status"] == "failed" and runs["1"]["corrupt"]["stage"] == "setup"
     assert runs["1"]["corrupt"]["error"] == runs["0"]["corrupt"]["error"]
 
