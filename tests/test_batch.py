@@ -403,6 +403,18 @@ def test_a_batch_and_slots_that_faces_join_and_leave_design_each_face_as_it_woul
     }
 
     slots = DesignSlots(2, settings, SolverSettings())
+    spent = []  # the wall time of every admit and run [s]
+    for name in ("admit", "run"):
+        method = getattr(slots, name)
+
+        def timed(*args, _method=method, **kwargs):
+            start = time.perf_counter()
+            try:
+                return _method(*args, **kwargs)
+            finally:
+                spent.append(time.perf_counter() - start)
+
+        setattr(slots, name, timed)
 
     def join(size):
         new = setup(size)
@@ -425,6 +437,8 @@ def test_a_batch_and_slots_that_faces_join_and_leave_design_each_face_as_it_woul
     finished += slots.run()
     assert slots.maps == 3 and slots.carried == 2 and slots.free == 2
     assert [tag for tag, _ in finished] == ["large", "medium", "small"]
+    # The faces' times share out the slots' wall time: every round among the designs in it.
+    assert sum(r.seconds for _, r in finished) == pytest.approx(sum(spent), rel=0.004)
     designed.update(finished)
     alone = {s: run_design(setup_scene(scene), settings, SolverSettings()) for s, scene in scenes.items()}
     for name, together in designed.items():

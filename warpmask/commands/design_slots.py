@@ -122,15 +122,16 @@ class DesignSlots:
         if not self.slots:
             return []
         last, done_rounds = time.perf_counter(), 0
+        taking_part = [s.problem.active for s in rows]  # in the round under way (one that stops in it too)
 
         def until(problems) -> bool:
-            nonlocal last, done_rounds
+            nonlocal last, done_rounds, taking_part
             done_rounds += 1
             now = time.perf_counter()
-            share = (now - last) / sum(q.active for q in problems) if any(q.active for q in problems) else 0.0
-            for s in rows:
-                s.seconds += share if s.problem.active else 0.0
-            last = now
+            share = (now - last) / max(sum(taking_part), 1)
+            for s, part in zip(rows, taking_part):
+                s.seconds += share if part else 0.0
+            last, taking_part = now, [q.active for q in problems]
             if rounds is not None and done_rounds >= rounds:
                 return True
             return refill is not None and sum(not s.left and not s.problem.active for s in rows) >= refill
