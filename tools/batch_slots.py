@@ -40,12 +40,10 @@ from tools.batch_throughput import batch_command, face_model
 from tools.common import BENCH, run_header, study_parser, write_json
 
 
-def _run(model: Path, seed: int, faces: int, batch: int, steps: int, extra: tuple, out: Path, device: str):
+def _run(model: Path, seed: int, faces: int, batch: int, steps: int, extra: tuple, out: Path, device: str, place: bool):
     command = batch_command(
-        model, seed, faces=faces, batch_size=batch, steps=steps, out=out, device=device, extra=extra
+        model, seed, faces=faces, batch_size=batch, steps=steps, out=out, device=device, extra=extra, place=place
     )
-    if "--place" in extra:
-        command.remove("--no-place")
     start = time.perf_counter()
     done = subprocess.run(command, check=False, stdout=subprocess.DEVNULL)
     seconds = time.perf_counter() - start
@@ -103,13 +101,14 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     b = args.batch_size
     runs = {
         "refill": [("whole batch", ("--refill", str(b))), ("slots", ())],
-        "setup": [("set up in turn", ("--place", "--setup-workers", "0")), ("set up ahead", ("--place",))],
+        "setup": [("set up in turn", ("--setup-workers", "0")), ("set up ahead", ())],
     }[args.compare]
+    place = args.compare == "setup"
     work = Path(tempfile.mkdtemp(prefix="batch_slots_"))
     try:
-        _run(model, args.seed, 1, 1, 1, (), work / "warm_up", args.device)
+        _run(model, args.seed, 1, 1, 1, (), work / "warm_up", args.device, False)
         timed = [
-            _run(model, args.seed, args.faces, b, args.steps, extra, work / f"run{k}", args.device)
+            _run(model, args.seed, args.faces, b, args.steps, extra, work / f"run{k}", args.device, place)
             for k, (_, extra) in enumerate(runs)
         ]
     finally:
@@ -119,6 +118,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "header": run_header(
             args.device,
             compare=args.compare,
+            place=place,
             batch_size=b,
             faces=args.faces,
             steps=args.steps,

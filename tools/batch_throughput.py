@@ -89,9 +89,19 @@ def measure(
 
 
 def batch_command(
-    model: Path, seed: int, *, faces: int, batch_size: int, steps: int, out: Path, device: str, extra: tuple = ()
+    model: Path,
+    seed: int,
+    *,
+    faces: int,
+    batch_size: int,
+    steps: int,
+    out: Path,
+    device: str,
+    extra: tuple = (),
+    place: bool = False,
 ) -> list:
-    """``warpmask batch`` on ``faces`` faces drawn from ``model`` (``seed``), no meshes, quiet."""
+    """``warpmask batch`` on ``faces`` faces drawn from ``model`` (``seed``), no meshes, quiet;
+    the per-face size and placement search only with ``place``."""
     command = [
         sys.executable,
         "-m",
@@ -113,7 +123,7 @@ def batch_command(
         str(out),
         "--format",
         "none",
-        "--no-place",
+        "--place" if place else "--no-place",
         "--quiet",
         "--device",
         device,

@@ -4,10 +4,10 @@ A design batch has ``batch_size`` slots (:mod:`warpmask.commands.design_slots`):
 design stops leaves its slot and is written at once; once ``refill`` slots are free the next
 faces are set up and join the designs still going, so no face waits for the slowest.  The next
 faces are set up ahead, in ``setup_workers`` processes of their own (:class:`_SetUpAhead`), while
-the slots design.  Results are written on the main thread: writing runs Warp kernels (the export's
-shell), and Warp's tape and graph capture are process-wide, so a writer thread could land its
-launches on a design step's tape.  An evaluation batch (``evaluate_only``) solves ``batch_size``
-faces at a time, each set up in turn.
+the slots design, and a writer thread (:class:`_Writer`) writes each finished face's files: what
+they need from the device is read on the main thread first, since Warp's tape and graph capture
+are process-wide and a thread's launches could land on a design step's tape.  An evaluation
+batch (``evaluate_only``) solves ``batch_size`` faces at a time, each set up in turn.
 
 Faces come from mesh files or folders, or are drawn from a linear morphable face model
 (:func:`sampled_faces`).  Each face gets a folder ``OUT/faces/NAME/`` with the outputs of
@@ -57,7 +57,7 @@ import warp as wp
 
 from warpmask.commands.choose_placement import PlacementChoice, placement_for
 from warpmask.commands.console import init_warp
-from warpmask.commands.design import design_outputs, place_for_batch, run_design_batch, write_design
+from warpmask.commands.design import design_outputs, place_for_batch, run_design_batch
 from warpmask.commands.design_slots import DesignSlots
 from warpmask.commands.fit import FitResult, solver_settings, write_fit
 from warpmask.commands.placement import SceneSetup, missing_skin_note, place_scene, placed_through_model, with_model
@@ -428,7 +428,7 @@ def _fill_slots(out: Path, queue: _SetUpAhead, writer: _Writer, settings: BatchS
             finished = slots.run(refill=refill)
         except Exception as exc:  # noqa: BLE001 - the faces of a failing batch run one at a time
             _one_at_a_time(out, going, exc, settings, device, progress)
-            slots.rows = []
+            slots.clear()
             writer.submit(after)
             continue
         # size: the slots; wall_s: since the first face's set-up; maps: built so far (one per refill);
@@ -609,28 +609,25 @@ def _write(
     try:
         if settings.evaluate_only:
             summary = write_fit(result, folder)
-        elif writer is None:
-            result.placement = ready.placement
-            summary = write_design(result, folder, formats=settings.formats)
         else:
             result.placement = ready.placement
             outputs = design_outputs(result, formats=settings.formats)
     except Exception as exc:  # noqa: BLE001
         _fail(out, ready.job, "writing", exc, progress)
         return
-    if writer is None:
-        _done(out, ready, summary, batch_info, settings, progress, per_face)
-        return
 
     def write():
         try:
-            summary = outputs.write(folder)
+            written = summary if settings.evaluate_only else outputs.write(folder)
         except Exception as exc:  # noqa: BLE001
             _fail(out, ready.job, "writing", exc, progress)
             return
-        _done(out, ready, summary, batch_info, settings, progress, per_face)
+        _done(out, ready, written, batch_info, settings, progress, per_face)
 
-    writer.submit(write)
+    if writer is None:
+        write()
+    else:
+        writer.submit(write)
 
 
 def _evaluate(model, ready: list, solver_settings) -> list:

@@ -526,7 +526,8 @@ def design_outputs(result: DesignResult, *, formats=("stl",), records: dict | No
 class DesignOutputs:
     """What :func:`write_design` writes, read from the device: ``design.json``'s summary, the
     equilibrium (N, 3) [mm] with its boundary triangles and nodal pressure [MPa], and the
-    exported shell (:func:`~warpmask.io.export.shell_nodes`; None: no mesh formats, or invalid).
+    exported shell (:func:`~warpmask.io.export.shell_nodes`, sampled and checked whatever the
+    mesh formats; None: invalid, its violation in the summary, or ``failed``).
     :meth:`write` is host work only, so a batch's writer thread can run it beside the next
     design step (Warp's tape and graph capture are process-wide: a thread must not launch)."""
 

@@ -113,6 +113,10 @@ class DesignSlots:
             s.setup_seconds += share
             s.seconds += share
 
+    def clear(self) -> None:
+        """Empty every slot (their designs are given up: a caller that runs them again alone)."""
+        self.rows, self.map = [], None
+
     def run(self, *, refill: int | None = None, rounds: int | None = None) -> list:
         """Iterate until every design has stopped, or with ``refill`` until that many slots are
         free, or after ``rounds`` batch evaluations (e.g. to let in a face whose set-up has just

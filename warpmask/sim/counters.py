@@ -63,15 +63,14 @@ def count_device_work():
         (array, "assign", "copies_and_fills"),
         (array, "numpy", "read_backs"),
         *((wp, name, "allocations") for name in _ALLOCATORS),
-        (array, "__init__", "allocations"),
+        (array, "__init__", "allocations", _counted_from_data),
     ]
     if not _LOCK.acquire(blocking=False):
         raise RuntimeError("count_device_work() blocks cannot nest or run in two threads at once")
-    saved = [(owner, name, getattr(owner, name)) for owner, name, _ in targets]
+    saved = [(owner, name, getattr(owner, name)) for owner, name, *_ in targets]
     try:
-        for (owner, name, field), (_, _, original) in zip(targets, saved):
-            wrap = _counted_from_data if name == "__init__" else _counted
-            setattr(owner, name, wrap(original, work, field))
+        for (owner, name, field, *wrap), (_, _, original) in zip(targets, saved):
+            setattr(owner, name, (wrap[0] if wrap else _counted)(original, work, field))
         yield work
     finally:
         for owner, name, original in saved:
