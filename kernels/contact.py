@@ -8,9 +8,12 @@ phi < 0.  Nodes whose closest skin point lies on the scan's open rim feel no con
 phi [mm] comes in two stages, as in the paper's code (which samples the face's signed distance
 on a grid and interpolates it with cubic polynomials):
 
-1. ``face_signed_distance64``: the exact signed distance to the triangle mesh, |x - c| with c the closest
+1. ``face_sample64``: the exact signed distance to the triangle mesh, |x - c| with c the closest
    point, signed by the angle-weighted pseudo-normal of the closest feature.  The float32
    ``wp.Mesh`` finds the closest triangle; the closest point on it is computed in float64.
+   Samples farther than a band from the skin (``sample_band_kernel``), where no contact acts,
+   are interpolated from coarser exact samples instead: the mesh query, the set-up's largest
+   cost, then searches the band only.
 2. ``grid_distance``: a tricubic Catmull-Rom interpolation of the exact distance sampled on a
    regular grid around the cushion.  The exact distance to a faceted surface has a kink behind
    every convex edge, where Newton's method stalls; the interpolant is C1 with a consistent
@@ -19,7 +22,7 @@ on a grid and interpolates it with cubic polynomials):
 
 import warp as wp
 
-from warpmask.kernels.face_distance import FaceField, face_signed_distance64
+from warpmask.kernels.face_distance import SAMPLE_RIM, SAMPLE_SKIN, FaceField, face_sample64
 
 ZERO = wp.constant(wp.float64(0.0))
 ONE = wp.constant(wp.float64(1.0))
@@ -121,8 +124,78 @@ def sample_grid_kernel(
     (an integer times h: the same point whichever box it is sampled in); RIM_VALUE on the open rim."""
     i, j, k = wp.tid()
     x = h * wp.vec3d(wp.float64(first[0] + i), wp.float64(first[1] + j), wp.float64(first[2] + k))
-    phi, n = face_signed_distance64(field, x, RIM_VALUE)
+    phi, n, found = face_sample64(field, x, RIM_VALUE)
     values_out[i, j, k] = phi
+
+
+@wp.func
+def far_value(
+    coarse_values: wp.array3d(dtype=wp.float64), coarse_first: wp.vec3i, coarse: int, p: wp.vec3i, band: wp.float64
+):
+    """The signed distance [mm] at lattice point p, known to lie farther than ``band`` from the
+    skin: the trilinear interpolation of the coarse samples around it, at least ``band`` in
+    magnitude.  Its coarse cell's corners lie within ``band`` of p (the caller's choice of
+    ``coarse``), where no skin is, so they share p's side of the skin, unless the way between
+    passes the open rim: a corner on the rim, or corners on both sides, give RIM_VALUE."""
+    c = wp.float64(coarse)
+    g = wp.vec3d(
+        wp.float64(p[0]) / c - wp.float64(coarse_first[0]),
+        wp.float64(p[1]) / c - wp.float64(coarse_first[1]),
+        wp.float64(p[2]) / c - wp.float64(coarse_first[2]),
+    )
+    ix = wp.min(int(wp.floor(g[0])), coarse_values.shape[0] - 2)
+    iy = wp.min(int(wp.floor(g[1])), coarse_values.shape[1] - 2)
+    iz = wp.min(int(wp.floor(g[2])), coarse_values.shape[2] - 2)
+    f = g - wp.vec3d(wp.float64(ix), wp.float64(iy), wp.float64(iz))
+    value = ZERO
+    inside = 0
+    outside = 0
+    for a in range(2):
+        wa = wp.where(a == 0, ONE - f[0], f[0])
+        for b in range(2):
+            wb = wp.where(b == 0, ONE - f[1], f[1])
+            for d in range(2):
+                v = coarse_values[ix + a, iy + b, iz + d]
+                if v >= RIM_VALUE:
+                    return RIM_VALUE
+                if v < ZERO:
+                    inside = 1
+                else:
+                    outside = 1
+                value += wa * wb * wp.where(d == 0, ONE - f[2], f[2]) * v
+    if inside == outside:
+        return RIM_VALUE
+    if inside == 1:
+        return wp.min(value, -band)
+    return wp.max(value, band)
+
+
+@wp.kernel
+def sample_band_kernel(
+    # Model:
+    field: FaceField,
+    first: wp.vec3i,
+    h: wp.float64,
+    band: wp.float64,
+    # The exact samples at every ``coarse``-th lattice point, from lattice point coarse * coarse_first:
+    coarse_values: wp.array3d(dtype=wp.float64),
+    coarse_first: wp.vec3i,
+    coarse: int,
+    # Outputs:
+    values_out: wp.array3d(dtype=wp.float64),
+):
+    """As ``sample_grid_kernel`` at the samples within ``band`` [mm] of the skin (the same
+    numbers: the same query, searching the band only); ``far_value`` beyond."""
+    i, j, k = wp.tid()
+    p = wp.vec3i(first[0] + i, first[1] + j, first[2] + k)
+    x = h * wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+    phi, n, found = face_sample64(field, x, band)
+    if found == SAMPLE_SKIN:
+        values_out[i, j, k] = phi
+    elif found == SAMPLE_RIM:
+        values_out[i, j, k] = RIM_VALUE
+    else:
+        values_out[i, j, k] = far_value(coarse_values, coarse_first, coarse, p, band)
 
 
 @wp.func

@@ -25,7 +25,7 @@ One :class:`FaceField` serves two queries, which share the rim and pseudo-normal
   barycentric coordinates: host queries (landmarks, placement, the contact grid's band) and
   kernels that take ``field: face_distance.FaceField``; Warp's autodiff goes through it
   (``d phi / d x`` is the sample's ``normal``);
-* :func:`face_signed_distance64` in float64, the closest point on the query's triangle recomputed
+* :func:`face_sample64` in float64, the closest point on the query's triangle recomputed
   in float64 (Ericson's regions): the samples of the contact grid (:mod:`warpmask.kernels.contact`).
 
 Conventions: millimetres; the triangle winding is counter-clockwise seen from outside the head, so
@@ -232,12 +232,19 @@ def closest_on_triangle(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d):
     return wp.vec3d(ONE - v - w, v, w), 0
 
 
+# What face_sample64 found within its search radius.
+SAMPLE_SKIN = wp.constant(0)  # a closest point on the skin: phi is the signed distance
+SAMPLE_RIM = wp.constant(1)  # the closest point lies on the open rim: beyond the scanned skin
+SAMPLE_NONE = wp.constant(2)  # no skin within the radius
+
+
 @wp.func
-def face_signed_distance64(field: FaceField, x: wp.vec3d, max_dist: wp.float64):
-    """(phi [mm], unit gradient of phi) at x; (max_dist, 0) on the rim or with no skin near."""
+def face_sample64(field: FaceField, x: wp.vec3d, max_dist: wp.float64):
+    """(phi [mm], unit gradient of phi, what was found: SAMPLE_*) at x, searching within
+    max_dist [mm]; (max_dist, 0) on the rim or with no skin that near."""
     query = wp.mesh_query_point_no_sign(field.mesh, wp.vec3(float(x[0]), float(x[1]), float(x[2])), float(max_dist))
     if not query.result:
-        return max_dist, wp.vec3d()
+        return max_dist, wp.vec3d(), SAMPLE_NONE
     f = query.face
     i0 = field.triangles[f, 0]
     i1 = field.triangles[f, 1]
@@ -245,7 +252,7 @@ def face_signed_distance64(field: FaceField, x: wp.vec3d, max_dist: wp.float64):
     bary, feature = closest_on_triangle(x, field.points[i0], field.points[i1], field.points[i2])
     rim = feature_on_rim(field, f, i0, i1, i2, feature)
     if rim != 0:
-        return max_dist, wp.vec3d()
+        return max_dist, wp.vec3d(), SAMPLE_RIM
     p0 = field.points[i0]
     p1 = field.points[i1]
     p2 = field.points[i2]
@@ -254,10 +261,10 @@ def face_signed_distance64(field: FaceField, x: wp.vec3d, max_dist: wp.float64):
     offset = x - closest
     dist = wp.length(offset)
     if dist < TINY:
-        return ZERO, pseudo
+        return ZERO, pseudo, SAMPLE_SKIN
     if wp.dot(offset, pseudo) < ZERO:
-        return -dist, -offset / dist
-    return dist, offset / dist
+        return -dist, -offset / dist, SAMPLE_SKIN
+    return dist, offset / dist, SAMPLE_SKIN
 
 
 @wp.kernel

@@ -99,6 +99,7 @@ FIT_NPZ_KEYS = {
     "contact_grid",
     "contact_grid_origin",
     "contact_grid_spacing",
+    "contact_grid_exact_mm",
     "contact_rim_value",
     "load",
     "surface_grid",

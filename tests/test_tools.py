@@ -27,6 +27,7 @@ QUICK_RESULTS = (  # what each study of all --quick writes (tools/bench.py: outp
     "fit_results.json",
     "convergence.json",
     "material_model.json",
+    "bench/skin_grid_cpu.json",
     "benchmarks.md",
 )
 

@@ -19,8 +19,10 @@ takes to evaluate the solved energy (and so re-solve the fit) without the librar
 ``contact_weight``        () f8          w_c [N/mm], the scene's penalty weight
 ``contact_weights``       (N,) f8        w_i [N/mm] per node as solved (a ``[tissue]`` layer's)
 ``contact_grid``          (I, J, K) f8   phi's samples [mm]: the exact signed distance to the face
+                                         within ``contact_grid_exact_mm`` of it (beyond, coarser)
 ``contact_grid_origin``   (3,) f8        position of sample (0, 0, 0) [mm]
 ``contact_grid_spacing``  () f8          h [mm]
+``contact_grid_exact_mm`` () f8          samples this near the face [mm] are exact (inf: all)
 ``contact_rim_value``     () f8          samples >= it lie by the scan's open rim: no contact
 ``load``                  (N, 3) f8      the therapy pressure's nodal forces [N] (zeros without)
 ``surface_grid``          (n_t, n_u) i4  contact-surface node ids (row j = profile at t_j)

@@ -204,7 +204,15 @@ _TABLES = {
     "placement": {"enabled", "sizes", "steps", "hold_force_weight", "max_shift", "max_tilt"},
     "material": {"young", "poisson", "model"},
     "discretisation": {"n_u", "n_t", "n_h"},
-    "solver": {"contact_weight", "tolerance", "mode", "newton_iterations", "cg_iterations", "grid_spacing"},
+    "solver": {
+        "contact_weight",
+        "tolerance",
+        "mode",
+        "newton_iterations",
+        "cg_iterations",
+        "grid_spacing",
+        "grid_exact_distance",
+    },
     "expressions": {"paths", "weights"},
     "design": set(DESIGN_KEYS),
     "tissue": {"young", "thickness", "map"},
@@ -361,7 +369,7 @@ def scene_from_mapping(data: dict, *, source: Path | None = None) -> Scene:
     except ValueError as exc:
         raise SceneError(f"{where}: [discretisation] {exc}") from None
     solver = {}
-    for key in ("contact_weight", "tolerance", "grid_spacing"):
+    for key in ("contact_weight", "tolerance", "grid_spacing", "grid_exact_distance"):
         if key in data.get("solver", {}):
             solver[key] = get.positive("solver", key, None)
     for key in ("newton_iterations", "cg_iterations"):

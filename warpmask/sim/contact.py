@@ -20,7 +20,7 @@ import warp as wp
 
 from warpmask.kernels import contact as contact_kernels
 from warpmask.kernels import line_search as line_search_kernels
-from warpmask.sim.skin_samples import lattice_box, skin_samples
+from warpmask.sim.skin_samples import exact_band, exact_distance_for, lattice_box, skin_samples
 
 
 class ContactBlock(IntEnum):
@@ -39,28 +39,38 @@ class Contact:
     model
         The :class:`~warpmask.sim.model.Model` (its faces, rest shells and fixed nodes).
     settings
-        The solver's settings: ``grid_spacing``, ``grid_band`` and ``grid_margin`` [mm] place the
-        grids, ``contact_weight`` [N/mm] is the default weight, ``activation_margin`` and
-        ``max_distance`` [mm] go to the kernels.
+        The solver's settings: ``grid_spacing``, ``grid_band``, ``grid_margin`` and
+        ``grid_exact_distance`` [mm] place and sample the grids, ``contact_weight`` [N/mm] is the
+        default weight, ``activation_margin`` and ``max_distance`` [mm] go to the kernels.
     """
 
     def __init__(self, model, settings):
         self.model = model
         self.settings = settings
+        if not settings.grid_exact_distance > 0.0:
+            raise ValueError(
+                f"grid_exact_distance = {settings.grid_exact_distance} mm: it must be > 0 "
+                "(inf: exact samples everywhere)"
+            )
         dev = model.device
         rest = model.rest.numpy()
         self.grids = []
+        self.exact_distances = []  # per face [mm]: the grid's samples are exact this near the skin
         for f, query in enumerate(model.faces):
             nodes = rest[model.design_face == f].reshape(-1, 3)
             if nodes.size:
                 # Only nodes within grid_band of the skin at rest can touch it during the fit.
                 phi, _, _ = query.signed_distance(nodes, max_dist=2.0 * settings.grid_band)
                 near = nodes[np.abs(phi) < settings.grid_band]
+                depth = max(0.0, -float(phi.min()))
                 nodes = near if near.size else nodes[:1]
                 lo, hi = nodes.min(axis=0) - settings.grid_margin, nodes.max(axis=0) + settings.grid_margin
             else:
                 lo = hi = np.zeros(3)
-            self.grids.append(_skin_grid(query, lo, hi, settings.grid_spacing))
+                depth = 0.0
+            exact = exact_distance_for(depth, settings.grid_exact_distance)
+            self.exact_distances.append(exact)
+            self.grids.append(_skin_grid(query, lo, hi, settings.grid_spacing, exact))
         self.grid_array = wp.array([g for g, _ in self.grids], dtype=contact_kernels.SkinGrid, device=dev)
         self.design_face = wp.array(model.design_face.astype(np.int32), dtype=wp.int32, device=dev)
         self.set_weights(None)
@@ -129,13 +139,15 @@ class Contact:
     def as_solved(self, design: int = 0) -> dict:
         """The field and weights one design was solved with, as NumPy arrays named as in
         ``fit.npz`` (``contact_weights``, ``contact_grid``, ``contact_grid_origin``,
-        ``contact_grid_spacing``, ``contact_rim_value``)."""
-        grid, values = self.grids[int(self.design_face.numpy()[design])]
+        ``contact_grid_spacing``, ``contact_grid_exact_mm``, ``contact_rim_value``)."""
+        face = int(self.design_face.numpy()[design])
+        grid, values = self.grids[face]
         return {
             "contact_weights": self.weights_host[design].copy(),
             "contact_grid": values.numpy().copy(),
             "contact_grid_origin": np.array(grid.origin, dtype=np.float64),
             "contact_grid_spacing": np.float64(1.0 / float(grid.inv_h)),
+            "contact_grid_exact_mm": np.float64(exact_band(self.exact_distances[face], 1.0 / float(grid.inv_h))),
             "contact_rim_value": np.float64(float(contact_kernels.RIM_VALUE)),
         }
 
@@ -166,16 +178,16 @@ class Contact:
         return phi.numpy(), grad.numpy()
 
 
-def _skin_grid(query, lo: np.ndarray, hi: np.ndarray, spacing: float):
-    """The exact signed distance to ``query``'s face on a grid covering [lo, hi] (plus the
-    stencil's pad).
+def _skin_grid(query, lo: np.ndarray, hi: np.ndarray, spacing: float, exact_distance: float):
+    """The signed distance to ``query``'s face on a grid covering [lo, hi] (plus the stencil's
+    pad), its interpolant exact-sampled within ``exact_distance`` [mm] of the skin.
 
     The samples sit on the face's lattice h Z^3, wherever the box lies: every solver on one face
     (a fit, a design step, a re-evaluation) then interpolates the same samples, taken once
     (:mod:`warpmask.sim.skin_samples`).
     """
     first, count = lattice_box(lo, hi, spacing)
-    values = skin_samples(query, first, count, spacing)
+    values = skin_samples(query, first, count, spacing, exact_distance)
     grid = contact_kernels.SkinGrid()
     grid.values = values
     grid.origin = wp.vec3d(*(first * spacing).astype(np.float64))

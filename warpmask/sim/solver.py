@@ -81,7 +81,10 @@ class SolverSettings:
 
     The face's signed distance is sampled every ``grid_spacing`` mm over the box of the rest
     nodes within ``grid_band`` mm of the skin, grown by ``grid_margin`` mm (a node outside the
-    box feels no contact).  The Newton step
+    box feels no contact); its interpolant is built from exact samples alone within
+    ``grid_exact_distance`` mm of the skin (doubled until it reaches a millimetre below the
+    deepest rest node), and from coarser ones farther out, where no contact acts
+    (:mod:`warpmask.sim.skin_samples`; ``inf``: exact everywhere, at about 7x the set-up).  The Newton step
     treats nodes within ``activation_margin`` mm outside the skin as touching (their Hessian
     block only; forces act where phi < 0).  For the Neo-Hookean model the Newton steps' elastic
     matrix is ``hessian`` (:class:`~warpmask.sim.material.ElasticHessian`): by default the
@@ -123,6 +126,7 @@ class SolverSettings:
     grid_spacing: float = 1.0
     grid_margin: float = 10.0
     grid_band: float = 25.0
+    grid_exact_distance: float = 4.0
     activation_margin: float = 0.0
     hessian: ElasticHessian = ElasticHessian.PROJECTED
     curvature_below: float = 0.1
