@@ -13,7 +13,9 @@ times and their ratio, the samples and the share that differ, the exact distance
 (it doubles until it reaches below the deepest rest node), and whether the two equilibria are the
 same to the bit (else the largest node distance [mm]) with their residuals.  For the first case a
 whole ``warpmask design`` (``--design-steps``, the scene's placement search on) runs with each
-too: its time and whether the designs agree.  Writes ``docs/bench/skin_grid_cpu.json``.
+too, in alternation ``--design-repeat`` times (the least time of each): its time and whether the
+designs agree.  The load averages at the start and the end are in the header (the machine may be
+shared).  Writes ``docs/bench/skin_grid_cpu.json``.
 """
 
 from __future__ import annotations
@@ -27,7 +29,16 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.common import BENCH, REPO_ROOT, assemble_benchmarks, face_mapping, run_header, study_parser, write_json
+from tools.common import (
+    BENCH,
+    REPO_ROOT,
+    assemble_benchmarks,
+    face_mapping,
+    load_average,
+    run_header,
+    study_parser,
+    write_json,
+)
 
 SHARED_FACES = ("ict_mean_neutral", "ict_id03_neutral", "niosh_medium_face")
 
@@ -98,7 +109,7 @@ def fit_case(label: str, face: bool, device: str, repeat: int) -> dict:
     return out
 
 
-def design_case(label: str, device: str, steps: int) -> dict:
+def design_case(label: str, device: str, steps: int, repeat: int) -> dict:
     from warpmask.commands.choose_placement import placement_for
     from warpmask.commands.design import run_design
     from warpmask.commands.fit import solver_settings
@@ -107,20 +118,22 @@ def design_case(label: str, device: str, steps: int) -> dict:
     from warpmask.sim import skin_samples
 
     scene = _scene(label, False)
-    out = {"case": label, "steps": steps}
-    results = {}
-    for kind, exact_distance in (("banded", None), ("exact", math.inf)):
-        skin_samples._GRIDS.clear()
-        settings = solver_settings(scene.solver)
-        if exact_distance is not None:
-            settings = replace(settings, grid_exact_distance=exact_distance)
-        start = time.perf_counter()
-        setup = setup_scene(scene, device=device)
-        result = run_design(
-            setup, design_settings(scene.design, steps=steps), settings, placement=placement_for(scene, None)
-        )
-        out[f"design_{kind}_s"] = time.perf_counter() - start
-        results[kind] = result
+    out = {"case": label, "steps": steps, "repeat": repeat}
+    results, times = {}, {"banded": [], "exact": []}
+    for _ in range(repeat):
+        for kind, exact_distance in (("banded", None), ("exact", math.inf)):
+            skin_samples._GRIDS.clear()
+            settings = solver_settings(scene.solver)
+            if exact_distance is not None:
+                settings = replace(settings, grid_exact_distance=exact_distance)
+            start = time.perf_counter()
+            setup = setup_scene(scene, device=device)
+            result = run_design(
+                setup, design_settings(scene.design, steps=steps), settings, placement=placement_for(scene, None)
+            )
+            times[kind].append(time.perf_counter() - start)
+            results[kind] = result
+    out["design_banded_s"], out["design_exact_s"] = min(times["banded"]), min(times["exact"])
     a, b = results["banded"], results["exact"]
     out.update(
         {
@@ -151,7 +164,8 @@ def render(bench: Path = BENCH) -> None:
         lines += [
             f"### {h['device_name']}",
             "",
-            f"- `{path.relative_to(REPO_ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}",
+            f"- `{path.relative_to(REPO_ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; "
+            f"load average (1, 5, 15 min) {h.get('load_start')} at the start, {h.get('load_end')} at the end",
             "",
             "| case | samples | exact within [mm] | set-up exact [s] | banded [s] | x faster | samples differing "
             "| equilibria | residual |",
@@ -188,6 +202,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser.add_argument("--faces", nargs="*", default=list(SHARED_FACES), help="stems of $WARPMASK_DATA/faces/*.ply")
     parser.add_argument("--repeat", type=int, default=2)
     parser.add_argument("--design-steps", type=int, default=30, help="0: no design")
+    parser.add_argument("--design-repeat", type=int, default=2)
     parser.add_argument("--out", default=None)
     parser.add_argument("--render", action="store_true", help="only write the section from docs/bench/skin_grid_*.json")
     args = parser.parse_args(argv)
@@ -199,7 +214,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     wp.config.quiet = True
     wp.init()
     out = Path(args.out or BENCH / f"skin_grid_{args.device.replace(':', '')}.json")
-    data = {"header": run_header(args.device, repeat=args.repeat), "fits": [], "designs": []}
+    data = {"header": run_header(args.device, repeat=args.repeat, load_start=load_average()), "fits": [], "designs": []}
     for label, face in [*((s, False) for s in args.scenes), *((f, True) for f in args.faces)]:
         try:
             row = fit_case(label, face, args.device, args.repeat)
@@ -209,8 +224,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         print(json.dumps(row), flush=True)
         write_json(out, data)
     if args.design_steps > 0 and args.scenes:
-        data["designs"].append(design_case(args.scenes[0], args.device, args.design_steps))
+        data["designs"].append(design_case(args.scenes[0], args.device, args.design_steps, args.design_repeat))
         print(json.dumps(data["designs"][-1]), flush=True)
+    data["header"]["load_end"] = load_average()
     write_json(out, data)
     print(f"wrote {out}")
     return 0
