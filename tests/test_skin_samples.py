@@ -33,12 +33,13 @@ from warpmask.sim.solver import SolverQuasiStatic
 SPACING = 0.5  # [mm]: not 1, so that a sample's position is not an integer
 
 
-def _fresh(query, first, count):
+def _fresh(query, first, count, spacing=SPACING):
+    """Exact samples of every lattice point of the box, with no kept samples and no band."""
     values = wp.empty(tuple(int(n) for n in count), dtype=wp.float64, device="cpu")
     wp.launch(
         contact_kernels.sample_grid_kernel,
         dim=values.shape,
-        inputs=[query.field, wp.vec3i(*first.astype(np.int32)), wp.float64(SPACING)],
+        inputs=[query.field, wp.vec3i(*first.astype(np.int32)), wp.float64(spacing)],
         outputs=[values],
         device="cpu",
     )
@@ -88,15 +89,7 @@ def test_banded_samples_are_exact_near_the_skin_and_keep_their_side_beyond(empty
     spacing, exact_distance = 1.0, 2.0
     first, count = lattice_box(np.full(3, -32.0), np.full(3, 32.0), spacing)
     banded = skin_samples(query, first, count, spacing, exact_distance).numpy()
-    values = wp.empty(tuple(int(n) for n in count), dtype=wp.float64, device="cpu")
-    wp.launch(
-        contact_kernels.sample_grid_kernel,
-        dim=values.shape,
-        inputs=[query.field, wp.vec3i(*first.astype(np.int32)), wp.float64(spacing)],
-        outputs=[values],
-        device="cpu",
-    )
-    exact = values.numpy()
+    exact = _fresh(query, first, count, spacing)
     band = exact_band(exact_distance, spacing)
     coarse = coarse_factor(band, spacing)
     assert coarse == 3 and band == pytest.approx(2.0 + 2.0 * math.sqrt(3.0))

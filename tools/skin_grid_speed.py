@@ -31,10 +31,10 @@ import numpy as np
 
 from tools.common import (
     BENCH,
-    REPO_ROOT,
     assemble_benchmarks,
     face_mapping,
     load_average,
+    public_path,
     run_header,
     study_parser,
     write_json,
@@ -164,7 +164,7 @@ def render(bench: Path = BENCH) -> None:
         lines += [
             f"### {h['device_name']}",
             "",
-            f"- `{path.relative_to(REPO_ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; "
+            f"- `{public_path(path)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; "
             f"load average (1, 5, 15 min) {h.get('load_start')} at the start, {h.get('load_end')} at the end",
             "",
             "| case | samples | exact within [mm] | set-up exact [s] | banded [s] | x faster | samples differing "
