@@ -169,7 +169,8 @@ def quick_settings(scene: str) -> dict[str, list[str]]:
         "tissue": ["--scene", scene, "--repeat", "1"],
         "contact-weight": ["--scenes", scene, "--weights", "100", "1000", "--repeat", "1", "--newton-cap", "0"],
         "faces": ["--only", "default"],
-        "skin-grid": ["--scenes", scene, "--faces", "--repeat", "1", "--design-steps", "1", "--design-repeat", "1"],
+        "skin-grid": ["--scenes", scene, "--faces", "--fine-spacings", "--repeat", "1", "--design-steps", "1"]
+        + ["--design-repeat", "1"],
         "material": ["--scenes", scene],
         "convergence": ["--scene", scene, "--base", "5", "20", "2", "--base-spacing", "2", "--spacings", "4", "2", "1"],
     }

@@ -1,14 +1,15 @@
 """The contact grid's samples: exact near the skin only (the library's default) against exact everywhere.
 
-    python tools/bench.py skin-grid [--scenes NAME ...] [--faces STEM ...] [--repeat 2]
-                                    [--design-steps 30] [--out FILE.json]
+    python tools/bench.py skin-grid [--scenes NAME ...] [--faces STEM ...] [--fine-spacings 0.5]
+                                    [--repeat 2] [--design-steps 30] [--design-repeat 2] [--out FILE.json]
     python tools/bench.py skin-grid --render     # docs/bench/section_skin_grid.md from the JSON
 
-Each case (the shipped scenes, then faces of $WARPMASK_DATA/faces with the full-face template) is
-set up once; then the solver is built with its grid sampled afresh (the kept samples of
-:mod:`warpmask.sim.skin_samples` emptied first), once with the default ``grid_exact_distance``
-and once with ``inf`` (exact samples everywhere), in alternation, ``--repeat`` times each (the
-least time of each is kept), and each solver fits the cushion from rest.  Recorded: the set-up
+Each case (the shipped scenes, then faces of $WARPMASK_DATA/faces with the full-face template, then
+the first scene on the finer grids of ``--fine-spacings``) is set up once; then the solver is built
+with its grid sampled afresh (the kept samples of :mod:`warpmask.sim.skin_samples` emptied first),
+once with the default ``grid_exact_distance`` and once with ``inf`` (exact samples everywhere), in
+alternation, ``--repeat`` times each (the least time of each is kept), and each solver fits the
+cushion from rest.  Recorded: the set-up
 times and their ratio, the samples and the share that differ, the exact distance the solver chose
 (it doubles until it reaches below the deepest rest node), and whether the two equilibria are the
 same to the bit (else the largest node distance [mm]) with their residuals.  For the first case a
@@ -67,20 +68,29 @@ def _solver(setup, settings):
     return solver, time.perf_counter() - start
 
 
-def fit_case(label: str, face: bool, device: str, repeat: int) -> dict:
+def fit_case(label: str, face: bool, device: str, repeat: int, spacing: float | None = None) -> dict:
+    """The set-up and fit of one case, banded against exact; on a grid of ``spacing`` [mm] where
+    given (else the scene's)."""
     from warpmask.commands.fit import solver_settings
     from warpmask.commands.placement import setup_scene
 
     scene = _scene(label, face)
     setup = setup_scene(scene, device=device)
     banded = solver_settings(scene.solver)
+    if spacing is not None:
+        banded = replace(banded, grid_spacing=spacing)
     exact = replace(banded, grid_exact_distance=math.inf)
     times = {"banded": [], "exact": []}
     for _ in range(repeat):
         for kind, settings in (("banded", banded), ("exact", exact)):
             solver, seconds = _solver(setup, settings)
             times[kind].append(seconds)
-    out = {"case": label, "setup_banded_s": min(times["banded"]), "setup_exact_s": min(times["exact"])}
+    out = {
+        "case": label,
+        "grid_spacing_mm": banded.grid_spacing,
+        "setup_banded_s": min(times["banded"]),
+        "setup_exact_s": min(times["exact"]),
+    }
     fits = {}
     for kind, settings in (("banded", banded), ("exact", exact)):
         solver, _ = _solver(setup, settings)
@@ -167,18 +177,19 @@ def render(bench: Path = BENCH) -> None:
             f"- `{public_path(path)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; "
             f"load average (1, 5, 15 min) {h.get('load_start')} at the start, {h.get('load_end')} at the end",
             "",
-            "| case | samples | exact within [mm] | set-up exact [s] | banded [s] | x faster | samples differing "
-            "| equilibria | residual |",
-            "| :--- | ---: | ---: | ---: | ---: | ---: | ---: | :--- | ---: |",
+            "| case | grid [mm] | samples | exact within [mm] | set-up exact [s] | banded [s] | x faster "
+            "| samples differing | equilibria | residual |",
+            "| :--- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | :--- | ---: |",
         ]
         for r in data["fits"]:
             if "error" in r:
-                lines.append(f"| {r['case']} | failed: {r['error']} | | | | | | | |")
+                lines.append(f"| {r['case']} | failed: {r['error']} | | | | | | | | |")
                 continue
             same = "identical" if r["equilibria_identical"] else f"differ by {r['largest_node_distance_mm']:.1e} mm"
             lines.append(
-                f"| {r['case']} | {r['samples']:,} | {r['exact_band_mm']:.1f} | {r['setup_exact_s']:.2f} "
-                f"| {r['setup_banded_s']:.2f} | {r['setup_ratio']:.1f} | {100 * r['samples_differing']:.0f} % "
+                f"| {r['case']} | {r['grid_spacing_mm']:g} | {r['samples']:,} | {r['exact_band_mm']:.1f} "
+                f"| {r['setup_exact_s']:.2f} | {r['setup_banded_s']:.2f} | {r['setup_ratio']:.1f} "
+                f"| {100 * r['samples_differing']:.0f} % "
                 f"| {same} | {r['residual_banded']:.1e} |"
             )
         for d in data.get("designs", []):
@@ -201,6 +212,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser.add_argument("--scenes", nargs="*", default=["default", "face1_paper_generic", "face1_paper_initial"])
     parser.add_argument("--faces", nargs="*", default=list(SHARED_FACES), help="stems of $WARPMASK_DATA/faces/*.ply")
     parser.add_argument("--repeat", type=int, default=2)
+    parser.add_argument(
+        "--fine-spacings", type=float, nargs="*", default=[0.5], help="grid spacings [mm] of the first scene too"
+    )
     parser.add_argument("--design-steps", type=int, default=30, help="0: no design")
     parser.add_argument("--design-repeat", type=int, default=2)
     parser.add_argument("--out", default=None)
@@ -215,9 +229,11 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     wp.init()
     out = Path(args.out or BENCH / f"skin_grid_{args.device.replace(':', '')}.json")
     data = {"header": run_header(args.device, repeat=args.repeat, load_start=load_average()), "fits": [], "designs": []}
-    for label, face in [*((s, False) for s in args.scenes), *((f, True) for f in args.faces)]:
+    cases = [*((s, False, None) for s in args.scenes), *((f, True, None) for f in args.faces)]
+    cases += [(args.scenes[0], False, h) for h in args.fine_spacings if args.scenes]
+    for label, face, spacing in cases:
         try:
-            row = fit_case(label, face, args.device, args.repeat)
+            row = fit_case(label, face, args.device, args.repeat, spacing)
         except Exception as exc:  # one case that cannot run is recorded, the rest still run
             row = {"case": label, "error": f"{type(exc).__name__}: {exc}"}
         data["fits"].append(row)
