@@ -6,10 +6,11 @@ and whether an exact step failed.  These kernels make the same decisions from de
 whole tolerance solve runs as launches (or one graph with a device-side loop) and reads back once.
 
 Per-design arrays are (D,); ``parts`` (D, 3) are the squared residual parts of
-``kernels/pcg.py``'s ``residual_parts_kernel``; ``loop`` (4,) int32 holds the loop's condition
+``kernels/pcg.py``'s ``residual_parts_kernel``; ``loop`` (5,) int32 holds the loop's condition
 (1 while a design iterates and the step limit is not reached), the Newton steps taken, the
-exact band solves made and the PCG iterations run; ``pcg`` (2,) int32 the inner PCG's condition
-and its iterations.
+exact band solves made, the PCG iterations run and the designs that climbed the contact-weight
+ladder; ``pcg`` (2,) int32 the inner PCG's condition and its iterations.  The tolerance of the
+loop's current level is ``tolerances[level[0]]`` (the ladder's levels, then the solve's own).
 """
 
 import warp as wp
@@ -22,14 +23,20 @@ ZERO = wp.constant(wp.float64(0.0))
 
 @wp.kernel
 def newton_reset_kernel(
+    # Settings:
+    level: wp.int32,
+    counts: wp.int32,
     # Outputs:
     curved_out: wp.array(dtype=wp.int32),
     exact_ok_out: wp.array(dtype=wp.int32),
     stalled_out: wp.array(dtype=wp.int32),
     kinds_out: wp.array(dtype=wp.int32),
     loop_out: wp.array(dtype=wp.int32),
+    level_out: wp.array(dtype=wp.int32),
 ):
-    """The state of a solve's start: Gauss-Newton blocks, no exact step failed, none stalled."""
+    """The state of a solve's (or a ladder level's) start: Gauss-Newton blocks, no exact step
+    failed, none stalled, the loop at ``level``; with ``counts`` the loop's counts zeroed (a
+    level goes on counting)."""
     d = wp.tid()
     curved_out[d] = 0
     exact_ok_out[d] = 1
@@ -37,15 +44,79 @@ def newton_reset_kernel(
     kinds_out[d] = BLOCK_GAUSS_NEWTON
     if d == 0:
         loop_out[0] = 1
-        loop_out[1] = 0
-        loop_out[2] = 0
-        loop_out[3] = 0
+        level_out[0] = level
+        if counts != 0:
+            for k in range(1, loop_out.shape[0]):
+                loop_out[k] = 0
+
+
+@wp.kernel
+def moved_from_rest_kernel(
+    # Inputs:
+    u: wp.array2d(dtype=wp.vec3d),
+    # Outputs:
+    moved_out: wp.array(dtype=wp.int32),
+):
+    """Marks the designs with a node off its rest position (``u`` = x - X [mm]; ``moved_out`` zeroed)."""
+    d, i = wp.tid()
+    v = u[d, i]
+    if v[0] != ZERO or v[1] != ZERO or v[2] != ZERO:
+        moved_out[d] = 1
+
+
+@wp.kernel
+def ladder_choice_kernel(
+    # Inputs:
+    moved: wp.array(dtype=wp.int32),
+    # Outputs:
+    climbing_out: wp.array(dtype=wp.int32),
+    any_out: wp.array(dtype=wp.int32),
+    loop_out: wp.array(dtype=wp.int32),
+):
+    """The designs that start at rest climb the contact-weight ladder (one thread: their count in
+    ``loop_out[4]``)."""
+    count = int(0)
+    for d in range(moved.shape[0]):
+        climbing_out[d] = wp.where(moved[d] == 0, 1, 0)
+        count += climbing_out[d]
+    any_out[0] = wp.where(count > 0, 1, 0)
+    loop_out[4] = count
+
+
+@wp.kernel
+def ladder_tolerances_kernel(
+    # Settings:
+    level_tolerance: wp.float64,
+    tolerance: wp.float64,
+    # Outputs:
+    tolerances_out: wp.array(dtype=wp.float64),
+):
+    """Each level's tolerance: the ladder's levels ``level_tolerance``, the last the solve's own."""
+    k = wp.tid()
+    tolerances_out[k] = wp.where(k == tolerances_out.shape[0] - 1, tolerance, level_tolerance)
+
+
+@wp.kernel
+def ladder_weights_kernel(
+    # Settings:
+    factor: wp.float64,
+    # Inputs:
+    climbing: wp.array(dtype=wp.int32),
+    base: wp.array2d(dtype=wp.float64),
+    # Outputs:
+    weights_out: wp.array2d(dtype=wp.float64),
+):
+    """A ladder level's contact weights [N/mm]: ``factor`` x the solve's own for the climbing
+    designs, their own for the others."""
+    d, i = wp.tid()
+    weights_out[d, i] = wp.where(climbing[d] != 0, factor * base[d, i], base[d, i])
 
 
 @wp.kernel
 def newton_control_kernel(
     # Settings:
-    tolerance: wp.float64,
+    tolerances: wp.array(dtype=wp.float64),
+    level: wp.array(dtype=wp.int32),
     curvature_below: wp.float64,
     exact_below: wp.float64,
     # Inputs:
@@ -61,8 +132,8 @@ def newton_control_kernel(
     changed_out: wp.array(dtype=wp.int32),
 ):
     """Per design: the relative residual ||f_free|| / ||f_contact|| (the reactions where nothing
-    touches), whether it still iterates (above ``tolerance`` and not stalled; a NaN residual does
-    not iterate, as on the host) and the contact blocks of its next step: Gauss-Newton until the
+    touches), whether it still iterates (above the level's tolerance and not stalled; a NaN
+    residual does not iterate, as on the host) and the contact blocks of its next step: Gauss-Newton until the
     residual has once been below ``curvature_below``, then projected, exact below ``exact_below``
     unless an exact step of this design has failed; ``changed_out[0]`` (zeroed) is set where a
     design's blocks change (they were evaluated with the kinds before)."""
@@ -75,7 +146,7 @@ def newton_control_kernel(
     residual_out[d] = res
     if rel <= curvature_below:
         curved_out[d] = 1
-    running_out[d] = wp.where(rel > tolerance and stalled[d] == 0, 1, 0)
+    running_out[d] = wp.where(rel > tolerances[level[0]] and stalled[d] == 0, 1, 0)
     kind = BLOCK_GAUSS_NEWTON
     if curved_out[d] != 0:
         kind = wp.where(rel <= exact_below and exact_ok[d] != 0, BLOCK_EXACT, BLOCK_PROJECTED)

@@ -23,6 +23,7 @@ from warpmask.sim.solver import Preconditioner, SolverQuasiStatic, SolverSetting
 RES = ShellResolution(n_u=7, n_t=30, n_h=2)  # 36 unknowns a slice: the band solves every step
 ROUND_OFF = 1e-12  # [mm]
 FAST = {"tolerance": 1e-8, "grid_spacing": 2.0}  # a 2 mm contact grid: sampling it is most of a solve here
+DIRECT = {"ladder": False}  # from rest at the full contact weights: the step counts differ between designs
 
 
 @pytest.fixture(scope="module")
@@ -86,11 +87,11 @@ def test_each_design_of_a_batch_stops_on_its_own_with_the_steps_it_takes_alone(s
         return builder.finalize(resolution=RES, material=setup.scene.material, device="cpu")
 
     batch = model([0, 1])
-    _, x_batch, r_batch = _solved(batch)
-    _assert_same_solve((None, x_batch, r_batch), _solved(batch, device_control=False))
+    _, x_batch, r_batch = _solved(batch, **DIRECT)
+    _assert_same_solve((None, x_batch, r_batch), _solved(batch, device_control=False, **DIRECT))
     counts = []
     for d in range(2):
-        _, x_alone, r_alone = _solved(model([d]))
+        _, x_alone, r_alone = _solved(model([d]), **DIRECT)
         np.testing.assert_allclose(x_batch[d], x_alone[0], rtol=0, atol=ROUND_OFF)
         counts.append(r_alone.newton_iterations)
     assert len(set(counts)) > 1, counts  # the designs do need different step counts

@@ -6,6 +6,8 @@ from rest differ); on the coarse headform they never do."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from design_scenes import coarse_setup
@@ -18,6 +20,9 @@ from warpmask.design.settings import DesignSettings, design_settings
 from warpmask.io.scene import scene_from_mapping
 
 COARSE = {"n_u": 7, "n_t": 30, "n_h": 2}
+# ict_id04's warm-started and from-rest equilibria differ where the from-rest solve starts at the
+# full contact weights (the contact-weight ladder of a solve from rest lands elsewhere).
+DIRECT = {"ladder": False}
 
 
 def _from_rest(setup, design, scene):
@@ -36,7 +41,8 @@ def test_every_step_of_a_design_on_a_face_with_several_equilibria_stands_from_re
     )
     setup = setup_scene(scene)
     settings = design_settings(scene.design, steps=4)
-    result = run_design(setup, settings, scene.solver)
+    solver = replace(scene.solver, **DIRECT)
+    result = run_design(setup, settings, solver)
     assert result.from_rest["checked"] and result.from_rest["switches"] > 0  # the case this test is about
     switched = [r for r in result.optimiser.history if r.evaluation.tracked_objective is not None]
     assert switched, "an accepted step stands from rest where its warm start landed elsewhere"
@@ -45,7 +51,7 @@ def test_every_step_of_a_design_on_a_face_with_several_equilibria_stands_from_re
         assert gap > FROM_REST_TOLERANCE
     # The reported final cushion, fitted from rest in a model of its own, has the reported measures.
     final = result.final.terms[0]
-    measures = _from_rest(setup, result.design, scene)
+    measures = _from_rest(setup, result.design, replace(scene, solver=solver))
     assert measures.e_leak == pytest.approx(final["E_leak"], rel=1e-4)
     assert measures.e_comf == pytest.approx(final["E_comf"], rel=1e-4)
 
@@ -85,10 +91,11 @@ def test_a_batch_checks_each_face_from_rest_and_takes_the_steps_it_takes_alone(f
         builder.add_cushion(s.design, builder.add_face(s.face))
     model = builder.finalize(resolution=setups[0].scene.resolution, material=setups[0].scene.material, device="cpu")
     settings = design_settings(DesignSettings(), steps=3)
-    batch = run_design_batch(model, setups, settings, scenes[0].solver)
+    solver = replace(scenes[0].solver, **DIRECT)
+    batch = run_design_batch(model, setups, settings, solver)
     assert batch[0].from_rest["switches"] > 0 and batch[1].from_rest["switches"] == 0
     for setup, result in zip(setups, batch):
-        alone = run_design(setup, settings, setup.scene.solver)
+        alone = run_design(setup, settings, solver)
         assert [r.objective for r in result.optimiser.history] == pytest.approx(
             [r.objective for r in alone.optimiser.history], rel=1e-6
         )

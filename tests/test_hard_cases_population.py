@@ -133,12 +133,17 @@ def test_extreme_identities_of_the_face_model(tmp_path, faces_dir):
 def test_a_flap_edge_in_the_nose_cheek_fold_converges_by_the_weight_continuation(tmp_path, faces_dir):
     # Sample 126 of the face model (seed 0), one of the 4 of 256 sampled faces whose initial fit
     # stalled at a relative residual of 0.98 (Newton finds no descent with the stiff penalty where
-    # the flap's edge meets the fold); the continuation in the contact weight converges it.
+    # the flap's edge meets the fold); the continuation in the contact weight converges it, and
+    # the ladder of a solve from rest (the same soft weights first) needs no restart.
     from warpmask.commands.batch import BatchSettings, _scene_of, sampled_faces
 
     job = sampled_faces(faces_dir / "ict_facekit_face_model.npz", 127, seed=0, out=tmp_path)[126]
     setup = setup_scene(_scene_of(job, BatchSettings()), device="cpu")
-    x, report = _solve(setup)
+    x, report = _solve(setup, SolverSettings(ladder=False))
     _converged_and_finite(x, report)
     assert report.continued.tolist() == [True]  # the plain solve stalled; the continuation took it
+    assert report.relative_residual[0] <= 1e-6
+    x_ladder, report = _solve(setup)
+    _converged_and_finite(x_ladder, report)
+    assert report.ladder == 1 and not report.continued.any()
     assert report.relative_residual[0] <= 1e-6

@@ -28,6 +28,7 @@ QUICK_RESULTS = (  # what each study of all --quick writes (tools/bench.py: outp
     "convergence.json",
     "material_model.json",
     "bench/skin_grid_cpu.json",
+    "bench/ladder_cpu.json",
     "benchmarks.md",
 )
 

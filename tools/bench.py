@@ -65,6 +65,7 @@ STUDIES = {  # command name: (module of tools, what it measures)
     "clinical": ("clinical_study", "the clinical scene: the seal and comfort at a 20 N strap (docs/clinical.md)"),
     "ray": ("ray_throughput", "the batch through Ray against the plain batch, per worker count"),
     "mould": ("mould_study", "the casting mould of designed cushions: pieces, checks, time"),
+    "ladder": ("ladder_study", "a solve from rest with the contact-weight ladder against the direct solve"),
     "skin-grid": ("skin_grid_speed", "the contact grid's samples: exact near the skin only against everywhere"),
     "device-agreement": ("device_agreement", "the fit and a design on the CPU and a GPU: their differences"),
 }
@@ -80,6 +81,7 @@ RENDERS = [
     ["mould", "--render"],
     ["device-agreement", "--render"],
     ["skin-grid", "--render"],
+    ["ladder", "--render"],
 ]
 # The tiny scene of --quick: the default scene's cushion at 5 x 20 x 2 samples (400 tets), its contact
 # distance grid at 2 mm (the default 1 mm grid takes about 1.5 s to sample on a new face).
@@ -146,6 +148,7 @@ def outputs(docs: Path) -> dict[str, list[str]]:
         "batch": ["--out", str(bench / "batch_cpu.json")],
         "slots": ["--out", str(bench / "batch_slots_cpu.json")],
         "skin-grid": ["--out", str(bench / "skin_grid_cpu.json")],
+        "ladder": ["--out", str(bench / "ladder_cpu.json")],
         "design-results": ["--out", str(docs / "results.md"), "--runs", str(docs / "design_results")],
         "hertz": ["--out", str(docs / "hertz.md")],
         "pareto": ["--out", str(docs / "pareto.md")],
@@ -171,6 +174,7 @@ def quick_settings(scene: str) -> dict[str, list[str]]:
         "faces": ["--only", "default"],
         "skin-grid": ["--scenes", scene, "--faces", "--fine-spacings", "--repeat", "1", "--design-steps", "1"]
         + ["--design-repeat", "1"],
+        "ladder": ["--scenes", scene, "--faces", "--repeat", "1", "--design-steps", "1", "--design-repeat", "1"],
         "material": ["--scenes", scene],
         "convergence": ["--scene", scene, "--base", "5", "20", "2", "--base-spacing", "2", "--spacings", "4", "2", "1"],
     }

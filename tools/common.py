@@ -244,6 +244,20 @@ def face_mapping(path: Path, data_root: Path | None) -> dict:
     }
 
 
+def case_scene(label: str, face: bool):
+    """The scene ``label`` (a shipped name or a file), or with ``face`` the full-face template on
+    the shared face ``$WARPMASK_DATA/faces/<label>.ply``."""
+    from warpmask.io.paths import data_root
+    from warpmask.io.scene import load_scene, scene_from_mapping
+
+    if not face:
+        return load_scene(label)
+    root = data_root()
+    if root is None:
+        raise FileNotFoundError(f"face {label}: no data folder (set WARPMASK_DATA)")
+    return scene_from_mapping(face_mapping(root / "faces" / f"{label}.ply", root))
+
+
 def list_cases(faces_dir: Path | None, data_root: Path | None, shipped=SHIPPED) -> list[dict]:
     """The shipped scenes, then every ``faces_dir/*.ply`` with the full-face template; a missing
     folder or an empty one is a case of its own (recorded as missing input, not silently left out)."""

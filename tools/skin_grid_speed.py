@@ -33,7 +33,7 @@ import numpy as np
 from tools.common import (
     BENCH,
     assemble_benchmarks,
-    face_mapping,
+    case_scene,
     load_average,
     public_path,
     run_header,
@@ -42,20 +42,6 @@ from tools.common import (
 )
 
 SHARED_FACES = ("ict_mean_neutral", "ict_id03_neutral", "niosh_medium_face")
-
-
-def _scene(label: str, face: bool):
-    """The scene ``label`` (a shipped name or a file), or with ``face`` the full-face template on
-    the shared face ``label``."""
-    from warpmask.io.paths import data_root
-    from warpmask.io.scene import load_scene, scene_from_mapping
-
-    if not face:
-        return load_scene(label)
-    root = data_root()
-    if root is None:
-        raise FileNotFoundError(f"face {label}: no data folder (set WARPMASK_DATA)")
-    return scene_from_mapping(face_mapping(root / "faces" / f"{label}.ply", root))
 
 
 def _solver(setup, settings):
@@ -74,7 +60,7 @@ def fit_case(label: str, face: bool, device: str, repeat: int, spacing: float | 
     from warpmask.commands.fit import solver_settings
     from warpmask.commands.placement import setup_scene
 
-    scene = _scene(label, face)
+    scene = case_scene(label, face)
     setup = setup_scene(scene, device=device)
     banded = solver_settings(scene.solver)
     if spacing is not None:
@@ -127,7 +113,7 @@ def design_case(label: str, device: str, steps: int, repeat: int) -> dict:
     from warpmask.design.settings import design_settings
     from warpmask.sim import skin_samples
 
-    scene = _scene(label, False)
+    scene = case_scene(label, False)
     out = {"case": label, "steps": steps, "repeat": repeat}
     results, times = {}, {"banded": [], "exact": []}
     for _ in range(repeat):

@@ -19,6 +19,11 @@ preallocated buffers, so it can run
 * as plain launches, the flag read back between steps, where graphs are off
   (:attr:`NewtonControl.LAUNCHES`).
 
+A solve from rest climbs the contact-weight ladder first (:mod:`warpmask.sim.ladder`): the
+designs that start at rest solve at each level's weights to its tolerance, then all at their
+own; the levels run inside the same graph (a conditional node on whether any design climbs),
+their weights written in place and restored, their steps counted with the rest.
+
 Every step of a design of a batch is its own: a design stops iterating once its residual is
 below the tolerance or its line search finds no step (stagnation), each with its own contact
 blocks, exactly as in the host loop; so a design's equilibrium does not depend on the others.
@@ -38,6 +43,7 @@ from warpmask.kernels import line_search as line_search_kernels
 from warpmask.kernels import newton_control as control_kernels
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.kernels import pressure as pressure_kernels
+from warpmask.sim import ladder
 from warpmask.sim.read_back import read_back
 
 
@@ -81,7 +87,12 @@ class DeviceNewton:
             real() for _ in range(6)
         )
         self.curved, self.exact_ok, self.stalled, self.kinds, self.running, self.failed = (flags() for _ in range(6))
-        self.loop = wp.zeros(4, dtype=wp.int32, device=dev)  # condition, Newton steps, band solves, PCG iterations
+        # condition, Newton steps, band solves, PCG iterations, designs that climbed the ladder
+        self.loop = wp.zeros(5, dtype=wp.int32, device=dev)
+        self.level = wp.zeros(1, dtype=wp.int32, device=dev)  # the loop's level: a ladder's, then the solve's own
+        self.tolerances = real((len(ladder.FACTORS) + 1,))  # each level's tolerance (relative residual)
+        self.moved, self.climbing, self.any_climbing = flags(), flags(), wp.zeros(1, dtype=wp.int32, device=dev)
+        self.base_weights = real((d, n))  # the solve's own contact weights [N/mm] while a ladder climbs
         self.changed = wp.zeros(1, dtype=wp.int32, device=dev)  # a design's contact blocks changed kind
         self.any_failed = wp.zeros(1, dtype=wp.int32, device=dev)  # a design's exact step is taken again
         steps = np.concatenate([[0.0], 0.5 ** np.arange(solver.settings.line_search_steps)])
@@ -94,46 +105,102 @@ class DeviceNewton:
         self._loading = False  # a step run to load the kernels: its conditional parts run unread
 
     # -- the solve --------------------------------------------------------------------------------
-    def solve(self, x: wp.array, *, band: bool, summary=None) -> tuple:
+    def solve(self, x: wp.array, *, band: bool, summary=None, climb: bool = False) -> tuple:
         """Newton to the solver's tolerance from ``x`` ((D, N) vec3d [mm], fixed nodes pinned),
-        each step solved by the ``band`` or else by the PCG; returns the positions (a new array),
-        the Newton steps, the band solves, the PCG iterations, how it ran and the host copy of
-        ``summary(positions)`` (a device array, read back with the loop's counts; None without)."""
+        each step solved by the ``band`` or else by the PCG, with ``climb`` the designs that start
+        at rest up the contact-weight ladder first; returns the positions (a new array),
+        the Newton steps, the band solves, the PCG iterations, the designs that climbed, how it
+        ran and the host copy of ``summary(positions)`` (a device array, read back with the
+        loop's counts; None without)."""
         dev = wp.get_device(self.device)
         self._band = band
         wp.copy(self.x, x)
         conditional = dev.is_cpu or wp.is_conditional_graph_supported()
+
+        def loop() -> None:
+            if climb:
+                self._ladder(lambda: self._repeat_while(self.loop, self._step))
+            self._repeat_while(self.loop, self._step)
+
         if dev.is_capturing:  # inside a caller's graph: a loop node of that graph
             self._start()
-            wp.capture_while(self.loop, self._step)
+            loop()
             control = NewtonControl.GRAPH
         elif not self.solver.settings.cuda_graphs or not (band or conditional):
             self._start()
-            self._repeat_while(self.loop, self._step)
+            loop()
             control = NewtonControl.LAUNCHES
         else:
             self._start()
             if band not in self._warm:
-                # The first solve's first step runs as launches: it loads every kernel of a step,
-                # which a capture cannot (a step with no running design changes nothing), its
-                # conditional parts too (run whatever their flags say: they change nothing then).
+                # A step run as launches loads every kernel of a step, which a capture cannot (a
+                # step with no running design changes nothing), its conditional parts too (run
+                # whatever their flags say: they change nothing then); the solve then starts
+                # again, so that its path is that of every later solve.
                 self._loading = True
                 try:
                     self._step()
                 finally:
                     self._loading = False
                 self._warm.add(band)
+                wp.copy(self.x, x)
+                self._start()
             if conditional:
-                wp.capture_launch(self._captured("loop", lambda: wp.capture_while(self.loop, self._step)))
+                wp.capture_launch(self._captured("loop" if not climb else "ladder", loop))
                 control = NewtonControl.GRAPH
             else:
                 step = self._captured("step", self._step)
-                while self.loop.numpy()[0]:
-                    wp.capture_launch(step)
+
+                def steps() -> None:
+                    while self.loop.numpy()[0]:
+                        wp.capture_launch(step)
+
+                if climb:
+                    self._ladder(steps)
+                steps()
                 control = NewtonControl.STEP_GRAPHS
         counts, table = read_back(self.loop, None if summary is None else summary(self.x))
-        newton, band_solves, cg = (int(v) for v in counts[1:])
-        return wp.clone(self.x), newton, band_solves, cg, control, table
+        newton, band_solves, cg, climbed = (int(v) for v in counts[1:])
+        return wp.clone(self.x), newton, band_solves, cg, climbed, control, table
+
+    def _ladder(self, run_level) -> None:
+        """The contact-weight ladder of the designs that start at rest (their displacements ``u``
+        just evaluated): at each level their weights scaled, the loop restarted at the level's tolerance
+        and ``run_level()`` run; then every design restarted at its own weights and the solve's
+        tolerance (a conditional part: nothing where no design climbs)."""
+        self.moved.zero_()
+        wp.launch(
+            control_kernels.moved_from_rest_kernel,
+            dim=self.u.shape,
+            inputs=[self.u],
+            outputs=[self.moved],
+            device=self.device,
+        )
+        wp.launch(
+            control_kernels.ladder_choice_kernel,
+            dim=1,
+            inputs=[self.moved],
+            outputs=[self.climbing, self.any_climbing, self.loop],
+            device=self.device,
+        )
+
+        def climb() -> None:
+            weights = self.solver.contact.weights
+            wp.copy(self.base_weights, weights)
+            for level, factor in enumerate(ladder.FACTORS):
+                wp.launch(
+                    control_kernels.ladder_weights_kernel,
+                    dim=weights.shape,
+                    inputs=[wp.float64(factor), self.climbing, self.base_weights],
+                    outputs=[weights],
+                    device=self.device,
+                )
+                self._start(level=level, counts=False)
+                run_level()
+            wp.copy(weights, self.base_weights)
+            self._start(counts=False)
+
+        self._run_if(self.any_climbing, climb)
 
     def _repeat_while(self, flag: wp.array, body) -> None:
         """``body()`` while ``flag[0]`` (which it updates) is nonzero: a loop node inside a
@@ -160,13 +227,26 @@ class DeviceNewton:
         solver = self.solver
         return (solver.contact.weights.ptr, None if solver.load is None else solver.load.ptr, solver.rest.ptr)
 
-    def _start(self) -> None:
-        """Reset the per-design state and evaluate the start: the loop's first condition."""
+    def _start(self, *, level: int | None = None, counts: bool = True) -> None:
+        """Reset the per-design state at ``level`` (a ladder's; None: the solve's own) and
+        evaluate the start: the loop's first condition.  With ``counts`` (a solve's start) the
+        loop's counts are zeroed and the levels' tolerances set from the solver's settings (at
+        launch, so a graph reads the settings of the solve it runs)."""
+        s = self.solver.settings
         d = self.solver.model.design_count
+        if counts:
+            wp.launch(
+                control_kernels.ladder_tolerances_kernel,
+                dim=self.tolerances.shape,
+                inputs=[wp.float64(max(s.tolerance, ladder.LEVEL_TOLERANCE)), wp.float64(s.tolerance)],
+                outputs=[self.tolerances],
+                device=self.device,
+            )
         wp.launch(
             control_kernels.newton_reset_kernel,
             dim=d,
-            outputs=[self.curved, self.exact_ok, self.stalled, self.kinds, self.loop],
+            inputs=[wp.int32(len(ladder.FACTORS) if level is None else level), wp.int32(counts)],
+            outputs=[self.curved, self.exact_ok, self.stalled, self.kinds, self.loop, self.level],
             device=self.device,
         )
         self._evaluate()
@@ -289,7 +369,8 @@ class DeviceNewton:
             control_kernels.newton_control_kernel,
             dim=m.design_count,
             inputs=[
-                wp.float64(s.tolerance),
+                self.tolerances,
+                self.level,
                 wp.float64(s.curvature_below),
                 wp.float64(s.exact_below),
                 self.parts,

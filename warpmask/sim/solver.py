@@ -39,6 +39,7 @@ from warpmask.kernels import neohookean as neohookean_kernels
 from warpmask.kernels import newton_control as control_kernels
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.kernels import pressure as pressure_kernels
+from warpmask.sim import ladder
 from warpmask.sim.band import BAND_MAX_UNKNOWNS, BandLayout, band_check, band_fits, slice_unknowns
 from warpmask.sim.band_tape import TapedBand
 from warpmask.sim.contact import Contact, ContactBlock
@@ -52,7 +53,7 @@ FIXED_LINE_SEARCH_STEPS = 12  # trial steps 1, 1/2, ..., 1/2048 of the fixed-ite
 # [N/mm]: the least weight whose measures are within 5 % of a stiff limit (docs/contact_weight.md).
 DEFAULT_CONTACT_WEIGHT = 300.0
 # The factors of a stalled design's contact weights in its continuation (SolverQuasiStatic.solve).
-CONTACT_CONTINUATION = (1.0 / 30.0, 1.0 / 10.0, 1.0 / 3.0, 1.0)
+CONTACT_CONTINUATION = (*ladder.FACTORS, 1.0)  # a stalled solve's weights from rest, each to the tolerance
 
 
 class SolveMode(Enum):
@@ -113,6 +114,9 @@ class SolverSettings:
     (:mod:`warpmask.sim.device_newton`: the same steps, band or PCG, with no read-back per step,
     one graph where graphs are on); off, or for the Neo-Hookean model or on a tape, the host loop
     decides (the report's ``control`` says which ran).
+    With ``ladder``, a tolerance solve's designs that start at rest first solve at a fraction of
+    their contact weights, raised in steps (:mod:`warpmask.sim.ladder`;
+    the report's ``ladder`` counts them).
     """
 
     mode: SolveMode = SolveMode.TOLERANCE
@@ -134,6 +138,7 @@ class SolverSettings:
     cuda_graphs: bool = True
     preconditioner: Preconditioner = Preconditioner.AUTO
     device_control: bool = True
+    ladder: bool = True
 
 
 @dataclass(kw_only=True)
@@ -152,6 +157,7 @@ class SolveReport:
     band_solves: int = 0  # exact band solves (Newton steps that needed no PCG iteration)
     continued: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))  # solved by the weight continuation
     control: str = NewtonControl.HOST.value  # where the Newton loop decided (NewtonControl values, '+' joined)
+    ladder: int = 0  # designs that climbed the contact-weight ladder (sim.ladder)
 
     @property
     def converged(self) -> bool:
@@ -184,6 +190,7 @@ class SolveReport:
             "band_solves": self.band_solves,
             "newton_control": self.control,
             "weight_continuation": bool(self.continued[design]) if self.continued.size else False,
+            "ladder_designs": self.ladder,
             "time_s": self.time_s,
         }
 
@@ -196,6 +203,7 @@ class SolverQuasiStatic:
         self.settings = settings
         self._grad = False  # allocate gradient buffers (set by solve / iterate_fixed)
         self._controls = []  # where the current solve's Newton loops decided (NewtonControl values)
+        self._climbed = 0  # designs of the current solve that climbed the contact-weight ladder
         self._neo_hookean = model.material.model is MaterialModel.NEO_HOOKEAN
         self.allocated_bytes = 0  # bytes of the arrays the solver allocated (a tape keeps them all)
         self._gauss_newton = None  # (D,) int32 zeros: Gauss-Newton contact blocks everywhere
@@ -606,7 +614,8 @@ class SolverQuasiStatic:
         band = self.band is not None
         solves = self._band_solves()
         self._controls = []
-        x, newton, cg_total, table = self._newton(state.positions, band=band, summary=True)
+        self._climbed = 0
+        x, newton, cg_total, table = self._newton(state.positions, band=band, summary=True, climb=s.ladder)
         if table is None:
             report = self.report(x, newton, cg_total, time.perf_counter() - start)
         else:  # read back with the device loop's counts
@@ -626,6 +635,7 @@ class SolverQuasiStatic:
             report.continued = stalled
         report.band_solves = self._band_solves() - solves
         report.control = "+".join(dict.fromkeys(self._controls))
+        report.ladder = self._climbed
         return State(positions=x), report
 
     def _continuation(self, start: wp.array, x: wp.array, stalled: np.ndarray, *, band: bool):
@@ -665,14 +675,19 @@ class SolverQuasiStatic:
         """Exact band solves made so far by this solver's workspace (0 before it has one)."""
         return self._workspace.band_solves if self._workspace is not None else 0
 
-    def _newton(self, x: wp.array, *, band: bool, summary: bool = False):
-        """Newton to tolerance from ``x``; returns the positions, the Newton and PCG iterations and,
+    def _newton(self, x: wp.array, *, band: bool, summary: bool = False, climb: bool = False):
+        """Newton to tolerance from ``x``, with ``climb`` up the contact-weight ladder first where a
+        design starts at rest; returns the positions, the Newton and PCG iterations and,
         with ``summary`` where the loop ran on the device, the report's table of the positions
         (:meth:`_summary_table`, read back with the loop's counts; else None)."""
         s = self.settings
         m = self.model
         if s.device_control and not self._neo_hookean and not self._grad and s.cg_iterations % CHUNK == 0:
-            return self._newton_on_device(x, band=band, summary=summary)
+            return self._newton_on_device(x, band=band, summary=summary, climb=climb)
+        if climb and not self._grad:
+            x, newton, cg = self._climb(x, band=band)
+            x, more_newton, more_cg, table = self._newton(x, band=band, summary=summary)
+            return x, newton + more_newton, cg + more_cg, table
         self._controls.append(NewtonControl.HOST.value)
         # Every choice below is made per design, so a design of a batch takes the Newton steps
         # it takes alone (a batch-wide choice would make its equilibrium depend on the others
@@ -727,18 +742,41 @@ class SolverQuasiStatic:
             x = x_new
         return x, newton, cg_total, None
 
-    def _newton_on_device(self, x: wp.array, *, band: bool, summary: bool):
+    def _newton_on_device(self, x: wp.array, *, band: bool, summary: bool, climb: bool):
         """:meth:`_newton` of the linear model, its control on the device (:class:`DeviceNewton`)."""
         if self._workspace is None:
             self._workspace = PcgWorkspace(self, graphs=self.settings.cuda_graphs, band=self.band)
         if self._device_newton is None:
             self._device_newton = DeviceNewton(self, self._workspace)
-        x, newton, band_solves, cg, control, table = self._device_newton.solve(
-            x, band=band and self.band is not None, summary=self._summary_table if summary else None
+        x, newton, band_solves, cg, climbed, control, table = self._device_newton.solve(
+            x, band=band and self.band is not None, summary=self._summary_table if summary else None, climb=climb
         )
         self._workspace.band_solves += band_solves
         self._controls.append(control.value)
+        self._climbed += climbed
         return x, newton, cg, table
+
+    def _climb(self, x: wp.array, *, band: bool):
+        """The host loop's contact-weight ladder (:mod:`warpmask.sim.ladder`): the designs that
+        start at rest (``x`` the rest shape) solve at each level's weights to its tolerance in
+        turn; returns the positions, the Newton and PCG iterations."""
+        d = self.model.design_count
+        climbing = (x.numpy().reshape(d, -1) == self.rest.numpy().reshape(d, -1)).all(axis=1)
+        if not climbing.any():
+            return x, 0, 0
+        self._climbed += int(climbing.sum())
+        weights, settings = self.contact.weights_host.copy(), self.settings
+        newton = cg = 0
+        try:
+            self.settings = replace(settings, tolerance=max(settings.tolerance, ladder.LEVEL_TOLERANCE))
+            for factor in ladder.FACTORS:
+                self.contact.set_weights(np.where(climbing[:, None], factor * weights, weights))
+                x, more_newton, more_cg, _ = self._newton(x, band=band)
+                newton, cg = newton + more_newton, cg + more_cg
+        finally:
+            self.contact.set_weights(weights)
+            self.settings = settings
+        return x, newton, cg
 
     def iterate_fixed(self, x: wp.array, *, requires_grad: bool = False, tape: wp.Tape | None = None) -> wp.array:
         """Exactly ``newton_iterations`` Newton steps from ``x`` (the fixed nodes stay where ``x``
