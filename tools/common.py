@@ -211,6 +211,33 @@ def run_lines(header: dict, finished: bool) -> list:
     ]
 
 
+def result_section_head(path: Path, header: dict) -> list:
+    """The lines that open a study's section for one result file: the device as a heading, then
+    the file, command, date and code, and the load averages where the run recorded them."""
+    load = ""
+    if "load_start" in header:
+        load = f"; load average (1, 5, 15 min) {header['load_start']} at the start, {header.get('load_end')} at the end"
+    return [
+        f"### {header['device_name']}",
+        "",
+        f"- `{public_path(path)}`: `{header['command']}`; {header['date']}; code {header['provenance']}{load}",
+        "",
+    ]
+
+
+def measure_cases(out: Path, data: dict, cases, measure) -> None:
+    """``measure(*case)`` of each case in turn, appended to ``data["fits"]``: a case that raises is
+    recorded with its error and the rest still run; ``data`` is rewritten to ``out`` after each."""
+    for case in cases:
+        try:
+            row = measure(*case)
+        except Exception as exc:
+            row = {"case": case[0], "error": f"{type(exc).__name__}: {exc}"}
+        data["fits"].append(row)
+        print(json.dumps(row), flush=True)
+        write_json(out, data)
+
+
 def cell(value, spec: str) -> str:
     """A table cell: ``value`` formatted by ``spec``, '–' where there is none."""
     return "–" if value is None else format(value, spec)

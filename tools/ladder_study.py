@@ -31,7 +31,8 @@ from tools.common import (
     assemble_benchmarks,
     case_scene,
     load_average,
-    public_path,
+    measure_cases,
+    result_section_head,
     run_header,
     study_parser,
     write_json,
@@ -124,13 +125,8 @@ def render(bench: Path = BENCH) -> None:
     ]
     for path in sorted(bench.glob("ladder_*.json")):
         data = json.loads(path.read_text())
-        h = data["header"]
         lines += [
-            f"### {h['device_name']}",
-            "",
-            f"- `{public_path(path)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; "
-            f"load average (1, 5, 15 min) {h.get('load_start')} at the start, {h.get('load_end')} at the end",
-            "",
+            *result_section_head(path, data["header"]),
             "| case | Newton direct | ladder | fit direct [s] | ladder [s] | x faster | equilibrium | energy direct "
             "/ ladder [N mm] | status |",
             "| :--- | ---: | ---: | ---: | ---: | ---: | :--- | ---: | :--- |",
@@ -199,14 +195,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         faces = [] if root is None else sorted(p.stem for p in (root / "faces").glob("*.ply"))
     out = Path(args.out or BENCH / f"ladder_{args.device.replace(':', '')}.json")
     data = {"header": run_header(args.device, repeat=args.repeat, load_start=load_average()), "fits": [], "designs": []}
-    for label, face in [*((s, False) for s in args.scenes), *((f, True) for f in faces)]:
-        try:
-            row = fit_case(label, face, args.device, args.repeat)
-        except Exception as exc:  # one case that cannot run is recorded, the rest still run
-            row = {"case": label, "error": f"{type(exc).__name__}: {exc}"}
-        data["fits"].append(row)
-        print(json.dumps(row), flush=True)
-        write_json(out, data)
+    cases = [*((s, False) for s in args.scenes), *((f, True) for f in faces)]
+    measure_cases(out, data, cases, lambda label, face: fit_case(label, face, args.device, args.repeat))
     if args.design_steps > 0 and args.scenes:
         data["designs"].append(design_case(args.scenes[0], args.device, args.design_steps, args.design_repeat))
         print(json.dumps(data["designs"][-1]), flush=True)

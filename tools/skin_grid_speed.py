@@ -35,7 +35,8 @@ from tools.common import (
     assemble_benchmarks,
     case_scene,
     load_average,
-    public_path,
+    measure_cases,
+    result_section_head,
     run_header,
     study_parser,
     write_json,
@@ -156,13 +157,8 @@ def render(bench: Path = BENCH) -> None:
     ]
     for path in sorted(bench.glob("skin_grid_*.json")):
         data = json.loads(path.read_text())
-        h = data["header"]
         lines += [
-            f"### {h['device_name']}",
-            "",
-            f"- `{public_path(path)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; "
-            f"load average (1, 5, 15 min) {h.get('load_start')} at the start, {h.get('load_end')} at the end",
-            "",
+            *result_section_head(path, data["header"]),
             "| case | grid [mm] | samples | exact within [mm] | set-up exact [s] | banded [s] | x faster "
             "| samples differing | equilibria | residual |",
             "| :--- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | :--- | ---: |",
@@ -217,14 +213,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     data = {"header": run_header(args.device, repeat=args.repeat, load_start=load_average()), "fits": [], "designs": []}
     cases = [*((s, False, None) for s in args.scenes), *((f, True, None) for f in args.faces)]
     cases += [(args.scenes[0], False, h) for h in args.fine_spacings if args.scenes]
-    for label, face, spacing in cases:
-        try:
-            row = fit_case(label, face, args.device, args.repeat, spacing)
-        except Exception as exc:  # one case that cannot run is recorded, the rest still run
-            row = {"case": label, "error": f"{type(exc).__name__}: {exc}"}
-        data["fits"].append(row)
-        print(json.dumps(row), flush=True)
-        write_json(out, data)
+    measure_cases(out, data, cases, lambda label, face, h: fit_case(label, face, args.device, args.repeat, h))
     if args.design_steps > 0 and args.scenes:
         data["designs"].append(design_case(args.scenes[0], args.device, args.design_steps, args.design_repeat))
         print(json.dumps(data["designs"][-1]), flush=True)
