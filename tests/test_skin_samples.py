@@ -28,7 +28,7 @@ from warpmask.io.scene import load_scene
 from warpmask.kernels import contact as contact_kernels
 from warpmask.sim import skin_samples as samples_module
 from warpmask.sim.skin_samples import KEEP, coarse_factor, exact_band, exact_distance_for, lattice_box, skin_samples
-from warpmask.sim.solver import SolverQuasiStatic
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
 
 SPACING = 0.5  # [mm]: not 1, so that a sample's position is not an integer
 
@@ -131,3 +131,14 @@ def test_a_fit_on_banded_samples_is_the_fit_on_exact_samples(name, maskdesign_di
     assert (grid != grid_exact).mean() > 0.2  # the far samples differ: the band did its work
     assert field["contact_grid_exact_mm"] <= np.abs(grid[grid != grid_exact]).min()
     assert field_exact["contact_grid_exact_mm"] == math.inf
+
+
+def test_a_non_positive_exact_distance_is_a_clear_error():
+    from warpmask.io.scene import SceneError, scene_from_mapping
+
+    tables = {"face": {"headform": "medium"}, "cushion": {"template": "full-face"}}
+    with pytest.raises(SceneError, match="grid_exact_distance"):
+        scene_from_mapping({**tables, "solver": {"grid_exact_distance": -2.0}})
+    setup = setup_scene(replace(load_scene("default"), resolution=ShellResolution(n_u=5, n_t=20, n_h=2)), device="cpu")
+    with pytest.raises(ValueError, match="grid_exact_distance = 0.0 mm: it must be > 0"):
+        SolverQuasiStatic(setup.model, SolverSettings(grid_spacing=2.0, grid_exact_distance=0.0))

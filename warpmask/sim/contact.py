@@ -142,12 +142,13 @@ class Contact:
         ``contact_grid_spacing``, ``contact_grid_exact_mm``, ``contact_rim_value``)."""
         face = int(self.design_face.numpy()[design])
         grid, values = self.grids[face]
+        spacing = 1.0 / float(grid.inv_h)
         return {
             "contact_weights": self.weights_host[design].copy(),
             "contact_grid": values.numpy().copy(),
             "contact_grid_origin": np.array(grid.origin, dtype=np.float64),
-            "contact_grid_spacing": np.float64(1.0 / float(grid.inv_h)),
-            "contact_grid_exact_mm": np.float64(exact_band(self.exact_distances[face], 1.0 / float(grid.inv_h))),
+            "contact_grid_spacing": np.float64(spacing),
+            "contact_grid_exact_mm": np.float64(exact_band(self.exact_distances[face], spacing)),
             "contact_rim_value": np.float64(float(contact_kernels.RIM_VALUE)),
         }
 

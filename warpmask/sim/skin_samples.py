@@ -17,7 +17,7 @@ there (phi > 0 either way); inside, a solver's exact distance reaches below its 
 node (:func:`exact_distance_for`).  So the equilibrium is the one of exact samples everywhere,
 and so is the path to it unless a Newton step drives a node deeper than any rest node (then
 the path, by solve-tolerance amounts); ``tests/test_skin_samples.py`` checks both, and
-``tools/bench.py skin-grid`` the time (about a seventh on the default scene's fit).
+``tools/bench.py skin-grid`` the time (a fifth of it on the default scene).
 ``exact_distance = inf`` samples exactly everywhere.
 
 A miss samples the union of the boxes asked for so far, grown by :data:`GROW` mm on every side,

@@ -85,7 +85,7 @@ class SolverSettings:
     box feels no contact); its interpolant is built from exact samples alone within
     ``grid_exact_distance`` mm of the skin (doubled until it reaches a millimetre below the
     deepest rest node), and from coarser ones farther out, where no contact acts
-    (:mod:`warpmask.sim.skin_samples`; ``inf``: exact everywhere, at about 7x the set-up).  The Newton step
+    (:mod:`warpmask.sim.skin_samples`; ``inf``: exact everywhere, at 4-5x the set-up).  The Newton step
     treats nodes within ``activation_margin`` mm outside the skin as touching (their Hessian
     block only; forces act where phi < 0).  For the Neo-Hookean model the Newton steps' elastic
     matrix is ``hessian`` (:class:`~warpmask.sim.material.ElasticHessian`): by default the
@@ -647,16 +647,26 @@ class SolverQuasiStatic:
         fold) makes a contact energy whose Newton steps from rest find no descent; a soft one
         lets the edge slide out of the fold first, and each raise is a small correction."""
         restart = self.select_positions(stalled, start, x)
-        weights = self.contact.weights_host.copy()
+        return self._at_weight_levels(restart, stalled, CONTACT_CONTINUATION, band=band)
+
+    def _at_weight_levels(self, x: wp.array, designs: np.ndarray, factors, *, band: bool, tolerance=None):
+        """Newton from ``x`` once per factor of ``factors``, each level from the last one's end,
+        the ``designs`` ((D,) bool) at that fraction of their contact weights and the others at
+        their own, to ``tolerance`` (None: the settings'); the weights and settings are restored
+        after.  Returns the positions and the Newton and PCG iterations."""
+        weights, settings = self.contact.weights_host.copy(), self.settings
         newton = cg = 0
         try:
-            for factor in CONTACT_CONTINUATION:
-                self.contact.set_weights(np.where(stalled[:, None], factor * weights, weights))
-                restart, more_newton, more_cg, _ = self._newton(restart, band=band)
+            if tolerance is not None:
+                self.settings = replace(settings, tolerance=tolerance)
+            for factor in factors:
+                self.contact.set_weights(np.where(designs[:, None], factor * weights, weights))
+                x, more_newton, more_cg, _ = self._newton(x, band=band)
                 newton, cg = newton + more_newton, cg + more_cg
         finally:
             self.contact.set_weights(weights)
-        return restart, newton, cg
+            self.settings = settings
+        return x, newton, cg
 
     def select_positions(self, mask: np.ndarray, chosen: wp.array, other: wp.array) -> wp.array:
         """Per design, ``chosen`` where ``mask`` (D,) is true and ``other`` elsewhere ((D, N) vec3d)."""
@@ -765,18 +775,8 @@ class SolverQuasiStatic:
         if not climbing.any():
             return x, 0, 0
         self._climbed += int(climbing.sum())
-        weights, settings = self.contact.weights_host.copy(), self.settings
-        newton = cg = 0
-        try:
-            self.settings = replace(settings, tolerance=max(settings.tolerance, ladder.LEVEL_TOLERANCE))
-            for factor in ladder.FACTORS:
-                self.contact.set_weights(np.where(climbing[:, None], factor * weights, weights))
-                x, more_newton, more_cg, _ = self._newton(x, band=band)
-                newton, cg = newton + more_newton, cg + more_cg
-        finally:
-            self.contact.set_weights(weights)
-            self.settings = settings
-        return x, newton, cg
+        tolerance = max(self.settings.tolerance, ladder.LEVEL_TOLERANCE)
+        return self._at_weight_levels(x, climbing, ladder.FACTORS, band=band, tolerance=tolerance)
 
     def iterate_fixed(self, x: wp.array, *, requires_grad: bool = False, tape: wp.Tape | None = None) -> wp.array:
         """Exactly ``newton_iterations`` Newton steps from ``x`` (the fixed nodes stay where ``x``
