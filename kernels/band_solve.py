@@ -112,7 +112,7 @@ def band_stiffness_kernel(
                             _add_to_band(diagonal_out, upper_out, seam_out, d, ja, jb, 3 * sa + r, 3 * sb + c, k[r, c])
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)  # the Newton step's matrix only: never taped
 def band_projected_hessian_kernel(
     # Model:
     tets: wp.array2d(dtype=wp.int32),
@@ -212,7 +212,7 @@ def scatter_kernel(
     out[d, slice_nodes[s, a]] = v
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def finite_kernel(
     # Inputs:
     running: wp.array(dtype=wp.int32),
@@ -237,7 +237,7 @@ def factor_kernel(unknowns: int):
     work in place."""
     size = unknowns
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)  # never taped: TapedBand solves its adjoint
     def band_factor_kernel(
         # Inputs:
         running: wp.array(dtype=wp.int32),
@@ -294,7 +294,7 @@ def solve_kernel(unknowns: int):
     """The tiled kernel that solves L L^T x = b for each running design, slices of ``unknowns``."""
     size = unknowns
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def band_solve_kernel(
         # Inputs:
         running: wp.array(dtype=wp.int32),
@@ -338,7 +338,7 @@ def solve_kernel(unknowns: int):
     return band_solve_kernel
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)  # itself a backward pass
 def band_matrix_grad_kernel(
     # Inputs:
     rhs_grad: wp.array4d(dtype=wp.float64),

@@ -111,7 +111,7 @@ def grid_distance(grid: SkinGrid, x: wp.vec3d, max_dist: wp.float64):
     return phi, grad * grid.inv_h
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def sample_grid_kernel(
     # Model:
     field: FaceField,
@@ -170,7 +170,7 @@ def far_value(
     return wp.max(value, band)
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def sample_band_kernel(
     # Model:
     field: FaceField,
@@ -337,7 +337,7 @@ def contact_hessian_kernel(
     block_out[d, i] = block
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def grid_distance_kernel(
     # Model:
     grid: SkinGrid,
@@ -355,7 +355,7 @@ def grid_distance_kernel(
     gradient_out[i] = g
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def copy_block_kernel(
     # Inputs:
     source: wp.array3d(dtype=wp.float64),

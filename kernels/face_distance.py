@@ -267,7 +267,7 @@ def face_sample64(field: FaceField, x: wp.vec3d, max_dist: wp.float64):
     return dist, offset / dist, SAMPLE_SKIN
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)  # host queries: never taped
 def face_signed_distance_kernel(
     # Inputs:
     field: FaceField,
@@ -286,7 +286,7 @@ def face_signed_distance_kernel(
     rim[tid] = s.rim
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)  # host queries: never taped
 def face_raycast_kernel(
     # Inputs:
     mesh: wp.uint64,

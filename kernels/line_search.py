@@ -14,6 +14,9 @@ import warp as wp
 
 from warpmask.kernels.contact import ZERO, SkinGrid, grid_distance
 
+# A step's choice has no derivative and is never taped: no backward kernels to build.
+wp.set_module_options({"enable_backward": False})
+
 ARMIJO = wp.constant(wp.float64(1.0e-4))  # sufficient decrease: E(x + a p) <= E(x) + 1e-4 a g . p
 
 

@@ -18,6 +18,9 @@ import warp as wp
 from warpmask.kernels.contact import BLOCK_EXACT, BLOCK_GAUSS_NEWTON, BLOCK_PROJECTED
 from warpmask.kernels.pcg import add_residual_parts
 
+# Control flow only, never on a tape: no backward kernels to build.
+wp.set_module_options({"enable_backward": False})
+
 ZERO = wp.constant(wp.float64(0.0))
 
 
