@@ -32,6 +32,8 @@ BAD = [
     (["mould", "designdir", "--profile-samples", "0"], "--profile-samples", "integer >= 1"),
     (["fit", "default", "--device", "gpu"], "--device gpu", "not a Warp device"),
     (["design", "default", "--hold-force", "-1"], "--hold-force", "number >= 0"),
+    (["kernels", "--arch", "hopper"], "--arch", "not a GPU architecture such as sm_90"),
+    (["kernels", "--arch", "sm_9"], "--arch", "not a GPU architecture such as sm_90"),
 ]
 
 

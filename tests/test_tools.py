@@ -29,6 +29,7 @@ QUICK_RESULTS = (  # what each study of all --quick writes (tools/bench.py: outp
     "material_model.json",
     "bench/skin_grid_cpu.json",
     "bench/ladder_cpu.json",
+    "bench/kernel_build.json",
     "benchmarks.md",
 )
 

@@ -9,8 +9,9 @@
 ``all`` runs every CPU study in turn, each in a process of its own (one that fails is reported and
 the rest still run): at the studies' own settings, into docs/ or ``--out DIR``; with ``--quick`` at
 tiny settings into ``--out DIR``, to check that every study runs and records its run, not to measure:
-a 400-tet cushion (5 x 20 x 2) on a 2 mm contact grid, one repeat, one design step, two weights, and
-for ``faces`` the default scene alone (tests/test_tools.py; 70-90 s on 2 busy CPU cores).
+a 400-tet cushion (5 x 20 x 2) on a 2 mm contact grid, one repeat, one design step, two weights, one
+kernel module built for the CPU alone (``build``), and for ``faces`` the default scene alone
+(tests/test_tools.py; 70-90 s on 2 busy CPU cores).
 
 Left out of ``all``: ``device-agreement`` (needs a GPU), ``ray`` (needs the Ray extra and starts a
 cluster), ``mould`` (needs the manifold3d extra and cushions designed beforehand) and ``refined``
@@ -67,6 +68,7 @@ STUDIES = {  # command name: (module of tools, what it measures)
     "mould": ("mould_study", "the casting mould of designed cushions: pieces, checks, time"),
     "ladder": ("ladder_study", "a solve from rest with the contact-weight ladder against the direct solve"),
     "skin-grid": ("skin_grid_speed", "the contact grid's samples: exact near the skin only against everywhere"),
+    "build": ("kernel_build", "what building the kernels costs on the CPU and for a GPU, from an empty cache"),
     "device-agreement": ("device_agreement", "the fit and a design on the CPU and a GPU: their differences"),
 }
 CPU_STUDIES = tuple(name for name in STUDIES if name not in ("ray", "mould", "device-agreement", "refined"))
@@ -82,6 +84,7 @@ RENDERS = [
     ["device-agreement", "--render"],
     ["skin-grid", "--render"],
     ["ladder", "--render"],
+    ["build", "--render"],
 ]
 # The tiny scene of --quick: the default scene's cushion at 5 x 20 x 2 samples (400 tets), its contact
 # distance grid at 2 mm (the default 1 mm grid takes about 1.5 s to sample on a new face).
@@ -149,6 +152,7 @@ def outputs(docs: Path) -> dict[str, list[str]]:
         "slots": ["--out", str(bench / "batch_slots_cpu.json")],
         "skin-grid": ["--out", str(bench / "skin_grid_cpu.json")],
         "ladder": ["--out", str(bench / "ladder_cpu.json")],
+        "build": ["--out", str(bench / "kernel_build.json")],
         "design-results": ["--out", str(docs / "results.md"), "--runs", str(docs / "design_results")],
         "hertz": ["--out", str(docs / "hertz.md")],
         "pareto": ["--out", str(docs / "pareto.md")],
@@ -175,6 +179,7 @@ def quick_settings(scene: str) -> dict[str, list[str]]:
         "skin-grid": ["--scenes", scene, "--faces", "--fine-spacings", "--repeat", "1", "--design-steps", "1"]
         + ["--design-repeat", "1"],
         "ladder": ["--scenes", scene, "--faces", "--repeat", "1", "--design-steps", "1", "--design-repeat", "1"],
+        "build": ["--targets", "cpu", "--only", "pressure"],
         "material": ["--scenes", scene],
         "convergence": ["--scene", scene, "--base", "5", "20", "2", "--base-spacing", "2", "--spacings", "4", "2", "1"],
     }

@@ -25,6 +25,7 @@ from warpmask.commands.actions import (
     compare_command,
     design_command,
     fit_command,
+    kernels_command,
     mesh_command,
     mould_command,
 )
@@ -35,6 +36,7 @@ from warpmask.commands.checks import (
     check_out,
     default_device,
     fraction_value,
+    gpu_arch_value,
     non_negative_int_value,
     non_negative_value,
     positive_int_value,
@@ -425,15 +427,48 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _run_args(p, "no progress bar and no notes on stderr")
     p.set_defaults(func=batch_command)
+    p = sub.add_parser(
+        "kernels",
+        help="build warpmask's kernels into Warp's kernel cache ahead of their first use (minutes on a GPU)",
+        description="Build every kernel module of warpmask for --device, or for each --arch without a GPU, "
+        "into Warp's kernel cache (WARP_CACHE_PATH moves it), so that the first fit does not wait for the build. "
+        "Warp loads a GPU module as a cubin where the driver is older than Warp's CUDA toolkit, as PTX otherwise.",
+    )
+    p.add_argument(
+        "--arch",
+        type=gpu_arch_value,
+        nargs="+",
+        default=[],
+        metavar="sm_NN",
+        help="GPU architectures to build for on this machine (no GPU needed), e.g. sm_90; default: --device's",
+    )
+    p.add_argument("--ptx", action="store_true", help="with --arch: PTX in place of cubins (a driver as new as Warp's)")
+    p.add_argument(
+        "--band-unknowns",
+        type=positive_int_value,
+        default=60,
+        help="the band's unknowns a slice, the tile kernels' size (default 60: the default shell's)",
+    )
+    _run_args(p, "only the total on stdout")
+    p.set_defaults(func=kernels_command)
     p = sub.add_parser("scenes", help="list the scenes shipped with warpmask")
     p.set_defaults(func=_scenes_command)
     return parser
 
 
-def _first_compile() -> bool:
-    """Whether Warp's kernel cache holds none of warpmask's kernels yet (they compile on first use)."""
+def _first_compile(device: str) -> bool:
+    """Whether Warp's kernel cache holds none of warpmask's kernels built for ``device`` yet (they
+    build on first use: object files for the CPU, CUDA modules for a GPU)."""
+    built = (".o",) if device == "cpu" else (".cubin", ".ptx")
     cache = Path(wp.config.kernel_cache_dir or "")
-    return not any(cache.glob("wp_warpmask.kernels.*"))
+    return not any(path.suffix in built for path in cache.glob("wp_warpmask.kernels.*/*"))
+
+
+# What the first run's build takes (docs/bench/kernel_build.json, measured on 2 CPU cores).
+FIRST_BUILD_NOTE = {
+    "cpu": "about a minute",
+    "cuda": "several minutes (NVRTC; `warpmask kernels` builds them ahead)",
+}
 
 
 def _check_run(args) -> None:
@@ -453,10 +488,11 @@ def main(argv: list[str] | None = None) -> int:
     except FlagError as exc:
         print(f"warpmask {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    if hasattr(args, "device") and not args.quiet:
+    if hasattr(args, "device") and not args.quiet and args.command != "kernels":
+        kind = "cpu" if args.device == "cpu" else "cuda"
         note = (
-            " (compiling warpmask's kernels first: once per install and device, about a minute)"
-            if _first_compile()
+            f" (building warpmask's kernels first: once per install and device, {FIRST_BUILD_NOTE[kind]})"
+            if _first_compile(args.device)
             else ""
         )
         print(f"warpmask: running on {args.device}{note}", file=sys.stderr)

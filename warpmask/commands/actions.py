@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import warp as wp
 
 from warpmask.commands.batch import BatchSettings, face_jobs, run_batch, sampled_faces
 from warpmask.commands.choose_placement import placement_for
@@ -295,6 +296,24 @@ def mould_command(args) -> int:
         f"{'valid' if summary['valid'] else 'INVALID'} -> {args.out}"
     )
     return 0 if summary["valid"] else 3
+
+
+def kernels_command(args) -> int:
+    """Build every kernel module ahead of its first use, for ``--device`` or for each ``--arch``, into
+    Warp's kernel cache: one line per module with its seconds, then the total."""
+    from warpmask import prebuild
+
+    targets = [(f"sm_{a}", {"arch": a, "ptx": args.ptx}) for a in args.arch] or [(args.device, {"device": args.device})]
+    cache = wp.config.kernel_cache_dir
+    for name, target in targets:
+        total = 0.0
+        for entry in prebuild.kernel_modules(args.band_unknowns):
+            seconds = prebuild.build(entry, **target)
+            total += seconds
+            if not args.quiet:
+                print(f"{name}: {entry.label}: {entry.kernel_count} kernels in {seconds:.1f} s", file=sys.stderr)
+        print(f"{name}: warpmask's kernels built in {total:.1f} s into {cache}")
+    return 0
 
 
 def batch_tables(path) -> dict:

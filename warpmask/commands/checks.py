@@ -55,6 +55,14 @@ def fraction_value(text: str) -> float:
     return value
 
 
+def gpu_arch_value(text: str) -> int:
+    """A GPU architecture as NVIDIA names it, ``sm_90`` (or ``90``): the integer 90."""
+    digits = text.removeprefix("sm_")
+    if not digits.isdigit() or not 50 <= int(digits) <= 200:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a GPU architecture such as sm_90 (H100, H200), sm_80 (A100)")
+    return int(digits)
+
+
 def default_device() -> str:
     """``cuda:0`` where Warp sees a CUDA device, else ``cpu``."""
     return "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"

@@ -1,0 +1,85 @@
+"""Building warpmask's kernels ahead of their first use (``warpmask kernels``).
+
+Warp builds a module's kernels the first time one of them launches on a device and keeps them in
+its kernel cache (``wp.config.kernel_cache_dir``).  On the CPU that takes about a minute; for a
+GPU NVRTC takes several minutes, most of it for the band's tile kernels
+(``docs/bench/kernel_build.json``), and a GPU machine that starts bare pays it again.  Building
+ahead of time moves that wait out of the first fit: on the GPU machine itself (``device``), or on
+any machine for a GPU architecture (``arch``, e.g. 90 for an H100 or H200; no GPU needed), into a
+cache folder that is then copied to or shared with the machines that run the fits.
+
+Warp loads a CUDA module as a cubin where the driver is older than Warp's CUDA toolkit and as PTX
+otherwise (``warp.config.cuda_output`` can force one): a build for an architecture chooses its
+format with ``ptx``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+import time
+from dataclasses import dataclass
+
+import warp as wp
+
+# The default shell's unknowns a slice of the band (n_u x n_h free nodes x 3): the tile kernels'
+# size, one build per size (warpmask.sim.band).
+DEFAULT_BAND_UNKNOWNS = 60
+
+
+@dataclass(frozen=True, kw_only=True)
+class KernelModule:
+    """One Warp module of warpmask: ``label`` as reported, ``module`` Warp's, and the block size
+    its kernels launch with where it is fixed (the tile kernels')."""
+
+    label: str
+    module: wp.Module
+    block_dim: int | None = None
+
+    @property
+    def kernel_count(self) -> int:
+        return len(self.module.kernels)
+
+    @property
+    def backward_count(self) -> int:
+        """How many of its kernels also build a backward (adjoint) kernel (those a tape records)."""
+        options = self.module.options
+        return sum(bool((options | k.options).get("enable_backward", True)) for k in self.module.kernels.values())
+
+
+def kernel_modules(band_unknowns: int = DEFAULT_BAND_UNKNOWNS) -> list[KernelModule]:
+    """Every Warp module of ``warpmask.kernels`` in name order, then the band's factor and solve
+    tile kernels for slices of ``band_unknowns``."""
+    import warpmask.kernels as kernels
+    from warpmask.kernels import band_solve
+    from warpmask.sim.band import BLOCK_DIM
+
+    found = []
+    for name in sorted(m.name for m in pkgutil.iter_modules(kernels.__path__)):
+        importlib.import_module(f"warpmask.kernels.{name}")  # its kernels register with its Warp module
+        module = wp.get_module(f"warpmask.kernels.{name}")
+        if module.kernels:
+            found.append(KernelModule(label=name, module=module))
+    for label, tiled in (("band factor", band_solve.factor_kernel), ("band solve", band_solve.solve_kernel)):
+        module = tiled(band_unknowns).module
+        found.append(KernelModule(label=f"{label} tiles (B = {band_unknowns})", module=module, block_dim=BLOCK_DIM))
+    return found
+
+
+def build(entry: KernelModule, *, device: str | None = None, arch: int | None = None, ptx: bool = False) -> float:
+    """Build ``entry``'s module into Warp's kernel cache for ``device`` (a Warp device name: built
+    and loaded there, with the block size its launches use) or for a GPU architecture ``arch``
+    (PTX with ``ptx``, else a cubin; no GPU needed); the seconds it took (next to none where the
+    cache already holds it)."""
+    if (device is None) == (arch is None):
+        raise ValueError("build for a device or for a GPU architecture, one of the two")
+    start = time.perf_counter()
+    if device is not None:
+        # Loading is what a launch does (on the CPU its block size is Warp's CPU default, which
+        # names the cache entry): the entry a later launch looks for.
+        wp.load_module(entry.module, device=device, block_dim=entry.block_dim)
+    else:
+        if entry.block_dim is not None:
+            entry.module.options["block_dim"] = entry.block_dim  # a GPU launch's block size
+        wp.compile_aot_module(entry.module, arch=arch, use_ptx=ptx)
+    return time.perf_counter() - start
