@@ -98,3 +98,18 @@ def test_build_names_one_target():
         prebuild.build(entry)
     with pytest.raises(ValueError, match="one of the two"):
         prebuild.build(entry, device="cpu", arch=90)
+
+
+def test_the_first_run_note_is_per_device(tmp_path, monkeypatch):
+    import warp as wp
+
+    from warpmask.cli import _first_compile
+
+    monkeypatch.setattr(wp.config, "kernel_cache_dir", str(tmp_path))
+    assert _first_compile("cpu") and _first_compile("cuda:0")
+    built = tmp_path / "wp_warpmask.kernels.elastic_0123abc"
+    built.mkdir()
+    (built / "wp_warpmask.kernels.elastic_0123abc.cpu0eee9287.o").write_bytes(b"")
+    assert not _first_compile("cpu") and _first_compile("cuda:0")  # built for the CPU only
+    (built / "wp_warpmask.kernels.elastic_0123abc.sm90.cubin").write_bytes(b"")
+    assert not _first_compile("cuda:0")

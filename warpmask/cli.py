@@ -466,8 +466,8 @@ def _first_compile(device: str) -> bool:
 
 # What the first run's build takes (docs/bench/kernel_build.json, measured on 2 CPU cores).
 FIRST_BUILD_NOTE = {
-    "cpu": "about a minute",
-    "cuda": "several minutes (NVRTC; `warpmask kernels` builds them ahead)",
+    "cpu": "about 30 s",
+    "cuda": "2-3 minutes of NVRTC; `warpmask kernels` builds them ahead",
 }
 
 
