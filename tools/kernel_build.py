@@ -31,7 +31,7 @@ from tools.common import (
     study_parser,
     write_json,
 )
-from warpmask.prebuild import build, kernel_modules
+from warpmask.prebuild import build, default_band_unknowns, kernel_modules
 
 
 def measure(targets, only, unknowns: int) -> list[dict]:
@@ -80,7 +80,7 @@ def main(argv=None, prog=None) -> int:
     parser = study_parser(__doc__, prog)
     parser.add_argument("--targets", nargs="+", default=["cpu", "sm_90"], help="'cpu' and/or GPU architectures sm_NN")
     parser.add_argument("--only", nargs="*", default=None, help="modules whose label contains one of these")
-    parser.add_argument("--unknowns", type=int, default=60, help="the band's unknowns a slice (default shell: 60)")
+    parser.add_argument("--unknowns", type=int, default=None, help="the band's unknowns a slice (default shell's: 60)")
     parser.add_argument("--out", type=Path, default=BENCH / "kernel_build.json")
     parser.add_argument("--render", action="store_true", help="only write the section from the JSONs")
     args = parser.parse_args(argv)
@@ -96,8 +96,9 @@ def main(argv=None, prog=None) -> int:
         wp.config.kernel_cache_dir = cache  # the tile kernels' MathDx builds start empty too
         wp.config.quiet = True
         wp.init()
-        header = run_header("cpu", targets=args.targets, unknowns=args.unknowns, load_start=load_average())
-        rows = measure(args.targets, args.only, args.unknowns)
+        unknowns = args.unknowns or default_band_unknowns()
+        header = run_header("cpu", targets=args.targets, unknowns=unknowns, load_start=load_average())
+        rows = measure(args.targets, args.only, unknowns)
     header["load_end"] = load_average()
     write_json(args.out, {"header": header, "result": rows})
     print(f"wrote {public_path(args.out)}")

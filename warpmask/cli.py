@@ -446,8 +446,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--band-unknowns",
         type=positive_int_value,
-        default=60,
-        help="the band's unknowns a slice, the tile kernels' size (default 60: the default shell's)",
+        default=None,
+        help="the band's unknowns a slice, the tile kernels' size (default: the default shell's, 60)",
     )
     _run_args(p, "only the total on stdout")
     p.set_defaults(func=kernels_command)

@@ -22,9 +22,15 @@ from dataclasses import dataclass
 
 import warp as wp
 
-# The default shell's unknowns a slice of the band (n_u x n_h free nodes x 3): the tile kernels'
-# size, one build per size (warpmask.sim.band).
-DEFAULT_BAND_UNKNOWNS = 60
+
+def default_band_unknowns() -> int:
+    """The unknowns a t-slice of the default shell's band (ShellResolution's defaults, every shipped
+    scene's): the size of the tile kernels a fit builds (one build per size, warpmask.sim.band)."""
+    from warpmask.geometry.sweep import ShellResolution
+    from warpmask.geometry.tetmesh import build_topology
+    from warpmask.sim.band import slice_unknowns
+
+    return slice_unknowns(build_topology(ShellResolution()))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -47,13 +53,14 @@ class KernelModule:
         return sum(bool((options | k.options).get("enable_backward", True)) for k in self.module.kernels.values())
 
 
-def kernel_modules(band_unknowns: int = DEFAULT_BAND_UNKNOWNS) -> list[KernelModule]:
+def kernel_modules(band_unknowns: int | None = None) -> list[KernelModule]:
     """Every Warp module of ``warpmask.kernels`` in name order, then the band's factor and solve
-    tile kernels for slices of ``band_unknowns``."""
+    tile kernels for slices of ``band_unknowns`` (default: :func:`default_band_unknowns`)."""
     import warpmask.kernels as kernels
     from warpmask.kernels import band_solve
     from warpmask.sim.band import BLOCK_DIM
 
+    band_unknowns = band_unknowns or default_band_unknowns()
     found = []
     for name in sorted(m.name for m in pkgutil.iter_modules(kernels.__path__)):
         importlib.import_module(f"warpmask.kernels.{name}")  # its kernels register with its Warp module
