@@ -30,11 +30,10 @@ import functools
 import warp as wp
 
 from .elastic import lame, shape_gradients, tet_nodes
-from .neohookean import apply_projection, deformation_gradient, projection
 
 
 @wp.func
-def _gradient(g0: wp.vec3d, g1: wp.vec3d, g2: wp.vec3d, g3: wp.vec3d, a: int):
+def band_gradient(g0: wp.vec3d, g1: wp.vec3d, g2: wp.vec3d, g3: wp.vec3d, a: int):
     if a == 0:
         return g0
     if a == 1:
@@ -45,7 +44,7 @@ def _gradient(g0: wp.vec3d, g1: wp.vec3d, g2: wp.vec3d, g3: wp.vec3d, a: int):
 
 
 @wp.func
-def _add_to_band(
+def add_to_band(
     diagonal_out: wp.array4d(dtype=wp.float64),
     upper_out: wp.array4d(dtype=wp.float64),
     seam_out: wp.array3d(dtype=wp.float64),
@@ -67,8 +66,7 @@ def _add_to_band(
         wp.atomic_add(upper_out, d, jb, col, row, value)
 
 
-@wp.kernel
-def band_stiffness_kernel(
+def band_stiffness(
     # Model:
     tets: wp.array2d(dtype=wp.int32),
     inv_dm: wp.array2d(dtype=wp.mat33d),
@@ -95,13 +93,13 @@ def band_stiffness_kernel(
     for a in range(4):
         sa = node_slot[t[a]]
         if sa >= 0:
-            ga = _gradient(g0, g1, g2, g3, a)
+            ga = band_gradient(g0, g1, g2, g3, a)
             ja = node_slice[t[a]]
             for b in range(4):
                 sb = node_slot[t[b]]
                 jb = node_slice[t[b]]
                 if sb >= 0 and (ja == jb or ja == (jb + 1) % slices):
-                    gb = _gradient(g0, g1, g2, g3, b)
+                    gb = band_gradient(g0, g1, g2, g3, b)
                     k = vol * (
                         lam * wp.outer(ga, gb)
                         + mu * wp.dot(ga, gb) * wp.identity(n=3, dtype=wp.float64)
@@ -109,54 +107,14 @@ def band_stiffness_kernel(
                     )
                     for r in range(3):
                         for c in range(3):
-                            _add_to_band(diagonal_out, upper_out, seam_out, d, ja, jb, 3 * sa + r, 3 * sb + c, k[r, c])
+                            add_to_band(diagonal_out, upper_out, seam_out, d, ja, jb, 3 * sa + r, 3 * sb + c, k[r, c])
 
 
-@wp.kernel(enable_backward=False)  # the Newton step's matrix only: never taped
-def band_projected_hessian_kernel(
-    # Model:
-    tets: wp.array2d(dtype=wp.int32),
-    inv_dm: wp.array2d(dtype=wp.mat33d),
-    volume: wp.array2d(dtype=wp.float64),
-    young: wp.float64,
-    poisson: wp.float64,
-    node_slice: wp.array(dtype=wp.int32),
-    node_slot: wp.array(dtype=wp.int32),
-    # Inputs:
-    x: wp.array2d(dtype=wp.vec3d),
-    # Outputs:
-    diagonal_out: wp.array4d(dtype=wp.float64),
-    upper_out: wp.array4d(dtype=wp.float64),
-    seam_out: wp.array3d(dtype=wp.float64),
-):
-    """As :func:`band_stiffness_kernel`, the Neo-Hookean projected Hessian H+(x) in place of K:
-    column c of H+_ab is V dP+(e_c g_b^T) g_a [N/mm] (``kernels/neohookean.py``; outputs zeroed)."""
-    d, e = wp.tid()
-    t = tet_nodes(tets, e)
-    dm_inv = inv_dm[d, e]
-    g0, g1, g2, g3 = shape_gradients(dm_inv)
-    mu, lam = lame(young, poisson)
-    u, v, a_plus, sym, twist = projection(deformation_gradient(x, d, t, dm_inv), mu, lam)
-    vol = volume[d, e]
-    slices = diagonal_out.shape[1]
-    for b in range(4):
-        sb = node_slot[t[b]]
-        if sb >= 0:
-            gb = _gradient(g0, g1, g2, g3, b)
-            jb = node_slice[t[b]]
-            for c in range(3):
-                unit = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
-                unit[c] = wp.float64(1.0)
-                dp = vol * apply_projection(u, v, a_plus, sym, twist, wp.outer(unit, gb))
-                for a in range(4):
-                    sa = node_slot[t[a]]
-                    ja = node_slice[t[a]]
-                    if sa >= 0 and (ja == jb or ja == (jb + 1) % slices):
-                        column = dp @ _gradient(g0, g1, g2, g3, a)
-                        for r in range(3):
-                            _add_to_band(
-                                diagonal_out, upper_out, seam_out, d, ja, jb, 3 * sa + r, 3 * sb + c, column[r]
-                            )
+# The Newton step's K: never differentiated.
+band_stiffness_kernel = wp.kernel(band_stiffness, enable_backward=False)
+# K on a tape, for the tape gradient through a fixed-iteration solve only: its backward kernel is
+# most of this module's GPU build (NVRTC), so it lives in a module built only where a tape needs it.
+band_stiffness_taped_kernel = wp.kernel(band_stiffness, module="warpmask.kernels.band_stiffness_taped")
 
 
 @wp.kernel

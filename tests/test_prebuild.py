@@ -22,7 +22,8 @@ def test_every_kernel_module_is_listed_then_the_band_tiles():
     labels = [e.label for e in entries]
     with_kernels = sorted(p.stem for p in KERNELS.glob("*.py") if "@wp.kernel" in p.read_text())
     assert labels[: len(with_kernels)] == with_kernels
-    assert labels[len(with_kernels) :] == ["band factor tiles (B = 60)", "band solve tiles (B = 60)"]
+    band = ["band stiffness on a tape", "band factor tiles (B = 60)", "band solve tiles (B = 60)"]
+    assert labels[len(with_kernels) :] == band
     assert all(e.kernel_count >= 1 for e in entries)
 
 
@@ -34,9 +35,11 @@ def test_only_what_a_tape_records_builds_a_backward():
         assert entries[label].backward_count == 0, label
     # On the tape of a fixed-iteration solve and of the design's map: the elastic forces, the
     # contact penalty, the band's assembly and the sweep keep their backward kernels.
-    for label, least in (("elastic", 4), ("sweep", 4), ("contact", 2), ("band_solve", 4)):
+    taped = (("elastic", 4), ("sweep", 4), ("contact", 2), ("band_solve", 3), ("band stiffness on a tape", 1))
+    for label, least in taped:
         assert entries[label].backward_count >= least, label
     assert entries["contact"].backward_count < entries["contact"].kernel_count  # its set-up kernels have none
+    assert entries["band_solve"].backward_count < entries["band_solve"].kernel_count  # K for Newton has none
 
 
 PROBE = """

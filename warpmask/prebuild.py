@@ -67,6 +67,8 @@ def kernel_modules(band_unknowns: int | None = None) -> list[KernelModule]:
         module = wp.get_module(f"warpmask.kernels.{name}")
         if module.kernels:
             found.append(KernelModule(label=name, module=module))
+    taped = band_solve.band_stiffness_taped_kernel.module  # a module of its own: tape gradients only
+    found.append(KernelModule(label="band stiffness on a tape", module=taped))
     for label, tiled in (("band factor", band_solve.factor_kernel), ("band solve", band_solve.solve_kernel)):
         module = tiled(band_unknowns).module
         found.append(KernelModule(label=f"{label} tiles (B = {band_unknowns})", module=module, block_dim=BLOCK_DIM))

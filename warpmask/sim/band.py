@@ -18,6 +18,7 @@ import functools
 import numpy as np
 import warp as wp
 
+from warpmask.kernels import band_neohookean
 from warpmask.kernels import band_solve as band_kernels
 
 # The factor keeps six B x B float64 tiles in shared memory (a thread block's, 256 kB at most on
@@ -139,12 +140,15 @@ def _slice_nodes(topology, j: int) -> np.ndarray:
     return np.flatnonzero(~topology.fixed & (topology.node_ijk[:, 1] == j))
 
 
-def assemble_stiffness(solver, layout: BandLayout, diagonal: wp.array, upper: wp.array, seam: wp.array) -> None:
+def assemble_stiffness(
+    solver, layout: BandLayout, diagonal: wp.array, upper: wp.array, seam: wp.array, *, taped: bool = False
+) -> None:
     """K's band of the solver's rest shape into ``diagonal``, ``upper`` (D, S, B, B) and ``seam``
-    (D, B, B) [N/mm] (zeroed; on a tape the launch is recorded, so gradients reach the rest shape)."""
+    (D, B, B) [N/mm] (zeroed).  ``taped``: with the kernel that has a backward, for a tape that
+    records the launch, so gradients reach the rest shape."""
     m = solver.model
     wp.launch(
-        band_kernels.band_stiffness_kernel,
+        band_kernels.band_stiffness_taped_kernel if taped else band_kernels.band_stiffness_kernel,
         dim=(m.design_count, m.tet_count),
         inputs=[*solver._tet_inputs(), layout.node_slice, layout.node_slot],
         outputs=[diagonal, upper, seam],
@@ -189,7 +193,7 @@ class BandFactor:
             blocks.zero_()
         layout = self.layout
         wp.launch(
-            band_kernels.band_projected_hessian_kernel,
+            band_neohookean.band_projected_hessian_kernel,
             dim=(x.shape[0], solver.model.tet_count),
             inputs=[*solver._tet_inputs(), layout.node_slice, layout.node_slot, x],
             outputs=list(self._projected),

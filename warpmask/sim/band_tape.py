@@ -42,7 +42,7 @@ class TapedBand:
         self.running = wp.ones(d, dtype=wp.int32, device=m.device)
         self._factor = band_kernels.factor_kernel(b)
         self._solve = band_kernels.solve_kernel(b)
-        assemble_stiffness(solver, layout, self.diagonal, self.upper, self.seam)
+        assemble_stiffness(solver, layout, self.diagonal, self.upper, self.seam, taped=solver._grad)
 
     def solve(self, contact_block: wp.array, r: wp.array, tape: wp.Tape | None) -> wp.array:
         """(K + C)^-1 ``r`` on the free nodes (zero on the fixed ones): C ``contact_block``
