@@ -179,7 +179,7 @@ def quick_settings(scene: str) -> dict[str, list[str]]:
         "skin-grid": ["--scenes", scene, "--faces", "--fine-spacings", "--repeat", "1", "--design-steps", "1"]
         + ["--design-repeat", "1"],
         "ladder": ["--scenes", scene, "--faces", "--repeat", "1", "--design-steps", "1", "--design-repeat", "1"],
-        "build": ["--targets", "cpu", "--only", "pressure"],
+        "build": ["--targets", "cpu", "--only", "pressure", "--no-fit"],
         "material": ["--scenes", scene],
         "convergence": ["--scene", scene, "--base", "5", "20", "2", "--base-spacing", "2", "--spacings", "4", "2", "1"],
     }

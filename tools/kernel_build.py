@@ -17,8 +17,12 @@ a ``wp.Tape`` records need.  Writes ``docs/bench/kernel_build.json`` (``--out``)
 
 from __future__ import annotations
 
+import argparse
 import json
+import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 from tools.common import (
@@ -28,10 +32,27 @@ from tools.common import (
     public_path,
     result_section_head,
     run_header,
+    study_env,
     study_parser,
     write_json,
 )
 from warpmask.prebuild import build, default_band_unknowns, kernel_modules
+
+
+def first_fit(entries) -> dict:
+    """A first fit of the default scene on the CPU from an empty kernel cache, in a process of its
+    own: its wall time [s] and the labels of the modules it built (what a fit needs)."""
+    with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as out:
+        command = [sys.executable, "-m", "warpmask.cli", "fit", "default", "--device", "cpu", "--quiet", "--out", out]
+        start = time.perf_counter()
+        subprocess.run(command, check=True, env={**study_env(), "WARP_CACHE_PATH": cache}, stdout=subprocess.DEVNULL)
+        seconds = time.perf_counter() - start
+        built = {path.name for path in Path(cache).glob("*/wp_*")}
+    names = {e.label: e.module.name for e in entries}
+    return {
+        "seconds": round(seconds, 2),
+        "modules": [label for label, name in names.items() if any(b.startswith(f"wp_{name}_") for b in built)],
+    }
 
 
 def measure(targets, only, unknowns: int) -> list[dict]:
@@ -65,13 +86,26 @@ def render(bench: Path = BENCH) -> None:
             "| module | kernels | with backward | " + " | ".join(f"{t} [s]" for t in targets) + " |",
             "| :--- | ---: | ---: |" + " ---: |" * len(targets),
         ]
-        rows = data["result"]
+        rows, fit = data["result"], data.get("first_fit_cpu")
         for r in rows:
             cells = " | ".join(f"{r[f'{t}_s']:.1f}" for t in targets)
-            lines.append(f"| {r['module']} | {r['kernels']} | {r['with_backward']} | {cells} |")
-        totals = " | ".join(f"**{sum(r[f'{t}_s'] for r in rows):.0f}**" for t in targets)
-        kernels, backward = sum(r["kernels"] for r in rows), sum(r["with_backward"] for r in rows)
-        lines += [f"| all | {kernels} | {backward} | {totals} |", ""]
+            mark = " (a fit)" if fit and r["module"] in fit["modules"] else ""
+            lines.append(f"| {r['module']}{mark} | {r['kernels']} | {r['with_backward']} | {cells} |")
+
+        def total(label, chosen):
+            sums = " | ".join(f"**{sum(r[f'{t}_s'] for r in chosen):.0f}**" for t in targets)
+            kernels, backward = sum(r["kernels"] for r in chosen), sum(r["with_backward"] for r in chosen)
+            return f"| {label} | {kernels} | {backward} | {sums} |"
+
+        lines.append(total("all", rows))
+        if fit:
+            lines.append(total("what a fit builds (marked)", [r for r in rows if r["module"] in fit["modules"]]))
+            lines += [
+                "",
+                f"A first `warpmask fit default` on the CPU from an empty cache, in the same run: "
+                f"{fit['seconds']:.0f} s (the build of the marked modules, the set-up and the solve).",
+            ]
+        lines.append("")
     (bench / "section_kernel_build.md").write_text("\n".join(lines))
     assemble_benchmarks(bench)
 
@@ -82,6 +116,9 @@ def main(argv=None, prog=None) -> int:
     parser.add_argument("--only", nargs="*", default=None, help="modules whose label contains one of these")
     parser.add_argument("--unknowns", type=int, default=None, help="the band's unknowns a slice (default shell's: 60)")
     parser.add_argument("--out", type=Path, default=BENCH / "kernel_build.json")
+    parser.add_argument(
+        "--fit", action=argparse.BooleanOptionalAction, default=True, help="also time a first fit (what it builds)"
+    )
     parser.add_argument("--render", action="store_true", help="only write the section from the JSONs")
     args = parser.parse_args(argv)
     if args.render:
@@ -99,7 +136,8 @@ def main(argv=None, prog=None) -> int:
         unknowns = args.unknowns or default_band_unknowns()
         header = run_header("cpu", targets=args.targets, unknowns=unknowns, load_start=load_average())
         rows = measure(args.targets, args.only, unknowns)
+        fit = first_fit(kernel_modules(unknowns)) if args.fit else None
     header["load_end"] = load_average()
-    write_json(args.out, {"header": header, "result": rows})
+    write_json(args.out, {"header": header, "result": rows, "first_fit_cpu": fit})
     print(f"wrote {public_path(args.out)}")
     return 0
