@@ -116,3 +116,14 @@ def test_the_first_run_note_is_per_device(tmp_path, monkeypatch):
     assert not _first_compile("cpu") and _first_compile("cuda:0")  # built for the CPU only
     (built / "wp_warpmask.kernels.elastic_0123abc.sm90.cubin").write_bytes(b"")
     assert not _first_compile("cuda:0")
+
+
+def test_the_command_builds_each_module_and_says_where(monkeypatch, capsys):
+    from warpmask.cli import main
+
+    (entry,) = [e for e in prebuild.kernel_modules() if e.label == "pressure"]
+    monkeypatch.setattr(prebuild, "kernel_modules", lambda band_unknowns=None: [entry])
+    assert main(["kernels", "--device", "cpu"]) == 0
+    out, err = capsys.readouterr()
+    assert "cpu: pressure: 2 kernels in" in err
+    assert out.startswith("cpu: warpmask's kernels built in") and "into" in out
