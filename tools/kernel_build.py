@@ -36,6 +36,7 @@ from tools.common import (
     study_parser,
     write_json,
 )
+from warpmask.commands.checks import gpu_arch_value
 from warpmask.prebuild import build, default_band_unknowns, kernel_modules
 
 
@@ -55,15 +56,13 @@ def first_fit(entries) -> dict:
     }
 
 
-def measure(targets, only, unknowns: int) -> list[dict]:
+def measure(targets: dict, entries) -> list[dict]:
+    """Each module of ``entries`` built for every target of ``targets`` (label: ``build``'s keywords)."""
     rows = []
-    for entry in kernel_modules(unknowns):
-        if only and not any(name in entry.label for name in only):
-            continue
+    for entry in entries:
         row = {"module": entry.label, "kernels": entry.kernel_count, "with_backward": entry.backward_count}
-        for target in targets:
-            where = {"device": "cpu"} if target == "cpu" else {"arch": int(target.removeprefix("sm_"))}
-            row[f"{target}_s"] = round(build(entry, **where), 2)
+        for label, where in targets.items():
+            row[f"{label}_s"] = round(build(entry, **where), 2)
         rows.append(row)
         print(json.dumps(row), flush=True)
     return rows
@@ -124,9 +123,12 @@ def main(argv=None, prog=None) -> int:
     if args.render:
         render()
         return 0
+    targets = {}
     for target in args.targets:
-        if target != "cpu" and not target.removeprefix("sm_").isdigit():
-            parser.error(f"--targets: {target!r} is neither 'cpu' nor a GPU architecture such as sm_90")
+        try:
+            targets[target] = {"device": "cpu"} if target == "cpu" else {"arch": gpu_arch_value(target)}
+        except argparse.ArgumentTypeError as exc:
+            parser.error(f"--targets: {exc}")
     import warp as wp
 
     with tempfile.TemporaryDirectory() as cache:
@@ -135,8 +137,10 @@ def main(argv=None, prog=None) -> int:
         wp.init()
         unknowns = args.unknowns or default_band_unknowns()
         header = run_header("cpu", targets=args.targets, unknowns=unknowns, load_start=load_average())
-        rows = measure(args.targets, args.only, unknowns)
-        fit = first_fit(kernel_modules(unknowns)) if args.fit else None
+        entries = kernel_modules(unknowns)
+        chosen = [e for e in entries if not args.only or any(name in e.label for name in args.only)]
+        rows = measure(targets, chosen)
+        fit = first_fit(entries) if args.fit else None
     header["load_end"] = load_average()
     write_json(args.out, {"header": header, "result": rows, "first_fit_cpu": fit})
     print(f"wrote {public_path(args.out)}")

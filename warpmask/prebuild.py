@@ -1,9 +1,9 @@
 """Building warpmask's kernels ahead of their first use (``warpmask kernels``).
 
 Warp builds a module's kernels the first time one of them launches on a device and keeps them in
-its kernel cache (``wp.config.kernel_cache_dir``).  On the CPU that takes about a minute; for a
-GPU NVRTC takes several minutes, most of it for the band's tile kernels
-(``docs/bench/kernel_build.json``), and a GPU machine that starts bare pays it again.  Building
+its kernel cache (``wp.config.kernel_cache_dir``).  What a first fit builds takes about 25 s on
+2 CPU cores and, for a GPU, about 2.5 minutes of NVRTC, most of it for the band's tile kernels
+(``docs/bench/kernel_build.json``); a GPU machine that starts bare pays it again.  Building
 ahead of time moves that wait out of the first fit: on the GPU machine itself (``device``), or on
 any machine for a GPU architecture (``arch``, e.g. 90 for an H100 or H200; no GPU needed), into a
 cache folder that is then copied to or shared with the machines that run the fits.

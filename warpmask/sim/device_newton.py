@@ -238,7 +238,7 @@ class DeviceNewton:
             wp.launch(
                 control_kernels.ladder_tolerances_kernel,
                 dim=self.tolerances.shape,
-                inputs=[wp.float64(max(s.tolerance, ladder.LEVEL_TOLERANCE)), wp.float64(s.tolerance)],
+                inputs=[wp.float64(ladder.level_tolerance(s.tolerance)), wp.float64(s.tolerance)],
                 outputs=[self.tolerances],
                 device=self.device,
             )

@@ -21,3 +21,9 @@ to the full tolerance.
 
 FACTORS = (1.0 / 30.0, 1.0 / 10.0, 1.0 / 3.0)  # the levels' contact weights, as fractions of the solve's own
 LEVEL_TOLERANCE = 0.3  # the relative residual each level is solved to
+
+
+def level_tolerance(tolerance: float) -> float:
+    """The relative residual a level is solved to in a solve to ``tolerance``: never tighter than
+    the solve's own."""
+    return max(tolerance, LEVEL_TOLERANCE)

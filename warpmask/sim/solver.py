@@ -775,7 +775,7 @@ class SolverQuasiStatic:
         if not climbing.any():
             return x, 0, 0
         self._climbed += int(climbing.sum())
-        tolerance = max(self.settings.tolerance, ladder.LEVEL_TOLERANCE)
+        tolerance = ladder.level_tolerance(self.settings.tolerance)
         return self._at_weight_levels(x, climbing, ladder.FACTORS, band=band, tolerance=tolerance)
 
     def iterate_fixed(self, x: wp.array, *, requires_grad: bool = False, tape: wp.Tape | None = None) -> wp.array:
