@@ -1,12 +1,15 @@
 """The band factor and solve kernels alone: time per batch size and error against LAPACK.
 
-    python tools/bench.py band --device cuda:0 [--batch-sizes 1 16 64 256] [--out FILE.json]
+    python tools/bench.py band --device cuda:0 [--batch-sizes 1 16 64 256] [--block-dims 64 128 256] [--out FILE.json]
 
 A random symmetric positive definite periodic block band of the default shell's shape (50 slices
 of 60 unknowns, ``--slices``/``--unknowns``) for every design of a batch; the factor
 (``kernels/band_solve.py``) and one solve timed (wall clock, medians of ``--repeat`` after a
 warm-up, device synchronised), and the solve's relative error against ``numpy.linalg.solve`` of
-the dense matrix for the first design.  Writes ``docs/bench/band_<device>.json`` (``--out``).
+the dense matrix for the first design.  ``--block-dims``: the threads of the thread block that
+factors or solves one design, each size timed in the same run (the library's is
+``warpmask.sim.band.BLOCK_DIM``; on the CPU one thread runs a block whatever its size, so only
+a GPU tells them apart).  Writes ``docs/bench/band_<device>.json`` (``--out``).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from warpmask.kernels import band_solve as band_kernels
 from warpmask.sim.band import BLOCK_DIM, random_band
 
 
-def measure(device: str, batch_sizes, slices: int, size: int, repeat: int) -> list[dict]:
+def measure(device: str, batch_sizes, slices: int, size: int, repeat: int, block_dim: int = BLOCK_DIM) -> list[dict]:
     rng = np.random.default_rng(0)
     dense, diagonal, upper, seam = (a[0] for a in random_band(rng, 1, slices, size))
     rhs = rng.normal(size=(slices, size, 1))
@@ -45,7 +48,7 @@ def measure(device: str, batch_sizes, slices: int, size: int, repeat: int) -> li
                 dim=[d],
                 inputs=[running, diag, up, sm],
                 outputs=[lower, sub, row],
-                block_dim=BLOCK_DIM,
+                block_dim=block_dim,
                 device=device,
             )
 
@@ -55,7 +58,7 @@ def measure(device: str, batch_sizes, slices: int, size: int, repeat: int) -> li
                 dim=[d],
                 inputs=[running, lower, sub, row, b],
                 outputs=[forward, x],
-                block_dim=BLOCK_DIM,
+                block_dim=block_dim,
                 device=device,
             )
 
@@ -64,6 +67,7 @@ def measure(device: str, batch_sizes, slices: int, size: int, repeat: int) -> li
         got = x.numpy()[0].reshape(-1)
         rows.append(
             {
+                "block_dim": block_dim,
                 "designs": d,
                 "factor_s": factor_s,
                 "solve_s": solve_s,
@@ -83,12 +87,17 @@ def main(argv=None, prog=None) -> int:
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 4])
     parser.add_argument("--slices", type=int, default=50)
     parser.add_argument("--unknowns", type=int, default=60)
+    parser.add_argument("--block-dims", type=int, nargs="+", default=[BLOCK_DIM])
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     header = run_header(args.device, slices=args.slices, unknowns=args.unknowns, block_dim=BLOCK_DIM)
-    rows = measure(args.device, args.batch_sizes, args.slices, args.unknowns, args.repeat)
+    rows = [
+        row
+        for block_dim in args.block_dims
+        for row in measure(args.device, args.batch_sizes, args.slices, args.unknowns, args.repeat, block_dim)
+    ]
     out = args.out or BENCH / f"band_{args.device.replace(':', '')}.json"
     write_json(out, {"header": header, "result": rows})
     print(f"wrote {out}")
