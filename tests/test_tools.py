@@ -30,6 +30,7 @@ QUICK_RESULTS = (  # what each study of all --quick writes (tools/bench.py: outp
     "bench/skin_grid_cpu.json",
     "bench/ladder_cpu.json",
     "bench/kernel_build.json",
+    "strap_design_face1.json",
     "benchmarks.md",
 )
 
@@ -78,6 +79,23 @@ def test_bench_dispatches_every_study():
     shared = {"__init__", "bench", "common", "hertz"}  # the package's modules that are no study
     modules = {path.stem for path in (REPO_ROOT / "tools").glob("*.py")} - shared
     assert modules == {module for module, _ in STUDIES.values()}
+
+
+def test_strap_design_beats_a_baseline_only_on_both_measures():
+    from tools.strap_design import beaten
+
+    def point(label, kind, leak, comf, error=None):
+        return {"label": label, "kind": kind, "scored": {"E_leak": leak, "E_comf": comf, "error": error}}
+
+    points = [
+        point("paper", "baseline", 100.0, 1e-4),
+        point("generic", "baseline", 300.0, 3e-4, error="not balanced"),  # unscored: no verdict against it
+        point("start, 15 keys", "start", 50.0, 0.5e-4),  # a start is no design
+        point("designed a=0.5", "design", 90.0, 2e-4),  # lower E_leak only
+        point("designed a=0.7", "design", 80.0, 0.9e-4),  # both lower
+        point("designed a=0.9", "design", 10.0, 0.1e-4, error="did not converge"),
+    ]
+    assert beaten(points) == {"paper": ["designed a=0.7"]}
 
 
 def test_pareto_dominance_needs_both_measures_lower_and_a_cheaper_lighter_seal():

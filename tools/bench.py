@@ -9,9 +9,9 @@
 ``all`` runs every CPU study in turn, each in a process of its own (one that fails is reported and
 the rest still run): at the studies' own settings, into docs/ or ``--out DIR``; with ``--quick`` at
 tiny settings into ``--out DIR``, to check that every study runs and records its run, not to measure:
-a 400-tet cushion (5 x 20 x 2) on a 2 mm contact grid, one repeat, one design step, two weights, one
-kernel module built for the CPU alone (``build``), and for ``faces`` the default scene alone
-(tests/test_tools.py; 70-90 s on 2 busy CPU cores).
+a 400-tet cushion (5 x 20 x 2) on a 2 mm contact grid, one repeat, one design step, two weights (one
+for ``strap-design``), one kernel module built for the CPU alone (``build``), and for ``faces`` the
+default scene alone (tests/test_tools.py; 90-110 s on 2 busy CPU cores).
 
 Left out of ``all``: ``device-agreement`` (needs a GPU), ``ray`` (needs the Ray extra and starts a
 cluster), ``mould`` (needs the manifold3d extra and cushions designed beforehand) and ``refined``
@@ -64,6 +64,7 @@ STUDIES = {  # command name: (module of tools, what it measures)
     "robustness": ("robustness_study", "scans as they come: perturbed shared faces and sampled faces with expressions"),
     "pareto": ("pareto_front", "E_leak against E_comf over the objective's weights, equal strap (docs/pareto.md)"),
     "clinical": ("clinical_study", "the clinical scene: the seal and comfort at a 20 N strap (docs/clinical.md)"),
+    "strap-design": ("strap_design", "designs made at the strap force, against the baselines at that force"),
     "ray": ("ray_throughput", "the batch through Ray against the plain batch, per worker count"),
     "mould": ("mould_study", "the casting mould of designed cushions: pieces, checks, time"),
     "ladder": ("ladder_study", "a solve from rest with the contact-weight ladder against the direct solve"),
@@ -157,6 +158,7 @@ def outputs(docs: Path) -> dict[str, list[str]]:
         "hertz": ["--out", str(docs / "hertz.md")],
         "pareto": ["--out", str(docs / "pareto.md")],
         "clinical": ["--out", str(docs / "clinical.md")],
+        "strap-design": ["--out", str(docs / "strap_design_face1.md")],
         "convergence": ["--out", str(docs / "convergence.md")],
         "robustness": ["--out", str(docs / "robustness.md")],
         "material": ["--out", str(docs / "material_model.md")],
@@ -180,6 +182,7 @@ def quick_settings(scene: str) -> dict[str, list[str]]:
         + ["--design-repeat", "1"],
         "ladder": ["--scenes", scene, "--faces", "--repeat", "1", "--design-steps", "1", "--design-repeat", "1"],
         "build": ["--targets", "cpu", "--only", "pressure", "--no-fit"],
+        "strap-design": ["--scene", scene, "--keys", "15", "--weights", "0.5", "--steps", "1", "--max-offset", "6"],
         "material": ["--scenes", scene],
         "convergence": ["--scene", scene, "--base", "5", "20", "2", "--base-spacing", "2", "--spacings", "4", "2", "1"],
     }
