@@ -98,6 +98,26 @@ def test_strap_design_beats_a_baseline_only_on_both_measures():
     assert beaten(points) == {"paper": ["designed a=0.7"]}
 
 
+def test_strap_design_seals_lighter_needs_less_strap_and_a_lower_peak():
+    from tools.strap_design import seals_lighter
+
+    def point(label, kind, soft):
+        return {"label": label, "kind": kind, "scored": {"error": None, "soft": soft}}
+
+    def sealed(strap, peak):
+        return {"status": "found", "strap_force_N": strap, "peak_pressure_MPa": peak}
+
+    points = [
+        point("paper", "baseline", sealed(27.0, 0.033)),
+        point("generic", "baseline", {"status": "below-range", "strap_force_N": None, "peak_pressure_MPa": None}),
+        point("designed a=0.5", "design", sealed(25.0, 0.030)),  # both lower
+        point("designed a=0.7", "design", sealed(24.0, 0.040)),  # less strap, higher peak
+        point("designed a=0.9", "design", {"status": "below-range", "strap_force_N": None, "peak_pressure_MPa": None}),
+    ]
+    # a baseline that never seals is beaten by every design that seals
+    assert seals_lighter(points) == {"paper": ["designed a=0.5"], "generic": ["designed a=0.5", "designed a=0.7"]}
+
+
 def test_pareto_dominance_needs_both_measures_lower_and_a_cheaper_lighter_seal():
     from tools.pareto_front import EQUAL, RIGID, SEALING, SOFT, dominance
 

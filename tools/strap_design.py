@@ -19,7 +19,10 @@ cushion as placed (generic), the inverted-face cushion, the paper's shipped desi
 swept surface (a scene on the paper's data, where WARPMASK_DATA holds it), each design's start
 (the template at its key count) and each design.  A design *beats* a baseline where its E_leak
 and its E_comf are both lower.  The soft-tissue layer and the seal searches are left to
-``pareto`` and ``design-results`` (minutes a cushion).
+``pareto`` and ``design-results`` unless ``--tissue E_T H``: then every baseline and design
+(not the starts) is also searched on that soft-tissue layer for its least strap force sealing the
+seal target (20 cmH2O; :func:`warpmask.therapy.seal.least_sealing_strap_force`, a bisection over
+0-60 N, minutes a cushion on a 2-core CPU) and scored there with that pressure on its air side.
 
 Writes ``--out`` (markdown) and its JSON beside it, atomically, after every design.
 Units: N, MPa, mm.
@@ -92,8 +95,10 @@ def design_at_strap(scene, keys: int, a: float, steps: int, hold: float, device:
     return setup.design, result
 
 
-def score(scene, candidate, device: str) -> dict:
-    """``candidate`` from rest on the rigid face at the scene's strap force, no air."""
+def score(scene, candidate, device: str, tissue=None) -> dict:
+    """``candidate`` from rest on the rigid face at the scene's strap force, no air; with
+    ``tissue`` (a :class:`~warpmask.therapy.tissue.TissueSettings`) also its least sealing strap
+    force on that layer (``soft``)."""
     from warpmask.commands.compare import _builder
     from warpmask.commands.design import design_solver_settings
     from warpmask.commands.fit import solver_settings
@@ -112,7 +117,9 @@ def score(scene, candidate, device: str) -> dict:
     error = fit.reason[0] or ("" if solve["status"] == "converged" else f"the fit did not converge ({solve['status']})")
     if not error and not m.in_contact:
         error = "the cushion does not touch the face"
+    soft = None if tissue is None else sealing_on_tissue(solver, scene.therapy, tissue)
     return {
+        "soft": soft,
         "E_leak": float(m.e_leak),
         "E_comf": float(m.e_comf),
         "peak_pressure_MPa": float(m.pressure.max()),
@@ -123,6 +130,29 @@ def score(scene, candidate, device: str) -> dict:
         "max_penetration_mm": float(solve.get("max_penetration_mm", float("nan"))),
         "error": error or None,
     }
+
+
+def sealing_on_tissue(solver, therapy, tissue) -> dict:
+    """The least strap force [N] sealing ``therapy.seal_target`` on the ``tissue`` layer, from
+    rest, and the peak contact pressure [MPa] of the equilibrium there (None where none seals)."""
+    from warpmask.sim.measures import compute_measures
+    from warpmask.therapy.fit import solve_therapy
+    from warpmask.therapy.seal import least_sealing_strap_force
+    from warpmask.therapy.settings import CMH2O_MPA
+    from warpmask.therapy.tissue import apply_tissue
+
+    solver.set_contact_weights(None)
+    apply_tissue(solver, tissue)
+    rest = solver.model.state()
+    least = least_sealing_strap_force(solver, rest, therapy)
+    status = least.status[0]
+    out = {"status": status, "strap_force_N": None, "peak_pressure_MPa": None}
+    if status in ("found", "above-range"):
+        strap = float(least.value[0])
+        fit = solve_therapy(solver, rest, therapy, pressure=therapy.seal_target * CMH2O_MPA, strap_force=strap)
+        m = compute_measures(solver.model, fit.state.positions, fit.forces)[0]
+        out.update(strap_force_N=strap, peak_pressure_MPa=float(m.pressure.max()))
+    return out
 
 
 def beaten(points: list) -> dict:
@@ -140,7 +170,26 @@ def beaten(points: list) -> dict:
     }
 
 
+def seals_lighter(points: list) -> dict:
+    """{baseline: [designs sealing on the soft layer with less strap force and a lower peak]}; a
+    baseline that seals nowhere in the range is beaten by any design that seals."""
+
+    def sealed(p):
+        t = (p["scored"].get("soft") or {}) if not p["scored"]["error"] else {}
+        return None if t.get("strap_force_N") is None else (t["strap_force_N"], t["peak_pressure_MPa"])
+
+    designs = [(p["label"], sealed(p)) for p in points if p["kind"] == "design" and sealed(p)]
+    out = {}
+    for b in (p for p in points if p["kind"] == "baseline" and p["scored"].get("soft") is not None):
+        base = sealed(b)
+        out[b["label"]] = [
+            label for label, (strap, peak) in designs if base is None or (strap < base[0] and peak < base[1])
+        ]
+    return out
+
+
 def markdown(header: dict, scene_name: str, points: list, finished: bool) -> str:
+    soft = header.get("tissue") is not None
     lines = [
         "# Designs made at the patient's strap force",
         "",
@@ -161,8 +210,9 @@ def markdown(header: dict, scene_name: str, points: list, finished: bool) -> str
         "where its start balanced the strap)",
         "",
         "| cushion | key profiles | a | steps | design [s] | E_leak | E_comf [MPa²] | peak [MPa] | strap [N] "
-        "| frame offset [mm] | rel. residual | notes |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "| frame offset [mm] | rel. residual | notes |"
+        + (" least sealing strap, soft [N] | peak there [MPa] |" if soft else ""),
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|" + ("---:|---:|" if soft else ""),
     ]
     for p in points:
         s = p["scored"]
@@ -186,10 +236,24 @@ def markdown(header: dict, scene_name: str, points: list, finished: bool) -> str
                 f"{s['relative_residual']:.1e}",
                 p.get("note", ""),
             ]
+        if soft:
+            t = s.get("soft") or {}
+            if t.get("strap_force_N") is None:
+                cells += [t.get("status", "–"), "–"]
+            else:
+                cells += [f"{t['strap_force_N']:.3g}", f"{t['peak_pressure_MPa']:.3g}"]
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     for base, designs in beaten(points).items():
         lines.append(f"- lower E_leak and lower E_comf than **{base}**: {', '.join(designs) or 'none'}")
+    if soft:
+        layer = header["tissue"]
+        lines.append(
+            f"- soft tissue ({layer['young']:g} MPa, {layer['thickness']:g} mm): seals {header['seal_target']:g} cmH2O "
+            "with less strap force and a lower peak pressure than"
+        )
+        for base, designs in seals_lighter(points).items():
+            lines.append(f"  - **{base}**: {', '.join(designs) or 'none'}")
     lines.append("")
     return "\n".join(lines)
 
@@ -206,6 +270,15 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     parser.add_argument(
         "--max-offset", type=float, default=10.0, metavar="MM", help="how far the frame may move [mm] (default 10)"
     )
+    parser.add_argument(
+        "--tissue",
+        nargs=2,
+        type=float,
+        metavar=("E_T", "H"),
+        default=None,
+        help="also the least strap force sealing the seal target on a soft-tissue layer: Young's modulus [MPa], "
+        "thickness [mm]",
+    )
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args(argv)
     from warpmask.io.scene import load_scene
@@ -221,6 +294,11 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         parser.error("--keys: at least 3 key profiles")
     if args.strap_force <= 0.0:
         parser.error("--strap-force must be positive [N]")
+    if args.tissue is not None and min(args.tissue) <= 0.0:
+        parser.error("--tissue: the layer's Young's modulus [MPa] and thickness [mm] must be positive")
+    from warpmask.therapy.tissue import TissueSettings
+
+    tissue = None if args.tissue is None else TissueSettings(young=args.tissue[0], thickness=args.tissue[1])
     header = run_header(
         args.device,
         scene=args.scene,
@@ -228,9 +306,11 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         hold_force=args.hold_force,
         max_offset_mm=args.max_offset,
         steps=args.steps,
+        tissue=None if tissue is None else {"young": tissue.young, "thickness": tissue.thickness},
         load_start=load_average(),
     )
     scene = strapped(load_scene(args.scene), args.strap_force, args.max_offset)
+    header["seal_target"] = scene.therapy.seal_target
     points = []
 
     def save(finished: bool) -> None:
@@ -239,7 +319,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
 
     for c in baselines(scene, args.device):
         points.append({"label": c.label, "kind": "baseline", "keys": len(c.design.key_t), "source": c.source})
-        points[-1]["scored"] = score(scene, c, args.device)
+        points[-1]["scored"] = score(scene, c, args.device, tissue)
         save(False)
     from warpmask.commands.compare import Candidate
 
@@ -269,7 +349,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                 }
             )
             designed = Candidate(label="designed", design=result.design, source="")
-            points[-1]["scored"] = score(scene, designed, args.device)
+            points[-1]["scored"] = score(scene, designed, args.device, tissue)
             print(f"{points[-1]['label']}: {points[-1]['scored']} in {seconds:.0f} s", flush=True)
             save(False)
     header["load_end"] = load_average()
