@@ -1,4 +1,5 @@
-"""What every study shares: the run header of its results, atomic writes, docs/benchmarks.md and the face lists.
+"""What every study shares: the run header of its results, atomic writes, docs/benchmarks.md, the face lists
+and the baseline cushions a design is set beside.
 
 A run header records the command (as it can be rerun, with the data folder as ``${WARPMASK_DATA}``), the date
 (UTC), the commit and whether the library's files differed from it, the device (the Warp device string and its
@@ -22,6 +23,7 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parent.parent
 BENCH = REPO_ROOT / "docs" / "bench"
 SHIPPED = ("default", "face1_paper_generic", "face1_paper_initial")  # the shipped scenes the sweeps start with
+PAPER_SURFACE = ("maskdesign", "output", "custom_cushion_surface.obj")  # the paper's face1 design, under WARPMASK_DATA
 
 
 # -- machine and code ---------------------------------------------------------------------------
@@ -300,3 +302,34 @@ def list_cases(faces_dir: Path | None, data_root: Path | None, shipped=SHIPPED) 
         mapping = face_mapping(ply, data_root)
         cases.append({"label": ply.stem, "kind": "face file", "face_file": str(ply), "mapping": mapping})
     return cases
+
+
+# -- baselines ------------------------------------------------------------------------------------
+def baseline_candidates(scene, setup, device: str) -> list:
+    """The cushions a design of ``scene`` (placed as ``setup``) is set beside: the scene's cushion
+    as placed (``generic``), the ``inverted-face`` cushion and, for a scene on the paper's data
+    where WARPMASK_DATA holds it, the paper's shipped design fitted by our swept surface (``paper``)."""
+    from warpmask.commands.compare import Candidate, inverted_face_design, reference_candidate
+    from warpmask.commands.placement import scene_face
+    from warpmask.face.distance import FaceQuery
+
+    out = [
+        Candidate(label="generic", design=setup.design, source="the scene's cushion as placed"),
+        Candidate(
+            label="inverted-face",
+            design=inverted_face_design(setup.design, FaceQuery(setup.face, device)),
+            source="Martelly et al. 2021",
+        ),
+    ]
+    data = os.environ.get("WARPMASK_DATA")
+    if scene.cushion.paper_data is not None and data:
+        paper = reference_candidate(
+            scene.cushion.paper_data,
+            FaceQuery(scene_face(scene), device),
+            Path(data).joinpath(*PAPER_SURFACE),
+            thickness=setup.design.thickness,
+            device=device,
+        )
+        paper.label = "paper"
+        out.append(paper)
+    return out

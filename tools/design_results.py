@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from tools.common import (
+    PAPER_SURFACE,
     SHIPPED,
     list_cases,
     load_average,
@@ -47,7 +48,6 @@ from tools.common import (
 )
 from warpmask.commands.compare import PATH_TOLERANCE
 
-PAPER_SURFACE = ("maskdesign", "output", "custom_cushion_surface.obj")  # under WARPMASK_DATA
 CUSHIONS = ("generic", "inverted-face", "designed", "reference")
 TISSUE = (0.05, 5.0)  # [MPa], [mm]: the soft-tissue layer of the second seal table
 PAPER_MEDIAN_REDUCTION = {"E_leak": 65.0, "E_comf": 26.0}  # [%], the paper's Table 1 (13 results)

@@ -22,16 +22,14 @@ coarsest shell.  Units: N, MPa, mm, cmH2O.
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
 
-from tools.common import load_average, run_header, study_parser, write_json, write_text
+from tools.common import baseline_candidates, load_average, run_header, study_parser, write_json, write_text
 
 RIGID, SOFT = "rigid face", "soft tissue"
 EQUAL, SEALING = "equal_strap_force", "sealing_strap_force"
-PAPER_SURFACE = ("maskdesign", "output", "custom_cushion_surface.obj")  # under WARPMASK_DATA
 
 
 def design_at_weight(setup, scene, a: float, steps: int, placement):
@@ -53,41 +51,19 @@ def scene_front(
     from warpmask.commands.compare import (
         Candidate,
         evaluate_candidates,
-        inverted_face_design,
         protocol_faces,
-        reference_candidate,
     )
     from warpmask.commands.design import design_solver_settings
     from warpmask.commands.fit import solver_settings
-    from warpmask.commands.placement import scene_face, setup_scene
+    from warpmask.commands.placement import setup_scene
     from warpmask.design.rigid_placement import PlacementSettings
     from warpmask.design.settings import DesignSettings
-    from warpmask.face.distance import FaceQuery
     from warpmask.io.scene import load_scene
     from warpmask.therapy.settings import TherapySettings
 
     scene = load_scene(name)
     setup = setup_scene(scene, device=device)
-    candidates = [Candidate(label="generic", design=setup.design, source="the scene's cushion as placed")]
-    candidates.append(
-        Candidate(
-            label="inverted-face",
-            design=inverted_face_design(setup.design, FaceQuery(setup.face, device)),
-            source="Martelly et al. 2021",
-        )
-    )
-    data = os.environ.get("WARPMASK_DATA")
-    if scene.cushion.paper_data is not None and data:
-        candidates.append(
-            reference_candidate(
-                scene.cushion.paper_data,
-                FaceQuery(scene_face(scene), device),
-                Path(data).joinpath(*PAPER_SURFACE),
-                thickness=setup.design.thickness,
-                device=device,
-            )
-        )
-        candidates[-1].label = "paper"
+    candidates = baseline_candidates(scene, setup, device)
     runs = []
     placement = (scene.placement or PlacementSettings()) if place else None
     for a in weights:

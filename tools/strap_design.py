@@ -30,14 +30,11 @@ Units: N, MPa, mm.
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import replace
 from pathlib import Path
 
-from tools.common import load_average, run_header, study_parser, write_json, write_text
-
-PAPER_SURFACE = ("maskdesign", "output", "custom_cushion_surface.obj")  # under WARPMASK_DATA
+from tools.common import baseline_candidates, load_average, run_header, study_parser, write_json, write_text
 
 
 def strapped(scene, strap_force: float, max_offset: float):
@@ -47,36 +44,6 @@ def strapped(scene, strap_force: float, max_offset: float):
 
     therapy = scene.therapy or TherapySettings()
     return replace(scene, therapy=replace(therapy, strap_force=strap_force, pressure=0.0, max_offset=max_offset))
-
-
-def baselines(scene, device: str) -> list:
-    """The generic (the scene's cushion as placed), inverted-face and, on the paper's data, the
-    paper's shipped cushion."""
-    from warpmask.commands.compare import Candidate, inverted_face_design, reference_candidate
-    from warpmask.commands.placement import scene_face, setup_scene
-    from warpmask.face.distance import FaceQuery
-
-    setup = setup_scene(scene, device=device)
-    out = [
-        Candidate(label="generic", design=setup.design, source="the scene's cushion as placed"),
-        Candidate(
-            label="inverted-face",
-            design=inverted_face_design(setup.design, FaceQuery(setup.face, device)),
-            source="Martelly et al. 2021",
-        ),
-    ]
-    data = os.environ.get("WARPMASK_DATA")
-    if scene.cushion.paper_data is not None and data:
-        paper = reference_candidate(
-            scene.cushion.paper_data,
-            FaceQuery(scene_face(scene), device),
-            Path(data).joinpath(*PAPER_SURFACE),
-            thickness=setup.design.thickness,
-            device=device,
-        )
-        paper.label = "paper"
-        out.append(paper)
-    return out
 
 
 def design_at_strap(scene, keys: int, a: float, steps: int, hold: float, device: str):
@@ -317,7 +284,9 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         write_text(args.out, markdown(header, scene.name, points, finished))
         write_json(args.out.with_suffix(".json"), {"header": header, "finished": finished, "points": points})
 
-    for c in baselines(scene, args.device):
+    from warpmask.commands.placement import setup_scene
+
+    for c in baseline_candidates(scene, setup_scene(scene, device=args.device), args.device):
         points.append({"label": c.label, "kind": "baseline", "keys": len(c.design.key_t), "source": c.source})
         points[-1]["scored"] = score(scene, c, args.device, tissue)
         save(False)
