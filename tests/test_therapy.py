@@ -23,9 +23,9 @@ from warpmask.design.map import DesignMap
 from warpmask.geometry.tetmesh import boundary_faces
 from warpmask.io.scene import SceneError, scene_from_mapping
 from warpmask.sim.model import tet_mesh_model
-from warpmask.sim.solver import SolverQuasiStatic, SolverSettings
+from warpmask.sim.solver import SolverQuasiStatic, SolverSettings, SolveStatus
 from warpmask.therapy.fit import connector_areas, mask_axes, solve_therapy
-from warpmask.therapy.seal import _bisect, seal_report
+from warpmask.therapy.seal import _bisect, _sealed, seal_report
 from warpmask.therapy.settings import CMH2O_MPA, PressureLoad, TherapySettings
 
 P20 = 20.0 * CMH2O_MPA  # [MPa]
@@ -169,6 +169,19 @@ def test_a_strap_too_weak_for_the_air_is_reported_not_raised(setup):
     fit = solve_therapy(SolverQuasiStatic(model, SolverSettings()), model.state(), settings)
     assert not fit.balanced[0]
     assert "lift the mask" in fit.reason[0] and "strap force" in fit.reason[0]
+
+
+def test_a_mask_the_air_lifts_off_the_face_does_not_seal_and_fails_no_search(setup):
+    """A seal search tries strap forces too weak for the air: the mask then sits off the face, an
+    equilibrium without contact, which does not seal; it must not end the search as a failure."""
+    model = setup.model
+    solver = SolverQuasiStatic(model, SolverSettings())
+    settings = TherapySettings(pressure=20.0, max_offset=14.0)  # the frame may draw back clear of the skin
+    p = settings.pressure * CMH2O_MPA
+    fit = solve_therapy(solver, model.state(), settings, pressure=p, strap_force=1.0)
+    assert fit.report.status[0] is SolveStatus.NO_CONTACT  # the path under test: lifted off the face
+    sealed, failed = _sealed(solver, model.state(), settings, pressure=p, strap_force=np.array([1.0]))
+    assert not sealed[0] and failed == [""]
 
 
 def _band_field(n_t=12, n_u=8, lo=2, hi=5, value=0.01):

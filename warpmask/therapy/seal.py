@@ -37,7 +37,7 @@ import numpy as np
 
 from warpmask.sim.measures import compute_measures
 from warpmask.sim.model import State
-from warpmask.sim.solver import SolverQuasiStatic
+from warpmask.sim.solver import SolverQuasiStatic, SolveStatus
 from warpmask.therapy.fit import TherapyFit, solve_therapy
 from warpmask.therapy.settings import CMH2O_MPA, SealCriterion, TherapySettings
 
@@ -300,7 +300,8 @@ def _sealed(solver, warm: State, settings: TherapySettings, *, pressure, strap_f
     a failure of the search."""
     fit = solve_therapy(solver, warm, settings, pressure=pressure, strap_force=strap_force)
     reports = seal_reports(solver.model, fit, settings)
-    converged = np.array([s.value == "converged" for s in fit.report.status])
+    # An equilibrium off the face (no contact: the air lifted the mask) is a solved one that does not seal.
+    converged = np.array([s in (SolveStatus.CONVERGED, SolveStatus.NO_CONTACT) for s in fit.report.status])
     sealed = np.array([r.sealed for r in reports]) & fit.balanced & converged
     failed = ["" if c else f"the fit did not converge ({s.value})" for c, s in zip(converged, fit.report.status)]
     return sealed, failed
