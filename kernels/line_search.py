@@ -29,6 +29,7 @@ def trial_contact_kernel(
     weights: wp.array2d(dtype=wp.float64),
     max_dist: wp.float64,
     steps: wp.array(dtype=wp.float64),
+    first: int,
     # Inputs:
     x: wp.array2d(dtype=wp.vec3d),
     p: wp.array2d(dtype=wp.vec3d),
@@ -38,10 +39,11 @@ def trial_contact_kernel(
     contact_energy_out: wp.array2d(dtype=wp.float64),
     residual_out: wp.array2d(dtype=wp.float64),
 ):
-    """At x + a_k p for every trial k: add the contact energy w min(phi, 0)^2 [N mm] and the squared
-    out-of-balance force |f + a_k (-K p) - 2 w min(phi, 0) grad phi|^2 [N^2] of every free node
-    (outputs zeroed)."""
-    d, k, i = wp.tid()
+    """At x + a_k p for the trials k = first, first + 1, ... (the launch's second dimension): add
+    the contact energy w min(phi, 0)^2 [N mm] and the squared out-of-balance force
+    |f + a_k (-K p) - 2 w min(phi, 0) grad phi|^2 [N^2] of every free node (outputs zeroed)."""
+    d, j, i = wp.tid()
+    k = first + j
     if fixed[i] != 0:
         return
     a = steps[k]
@@ -90,6 +92,36 @@ def select_trial_kernel(
                 lower = a
         chosen = wp.where(armijo > ZERO, armijo, lower)
     step_out[d] = chosen
+
+
+@wp.kernel
+def more_trials_kernel(
+    # Inputs:
+    steps: wp.array(dtype=wp.float64),
+    evaluated: int,
+    energy: wp.array(dtype=wp.float64),
+    force_dot_p: wp.array(dtype=wp.float64),
+    half_pkp: wp.array(dtype=wp.float64),
+    contact_energy: wp.array2d(dtype=wp.float64),
+    residual_squared: wp.array2d(dtype=wp.float64),
+    slope: wp.array(dtype=wp.float64),
+    active: wp.array(dtype=wp.int32),
+    # Outputs:
+    more_out: wp.array(dtype=wp.int32),
+):
+    """more_out[0] = 1 where an active design has no trial among the first ``evaluated`` slots
+    that meets Armijo's condition (as :func:`select_trial_kernel` tests it): only then can its
+    choice depend on the trials after them (``more_out`` zeroed)."""
+    d = wp.tid()
+    if active[d] == 0:
+        return
+    base = energy[d] - contact_energy[d, 0]
+    for k in range(1, evaluated):
+        a = steps[k]
+        e = base - a * force_dot_p[d] + a * a * half_pkp[d] + contact_energy[d, k]
+        if wp.isfinite(e) and wp.isfinite(residual_squared[d, k]) and e <= energy[d] + ARMIJO * a * slope[d]:
+            return
+    more_out[0] = 1
 
 
 @wp.kernel

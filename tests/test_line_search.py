@@ -74,3 +74,45 @@ def test_the_fixed_solve_s_closed_form_trial_energies_match_evaluated_ones(solve
     evaluated = solver._trial_table_evaluated(x, p, energy, constant).numpy()
     assert np.ptp(evaluated) > 1e-3 * np.abs(evaluated).max()  # the trials differ
     np.testing.assert_allclose(closed, evaluated, rtol=1e-10, atol=1e-10 * np.abs(evaluated).max())
+
+
+def test_the_later_trials_are_asked_for_only_where_no_early_trial_meets_armijo():
+    """``more_trials_kernel`` flags a batch whose active design met Armijo's condition in none of
+    the first slots (then the device loop evaluates the later trials, which only then can change
+    a choice): a design with an Armijo slot among them, or not active, asks for nothing; one
+    whose only Armijo slot lies later, or whose early Armijo slot has a non-finite residual, does."""
+    from warpmask.kernels import line_search as line_search_kernels
+
+    steps = np.concatenate([[0.0], 0.5 ** np.arange(7)])  # slot 0: the current positions
+
+    def flag(armijo_slot: int, active: int = 1, residual=1.0) -> int:
+        # E(x + a p) = E(x) + c_k (no non-contact part): Armijo where c_k <= -1e-4 a (slope -1)
+        contact = np.ones((1, steps.size))
+        contact[0, 0] = 0.0
+        contact[0, armijo_slot] = -1.0
+        squared = np.ones((1, steps.size))
+        squared[0, armijo_slot] = residual
+        real = lambda a: wp.array(np.asarray(a, dtype=np.float64), dtype=wp.float64)  # noqa: E731
+        more = wp.zeros(1, dtype=wp.int32)
+        wp.launch(
+            line_search_kernels.more_trials_kernel,
+            dim=1,
+            inputs=[
+                real(steps),
+                4,
+                real([10.0]),
+                real([0.0]),
+                real([0.0]),
+                wp.array(contact, dtype=wp.float64),
+                wp.array(squared, dtype=wp.float64),
+                real([-1.0]),
+                wp.array([active], dtype=wp.int32),
+            ],
+            outputs=[more],
+        )
+        return int(more.numpy()[0])
+
+    assert flag(2) == 0  # the step 1/2 meets Armijo: the later trials cannot change the choice
+    assert flag(6) == 1  # only a later, smaller step does
+    assert flag(6, active=0) == 0  # a design that no longer runs asks for nothing
+    assert flag(2, residual=np.inf) == 1  # select_trial_kernel skips a non-finite trial: look further

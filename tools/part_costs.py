@@ -7,7 +7,8 @@
 On the default scene, each against the library's default in the same run:
 * the fit (tolerance solve from rest; median of ``--repeat``): the material model (linear,
   Neo-Hookean with Newton steps on the rest stiffness, Neo-Hookean with its exact Hessian),
-  the linear solver (the exact band solve, the block-Jacobi PCG) and graph replay (on, off);
+  the linear solver (the exact band solve, the block-Jacobi PCG), graph replay (on, off) and
+  the line search's trials (the first few, the rest where needed; or all at once);
 * the design (``--steps`` steps, set-up included): with no records, a Rerun recording, a USD
   stage, both.
 float32 is not a part one can switch: at nu = 0.49 it cannot resolve a relative residual of
@@ -52,6 +53,11 @@ def fit_variants(scene, device: str, repeat: int) -> list:
         ),
         ("block-Jacobi PCG", scene.material, replace(base, preconditioner=Preconditioner.BLOCK_JACOBI)),
         ("Newton control on the host", scene.material, replace(base, device_control=False)),
+        (
+            "line search: every trial at once",
+            scene.material,
+            replace(base, line_search_first_trials=base.line_search_steps + 1),
+        ),
         ("no graph replay", scene.material, replace(base, cuda_graphs=False)),
         ("host control, no graph replay", scene.material, replace(base, device_control=False, cuda_graphs=False)),
         (

@@ -119,18 +119,21 @@ class Contact:
         *,
         energy: wp.array,
         residual_squared: wp.array,
+        first: int = 0,
+        count: int | None = None,
         record_tape: bool = True,
     ) -> None:
         """At x + a_k p for every trial step a_k of ``steps`` (T,): add the contact energy [N mm]
         into ``energy`` (D, T) and the squared out-of-balance force [N^2] into
         ``residual_squared`` (D, T), the non-contact forces along the step being ``force`` +
-        a_k ``minus_kp`` (``kernels/line_search.py``).  ``record_tape`` off: not on a tape
-        recording (a choice of step, which has no derivative)."""
+        a_k ``minus_kp`` (``kernels/line_search.py``): the ``count`` trials from slot ``first``
+        (all of them by default).  ``record_tape`` off: not on a tape recording (a choice of step,
+        which has no derivative)."""
         m = self.model
         wp.launch(
             line_search_kernels.trial_contact_kernel,
-            dim=(m.design_count, steps.shape[0], m.node_count),
-            inputs=[*self._field(), wp.float64(self.settings.max_distance), steps, x, p, force, minus_kp],
+            dim=(m.design_count, steps.shape[0] - first if count is None else count, m.node_count),
+            inputs=[*self._field(), wp.float64(self.settings.max_distance), steps, first, x, p, force, minus_kp],
             outputs=[energy, residual_squared],
             device=m.device,
             record_tape=record_tape,

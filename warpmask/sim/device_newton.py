@@ -99,6 +99,11 @@ class DeviceNewton:
         self.trial_steps = wp.array(steps, dtype=wp.float64, device=dev)
         self.trial_energy = real((d, steps.size))
         self.trial_residual = real((d, steps.size))
+        # The step 0 and the first trials, the later ones only where a design met no Armijo
+        # condition among those (a conditional part): most Newton steps take 1 or 1/2, and on the
+        # CPU the trials' contact was a fifth of a fit.  The step chosen is the same.
+        self.first_trials = max(2, min(solver.settings.line_search_first_trials, steps.size))
+        self.more_trials = wp.zeros(1, dtype=wp.int32, device=dev)  # a design's choice needs the later trials
         self._graphs = {}  # (what, band mode) -> (the solver inputs it was captured on, its graph)
         self._warm = set()  # the band modes whose step kernels have loaded (a capture cannot load them)
         self._band = True  # the current solve's linear solver: the band, else the PCG
@@ -452,15 +457,43 @@ class DeviceNewton:
         )
         self.trial_energy.zero_()
         self.trial_residual.zero_()
-        solver.contact.trials(
-            self.x,
-            self.p,
-            self.trial_steps,
-            self.force,
-            self.kp,
-            energy=self.trial_energy,
-            residual_squared=self.trial_residual,
-        )
+
+        def trials(first: int, count: int) -> None:
+            solver.contact.trials(
+                self.x,
+                self.p,
+                self.trial_steps,
+                self.force,
+                self.kp,
+                energy=self.trial_energy,
+                residual_squared=self.trial_residual,
+                first=first,
+                count=count,
+            )
+
+        first = self.first_trials
+        trials(0, first)
+        later = self.trial_steps.shape[0] - first
+        if later > 0:
+            self.more_trials.zero_()
+            wp.launch(
+                line_search_kernels.more_trials_kernel,
+                dim=m.design_count,
+                inputs=[
+                    self.trial_steps,
+                    first,
+                    self.energy,
+                    self.force_dot_p,
+                    self.half_pkp,
+                    self.trial_energy,
+                    self.trial_residual,
+                    self.descent,
+                    self.running,
+                ],
+                outputs=[self.more_trials],
+                device=dev,
+            )
+            self._run_if(self.more_trials, lambda: trials(first, later))
         wp.launch(
             line_search_kernels.select_trial_kernel,
             dim=m.design_count,

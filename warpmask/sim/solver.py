@@ -117,6 +117,11 @@ class SolverSettings:
     With ``ladder``, a tolerance solve's designs that start at rest first solve at a fraction of
     their contact weights, raised in steps (:mod:`warpmask.sim.ladder`;
     the report's ``ladder`` counts them).
+    The line search tries the steps 1, 1/2, ... (``line_search_steps`` of them), each design taking
+    the largest that meets Armijo's condition; the device loop evaluates the first
+    ``line_search_first_trials`` slots (the step 0 among them) and the rest only where a design met
+    no Armijo condition there: the same step, at a fraction of the trials' cost (at least
+    ``line_search_steps + 1``: all at once).
     """
 
     mode: SolveMode = SolveMode.TOLERANCE
@@ -126,6 +131,7 @@ class SolverSettings:
     cg_iterations: int = 400
     cg_tolerance: float = 1e-6
     line_search_steps: int = 12
+    line_search_first_trials: int = 4
     max_distance: float = 1.0e3
     grid_spacing: float = 1.0
     grid_margin: float = 10.0
