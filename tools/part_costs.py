@@ -5,9 +5,9 @@
     python tools/bench.py parts --render                 # docs/bench/section_parts.md
 
 On the default scene, each against the library's default in the same run:
-* the fit (tolerance solve from rest; median of ``--repeat``): the material model (linear,
-  Neo-Hookean with Newton steps on the rest stiffness, Neo-Hookean with its exact Hessian),
-  the linear solver (the exact band solve, the block-Jacobi PCG), graph replay (on, off) and
+* the fit (tolerance solve from rest; median of ``--repeat``, the repeats taken round the
+  variants in turn): the material model (linear, Neo-Hookean with Newton steps on the rest
+  stiffness, Neo-Hookean with its exact Hessian), the linear solver (the exact band solve, the block-Jacobi PCG), graph replay (on, off) and
   the line search's trials (the first few, the rest where needed; or all at once);
 * the design (``--steps`` steps, set-up included): with no records, a Rerun recording, a USD
   stage, both.
@@ -66,7 +66,7 @@ def fit_variants(scene, device: str, repeat: int) -> list:
             replace(base, preconditioner=Preconditioner.BLOCK_JACOBI, cuda_graphs=False),
         ),
     ]
-    rows = []
+    rows, solvers = [], []
     setups = {}  # one placed and meshed cushion per material
     for label, material, settings in variants:
         if material not in setups:
@@ -76,17 +76,10 @@ def fit_variants(scene, device: str, repeat: int) -> list:
         solver.solve(setup.model.state())  # warm: kernels loaded, graphs captured
         with count_device_work() as work:
             _, report = solver.solve(setup.model.state())
-        times = []
-        for _ in range(repeat):
-            wp.synchronize_device(device)
-            t0 = time.perf_counter()
-            solver.solve(setup.model.state())
-            wp.synchronize_device(device)
-            times.append(time.perf_counter() - t0)
+        solvers.append((solver, setup))
         rows.append(
             {
                 "part": label,
-                "time_s": float(np.median(times)),
                 "status": report.status[0].value,
                 "relative_residual": float(report.relative_residual[0]),
                 "newton_iterations": report.newton_iterations,
@@ -96,7 +89,18 @@ def fit_variants(scene, device: str, repeat: int) -> list:
                 "device_work": work.to_mapping(),
             }
         )
-        print(json.dumps(rows[-1]), flush=True)
+    # The repeats go round the variants in turn, so that a machine's drift reaches them alike.
+    times = [[] for _ in rows]
+    for _ in range(repeat):
+        for k, (solver, setup) in enumerate(solvers):
+            wp.synchronize_device(device)
+            t0 = time.perf_counter()
+            solver.solve(setup.model.state())
+            wp.synchronize_device(device)
+            times[k].append(time.perf_counter() - t0)
+    for row, t in zip(rows, times):
+        row["time_s"] = float(np.median(t))
+        print(json.dumps(row), flush=True)
     return rows
 
 
