@@ -20,6 +20,21 @@ wp.set_module_options({"enable_backward": False})
 ARMIJO = wp.constant(wp.float64(1.0e-4))  # sufficient decrease: E(x + a p) <= E(x) + 1e-4 a g . p
 
 
+@wp.func
+def trial_energy(
+    energy: wp.float64,
+    contact_at_x: wp.float64,
+    contact_at_trial: wp.float64,
+    force_dot_p: wp.float64,
+    half_pkp: wp.float64,
+    a: wp.float64,
+):
+    """E(x + a p) [N mm]: the non-contact part U(x) = E(x) - its contact energy, in closed form
+    along p, plus the contact energy at the trial."""
+    base = energy - contact_at_x
+    return base - a * force_dot_p + a * a * half_pkp + contact_at_trial
+
+
 @wp.kernel
 def trial_contact_kernel(
     # Model:
@@ -78,12 +93,11 @@ def select_trial_kernel(
     d = wp.tid()
     chosen = wp.float64(0.0)
     if active[d] != 0:
-        base = energy[d] - contact_energy[d, 0]  # U(x)
         armijo = wp.float64(0.0)
         lower = wp.float64(0.0)
         for k in range(1, steps.shape[0]):
             a = steps[k]
-            e = base - a * force_dot_p[d] + a * a * half_pkp[d] + contact_energy[d, k]
+            e = trial_energy(energy[d], contact_energy[d, 0], contact_energy[d, k], force_dot_p[d], half_pkp[d], a)
             r = wp.sqrt(residual_squared[d, k])
             finite = wp.isfinite(e) and wp.isfinite(r)
             if armijo == ZERO and finite and e <= energy[d] + ARMIJO * a * slope[d]:
@@ -115,10 +129,9 @@ def more_trials_kernel(
     d = wp.tid()
     if active[d] == 0:
         return
-    base = energy[d] - contact_energy[d, 0]
     for k in range(1, evaluated):
         a = steps[k]
-        e = base - a * force_dot_p[d] + a * a * half_pkp[d] + contact_energy[d, k]
+        e = trial_energy(energy[d], contact_energy[d, 0], contact_energy[d, k], force_dot_p[d], half_pkp[d], a)
         if wp.isfinite(e) and wp.isfinite(residual_squared[d, k]) and e <= energy[d] + ARMIJO * a * slope[d]:
             return
     more_out[0] = 1
@@ -142,6 +155,6 @@ def trial_energy_kernel(
     if k == 0:
         table_out[d, k] = energy[d]
     else:
-        a = steps[k]
-        base = energy[d] - contact_energy[d, 0]  # U(x)
-        table_out[d, k] = base - a * force_dot_p[d] + a * a * half_pkp[d] + contact_energy[d, k]
+        table_out[d, k] = trial_energy(
+            energy[d], contact_energy[d, 0], contact_energy[d, k], force_dot_p[d], half_pkp[d], steps[k]
+        )
