@@ -7,8 +7,9 @@
 On the default scene, each against the library's default in the same run:
 * the fit (tolerance solve from rest; median of ``--repeat``, the repeats taken round the
   variants in turn): the material model (linear, Neo-Hookean with Newton steps on the rest
-  stiffness, Neo-Hookean with its exact Hessian), the linear solver (the exact band solve, the block-Jacobi PCG), graph replay (on, off) and
-  the line search's trials (the first few, the rest where needed; or all at once);
+  stiffness, Neo-Hookean with its exact Hessian), the linear solver (the exact band solve, the
+  block-Jacobi PCG), graph replay (on, off) and the line search's trials (the first few, the
+  rest where needed; or all at once);
 * the design (``--steps`` steps, set-up included): with no records, a Rerun recording, a USD
   stage, both.
 float32 is not a part one can switch: at nu = 0.49 it cannot resolve a relative residual of
