@@ -298,15 +298,17 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
             t0 = time.perf_counter()
             start, result = design_at_strap(scene, keys, a, args.steps, args.hold_force, args.device)
             seconds = time.perf_counter() - t0
+            n = len(start.key_t)  # a template with key profiles of its own keeps its count
+            note = "" if n == keys else f"{keys} key profiles asked for; the template has its own {n}"
             if not started:  # the template at this key count: where its designs start
-                points.append({"label": f"start, {keys} keys", "kind": "start", "keys": keys})
+                points.append({"label": f"start, {n} keys", "kind": "start", "keys": n, "note": note})
                 points[-1]["scored"] = score(scene, Candidate(label="start", design=start, source=""), args.device)
                 started = True
             points.append(
                 {
-                    "label": f"designed, {keys} keys, a={a:g}",
+                    "label": f"designed, {n} keys, a={a:g}",
                     "kind": "design",
-                    "keys": keys,
+                    "keys": n,
                     "design": {
                         "a": a,
                         "steps": len(result.optimiser.history) - 1,
@@ -314,7 +316,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                         "seconds": seconds,
                         "violations": result.violations,
                     },
-                    "note": "; ".join(result.violations),
+                    "note": "; ".join([*([note] if note else []), *result.violations]),
                 }
             )
             designed = Candidate(label="designed", design=result.design, source="")
