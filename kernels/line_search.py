@@ -35,6 +35,13 @@ def trial_energy(
     return base - a * force_dot_p + a * a * half_pkp + contact_at_trial
 
 
+@wp.func
+def meets_armijo(e: wp.float64, residual_squared: wp.float64, energy: wp.float64, a: wp.float64, slope: wp.float64):
+    """Trial a's energy ``e`` [N mm] makes a sufficient decrease from ``energy`` along ``slope``
+    (min(g . p, 0)), and the trial is finite (its energy and its squared residual [N^2])."""
+    return wp.isfinite(e) and wp.isfinite(residual_squared) and e <= energy + ARMIJO * a * slope
+
+
 @wp.kernel
 def trial_contact_kernel(
     # Model:
@@ -100,7 +107,7 @@ def select_trial_kernel(
             e = trial_energy(energy[d], contact_energy[d, 0], contact_energy[d, k], force_dot_p[d], half_pkp[d], a)
             r = wp.sqrt(residual_squared[d, k])
             finite = wp.isfinite(e) and wp.isfinite(r)
-            if armijo == ZERO and finite and e <= energy[d] + ARMIJO * a * slope[d]:
+            if armijo == ZERO and meets_armijo(e, residual_squared[d, k], energy[d], a, slope[d]):
                 armijo = a
             if lower == ZERO and finite and r < residual[d]:
                 lower = a
@@ -124,15 +131,15 @@ def more_trials_kernel(
     more_out: wp.array(dtype=wp.int32),
 ):
     """more_out[0] = 1 where an active design has no trial among the first ``evaluated`` slots
-    that meets Armijo's condition (as :func:`select_trial_kernel` tests it): only then can its
-    choice depend on the trials after them (``more_out`` zeroed)."""
+    that meets Armijo's condition (:func:`meets_armijo`, as :func:`select_trial_kernel` tests it):
+    only then can its choice depend on the trials after them (``more_out`` zeroed)."""
     d = wp.tid()
     if active[d] == 0:
         return
     for k in range(1, evaluated):
         a = steps[k]
         e = trial_energy(energy[d], contact_energy[d, 0], contact_energy[d, k], force_dot_p[d], half_pkp[d], a)
-        if wp.isfinite(e) and wp.isfinite(residual_squared[d, k]) and e <= energy[d] + ARMIJO * a * slope[d]:
+        if meets_armijo(e, residual_squared[d, k], energy[d], a, slope[d]):
             return
     more_out[0] = 1
 
