@@ -24,6 +24,7 @@ and its E_comf are both lower.  The soft-tissue layer and the seal searches are 
 seal target (20 cmH2O; :func:`warpmask.therapy.seal.least_sealing_strap_force`, a bisection over
 0-60 N, minutes a cushion on a 2-core CPU) and scored there with that pressure on its air side.
 
+A design's time is its ``run_design`` alone: the template is placed once per key-profile count.
 Writes ``--out`` (markdown) and its JSON beside it, atomically, after every design.
 Units: N, MPa, mm.
 """
@@ -46,36 +47,39 @@ def strapped(scene, strap_force: float, max_offset: float):
     return replace(scene, therapy=replace(therapy, strap_force=strap_force, pressure=0.0, max_offset=max_offset))
 
 
-def design_at_strap(scene, keys: int, a: float, steps: int, hold: float, device: str):
-    """The template at ``keys`` key profiles (the start) and its design at the strap force with
-    leak weight 2a and comfort weight 2(1 - a), the frame force held with weight ``hold``."""
+def keyed_setup(scene, keys: int, device: str):
+    """The scene placed with its template cut into ``keys`` key profiles (a template with key
+    profiles of its own keeps them): the start of that count's designs."""
+    from warpmask.commands.placement import setup_scene
+
+    return setup_scene(replace(scene, cushion=replace(scene.cushion, key_count=keys)), device=device)
+
+
+def design_at_strap(setup, a: float, steps: int, hold: float):
+    """The design from ``setup`` at the strap force with leak weight 2a and comfort weight
+    2(1 - a), the frame force held with weight ``hold``."""
     from warpmask.commands.design import run_design
     from warpmask.commands.fit import solver_settings
-    from warpmask.commands.placement import setup_scene
     from warpmask.design.settings import design_settings
 
-    keyed = replace(scene, cushion=replace(scene.cushion, key_count=keys))
-    setup = setup_scene(keyed, device=device)
-    base = design_settings(keyed.design, steps=steps)
+    scene = setup.scene
+    base = design_settings(scene.design, steps=steps)
     weights = replace(base.weights, leak=2.0 * a, comfort=2.0 * (1.0 - a), hold_force=hold)
-    result = run_design(setup, replace(base, weights=weights), solver_settings(keyed.solver), placement=None)
-    return setup.design, result
+    return run_design(setup, replace(base, weights=weights), solver_settings(scene.solver), placement=None)
 
 
-def score(scene, candidate, device: str, tissue=None) -> dict:
-    """``candidate`` from rest on the rigid face at the scene's strap force, no air; with
-    ``tissue`` (a :class:`~warpmask.therapy.tissue.TissueSettings`) also its least sealing strap
-    force on that layer (``soft``)."""
+def score(scene, placed, candidate, device: str, tissue=None) -> dict:
+    """``candidate`` from rest on the rigid face of ``placed`` (the scene's placement) at the
+    scene's strap force, no air; with ``tissue`` (a :class:`~warpmask.therapy.tissue.TissueSettings`)
+    also its least sealing strap force on that layer (``soft``)."""
     from warpmask.commands.compare import _builder
     from warpmask.commands.design import design_solver_settings
     from warpmask.commands.fit import solver_settings
-    from warpmask.commands.placement import setup_scene
     from warpmask.design.settings import DesignSettings
     from warpmask.sim.measures import compute_measures
     from warpmask.sim.solver import SolverQuasiStatic
     from warpmask.therapy.fit import solve_therapy
 
-    placed = setup_scene(scene, device=device).placed()
     model = _builder([candidate], placed).finalize(resolution=scene.resolution, material=scene.material, device=device)
     solver = SolverQuasiStatic(model, design_solver_settings(solver_settings(scene.solver), DesignSettings()))
     fit = solve_therapy(solver, model.state(), scene.therapy)
@@ -284,26 +288,26 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         write_text(args.out, markdown(header, scene.name, points, finished))
         write_json(args.out.with_suffix(".json"), {"header": header, "finished": finished, "points": points})
 
+    from warpmask.commands.compare import Candidate
     from warpmask.commands.placement import setup_scene
 
-    for c in baseline_candidates(scene, setup_scene(scene, device=args.device), args.device):
+    setup = setup_scene(scene, device=args.device)
+    placed = setup.placed()
+    for c in baseline_candidates(scene, setup, args.device):
         points.append({"label": c.label, "kind": "baseline", "keys": len(c.design.key_t), "source": c.source})
-        points[-1]["scored"] = score(scene, c, args.device, tissue)
+        points[-1]["scored"] = score(scene, placed, c, args.device, tissue)
         save(False)
-    from warpmask.commands.compare import Candidate
-
     for keys in args.keys:
-        started = False
+        start = keyed_setup(scene, keys, args.device)
+        n = len(start.design.key_t)  # a template with key profiles of its own keeps its count
+        note = "" if n == keys else f"{keys} key profiles asked for; the template has its own {n}"
+        points.append({"label": f"start, {n} keys", "kind": "start", "keys": n, "note": note})
+        begins = Candidate(label="start", design=start.design, source="")
+        points[-1]["scored"] = score(scene, placed, begins, args.device)
         for a in args.weights:
             t0 = time.perf_counter()
-            start, result = design_at_strap(scene, keys, a, args.steps, args.hold_force, args.device)
+            result = design_at_strap(start, a, args.steps, args.hold_force)
             seconds = time.perf_counter() - t0
-            n = len(start.key_t)  # a template with key profiles of its own keeps its count
-            note = "" if n == keys else f"{keys} key profiles asked for; the template has its own {n}"
-            if not started:  # the template at this key count: where its designs start
-                points.append({"label": f"start, {n} keys", "kind": "start", "keys": n, "note": note})
-                points[-1]["scored"] = score(scene, Candidate(label="start", design=start, source=""), args.device)
-                started = True
             points.append(
                 {
                     "label": f"designed, {n} keys, a={a:g}",
@@ -320,7 +324,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                 }
             )
             designed = Candidate(label="designed", design=result.design, source="")
-            points[-1]["scored"] = score(scene, designed, args.device, tissue)
+            points[-1]["scored"] = score(scene, placed, designed, args.device, tissue)
             print(f"{points[-1]['label']}: {points[-1]['scored']} in {seconds:.0f} s", flush=True)
             save(False)
     header["load_end"] = load_average()
