@@ -156,35 +156,37 @@ def render(bench: Path = BENCH) -> None:
         "",
     ]
     runs = {}
-    # batch_<device>.json: this study's files (the other batch_*_<device>.json are other studies').
-    for path in sorted(p for p in bench.glob("batch_*.json") if re.fullmatch(r"batch_[a-z0-9]+\.json", p.name)):
+    # batch_<device>.json and batch_<device>_steps<N>.json (a run with --steps N): this study's files (the
+    # other batch_*_<device>.json are other studies').
+    for path in sorted(
+        p for p in bench.glob("batch_*.json") if re.fullmatch(r"batch_[a-z0-9]+(_steps\d+)?\.json", p.name)
+    ):
         data = json.loads(path.read_text())
         runs.setdefault(data["header"]["device_name"], []).append((path, data))
     for device_name, group in runs.items():
         lines += [f"### {device_name}", ""]
-        for path, data in group:
+        for path, data in group:  # a table a file: its runs share a commit and a step limit
             h = data["header"]
             m = h["machine"]
             machine = f"{m['cpu_model']}, {m['usable_cpus']} usable CPUs, Python {m['python']}, Warp {m['warp']}"
             lines += [
                 f"- `{path.relative_to(REPO_ROOT)}`: `{h['command']}`; {h['date']}; code {h['provenance']}; {machine}; "
-                f"steps at most {h['steps']}"
+                f"steps at most {h['steps']}",
+                "",
+                "| batch size | faces done | wall [s] | faces / hour | s / face | set-up s / face | median ΔE_leak | "
+                "median ΔE_comf | GPU pool peak [GiB] |",
+                "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
             ]
-        lines += [
-            "",
-            "| batch size | faces done | wall [s] | faces / hour | s / face | set-up s / face | median ΔE_leak | "
-            "median ΔE_comf | GPU pool peak [GiB] |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
-        ]
-        for r in sorted((r for _, data in group for r in data["rows"]), key=lambda r: r["batch_size"]):
-            pool = r.get("mempool_peak_GiB")
-            lines.append(
-                f"| {r['batch_size']} | {r['done']} / {r['faces']} | {r['seconds']:.1f} | {r['faces_per_hour']:.0f} | "
-                f"{r['seconds_per_face']:.2f} | {r['setup_seconds_per_face']:.2f} "
-                f"| {_pct(r['median_E_leak_change'])} | {_pct(r['median_E_comf_change'])} | "
-                f"{'-' if pool is None else f'{pool:.2f}'} |"
-            )
-        lines.append("")
+            for r in sorted(data["rows"], key=lambda r: r["batch_size"]):
+                pool = r.get("mempool_peak_GiB")
+                lines.append(
+                    f"| {r['batch_size']} | {r['done']} / {r['faces']} | {r['seconds']:.1f} | "
+                    f"{r['faces_per_hour']:.0f} | "
+                    f"{r['seconds_per_face']:.2f} | {r['setup_seconds_per_face']:.2f} "
+                    f"| {_pct(r['median_E_leak_change'])} | {_pct(r['median_E_comf_change'])} | "
+                    f"{'-' if pool is None else f'{pool:.2f}'} |"
+                )
+            lines.append("")
     lines += _paired_runs(bench)
     (bench / "section_batch.md").write_text("\n".join(lines))
     assemble_benchmarks(bench)
