@@ -13,19 +13,36 @@ sub-diagonal blocks L[j+1, j] (j < S-2) and a dense last block row L[S-1, j] (th
     L[S-1, j] = (M[S-1, j] - L[S-1, j-1] L[j, j-1]^T) L_j^-T     (j < S-1)
     L_{S-1} L_{S-1}^T = A_{S-1} - sum_j L[S-1, j] L[S-1, j]^T
 
-About 4 S B^3 flops to factor and 6 S B^2 to solve; each design of a batch is one thread
-block (Warp's tile Cholesky, triangular solves and products), walking its slices in order.
+Two ways to factor it, the same factor to round-off (``warpmask.sim.band.BandMethod``):
 
-Arrays (float64, a leading design axis D): band blocks (D, S, B, B) [N/mm]; the factor's
-``sub`` and ``row`` hold L[j+1, j] and L[S-1, j] at index j + 1 (index 0 stays zero, so the
-first slice takes the same path as the others); vectors are (D, S, B, 1) (``forward``, the
-forward substitution's result, is (D, S + 1, B, 1) with the same shift) [N] or [mm].
+* **The serial walk** (:func:`serial_kernels`): the recurrences above, each design one thread
+  block walking its slices in order: about 4 S B^3 flops to factor and 6 S B^2 to solve, one
+  launch each, its running blocks kept in shared memory.  S steps one after another: a GPU runs
+  one design's factor on one multiprocessor.
+* **Cyclic reduction** (:func:`reduction_kernels`): each level takes out the slices at odd
+  positions of the cycle left (each of them independent of the others), by the Schur complement
+  on their two kept neighbours:
+
+      L_e L_e^T = D_e,   W_l = L_e^-1 R_l^T,   W_r = L_e^-1 R_e
+      D_l -= W_l^T W_l,   D_r -= W_r^T W_r,   R_l' = -W_l^T W_r   (the new coupling l -> r)
+
+  with R_j = M[j, next(j)] the cycle's couplings; ceil(log2 S) levels leave slice 0 with a
+  coupling onto itself (L_0 L_0^T = D_0 + R_0 + R_0^T).  About the same flops as the walk, but
+  a level's slices are thread blocks of one launch: 2 launches a level to factor, 2 a level
+  and one to solve, each slice of every design in parallel.
+
+Arrays (float64, a leading design axis D): band blocks (D, S, B, B) [N/mm]; both methods work in
+place: ``lower`` holds M's diagonal blocks in and every slice's L_j out, and a solve's vector
+(D, S, B, 1) b in and x out [N] then [mm].  The serial walk's ``sub`` and ``row`` hold L[j+1, j]
+and L[S-1, j] (stored transposed) at index j + 1; the reduction's ``left`` and ``coupling`` hold
+W_l and W_r at the slice eliminated (``coupling`` the R_j before).
 ``slice_nodes`` (S, P) names the node of every slot, ``node_slot`` (N,) the slot of every node
 (-1 for a fixed node) and ``node_slice`` (N,) its slice.  A block that is not positive definite
 (exact contact blocks far from the equilibrium) gives NaNs, which the caller detects.
 """
 
 import functools
+from typing import NamedTuple
 
 import warp as wp
 
@@ -186,41 +203,54 @@ def finite_kernel(
         finite_out[d] = 0
 
 
+class SerialKernels(NamedTuple):
+    """The serial walk's tile kernels of one slice size (one Warp module)."""
+
+    factor: wp.Kernel
+    solve: wp.Kernel
+
+
 @functools.cache
-def factor_kernel(unknowns: int):
-    """The tiled kernel that factors each running design's band, for slices of ``unknowns``.
+def serial_kernels(unknowns: int) -> SerialKernels:
+    """The tile kernels that factor and solve each running design's band in one thread block,
+    walking its slices in order, for slices of ``unknowns`` (never taped: TapedBand solves its
+    adjoint).
 
-    It keeps six B x B tiles in shared memory (28.8 kB each at B = 60), every transpose an alias
-    of one: ``sub`` and ``row`` are stored transposed, and the factor and triangular solves
-    work in place."""
+    The factor keeps six B x B tiles in shared memory (28.8 kB each at B = 60), every transpose
+    an alias of one: ``sub`` and ``row`` are stored transposed, and the factor and triangular
+    solves work in place.  Both work in place on their blocks: ``lower`` holds M's diagonal
+    blocks in and L's out, and the solve's ``x`` b in and x out (y, the forward substitution's
+    result, in between)."""
     size = unknowns
+    module = f"warpmask.kernels.band_serial_{size}"
 
-    @wp.kernel(module="unique", enable_backward=False)  # never taped: TapedBand solves its adjoint
-    def band_factor_kernel(
+    @wp.kernel(module=module, enable_backward=False)
+    def factor_kernel(
         # Inputs:
         running: wp.array(dtype=wp.int32),
-        diagonal: wp.array4d(dtype=wp.float64),
         upper: wp.array4d(dtype=wp.float64),
         seam: wp.array3d(dtype=wp.float64),
-        # Outputs:
-        lower_out: wp.array4d(dtype=wp.float64),
+        # Outputs (lower: the diagonal blocks in, L_j out):
+        lower: wp.array4d(dtype=wp.float64),
         sub_out: wp.array4d(dtype=wp.float64),
         row_out: wp.array4d(dtype=wp.float64),
     ):
         d = wp.tid()
         if running[d] == 0:
             return
-        slices = diagonal.shape[1]
-        last = wp.tile_load(diagonal[d, slices - 1], shape=(size, size), storage="shared")
+        slices = lower.shape[1]
+        last = wp.tile_load(lower[d, slices - 1], shape=(size, size), storage="shared")
         x = wp.tile_zeros(shape=(size, size), dtype=wp.float64, storage="shared")
         y = wp.tile_zeros(shape=(size, size), dtype=wp.float64, storage="shared")
         for j in range(slices - 1):
-            sub_t = wp.tile_load(sub_out[d, j], shape=(size, size), storage="shared")  # L[j, j-1]^T; 0 for j = 0
-            row_t = wp.tile_load(row_out[d, j], shape=(size, size), storage="shared")  # L[S-1, j-1]^T; 0 for j = 0
-            g = wp.tile_load(diagonal[d, j], shape=(size, size), storage="shared")
-            wp.tile_matmul(wp.tile_transpose(sub_t), sub_t, g, alpha=-1.0, beta=1.0)
+            # L[j, j-1]^T and L[S-1, j-1]^T, zero for j = 0 (whatever index 0 holds).
+            first = wp.where(j > 0, wp.float64(1.0), wp.float64(0.0))
+            sub_t = wp.tile_load(sub_out[d, j], shape=(size, size), storage="shared")
+            row_t = wp.tile_load(row_out[d, j], shape=(size, size), storage="shared")
+            g = wp.tile_load(lower[d, j], shape=(size, size), storage="shared")
+            wp.tile_matmul(wp.tile_transpose(sub_t), sub_t, g, alpha=-first, beta=wp.float64(1.0))
             wp.tile_cholesky_inplace(g)
-            wp.tile_store(lower_out[d, j], g)
+            wp.tile_store(lower[d, j], g)
             # L[j+1, j]^T = L_j^-1 K[j, j+1]; K[S-2, S-1] lies in the last block column instead.
             wp.tile_assign(
                 x,
@@ -237,63 +267,295 @@ def factor_kernel(unknowns: int):
                 + wp.tile_load(upper[d, j], shape=(size, size))
                 * wp.where(j == slices - 2, wp.float64(1.0), wp.float64(0.0)),
             )
-            wp.tile_matmul(wp.tile_transpose(sub_t), row_t, y, alpha=-1.0, beta=1.0)
+            wp.tile_matmul(wp.tile_transpose(sub_t), row_t, y, alpha=-first, beta=wp.float64(1.0))
             wp.tile_lower_solve_inplace(g, y)
             wp.tile_store(row_out[d, j + 1], y)
             wp.tile_matmul(wp.tile_transpose(y), y, last, alpha=-1.0, beta=1.0)
         wp.tile_cholesky_inplace(last)
-        wp.tile_store(lower_out[d, slices - 1], last)
+        wp.tile_store(lower[d, slices - 1], last)
 
-    return band_factor_kernel
-
-
-@functools.cache
-def solve_kernel(unknowns: int):
-    """The tiled kernel that solves L L^T x = b for each running design, slices of ``unknowns``."""
-    size = unknowns
-
-    @wp.kernel(module="unique", enable_backward=False)
-    def band_solve_kernel(
+    @wp.kernel(module=module, enable_backward=False)
+    def solve_kernel(
         # Inputs:
         running: wp.array(dtype=wp.int32),
         lower: wp.array4d(dtype=wp.float64),
         sub: wp.array4d(dtype=wp.float64),
         row: wp.array4d(dtype=wp.float64),
-        rhs: wp.array4d(dtype=wp.float64),
-        # Outputs:
-        forward_out: wp.array4d(dtype=wp.float64),
-        x_out: wp.array4d(dtype=wp.float64),
+        # Outputs (b in, x out):
+        x: wp.array4d(dtype=wp.float64),
     ):
         d = wp.tid()
         if running[d] == 0:
             return
         slices = lower.shape[1]
-        # Forward: L y = b, slice by slice; the last slice gathers the seam's row.
-        last = wp.tile_load(rhs[d, slices - 1], shape=(size, 1), storage="shared")
+        # Forward: L y = b, slice by slice, y_j over b_j; the last slice gathers the seam's row.
+        last = wp.tile_load(x[d, slices - 1], shape=(size, 1), storage="shared")
         for j in range(slices - 1):
-            v = wp.tile_load(rhs[d, j], shape=(size, 1), storage="shared")
-            y_prev = wp.tile_load(forward_out[d, j], shape=(size, 1))  # y_{j-1}; zero for j = 0
+            first = wp.where(j > 0, wp.float64(1.0), wp.float64(0.0))
+            v = wp.tile_load(x[d, j], shape=(size, 1), storage="shared")
+            y_prev = wp.tile_load(x[d, wp.max(j - 1, 0)], shape=(size, 1))  # y_{j-1}; weighted 0 for j = 0
             sub_t = wp.tile_load(sub[d, j], shape=(size, size), storage="shared")  # L[j, j-1]^T
-            wp.tile_matmul(wp.tile_transpose(sub_t), y_prev, v, alpha=-1.0, beta=1.0)
+            wp.tile_matmul(wp.tile_transpose(sub_t), y_prev, v, alpha=-first, beta=wp.float64(1.0))
             y = wp.tile_lower_solve(wp.tile_load(lower[d, j], shape=(size, size), storage="shared"), v)
-            wp.tile_store(forward_out[d, j + 1], y)
+            wp.tile_store(x[d, j], y)
             row_t = wp.tile_load(row[d, j + 1], shape=(size, size), storage="shared")  # L[S-1, j]^T
             wp.tile_matmul(wp.tile_transpose(row_t), y, last, alpha=-1.0, beta=1.0)
         l_last = wp.tile_load(lower[d, slices - 1], shape=(size, size), storage="shared")
         x_last = wp.tile_upper_solve(wp.tile_transpose(l_last), wp.tile_lower_solve(l_last, last))
-        wp.tile_store(x_out[d, slices - 1], x_last)
+        wp.tile_store(x[d, slices - 1], x_last)
         # Backward: L^T x = y, from the slice before the last down to the first.
         for k in range(slices - 1):
             j = slices - 2 - k
-            v = wp.tile_load(forward_out[d, j + 1], shape=(size, 1), storage="shared")
-            x_next = wp.tile_load(x_out[d, j + 1], shape=(size, 1))  # x_{j+1} (sub is zero for j = S-2)
+            v = wp.tile_load(x[d, j], shape=(size, 1), storage="shared")  # y_j
+            x_next = wp.tile_load(x[d, j + 1], shape=(size, 1))  # x_{j+1} (sub is zero for j = S-2)
             wp.tile_matmul(wp.tile_load(sub[d, j + 1], shape=(size, size)), x_next, v, alpha=-1.0, beta=1.0)
             wp.tile_matmul(wp.tile_load(row[d, j + 1], shape=(size, size)), x_last, v, alpha=-1.0, beta=1.0)
             lj = wp.tile_load(lower[d, j], shape=(size, size), storage="shared")
-            x = wp.tile_upper_solve(wp.tile_transpose(lj), v)
-            wp.tile_store(x_out[d, j], x)
+            wp.tile_store(x[d, j], wp.tile_upper_solve(wp.tile_transpose(lj), v))
 
-    return band_solve_kernel
+    return SerialKernels(factor_kernel, solve_kernel)
+
+
+def reduction_levels(slices: int) -> list[tuple[int, int]]:
+    """The cyclic reduction's levels for a cycle of ``slices``: (stride, count) per level, the
+    ``count`` slices still in the cycle being those at multiples of ``stride``; each level takes
+    out the ones at odd positions, ``count // 2`` of them, down to one slice."""
+    levels, stride, count = [], 1, slices
+    while count > 1:
+        levels.append((stride, count))
+        stride, count = 2 * stride, (count + 1) // 2
+    return levels
+
+
+class ReductionKernels(NamedTuple):
+    """The tile kernels of one slice size (one Warp module): the factor's ``eliminate`` and
+    ``update`` per level and ``last``; the solve's ``forward`` per level, ``solve_last`` and
+    ``backward`` per level in reverse."""
+
+    eliminate: wp.Kernel
+    update: wp.Kernel
+    last: wp.Kernel
+    forward: wp.Kernel
+    solve_last: wp.Kernel
+    backward: wp.Kernel
+
+
+@functools.cache
+def reduction_kernels(unknowns: int) -> ReductionKernels:
+    """The cyclic reduction's tile kernels for slices of ``unknowns``, one module of their own
+    (never taped: TapedBand solves its adjoint).  Each thread block handles one slice of one
+    design; a level's slices are independent, so one design's factor takes a launch pair per
+    level (log2 S of them) instead of a walk of S steps in one thread block."""
+    size = unknowns
+    module = f"warpmask.kernels.band_reduction_{size}"
+
+    @wp.func
+    def neighbours(p: int, stride: int, count: int):
+        """Slice indices of the left and right neighbours of position p of a level's cycle."""
+        return ((p + count - 1) % count) * stride, ((p + 1) % count) * stride
+
+    @wp.func
+    def eliminated_neighbours(p: int, stride: int, count: int):
+        """The eliminated neighbours of even position p (slices, left and right) and whether
+        each exists (1.0 or 0.0): the left of position 0 does not for an odd count, nor the right
+        of the last.  A missing one is replaced by the other and weighted 0, so every block takes
+        the same path and reads no slice that its launch writes."""
+        left, right = neighbours(p, stride, count)
+        right_exists = p + 1 < count
+        left_exists = ((p + count - 1) % count) % 2 == 1
+        return (
+            wp.where(left_exists, left, right),
+            wp.where(right_exists, right, left),
+            wp.where(left_exists, wp.float64(1.0), wp.float64(0.0)),
+            wp.where(right_exists, wp.float64(1.0), wp.float64(0.0)),
+        )
+
+    @wp.kernel(module=module, enable_backward=False)
+    def eliminate_kernel(
+        # Inputs:
+        running: wp.array(dtype=wp.int32),
+        stride: int,
+        count: int,
+        # Outputs (lower: D_e in, L_e out; coupling: R_e in, W_r out):
+        lower: wp.array4d(dtype=wp.float64),
+        left_out: wp.array4d(dtype=wp.float64),
+        coupling: wp.array4d(dtype=wp.float64),
+    ):
+        """Slice e at an odd position: L_e L_e^T = D_e, W_l = L_e^-1 R_l^T, W_r = L_e^-1 R_e."""
+        d, k = wp.tid()
+        if running[d] == 0:
+            return
+        p = 2 * k + 1
+        e = p * stride
+        left = (p - 1) * stride
+        g = wp.tile_load(lower[d, e], shape=(size, size), storage="shared")
+        wp.tile_cholesky_inplace(g)
+        wp.tile_store(lower[d, e], g)
+        w = wp.tile_zeros(shape=(size, size), dtype=wp.float64, storage="shared")
+        wp.tile_assign(w, wp.tile_transpose(wp.tile_load(coupling[d, left], shape=(size, size), storage="shared")))
+        wp.tile_lower_solve_inplace(g, w)
+        wp.tile_store(left_out[d, e], w)
+        r = wp.tile_load(coupling[d, e], shape=(size, size), storage="shared")
+        wp.tile_lower_solve_inplace(g, r)
+        wp.tile_store(coupling[d, e], r)
+
+    @wp.kernel(module=module, enable_backward=False)
+    def update_kernel(
+        # Inputs:
+        running: wp.array(dtype=wp.int32),
+        stride: int,
+        count: int,
+        left: wp.array4d(dtype=wp.float64),
+        # Outputs (lower: D_i; coupling: W_r of the eliminated slices in, R_i' out):
+        lower: wp.array4d(dtype=wp.float64),
+        coupling: wp.array4d(dtype=wp.float64),
+    ):
+        """Slice i at an even position: the Schur complement of its eliminated neighbours,
+        D_i -= W_l(e_r)^T W_l(e_r) + W_r(e_l)^T W_r(e_l), and its coupling to the next slice
+        kept, R_i' = -W_l(e_r)^T W_r(e_r) (R_i itself where no slice follows at this level: the
+        last position of an odd count)."""
+        d, k = wp.tid()
+        if running[d] == 0:
+            return
+        p = 2 * k
+        i = p * stride
+        left_slice, right_slice, has_left, has_right = eliminated_neighbours(p, stride, count)
+        g = wp.tile_load(lower[d, i], shape=(size, size), storage="shared")
+        a = wp.tile_load(left[d, right_slice], shape=(size, size), storage="shared")
+        wp.tile_matmul(wp.tile_transpose(a), a, g, alpha=-has_right, beta=wp.float64(1.0))
+        c = wp.tile_load(coupling[d, left_slice], shape=(size, size), storage="shared")
+        wp.tile_matmul(wp.tile_transpose(c), c, g, alpha=-has_left, beta=wp.float64(1.0))
+        wp.tile_store(lower[d, i], g)
+        b = wp.tile_load(coupling[d, right_slice], shape=(size, size), storage="shared")
+        r = wp.tile_load(coupling[d, i], shape=(size, size), storage="shared")
+        wp.tile_matmul(wp.tile_transpose(a), b, r, alpha=-has_right, beta=wp.float64(1.0) - has_right)
+        wp.tile_store(coupling[d, i], r)
+
+    @wp.kernel(module=module, enable_backward=False)
+    def last_kernel(
+        # Inputs:
+        running: wp.array(dtype=wp.int32),
+        coupling: wp.array4d(dtype=wp.float64),
+        # Outputs:
+        lower: wp.array4d(dtype=wp.float64),
+    ):
+        """The one slice left (slice 0), its coupling a loop onto itself: L_0 L_0^T = D_0 + R_0 + R_0^T."""
+        d = wp.tid()
+        if running[d] == 0:
+            return
+        g = wp.tile_load(lower[d, 0], shape=(size, size), storage="shared")
+        r = wp.tile_load(coupling[d, 0], shape=(size, size), storage="shared")
+        wp.tile_assign(g, g + r + wp.tile_transpose(r))
+        wp.tile_cholesky_inplace(g)
+        wp.tile_store(lower[d, 0], g)
+
+    @wp.kernel(module=module, enable_backward=False)
+    def forward_kernel(
+        # Inputs:
+        running: wp.array(dtype=wp.int32),
+        stride: int,
+        count: int,
+        lower: wp.array4d(dtype=wp.float64),
+        left: wp.array4d(dtype=wp.float64),
+        coupling: wp.array4d(dtype=wp.float64),
+        # Outputs (b of the slices kept, in place):
+        x: wp.array4d(dtype=wp.float64),
+    ):
+        """Slice i at an even position: b_i -= W_l(e_r)^T L_er^-1 b_er + W_r(e_l)^T L_el^-1 b_el."""
+        d, k = wp.tid()
+        if running[d] == 0:
+            return
+        p = 2 * k
+        i = p * stride
+        left_slice, right_slice, has_left, has_right = eliminated_neighbours(p, stride, count)
+        v = wp.tile_load(x[d, i], shape=(size, 1), storage="shared")
+        y = wp.tile_load(x[d, right_slice], shape=(size, 1), storage="shared")
+        wp.tile_lower_solve_inplace(wp.tile_load(lower[d, right_slice], shape=(size, size), storage="shared"), y)
+        a = wp.tile_load(left[d, right_slice], shape=(size, size), storage="shared")
+        wp.tile_matmul(wp.tile_transpose(a), y, v, alpha=-has_right, beta=wp.float64(1.0))
+        z = wp.tile_load(x[d, left_slice], shape=(size, 1), storage="shared")
+        wp.tile_lower_solve_inplace(wp.tile_load(lower[d, left_slice], shape=(size, size), storage="shared"), z)
+        c = wp.tile_load(coupling[d, left_slice], shape=(size, size), storage="shared")
+        wp.tile_matmul(wp.tile_transpose(c), z, v, alpha=-has_left, beta=wp.float64(1.0))
+        wp.tile_store(x[d, i], v)
+
+    @wp.kernel(module=module, enable_backward=False)
+    def solve_last_kernel(
+        # Inputs:
+        running: wp.array(dtype=wp.int32),
+        lower: wp.array4d(dtype=wp.float64),
+        # Outputs:
+        x: wp.array4d(dtype=wp.float64),
+    ):
+        """x_0 = (L_0 L_0^T)^-1 b_0."""
+        d = wp.tid()
+        if running[d] == 0:
+            return
+        v = wp.tile_load(x[d, 0], shape=(size, 1), storage="shared")
+        wp.tile_cholesky_solve_inplace(wp.tile_load(lower[d, 0], shape=(size, size), storage="shared"), v)
+        wp.tile_store(x[d, 0], v)
+
+    @wp.kernel(module=module, enable_backward=False)
+    def backward_kernel(
+        # Inputs:
+        running: wp.array(dtype=wp.int32),
+        stride: int,
+        count: int,
+        lower: wp.array4d(dtype=wp.float64),
+        left: wp.array4d(dtype=wp.float64),
+        coupling: wp.array4d(dtype=wp.float64),
+        # Outputs (b_e in, x_e out):
+        x: wp.array4d(dtype=wp.float64),
+    ):
+        """Slice e at an odd position: x_e = L_e^-T (L_e^-1 b_e - W_l x_l - W_r x_r)."""
+        d, k = wp.tid()
+        if running[d] == 0:
+            return
+        p = 2 * k + 1
+        e = p * stride
+        e_left, e_right = neighbours(p, stride, count)
+        g = wp.tile_load(lower[d, e], shape=(size, size), storage="shared")
+        v = wp.tile_load(x[d, e], shape=(size, 1), storage="shared")
+        wp.tile_lower_solve_inplace(g, v)
+        wp.tile_matmul(
+            wp.tile_load(left[d, e], shape=(size, size)),
+            wp.tile_load(x[d, e_left], shape=(size, 1)),
+            v,
+            alpha=wp.float64(-1.0),
+            beta=wp.float64(1.0),
+        )
+        wp.tile_matmul(
+            wp.tile_load(coupling[d, e], shape=(size, size)),
+            wp.tile_load(x[d, e_right], shape=(size, 1)),
+            v,
+            alpha=wp.float64(-1.0),
+            beta=wp.float64(1.0),
+        )
+        wp.tile_upper_solve_inplace(wp.tile_transpose(g), v)
+        wp.tile_store(x[d, e], v)
+
+    return ReductionKernels(
+        eliminate_kernel, update_kernel, last_kernel, forward_kernel, solve_last_kernel, backward_kernel
+    )
+
+
+@wp.kernel(enable_backward=False)
+def band_coupling_kernel(
+    # Inputs:
+    upper: wp.array4d(dtype=wp.float64),
+    seam: wp.array3d(dtype=wp.float64),
+    # Outputs:
+    coupling_out: wp.array4d(dtype=wp.float64),
+):
+    """The cycle's couplings R_j = M[j, j+1 mod S]: U_j for j < S-1 and the seam's transpose
+    M[S-1, 0] for the last (one row of a slice a thread)."""
+    d, s, row = wp.tid()
+    slices = upper.shape[1]
+    for c in range(upper.shape[3]):
+        if s < slices - 1:
+            coupling_out[d, s, row, c] = upper[d, s, row, c]
+        else:
+            coupling_out[d, s, row, c] = seam[d, c, row]
 
 
 @wp.kernel(enable_backward=False)  # itself a backward pass

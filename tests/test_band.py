@@ -18,7 +18,8 @@ from warpmask.commands.placement import setup_scene
 from warpmask.geometry.sweep import ShellResolution
 from warpmask.io.scene import load_scene
 from warpmask.kernels import pcg as pcg_kernels
-from warpmask.sim.band import BandFactor, band_check, random_band, solve_band
+from warpmask.kernels.band_solve import reduction_levels
+from warpmask.sim.band import BandFactor, BandMethod, band_check, random_band, solve_band
 from warpmask.sim.band_tape import TapedBand
 from warpmask.sim.material import ElasticHessian, MaterialModel
 from warpmask.sim.solver import Preconditioner, SolveMode, SolverQuasiStatic, SolverSettings
@@ -57,25 +58,41 @@ def test_band_blocks_are_those_of_an_independently_assembled_stiffness(shell):
     assert np.array_equal(np.sort(nodes.ravel()), np.flatnonzero(~shell.topology.fixed))
 
 
-@pytest.mark.parametrize("slices", [3, 4, 9])
-def test_factor_and_solve_kernels_solve_a_random_periodic_band(slices):
-    # 3 slices: every slice neighbours the seam; the smallest band the factor takes.
+@pytest.mark.parametrize("slices", [3, 8, 50])
+def test_cyclic_reduction_takes_out_every_slice_once_and_keeps_slice_0_last(slices):
+    taken = []
+    for stride, count in reduction_levels(slices):
+        assert count == len(range(0, slices, stride))  # the cycle left: the multiples of stride
+        taken += [p * stride for p in range(1, count, 2)]
+    assert sorted(taken) == list(range(1, slices))
+    assert len(reduction_levels(slices)) == int(np.ceil(np.log2(slices)))
+
+
+METHODS = [BandMethod.SERIAL, BandMethod.CYCLIC_REDUCTION]
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("slices", [3, 4, 5, 6, 7, 9, 50])
+def test_factor_and_solve_kernels_solve_a_random_periodic_band(slices, method):
+    # 3 slices: every slice neighbours the seam; the smallest band the factor takes.  Odd and even
+    # counts at each level of the cyclic reduction (5 -> 3 -> 2, 6 -> 3, 50 -> 25 -> 13 -> 7 -> 4).
     rng = np.random.default_rng(slices)
     dense, diagonal, upper, seam = random_band(rng, 2, slices, 6)
     rhs = rng.normal(size=(2, slices, 6, 1))
-    x, finite = solve_band("cpu", diagonal, upper, seam, rhs)
+    x, finite = solve_band("cpu", diagonal, upper, seam, rhs, method=method)
     x = x.reshape(2, -1)
     expected = np.linalg.solve(dense, rhs.reshape(2, -1, 1))[..., 0]
     np.testing.assert_allclose(x, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
     assert finite.tolist() == [1, 1]
 
 
-def test_a_band_that_is_not_positive_definite_is_flagged_and_a_stopped_design_left_alone():
+@pytest.mark.parametrize("method", METHODS)
+def test_a_band_that_is_not_positive_definite_is_flagged_and_a_stopped_design_left_alone(method):
     rng = np.random.default_rng(2)
     dense, diagonal, upper, seam = random_band(rng, 3, 5, 6, indefinite=(1,))
     assert np.linalg.eigvalsh(dense[1]).min() < 0 < np.linalg.eigvalsh(dense[0]).min()
     rhs = rng.normal(size=(3, 5, 6, 1))
-    x, finite = solve_band("cpu", diagonal, upper, seam, rhs, running=[True, True, False])
+    x, finite = solve_band("cpu", diagonal, upper, seam, rhs, running=[True, True, False], method=method)
     x = x.reshape(3, -1)
     assert finite.tolist() == [1, 0, 0]
     np.testing.assert_allclose(x[0], np.linalg.solve(dense[0], rhs[0].ravel()), rtol=0, atol=1e-12)
@@ -98,8 +115,10 @@ def _dense_newton_matrix(model, block):
     return k[np.ix_(free, free)], free
 
 
-def test_the_band_solve_of_the_newton_system_is_the_dense_solve_of_the_assembled_matrix(shell):
-    solver = SolverQuasiStatic(shell)
+@pytest.mark.parametrize("method", METHODS)
+def test_the_band_solve_of_the_newton_system_is_the_dense_solve_of_the_assembled_matrix(shell, method):
+    solver = SolverQuasiStatic(shell, SolverSettings(band_method=method))
+    assert solver.band is not None
     x = solver.solve(shell.state())[0].positions  # at the fit: contact blocks on the ridge
     r, block = _newton_system(solver, x)
     before = solver._workspace.band_solves
@@ -113,9 +132,10 @@ def test_the_band_solve_of_the_newton_system_is_the_dense_solve_of_the_assembled
     assert not np.delete(got, free).any()  # the fixed nodes do not move
 
 
-def test_newton_with_the_band_reaches_the_equilibrium_of_newton_with_the_pcg(shell):
+@pytest.mark.parametrize("method", METHODS)
+def test_newton_with_the_band_reaches_the_equilibrium_of_newton_with_the_pcg(shell, method):
     tolerance = 1e-8
-    band = SolverQuasiStatic(shell, SolverSettings(tolerance=tolerance))
+    band = SolverQuasiStatic(shell, SolverSettings(tolerance=tolerance, band_method=method))
     pcg = SolverQuasiStatic(shell, SolverSettings(tolerance=tolerance, preconditioner=Preconditioner.BLOCK_JACOBI))
     assert band.band is not None and pcg.band is None
     (xb, rb), (xp, rp) = band.solve(shell.state()), pcg.solve(shell.state())
@@ -184,10 +204,12 @@ def test_a_batch_band_solve_gives_each_design_its_own_step(shell):
 
 
 def test_the_band_check_passes_on_the_cpu_and_a_failing_check_falls_back_to_the_pcg(shell, monkeypatch):
-    assert band_check("cpu", 36) is None
+    assert all(band_check("cpu", 36, method) is None for method in (BandMethod.SERIAL, BandMethod.CYCLIC_REDUCTION))
     import warpmask.sim.solver as solver_module
 
-    monkeypatch.setattr(solver_module, "band_check", lambda device, unknowns: "the band kernels failed on cpu: test")
+    monkeypatch.setattr(
+        solver_module, "band_check", lambda device, unknowns, method: "the band kernels failed on cpu: test"
+    )
     with pytest.warns(RuntimeWarning, match="failed on cpu: test: the solver uses the block-Jacobi PCG"):
         assert SolverQuasiStatic(shell).band is None
     with pytest.raises(ValueError, match="preconditioner 'band': the band kernels failed on cpu: test"):

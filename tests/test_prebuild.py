@@ -22,16 +22,19 @@ def test_every_kernel_module_is_listed_then_the_band_tiles():
     labels = [e.label for e in entries]
     with_kernels = sorted(p.stem for p in KERNELS.glob("*.py") if "@wp.kernel" in p.read_text())
     assert labels[: len(with_kernels)] == with_kernels
-    band = ["band stiffness on a tape", "band factor tiles (B = 60)", "band solve tiles (B = 60)"]
+    band = ["band stiffness on a tape", "band serial tiles (B = 60)", "band reduction tiles (B = 60)"]
     assert labels[len(with_kernels) :] == band
     assert all(e.kernel_count >= 1 for e in entries)
+    # For one device only the band tiles its BandMethod.AUTO runs.
+    assert [e.label for e in prebuild.kernel_modules(gpu=True)][-1] == "band reduction tiles (B = 60)"
+    assert [e.label for e in prebuild.kernel_modules(gpu=False)][-2:] == ["band stiffness on a tape", band[1]]
 
 
 def test_only_what_a_tape_records_builds_a_backward():
     entries = {e.label: e for e in prebuild.kernel_modules(12)}
     # Never on a tape: the band's tile kernels (TapedBand records their adjoint itself), the Newton
     # loop's control and the line search's choice of step.
-    for label in ("band factor tiles (B = 12)", "band solve tiles (B = 12)", "newton_control", "line_search"):
+    for label in ("band serial tiles (B = 12)", "band reduction tiles (B = 12)", "newton_control", "line_search"):
         assert entries[label].backward_count == 0, label
     # On the tape of a fixed-iteration solve and of the design's map: the elastic forces, the
     # contact penalty, the band's assembly and the sweep keep their backward kernels.
@@ -122,7 +125,7 @@ def test_the_command_builds_each_module_and_says_where(monkeypatch, capsys):
     from warpmask.cli import main
 
     (entry,) = [e for e in prebuild.kernel_modules() if e.label == "pressure"]
-    monkeypatch.setattr(prebuild, "kernel_modules", lambda band_unknowns=None: [entry])
+    monkeypatch.setattr(prebuild, "kernel_modules", lambda band_unknowns=None, gpu=None: [entry])
     assert main(["kernels", "--device", "cpu"]) == 0
     out, err = capsys.readouterr()
     assert "cpu: pressure: 2 kernels in" in err

@@ -1,13 +1,15 @@
 """The band factor and solve kernels alone: time per batch size and error against LAPACK.
 
-    python tools/bench.py band --device cuda:0 [--batch-sizes 1 16 64 256] [--block-dims 64 128 256] [--out FILE.json]
+    python tools/bench.py band --device cuda:0 [--batch-sizes 1 16 64 256] [--block-dims 64 128 256]
+        [--methods serial cyclic-reduction] [--out FILE.json]
 
 A random symmetric positive definite periodic block band of the default shell's shape (50 slices
 of 60 unknowns, ``--slices``/``--unknowns``) for every design of a batch; the factor
-(``kernels/band_solve.py``) and one solve timed (wall clock, medians of ``--repeat`` after a
-warm-up, device synchronised), and the solve's relative error against ``numpy.linalg.solve`` of
-the dense matrix for the first design.  ``--block-dims``: the threads of the thread block that
-factors or solves one design, each size timed in the same run (the library's is
+(``kernels/band_solve.py``, its diagonal blocks copied in first as ``BandFactor.factor`` does)
+and one solve timed by each of ``--methods`` (``warpmask.sim.band.BandMethod``; wall clock,
+medians of ``--repeat`` after a warm-up, device synchronised), and the solve's relative error
+against ``numpy.linalg.solve`` of the dense matrix for the first design.  ``--block-dims``: the
+threads of the thread block that factors or solves one design, each size timed in the same run (the library's is
 ``warpmask.sim.band.BLOCK_DIM``; on the CPU one thread runs a block whatever its size, so only
 a GPU tells them apart).  Writes ``docs/bench/band_<device>.json`` (``--out``).
 """
@@ -20,16 +22,17 @@ import numpy as np
 import warp as wp
 
 from tools.common import BENCH, median_time, run_header, study_parser, write_json
-from warpmask.kernels import band_solve as band_kernels
-from warpmask.sim.band import BLOCK_DIM, random_band
+from warpmask.sim.band import BLOCK_DIM, BandMethod, band_method, factor_band, random_band, solve_factored
 
 
-def measure(device: str, batch_sizes, slices: int, size: int, repeat: int, block_dim: int = BLOCK_DIM) -> list[dict]:
+def measure(
+    device: str, batch_sizes, slices: int, size: int, repeat: int, block_dim: int = BLOCK_DIM, method=BandMethod.AUTO
+) -> list[dict]:
     rng = np.random.default_rng(0)
     dense, diagonal, upper, seam = (a[0] for a in random_band(rng, 1, slices, size))
     rhs = rng.normal(size=(slices, size, 1))
     expected = np.linalg.solve(dense, rhs.reshape(-1))
-    factor, solve = band_kernels.factor_kernel(size), band_kernels.solve_kernel(size)
+    method = band_method(method, device)
     rows = []
     for d in batch_sizes:
 
@@ -39,34 +42,23 @@ def measure(device: str, batch_sizes, slices: int, size: int, repeat: int, block
 
         running = wp.ones(d, dtype=wp.int32, device=device)
         diag, up, sm, b = array(diagonal), array(upper), array(seam), array(rhs)
-        lower, sub, row = (array(None, (d, slices, size, size)) for _ in range(3))
-        forward, x = array(None, (d, slices + 1, size, 1)), array(None, (d, slices, size, 1))
+        lower, *blocks = (array(None, (d, slices, size, size)) for _ in range(3))
+        x = array(None, (d, slices, size, 1))
 
-        def run_factor():
-            wp.launch_tiled(
-                factor,
-                dim=[d],
-                inputs=[running, diag, up, sm],
-                outputs=[lower, sub, row],
-                block_dim=block_dim,
-                device=device,
-            )
+        def run_factor():  # as BandFactor.factor: the diagonal blocks copied in, then factored in place
+            wp.copy(lower, diag)
+            factor_band(method, running, lower, up, sm, blocks, block_dim=block_dim)
 
-        def run_solve():
-            wp.launch_tiled(
-                solve,
-                dim=[d],
-                inputs=[running, lower, sub, row, b],
-                outputs=[forward, x],
-                block_dim=block_dim,
-                device=device,
-            )
+        def run_solve():  # as BandFactor.solve: the right-hand side copied in, then solved in place
+            wp.copy(x, b)
+            solve_factored(method, running, lower, blocks, x, block_dim=block_dim)
 
         factor_s = median_time(run_factor, repeat)
         solve_s = median_time(run_solve, repeat)
         got = x.numpy()[0].reshape(-1)
         rows.append(
             {
+                "method": method.value,
                 "block_dim": block_dim,
                 "designs": d,
                 "factor_s": factor_s,
@@ -88,6 +80,13 @@ def main(argv=None, prog=None) -> int:
     parser.add_argument("--slices", type=int, default=50)
     parser.add_argument("--unknowns", type=int, default=60)
     parser.add_argument("--block-dims", type=int, nargs="+", default=[BLOCK_DIM])
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        type=BandMethod,
+        default=[BandMethod.AUTO],
+        help="serial, cyclic-reduction or auto (the device's), each timed in the same run",
+    )
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
@@ -95,8 +94,9 @@ def main(argv=None, prog=None) -> int:
     header = run_header(args.device, slices=args.slices, unknowns=args.unknowns, block_dim=BLOCK_DIM)
     rows = [
         row
+        for method in args.methods
         for block_dim in args.block_dims
-        for row in measure(args.device, args.batch_sizes, args.slices, args.unknowns, args.repeat, block_dim)
+        for row in measure(args.device, args.batch_sizes, args.slices, args.unknowns, args.repeat, block_dim, method)
     ]
     out = args.out or BENCH / f"band_{args.device.replace(':', '')}.json"
     write_json(out, {"header": header, "result": rows})

@@ -34,6 +34,7 @@ def fit_variants(scene, device: str, repeat: int) -> list:
 
     from warpmask.commands.fit import solver_settings
     from warpmask.commands.placement import setup_scene
+    from warpmask.sim.band import BandMethod
     from warpmask.sim.counters import count_device_work
     from warpmask.sim.material import ElasticHessian, MaterialModel
     from warpmask.sim.solver import Preconditioner, SolverQuasiStatic
@@ -53,6 +54,8 @@ def fit_variants(scene, device: str, repeat: int) -> list:
             replace(base, hessian=ElasticHessian.EXACT),
         ),
         ("block-Jacobi PCG", scene.material, replace(base, preconditioner=Preconditioner.BLOCK_JACOBI)),
+        ("band by the serial walk", scene.material, replace(base, band_method=BandMethod.SERIAL)),
+        ("band by cyclic reduction", scene.material, replace(base, band_method=BandMethod.CYCLIC_REDUCTION)),
         ("Newton control on the host", scene.material, replace(base, device_control=False)),
         (
             "line search: every trial at once",

@@ -53,9 +53,11 @@ class KernelModule:
         return sum(bool((options | k.options).get("enable_backward", True)) for k in self.module.kernels.values())
 
 
-def kernel_modules(band_unknowns: int | None = None) -> list[KernelModule]:
-    """Every Warp module of ``warpmask.kernels`` in name order, then the band's factor and solve
-    tile kernels for slices of ``band_unknowns`` (default: :func:`default_band_unknowns`)."""
+def kernel_modules(band_unknowns: int | None = None, *, gpu: bool | None = None) -> list[KernelModule]:
+    """Every Warp module of ``warpmask.kernels`` in name order, then the band's tile kernels for
+    slices of ``band_unknowns`` (default: :func:`default_band_unknowns`): the serial walk's and
+    the cyclic reduction's modules, or with ``gpu`` only the one ``BandMethod.AUTO`` runs there
+    (the cyclic reduction on a GPU, the serial walk on the CPU)."""
     import warpmask.kernels as kernels
     from warpmask.kernels import band_solve
     from warpmask.sim.band import BLOCK_DIM
@@ -69,9 +71,13 @@ def kernel_modules(band_unknowns: int | None = None) -> list[KernelModule]:
             found.append(KernelModule(label=name, module=module))
     taped = band_solve.band_stiffness_taped_kernel.module  # a module of its own: tape gradients only
     found.append(KernelModule(label="band stiffness on a tape", module=taped))
-    for label, tiled in (("band factor", band_solve.factor_kernel), ("band solve", band_solve.solve_kernel)):
-        module = tiled(band_unknowns).module
-        found.append(KernelModule(label=f"{label} tiles (B = {band_unknowns})", module=module, block_dim=BLOCK_DIM))
+    tiles = {False: ("serial", band_solve.serial_kernels), True: ("reduction", band_solve.reduction_kernels)}
+    for on_gpu in (False, True) if gpu is None else (gpu,):
+        label, kernels_of = tiles[on_gpu]
+        module = kernels_of(band_unknowns)[0].module
+        found.append(
+            KernelModule(label=f"band {label} tiles (B = {band_unknowns})", module=module, block_dim=BLOCK_DIM)
+        )
     return found
 
 

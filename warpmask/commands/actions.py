@@ -307,7 +307,8 @@ def kernels_command(args) -> int:
     cache = wp.config.kernel_cache_dir
     for name, target in targets:
         total = 0.0
-        for entry in prebuild.kernel_modules(args.band_unknowns):
+        gpu = "arch" in target or wp.get_device(args.device).is_cuda
+        for entry in prebuild.kernel_modules(args.band_unknowns, gpu=gpu):
             seconds = prebuild.build(entry, **target)
             total += seconds
             if not args.quiet:

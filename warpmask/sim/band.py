@@ -2,9 +2,10 @@
 
 Each t-slice of the shell couples only to its two neighbours, so K + C (C the contact blocks) is
 block cyclic tridiagonal in the slices (``kernels/band_solve.py``).  :class:`BandFactor` assembles
-K's band once per rest shape, factors K + C once per Newton step (a block Cholesky, one thread
-block per design) and solves with the factor: the Newton step of the linear model is then exact,
-with no PCG iteration.  The Neo-Hookean model's projected Hessian H+(x) is assembled into a band
+K's band once per rest shape, factors K + C once per Newton step (a block Cholesky by the
+:class:`BandMethod` of the solver's settings: the serial walk on the CPU, cyclic reduction on a
+GPU) and solves with the factor: the Newton step of the linear model is then exact, with no PCG
+iteration.  The Neo-Hookean model's projected Hessian H+(x) is assembled into a band
 of its own every Newton step and factored the same way (an exact step again); for its exact
 Hessian the factor of K + C preconditions the PCG.
 
@@ -13,6 +14,7 @@ Shapes: D designs, S slices, P free nodes a slice, B = 3P unknowns a slice; bloc
 
 from __future__ import annotations
 
+import enum
 import functools
 
 import numpy as np
@@ -28,6 +30,15 @@ BAND_MAX_UNKNOWNS = 64
 # 1.8x faster than 64 for one design and 1.9x for 256 designs, 256 threads slower than 128
 # (docs/bench/band_block_dims_h200.json); on the CPU one thread runs a block whatever its size.
 BLOCK_DIM = 128
+
+
+class BandMethod(enum.Enum):
+    """How a design's band is factored and solved (``kernels/band_solve.py``); both give the
+    same factor to round-off."""
+
+    AUTO = "auto"  # the cyclic reduction on a GPU, the serial walk on the CPU
+    SERIAL = "serial"  # one thread block walks the S slices in order: fewest loads, one launch
+    CYCLIC_REDUCTION = "cyclic-reduction"  # a level's slices in parallel: ceil(log2 S) levels
 
 
 class BandLayout:
@@ -57,19 +68,20 @@ def band_fits(topology) -> bool:
 
 
 @functools.cache
-def band_check(device: str, unknowns: int) -> str | None:
-    """None where the band's kernels factor and solve a random periodic band of 4 slices of
-    ``unknowns`` on ``device`` to round-off (against LAPACK); else why not, in one line.
+def band_check(device: str, unknowns: int, method: BandMethod) -> str | None:
+    """None where the band's kernels (by ``method``, not AUTO) factor and solve a random periodic
+    band of 5 slices of ``unknowns`` on ``device`` to round-off (against LAPACK); else why not, in
+    one line.
 
     A solver checks once per device and slice size before it relies on the band: a device on
     which the tile kernels do not build, launch or agree falls back to the block-Jacobi PCG
     instead of returning wrong steps.
     """
     rng = np.random.default_rng(0)
-    dense, diagonal, upper, seam = random_band(rng, 1, 4, unknowns)
-    rhs = rng.normal(size=(1, 4, unknowns, 1))
+    dense, diagonal, upper, seam = random_band(rng, 1, 5, unknowns)  # 5: odd and even levels
+    rhs = rng.normal(size=(1, 5, unknowns, 1))
     try:
-        x = solve_band(device, diagonal, upper, seam, rhs)[0]
+        x = solve_band(device, diagonal, upper, seam, rhs, method=method)[0]
     except Exception as error:  # any failure to build or launch them means: do not use them here
         return f"the band kernels failed on {device}: {type(error).__name__}: {str(error).splitlines()[0]}"
     expected = np.linalg.solve(dense[0], rhs.reshape(-1))
@@ -101,36 +113,79 @@ def random_band(rng, designs: int, slices: int, size: int, *, indefinite=()):
     return dense, diagonal, upper, dense[:, block(0), block(slices - 1)]
 
 
-def solve_band(device, diagonal, upper, seam, rhs, running=None):
+def solve_band(device, diagonal, upper, seam, rhs, running=None, method: BandMethod = BandMethod.AUTO):
     """Factor and solve bands given as NumPy blocks ((D, S, B, B), (D, S, B, B), (D, B, B),
-    (D, S, B, 1)) with the band's kernels on ``device``: x (D, S, B, 1) and per design (D,) 1 where
-    it is running and its factor is finite and positive (``kernels/band_solve.py``'s
-    ``finite_kernel``), else 0."""
-    designs, slices, size, _ = diagonal.shape
+    (D, S, B, 1)) with the band's kernels on ``device`` (by ``method``): x (D, S, B, 1; zero for a
+    design not running) and per design (D,) 1 where it is running and its factor is finite and
+    positive (``kernels/band_solve.py``'s ``finite_kernel``), else 0."""
+    designs = diagonal.shape[0]
     f = lambda a: wp.array(np.ascontiguousarray(a), dtype=wp.float64, device=device)  # noqa: E731
     run = np.ones(designs, dtype=bool) if running is None else np.asarray(running, dtype=bool)
     run = wp.array(run.astype(np.int32), dtype=wp.int32, device=device)
-    lower, sub, row = (f(np.zeros_like(diagonal)) for _ in range(3))
-    wp.launch_tiled(
-        band_kernels.factor_kernel(size),
-        dim=[designs],
-        inputs=[run, f(diagonal), f(upper), f(seam)],
-        outputs=[lower, sub, row],
-        block_dim=BLOCK_DIM,
-        device=device,
-    )
-    forward, x = f(np.zeros((designs, slices + 1, size, 1))), f(np.zeros((designs, slices, size, 1)))
-    wp.launch_tiled(
-        band_kernels.solve_kernel(size),
-        dim=[designs],
-        inputs=[run, lower, sub, row, f(rhs)],
-        outputs=[forward, x],
-        block_dim=BLOCK_DIM,
-        device=device,
-    )
+    method = band_method(method, device)
+    lower, blocks, x = f(diagonal), (f(np.zeros_like(diagonal)), f(np.zeros_like(diagonal))), f(rhs)
+    factor_band(method, run, lower, f(upper), f(seam), blocks)
+    solve_factored(method, run, lower, blocks, x)
     finite = wp.ones(designs, dtype=wp.int32, device=device)
     wp.launch(band_kernels.finite_kernel, dim=lower.shape[:3], inputs=[run, lower], outputs=[finite], device=device)
-    return x.numpy(), finite.numpy()
+    return np.where(run.numpy()[:, None, None, None] != 0, x.numpy(), 0.0), finite.numpy()
+
+
+def band_method(method: BandMethod, device) -> BandMethod:
+    """The method that runs for ``method`` on ``device``: AUTO is the cyclic reduction on a GPU
+    and the serial walk on the CPU."""
+    if method is not BandMethod.AUTO:
+        return method
+    return BandMethod.CYCLIC_REDUCTION if wp.get_device(device).is_cuda else BandMethod.SERIAL
+
+
+def factor_band(method: BandMethod, running, lower, upper, seam, blocks, *, block_dim=BLOCK_DIM, record_tape=True):
+    """Factor the cyclic band M of every running design in place (``kernels/band_solve.py``):
+    ``lower`` (D, S, B, B) holds M's diagonal blocks in and every slice's Cholesky factor L_j
+    out; ``upper`` (D, S, B, B) and ``seam`` (D, B, B) M's other blocks; ``blocks`` the method's
+    two (D, S, B, B) blocks of the factor (SERIAL: L's sub-diagonal and last-row blocks;
+    CYCLIC_REDUCTION: W_l, and W_r with the couplings written in first).  The serial walk is one
+    launch; the cyclic reduction two a level (``ceil(log2 S)`` levels) and one for the last slice."""
+    designs, slices, size = lower.shape[:3]
+    launch = functools.partial(wp.launch_tiled, block_dim=block_dim, device=lower.device, record_tape=record_tape)
+    if method is BandMethod.SERIAL:
+        serial = band_kernels.serial_kernels(size).factor
+        launch(serial, dim=[designs], inputs=[running, upper, seam], outputs=[lower, *blocks])
+        return
+    kernels, (left, coupling) = band_kernels.reduction_kernels(size), blocks
+    wp.launch(
+        band_kernels.band_coupling_kernel,
+        dim=lower.shape[:3],
+        inputs=[upper, seam],
+        outputs=[coupling],
+        device=lower.device,
+        record_tape=record_tape,
+    )
+    for stride, count in band_kernels.reduction_levels(slices):
+        level = [running, stride, count]
+        launch(kernels.eliminate, dim=[designs, count // 2], inputs=level, outputs=[lower, left, coupling])
+        launch(kernels.update, dim=[designs, (count + 1) // 2], inputs=[*level, left], outputs=[lower, coupling])
+    launch(kernels.last, dim=[designs], inputs=[running, coupling], outputs=[lower])
+
+
+def solve_factored(method: BandMethod, running, lower, blocks, x, *, block_dim=BLOCK_DIM, record_tape=True):
+    """x <- M^-1 x in place (``x`` (D, S, B, 1), b in, x out) for the running designs, with the
+    factor :func:`factor_band` left in ``lower`` and ``blocks`` by the same ``method``: one
+    launch for the serial walk; for the cyclic reduction a launch a level down, one for the last
+    slice and a launch a level back up."""
+    designs, slices, size = lower.shape[:3]
+    launch = functools.partial(wp.launch_tiled, block_dim=block_dim, device=lower.device, record_tape=record_tape)
+    if method is BandMethod.SERIAL:
+        serial = band_kernels.serial_kernels(size).solve
+        launch(serial, dim=[designs], inputs=[running, lower, *blocks], outputs=[x])
+        return
+    kernels, factor = band_kernels.reduction_kernels(size), [lower, *blocks]
+    levels = band_kernels.reduction_levels(slices)
+    for stride, count in levels:
+        launch(kernels.forward, dim=[designs, (count + 1) // 2], inputs=[running, stride, count, *factor], outputs=[x])
+    launch(kernels.solve_last, dim=[designs], inputs=[running, lower], outputs=[x])
+    for stride, count in reversed(levels):
+        launch(kernels.backward, dim=[designs, count // 2], inputs=[running, stride, count, *factor], outputs=[x])
 
 
 def slice_unknowns(topology) -> int:
@@ -163,8 +218,9 @@ class BandFactor:
     """K's band for one rest shape of a solver, and the factor of K + C (preallocated buffers).
 
     ``diagonal`` (D, S, B, B) K's diagonal blocks, ``upper`` (D, S, B, B) K[j, j+1] (j < S-1),
-    ``seam`` (D, B, B) K[0, S-1]; the factor's ``lower``, ``sub`` and ``row`` as in
-    ``kernels/band_solve.py``.
+    ``seam`` (D, B, B) K[0, S-1]; the factor's ``lower`` and ``blocks`` (D, S, B, B) as
+    :func:`factor_band` leaves them by the solver's ``band_method`` (``method``, resolved for the
+    device); ``x`` (D, S, B, 1) a solve's right-hand side and solution.
     """
 
     def __init__(self, solver, layout: BandLayout):
@@ -173,15 +229,12 @@ class BandFactor:
         self.device = m.device
         d, s, b = m.design_count, layout.slices, layout.unknowns
         blocks = lambda: wp.zeros((d, s, b, b), dtype=wp.float64, device=m.device)  # noqa: E731
-        self.diagonal, self.upper, self.shifted = blocks(), blocks(), blocks()
+        self.diagonal, self.upper = blocks(), blocks()
         self.seam = wp.zeros((d, b, b), dtype=wp.float64, device=m.device)
-        self.lower, self.sub, self.row = blocks(), blocks(), blocks()
-        self.rhs = wp.zeros((d, s, b, 1), dtype=wp.float64, device=m.device)
-        self.forward = wp.zeros((d, s + 1, b, 1), dtype=wp.float64, device=m.device)  # index 0 stays zero
+        self.method = band_method(solver.settings.band_method, m.device)
+        self.lower, self.blocks = blocks(), (blocks(), blocks())
         self.x = wp.zeros((d, s, b, 1), dtype=wp.float64, device=m.device)
         self._projected = None  # (diagonal, upper, seam) of H+(x), allocated at first use
-        self._factor = band_kernels.factor_kernel(b)
-        self._solve = band_kernels.solve_kernel(b)
         assemble_stiffness(solver, layout, self.diagonal, self.upper, self.seam)
 
     def assemble_projected(self, solver, x: wp.array) -> None:
@@ -209,21 +262,15 @@ class BandFactor:
         not positive definite gets a non-finite factor, so a non-finite solve."""
         layout = self.layout
         diagonal, upper, seam = self._projected if projected else (self.diagonal, self.upper, self.seam)
+        dims = self.lower.shape[:3]
         wp.launch(
             band_kernels.band_diagonal_kernel,
-            dim=self.shifted.shape[:3],
+            dim=dims,
             inputs=[diagonal, contact_block, layout.slice_nodes],
-            outputs=[self.shifted],
+            outputs=[self.lower],
             device=self.device,
         )
-        wp.launch_tiled(
-            self._factor,
-            dim=[self.shifted.shape[0]],
-            inputs=[running, self.shifted, upper, seam],
-            outputs=[self.lower, self.sub, self.row],
-            block_dim=BLOCK_DIM,
-            device=self.device,
-        )
+        factor_band(self.method, running, self.lower, upper, seam, self.blocks)
 
     def solve(self, r: wp.array, out: wp.array, running: wp.array) -> None:
         """``out`` = (K + C)^-1 ``r`` on the free nodes for the designs with ``running[d] != 0``
@@ -232,16 +279,9 @@ class BandFactor:
         layout = self.layout
         dims = (r.shape[0], layout.slices, layout.nodes_per_slice)
         wp.launch(
-            band_kernels.gather_kernel, dim=dims, inputs=[layout.slice_nodes, r], outputs=[self.rhs], device=self.device
+            band_kernels.gather_kernel, dim=dims, inputs=[layout.slice_nodes, r], outputs=[self.x], device=self.device
         )
-        wp.launch_tiled(
-            self._solve,
-            dim=[r.shape[0]],
-            inputs=[running, self.lower, self.sub, self.row, self.rhs],
-            outputs=[self.forward, self.x],
-            block_dim=BLOCK_DIM,
-            device=self.device,
-        )
+        solve_factored(self.method, running, self.lower, self.blocks, self.x)
         wp.launch(
             band_kernels.scatter_kernel,
             dim=dims,

@@ -21,7 +21,7 @@ from __future__ import annotations
 import warp as wp
 
 from warpmask.kernels import band_solve as band_kernels
-from warpmask.sim.band import BLOCK_DIM, BandLayout, assemble_stiffness
+from warpmask.sim.band import BandLayout, assemble_stiffness, band_method, factor_band, solve_factored
 
 
 class TapedBand:
@@ -40,8 +40,7 @@ class TapedBand:
         self.upper = solver._zeros(wp.float64, self.shape)
         self.seam = solver._zeros(wp.float64, (d, b, b))
         self.running = wp.ones(d, dtype=wp.int32, device=m.device)
-        self._factor = band_kernels.factor_kernel(b)
-        self._solve = band_kernels.solve_kernel(b)
+        self.method = band_method(solver.settings.band_method, m.device)
         assemble_stiffness(solver, layout, self.diagonal, self.upper, self.seam, taped=solver._grad)
 
     def solve(self, contact_block: wp.array, r: wp.array, tape: wp.Tape | None) -> wp.array:
@@ -53,49 +52,27 @@ class TapedBand:
         dims = (d, s, layout.nodes_per_slice)
         rhs, x = zeros(wp.float64, (d, s, b, 1)), zeros(wp.float64, (d, s, b, 1))
         shifted = zeros(wp.float64, self.shape)
-        # The factor's and the forward substitution's buffers: no gradient (not differentiated).
-        lower, sub, row = (wp.zeros(self.shape, dtype=wp.float64, device=dev) for _ in range(3))
-        forward = wp.zeros((d, s + 1, b, 1), dtype=wp.float64, device=dev)
-        self.solver.allocated_bytes += 3 * lower.capacity + forward.capacity
-        wp.launch(band_kernels.gather_kernel, dim=dims, inputs=[layout.slice_nodes, r], outputs=[rhs], device=dev)
+        # The factor's buffers: no gradient (not differentiated).
+        lower, *blocks = (wp.zeros(self.shape, dtype=wp.float64, device=dev) for _ in range(3))
+        self.solver.allocated_bytes += 3 * lower.capacity
+        gather, diagonal = band_kernels.gather_kernel, band_kernels.band_diagonal_kernel
+        wp.launch(gather, dim=dims, inputs=[layout.slice_nodes, r], outputs=[rhs], device=dev)
+        diagonal_inputs = [self.diagonal, contact_block, layout.slice_nodes]
+        wp.launch(diagonal, dim=shifted.shape[:3], inputs=diagonal_inputs, outputs=[shifted], device=dev)
+        # The same blocks and right-hand side again, off the tape, for the factor and the solve to
+        # work on in place (the tape's rhs and shifted keep their values for the backward pass).
+        wp.launch(gather, dim=dims, inputs=[layout.slice_nodes, r], outputs=[x], device=dev, record_tape=False)
         wp.launch(
-            band_kernels.band_diagonal_kernel,
-            dim=shifted.shape[:3],
-            inputs=[self.diagonal, contact_block, layout.slice_nodes],
-            outputs=[shifted],
-            device=dev,
+            diagonal, dim=shifted.shape[:3], inputs=diagonal_inputs, outputs=[lower], device=dev, record_tape=False
         )
-        wp.launch_tiled(
-            self._factor,
-            dim=[d],
-            inputs=[self.running, shifted, self.upper, self.seam],
-            outputs=[lower, sub, row],
-            block_dim=BLOCK_DIM,
-            device=dev,
-            record_tape=False,
-        )
-        wp.launch_tiled(
-            self._solve,
-            dim=[d],
-            inputs=[self.running, lower, sub, row, rhs],
-            outputs=[forward, x],
-            block_dim=BLOCK_DIM,
-            device=dev,
-            record_tape=False,
-        )
+        factor_band(self.method, self.running, lower, self.upper, self.seam, blocks, record_tape=False)
+        factor = (self.method, self.running, lower, blocks)
+        solve_factored(*factor, x, record_tape=False)
         if tape is not None:
 
             def backward():
-                rhs_bar = wp.zeros_like(rhs, requires_grad=False)
-                wp.launch_tiled(
-                    self._solve,
-                    dim=[d],
-                    inputs=[self.running, lower, sub, row, x.grad],
-                    outputs=[wp.zeros_like(forward), rhs_bar],
-                    block_dim=BLOCK_DIM,
-                    device=dev,
-                    record_tape=False,
-                )
+                rhs_bar = wp.clone(x.grad, requires_grad=False)
+                solve_factored(*factor, rhs_bar, record_tape=False)
                 wp.launch(
                     band_kernels.band_matrix_grad_kernel,
                     dim=(d, s, b),

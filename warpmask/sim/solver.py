@@ -40,7 +40,15 @@ from warpmask.kernels import newton_control as control_kernels
 from warpmask.kernels import pcg as pcg_kernels
 from warpmask.kernels import pressure as pressure_kernels
 from warpmask.sim import ladder
-from warpmask.sim.band import BAND_MAX_UNKNOWNS, BandLayout, band_check, band_fits, slice_unknowns
+from warpmask.sim.band import (
+    BAND_MAX_UNKNOWNS,
+    BandLayout,
+    BandMethod,
+    band_check,
+    band_fits,
+    band_method,
+    slice_unknowns,
+)
 from warpmask.sim.band_tape import TapedBand
 from warpmask.sim.contact import Contact, ContactBlock
 from warpmask.sim.device_newton import DeviceNewton, NewtonControl
@@ -110,6 +118,9 @@ class SolverSettings:
     does a fixed-iteration solve: the band's exact steps (recorded on a tape with their own
     backward pass, :mod:`warpmask.sim.band_tape`) unless it is ``BLOCK_JACOBI`` or the band does
     not fit; a plain tet mesh always uses the block-Jacobi PCG.
+    A band is factored by ``band_method`` (:class:`~warpmask.sim.band.BandMethod`; AUTO: the
+    cyclic reduction on a GPU, whose levels run a design's slices in parallel, and the serial
+    walk on the CPU, whose one thread a block makes the walk the cheaper; the same factor).
     With ``device_control``, a tolerance solve of the linear material decides on the device
     (:mod:`warpmask.sim.device_newton`: the same steps, band or PCG, with no read-back per step,
     one graph where graphs are on); off, or for the Neo-Hookean model or on a tape, the host loop
@@ -143,6 +154,7 @@ class SolverSettings:
     exact_below: float = 1e-2
     cuda_graphs: bool = True
     preconditioner: Preconditioner = Preconditioner.AUTO
+    band_method: BandMethod = BandMethod.AUTO
     device_control: bool = True
     ladder: bool = True
 
@@ -229,7 +241,11 @@ class SolverQuasiStatic:
                         f"preconditioner 'band' needs at least 3 t-slices and at most {BAND_MAX_UNKNOWNS} unknowns "
                         f"a slice (this shell: {model.topology.resolution}); use 'auto' or 'block-jacobi'"
                     )
-            elif (problem := band_check(str(wp.get_device(dev)), slice_unknowns(model.topology))) is None:
+            elif (
+                problem := band_check(
+                    str(wp.get_device(dev)), slice_unknowns(model.topology), band_method(settings.band_method, dev)
+                )
+            ) is None:
                 self.band = BandLayout(model.topology, dev)
             elif asked:
                 raise ValueError(f"preconditioner 'band': {problem}; use 'auto' or 'block-jacobi'")
