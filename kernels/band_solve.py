@@ -28,14 +28,15 @@ Two ways to factor it, the same factor to round-off (``warpmask.sim.band.BandMet
 
   with R_j = M[j, next(j)] the cycle's couplings; ceil(log2 S) levels leave slice 0 with a
   coupling onto itself (L_0 L_0^T = D_0 + R_0 + R_0^T).  About the same flops as the walk, but
-  a level's slices are thread blocks of one launch: 2 launches a level to factor, 2 a level
-  and one to solve, each slice of every design in parallel.
+  a level's slices are thread blocks of one launch: 2 launches a level and one to factor, 3 a
+  level and one to solve (the eliminated slices' forward substitution, the kept slices' update,
+  and on the way back the eliminated slices' x), each slice of every design in parallel.
 
 Arrays (float64, a leading design axis D): band blocks (D, S, B, B) [N/mm]; both methods work in
 place: ``lower`` holds M's diagonal blocks in and every slice's L_j out, and a solve's vector
 (D, S, B, 1) b in and x out [N] then [mm].  The serial walk's ``sub`` and ``row`` hold L[j+1, j]
-and L[S-1, j] (stored transposed) at index j + 1; the reduction's ``left`` and ``coupling`` hold
-W_l and W_r at the slice eliminated (``coupling`` the R_j before).
+and L[S-1, j] (stored transposed) at index j + 1; the reduction's ``w`` (D, S, B, 2B) holds
+[W_l | W_r] of a slice once eliminated ([. | R_j] before).
 ``slice_nodes`` (S, P) names the node of every slot, ``node_slot`` (N,) the slot of every node
 (-1 for a fixed node) and ``node_slice`` (N,) its slice.  A block that is not positive definite
 (exact contact blocks far from the equilibrium) gives NaNs, which the caller detects.
@@ -328,13 +329,14 @@ def reduction_levels(slices: int) -> list[tuple[int, int]]:
 
 
 class ReductionKernels(NamedTuple):
-    """The tile kernels of one slice size (one Warp module): the factor's ``eliminate`` and
-    ``update`` per level and ``last``; the solve's ``forward`` per level, ``solve_last`` and
-    ``backward`` per level in reverse."""
+    """The cyclic reduction's tile kernels of one slice size (one Warp module): the factor's
+    ``eliminate`` and ``update`` per level and ``last``; the solve's ``substitute`` and
+    ``forward`` per level, ``solve_last``, and ``backward`` per level in reverse."""
 
     eliminate: wp.Kernel
     update: wp.Kernel
     last: wp.Kernel
+    substitute: wp.Kernel
     forward: wp.Kernel
     solve_last: wp.Kernel
     backward: wp.Kernel
@@ -345,9 +347,14 @@ def reduction_kernels(unknowns: int) -> ReductionKernels:
     """The cyclic reduction's tile kernels for slices of ``unknowns``, one module of their own
     (never taped: TapedBand solves its adjoint).  Each thread block handles one slice of one
     design; a level's slices are independent, so one design's factor takes a launch pair per
-    level (log2 S of them) instead of a walk of S steps in one thread block."""
-    size = unknowns
-    module = f"warpmask.kernels.band_reduction_{size}"
+    level (ceil(log2 S) of them) instead of a walk of S steps in one thread block.
+
+    ``w`` (D, S, B, 2B) holds a slice's [W_l | W_r] once it is eliminated and [. | R_j] while it
+    is in the cycle: one triangular solve gives both W of a slice.  The solve first replaces an
+    eliminated slice's b_e by y_e = L_e^-1 b_e (``substitute``), so that the kept slices'
+    update and the way back need no other forward substitution."""
+    size, double = unknowns, 2 * unknowns  # tile shapes are compile-time constants
+    module = f"warpmask.kernels.band_reduction_{size}"  # offset (0, size): W_r and R_j in a slice's ``w``
 
     @wp.func
     def neighbours(p: int, stride: int, count: int):
@@ -376,12 +383,11 @@ def reduction_kernels(unknowns: int) -> ReductionKernels:
         running: wp.array(dtype=wp.int32),
         stride: int,
         count: int,
-        # Outputs (lower: D_e in, L_e out; coupling: R_e in, W_r out):
+        # Outputs (lower: D_e in, L_e out; w: [. | R_e] in, [W_l | W_r] out):
         lower: wp.array4d(dtype=wp.float64),
-        left_out: wp.array4d(dtype=wp.float64),
-        coupling: wp.array4d(dtype=wp.float64),
+        w: wp.array4d(dtype=wp.float64),
     ):
-        """Slice e at an odd position: L_e L_e^T = D_e, W_l = L_e^-1 R_l^T, W_r = L_e^-1 R_e."""
+        """Slice e at an odd position: L_e L_e^T = D_e, [W_l | W_r] = L_e^-1 [R_l^T | R_e]."""
         d, k = wp.tid()
         if running[d] == 0:
             return
@@ -391,13 +397,12 @@ def reduction_kernels(unknowns: int) -> ReductionKernels:
         g = wp.tile_load(lower[d, e], shape=(size, size), storage="shared")
         wp.tile_cholesky_inplace(g)
         wp.tile_store(lower[d, e], g)
-        w = wp.tile_zeros(shape=(size, size), dtype=wp.float64, storage="shared")
-        wp.tile_assign(w, wp.tile_transpose(wp.tile_load(coupling[d, left], shape=(size, size), storage="shared")))
-        wp.tile_lower_solve_inplace(g, w)
-        wp.tile_store(left_out[d, e], w)
-        r = wp.tile_load(coupling[d, e], shape=(size, size), storage="shared")
-        wp.tile_lower_solve_inplace(g, r)
-        wp.tile_store(coupling[d, e], r)
+        rhs = wp.tile_zeros(shape=(size, double), dtype=wp.float64, storage="shared")
+        r_left = wp.tile_load(w[d, left], shape=(size, size), offset=(0, size), storage="shared")
+        wp.tile_assign(rhs, wp.tile_transpose(r_left))
+        wp.tile_assign(rhs, wp.tile_load(w[d, e], shape=(size, size), offset=(0, size)), offset=(0, size))
+        wp.tile_lower_solve_inplace(g, rhs)
+        wp.tile_store(w[d, e], rhs)
 
     @wp.kernel(module=module, enable_backward=False)
     def update_kernel(
@@ -405,10 +410,9 @@ def reduction_kernels(unknowns: int) -> ReductionKernels:
         running: wp.array(dtype=wp.int32),
         stride: int,
         count: int,
-        left: wp.array4d(dtype=wp.float64),
-        # Outputs (lower: D_i; coupling: W_r of the eliminated slices in, R_i' out):
+        # Outputs (lower: D_i; w: the eliminated slices' [W_l | W_r] in, R_i' out):
         lower: wp.array4d(dtype=wp.float64),
-        coupling: wp.array4d(dtype=wp.float64),
+        w: wp.array4d(dtype=wp.float64),
     ):
         """Slice i at an even position: the Schur complement of its eliminated neighbours,
         D_i -= W_l(e_r)^T W_l(e_r) + W_r(e_l)^T W_r(e_l), and its coupling to the next slice
@@ -421,21 +425,21 @@ def reduction_kernels(unknowns: int) -> ReductionKernels:
         i = p * stride
         left_slice, right_slice, has_left, has_right = eliminated_neighbours(p, stride, count)
         g = wp.tile_load(lower[d, i], shape=(size, size), storage="shared")
-        a = wp.tile_load(left[d, right_slice], shape=(size, size), storage="shared")
+        a = wp.tile_load(w[d, right_slice], shape=(size, size), storage="shared")  # W_l(e_r)
         wp.tile_matmul(wp.tile_transpose(a), a, g, alpha=-has_right, beta=wp.float64(1.0))
-        c = wp.tile_load(coupling[d, left_slice], shape=(size, size), storage="shared")
+        c = wp.tile_load(w[d, left_slice], shape=(size, size), offset=(0, size), storage="shared")  # W_r(e_l)
         wp.tile_matmul(wp.tile_transpose(c), c, g, alpha=-has_left, beta=wp.float64(1.0))
         wp.tile_store(lower[d, i], g)
-        b = wp.tile_load(coupling[d, right_slice], shape=(size, size), storage="shared")
-        r = wp.tile_load(coupling[d, i], shape=(size, size), storage="shared")
+        b = wp.tile_load(w[d, right_slice], shape=(size, size), offset=(0, size), storage="shared")  # W_r(e_r)
+        r = wp.tile_load(w[d, i], shape=(size, size), offset=(0, size), storage="shared")
         wp.tile_matmul(wp.tile_transpose(a), b, r, alpha=-has_right, beta=wp.float64(1.0) - has_right)
-        wp.tile_store(coupling[d, i], r)
+        wp.tile_store(w[d, i], r, offset=(0, size))
 
     @wp.kernel(module=module, enable_backward=False)
     def last_kernel(
         # Inputs:
         running: wp.array(dtype=wp.int32),
-        coupling: wp.array4d(dtype=wp.float64),
+        w: wp.array4d(dtype=wp.float64),
         # Outputs:
         lower: wp.array4d(dtype=wp.float64),
     ):
@@ -444,10 +448,28 @@ def reduction_kernels(unknowns: int) -> ReductionKernels:
         if running[d] == 0:
             return
         g = wp.tile_load(lower[d, 0], shape=(size, size), storage="shared")
-        r = wp.tile_load(coupling[d, 0], shape=(size, size), storage="shared")
+        r = wp.tile_load(w[d, 0], shape=(size, size), offset=(0, size), storage="shared")
         wp.tile_assign(g, g + r + wp.tile_transpose(r))
         wp.tile_cholesky_inplace(g)
         wp.tile_store(lower[d, 0], g)
+
+    @wp.kernel(module=module, enable_backward=False)
+    def substitute_kernel(
+        # Inputs:
+        running: wp.array(dtype=wp.int32),
+        stride: int,
+        lower: wp.array4d(dtype=wp.float64),
+        # Outputs (b_e in, y_e out):
+        x: wp.array4d(dtype=wp.float64),
+    ):
+        """Slice e at an odd position: y_e = L_e^-1 b_e."""
+        d, k = wp.tid()
+        if running[d] == 0:
+            return
+        e = (2 * k + 1) * stride
+        v = wp.tile_load(x[d, e], shape=(size, 1), storage="shared")
+        wp.tile_lower_solve_inplace(wp.tile_load(lower[d, e], shape=(size, size), storage="shared"), v)
+        wp.tile_store(x[d, e], v)
 
     @wp.kernel(module=module, enable_backward=False)
     def forward_kernel(
@@ -455,13 +477,11 @@ def reduction_kernels(unknowns: int) -> ReductionKernels:
         running: wp.array(dtype=wp.int32),
         stride: int,
         count: int,
-        lower: wp.array4d(dtype=wp.float64),
-        left: wp.array4d(dtype=wp.float64),
-        coupling: wp.array4d(dtype=wp.float64),
+        w: wp.array4d(dtype=wp.float64),
         # Outputs (b of the slices kept, in place):
         x: wp.array4d(dtype=wp.float64),
     ):
-        """Slice i at an even position: b_i -= W_l(e_r)^T L_er^-1 b_er + W_r(e_l)^T L_el^-1 b_el."""
+        """Slice i at an even position: b_i -= W_l(e_r)^T y_er + W_r(e_l)^T y_el."""
         d, k = wp.tid()
         if running[d] == 0:
             return
@@ -469,13 +489,11 @@ def reduction_kernels(unknowns: int) -> ReductionKernels:
         i = p * stride
         left_slice, right_slice, has_left, has_right = eliminated_neighbours(p, stride, count)
         v = wp.tile_load(x[d, i], shape=(size, 1), storage="shared")
-        y = wp.tile_load(x[d, right_slice], shape=(size, 1), storage="shared")
-        wp.tile_lower_solve_inplace(wp.tile_load(lower[d, right_slice], shape=(size, size), storage="shared"), y)
-        a = wp.tile_load(left[d, right_slice], shape=(size, size), storage="shared")
+        a = wp.tile_load(w[d, right_slice], shape=(size, size), storage="shared")
+        y = wp.tile_load(x[d, right_slice], shape=(size, 1))
         wp.tile_matmul(wp.tile_transpose(a), y, v, alpha=-has_right, beta=wp.float64(1.0))
-        z = wp.tile_load(x[d, left_slice], shape=(size, 1), storage="shared")
-        wp.tile_lower_solve_inplace(wp.tile_load(lower[d, left_slice], shape=(size, size), storage="shared"), z)
-        c = wp.tile_load(coupling[d, left_slice], shape=(size, size), storage="shared")
+        c = wp.tile_load(w[d, left_slice], shape=(size, size), offset=(0, size), storage="shared")
+        z = wp.tile_load(x[d, left_slice], shape=(size, 1))
         wp.tile_matmul(wp.tile_transpose(c), z, v, alpha=-has_left, beta=wp.float64(1.0))
         wp.tile_store(x[d, i], v)
 
@@ -502,40 +520,44 @@ def reduction_kernels(unknowns: int) -> ReductionKernels:
         stride: int,
         count: int,
         lower: wp.array4d(dtype=wp.float64),
-        left: wp.array4d(dtype=wp.float64),
-        coupling: wp.array4d(dtype=wp.float64),
-        # Outputs (b_e in, x_e out):
+        w: wp.array4d(dtype=wp.float64),
+        # Outputs (y_e in, x_e out):
         x: wp.array4d(dtype=wp.float64),
     ):
-        """Slice e at an odd position: x_e = L_e^-T (L_e^-1 b_e - W_l x_l - W_r x_r)."""
+        """Slice e at an odd position: x_e = L_e^-T (y_e - W_l x_l - W_r x_r)."""
         d, k = wp.tid()
         if running[d] == 0:
             return
         p = 2 * k + 1
         e = p * stride
         e_left, e_right = neighbours(p, stride, count)
-        g = wp.tile_load(lower[d, e], shape=(size, size), storage="shared")
         v = wp.tile_load(x[d, e], shape=(size, 1), storage="shared")
-        wp.tile_lower_solve_inplace(g, v)
         wp.tile_matmul(
-            wp.tile_load(left[d, e], shape=(size, size)),
+            wp.tile_load(w[d, e], shape=(size, size)),
             wp.tile_load(x[d, e_left], shape=(size, 1)),
             v,
             alpha=wp.float64(-1.0),
             beta=wp.float64(1.0),
         )
         wp.tile_matmul(
-            wp.tile_load(coupling[d, e], shape=(size, size)),
+            wp.tile_load(w[d, e], shape=(size, size), offset=(0, size)),
             wp.tile_load(x[d, e_right], shape=(size, 1)),
             v,
             alpha=wp.float64(-1.0),
             beta=wp.float64(1.0),
         )
+        g = wp.tile_load(lower[d, e], shape=(size, size), storage="shared")
         wp.tile_upper_solve_inplace(wp.tile_transpose(g), v)
         wp.tile_store(x[d, e], v)
 
     return ReductionKernels(
-        eliminate_kernel, update_kernel, last_kernel, forward_kernel, solve_last_kernel, backward_kernel
+        eliminate_kernel,
+        update_kernel,
+        last_kernel,
+        substitute_kernel,
+        forward_kernel,
+        solve_last_kernel,
+        backward_kernel,
     )
 
 
@@ -545,17 +567,18 @@ def band_coupling_kernel(
     upper: wp.array4d(dtype=wp.float64),
     seam: wp.array3d(dtype=wp.float64),
     # Outputs:
-    coupling_out: wp.array4d(dtype=wp.float64),
+    w_out: wp.array4d(dtype=wp.float64),
 ):
-    """The cycle's couplings R_j = M[j, j+1 mod S]: U_j for j < S-1 and the seam's transpose
-    M[S-1, 0] for the last (one row of a slice a thread)."""
+    """The cycle's couplings R_j = M[j, j+1 mod S] into the right half of the reduction's blocks
+    (D, S, B, 2B): U_j for j < S-1 and the seam's transpose M[S-1, 0] for the last (one row of a
+    slice a thread)."""
     d, s, row = wp.tid()
-    slices = upper.shape[1]
-    for c in range(upper.shape[3]):
+    slices, size = upper.shape[1], upper.shape[3]
+    for c in range(size):
         if s < slices - 1:
-            coupling_out[d, s, row, c] = upper[d, s, row, c]
+            w_out[d, s, row, size + c] = upper[d, s, row, c]
         else:
-            coupling_out[d, s, row, c] = seam[d, c, row]
+            w_out[d, s, row, size + c] = seam[d, c, row]
 
 
 @wp.kernel(enable_backward=False)  # itself a backward pass

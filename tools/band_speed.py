@@ -7,7 +7,8 @@ A random symmetric positive definite periodic block band of the default shell's 
 of 60 unknowns, ``--slices``/``--unknowns``) for every design of a batch; the factor
 (``kernels/band_solve.py``, its diagonal blocks copied in first as ``BandFactor.factor`` does)
 and one solve timed by each of ``--methods`` (``warpmask.sim.band.BandMethod``; wall clock,
-medians of ``--repeat`` after a warm-up, device synchronised), and the solve's relative error
+medians of ``--repeat`` after a warm-up, device synchronised; on a GPU also as replays of a
+captured graph, as a fit's Newton loop runs them), and the solve's relative error
 against ``numpy.linalg.solve`` of the dense matrix for the first design.  ``--block-dims``: the
 threads of the thread block that factors or solves one design, each size timed in the same run (the library's is
 ``warpmask.sim.band.BLOCK_DIM``; on the CPU one thread runs a block whatever its size, so only
@@ -22,7 +23,15 @@ import numpy as np
 import warp as wp
 
 from tools.common import BENCH, median_time, run_header, study_parser, write_json
-from warpmask.sim.band import BLOCK_DIM, BandMethod, band_method, factor_band, random_band, solve_factored
+from warpmask.sim.band import (
+    BLOCK_DIM,
+    BandMethod,
+    band_method,
+    factor_band,
+    factor_blocks,
+    random_band,
+    solve_factored,
+)
 
 
 def measure(
@@ -42,7 +51,7 @@ def measure(
 
         running = wp.ones(d, dtype=wp.int32, device=device)
         diag, up, sm, b = array(diagonal), array(upper), array(seam), array(rhs)
-        lower, *blocks = (array(None, (d, slices, size, size)) for _ in range(3))
+        lower, blocks = array(None, (d, slices, size, size)), factor_blocks(method, d, slices, size, device)
         x = array(None, (d, slices, size, 1))
 
         def run_factor():  # as BandFactor.factor: the diagonal blocks copied in, then factored in place
@@ -55,6 +64,12 @@ def measure(
 
         factor_s = median_time(run_factor, repeat)
         solve_s = median_time(run_solve, repeat)
+        graphs = {}
+        if wp.get_device(device).is_cuda:  # as the fit runs them: inside a captured graph
+            for name, fn in (("factor", run_factor), ("solve", run_solve)):
+                with wp.ScopedCapture(device=device) as capture:
+                    fn()
+                graphs[f"{name}_graph_s"] = median_time(lambda g=capture.graph: wp.capture_launch(g), repeat)
         got = x.numpy()[0].reshape(-1)
         rows.append(
             {
@@ -65,6 +80,7 @@ def measure(
                 "solve_s": solve_s,
                 "factor_per_design_s": factor_s / d,
                 "solve_per_design_s": solve_s / d,
+                **graphs,
                 "relative_error": float(np.linalg.norm(got - expected) / np.linalg.norm(expected)),
                 "designs_agree": bool(np.array_equal(x.numpy()[-1], x.numpy()[0])),
             }

@@ -123,7 +123,8 @@ def solve_band(device, diagonal, upper, seam, rhs, running=None, method: BandMet
     run = np.ones(designs, dtype=bool) if running is None else np.asarray(running, dtype=bool)
     run = wp.array(run.astype(np.int32), dtype=wp.int32, device=device)
     method = band_method(method, device)
-    lower, blocks, x = f(diagonal), (f(np.zeros_like(diagonal)), f(np.zeros_like(diagonal))), f(rhs)
+    lower, x = f(diagonal), f(rhs)
+    blocks = factor_blocks(method, *diagonal.shape[:3], device)
     factor_band(method, run, lower, f(upper), f(seam), blocks)
     solve_factored(method, run, lower, blocks, x)
     finite = wp.ones(designs, dtype=wp.int32, device=device)
@@ -143,8 +144,8 @@ def factor_band(method: BandMethod, running, lower, upper, seam, blocks, *, bloc
     """Factor the cyclic band M of every running design in place (``kernels/band_solve.py``):
     ``lower`` (D, S, B, B) holds M's diagonal blocks in and every slice's Cholesky factor L_j
     out; ``upper`` (D, S, B, B) and ``seam`` (D, B, B) M's other blocks; ``blocks`` the method's
-    two (D, S, B, B) blocks of the factor (SERIAL: L's sub-diagonal and last-row blocks;
-    CYCLIC_REDUCTION: W_l, and W_r with the couplings written in first).  The serial walk is one
+    :func:`factor_blocks` (SERIAL: L's sub-diagonal and last-row blocks; CYCLIC_REDUCTION:
+    [W_l | W_r] a slice, the couplings written in first).  The serial walk is one
     launch; the cyclic reduction two a level (``ceil(log2 S)`` levels) and one for the last slice."""
     designs, slices, size = lower.shape[:3]
     launch = functools.partial(wp.launch_tiled, block_dim=block_dim, device=lower.device, record_tape=record_tape)
@@ -152,40 +153,51 @@ def factor_band(method: BandMethod, running, lower, upper, seam, blocks, *, bloc
         serial = band_kernels.serial_kernels(size).factor
         launch(serial, dim=[designs], inputs=[running, upper, seam], outputs=[lower, *blocks])
         return
-    kernels, (left, coupling) = band_kernels.reduction_kernels(size), blocks
+    kernels, (w,) = band_kernels.reduction_kernels(size), blocks
     wp.launch(
         band_kernels.band_coupling_kernel,
         dim=lower.shape[:3],
         inputs=[upper, seam],
-        outputs=[coupling],
+        outputs=[w],
         device=lower.device,
         record_tape=record_tape,
     )
     for stride, count in band_kernels.reduction_levels(slices):
         level = [running, stride, count]
-        launch(kernels.eliminate, dim=[designs, count // 2], inputs=level, outputs=[lower, left, coupling])
-        launch(kernels.update, dim=[designs, (count + 1) // 2], inputs=[*level, left], outputs=[lower, coupling])
-    launch(kernels.last, dim=[designs], inputs=[running, coupling], outputs=[lower])
+        launch(kernels.eliminate, dim=[designs, count // 2], inputs=level, outputs=[lower, w])
+        launch(kernels.update, dim=[designs, (count + 1) // 2], inputs=level, outputs=[lower, w])
+    launch(kernels.last, dim=[designs], inputs=[running, w], outputs=[lower])
 
 
 def solve_factored(method: BandMethod, running, lower, blocks, x, *, block_dim=BLOCK_DIM, record_tape=True):
     """x <- M^-1 x in place (``x`` (D, S, B, 1), b in, x out) for the running designs, with the
     factor :func:`factor_band` left in ``lower`` and ``blocks`` by the same ``method``: one
-    launch for the serial walk; for the cyclic reduction a launch a level down, one for the last
-    slice and a launch a level back up."""
+    launch for the serial walk; for the cyclic reduction two launches a level down (the
+    eliminated slices' forward substitution, then the kept slices' update), one for the last
+    slice and one a level back up."""
     designs, slices, size = lower.shape[:3]
     launch = functools.partial(wp.launch_tiled, block_dim=block_dim, device=lower.device, record_tape=record_tape)
     if method is BandMethod.SERIAL:
         serial = band_kernels.serial_kernels(size).solve
         launch(serial, dim=[designs], inputs=[running, lower, *blocks], outputs=[x])
         return
-    kernels, factor = band_kernels.reduction_kernels(size), [lower, *blocks]
+    kernels, (w,) = band_kernels.reduction_kernels(size), blocks
     levels = band_kernels.reduction_levels(slices)
     for stride, count in levels:
-        launch(kernels.forward, dim=[designs, (count + 1) // 2], inputs=[running, stride, count, *factor], outputs=[x])
+        launch(kernels.substitute, dim=[designs, count // 2], inputs=[running, stride, lower], outputs=[x])
+        launch(kernels.forward, dim=[designs, (count + 1) // 2], inputs=[running, stride, count, w], outputs=[x])
     launch(kernels.solve_last, dim=[designs], inputs=[running, lower], outputs=[x])
     for stride, count in reversed(levels):
-        launch(kernels.backward, dim=[designs, count // 2], inputs=[running, stride, count, *factor], outputs=[x])
+        launch(kernels.backward, dim=[designs, count // 2], inputs=[running, stride, count, lower, w], outputs=[x])
+
+
+def factor_blocks(method: BandMethod, designs: int, slices: int, size: int, device) -> tuple:
+    """The zeroed blocks of a factor by ``method`` (not AUTO) beside ``lower``: the serial walk's
+    two (D, S, B, B) (L's sub-diagonal and last-row blocks), the reduction's one (D, S, B, 2B)
+    ([W_l | W_r] a slice)."""
+    if method is BandMethod.SERIAL:
+        return tuple(wp.zeros((designs, slices, size, size), dtype=wp.float64, device=device) for _ in range(2))
+    return (wp.zeros((designs, slices, size, 2 * size), dtype=wp.float64, device=device),)
 
 
 def slice_unknowns(topology) -> int:
@@ -232,7 +244,7 @@ class BandFactor:
         self.diagonal, self.upper = blocks(), blocks()
         self.seam = wp.zeros((d, b, b), dtype=wp.float64, device=m.device)
         self.method = band_method(solver.settings.band_method, m.device)
-        self.lower, self.blocks = blocks(), (blocks(), blocks())
+        self.lower, self.blocks = blocks(), factor_blocks(self.method, d, s, b, m.device)
         self.x = wp.zeros((d, s, b, 1), dtype=wp.float64, device=m.device)
         self._projected = None  # (diagonal, upper, seam) of H+(x), allocated at first use
         assemble_stiffness(solver, layout, self.diagonal, self.upper, self.seam)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import warp as wp
 
 from warpmask.kernels import band_solve as band_kernels
-from warpmask.sim.band import BandLayout, assemble_stiffness, band_method, factor_band, solve_factored
+from warpmask.sim.band import BandLayout, assemble_stiffness, band_method, factor_band, factor_blocks, solve_factored
 
 
 class TapedBand:
@@ -53,8 +53,9 @@ class TapedBand:
         rhs, x = zeros(wp.float64, (d, s, b, 1)), zeros(wp.float64, (d, s, b, 1))
         shifted = zeros(wp.float64, self.shape)
         # The factor's buffers: no gradient (not differentiated).
-        lower, *blocks = (wp.zeros(self.shape, dtype=wp.float64, device=dev) for _ in range(3))
-        self.solver.allocated_bytes += 3 * lower.capacity
+        lower = wp.zeros(self.shape, dtype=wp.float64, device=dev)
+        blocks = factor_blocks(self.method, d, s, b, dev)
+        self.solver.allocated_bytes += lower.capacity + sum(block.capacity for block in blocks)
         gather, diagonal = band_kernels.gather_kernel, band_kernels.band_diagonal_kernel
         wp.launch(gather, dim=dims, inputs=[layout.slice_nodes, r], outputs=[rhs], device=dev)
         diagonal_inputs = [self.diagonal, contact_block, layout.slice_nodes]
