@@ -216,12 +216,13 @@ def test_the_band_check_passes_on_the_cpu_and_a_failing_check_falls_back_to_the_
         SolverQuasiStatic(shell, SolverSettings(preconditioner=Preconditioner.BAND))
 
 
-def test_the_taped_band_solve_differentiates_x_equal_m_inverse_b_exactly(shell):
+@pytest.mark.parametrize("method", METHODS)
+def test_the_taped_band_solve_differentiates_x_equal_m_inverse_b_exactly(shell, method):
     """TapedBand's recorded backward pass against the dense derivative of x = M^-1 b: d/db of
     c.x is M^-1 c, and d/dC_n (the contact block of node n, added to K's diagonal) is
     -(M^-1 c)_n x_n^T; K's share reaches the rest positions (checked by central differences)."""
     rng = np.random.default_rng(7)
-    solver = SolverQuasiStatic(shell)
+    solver = SolverQuasiStatic(shell, SolverSettings(band_method=method))
     n = shell.node_count
     free = np.flatnonzero(~shell.topology.fixed)
     blocks = np.zeros((1, n, 3, 3))
