@@ -208,7 +208,7 @@ def test_the_band_check_passes_on_the_cpu_and_a_failing_check_falls_back_to_the_
     import warpmask.sim.solver as solver_module
 
     monkeypatch.setattr(
-        solver_module, "band_check", lambda device, unknowns, method: "the band kernels failed on cpu: test"
+        solver_module, "band_check", lambda device, unknowns, method, block_dim: "the band kernels failed on cpu: test"
     )
     with pytest.warns(RuntimeWarning, match="failed on cpu: test: the solver uses the block-Jacobi PCG"):
         assert SolverQuasiStatic(shell).band is None

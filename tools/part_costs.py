@@ -40,6 +40,7 @@ def fit_variants(scene, device: str, repeat: int) -> list:
     from warpmask.sim.solver import Preconditioner, SolverQuasiStatic
 
     base = solver_settings(scene.solver)
+    cyclic = lambda n: replace(base, band_method=BandMethod.CYCLIC_REDUCTION, band_block_dim=n)  # noqa: E731
     variants = [
         ("default (linear, band solve by auto, graphs)", scene.material, base),
         ("Neo-Hookean, projected-Hessian Newton", replace(scene.material, model=MaterialModel.NEO_HOOKEAN), base),
@@ -56,6 +57,11 @@ def fit_variants(scene, device: str, repeat: int) -> list:
         ("block-Jacobi PCG", scene.material, replace(base, preconditioner=Preconditioner.BLOCK_JACOBI)),
         ("band by the serial walk", scene.material, replace(base, band_method=BandMethod.SERIAL)),
         ("band by cyclic reduction", scene.material, replace(base, band_method=BandMethod.CYCLIC_REDUCTION)),
+        *(
+            (f"band by cyclic reduction, {n} threads a block", scene.material, cyclic(n))
+            for n in (64, 256)
+            if wp.get_device(device).is_cuda  # the CPU runs a block on one thread, whatever its size
+        ),
         ("Newton control on the host", scene.material, replace(base, device_control=False)),
         (
             "line search: every trial at once",

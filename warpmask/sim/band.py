@@ -68,10 +68,10 @@ def band_fits(topology) -> bool:
 
 
 @functools.cache
-def band_check(device: str, unknowns: int, method: BandMethod) -> str | None:
-    """None where the band's kernels (by ``method``, not AUTO) factor and solve a random periodic
-    band of 5 slices of ``unknowns`` on ``device`` to round-off (against LAPACK); else why not, in
-    one line.
+def band_check(device: str, unknowns: int, method: BandMethod, block_dim: int = BLOCK_DIM) -> str | None:
+    """None where the band's kernels (by ``method``, not AUTO, in thread blocks of ``block_dim``)
+    factor and solve a random periodic band of 5 slices of ``unknowns`` on ``device`` to round-off
+    (against LAPACK); else why not, in one line.
 
     A solver checks once per device and slice size before it relies on the band: a device on
     which the tile kernels do not build, launch or agree falls back to the block-Jacobi PCG
@@ -81,7 +81,7 @@ def band_check(device: str, unknowns: int, method: BandMethod) -> str | None:
     dense, diagonal, upper, seam = random_band(rng, 1, 5, unknowns)  # 5: odd and even levels
     rhs = rng.normal(size=(1, 5, unknowns, 1))
     try:
-        x = solve_band(device, diagonal, upper, seam, rhs, method=method)[0]
+        x = solve_band(device, diagonal, upper, seam, rhs, method=method, block_dim=block_dim)[0]
     except Exception as error:  # any failure to build or launch them means: do not use them here
         return f"the band kernels failed on {device}: {type(error).__name__}: {str(error).splitlines()[0]}"
     expected = np.linalg.solve(dense[0], rhs.reshape(-1))
@@ -113,9 +113,12 @@ def random_band(rng, designs: int, slices: int, size: int, *, indefinite=()):
     return dense, diagonal, upper, dense[:, block(0), block(slices - 1)]
 
 
-def solve_band(device, diagonal, upper, seam, rhs, running=None, method: BandMethod = BandMethod.AUTO):
+def solve_band(
+    device, diagonal, upper, seam, rhs, running=None, method: BandMethod = BandMethod.AUTO, block_dim: int = BLOCK_DIM
+):
     """Factor and solve bands given as NumPy blocks ((D, S, B, B), (D, S, B, B), (D, B, B),
-    (D, S, B, 1)) with the band's kernels on ``device`` (by ``method``): x (D, S, B, 1; zero for a
+    (D, S, B, 1)) with the band's kernels on ``device`` (by ``method``, thread blocks of
+    ``block_dim``): x (D, S, B, 1; zero for a
     design not running) and per design (D,) 1 where it is running and its factor is finite and
     positive (``kernels/band_solve.py``'s ``finite_kernel``), else 0."""
     designs = diagonal.shape[0]
@@ -125,8 +128,8 @@ def solve_band(device, diagonal, upper, seam, rhs, running=None, method: BandMet
     method = band_method(method, device)
     lower, x = f(diagonal), f(rhs)
     blocks = factor_blocks(method, *diagonal.shape[:3], device)
-    factor_band(method, run, lower, f(upper), f(seam), blocks)
-    solve_factored(method, run, lower, blocks, x)
+    factor_band(method, run, lower, f(upper), f(seam), blocks, block_dim=block_dim)
+    solve_factored(method, run, lower, blocks, x, block_dim=block_dim)
     finite = wp.ones(designs, dtype=wp.int32, device=device)
     wp.launch(band_kernels.finite_kernel, dim=lower.shape[:3], inputs=[run, lower], outputs=[finite], device=device)
     return np.where(run.numpy()[:, None, None, None] != 0, x.numpy(), 0.0), finite.numpy()
@@ -244,6 +247,7 @@ class BandFactor:
         self.diagonal, self.upper = blocks(), blocks()
         self.seam = wp.zeros((d, b, b), dtype=wp.float64, device=m.device)
         self.method = band_method(solver.settings.band_method, m.device)
+        self.block_dim = solver.settings.band_block_dim
         self.lower, self.blocks = blocks(), factor_blocks(self.method, d, s, b, m.device)
         self.x = wp.zeros((d, s, b, 1), dtype=wp.float64, device=m.device)
         self._projected = None  # (diagonal, upper, seam) of H+(x), allocated at first use
@@ -282,7 +286,7 @@ class BandFactor:
             outputs=[self.lower],
             device=self.device,
         )
-        factor_band(self.method, running, self.lower, upper, seam, self.blocks)
+        factor_band(self.method, running, self.lower, upper, seam, self.blocks, block_dim=self.block_dim)
 
     def solve(self, r: wp.array, out: wp.array, running: wp.array) -> None:
         """``out`` = (K + C)^-1 ``r`` on the free nodes for the designs with ``running[d] != 0``
@@ -293,7 +297,7 @@ class BandFactor:
         wp.launch(
             band_kernels.gather_kernel, dim=dims, inputs=[layout.slice_nodes, r], outputs=[self.x], device=self.device
         )
-        solve_factored(self.method, running, self.lower, self.blocks, self.x)
+        solve_factored(self.method, running, self.lower, self.blocks, self.x, block_dim=self.block_dim)
         wp.launch(
             band_kernels.scatter_kernel,
             dim=dims,

@@ -41,6 +41,7 @@ class TapedBand:
         self.seam = solver._zeros(wp.float64, (d, b, b))
         self.running = wp.ones(d, dtype=wp.int32, device=m.device)
         self.method = band_method(solver.settings.band_method, m.device)
+        self.block_dim = solver.settings.band_block_dim
         assemble_stiffness(solver, layout, self.diagonal, self.upper, self.seam, taped=solver._grad)
 
     def solve(self, contact_block: wp.array, r: wp.array, tape: wp.Tape | None) -> wp.array:
@@ -66,14 +67,16 @@ class TapedBand:
         wp.launch(
             diagonal, dim=shifted.shape[:3], inputs=diagonal_inputs, outputs=[lower], device=dev, record_tape=False
         )
-        factor_band(self.method, self.running, lower, self.upper, self.seam, blocks, record_tape=False)
+        factor_band(
+            self.method, self.running, lower, self.upper, self.seam, blocks, block_dim=self.block_dim, record_tape=False
+        )
         factor = (self.method, self.running, lower, blocks)
-        solve_factored(*factor, x, record_tape=False)
+        solve_factored(*factor, x, block_dim=self.block_dim, record_tape=False)
         if tape is not None:
 
             def backward():
                 rhs_bar = wp.clone(x.grad, requires_grad=False)
-                solve_factored(*factor, rhs_bar, record_tape=False)
+                solve_factored(*factor, rhs_bar, block_dim=self.block_dim, record_tape=False)
                 wp.launch(
                     band_kernels.band_matrix_grad_kernel,
                     dim=(d, s, b),

@@ -42,6 +42,7 @@ from warpmask.kernels import pressure as pressure_kernels
 from warpmask.sim import ladder
 from warpmask.sim.band import (
     BAND_MAX_UNKNOWNS,
+    BLOCK_DIM,
     BandLayout,
     BandMethod,
     band_check,
@@ -120,7 +121,8 @@ class SolverSettings:
     not fit; a plain tet mesh always uses the block-Jacobi PCG.
     A band is factored by ``band_method`` (:class:`~warpmask.sim.band.BandMethod`; AUTO: the
     cyclic reduction on a GPU, whose levels run a design's slices in parallel, and the serial
-    walk on the CPU, whose one thread a block makes the walk the cheaper; the same factor).
+    walk on the CPU, whose one thread a block makes the walk the cheaper; the same factor), in
+    thread blocks of ``band_block_dim`` threads (a GPU's tuning; the CPU runs a block on one thread).
     With ``device_control``, a tolerance solve of the linear material decides on the device
     (:mod:`warpmask.sim.device_newton`: the same steps, band or PCG, with no read-back per step,
     one graph where graphs are on); off, or for the Neo-Hookean model or on a tape, the host loop
@@ -155,6 +157,7 @@ class SolverSettings:
     cuda_graphs: bool = True
     preconditioner: Preconditioner = Preconditioner.AUTO
     band_method: BandMethod = BandMethod.AUTO
+    band_block_dim: int = BLOCK_DIM
     device_control: bool = True
     ladder: bool = True
 
@@ -243,7 +246,10 @@ class SolverQuasiStatic:
                     )
             elif (
                 problem := band_check(
-                    str(wp.get_device(dev)), slice_unknowns(model.topology), band_method(settings.band_method, dev)
+                    str(wp.get_device(dev)),
+                    slice_unknowns(model.topology),
+                    band_method(settings.band_method, dev),
+                    settings.band_block_dim,
                 )
             ) is None:
                 self.band = BandLayout(model.topology, dev)
