@@ -177,7 +177,8 @@ def test_auto_uses_the_band_where_it_fits_and_band_says_where_it_does_not(shell)
         SolverQuasiStatic(large, SolverSettings(preconditioner=Preconditioner.BAND))
 
 
-def test_a_batch_band_solve_gives_each_design_its_own_step(shell):
+@pytest.mark.parametrize("method", METHODS)
+def test_a_batch_band_solve_gives_each_design_its_own_step(shell, method):
     from warpmask.sim.model import ModelBuilder
 
     setup = setup_scene(replace(load_scene("default"), resolution=RES), device="cpu")
@@ -188,7 +189,7 @@ def test_a_batch_band_solve_gives_each_design_its_own_step(shell):
         for f in which:
             builder.add_cushion(setup.design, builder.add_face(faces[f]))
         m = builder.finalize(resolution=RES, material=setup.scene.material, device="cpu")
-        solver = SolverQuasiStatic(m)
+        solver = SolverQuasiStatic(m, SolverSettings(band_method=method))
         x = solver.pin(m.state().positions)
         r, block = _newton_system(solver, x)
         return solver._cg(x, r, block, 400, 1e-6, band=True, active=active)[0].numpy()
