@@ -253,6 +253,12 @@ class BandFactor:
         self._projected = None  # (diagonal, upper, seam) of H+(x), allocated at first use
         assemble_stiffness(solver, layout, self.diagonal, self.upper, self.seam)
 
+    def set_rest(self, solver) -> None:
+        """K's band of the solver's current rest shape, in place (the factor's buffers stay)."""
+        for blocks in (self.diagonal, self.upper, self.seam):
+            blocks.zero_()
+        assemble_stiffness(solver, self.layout, self.diagonal, self.upper, self.seam)
+
     def assemble_projected(self, solver, x: wp.array) -> None:
         """The band of the Neo-Hookean projected Hessian H+(x) (``x`` (D, N) vec3d [mm]) into
         this factor's second set of blocks, for :meth:`factor` with ``projected``."""

@@ -58,7 +58,8 @@ class NewtonControl(Enum):
 
 
 class DeviceNewton:
-    """Buffers and graphs of one solver's device-controlled Newton loop for one rest shape.
+    """Buffers and graphs of one solver's device-controlled Newton loop, for every rest shape the
+    solver takes off a tape (its graphs read the solver's own buffers).
 
     ``solver`` is the :class:`~warpmask.sim.solver.SolverQuasiStatic` (linear material) and
     ``workspace`` its :class:`~warpmask.sim.pcg.PcgWorkspace`, whose band factor (where it has

@@ -36,7 +36,7 @@ HESSIAN_KERNELS = {  # the Neo-Hookean model's -H v kernels
 
 
 class PcgWorkspace:
-    """Buffers of one solver's PCG for one rest shape (a new rest shape needs a new workspace).
+    """Buffers of one solver's PCG, for every rest shape the solver takes off a tape (:meth:`set_rest`).
 
     All arrays are (D, N) over designs and nodes, per-design scalars (D,), float64.
     ``band`` is the model's :class:`~warpmask.sim.band.BandLayout` or None (block-Jacobi only).
@@ -65,6 +65,11 @@ class PcgWorkspace:
         self._warm = False
         self.band = BandFactor(solver, band) if band is not None else None
         self.band_solves = 0
+
+    def set_rest(self) -> None:
+        """The solver's rest shape moved (its buffers rewritten in place): K's band again."""
+        if self.band is not None:
+            self.band.set_rest(self.solver)
 
     def solve(
         self,

@@ -231,6 +231,9 @@ class SolverQuasiStatic:
         self._trial_steps = None  # (T,) the device line search's step lengths, 0 first
         self.load = None  # (D, N) vec3d [N]: the therapy pressure's nodal forces (set_pressure)
         self._pressure = None  # (pressure (D,) [MPa], air-side triangles, positions or None for rest)
+        self._own_rest = None  # rest, Dm^-1, volumes and elastic blocks off a tape (set_rest)
+        self._workspace = None  # the in-place PCG's buffers, made at the first solve off a tape
+        self._device_newton = None  # the device Newton loop's
         self.set_rest(model.rest)
         self.contact = Contact(model, settings)
         dev = model.device
@@ -271,24 +274,38 @@ class SolverQuasiStatic:
         """Use rest positions ``rest`` ((D, N) vec3d [mm]) from now on: a design step moves them.
 
         Recomputes Dm^-1, the rest volumes and the preconditioner's elastic blocks with Warp
-        launches, so on a ``wp.Tape`` (``requires_grad``) gradients reach ``rest``.
+        launches, so on a ``wp.Tape`` (``requires_grad``) gradients reach ``rest``: there in
+        arrays of their own.  Off a tape they are written into the solver's own buffers (``rest``
+        copied in), so the in-place PCG's and the device Newton loop's buffers and captured
+        graphs, which read those buffers, serve every rest shape: a design step replays them.
         """
         m = self.model
         self._grad = requires_grad
-        self.rest = rest
-        self._workspace = None  # the in-place PCG's buffers belong to one rest shape
-        self._device_newton = None  # so do the device Newton loop's
         shape = (m.design_count, m.tet_count)
-        self.inv_dm = self._zeros(wp.mat33d, shape)
-        self.volume = self._zeros(wp.float64, shape)
+        if requires_grad:
+            self.rest = rest
+            self.inv_dm = self._zeros(wp.mat33d, shape)
+            self.volume = self._zeros(wp.float64, shape)
+            self.elastic_block = self._zeros(wp.mat33d)
+        else:
+            if self._own_rest is None:
+                self._own_rest = (
+                    wp.clone(rest, requires_grad=False),
+                    wp.zeros(shape, dtype=wp.mat33d, device=m.device),
+                    wp.zeros(shape, dtype=wp.float64, device=m.device),
+                    wp.zeros((m.design_count, m.node_count), dtype=wp.mat33d, device=m.device),
+                )
+            else:
+                wp.copy(self._own_rest[0], rest)
+            self.rest, self.inv_dm, self.volume, self.elastic_block = self._own_rest
+            self.elastic_block.zero_()
         wp.launch(
             elastic_kernels.rest_shape_kernel,
             dim=shape,
-            inputs=[rest, m.tets],
+            inputs=[self.rest, m.tets],
             outputs=[self.inv_dm, self.volume],
             device=m.device,
         )
-        self.elastic_block = self._zeros(wp.mat33d)
         wp.launch(
             elastic_kernels.elastic_diagonal_kernel,
             dim=shape,
@@ -296,8 +313,10 @@ class SolverQuasiStatic:
             outputs=[self.elastic_block],
             device=m.device,
         )
+        if not requires_grad and self._workspace is not None:
+            self._workspace.set_rest()  # K's band of the new rest shape, in place
         if self._pressure is not None and self._pressure[2] is None:
-            self._apply_pressure(rest)
+            self._apply_pressure(self.rest)
 
     def set_contact_weights(self, weights: np.ndarray | None) -> None:
         """Per-node contact weights ((D, N) [N/mm]; None: the settings' ``contact_weight``):

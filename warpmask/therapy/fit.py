@@ -86,7 +86,7 @@ def solve_therapy(
     ).copy()
     strap = settings.strap_force if strap_force is None else strap_force
     axes = mask_axes(model)
-    placed = solver.rest.numpy()
+    placed = solver.rest.numpy().copy()  # set_rest rewrites the solver's buffer (a CPU array's numpy() is a view)
     area = connector_areas(model, placed, axes)
     follower = settings.load is PressureLoad.FOLLOWER and np.any(p > 0.0)
     solver.set_pressure(p if np.any(p > 0.0) else None)
@@ -146,7 +146,7 @@ def solve_therapy(
             break
     reaction = frame_reactions(solver, forces, axes)
     needed = reaction + p * area
-    solved_rest = solver.rest
+    solved_rest = wp.clone(solver.rest)  # set_rest below writes the solver's own buffer
     if target is not None:
         solver.set_rest(wp.array(placed, dtype=wp.vec3d, device=model.device))
     residual = np.zeros(dc) if target is None else np.abs(reaction - target)
