@@ -232,6 +232,7 @@ class SolverQuasiStatic:
         self.load = None  # (D, N) vec3d [N]: the therapy pressure's nodal forces (set_pressure)
         self._pressure = None  # (pressure (D,) [MPa], air-side triangles, positions or None for rest)
         self._own_rest = None  # rest, Dm^-1, volumes and elastic blocks off a tape (set_rest)
+        self._own_load = None  # the pressure load off a tape (set_pressure)
         self._workspace = None  # the in-place PCG's buffers, made at the first solve off a tape
         self._device_newton = None  # the device Newton loop's
         self.set_rest(model.rest)
@@ -349,7 +350,14 @@ class SolverQuasiStatic:
 
     def _apply_pressure(self, positions: wp.array) -> None:
         pressure, tris, _ = self._pressure
-        self.load = self._zeros(wp.vec3d)
+        if self._grad:  # on a tape: an array of its own, so a gradient reaches the positions
+            self.load = self._zeros(wp.vec3d)
+        else:  # off it the solver's own buffer, which its captured graphs read
+            if self._own_load is None:
+                m = self.model
+                self._own_load = wp.zeros((m.design_count, m.node_count), dtype=wp.vec3d, device=m.device)
+            self.load = self._own_load
+            self.load.zero_()
         wp.launch(
             pressure_kernels.pressure_load_kernel,
             dim=(self.model.design_count, tris.shape[0]),

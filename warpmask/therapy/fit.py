@@ -98,7 +98,7 @@ def solve_therapy(
     target = None if strap is None else strap - p * area
     tolerance = 0.0 if strap is None else settings.strap_tolerance * np.maximum(np.abs(strap), 1.0)
     history = []  # (offset, reaction - target) per iteration, for the secant steps
-    load = solver.load.numpy() if follower else None
+    load = solver.load.numpy().copy() if follower else None  # the solver rewrites its load in place
     load_change = np.full(dc, np.inf) if follower else np.zeros(dc)
     reason = [""] * dc
     for _ in range(settings.iterations):
@@ -139,7 +139,7 @@ def solve_therapy(
         forces, _ = solver.elastic_forces(x.positions)
         solves += 1
         if follower:
-            new = solver.load.numpy()
+            new = solver.load.numpy().copy()
             scale = np.maximum(np.abs(new).max(axis=(1, 2)), 1e-300)
             load_change, load = np.abs(new - load).max(axis=(1, 2)) / scale, new
         if all(reason):
