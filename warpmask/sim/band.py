@@ -26,9 +26,10 @@ from warpmask.kernels import band_solve as band_kernels
 # The factor keeps six B x B float64 tiles in shared memory (a thread block's, 256 kB at most on
 # the CPU, 227 kB on an H100): 64 unknowns a slice (21 free nodes) is the largest that fits.
 BAND_MAX_UNKNOWNS = 64
-# Threads of the thread block that factors or solves one design's band: on an H200, 128 factors
-# 1.8x faster than 64 for one design and 1.9x for 256 designs, 256 threads slower than 128
-# (docs/bench/band_block_dims_h200.json); on the CPU one thread runs a block whatever its size.
+# Threads of a band tile kernel's block (SolverSettings.band_block_dim): on an H200 the serial walk
+# factors 1.8x faster with 128 than with 64 for one design and 1.9x for 256 designs, 256 threads
+# slower than 128 (docs/bench/band_block_dims_h200.json); the cyclic reduction runs at 128 too,
+# its other sizes not yet timed on a GPU.  On the CPU one thread runs a block whatever its size.
 BLOCK_DIM = 128
 
 
