@@ -177,8 +177,10 @@ class SweptSurface:
             device=dev,
         )
         sweep_array = wp.array(sweeps, dtype=wp.int32, device=dev)
+        # On a tape every sweep needs an output of its own; off it two buffers take turns.
+        spare = None if requires_grad else wp.empty((d_count, res.n_t), dtype=wp.vec3d, device=dev)
         for s in range(int(sweeps.max(initial=0))):
-            relaxed = wp.empty((d_count, res.n_t), dtype=wp.vec3d, **kw)
+            relaxed = wp.empty((d_count, res.n_t), dtype=wp.vec3d, **kw) if spare is None else spare
             wp.launch(
                 sweep_kernels.relax_tangents_kernel,
                 dim=(d_count, res.n_t),
@@ -186,6 +188,8 @@ class SweptSurface:
                 outputs=[relaxed],
                 device=dev,
             )
+            if spare is not None:
+                spare = tangents
             tangents = relaxed
         samples = wp.empty((d_count, res.n_t, PROFILE_PARAM_COUNT), dtype=wp.float64, **kw)
         wp.launch(
