@@ -139,3 +139,23 @@ def test_pareto_dominance_needs_both_measures_lower_and_a_cheaper_lighter_seal()
     d = dominance(points)["paper"]
     assert d["lower_E_leak_and_E_comf_at_equal_strap"] == ["designed a=0.5"]
     assert d["seals_with_less_strap_and_peak"] == ["designed a=0.1"]
+
+
+def test_a_named_commit_wins_over_a_copied_checkout_s_git_and_both_are_said(monkeypatch):
+    # A checkout copied to another machine may carry a .git older than its files: the commit the
+    # run names ($WARPMASK_COMMIT) is recorded, with what that git says beside it.
+    from tools import common
+
+    answers = {("rev-parse", "--short", "HEAD"): "abc1234\n", ("status",): " M warpmask/sim/band.py\n"}
+    monkeypatch.setattr(common, "_git", lambda *args: answers[args[:3] if args[0] == "rev-parse" else args[:1]])
+    monkeypatch.setenv(common.COMMIT_VARIABLE, "def5678")
+    assert common.commit() == "def5678"
+    assert common.provenance() == (
+        "commit def5678 (named by WARPMASK_COMMIT; the copy's own git says commit abc1234 with uncommitted "
+        "changes to warpmask/sim/band.py)"
+    )
+    answers[("status",)] = ""
+    monkeypatch.setenv(common.COMMIT_VARIABLE, "abc1234")  # the same commit, clean: the plain form
+    assert common.provenance() == "commit abc1234 (library files clean)"
+    monkeypatch.delenv(common.COMMIT_VARIABLE)
+    assert common.commit() == "abc1234"

@@ -72,28 +72,36 @@ def _git(*args: str) -> str:
     return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True, check=True).stdout
 
 
-# An exported copy of the tree (no .git, e.g. on a machine the checkout was copied to) names its commit here.
+# A copy of the tree on another machine names its commit here: an exported copy has no .git, and
+# a copied checkout may carry a .git older than its files, so where it is set it wins.
 COMMIT_VARIABLE = "WARPMASK_COMMIT"
 
 
 def commit() -> str | None:
-    """The checkout's HEAD as a short hash (outside a git checkout, $WARPMASK_COMMIT or None)."""
+    """The code's commit as a short hash: $WARPMASK_COMMIT where set, else the checkout's HEAD
+    (None outside a git checkout)."""
+    named = os.environ.get(COMMIT_VARIABLE)
+    if named:
+        return named
     try:
         return _git("rev-parse", "--short", "HEAD").strip()
     except (OSError, subprocess.CalledProcessError):
-        return os.environ.get(COMMIT_VARIABLE) or None
+        return None
 
 
 def provenance() -> str:
-    """The checkout's commit and whether the library's files differ from it (others edit concurrently)."""
+    """The code's commit and whether the library's files differ from it (others edit concurrently);
+    where $WARPMASK_COMMIT names another commit than the checkout's git, both are said."""
+    named = os.environ.get(COMMIT_VARIABLE)
     try:
         head = _git("rev-parse", "--short", "HEAD").strip()
         changed = _git("status", "--porcelain", "--", "warpmask", "kernels", "scenes").split("\n")
     except (OSError, subprocess.CalledProcessError):
-        exported = os.environ.get(COMMIT_VARIABLE)
-        return f"commit {exported} (an exported copy of the tree)" if exported else "not a git checkout"
+        return f"commit {named} (an exported copy of the tree)" if named else "not a git checkout"
     dirty = [line[3:] for line in changed if line.strip()]
     state = f" with uncommitted changes to {', '.join(dirty)}" if dirty else " (library files clean)"
+    if named and (named != head or dirty):
+        return f"commit {named} (named by {COMMIT_VARIABLE}; the copy's own git says commit {head}{state})"
     return f"commit {head}{state}"
 
 
