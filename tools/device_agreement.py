@@ -1,7 +1,7 @@
 """CPU against GPU on the default scene: the fit and a whole design, on both devices in one run.
 
     python tools/bench.py device-agreement --device cuda:0 [--steps 30] [--out FILE.json]
-    (in an exported copy of the tree, without .git: WARPMASK_COMMIT=HASH names the code's commit)
+    (in a copy of the tree on another machine, with or without .git: WARPMASK_COMMIT=HASH names the code's commit)
     python tools/bench.py device-agreement --render     # docs/bench/section_device_agreement.md
     # where one machine lacks a device (a GPU machine with no CPU backend), each half on its own:
     python tools/bench.py device-agreement --half cpu --out cpu.npz          # on a CPU machine
