@@ -63,3 +63,20 @@ def test_a_taped_rest_shape_has_arrays_of_its_own_and_the_buffers_come_back_off_
     solver.set_rest(_moved(shell, 0.2))
     assert solver.rest is own and not solver.volume.requires_grad
     np.testing.assert_array_equal(own.numpy(), _moved(shell, 0.2).numpy())
+
+
+def test_a_solve_off_the_tape_after_a_taped_rest_shape_solves_that_shape(shell):
+    # A design's tape gradient sets its rest shape on the tape, then solves off it: the solve must
+    # be that shape's, not the solver's buffers' last shape.
+    solver = SolverQuasiStatic(shell)
+    start, _ = solver.solve(shell.state())
+    solver.set_rest(_moved(shell, 0.3))
+    solver.solve(State(positions=solver.pin(start.positions)))  # the buffers hold this shape
+    solver.set_rest(wp.clone(_moved(shell, -0.4), requires_grad=True), requires_grad=True)
+    solver.requires_grad = False
+    got, report = solver.solve(State(positions=solver.pin(start.positions)))
+    assert report.converged
+    fresh = SolverQuasiStatic(shell)
+    fresh.set_rest(_moved(shell, -0.4))
+    expected, _ = fresh.solve(State(positions=fresh.pin(start.positions)))
+    assert np.array_equal(got.positions.numpy(), expected.positions.numpy())

@@ -231,12 +231,14 @@ def assemble_stiffness(
 
 
 class BandFactor:
-    """K's band for one rest shape of a solver, and the factor of K + C (preallocated buffers).
+    """K's band of a solver's rest shape (assembled again by :meth:`set_rest`), and the factor of
+    K + C (preallocated buffers).
 
     ``diagonal`` (D, S, B, B) K's diagonal blocks, ``upper`` (D, S, B, B) K[j, j+1] (j < S-1),
-    ``seam`` (D, B, B) K[0, S-1]; the factor's ``lower`` and ``blocks`` (D, S, B, B) as
-    :func:`factor_band` leaves them by the solver's ``band_method`` (``method``, resolved for the
-    device); ``x`` (D, S, B, 1) a solve's right-hand side and solution.
+    ``seam`` (D, B, B) K[0, S-1]; the factor's ``lower`` (D, S, B, B) and ``blocks``
+    (:func:`factor_blocks`) as :func:`factor_band` leaves them by the solver's ``band_method``
+    (``method``, resolved for the device); ``x`` (D, S, B, 1) a solve's right-hand side and
+    solution.
     """
 
     def __init__(self, solver, layout: BandLayout):
@@ -252,7 +254,7 @@ class BandFactor:
         self.lower, self.blocks = blocks(), factor_blocks(self.method, d, s, b, m.device)
         self.x = wp.zeros((d, s, b, 1), dtype=wp.float64, device=m.device)
         self._projected = None  # (diagonal, upper, seam) of H+(x), allocated at first use
-        assemble_stiffness(solver, layout, self.diagonal, self.upper, self.seam)
+        self.set_rest(solver)
 
     def set_rest(self, solver) -> None:
         """K's band of the solver's current rest shape, in place (the factor's buffers stay)."""

@@ -65,6 +65,7 @@ class PcgWorkspace:
         self._warm = False
         self.band = BandFactor(solver, band) if band is not None else None
         self.band_solves = 0
+        self.rest_shape = 0  # which of the solver's rest shapes K's band is of (the solver's count)
 
     def set_rest(self) -> None:
         """The solver's rest shape moved (its buffers rewritten in place): K's band again."""

@@ -234,6 +234,7 @@ class SolverQuasiStatic:
         self._own_rest = None  # rest, Dm^-1, volumes and elastic blocks off a tape (set_rest)
         self._own_load = None  # the pressure load off a tape (set_pressure)
         self._workspace = None  # the in-place PCG's buffers, made at the first solve off a tape
+        self._rest_shapes = 0  # rest shapes set so far; the workspace's K is of the one it notes
         self._device_newton = None  # the device Newton loop's
         self.set_rest(model.rest)
         self.contact = Contact(model, settings)
@@ -314,8 +315,7 @@ class SolverQuasiStatic:
             outputs=[self.elastic_block],
             device=m.device,
         )
-        if not requires_grad and self._workspace is not None:
-            self._workspace.set_rest()  # K's band of the new rest shape, in place
+        self._rest_shapes += 1
         if self._pressure is not None and self._pressure[2] is None:
             self._apply_pressure(self.rest)
 
@@ -575,9 +575,7 @@ class SolverQuasiStatic:
         """
         hessian = self._elastic_hessian() if hessian is None else hessian
         if not self._grad:
-            if self._workspace is None:
-                self._workspace = PcgWorkspace(self, graphs=self.settings.cuda_graphs, band=self.band)
-            return self._workspace.solve(
+            return self._in_place_workspace().solve(
                 x, r0, block, iterations, tolerance, scale, band=band, active=active, hessian=hessian
             )
         m = self.model
@@ -736,6 +734,19 @@ class SolverQuasiStatic:
         )
         return out
 
+    def _in_place_workspace(self) -> PcgWorkspace:
+        """The in-place PCG's workspace for a solve off a tape, on the solver's own buffers (which
+        its graphs and the device Newton loop's read): a rest shape a tape set is copied into them
+        first, and K's band is assembled again where the rest shape moved since the last solve."""
+        if self.rest is not self._own_rest[0]:  # a tape's arrays, its gradient buffers off since
+            self.set_rest(self.rest)
+        if self._workspace is None:
+            self._workspace = PcgWorkspace(self, graphs=self.settings.cuda_graphs, band=self.band)
+        elif self._workspace.rest_shape != self._rest_shapes:
+            self._workspace.set_rest()
+        self._workspace.rest_shape = self._rest_shapes
+        return self._workspace
+
     def _band_solves(self) -> int:
         """Exact band solves made so far by this solver's workspace (0 before it has one)."""
         return self._workspace.band_solves if self._workspace is not None else 0
@@ -809,10 +820,9 @@ class SolverQuasiStatic:
 
     def _newton_on_device(self, x: wp.array, *, band: bool, summary: bool, climb: bool):
         """:meth:`_newton` of the linear model, its control on the device (:class:`DeviceNewton`)."""
-        if self._workspace is None:
-            self._workspace = PcgWorkspace(self, graphs=self.settings.cuda_graphs, band=self.band)
+        workspace = self._in_place_workspace()
         if self._device_newton is None:
-            self._device_newton = DeviceNewton(self, self._workspace)
+            self._device_newton = DeviceNewton(self, workspace)
         x, newton, band_solves, cg, climbed, control, table = self._device_newton.solve(
             x, band=band and self.band is not None, summary=self._summary_table if summary else None, climb=climb
         )
