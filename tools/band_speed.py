@@ -8,11 +8,11 @@ of 60 unknowns, ``--slices``/``--unknowns``) for every design of a batch; the fa
 (``kernels/band_solve.py``, its diagonal blocks copied in first as ``BandFactor.factor`` does)
 and one solve timed by each of ``--methods`` (``warpmask.sim.band.BandMethod``; wall clock,
 medians of ``--repeat`` after a warm-up, device synchronised; on a GPU also as replays of a
-captured graph, as a fit's Newton loop runs them), and the solve's relative error
-against ``numpy.linalg.solve`` of the dense matrix for the first design.  ``--block-dims``: the
-threads of the thread block that factors or solves one design, each size timed in the same run (the library's is
-``warpmask.sim.band.BLOCK_DIM``; on the CPU one thread runs a block whatever its size, so only
-a GPU tells them apart).  Writes ``docs/bench/band_<device>.json`` (``--out``).
+captured graph, as a fit's Newton loop runs them), and the solve's relative error against
+``numpy.linalg.solve`` of the dense matrix for the first design.  ``--block-dims``: the threads
+of the thread block that factors or solves one design, each size timed in the same run (the
+library's is ``warpmask.sim.band.BLOCK_DIM``; on the CPU one thread runs a block whatever its
+size, so only a GPU tells them apart).  Writes ``docs/bench/band_<device>.json`` (``--out``).
 """
 
 from __future__ import annotations
